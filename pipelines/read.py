@@ -1,4 +1,4 @@
-"""ReadScenarios: WOMD TFRecord files -> (shard, ScenarioRecord), streaming, bad records dead-lettered.
+"""PlanShards and read_part: WOMD TFRecord files -> shard tasks -> their records, streaming.
 
 How the read is laid out (shard assignment: pipelines/shard.py):
 
@@ -9,15 +9,15 @@ How the read is laid out (shard assignment: pipelines/shard.py):
 3. `PlanShardLayout` turns the per-file record counts into a `ShardLayout`: record r of file f
    has the global index start[f] + r, and global index g belongs to shard g // scenes_per_shard.
    That is a pure function of the input bytes, whatever the runner or worker count.
-4. `MakeReadTasks` cuts the files at shard boundaries into `ReadTask`s (file, byte offset,
-   first record, count), drops the tasks of shards that are already complete (resume), and
-   `DistributeReadTasks` spreads them over the workers, so parallelism is not limited to the
-   number of files and a resumed run does not even read the records of finished shards.
-5. `ReadRecords` seeks to each task's offset and streams its records (one in memory at a time).
+4. `MakeShardTasks` cuts the files at shard boundaries into one `ShardTask` per shard (its
+   `FilePart`s: file, byte offset, first record, count), leaving out the shards that are
+   already complete (resume), and `DistributeShardTasks` spreads them over the workers.
+5. The worker that builds a shard (pipelines/build.py) seeks to each part's offset and streams
+   its records with `read_part`, one in memory at a time.
 
-A file that cannot be opened is reported on the FILE_ERRORS output; a record with a bad CRC or
-a truncated one on the DEAD_LETTER output keyed by its shard (it is part of that shard's
-report). GZIP files cannot be entered at an offset: each is one task, read from its start.
+A file that cannot be opened is reported on the file_errors output; a record with a bad CRC or
+a truncated one is reported by `read_part` and ends in its shard's dead letters. GZIP files
+cannot be entered at an offset: each part of one is read from the start of the stream.
 """
 
 from __future__ import annotations
@@ -38,13 +38,15 @@ from pipelines.shard import ShardLayout, plan_layout
 __all__ = [
     "InputFile",
     "FileFraming",
-    "ReadTask",
+    "FilePart",
+    "ShardTask",
     "ScenarioRecord",
     "match_inputs",
     "scan_framing",
-    "read_tasks",
+    "shard_tasks",
+    "read_part",
     "dead_letter",
-    "ReadScenarios",
+    "PlanShards",
     "METRICS_NAMESPACE",
 ]
 
@@ -87,16 +89,13 @@ class FileFraming:
 
 
 @dataclasses.dataclass(frozen=True)
-class ReadTask:
-    """A run of consecutive records of one file, all in one shard (or a whole GZIP file).
+class FilePart:
+    """A run of consecutive records of one file, all in one shard.
 
     Attributes:
       file_index, path, compression: the file.
-      offset: byte offset of the first record's header.
+      offset: byte offset of the first record's header (0 for GZIP: read from the start).
       first, count: the records (indices in the file).
-      file_start: global index of the file's first record; with scenes_per_shard it gives
-        each record's shard without the whole layout.
-      scenes_per_shard: records per shard.
     """
 
     file_index: int
@@ -105,11 +104,15 @@ class ReadTask:
     offset: int
     first: int
     count: int
-    file_start: int
-    scenes_per_shard: int
 
-    def shard_of(self, record: int) -> int:
-        return (self.file_start + record) // self.scenes_per_shard
+
+@dataclasses.dataclass(frozen=True)
+class ShardTask:
+    """Everything needed to build one shard: its number and the parts of the inputs it holds,
+    in input order. A few hundred bytes: this, not the records, is what moves between workers."""
+
+    shard: int
+    parts: tuple[FilePart, ...]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,29 +209,67 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
         return FileFraming(file, None, len(offsets), tuple(offsets)), []
 
 
-def read_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]], complete: frozenset = frozenset()) -> list[ReadTask]:
-    """Cuts the input at shard boundaries into read tasks, leaving out complete shards.
+def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]], complete: frozenset = frozenset()) -> list[ShardTask]:
+    """One task per shard still to write: its parts of each input file (records cut at shard
+    boundaries), leaving out complete shards.
 
     Args:
       layout: the shard layout.
-      offsets: file index -> record offsets (FileFraming.offsets).
+      offsets: file index -> record offsets (FileFraming.offsets; empty for GZIP files).
       complete: shard numbers already written (their records are not read again).
     """
     tasks = []
-    gzip_files = set()
     for shard in range(layout.num_shards):
+        if shard in complete:
+            continue
+        parts = []
         for f, first, count in layout.shard_files(shard):
             path, compression, _ = layout.files[f]
-            if compression == "GZIP":
-                # The whole file in one task; the reader drops the records of complete shards.
-                if f not in gzip_files:
-                    gzip_files.add(f)
-                    tasks.append(ReadTask(f, path, compression, 0, 0, layout.files[f][2], layout.starts[f],
-                                          layout.scenes_per_shard))
-            elif shard not in complete:
-                tasks.append(ReadTask(f, path, None, offsets[f][first], first, count, layout.starts[f],
-                                      layout.scenes_per_shard))
+            offset = 0 if compression == "GZIP" else offsets[f][first]
+            parts.append(FilePart(f, path, compression, offset, first, count))
+        tasks.append(ShardTask(shard, tuple(parts)))
     return tasks
+
+
+def read_part(part: FilePart, errors: list) -> Iterator[ScenarioRecord]:
+    """Streams the records of one part (one record in memory at a time); its bad records go to
+    `errors` as RecordErrors located at their file and record.
+
+    A GZIP stream cannot be entered at an offset: it is read from its start and the records
+    before the part are skipped (their errors are reported by their own shard).
+    """
+    found: list[RecordError] = []
+    if part.compression == "GZIP":
+        end = part.first + part.count
+        for rec in read_records(part.path, compression="GZIP", handler=found.append, opener=open_for_reading):
+            if rec.index >= end:
+                break
+            if rec.index >= part.first:
+                yield ScenarioRecord(part.path, part.file_index, rec.index, rec.data)
+        for err in found:
+            # A broken gzip stream (no record) was reported by the framing scan already.
+            if err.record is not None and part.first <= err.record < end:
+                errors.append(err)
+        return
+
+    def opener(path):
+        raw = open_for_reading(path)
+        raw.seek(part.offset)
+        return raw
+
+    # Indices count slots from the part's offset: a record that fails its data CRC takes one.
+    for rec in read_records(part.path, compression=None, handler=found.append, opener=opener):
+        if rec.index >= part.count:
+            break
+        yield ScenarioRecord(part.path, part.file_index, part.first + rec.index, rec.data)
+        if rec.index == part.count - 1:
+            break
+    for err in found:
+        if err.record is None:
+            # The file could not be read now although the scan could: report it at the part's start.
+            errors.append(err.located(record=part.first))
+        elif err.record < part.count:
+            errors.append(err.located(record=part.first + err.record))
 
 
 class _LayoutFn(beam.CombineFn):
@@ -252,9 +293,10 @@ class _LayoutFn(beam.CombineFn):
 
 
 class ScanFramingFn(beam.DoFn):
-    """InputFile -> FileFraming; an unreadable file goes to FILE_ERRORS."""
+    """InputFile -> (FileFraming, dead-letter entries of the file: an unreadable one has one).
 
-    FILE_ERRORS = "file_errors"
+    One output, not a tagged second one for the errors: the Dask runner cannot split tagged
+    outputs (it hands both to every consumer)."""
 
     def __init__(self):
         self._files = Metrics.counter(METRICS_NAMESPACE, "input_files")
@@ -263,83 +305,18 @@ class ScanFramingFn(beam.DoFn):
     def process(self, file: InputFile):
         framing, errors = scan_framing(file)
         self._files.inc()
-        for err in errors:
-            self._unreadable.inc()
-            yield beam.pvalue.TaggedOutput(self.FILE_ERRORS, dead_letter(err, "read", path=file.path))
-        yield framing
+        self._unreadable.inc(len(errors))
+        yield framing, [dead_letter(err, "read", path=file.path) for err in errors]
 
 
-class ReadRecordsFn(beam.DoFn):
-    """ReadTask -> (shard, ScenarioRecord); records that fail their CRC or are cut short go to
-    DEAD_LETTER as (shard, entry). Streams: one record in memory at a time."""
-
-    DEAD_LETTER = "dead_letter"
-
-    def __init__(self, complete: frozenset = frozenset()):
-        self._complete = frozenset(complete)
-        self._records = Metrics.counter(METRICS_NAMESPACE, "records_read")
-        self._bytes = Metrics.counter(METRICS_NAMESPACE, "bytes_read")
-
-    def setup(self):
-        from pipelines.worker import prepare_process
-
-        prepare_process()
-
-    def process(self, task: ReadTask):
-        errors: list[RecordError] = []
-        for rec in self._records_of(task, errors):
-            shard = task.shard_of(rec.index)
-            if shard in self._complete:
-                continue
-            self._records.inc()
-            self._bytes.inc(len(rec.data))
-            yield shard, ScenarioRecord(task.path, task.file_index, rec.index, rec.data)
-        for err in errors:
-            if err.record is None and task.compression == "GZIP":
-                continue  # a broken gzip stream: the framing scan reported it already
-            # A file that could not be read now although the scan could: report it in the
-            # shard of the task's first record.
-            shard = task.shard_of(task.first if err.record is None else err.record)
-            if shard in self._complete:
-                continue
-            Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
-            yield beam.pvalue.TaggedOutput(self.DEAD_LETTER, (shard, dead_letter(err, "read")))
-
-    @staticmethod
-    def _records_of(task: ReadTask, errors: list) -> Iterator:
-        """The task's records and errors (appended to `errors`), with record indices in the file."""
-        if task.compression == "GZIP":
-            yield from read_records(task.path, compression="GZIP", handler=errors.append, opener=open_for_reading)
-            return
-
-        def opener(path):
-            raw = open_for_reading(path)
-            raw.seek(task.offset)
-            return raw
-
-        relocated: list[RecordError] = []
-        # Indices count slots from the task's offset: a record that fails its data CRC takes one.
-        for rec in read_records(task.path, compression=None, handler=relocated.append, opener=opener):
-            if rec.index >= task.count:
-                break
-            yield dataclasses.replace(rec, index=task.first + rec.index, offset=task.offset + rec.offset)
-            if rec.index == task.count - 1:
-                break
-        for err in relocated:
-            if err.record is not None and err.record < task.count:
-                errors.append(err.located(record=task.first + err.record))
-            elif err.record is None:
-                errors.append(err)
-
-
-class ReadScenarios(beam.PTransform):
-    """Input files -> {"records": (shard, ScenarioRecord), "dead_letter": (shard, entry),
-    "file_errors": entry, "layout": (ShardLayout, offsets)}.
+class PlanShards(beam.PTransform):
+    """Input files -> {"tasks": ShardTask (distributed over the workers), "file_errors": entry,
+    "layout": (ShardLayout, offsets)}. Reads only the framing of the inputs, never their records.
 
     Args:
       files: the sorted inputs (`match_inputs`).
       scenes_per_shard: records per shard.
-      complete: shard numbers already written; their records are neither read nor reported.
+      complete: shard numbers already written; they get no task.
     """
 
     def __init__(self, files: list[InputFile], scenes_per_shard: int, complete: frozenset = frozenset()):
@@ -354,18 +331,17 @@ class ReadScenarios(beam.PTransform):
         scanned = (
             pbegin
             | "CreateFileList" >> beam.Create(self._files)
-            | "ScanRecordFraming" >> beam.ParDo(ScanFramingFn()).with_outputs(ScanFramingFn.FILE_ERRORS, main="framing")
+            | "ScanRecordFraming" >> beam.ParDo(ScanFramingFn())
         )
-        layout = scanned.framing | "PlanShardLayout" >> beam.CombineGlobally(_LayoutFn(self._scenes_per_shard))
-        read = (
+        file_errors = scanned | "TakeFileErrors" >> beam.FlatMap(lambda scan: scan[1])
+        layout = (
+            scanned
+            | "TakeFraming" >> beam.Map(lambda scan: scan[0])
+            | "PlanShardLayout" >> beam.CombineGlobally(_LayoutFn(self._scenes_per_shard))
+        )
+        tasks = (
             layout
-            | "MakeReadTasks" >> beam.FlatMap(lambda lo, complete: read_tasks(lo[0], lo[1], complete), self._complete)
-            | "DistributeReadTasks" >> beam.Reshuffle()
-            | "ReadRecords" >> beam.ParDo(ReadRecordsFn(self._complete)).with_outputs(ReadRecordsFn.DEAD_LETTER, main="records")
+            | "MakeShardTasks" >> beam.FlatMap(lambda lo, complete: shard_tasks(lo[0], lo[1], complete), self._complete)
+            | "DistributeShardTasks" >> beam.Reshuffle()
         )
-        return {
-            "records": read.records,
-            "dead_letter": read[ReadRecordsFn.DEAD_LETTER],
-            "file_errors": scanned[ScanFramingFn.FILE_ERRORS],
-            "layout": layout,
-        }
+        return {"tasks": tasks, "file_errors": file_errors, "layout": layout}

@@ -1,11 +1,12 @@
 """The preprocessing pipeline, step by step: WOMD scenario TFRecords -> per-scene training shards.
 
-    ReadScenarios        match, scan framing, plan the shard layout, read records   (read.py)
-    DecodeAndFeaturize   Scenario bytes -> Scene -> Sample -> encoded members        (decode.py)
-    WriteShards          group by shard, write tar / zarr + summary atomically       (write.py)
-    WriteManifest        manifest.json, stats.json, dead_letter.jsonl               (manifest.py)
+    PlanShards    match, scan framing, plan the shard layout, one task per shard    (read.py)
+    BuildShards   per shard: read its records, decode, featurize, encode         (build.py)
+                  (decode.py), write tar / zarr + summary atomically             (write.py)
+    WriteManifest manifest.json, stats.json, dead_letter.jsonl                   (manifest.py)
 
-Bad records and unreadable files flow to the dead-letter outputs of each step and end up in
+Unreadable files leave PlanShards on its file-errors output; bad records end in their shard's
+dead letters, tagged with the stage (read or decode) that refused them. All end up in
 dead_letter.jsonl, counted in the manifest and in Beam counters (namespace "kraken").
 """
 
@@ -15,10 +16,10 @@ import dataclasses
 
 import apache_beam as beam
 
-from pipelines.decode import DecodeAndFeaturize
+from pipelines.build import BuildShards
 from pipelines.manifest import WriteManifest, code_version
-from pipelines.read import InputFile, ReadScenarios
-from pipelines.write import FORMATS, ReadShardSummaries, WriteShards
+from pipelines.read import InputFile, PlanShards
+from pipelines.write import FORMATS, ReadShardSummaries
 
 __all__ = ["PreprocessJob", "build_pipeline"]
 
@@ -93,15 +94,10 @@ def build_pipeline(p: beam.Pipeline, job: PreprocessJob, complete: dict[int, str
       The manifest's totals (one dict), once everything is written.
     """
     attrs = {"config_hash": job.config.config_hash(), "split": job.split}
-    read = p | "ReadScenarios" >> ReadScenarios(list(job.inputs), job.scenes_per_shard, frozenset(complete))
-    decoded = read["records"] | "DecodeAndFeaturize" >> DecodeAndFeaturize(job.config, job.split)
-    written = (
-        (decoded["samples"], decoded["dead_letter"], read["dead_letter"])
-        | "GatherShardItems" >> beam.Flatten()
-        | "WriteShards" >> WriteShards(job.output, job.split, job.formats, attrs)
-    )
+    plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, frozenset(complete))
+    written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config)
     earlier = p | "ReadCompleteShardSummaries" >> ReadShardSummaries(list(complete.values()))
     summaries = (written, earlier) | "GatherShardSummaries" >> beam.Flatten()
-    return {"summaries": summaries, "file_errors": read["file_errors"], "layout": read["layout"]} | (
+    return {"summaries": summaries, "file_errors": plan["file_errors"], "layout": plan["layout"]} | (
         "WriteManifest" >> WriteManifest(job.output, job.identity(), job.header())
     )

@@ -1,4 +1,4 @@
-"""WriteShards: group samples by shard and write each shard once, atomically, reproducibly.
+"""Shard files: write each shard once, atomically, reproducibly (pipelines/build.py calls it).
 
 Files of shard `{split}-{shard:06d}` under OUTPUT/shards/:
     NAME.tar            WebDataset tar (--formats wds): members `<key>.<suffix>` ordered by
@@ -30,10 +30,8 @@ import uuid
 import apache_beam as beam
 from apache_beam.io.filesystem import BeamIOError, CompressionTypes
 from apache_beam.io.filesystems import FileSystems
-from apache_beam.metrics import Metrics
 
 from pipelines.decode import EncodedSample
-from pipelines.read import METRICS_NAMESPACE
 from pipelines.shard import shard_name
 from pipelines.stats import empty_stats, error_stats, merge_stats
 
@@ -41,8 +39,9 @@ __all__ = [
     "FORMATS",
     "SUMMARY_SUFFIX",
     "TarShardWriter",
-    "WriteShardFn",
-    "WriteShards",
+    "write_shard",
+    "summary_path",
+    "check_formats",
     "ReadShardSummaries",
     "complete_shards",
     "dead_letter_sort_key",
@@ -183,105 +182,83 @@ def _upload(local: str, dest: str) -> None:
         shutil.copyfileobj(src, out, 1 << 22)
 
 
-class WriteShardFn(beam.DoFn):
-    """(shard, [EncodedSample | dead-letter entry]) -> the shard's summary (a dict), after
-    writing its files; a shard whose summary exists already is not written again."""
-
-    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict):
-        unknown = sorted(set(formats) - set(FORMATS))
-        if unknown or not formats:
-            raise ValueError(f"formats should be a non-empty subset of {FORMATS}, got {tuple(formats)}")
-        self._output = output
-        self._split = split
-        self._formats = tuple(f for f in FORMATS if f in formats)
-        self._attrs = dict(attrs)
-        self._written = Metrics.counter(METRICS_NAMESPACE, "shards_written")
-        self._skipped = Metrics.counter(METRICS_NAMESPACE, "shards_skipped")
-        self._bytes = Metrics.counter(METRICS_NAMESPACE, "bytes_written")
-
-    def setup(self):
-        from pipelines.worker import prepare_process
-
-        prepare_process()
-
-    def process(self, element):
-        shard, items = element
-        name = shard_name(self._split, shard)
-        directory = shards_dir(self._output)
-        summary_path = FileSystems.join(directory, name + SUMMARY_SUFFIX)
-        if FileSystems.exists(summary_path):
-            # A retried bundle, or a shard finished by a run that is being resumed.
-            self._skipped.inc()
-            yield json.loads(read_text(summary_path))
-            return
-        samples, dead = [], []
-        for item in items:
-            (samples if isinstance(item, EncodedSample) else dead).append(item)
-        samples.sort(key=lambda s: (s.key, s.file_index, s.record))
-        dead.sort(key=dead_letter_sort_key)
-        stats = empty_stats()
-        for s in samples:
-            merge_stats(stats, s.stats)
-        for entry in dead:
-            merge_stats(stats, error_stats(entry["kind"]))
-
-        if _is_local(directory):
-            staging_root = os.path.join(directory, STAGING)
-            os.makedirs(staging_root, exist_ok=True)
-            staging = tempfile.mkdtemp(prefix=f"{name}-", dir=staging_root)
-        else:
-            staging = tempfile.mkdtemp(prefix=f"kraken-{name}-")
-        try:
-            files = self._write_files(name, samples, staging)
-            for entry_name in sorted({f["path"].split("/")[0] for f in files}):
-                _publish(os.path.join(staging, entry_name), FileSystems.join(directory, entry_name))
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
-        summary = {
-            "shard": shard,
-            "name": name,
-            "scenes": len(samples),
-            "keys": [s.key for s in samples],
-            "files": files,
-            "stats": stats,
-            "dead_letter": dead,
-        }
-        write_text(summary_path, json.dumps(summary, sort_keys=True, indent=1) + "\n")
-        self._written.inc()
-        self._bytes.inc(sum(f["bytes"] for f in files))
-        yield summary
-
-    def _write_files(self, name: str, samples: list[EncodedSample], staging: str) -> list[dict]:
-        files: list[dict] = []
-        if not samples:
-            return files  # every record of the shard failed: only the summary (with its dead letters)
-        if "wds" in self._formats:
-            path = os.path.join(staging, name + ".tar")
-            with TarShardWriter(path) as tar:
-                for s in samples:
-                    tar.write(s.key, s.members)
-            files.append({"path": name + ".tar", "bytes": os.path.getsize(path), "sha256": _sha256_file(path)})
-        if "zarr" in self._formats:
-            from kraken.format import decode_members
-            from kraken.format.zarr_store import write_zarr_shard
-
-            path = os.path.join(staging, name + ".zarr")
-            # Decoded one at a time as the writer consumes them: one scene's rasters in memory.
-            decoded = (decode_members(s.members, where=f"{name}/{s.key}") for s in samples)
-            write_zarr_shard(path, decoded, {**self._attrs, "shard": name}, num_samples=len(samples))
-            files.extend(_tree_entries(path, name + ".zarr"))
-        return files
+def summary_path(output: str, split: str, shard: int) -> str:
+    """Where a shard's summary (its commit marker) lives."""
+    return FileSystems.join(shards_dir(output), shard_name(split, shard) + SUMMARY_SUFFIX)
 
 
-class WriteShards(beam.PTransform):
-    """(shard, EncodedSample | dead-letter entry) -> one summary dict per shard written."""
+def check_formats(formats) -> tuple[str, ...]:
+    """The formats in their canonical order; refuses unknown or no formats."""
+    unknown = sorted(set(formats) - set(FORMATS))
+    if unknown or not formats:
+        raise ValueError(f"formats should be a non-empty subset of {FORMATS}, got {tuple(formats)}")
+    return tuple(f for f in FORMATS if f in formats)
 
-    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict):
-        super().__init__()
-        self._fn = WriteShardFn(output, split, formats, attrs)
 
-    def expand(self, items):
-        return items | "GroupByShard" >> beam.GroupByKey() | "WriteShardFiles" >> beam.ParDo(self._fn)
+def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, shard: int,
+                samples: list[EncodedSample], dead: list[dict]) -> dict:
+    """Writes one shard's files, then its summary (the commit marker); returns the summary.
+
+    Samples go in (key, file index, record) order and dead letters in (source, record) order,
+    so the bytes do not depend on the order in which they were produced.
+    """
+    formats = check_formats(formats)
+    name = shard_name(split, shard)
+    directory = shards_dir(output)
+    samples = sorted(samples, key=lambda s: (s.key, s.file_index, s.record))
+    dead = sorted(dead, key=dead_letter_sort_key)
+    stats = empty_stats()
+    for s in samples:
+        merge_stats(stats, s.stats)
+    for entry in dead:
+        merge_stats(stats, error_stats(entry["kind"]))
+
+    if _is_local(directory):
+        staging_root = os.path.join(directory, STAGING)
+        os.makedirs(staging_root, exist_ok=True)
+        staging = tempfile.mkdtemp(prefix=f"{name}-", dir=staging_root)
+    else:
+        staging = tempfile.mkdtemp(prefix=f"kraken-{name}-")
+    try:
+        files = _write_files(name, samples, staging, formats, attrs)
+        for entry_name in sorted({f["path"].split("/")[0] for f in files}):
+            _publish(os.path.join(staging, entry_name), FileSystems.join(directory, entry_name))
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    summary = {
+        "shard": shard,
+        "name": name,
+        "scenes": len(samples),
+        "keys": [s.key for s in samples],
+        "files": files,
+        "stats": stats,
+        "dead_letter": dead,
+    }
+    write_text(summary_path(output, split, shard), json.dumps(summary, sort_keys=True, indent=1) + "\n")
+    return summary
+
+
+def _write_files(name: str, samples: list[EncodedSample], staging: str, formats: tuple[str, ...],
+                 attrs: dict) -> list[dict]:
+    files: list[dict] = []
+    if not samples:
+        return files  # every record of the shard failed: only the summary (with its dead letters)
+    if "wds" in formats:
+        path = os.path.join(staging, name + ".tar")
+        with TarShardWriter(path) as tar:
+            for s in samples:
+                tar.write(s.key, s.members)
+        files.append({"path": name + ".tar", "bytes": os.path.getsize(path), "sha256": _sha256_file(path)})
+    if "zarr" in formats:
+        from kraken.format import decode_members
+        from kraken.format.zarr_store import write_zarr_shard
+
+        path = os.path.join(staging, name + ".zarr")
+        # Decoded one at a time as the writer consumes them: one scene's rasters in memory.
+        decoded = (decode_members(s.members, where=f"{name}/{s.key}") for s in samples)
+        write_zarr_shard(path, decoded, {**attrs, "shard": name}, num_samples=len(samples))
+        files.extend(_tree_entries(path, name + ".zarr"))
+    return files
 
 
 class ReadShardSummaries(beam.PTransform):

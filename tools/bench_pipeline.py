@@ -31,7 +31,6 @@ WOMD_SCENES = {"training": 487_000, "validation": 44_000, "testing": 45_000}
 # Dataflow batch list prices, us-central1 (https://cloud.google.com/dataflow/pricing), per hour.
 PRICE_VCPU_H = 0.056
 PRICE_GB_H = 0.003557
-PRICE_SHUFFLE_GB = 0.011
 PRICE_PD_GB_H = 0.000054
 MACHINE_VCPU, MACHINE_GB, DISK_GB = 4, 16, 50  # n2-standard-4, 50 GB persistent disk per worker
 
@@ -212,19 +211,18 @@ def main(argv=None) -> int:
         w = max(marginal)
         cpu_s = w / marginal[w]  # vCPU-seconds per scene, measured
         total = sum(WOMD_SCENES.values())
-        shuffle_gb = total * sum(results[(max(args.sizes), w)]["bytes_per_scene"].values()) / 1e9
         vcpu_h = total * cpu_s / 3600
         print(f"\nFull WOMD ({total:,} scenes) on Dataflow, n2-standard-{MACHINE_VCPU} workers, from "
               f"{cpu_s * 1000:.1f} vCPU-ms per scene measured here ({w} workers), GCS reads not included\n")
-        print("| workers | wall hours | vCPU hours | cost USD (vCPU + memory + disk + shuffle) |")
+        print("| workers | wall hours | vCPU hours | cost USD (vCPU + memory + disk) |")
         print("| --- | --- | --- | --- |")
         for n in (10, 50, 100, 250):
             hours = vcpu_h / (n * MACHINE_VCPU)
             cost = (vcpu_h * PRICE_VCPU_H + hours * n * MACHINE_GB * PRICE_GB_H
-                    + hours * n * DISK_GB * PRICE_PD_GB_H + shuffle_gb * PRICE_SHUFFLE_GB)
+                    + hours * n * DISK_GB * PRICE_PD_GB_H)
             print(f"| {n} | {hours:.2f} | {vcpu_h:.1f} | {cost:.2f} |")
-        print(f"\nShuffle: {shuffle_gb:.0f} GB of encoded samples. Prices: vCPU ${PRICE_VCPU_H}/h, memory "
-              f"${PRICE_GB_H}/GB-h, PD ${PRICE_PD_GB_H}/GB-h, shuffle ${PRICE_SHUFFLE_GB}/GB (list, us-central1).")
+        print(f"\nNo shuffle of samples: only the shard tasks (a few hundred bytes each) cross workers. Prices: "
+              f"vCPU ${PRICE_VCPU_H}/h, memory ${PRICE_GB_H}/GB-h, PD ${PRICE_PD_GB_H}/GB-h (list, us-central1).")
     return 0
 
 

@@ -1,14 +1,13 @@
-"""DecodeAndFeaturize: good records become encoded samples, bad ones dead letters with their reason."""
+"""featurize_record and decode_dead_letter: good records become encoded samples, bad ones dead
+letters that name the file, record, scenario and reason."""
 
 from __future__ import annotations
 
-import apache_beam as beam
 import numpy as np
 import pytest
-from apache_beam.testing.test_pipeline import TestPipeline
-from apache_beam.testing.util import assert_that, equal_to
 
-from pipelines.decode import DecodeAndFeaturize, EncodedSample
+from kraken.errors import RecordError
+from pipelines.decode import decode_dead_letter, featurize_record
 from pipelines.read import ScenarioRecord
 from tests.helpers import make_scene, replace
 
@@ -18,29 +17,35 @@ pytestmark = pytest.mark.etl
 def _record(scene, record):
     from kraken.womd.encode import scenario_bytes_from_scene
 
-    return (7, ScenarioRecord("/in/x.tfrecord", 0, record, scenario_bytes_from_scene(scene)))
+    return ScenarioRecord("/in/x.tfrecord", 0, record, scenario_bytes_from_scene(scene))
 
 
-def test_good_and_bad_records():
+def _dead(rec):
+    from kraken.features import FeaturizeConfig
+
+    with pytest.raises(RecordError) as info:
+        featurize_record(rec, FeaturizeConfig(), "validation")
+    return decode_dead_letter(info.value, rec)
+
+
+def test_a_good_record_becomes_its_encoded_sample():
     from kraken.features import FeaturizeConfig
     from kraken.format import decode_members
 
     scene = make_scene()
+    sample = featurize_record(_record(scene, 4), FeaturizeConfig(), "validation")
+    assert (sample.key, sample.file_index, sample.record, sample.stats["scenes"]) == (scene.scenario_id, 0, 4, 1)
+    decoded = decode_members(sample.members)
+    assert decoded.meta["split"] == "validation" and decoded.meta["record"] == 4
+
+
+def test_bad_records_become_dead_letters_naming_file_record_scenario_and_field():
+    scene = make_scene()
     x = scene.tracks.x.copy()
     x[1, 50] = np.nan
-    inputs = [
-        _record(scene, 0),
-        _record(replace(scene, tracks=replace(scene.tracks, x=x), scenario_id="nanscene00000000"), 1),
-        (7, ScenarioRecord("/in/x.tfrecord", 0, 2, b"\x08\x01 not a scenario")),
-    ]
-    with TestPipeline(runner="FnApiRunner") as p:
-        out = p | beam.Create(inputs) | DecodeAndFeaturize(FeaturizeConfig(), "validation")
-        samples = out["samples"] | beam.Map(lambda kv: (kv[0], kv[1].key, kv[1].record,
-                                                          decode_members(kv[1].members).meta["split"],
-                                                          kv[1].stats["scenes"]))
-        assert_that(samples, equal_to([(7, scene.scenario_id, 0, "validation", 1)]), label="CheckSamples")
-        dead = out["dead_letter"] | beam.Map(lambda kv: (kv[0], kv[1]["record"], kv[1]["kind"], kv[1]["scenario_id"],
-                                                          kv[1]["stage"], "/in/x.tfrecord" in kv[1]["message"]))
-        assert_that(dead, equal_to([(7, 1, "non_finite", "nanscene00000000", "decode", True),
-                                    (7, 2, "not_a_scenario", None, "decode", True)]), label="CheckDeadLetter")
-    assert EncodedSample  # the element type of "samples"
+    nan = _dead(_record(replace(scene, tracks=replace(scene.tracks, x=x), scenario_id="nanscene00000000"), 1))
+    assert (nan["source"], nan["record"], nan["kind"], nan["scenario_id"], nan["stage"]) == (
+        "/in/x.tfrecord", 1, "non_finite", "nanscene00000000", "decode")
+    assert "tracks[1].states[50].center_x" in nan["message"] and "/in/x.tfrecord" in nan["message"]
+    garbage = _dead(ScenarioRecord("/in/x.tfrecord", 0, 2, b"\x08\x01 not a scenario"))
+    assert (garbage["record"], garbage["kind"], garbage["scenario_id"]) == (2, "not_a_scenario", None)

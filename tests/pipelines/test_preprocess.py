@@ -131,13 +131,13 @@ _SLOW_RUN = """
 import sys, time
 import pipelines.write as write
 
-original = write.WriteShardFn._write_files
+original = write._write_files
 
-def slow(self, *args, **kwargs):
+def slow(*args, **kwargs):
     time.sleep(0.5)  # so that the test can kill the run between two shards
-    return original(self, *args, **kwargs)
+    return original(*args, **kwargs)
 
-write.WriteShardFn._write_files = slow
+write._write_files = slow
 from pipelines.preprocess import main
 main(sys.argv[1:])
 """

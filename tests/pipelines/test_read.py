@@ -1,13 +1,15 @@
-"""ReadScenarios: the framing scan, read tasks and the dead-letter outputs."""
+"""PlanShards and read_part: the framing scan, one task per shard, each shard's records and errors."""
 
 from __future__ import annotations
+
+import gzip
 
 import apache_beam as beam
 import pytest
 from apache_beam.testing.test_pipeline import TestPipeline
 from apache_beam.testing.util import assert_that, equal_to
 
-from pipelines.read import InputFile, ReadScenarios, match_inputs, read_tasks, scan_framing
+from pipelines.read import InputFile, PlanShards, match_inputs, read_part, scan_framing, shard_tasks
 from pipelines.shard import plan_layout
 from tests.helpers import make_scene, replace
 
@@ -50,35 +52,60 @@ def test_scan_framing_counts_slots_and_offsets(files, tmp_path):
     assert missing[0].slots == 0 and missing[1][0].kind == "unreadable"
 
 
-def test_read_tasks_cut_at_shard_boundaries_and_leave_out_complete_shards(files):
-    inputs, _ = files
+def _plan(inputs, scenes_per_shard, complete=frozenset()):
     framings = [scan_framing(f)[0] for f in inputs]
-    layout = plan_layout(framings, 2)
-    offsets = {f.file.index: f.offsets for f in framings}
-    tasks = read_tasks(layout, offsets)
-    assert [(t.file_index, t.first, t.count) for t in tasks] == [(0, 0, 2), (0, 2, 1), (1, 0, 2), (2, 0, 1), (2, 1, 2)]
-    kept = read_tasks(layout, offsets, frozenset({0, 3}))
-    assert [(t.file_index, t.first) for t in kept] == [(0, 2), (1, 0), (2, 0)]
+    return shard_tasks(plan_layout(framings, scenes_per_shard), {f.file.index: f.offsets for f in framings}, complete)
 
 
-def test_read_scenarios_yields_every_record_in_its_shard(files):
+def test_shard_tasks_cut_at_shard_boundaries_and_leave_out_complete_shards(files):
     inputs, records = files
-    with TestPipeline(runner="FnApiRunner") as p:
-        out = p | ReadScenarios(inputs, scenes_per_shard=2)
-        got = out["records"] | beam.Map(lambda kv: (kv[0], kv[1].file_index, kv[1].record, len(kv[1].data)))
-        expected = [(0, 0, 0, len(records[0])), (0, 0, 1, len(records[1])), (1, 0, 2, len(records[2])),
-                    (1, 1, 0, len(records[3])), (2, 1, 1, len(records[4])),
-                    (2, 2, 0, len(records[0])), (3, 2, 1, len(records[1]))]
-        assert_that(got, equal_to(expected), label="CheckRecords")
-        dead = out["dead_letter"] | beam.Map(lambda kv: (kv[0], kv[1]["kind"], kv[1]["record"], kv[1]["source"][-10:]))
-        assert_that(dead, equal_to([(3, "truncated", 2, "c.tfrecord")]), label="CheckDeadLetter")
-        assert_that(out["file_errors"], equal_to([]), label="CheckFileErrors")
+    tasks = _plan(inputs, 2)
+    assert [(t.shard, [(p.file_index, p.first, p.count) for p in t.parts]) for t in tasks] == [
+        (0, [(0, 0, 2)]), (1, [(0, 2, 1), (1, 0, 1)]), (2, [(1, 1, 1), (2, 0, 1)]), (3, [(2, 1, 2)])]
+    assert tasks[1].parts[0].offset == 32 + len(records[0]) + len(records[1])
+    assert tasks[1].parts[1].compression == "GZIP" and tasks[1].parts[1].offset == 0
+    assert [t.shard for t in _plan(inputs, 2, frozenset({0, 3}))] == [1, 2]
 
 
-def test_complete_shards_are_not_read(files):
+def test_read_part_streams_each_shard_its_own_records_and_errors(files):
+    inputs, records = files
+    got, errors = {}, {}
+    for task in _plan(inputs, 2):
+        found: list = []
+        got[task.shard] = [(r.file_index, r.record, r.data) for p in task.parts for r in read_part(p, found)]
+        errors[task.shard] = [(e.kind, e.path.rsplit("/", 1)[-1], e.record) for e in found]
+    assert got == {
+        0: [(0, 0, records[0]), (0, 1, records[1])],
+        1: [(0, 2, records[2]), (1, 0, records[3])],
+        2: [(1, 1, records[4]), (2, 0, records[0])],
+        3: [(2, 1, records[1])],
+    }
+    assert errors == {0: [], 1: [], 2: [], 3: [("truncated", "c.tfrecord", 2)]}
+
+
+def test_a_bad_record_in_a_gzip_file_is_reported_by_its_own_shard_only(tmp_path):
+    from kraken.womd.tfrecord import record_frame
+
+    records = _records(4)
+    frames = [record_frame(r) for r in records]
+    frames[1] = frames[1][:-1] + bytes([frames[1][-1] ^ 0xFF])  # data CRC of record 1
+    with gzip.open(tmp_path / "x.tfrecord.gz", "wb") as f:
+        f.write(b"".join(frames))
+    found: dict = {}
+    for task in _plan(match_inputs([str(tmp_path / "*")]), 2):
+        errors: list = []
+        found[task.shard] = ([r.record for p in task.parts for r in read_part(p, errors)],
+                             [(e.kind, e.record) for e in errors])
+    assert found == {0: ([0], [("bad_crc", 1)]), 1: ([2, 3], [])}
+
+
+def test_plan_shards_gives_one_task_per_shard_still_to_write(files, tmp_path):
     inputs, _ = files
+    gone = InputFile(len(inputs), str(tmp_path / "gone.tfrecord"), 10)
     with TestPipeline(runner="FnApiRunner") as p:
-        out = p | ReadScenarios(inputs, scenes_per_shard=2, complete=frozenset({1, 3}))
-        got = out["records"] | beam.Map(lambda kv: kv[0])
-        assert_that(got, equal_to([0, 0, 2, 2]), label="CheckShards")
-        assert_that(out["dead_letter"], equal_to([]), label="CheckDeadLetter")
+        out = p | PlanShards([*inputs, gone], scenes_per_shard=2, complete=frozenset({1}))
+        shards = out["tasks"] | beam.Map(lambda t: (t.shard, len(t.parts)))
+        assert_that(shards, equal_to([(0, 1), (2, 2), (3, 1)]), label="CheckTasks")
+        errors = out["file_errors"] | beam.Map(lambda e: (e["kind"], e["source"], e["record"]))
+        assert_that(errors, equal_to([("unreadable", gone.path, None)]), label="CheckFileErrors")
+        assert_that(out["layout"] | beam.Map(lambda lo: lo[0].num_shards), equal_to([4]), label="CheckLayout")

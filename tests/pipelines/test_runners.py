@@ -22,8 +22,8 @@ RUNNERS = {
     "spark": ["--runner=SparkRunner", "--spark_master_url=spark://localhost:7077", "--environment_type=DOCKER",
               "--environment_config=ghcr.io/me/kraken-beam:0.1.0"],
 }
-LABELS = ("ReadScenarios", "ReadScenarios/ScanRecordFraming", "ReadScenarios/DistributeReadTasks",
-          "DecodeAndFeaturize/DecodeFeaturizeEncode", "WriteShards/GroupByShard", "WriteShards/WriteShardFiles",
+LABELS = ("PlanShards", "PlanShards/ScanRecordFraming", "PlanShards/DistributeShardTasks",
+          "BuildShards/ReadDecodeFeaturizeWrite",
           "WriteManifest/WriteManifestFiles")
 
 

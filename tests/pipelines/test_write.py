@@ -1,4 +1,4 @@
-"""Shard writers: fixed tar headers, keys required, atomic and idempotent shard writes."""
+"""Shard writers: fixed tar headers, keys required, sorted and atomic shard writes."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from pipelines.decode import EncodedSample
 from pipelines.stats import empty_stats
-from pipelines.write import TarShardWriter, WriteShardFn, complete_shards
+from pipelines.write import TarShardWriter, complete_shards, write_shard
 
 pytestmark = pytest.mark.etl
 
@@ -41,29 +41,31 @@ def _sample(key, record):
     return EncodedSample(key, 0, record, {"meta.json": json.dumps({"k": key}).encode()}, stats)
 
 
-def test_a_shard_is_written_once_and_committed_by_its_summary(tmp_path):
-    fn = WriteShardFn(str(tmp_path), "training", ("wds",), {})
+def test_a_shard_is_written_sorted_and_committed_by_its_summary(tmp_path):
     dead = {"source": "/x", "record": 2, "kind": "bad_crc", "message": "m", "stage": "read", "scenario_id": None,
             "field": "data"}
-    summary = list(fn.process((3, [_sample("b", 1), dead, _sample("a", 0)])))[0]
+    summary = write_shard(str(tmp_path), "training", ("wds",), {}, 3, [_sample("b", 1), _sample("a", 0)], [dead])
     assert summary["name"] == "training-000003" and summary["scenes"] == 2 and summary["keys"] == ["a", "b"]
     assert summary["dead_letter"] == [dead] and summary["stats"]["errors_by_kind"] == {"bad_crc": 1}
     assert [f["path"] for f in summary["files"]] == ["training-000003.tar"]
     assert complete_shards(str(tmp_path), "training") == {3: str(tmp_path / "shards" / "training-000003.summary.json")}
-    tar = tmp_path / "shards" / "training-000003.tar"
-    first = tar.read_bytes()
-    tar.write_bytes(b"changed")  # a complete shard is never rewritten
-    assert list(fn.process((3, [_sample("c", 5)])))[0] == summary
-    assert tar.read_bytes() == b"changed" and first != b"changed"
+    assert json.loads((tmp_path / "shards" / "training-000003.summary.json").read_text()) == summary
+    with tarfile.open(tmp_path / "shards" / "training-000003.tar") as tar:
+        assert [m.name for m in tar.getmembers()] == ["a.meta.json", "b.meta.json"]
     assert sorted(p.name for p in (tmp_path / "shards").iterdir() if not p.name.startswith(".")) == [
         "training-000003.summary.json", "training-000003.tar"]
+    assert not list((tmp_path / "shards" / ".staging").iterdir())
 
 
 def test_a_shard_whose_records_all_failed_has_only_a_summary(tmp_path):
-    fn = WriteShardFn(str(tmp_path), "training", ("wds", "zarr"), {})
     dead = {"source": "/x", "record": 0, "kind": "empty", "message": "m", "stage": "decode", "scenario_id": "s",
             "field": None}
-    summary = list(fn.process((0, [dead])))[0]
+    summary = write_shard(str(tmp_path), "training", ("wds", "zarr"), {}, 0, [], [dead])
     assert summary["scenes"] == 0 and summary["files"] == []
     assert sorted(p.name for p in (tmp_path / "shards").iterdir() if not p.name.startswith(".")) == [
         "training-000000.summary.json"]
+
+
+def test_unknown_formats_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="formats should be"):
+        write_shard(str(tmp_path), "training", ("parquet",), {}, 0, [], [])

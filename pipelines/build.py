@@ -1,0 +1,101 @@
+"""BuildShards: ShardTask -> the shard's files and summary, one shard at a time per worker.
+
+For each task the worker reads the shard's records (pipelines.read.read_part), decodes,
+featurizes and encodes each one (pipelines.decode.featurize_record) and writes the shard
+(pipelines.write.write_shard). Bad records end in the shard's dead letters with their stage.
+
+Why one step per shard and not read | decode | GroupByKey(shard) | write: the only data that
+then crosses workers are the tasks (bytes) and the summaries (kilobytes), never the samples.
+A worker holds one shard of encoded samples (~30 KB a scene) and one decoded scene at a time,
+whatever the input size. With a GroupByKey of samples the local runners hold every grouped
+sample in the launcher and in the workers' input queues: measured, worker peak RSS grew from
+253 to 330 MiB and the launcher's from 225 to 471 MiB between 200 and 2,000 scenes. On Dataflow
+the grouping would also shuffle every sample. Parallelism is by shard, so a run needs a few
+shards per worker (2,000 scenes at 256 a shard: 8 shards).
+"""
+
+from __future__ import annotations
+
+import json
+
+import apache_beam as beam
+from apache_beam.io.filesystems import FileSystems
+from apache_beam.metrics import Metrics
+
+from kraken.errors import RecordError
+from pipelines.decode import decode_dead_letter, featurize_record
+from pipelines.read import METRICS_NAMESPACE, ShardTask, dead_letter, read_part
+from pipelines.write import check_formats, read_text, summary_path, write_shard
+
+__all__ = ["BuildShardFn", "BuildShards"]
+
+
+class BuildShardFn(beam.DoFn):
+    """ShardTask -> the shard's summary (a dict), after writing its files; a shard whose summary
+    exists already (a retried bundle, a resumed run) is neither read nor written again.
+
+    Only RecordError is caught: anything else is a bug, and failing loudly beats writing shards
+    that silently lack scenes.
+    """
+
+    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config):
+        self._output = output
+        self._split = split
+        self._formats = check_formats(formats)
+        self._attrs = dict(attrs)
+        self._config = config
+        counter = lambda name: Metrics.counter(METRICS_NAMESPACE, name)  # noqa: E731
+        self._records = counter("records_read")
+        self._bytes_read = counter("bytes_read")
+        self._ok = counter("scenes_written")
+        self._failed = counter("scenes_failed")
+        self._written = counter("shards_written")
+        self._skipped = counter("shards_skipped")
+        self._bytes_written = counter("bytes_written")
+        self._agents = Metrics.distribution(METRICS_NAMESPACE, "agents_per_scene")
+
+    def setup(self):
+        from pipelines.worker import prepare_process
+
+        prepare_process()
+
+    def process(self, task: ShardTask):
+        done = summary_path(self._output, self._split, task.shard)
+        if FileSystems.exists(done):
+            self._skipped.inc()
+            yield json.loads(read_text(done))
+            return
+        samples, dead = [], []
+        for part in task.parts:
+            errors: list[RecordError] = []
+            for rec in read_part(part, errors):
+                self._records.inc()
+                self._bytes_read.inc(len(rec.data))
+                try:
+                    sample = featurize_record(rec, self._config, self._split)
+                except RecordError as err:
+                    self._failed.inc()
+                    Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
+                    dead.append(decode_dead_letter(err, rec))
+                    continue
+                self._ok.inc()
+                self._agents.update(sum(sample.stats["agents_by_type"].values()))
+                samples.append(sample)
+            for err in errors:
+                Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
+                dead.append(dead_letter(err, "read"))
+        summary = write_shard(self._output, self._split, self._formats, self._attrs, task.shard, samples, dead)
+        self._written.inc()
+        self._bytes_written.inc(sum(f["bytes"] for f in summary["files"]))
+        yield summary
+
+
+class BuildShards(beam.PTransform):
+    """ShardTask -> one summary dict per shard (written now or found complete)."""
+
+    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config):
+        super().__init__()
+        self._fn = BuildShardFn(output, split, formats, attrs, config)
+
+    def expand(self, tasks):
+        return tasks | "ReadDecodeFeaturizeWrite" >> beam.ParDo(self._fn)

@@ -1,0 +1,59 @@
+"""BuildShardFn: one task -> the shard's files with its good scenes and its dead letters; a shard
+whose summary exists is neither read nor written again."""
+
+from __future__ import annotations
+
+import tarfile
+
+import pytest
+
+from pipelines.build import BuildShardFn
+from pipelines.read import match_inputs, scan_framing, shard_tasks
+from pipelines.shard import plan_layout
+from tests.helpers import make_scene, replace
+
+pytestmark = pytest.mark.etl
+
+
+@pytest.fixture
+def task(tmp_path):
+    from kraken.womd.encode import scenario_bytes_from_scene
+    from kraken.womd.tfrecord import record_frame
+
+    scene = make_scene(11)
+    good = [scenario_bytes_from_scene(replace(scene, scenario_id=f"s{i:015d}")) for i in (2, 1)]
+    frames = [record_frame(good[0]), record_frame(b"\x08\x01 not a scenario"), record_frame(good[1])]
+    (tmp_path / "in.tfrecord").write_bytes(b"".join(frames))
+    framings = [scan_framing(f)[0] for f in match_inputs([str(tmp_path / "in.tfrecord")])]
+    (only,) = shard_tasks(plan_layout(framings, 8), {f.file.index: f.offsets for f in framings})
+    return only
+
+
+def _fn(out, formats=("wds", "zarr")):
+    from kraken.features import FeaturizeConfig
+
+    fn = BuildShardFn(str(out), "training", formats, {"split": "training"}, FeaturizeConfig())
+    fn.setup()
+    return fn
+
+
+def test_a_shard_holds_its_good_scenes_in_key_order_and_its_dead_letters(task, tmp_path):
+    from kraken.format.zarr_store import ZarrShard
+
+    (summary,) = _fn(tmp_path / "out").process(task)
+    assert summary["keys"] == ["s000000000000001", "s000000000000002"] and summary["scenes"] == 2
+    assert [(e["record"], e["kind"], e["stage"]) for e in summary["dead_letter"]] == [(1, "not_a_scenario", "decode")]
+    shards = tmp_path / "out" / "shards"
+    with tarfile.open(shards / "training-000000.tar") as tar:
+        assert [m.name.split(".")[0] for m in tar.getmembers()][::3] == summary["keys"]
+    assert len(ZarrShard(str(shards / "training-000000.zarr"))) == 2
+
+
+def test_a_complete_shard_is_neither_read_nor_rewritten(task, tmp_path):
+    out = tmp_path / "out"
+    (summary,) = _fn(out, ("wds",)).process(task)
+    tar = out / "shards" / "training-000000.tar"
+    tar.write_bytes(b"changed")
+    (tmp_path / "in.tfrecord").write_bytes(b"")  # would fail if it were read again
+    assert list(_fn(out, ("wds",)).process(task)) == [summary]
+    assert tar.read_bytes() == b"changed"
