@@ -73,11 +73,17 @@ def dequantize_future(dxy: np.ndarray, heading_q: np.ndarray, valid: np.ndarray,
     0.5 cm quantisation, and the readers' hot path stays short.
     """
     rel = np.cumsum(dxy, axis=1, dtype=np.int64).astype(np.float32)
-    xy = rel * np.float32(POSITION_UNIT) + current[:, None, :2]
-    heading = heading_q.astype(np.float32) * np.float32(ANGLE_UNIT) + current[:, None, 2]
+    rel *= np.float32(POSITION_UNIT)
+    heading = heading_q.astype(np.float32)
+    heading *= np.float32(ANGLE_UNIT)
+    heading += current[:, None, 2]
     # Both terms lie in [-pi, pi), so one turn either way wraps the sum.
-    heading = np.where(heading >= np.pi, heading - np.float32(2 * np.pi), heading)
-    heading = np.where(heading < -np.pi, heading + np.float32(2 * np.pi), heading)
-    out = np.concatenate([xy, heading[..., None]], axis=-1)  # contiguous work, one interleave
-    out[~valid] = 0
+    np.subtract(heading, np.float32(2 * np.pi), out=heading, where=heading >= np.pi)
+    np.add(heading, np.float32(2 * np.pi), out=heading, where=heading < -np.pi)
+    # Work on contiguous arrays, then write each of the three interleaved channels once:
+    # numpy loops over a last axis of 3 element by element.
+    out = np.zeros((*valid.shape, 3), np.float32)
+    for coord in (0, 1):  # x, y
+        np.add(rel[..., coord], current[:, None, coord], out=out[..., coord], where=valid)
+    np.copyto(out[..., 2], heading, where=valid)
     return out
