@@ -31,6 +31,7 @@ __all__ = ["MAGIC", "DTYPES", "encode_bundle", "decode_bundle", "decode_bundle_m
 
 MAGIC = b"KTB1"
 DTYPES = ("|b1", "|i1", "|u1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f2", "<f4", "<f8")
+_DTYPE_OF = {name: np.dtype(name) for name in DTYPES}
 _HEADER_LEN = struct.Struct("<I")
 # Making a zstd context costs about as much as decompressing a raster; keep one per thread
 # (contexts are not thread-safe).
@@ -106,19 +107,20 @@ def decode_bundle(data: bytes, *, where: str = "bundle") -> dict[str, np.ndarray
         header = json.loads(bytes(data[8 : 8 + n]))["arrays"]
         specs = []
         for entry in header:
-            dtype = str(entry["dtype"])
-            if dtype not in DTYPES:
-                raise FormatError(f"{where}: array {entry['name']!r} has dtype {dtype!r}, not one of {DTYPES}")
-            shape = tuple(int(d) for d in entry["shape"])
-            if any(d < 0 for d in shape):
+            dtype_name = str(entry["dtype"])
+            if dtype_name not in _DTYPE_OF:
+                raise FormatError(f"{where}: array {entry['name']!r} has dtype {dtype_name!r}, not one of {DTYPES}")
+            dtype = _DTYPE_OF[dtype_name]
+            shape = tuple(map(int, entry["shape"]))
+            if shape and min(shape) < 0:
                 raise FormatError(f"{where}: array {entry['name']!r} has a negative shape {shape}")
-            specs.append((str(entry["name"]), np.dtype(dtype), shape, bool(entry.get("shuffle", False))))
+            specs.append((str(entry["name"]), dtype, shape, math.prod(shape) * dtype.itemsize,
+                          bool(entry.get("shuffle", False))))
     except FormatError:
         raise
     except (ValueError, KeyError, TypeError, struct.error) as err:
         raise FormatError(f"{where}: unreadable KTB1 header ({err})") from None
-    sizes = [math.prod(shape) * dtype.itemsize for _, dtype, shape, _ in specs]
-    total = sum(sizes)
+    total = sum(spec[3] for spec in specs)
     try:
         body = _decompressor().decompress(memoryview(data)[8 + n :], max_output_size=total)
     except zstandard.ZstdError as err:
@@ -126,12 +128,21 @@ def decode_bundle(data: bytes, *, where: str = "bundle") -> dict[str, np.ndarray
     if len(body) != total:
         raise FormatError(f"{where}: payload holds {len(body)} bytes, the header describes {total}")
     out, offset = {}, 0
-    for (name, dtype, shape, shuffled), size in zip(specs, sizes):
+    for name, dtype, shape, size, shuffled in specs:
         if shuffled:
-            raw = np.frombuffer(body, np.uint8, size, offset).reshape(dtype.itemsize, -1).T
-            array = np.ascontiguousarray(raw).view(dtype).reshape(shape)
+            out[name] = _unshuffle(np.frombuffer(body, np.uint8, size, offset), dtype).reshape(shape)
         else:
-            array = np.frombuffer(body, dtype, size // dtype.itemsize, offset).reshape(shape)
-        out[name] = array
+            out[name] = np.frombuffer(body, dtype, size // dtype.itemsize, offset).reshape(shape)
         offset += size
+    return out
+
+
+def _unshuffle(planes: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """Byte-transposed data (all first bytes, then all second bytes, ...) -> a new 1-d array."""
+    out = np.empty(len(planes) // dtype.itemsize, dtype)
+    items = out.view(np.uint8).reshape(-1, dtype.itemsize)
+    # One long copy per byte plane: a copy through the transposed (n, itemsize) view would
+    # loop over itemsize bytes at a time.
+    for i, plane in enumerate(planes.reshape(dtype.itemsize, -1)):
+        items[:, i] = plane
     return out
