@@ -13,7 +13,8 @@ Examples:
 Every option this parser does not know goes to Beam's PipelineOptions (--runner, --project,
 --direct_num_workers, ...). `--runner=DirectRunner` (or none) runs on the FnApiRunner, the batch
 engine DirectRunner falls back to anyway, because DirectRunner would first try to download the
-Prism runner. A rerun into the same --output resumes: finished shards are skipped. A run into
+Prism runner. `--runner=DaskRunner --dask_client_address=HOST:8786` runs on a dask.distributed
+cluster (without an address, on a LocalCluster of this machine's cores). A rerun into the same --output resumes: finished shards are skipped. A run into
 an --output that holds another configuration's results is refused.
 """
 
@@ -29,6 +30,8 @@ __all__ = ["main", "run", "make_parser", "make_runner", "pipeline_options", "sum
 
 DEFAULT_SCENES_PER_SHARD = 256
 _FNAPI = "FnApiRunner"
+# Beam knows its Dask runner only by its full name.
+_DASK = "apache_beam.runners.dask.dask_runner.DaskRunner"
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -49,13 +52,16 @@ def make_parser() -> argparse.ArgumentParser:
 
 
 def pipeline_options(beam_args: list[str]):
-    """PipelineOptions from the arguments preprocess does not know, DirectRunner -> FnApiRunner."""
+    """PipelineOptions from the arguments preprocess does not know, DirectRunner -> FnApiRunner,
+    DaskRunner -> Beam's Dask runner."""
     from apache_beam.options.pipeline_options import PipelineOptions, StandardOptions, WorkerOptions
 
     options = PipelineOptions(beam_args)
     standard = options.view_as(StandardOptions)
     if standard.runner in (None, "DirectRunner", "SwitchingDirectRunner"):
         standard.runner = _FNAPI
+    elif standard.runner == "DaskRunner":
+        standard.runner = _DASK
     worker = options.view_as(WorkerOptions)
     if not any(a.startswith("--default_sdk_harness_log_level") for a in beam_args):
         # Workers log every bundle at INFO; progress is in the counters and the summary.
@@ -126,6 +132,9 @@ def run(argv: list[str] | None = None) -> int:
     with beam.Pipeline(runner=make_runner(options), options=options) as p:
         build_pipeline(p, job, complete)
     seconds = time.perf_counter() - start
+    dask_client = getattr(p.result, "client", None)
+    if dask_client is not None:
+        dask_client.close()  # Beam's Dask runner leaves its client connected to the cluster
     remove_staging(output)
     manifest = json.loads(read_text(f"{output}/manifest.json"))
     print(summary_text(manifest, output, seconds, len(complete)))

@@ -230,3 +230,43 @@ def test_the_pipeline_imports_no_tensorflow(synth_inputs, repo_root):
         "assert 'tensorflow' not in sys.modules, 'tensorflow was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], cwd=repo_root, check=True)
+
+
+def test_the_dask_runner_on_a_local_cluster_writes_the_same_bytes(reference, synth_inputs, tmp_path):
+    distributed = pytest.importorskip("distributed", minversion="2024.4.2", reason="Beam's DaskRunner needs it")
+
+    out = tmp_path / "out"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with distributed.Client(cluster) as client:
+            assert run_preprocess(synth_inputs / "*", out, "--runner=DaskRunner",
+                                  f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
+            assert len(client.scheduler_info()["workers"]) == 2
+    assert tree_digest(out) == tree_digest(reference)
+
+
+_PEAK_RSS_RUN = """
+import resource, sys
+from pipelines.preprocess import run
+assert run(sys.argv[1:]) == 0
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+"""
+
+
+def test_memory_stays_flat_as_the_input_grows(synth_inputs, tmp_path, repo_root):
+    """One in-process worker (launcher and worker are one process): its peak RSS must not grow
+    with the input. Holding every encoded sample until a grouping step would add ~48 MiB here."""
+    from kraken.womd.tfrecord import read_records, write_records
+
+    records = [r.data for path in sorted(synth_inputs.glob("*")) for r in read_records(str(path))]
+
+    def peak_rss_mib(copies: int) -> int:
+        name = f"x{copies}"
+        write_records(str(tmp_path / f"{name}.tfrecord"), records * copies)  # repeated ids are fine here
+        args = ["--input", str(tmp_path / f"{name}.tfrecord"), "--output", str(tmp_path / name), "--formats", "wds",
+                "--scenes-per-shard", "8", "--direct_num_workers=1"]
+        done = subprocess.run([sys.executable, "-c", _PEAK_RSS_RUN, *args], cwd=repo_root, capture_output=True,
+                              text=True, check=True)
+        return int(done.stdout.split()[-1])
+
+    small, large = peak_rss_mib(3), peak_rss_mib(30)
+    assert large - small < 16, f"peak RSS {small} MiB for {3 * len(records)} scenes, {large} MiB for {30 * len(records)}"
