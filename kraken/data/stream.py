@@ -59,6 +59,7 @@ from kraken.data.shards import Shard, expand_shards, read_tar_shard
 from kraken.data.views import Item, check_view, count_items, targets_of
 from kraken.errors import FormatError
 from kraken.format import decode_members
+from kraken.format.members import VelocityBuffers
 
 __all__ = ["ShardStream", "derive_seed", "split_by_node", "read_shards", "decode_items", "distributed_info"]
 
@@ -102,6 +103,7 @@ def decode_items(src: Iterator[dict], *, view: str, skip: int, handler: Callable
                  rank: int, worker: int) -> Iterator[Item]:
     """Raw samples -> Items, dropping the first `skip` items of the stream undecoded."""
     index = 0
+    buffers = VelocityBuffers()
     for raw in src:
         if index < skip:
             n = count_items(raw, view)
@@ -109,7 +111,7 @@ def decode_items(src: Iterator[dict], *, view: str, skip: int, handler: Callable
                 index += n
                 continue
         try:
-            sample = decode_members(raw, where=raw["__key__"])
+            sample = decode_members(raw, where=raw["__key__"], buffers=buffers)
         except FormatError as err:
             exn = ShardError(raw["__url__"], "sample", str(err))
             if handler(exn):

@@ -16,7 +16,9 @@ A sample is three tar members named `<key>.<suffix>` with key = scenario id:
 
 from __future__ import annotations
 
+import collections
 import json
+import sys
 
 import numpy as np
 
@@ -26,7 +28,8 @@ from kraken.format.quantize import dequantize_future, dequantize_history, quanti
 from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, NUM_VELOCITY_CHANNELS, Sample
 
 __all__ = ["MEMBER_SUFFIXES", "encode_members", "decode_members", "decode_meta", "check_key", "stored_agents",
-           "agents_from_stored", "stored_raster", "raster_from_stored", "STORED_AGENT_ARRAYS", "STORED_RASTER_ARRAYS"]
+           "agents_from_stored", "stored_raster", "raster_from_stored", "STORED_AGENT_ARRAYS", "STORED_RASTER_ARRAYS",
+           "VelocityBuffers"]
 
 MEMBER_SUFFIXES = ("meta.json", "raster.ktb", "agents.ktb")
 # Shuffling helps zstd on these two; the future increments compress as well unshuffled, and
@@ -64,12 +67,18 @@ def decode_meta(data: bytes, where: str = "meta.json") -> dict:
     return meta
 
 
-def decode_members(members: dict[str, bytes], *, where: str = "sample") -> Sample:
+def decode_members(members: dict[str, bytes], *, where: str = "sample",
+                   buffers: VelocityBuffers | None = None) -> Sample:
     """Rebuilds and validates a Sample from its members (suffix -> bytes).
+
+    raster_map and raster_velocity are read-only (the first is a view of the decompressed
+    bundle, the second may be a reused buffer); copy them to change them.
 
     Args:
       members: at least the MEMBER_SUFFIXES; other members are ignored, never decoded.
       where: names the sample (shard and key) in errors.
+      buffers: where raster_velocity comes from when decoding many samples in a row (a stream);
+        None makes a new array.
 
     Raises:
       FormatError: a member is missing or breaks the contract.
@@ -87,7 +96,7 @@ def decode_members(members: dict[str, bytes], *, where: str = "sample") -> Sampl
         )
     agents = agents_from_stored(decode_bundle(members["agents.ktb"], where=f"{where}.agents.ktb"), f"{where}.agents.ktb")
     rasters = raster_from_stored(decode_bundle(members["raster.ktb"], where=f"{where}.raster.ktb"),
-                                 f"{where}.raster.ktb")
+                                 f"{where}.raster.ktb", buffers)
     sample = Sample(
         scenario_id=str(meta.get("scenario_id")),
         meta=meta,
@@ -98,7 +107,48 @@ def decode_members(members: dict[str, bytes], *, where: str = "sample") -> Sampl
     return sample
 
 
+def _references(entry: tuple) -> int:
+    return sys.getrefcount(entry[0])
+
+
+# What _references counts for an array that only its pool entry holds (measured, not assumed:
+# what the interpreter counts for a call's argument differs between Python versions).
+_UNSHARED = _references((np.empty(0), None))
+
+
+class VelocityBuffers:
+    """Flat int16 velocity arrays, reused from one decoded sample for a later one.
+
+    A velocity raster is 1.9 MB of which ~0.1 % is not zero; zeroing a new array for every
+    sample, and the page faults of fresh memory, cost ~15 % of a stream's time. A buffer is
+    reused once nothing outside this pool refers to it (every view, tensor or memoryview of a
+    numpy array holds a reference to it, so CPython's reference count tells), and then only the
+    entries its last sample set are cleared: the arrays handed out are read-only for that reason.
+
+    The oldest buffer is the one checked (items are usually released in the order they came);
+    at most `size` are kept. Not thread-safe: one per stream.
+    """
+
+    def __init__(self, size: int = 64):
+        self.size = size
+        self._buffers: collections.deque = collections.deque()  # (array, indices it set), oldest first
+
+    def zeros(self, length: int, index: np.ndarray) -> np.ndarray:
+        """A writable zero array of `length` whose entries at `index` the caller then sets."""
+        if self._buffers and len(self._buffers[0][0]) == length and _references(self._buffers[0]) == _UNSHARED:
+            array, set_before = self._buffers.popleft()
+            array.flags.writeable = True
+            array[set_before] = 0
+        else:
+            array = np.zeros(length, np.int16)
+            if len(self._buffers) >= self.size:
+                self._buffers.popleft()  # still in use: its owner frees it
+        self._buffers.append((array, index))
+        return array
+
+
 STORED_RASTER_ARRAYS = ("raster_map", "velocity_step", "velocity_value")
+_STORED_RASTER_SET = frozenset(STORED_RASTER_ARRAYS)
 
 
 def stored_raster(sample: Sample) -> dict:
@@ -110,13 +160,13 @@ def stored_raster(sample: Sample) -> dict:
     return {"raster_map": sample.raster_map, "velocity_step": step, "velocity_value": flat[index]}
 
 
-def raster_from_stored(stored: dict, where: str) -> dict:
-    """raster_map and the dense raster_velocity from the stored arrays.
+def raster_from_stored(stored: dict, where: str, buffers: VelocityBuffers | None = None) -> dict:
+    """raster_map and the dense raster_velocity (read-only) from the stored arrays.
 
     Raises:
       FormatError: arrays missing or unexpected, or velocity entries that do not fit the raster.
     """
-    if set(stored) != set(STORED_RASTER_ARRAYS):
+    if stored.keys() != _STORED_RASTER_SET:
         raise FormatError(f"{where}: holds {sorted(stored)}, expected {sorted(STORED_RASTER_ARRAYS)}")
     raster_map, step, value = stored["raster_map"], stored["velocity_step"], stored["velocity_value"]
     if raster_map.ndim != 3:
@@ -127,10 +177,12 @@ def raster_from_stored(stored: dict, where: str) -> dict:
                           f"{step.dtype} {step.shape} / {value.dtype} {value.shape}")
     size = shape[0] * shape[1] * shape[2]
     index = np.cumsum(step, dtype=np.int64)
-    if len(step) and (step[0] < 0 or np.any(step[1:] <= 0) or index[-1] >= size):
+    if len(step) and (step[0] < 0 or (len(step) > 1 and step[1:].min() <= 0) or index[-1] >= size):
         raise FormatError(f"{where}: velocity_step should give increasing indices within [0, {size})")
-    velocity = np.zeros(size, np.int16)  # calloc'd: only the pages holding agents are touched
+    # A new array is calloc'd: only the pages holding agents are touched.
+    velocity = np.zeros(size, np.int16) if buffers is None else buffers.zeros(size, index)
     velocity[index] = value
+    velocity.flags.writeable = False
     return {"raster_map": raster_map, "raster_velocity": velocity.reshape(shape)}
 
 

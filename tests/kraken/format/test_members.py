@@ -110,3 +110,29 @@ def test_keys_with_dots_are_refused():
 def test_rotated_raster_config_changes_the_hash_in_meta():
     sample = sample_from_scene(make_scene(), FeaturizeConfig())
     assert sample.meta["config_hash"] == FeaturizeConfig().config_hash()
+
+
+def test_velocity_buffers_reuse_an_array_only_once_nothing_else_holds_it(synthetic_scenes):
+    from kraken.format.members import VelocityBuffers
+
+    samples = [sample_from_scene(scene, source="x", record=i) for i, scene in enumerate(synthetic_scenes[:4])]
+    members = [encode_members(s) for s in samples]
+    buffers = VelocityBuffers()
+    first = decode_members(members[0], buffers=buffers)
+    second = decode_members(members[1], buffers=buffers)
+    assert not np.shares_memory(first.raster_velocity, second.raster_velocity)
+    address = first.raster_velocity.__array_interface__["data"][0]
+    row = first.raster_velocity[2]  # a view alone keeps the array in use
+    del first
+    third = decode_members(members[2], buffers=buffers)
+    assert not np.shares_memory(row, third.raster_velocity)
+    np.testing.assert_array_equal(row, samples[0].raster_velocity[2])
+    del row
+    fourth = decode_members(members[3], buffers=buffers)
+    assert fourth.raster_velocity.__array_interface__["data"][0] == address
+    np.testing.assert_array_equal(fourth.raster_velocity, samples[3].raster_velocity)  # nothing left of the first
+    for sample, original in zip((second, third, fourth), samples[1:]):
+        np.testing.assert_array_equal(sample.raster_velocity, original.raster_velocity)
+        assert not sample.raster_velocity.flags.writeable
+        with pytest.raises(ValueError):
+            sample.raster_velocity.flags.writeable = True
