@@ -150,6 +150,42 @@ def _suffix_of(name: str) -> tuple[str | None, str | None]:
     return dirname + key, suffix
 
 
+_BLOCK = 512
+_ZERO_BLOCK = bytes(_BLOCK)
+
+
+def _plain_tar_members(data: bytes) -> list[tuple[str, bytes]] | None:
+    """The (name, bytes) of a plain, uncompressed USTAR archive of regular files, as tarfile
+    reads it; None for anything else (compressed, pax or GNU headers, links, a bad checksum,
+    truncated), which is left to tarfile. The pipeline writes plain archives, and tarfile's
+    Python header parsing cost more than decompressing a sample's agents."""
+    if not data:
+        return None
+    out, offset = [], 0
+    try:
+        while offset < len(data):
+            header = data[offset : offset + _BLOCK]
+            if header == _ZERO_BLOCK:  # end of archive
+                break
+            checksum = sum(header) - sum(header[148:156]) + 8 * ord(" ")
+            if (len(header) < _BLOCK or header[257:265] != b"ustar\x0000" or header[156:157] not in (b"0", b"\0")
+                    or header[345] or header[124] & 0x80 or int(header[148:156].strip(b" \0"), 8) != checksum):
+                return None
+            name = header[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            size = int(header[124:136].strip(b" \0") or b"0", 8)
+            start = offset + _BLOCK
+            # webdataset skips "__...__" names and tarfile makes a name ending in "/" a directory
+            if name.startswith("__") or name.endswith("/") or start + size > len(data):
+                return None
+            out.append((name, data[start : start + size]))
+            offset = start + -(-size // _BLOCK) * _BLOCK
+            if offset > len(data):  # cut inside the padding
+                return None
+    except ValueError:  # a field that is not octal
+        return None
+    return out
+
+
 def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
     """Reads a whole tar shard and checks it before any of its samples is used.
 
@@ -171,21 +207,26 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
     stream = open_url(url)
     samples: dict[str, RawSample] = {}
     try:
-        # webdataset's own member iterator (stream mode, any compression); errors reach us.
-        for member in wds.tariterators.tar_file_iterator(stream, handler=wds.reraise_exception):
-            key, suffix = _suffix_of(member["fname"])
+        data = stream.read()
+        members = _plain_tar_members(data)
+        if members is None:
+            # webdataset's own member iterator (any compression, every header kind); errors reach us.
+            members = ((m["fname"], m["data"]) for m in
+                       wds.tariterators.tar_file_iterator(io.BytesIO(data), handler=wds.reraise_exception))
+        for name, body in members:
+            key, suffix = _suffix_of(name)
             if key is None:
                 continue
             last = suffix.rsplit(".", 1)[-1].lower()
             if last in PICKLE_SUFFIXES:
-                raise ShardError(url, "pickle", f"member {member['fname']} is a pickle ({last}); kraken never "
+                raise ShardError(url, "pickle", f"member {name} is a pickle ({last}); kraken never "
                                  "unpickles shard data, and a shard holding one was not written by the kraken "
                                  "pipeline: refusing the whole shard", key=key)
             sample = samples.setdefault(key, {"__key__": key, "__url__": url})
             if suffix in sample:
-                raise ShardError(url, "unreadable", f"member {member['fname']} appears twice", key=key)
+                raise ShardError(url, "unreadable", f"member {name} appears twice", key=key)
             if suffix in MEMBER_SUFFIXES:
-                sample[suffix] = member["data"]
+                sample[suffix] = body
     except ShardError:
         raise
     except (tarfile.TarError, EOFError, OSError, ValueError) as err:
