@@ -49,6 +49,10 @@ RASTER_ARRAYS = {
     "raster_velocity": (np.int16, (NUM_VELOCITY_CHANNELS, "S", "S")),
 }
 
+# (name, dtype, shape) of every array, as validate checks them
+_ARRAY_SPECS = tuple((name, np.dtype(dtype), shape)
+                     for name, (dtype, shape) in {**RASTER_ARRAYS, **AGENT_ARRAYS}.items())
+
 
 @dataclasses.dataclass(frozen=True)
 class Sample:
@@ -131,17 +135,16 @@ class Sample:
         size = self.raster_map.shape[-1] if self.raster_map.ndim == 3 else -1
         dims = {"S": size, "A": len(self.id), "H": self.history.shape[1] if self.history.ndim == 3 else -1,
                 "F": self.future.shape[1] if self.future is not None and self.future.ndim == 3 else -1}
-        specs = {**RASTER_ARRAYS, **AGENT_ARRAYS}
-        for name, (dtype, shape) in specs.items():
+        for name, dtype, shape in _ARRAY_SPECS:
             value = getattr(self, name)
             if name in FUTURE_ARRAYS and self.future is None:
                 if value is not None:
                     raise FormatError(f"{where}: {name} is set but future is not")
                 continue
-            want = tuple(dims[d] if isinstance(d, str) else d for d in shape)
-            if not isinstance(value, np.ndarray) or value.dtype != np.dtype(dtype) or value.shape != want:
+            want = tuple(dims.get(d, d) for d in shape)
+            if not isinstance(value, np.ndarray) or value.dtype != dtype or value.shape != want:
                 got = f"{value.dtype} {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
-                raise FormatError(f"{where}: {name} should be {np.dtype(dtype)} {want}, got {got}")
+                raise FormatError(f"{where}: {name} should be {dtype} {want}, got {got}")
 
 
 def future_in_agent_frame(future: np.ndarray, valid: np.ndarray, current: np.ndarray) -> np.ndarray:
