@@ -8,6 +8,7 @@ and writes them --copies times under new keys into tar shards of --per-shard sam
 samples into Zarr stores, in a temporary folder. Then measures, printing a markdown table:
 
   floor        read the tars (tarfile) and zstd-decompress every .ktb member's body; no arrays
+               (run back to back with the stream, so their ratio is taken under the same load)
   decode       kraken.format.decode_members on members already in memory
   stream       ShardStream, scene mode, one process (tar read + shuffle buffer + decode)
   loader       DataLoader(ShardStream, 2 workers, batch 64, collate): batches/s, after the first
@@ -89,6 +90,22 @@ def timed(fn, repeat: int) -> float:
     return statistics.median(times)
 
 
+def timed_pairs(first, second, repeat: int) -> tuple[float, float, float]:
+    """first() and second() run back to back, repeat times: their median seconds and the median
+    of the per-pair ratios first/second (a pair shares the machine's state; a loaded VM moves
+    both together)."""
+    pairs = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        first()
+        a = time.perf_counter() - t
+        t = time.perf_counter()
+        second()
+        pairs.append((a, time.perf_counter() - t))
+    return (statistics.median(p[0] for p in pairs), statistics.median(p[1] for p in pairs),
+            statistics.median(p[0] / p[1] for p in pairs))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=32, help="distinct synthetic scenes")
@@ -116,10 +133,14 @@ def main(argv=None) -> int:
         rows = []
 
         assert floor(tars) == total
-        s = timed(lambda: floor(tars), args.repeat)
-        floor_rate = total / s
-        rows.append(("floor: tar read + zstd decompress of every member", f"{floor_rate:,.0f} samples/s",
-                     f"{1e3 * s / total:.2f} ms"))
+
+        def stream():
+            n = sum(1 for _ in ShardStream(tars, view="scene", seed=0, shuffle_buffer=256))
+            assert n == total
+
+        floor_s, stream_s, ratio = timed_pairs(lambda: floor(tars), stream, args.repeat)
+        rows.append(("floor: tar read + zstd decompress of every member", f"{total / floor_s:,.0f} samples/s",
+                     f"{1e3 * floor_s / total:.2f} ms"))
 
         raw = [r for p in tars[:2] for r in read_tar_shard(p)]
         def decode_all():
@@ -129,15 +150,9 @@ def main(argv=None) -> int:
         s = timed(decode_all, args.repeat)
         rows.append(("decode_members (members in memory)", f"{len(raw) / s:,.0f} samples/s",
                      f"{1e3 * s / len(raw):.2f} ms"))
-
-        def stream():
-            n = sum(1 for _ in ShardStream(tars, view="scene", seed=0, shuffle_buffer=256))
-            assert n == total
-
-        s = timed(stream, args.repeat)
-        stream_rate = total / s
-        rows.append(("ShardStream, scene mode, 1 process (read + shuffle + decode)", f"{stream_rate:,.0f} samples/s",
-                     f"{1e3 * s / total:.2f} ms; {stream_rate / floor_rate:.0%} of the floor"))
+        rows.append(("ShardStream, scene mode, 1 process (read + shuffle + decode)", f"{total / stream_s:,.0f} samples/s",
+                     f"{1e3 * stream_s / total:.2f} ms; {ratio:.0%} of the floor (median of {args.repeat} "
+                     "back-to-back pairs)"))
 
         ds = ShardStream(tars, view="scene", seed=0, shuffle_buffer=256)
         loader = DataLoader(ds, batch_size=args.batch_size, num_workers=args.workers, collate_fn=collate)
