@@ -6,9 +6,9 @@ featurizes and encodes each one (pipelines.decode.featurize_record) and writes t
 
 Why one step per shard and not read | decode | GroupByKey(shard) | write: the only data that
 then crosses workers are the tasks (bytes) and the summaries (kilobytes), never the samples.
-A worker holds one shard of encoded samples (~30 KB a scene) and one decoded scene at a time,
-whatever the input size. With a GroupByKey of samples the local runners hold every grouped
-sample in the launcher and in the workers' input queues: measured, worker peak RSS grew from
+A worker holds one scene at a time, whatever the input or shard size: each is written to the
+tar and the Zarr store before the next record is read. With a GroupByKey of samples the local
+runners hold every grouped sample in the launcher and in the workers' input queues: measured, worker peak RSS grew from
 253 to 330 MiB and the launcher's from 225 to 471 MiB between 200 and 2,000 scenes. On Dataflow
 the grouping would also shuffle every sample. Parallelism is by shard, so a run needs a few
 shards per worker (2,000 scenes at 256 a shard: 8 shards).
@@ -17,6 +17,7 @@ shards per worker (2,000 scenes at 256 a shard: 8 shards).
 from __future__ import annotations
 
 import json
+from typing import Iterator
 
 import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
@@ -65,7 +66,15 @@ class BuildShardFn(beam.DoFn):
             self._skipped.inc()
             yield json.loads(read_text(done))
             return
-        samples, dead = [], []
+        expected = sum(part.count for part in task.parts)
+        summary = write_shard(self._output, self._split, self._formats, self._attrs, task.shard,
+                              self._items(task), expected)
+        self._written.inc()
+        self._bytes_written.inc(sum(f["bytes"] for f in summary["files"]))
+        yield summary
+
+    def _items(self, task: ShardTask) -> Iterator:
+        """The shard's EncodedSamples and dead-letter entries, in input order, one at a time."""
         for part in task.parts:
             errors: list[RecordError] = []
             for rec in read_part(part, errors):
@@ -76,18 +85,14 @@ class BuildShardFn(beam.DoFn):
                 except RecordError as err:
                     self._failed.inc()
                     Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
-                    dead.append(decode_dead_letter(err, rec))
+                    yield decode_dead_letter(err, rec)
                     continue
                 self._ok.inc()
                 self._agents.update(sum(sample.stats["agents_by_type"].values()))
-                samples.append(sample)
+                yield sample
             for err in errors:
                 Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
-                dead.append(dead_letter(err, "read"))
-        summary = write_shard(self._output, self._split, self._formats, self._attrs, task.shard, samples, dead)
-        self._written.inc()
-        self._bytes_written.inc(sum(f["bytes"] for f in summary["files"]))
-        yield summary
+                yield dead_letter(err, "read")
 
 
 class BuildShards(beam.PTransform):

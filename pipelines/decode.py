@@ -1,7 +1,7 @@
 """Decode, featurize and encode one record: ScenarioRecord -> EncodedSample, or its dead letter.
 
-Samples leave this step encoded (the shard members, zstd-compressed, ~30 KB a scene instead of
-the ~3.7 MB of raw rasters): that is what a shard holds in memory until it is written.
+A featurized record goes straight to the shard writers (pipelines/write.py): the tar gets its
+encoded members, the Zarr store its arrays; nothing is kept once both have it.
 """
 
 from __future__ import annotations
@@ -21,9 +21,10 @@ class EncodedSample:
 
     Attributes:
       key: the WebDataset key (the scenario id).
-      file_index, record: where it came from (the tie-break when two keys are equal).
-      members: member suffix -> bytes (kraken.format.encode_members).
+      file_index, record: where it came from.
+      members: member suffix -> bytes (kraken.format.encode_members), for the tar.
       stats: the scene's statistics accumulator (pipelines.stats.sample_stats).
+      sample: the kraken.format.Sample itself, for the Zarr store (arrays, not bytes).
     """
 
     key: str
@@ -31,6 +32,7 @@ class EncodedSample:
     record: int
     members: dict
     stats: dict
+    sample: object
 
 
 def featurize_record(rec: ScenarioRecord, config, split: str) -> EncodedSample:
@@ -46,7 +48,7 @@ def featurize_record(rec: ScenarioRecord, config, split: str) -> EncodedSample:
     scene = scene_from_scenario_bytes(rec.data, path=rec.source, record=rec.record)
     sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split)
     members = encode_members(sample)
-    return EncodedSample(sample.scenario_id, rec.file_index, rec.record, members, sample_stats(sample, members))
+    return EncodedSample(sample.scenario_id, rec.file_index, rec.record, members, sample_stats(sample, members), sample)
 
 
 def decode_dead_letter(err: RecordError, rec: ScenarioRecord) -> dict:

@@ -95,7 +95,7 @@ def run(argv: list[str] | None = None) -> int:
     """Runs the pipeline; returns the exit status (2 for a refused or bad invocation)."""
     from pipelines.worker import prepare_process
 
-    prepare_process()  # no GPUs; a heap that shrinks (the local runner's workers inherit both)
+    prepare_process()  # no GPUs, here and in the local runner's workers (they inherit it)
     import apache_beam as beam
 
     from kraken.features import FeaturizeConfig

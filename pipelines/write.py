@@ -1,15 +1,17 @@
 """Shard files: write each shard once, atomically, reproducibly (pipelines/build.py calls it).
 
 Files of shard `{split}-{shard:06d}` under OUTPUT/shards/:
-    NAME.tar            WebDataset tar (--formats wds): members `<key>.<suffix>` ordered by
-                        (key, suffix), fixed headers (USTAR, mtime 0, uid/gid 0, no user or
-                        group names, mode 0644), so the bytes depend only on the samples
+    NAME.tar            WebDataset tar (--formats wds): members `<key>.<suffix>`, samples in
+                        input order and each one's suffixes sorted, fixed headers (USTAR,
+                        mtime 0, uid/gid 0, no user or group names, mode 0644), so the bytes
+                        depend only on the input
     NAME.zarr/          Zarr v2 store (--formats zarr; kraken.format.zarr_store)
     NAME.summary.json   the shard's summary: scenes, every file with its size and sha256,
                         statistics accumulator, dead letters. Written last: it is the commit
                         marker. A shard is complete exactly when its summary exists.
 
-Every file is first built in a staging folder (a hidden `.staging/` beside the shards for local
+Samples are written as they are featurized, to every format at once; a shard is never held
+in memory. Every file is first built in a staging folder (a hidden `.staging/` beside the shards for local
 output, so the final step is an atomic rename; a local temporary folder for remote output,
 uploaded object by object, GCS objects appearing whole) and only then given its final name. A
 killed run can leave staging folders (removed by the next run) and, for Zarr on object stores,
@@ -20,12 +22,14 @@ from __future__ import annotations
 
 import hashlib
 import io
+import itertools
 import json
 import os
 import shutil
 import tarfile
 import tempfile
 import uuid
+from typing import Iterable, Iterator
 
 import apache_beam as beam
 from apache_beam.io.filesystem import BeamIOError, CompressionTypes
@@ -54,6 +58,7 @@ __all__ = [
 FORMATS = ("wds", "zarr")
 SUMMARY_SUFFIX = ".summary.json"
 STAGING = ".staging"
+_NONE = object()
 
 
 def _is_local(path: str) -> bool:
@@ -106,20 +111,16 @@ class TarShardWriter:
         with TarShardWriter(path) as tar:
             tar.write(key, {"meta.json": b"...", "raster.ktb": b"..."})
 
-    Samples must be written in key order (the caller sorts); members go in suffix order.
+    Members go in suffix order; samples in the order they are written.
     """
 
     def __init__(self, path: str):
         self._file = open(path, "wb")
         self._tar = tarfile.open(fileobj=self._file, mode="w", format=tarfile.USTAR_FORMAT)
-        self._last_key: str | None = None
 
     def write(self, key: str, members: dict[str, bytes]) -> None:
         if not key:
             raise ValueError(f"a sample needs a non-empty key (the scenario id), got {key!r}")
-        if self._last_key is not None and key < self._last_key:
-            raise ValueError(f"samples should be written in key order: {key!r} after {self._last_key!r}")
-        self._last_key = key
         for suffix in sorted(members):
             data = members[suffix]
             info = tarfile.TarInfo(f"{key}.{suffix}")
@@ -196,23 +197,25 @@ def check_formats(formats) -> tuple[str, ...]:
 
 
 def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, shard: int,
-                samples: list[EncodedSample], dead: list[dict]) -> dict:
-    """Writes one shard's files, then its summary (the commit marker); returns the summary.
+                items: Iterable[EncodedSample | dict], expected: int) -> dict:
+    """Writes one shard's files from its items as they come, then its summary (the commit
+    marker); returns the summary.
 
-    Samples go in (key, file index, record) order and dead letters in (source, record) order,
-    so the bytes do not depend on the order in which they were produced.
+    Args:
+      items: the shard's EncodedSamples and dead-letter entries, in input order; consumed once,
+        each sample written to every format before the next is drawn (one in memory at a time).
+      expected: the number of records in the shard (the Zarr arrays are made that large once,
+        and cut to the samples that came).
+
+    Samples keep their input order, so the bytes depend only on the input; dead letters are
+    sorted by (source, record).
     """
     formats = check_formats(formats)
     name = shard_name(split, shard)
     directory = shards_dir(output)
-    samples = sorted(samples, key=lambda s: (s.key, s.file_index, s.record))
-    dead = sorted(dead, key=dead_letter_sort_key)
+    keys: list[str] = []
+    dead: list[dict] = []
     stats = empty_stats()
-    for s in samples:
-        merge_stats(stats, s.stats)
-    for entry in dead:
-        merge_stats(stats, error_stats(entry["kind"]))
-
     if _is_local(directory):
         staging_root = os.path.join(directory, STAGING)
         os.makedirs(staging_root, exist_ok=True)
@@ -220,7 +223,34 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
     else:
         staging = tempfile.mkdtemp(prefix=f"kraken-{name}-")
     try:
-        files = _write_files(name, samples, staging, formats, attrs)
+        tar = TarShardWriter(os.path.join(staging, name + ".tar")) if "wds" in formats else None
+
+        def samples() -> Iterator:
+            for item in items:
+                if not isinstance(item, EncodedSample):
+                    dead.append(item)
+                    merge_stats(stats, error_stats(item["kind"]))
+                    continue
+                keys.append(item.key)
+                merge_stats(stats, item.stats)
+                if tar is not None:
+                    tar.write(item.key, item.members)
+                yield item.sample
+
+        try:
+            pending = samples()
+            first = next(pending, _NONE)
+            if first is not _NONE and "zarr" in formats:
+                from kraken.format.zarr_store import write_zarr_shard
+
+                write_zarr_shard(os.path.join(staging, name + ".zarr"), itertools.chain([first], pending),
+                                 {**attrs, "shard": name}, num_samples=expected)
+            for _ in pending:
+                pass
+        finally:
+            if tar is not None:
+                tar.close()
+        files = _staged_files(name, staging) if keys else []  # every record failed: the summary alone
         for entry_name in sorted({f["path"].split("/")[0] for f in files}):
             _publish(os.path.join(staging, entry_name), FileSystems.join(directory, entry_name))
     finally:
@@ -228,36 +258,24 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
     summary = {
         "shard": shard,
         "name": name,
-        "scenes": len(samples),
-        "keys": [s.key for s in samples],
+        "scenes": len(keys),
+        "keys": keys,
         "files": files,
         "stats": stats,
-        "dead_letter": dead,
+        "dead_letter": sorted(dead, key=dead_letter_sort_key),
     }
     write_text(summary_path(output, split, shard), json.dumps(summary, sort_keys=True, indent=1) + "\n")
     return summary
 
 
-def _write_files(name: str, samples: list[EncodedSample], staging: str, formats: tuple[str, ...],
-                 attrs: dict) -> list[dict]:
+def _staged_files(name: str, staging: str) -> list[dict]:
     files: list[dict] = []
-    if not samples:
-        return files  # every record of the shard failed: only the summary (with its dead letters)
-    if "wds" in formats:
-        path = os.path.join(staging, name + ".tar")
-        with TarShardWriter(path) as tar:
-            for s in samples:
-                tar.write(s.key, s.members)
-        files.append({"path": name + ".tar", "bytes": os.path.getsize(path), "sha256": _sha256_file(path)})
-    if "zarr" in formats:
-        from kraken.format import decode_members
-        from kraken.format.zarr_store import write_zarr_shard
-
-        path = os.path.join(staging, name + ".zarr")
-        # Decoded one at a time as the writer consumes them: one scene's rasters in memory.
-        decoded = (decode_members(s.members, where=f"{name}/{s.key}") for s in samples)
-        write_zarr_shard(path, decoded, {**attrs, "shard": name}, num_samples=len(samples))
-        files.extend(_tree_entries(path, name + ".zarr"))
+    tar = os.path.join(staging, name + ".tar")
+    if os.path.exists(tar):
+        files.append({"path": name + ".tar", "bytes": os.path.getsize(tar), "sha256": _sha256_file(tar)})
+    store = os.path.join(staging, name + ".zarr")
+    if os.path.isdir(store):
+        files.extend(_tree_entries(store, name + ".zarr"))
     return files
 
 

@@ -37,16 +37,17 @@ def _fn(out, formats=("wds", "zarr")):
     return fn
 
 
-def test_a_shard_holds_its_good_scenes_in_key_order_and_its_dead_letters(task, tmp_path):
+def test_a_shard_holds_its_good_scenes_in_input_order_and_its_dead_letters(task, tmp_path):
     from kraken.format.zarr_store import ZarrShard
 
     (summary,) = _fn(tmp_path / "out").process(task)
-    assert summary["keys"] == ["s000000000000001", "s000000000000002"] and summary["scenes"] == 2
+    assert summary["keys"] == ["s000000000000002", "s000000000000001"] and summary["scenes"] == 2
     assert [(e["record"], e["kind"], e["stage"]) for e in summary["dead_letter"]] == [(1, "not_a_scenario", "decode")]
     shards = tmp_path / "out" / "shards"
     with tarfile.open(shards / "training-000000.tar") as tar:
         assert [m.name.split(".")[0] for m in tar.getmembers()][::3] == summary["keys"]
-    assert len(ZarrShard(str(shards / "training-000000.zarr"))) == 2
+    store = ZarrShard(str(shards / "training-000000.zarr"))
+    assert len(store) == 2 and [store[i].scenario_id for i in range(2)] == summary["keys"]
 
 
 def test_a_complete_shard_is_neither_read_nor_rewritten(task, tmp_path):

@@ -62,7 +62,8 @@ def test_outputs_are_complete_and_described(reference, synth_inputs):
         tar_path = shards / f"{entry['name']}.tar"
         with tarfile.open(tar_path) as tar:
             members = tar.getmembers()
-            assert [m.name for m in members] == sorted(m.name for m in members)
+            names = [m.name.split(".", 1) for m in members]  # (key, suffix): a sample's suffixes sorted
+            assert names == sorted(names, key=lambda n: ([k for k, _ in names].index(n[0]), n[1]))
             assert all(m.mtime == 0 and m.uid == 0 and m.gid == 0 and m.uname == "" and m.gname == ""
                        and m.mode == 0o644 for m in members)
             by_key: dict = {}
@@ -71,20 +72,20 @@ def test_outputs_are_complete_and_described(reference, synth_inputs):
                 by_key.setdefault(key, {})[suffix] = tar.extractfile(m).read()
         zarr = ZarrShard(str(shards / f"{entry['name']}.zarr"))
         assert len(zarr) == entry["scenes"] == len(by_key)
-        assert zarr.scenario_ids == sorted(by_key)
+        assert zarr.scenario_ids == list(by_key)  # the same samples in the same order
         for i, key in enumerate(zarr.scenario_ids):
             sample = decode_members(by_key[key])
             assert sample.meta["record"] >= 0 and sample.meta["source"].startswith(str(synth_inputs))
             assert (zarr[i].raster_map == sample.raster_map).all()
         seen += by_key
-        # Contiguous blocks of the input, in input order.
+        # Contiguous blocks of the input, in input order, samples too.
         starts, total = {}, 0
         for i in manifest["inputs"]:
             starts[i["path"]], total = total, total + i["records"]
         metas = [decode_members(m).meta for m in by_key.values()]
         first = entry["shard"] * SCENES_PER_SHARD
         assert entry["first_record"] == first
-        assert sorted(starts[m["source"]] + m["record"] for m in metas) == list(range(first, first + entry["scenes"]))
+        assert [starts[m["source"]] + m["record"] for m in metas] == list(range(first, first + entry["scenes"]))
     assert len(seen) == len(set(seen)) == NUM_SCENES
 
 
@@ -131,13 +132,13 @@ _SLOW_RUN = """
 import sys, time
 import pipelines.write as write
 
-original = write._write_files
+original = write._staged_files
 
 def slow(*args, **kwargs):
     time.sleep(0.5)  # so that the test can kill the run between two shards
     return original(*args, **kwargs)
 
-write._write_files = slow
+write._staged_files = slow
 from pipelines.preprocess import main
 main(sys.argv[1:])
 """
