@@ -111,7 +111,7 @@ def profile(inputs: Path, n: int) -> dict:
     import tempfile
 
     from kraken.features import FeaturizeConfig, sample_from_scene
-    from kraken.format import decode_members, encode_members
+    from kraken.format import encode_members
     from kraken.format.zarr_store import write_zarr_shard
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.tfrecord import read_records
@@ -145,15 +145,16 @@ def profile(inputs: Path, n: int) -> dict:
         times["featurize"] += t2 - t1
         times["encode"] += t3 - t2
         times["stats"] += t4 - t3
-        encoded.append((sample.scenario_id, members))
-    encoded.sort()
+        encoded.append((sample, members))
+    import zarr  # noqa: F401  (imported once per worker, not a per-scene cost)
+
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         with TarShardWriter(f"{tmp}/x.tar") as tar:
-            for key, members in encoded:
-                tar.write(key, members)
+            for sample, members in encoded:
+                tar.write(sample.scenario_id, members)
         t1 = time.perf_counter()
-        write_zarr_shard(f"{tmp}/x.zarr", (decode_members(m) for _, m in encoded), {})
+        write_zarr_shard(f"{tmp}/x.zarr", (sample for sample, _ in encoded), {}, num_samples=len(encoded))
         t2 = time.perf_counter()
     times["tar"], times["zarr"] = t1 - t0, t2 - t1
     return {k: 1000 * v / len(records) for k, v in times.items()}
