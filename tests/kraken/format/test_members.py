@@ -136,3 +136,17 @@ def test_velocity_buffers_reuse_an_array_only_once_nothing_else_holds_it(synthet
         assert not sample.raster_velocity.flags.writeable
         with pytest.raises(ValueError):
             sample.raster_velocity.flags.writeable = True
+
+
+@pytest.mark.parametrize("size", [0, 4, 960_000, 7, 13])
+def test_flat_nonzero_matches_numpy(size):
+    from kraken.format.members import flat_nonzero
+
+    rng = np.random.default_rng(size)
+    flat = np.zeros(size, np.int16)
+    hits = rng.choice(size, size=min(size, 50), replace=False) if size else []
+    flat[hits] = rng.integers(-30000, 30000, len(hits)).astype(np.int16) | 1
+    if size > 4:
+        flat[-1] = -1  # the last word, a negative value
+    np.testing.assert_array_equal(flat_nonzero(flat), np.flatnonzero(flat))
+    np.testing.assert_array_equal(flat_nonzero(flat[::-1].copy()), np.flatnonzero(flat[::-1]))
