@@ -33,7 +33,8 @@ from apache_beam.transforms import combiners
 
 import kraken
 from pipelines.stats import SceneStatsFn, error_stats
-from pipelines.write import dead_letter_sort_key, read_text, tree_sha256, write_text
+from kraken.inspect.output import tree_sha256
+from pipelines.write import dead_letter_sort_key, read_text, write_text
 
 __all__ = [
     "MANIFEST_VERSION",
@@ -122,7 +123,7 @@ def _shard_entry(summary: dict, first_record: int) -> dict:
             "path": zarr[0]["path"].split("/")[0],
             "bytes": sum(f["bytes"] for f in zarr),
             "files": len(zarr),
-            "tree_sha256": tree_sha256(zarr),
+            "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
         })
     return {
         "shard": summary["shard"],

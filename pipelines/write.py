@@ -20,7 +20,6 @@ a partly uploaded store without a summary: neither looks complete, and the shard
 
 from __future__ import annotations
 
-import hashlib
 import io
 import itertools
 import json
@@ -35,6 +34,7 @@ import apache_beam as beam
 from apache_beam.io.filesystem import BeamIOError, CompressionTypes
 from apache_beam.io.filesystems import FileSystems
 
+from kraken.inspect.output import sha256_file, tree_files
 from pipelines.decode import EncodedSample
 from pipelines.shard import shard_name
 from pipelines.stats import empty_stats, error_stats, merge_stats
@@ -97,14 +97,6 @@ def read_text(path: str) -> str:
         return f.read().decode()
 
 
-def _sha256_file(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 class TarShardWriter:
     """A WebDataset tar writer with fixed headers; refuses samples without a key.
 
@@ -143,22 +135,9 @@ class TarShardWriter:
         self.close()
 
 
-def _tree_entries(root: str, prefix: str) -> list[dict]:
+def _tree_entries(root: str) -> list[dict]:
     """Every file under a local folder: path (relative to the shards dir), bytes, sha256; sorted."""
-    entries = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames.sort()
-        for name in sorted(filenames):
-            full = os.path.join(dirpath, name)
-            rel = os.path.relpath(full, root).replace(os.sep, "/")
-            entries.append({"path": f"{prefix}/{rel}", "bytes": os.path.getsize(full), "sha256": _sha256_file(full)})
-    return sorted(entries, key=lambda e: e["path"])
-
-
-def tree_sha256(entries: list[dict]) -> str:
-    """One digest for a folder: sha256 over 'path sha256\\n' lines of its files, in path order."""
-    lines = "".join(f"{e['path']} {e['sha256']}\n" for e in sorted(entries, key=lambda e: e["path"]))
-    return hashlib.sha256(lines.encode()).hexdigest()
+    return [{"path": rel, "bytes": os.path.getsize(full), "sha256": sha256_file(full)} for rel, full in tree_files(root)]
 
 
 def _publish(staged: str, dest: str) -> None:
@@ -272,10 +251,10 @@ def _staged_files(name: str, staging: str) -> list[dict]:
     files: list[dict] = []
     tar = os.path.join(staging, name + ".tar")
     if os.path.exists(tar):
-        files.append({"path": name + ".tar", "bytes": os.path.getsize(tar), "sha256": _sha256_file(tar)})
+        files.append({"path": name + ".tar", "bytes": os.path.getsize(tar), "sha256": sha256_file(tar)})
     store = os.path.join(staging, name + ".zarr")
     if os.path.isdir(store):
-        files.extend(_tree_entries(store, name + ".zarr"))
+        files.extend(_tree_entries(store))
     return files
 
 

@@ -15,7 +15,8 @@ import os
 import tarfile
 from typing import Iterator
 
-__all__ = ["Output", "iter_tar_members", "tree_sha256_of", "sha256_file", "split_member_name"]
+__all__ = ["Output", "iter_tar_members", "tree_files", "tree_sha256", "tree_sha256_of", "sha256_file",
+           "split_member_name"]
 
 
 def split_member_name(name: str) -> tuple[str, str]:
@@ -53,7 +54,7 @@ def sha256_file(path: str) -> str:
     return digest.hexdigest()
 
 
-def _tree_files(root: str) -> list[tuple[str, str]]:
+def tree_files(root: str) -> list[tuple[str, str]]:
     """(path relative to root's parent, full path) of every file under root, sorted by path."""
     prefix = os.path.basename(root.rstrip("/"))
     out = []
@@ -65,16 +66,23 @@ def _tree_files(root: str) -> list[tuple[str, str]]:
     return sorted(out)
 
 
+def tree_sha256(entries) -> str:
+    """One digest for a folder (a manifest's `tree_sha256` of a Zarr store): sha256 over
+    'path sha256\n' lines of its files, in path order; entries are (path, sha256) pairs."""
+    lines = "".join(f"{path} {digest}\n" for path, digest in sorted(entries))
+    return hashlib.sha256(lines.encode()).hexdigest()
+
+
 def tree_sha256_of(root: str) -> tuple[str, int, int]:
-    """(tree sha256, files, bytes) of a folder, as pipelines.write.tree_sha256 computes it."""
-    files = _tree_files(root)
-    lines = "".join(f"{rel} {sha256_file(full)}\n" for rel, full in files)
-    return hashlib.sha256(lines.encode()).hexdigest(), len(files), sum(os.path.getsize(f) for _, f in files)
+    """(tree sha256, files, bytes) of a folder on disk."""
+    files = tree_files(root)
+    digest = tree_sha256((rel, sha256_file(full)) for rel, full in files)
+    return digest, len(files), sum(os.path.getsize(f) for _, f in files)
 
 
 def tree_size(root: str) -> tuple[int, int]:
     """(files, bytes) under a folder, without reading them."""
-    files = _tree_files(root)
+    files = tree_files(root)
     return len(files), sum(os.path.getsize(f) for _, f in files)
 
 
