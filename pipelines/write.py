@@ -58,7 +58,6 @@ __all__ = [
 FORMATS = ("wds", "zarr")
 SUMMARY_SUFFIX = ".summary.json"
 STAGING = ".staging"
-_NONE = object()
 
 
 def _is_local(path: str) -> bool:
@@ -218,13 +217,13 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
 
         try:
             pending = samples()
-            first = next(pending, _NONE)
-            if first is not _NONE and "zarr" in formats:
+            first = next(pending, None) if "zarr" in formats else None
+            if first is not None:  # a store needs at least one sample
                 from kraken.format.zarr_store import write_zarr_shard
 
                 write_zarr_shard(os.path.join(staging, name + ".zarr"), itertools.chain([first], pending),
                                  {**attrs, "shard": name}, num_samples=expected)
-            for _ in pending:
+            for _ in pending:  # the tar alone, or what the store left (nothing)
                 pass
         finally:
             if tar is not None:
