@@ -8,10 +8,10 @@ Why one step per shard and not read | decode | GroupByKey(shard) | write: the on
 then crosses workers are the tasks (bytes) and the summaries (kilobytes), never the samples.
 A worker holds one scene at a time, whatever the input or shard size: each is written to the
 tar and the Zarr store before the next record is read. With a GroupByKey of samples the local
-runners hold every grouped sample in the launcher and in the workers' input queues: measured, worker peak RSS grew from
-253 to 330 MiB and the launcher's from 225 to 471 MiB between 200 and 2,000 scenes. On Dataflow
-the grouping would also shuffle every sample. Parallelism is by shard, so a run needs a few
-shards per worker (2,000 scenes at 256 a shard: 8 shards).
+runners hold every grouped sample in the launcher and in the workers' input queues: measured,
+worker peak RSS grew from 253 to 330 MiB and the launcher's from 225 to 471 MiB between 200 and
+2,000 scenes. On Dataflow the grouping would also shuffle every sample. Parallelism is by
+shard, so a run needs a few shards per worker (2,000 scenes at 256 a shard: 8 shards).
 """
 
 from __future__ import annotations

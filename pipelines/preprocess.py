@@ -14,8 +14,9 @@ Every option this parser does not know goes to Beam's PipelineOptions (--runner,
 --direct_num_workers, ...). `--runner=DirectRunner` (or none) runs on the FnApiRunner, the batch
 engine DirectRunner falls back to anyway, because DirectRunner would first try to download the
 Prism runner. `--runner=DaskRunner --dask_client_address=HOST:8786` runs on a dask.distributed
-cluster (without an address, on a LocalCluster of this machine's cores). A rerun into the same --output resumes: finished shards are skipped. A run into
-an --output that holds another configuration's results is refused.
+cluster (without an address, on a LocalCluster of this machine's cores). A rerun into the same
+--output resumes: finished shards are skipped. A run into an --output that holds another
+configuration's results is refused.
 """
 
 from __future__ import annotations

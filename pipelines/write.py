@@ -11,11 +11,12 @@ Files of shard `{split}-{shard:06d}` under OUTPUT/shards/:
                         marker. A shard is complete exactly when its summary exists.
 
 Samples are written as they are featurized, to every format at once; a shard is never held
-in memory. Every file is first built in a staging folder (a hidden `.staging/` beside the shards for local
-output, so the final step is an atomic rename; a local temporary folder for remote output,
-uploaded object by object, GCS objects appearing whole) and only then given its final name. A
-killed run can leave staging folders (removed by the next run) and, for Zarr on object stores,
-a partly uploaded store without a summary: neither looks complete, and the shard is rewritten.
+in memory. Every file is first built in a staging folder (a hidden `.staging/` beside the
+shards for local output, so the final step is an atomic rename; a local temporary folder for
+remote output, uploaded object by object, GCS objects appearing whole) and only then given its
+final name. A killed run can leave staging folders (removed by the next run) and, for Zarr on
+object stores, a partly uploaded store without a summary: neither looks complete, and the
+shard is rewritten.
 """
 
 from __future__ import annotations
