@@ -21,7 +21,7 @@ from kraken.raster import Raster
 from kraken.raster import render as render_raster
 from kraken.raster.render import COLORS
 
-__all__ = ["render_sample", "predictions_for_sample", "write_png", "scene_to_pixel", "MAP_LAYERS", "AGENT_COLORS", "LEGEND_WIDTH", "MODE_COLORS"]
+__all__ = ["render_sample", "predictions_for_sample", "prediction_rows", "write_png", "scene_to_pixel", "MAP_LAYERS", "AGENT_COLORS", "LEGEND_WIDTH", "MODE_COLORS"]
 
 MAP_LAYERS = ("road_area", "crosswalk", "speed_bump", "lane", "lane_available", "stop_sign")
 AGENT_COLORS = {1: COLORS["vehicle"], 2: COLORS["pedestrian"], 3: COLORS["cyclist"], 4: (170, 170, 170)}
@@ -230,11 +230,20 @@ def predictions_for_sample(predictions, sample):
     kraken.format.predictions.Predictions for this sample's agents, and a note for the legend;
     (None, note) when the file has no rows for this scene."""
     sid = sample.scenario_id
-    if sid not in predictions.scenario_ids:
+    rows = prediction_rows(predictions, sample)
+    if rows is None:
         return None, f"no predictions for {sid}"
     si = predictions.scenario_ids.index(sid)
-    rows = np.flatnonzero((predictions.scenario_index == si) & np.isin(predictions.object_id, sample.id))
     shift = predictions.origin[si] - np.asarray(sample.meta["origin"], np.float64)
     trajectory = predictions.trajectory[rows].astype(np.float64) + shift
     name = (predictions.model or {}).get("name", "")
     return (trajectory, predictions.probability[rows]), f"{len(rows)} agents predicted{' by ' + name if name else ''}"
+
+
+def prediction_rows(predictions, sample) -> np.ndarray | None:
+    """Rows of a Predictions for this sample's agents (int64, file order), or None when the file
+    does not list the scene."""
+    if sample.scenario_id not in predictions.scenario_ids:
+        return None
+    si = predictions.scenario_ids.index(sample.scenario_id)
+    return np.flatnonzero((predictions.scenario_index == si) & np.isin(predictions.object_id, sample.id))

@@ -9,6 +9,7 @@ Examples:
   kraken inspect render data/shards 637f20cafde22ff8 -o scene.png --predictions preds.ktb
   kraken inspect validate data/shards
   kraken inspect diff data/shards-a data/shards-b
+  kraken inspect serve data/shards --predictions preds.ktb --raw 'data/sample/*'
 
 Every verb takes --json (one JSON object; `raw`: one per record). One module per verb under
 kraken/cli/inspect/; each imports what it needs only when it runs, so `ls` and `show` load
@@ -33,6 +34,7 @@ VERBS = {
     "render": "render",
     "validate": "validate",
     "diff": "diff",
+    "serve": "serve",
 }
 
 
