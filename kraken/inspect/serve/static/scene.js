@@ -154,8 +154,9 @@ async function main() {
   const toggles = [["show-agents", "agents", "g.agents"]];
   if (scene.predictions.length) toggles.push(["show-predictions", "predicted modes", "g.predictions"]);
   for (const p of panels) {
-    drawAgents(p.svg, scene, scene.agent_colors, info, metricsOf);
+    // Modes under the boxes, as inspect render draws them.
     if (p.file) drawPredictions(p.svg, p.file, scene.mode_colors);
+    drawAgents(p.svg, scene, scene.agent_colors, info, metricsOf);
   }
   for (const [id, text, selector] of toggles) {
     const label = el("label", {}, controls);
