@@ -2,7 +2,7 @@
 #
 #   make preprocess   generate a small synthetic WOMD sample and run the main job on it
 #   make test         run the test suites, each in its own environment
-#   make setup        build (or refresh) both environments; a no-op when they are current
+#   make setup        build (or refresh) both environments (and install Chromium for the browser tests); a no-op when they are current
 #   make lock         re-resolve requirements/*.in into the exact pins in requirements/*.txt
 #   make clean        remove generated data and build outputs (keeps the environments)
 #   make distclean    clean, and remove the environments too
@@ -55,14 +55,25 @@ PREPROCESS_ARGS ?=
 # top-level package (say pipelines/) is only importable after an editable reinstall.
 PROJECT_FILES := pyproject.toml $(wildcard */__init__.py)
 
-.PHONY: help setup setup-etl setup-train test test-etl test-train preprocess lock lock-etl lock-train clean distclean
+.PHONY: help setup setup-etl setup-train setup-browser test test-etl test-train preprocess lock lock-etl lock-train clean distclean
 
 help:
 	@sed -n 's/^#   make /  make /p' $(firstword $(MAKEFILE_LIST))
 
-setup: setup-etl setup-train
+setup: setup-etl setup-train setup-browser
 setup-etl: $(VENV_ETL)/.kraken.stamp
 setup-train: $(VENV_TRAIN)/.kraken.stamp
+
+# The browser tests of `kraken inspect serve` (train suite) drive Debian's Chromium through its
+# chromedriver: system packages, installed here when missing (apt-get as root, else sudo). No
+# browser is downloaded at test time.
+BROWSER_PACKAGES := chromium chromium-driver
+setup-browser:
+	@if command -v chromium >/dev/null && command -v chromedriver >/dev/null; then exit 0; fi; \
+	if [ "$$(id -u)" = 0 ]; then sudo=; elif command -v sudo >/dev/null; then sudo=sudo; else \
+	  echo "setup-browser: install the Debian packages $(BROWSER_PACKAGES) (needs root)" >&2; exit 1; fi; \
+	echo "setup-browser: apt-get install $(BROWSER_PACKAGES)"; \
+	$$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$sudo apt-get install -y -qq $(BROWSER_PACKAGES) >/dev/null
 
 # $(1): venv dir, $(2): lock file. A lock file lists the whole environment (pip, setuptools
 # included), so it is installed with --no-deps: exactly those versions, nothing resolved
@@ -103,7 +114,7 @@ test-etl: setup-etl
 	@echo '== ETL suite: $(ETL_PY) -m pytest -m "not train" $(PYTEST_ARGS)'
 	@$(ETL_PY) -m pytest -m "not train" $(PYTEST_ARGS) || { $(PYTEST_OK); }
 
-test-train: setup-train
+test-train: setup-train setup-browser
 	@echo '== train suite: $(TRAIN_PY) -m pytest -m "not etl" $(PYTEST_ARGS)'
 	@$(TRAIN_PY) -m pytest -m "not etl" $(PYTEST_ARGS) || { $(PYTEST_OK); }
 

@@ -115,6 +115,7 @@ async function main() {
   const layout = el("div", { id: "layout" }, app);
   const controls = el("div", { id: "controls" }, layout);
   const files = scene.predictions.length ? scene.predictions : [null];
+  if (files.length > 1) layout.classList.add("pair"); // two files side by side: smaller stages
   const panels = files.map((file, n) => {
     const panel = el("div", { class: "panel", "data-panel": n }, layout);
     el("h3", {}, panel, file ? `predictions: ${file.label} (${file.file})` : "scene");
