@@ -130,6 +130,7 @@ def scene_page(scenario_id: str, shard: str, labels: list[str]) -> str:
 
 def dead_letters_page(entries: list[dict], manifest_kinds: dict, limit: int = 500) -> str:
     groups: dict[str, list[dict]] = {}
+    entries = [e if isinstance(e, dict) else {"_bad_line": json.dumps(e)} for e in entries]
     for e in entries:
         kind = "unreadable line" if "_bad_line" in e else str(e.get("kind") or "?")
         groups.setdefault(kind, []).append(e)

@@ -117,7 +117,7 @@ class App:
             case [""] | []:
                 return self.index(params)
             case ["scene", sid]:
-                self._shard_of(sid)
+                self.scenes.sample(self._known(sid))  # a damaged shard gets its error page here already
                 labels = [f.label for f in self.scenes.predictions]
                 return 200, "text/html; charset=utf-8", pages.scene_page(sid, self._shard_of(sid), labels).encode()
             case ["api", "scene", name] if name.endswith(".json"):

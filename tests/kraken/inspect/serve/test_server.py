@@ -135,6 +135,8 @@ def test_a_corrupt_shard_is_named_with_the_reason(served_output, run_app, tmp_pa
     text = body.decode()
     assert status == 500 and "training-000001" in text and "training-000001.zarr" in text and "Zarr" in text
     assert "Traceback" not in text
+    status, _, body = app.get(f"/scene/{ids[5]}")  # the page itself, not only its data
+    assert status == 500 and "training-000001.zarr" in body.decode() and b"Traceback" not in body
     status, _, body = app.get(f"/api/scene/{ids[8]}.json")
     text = body.decode()
     assert status == 500 and "training-000002" in text and "training-000002.tar" in text and "Traceback" not in text
@@ -155,13 +157,14 @@ def test_the_dead_letter_page_groups_entries_by_kind_and_keeps_unknown_keys(serv
          "message": "already in the output", "first_seen": "c.tfrecord#2"},
     ]
     with open(bad / "dead_letter.jsonl", "w") as f:
-        f.write("".join(json.dumps(e) + "\n" for e in entries) + "this line is not JSON\n")
+        f.write("".join(json.dumps(e) + "\n" for e in entries) + "this line is not JSON\n[1, 2]\n")
     app = run_app(bad, count_in_background=False)
     status, _, body = app.get("/dead-letters")
     html = body.decode()
     assert status == 200
     assert 'data-kind="bad_crc"><h2>bad_crc (2)' in html and 'data-kind="duplicate"><h2>duplicate (1)' in html
     assert "first_seen" in html and "c.tfrecord#2" in html and "this line is not JSON" in html
+    assert 'data-kind="unreadable line"><h2>unreadable line (2)' in html
     _, _, body = app.get("/?dead=1")
     assert body.decode().count('<tr data-id="') == 1  # the scene with a duplicate dead letter
 
