@@ -21,7 +21,7 @@ from kraken.raster import Raster
 from kraken.raster import render as render_raster
 from kraken.raster.render import COLORS
 
-__all__ = ["render_sample", "predictions_for_sample", "prediction_rows", "write_png", "scene_to_pixel", "MAP_LAYERS", "AGENT_COLORS", "LEGEND_WIDTH", "MODE_COLORS"]
+__all__ = ["render_sample", "predictions_for_sample", "prediction_rows", "agent_box", "history_in_scene", "write_png", "scene_to_pixel", "MAP_LAYERS", "AGENT_COLORS", "LEGEND_WIDTH", "MODE_COLORS"]
 
 MAP_LAYERS = ("road_area", "crosswalk", "speed_bump", "lane", "lane_available", "stop_sign")
 AGENT_COLORS = {1: COLORS["vehicle"], 2: COLORS["pedestrian"], 3: COLORS["cyclist"], 4: (170, 170, 170)}
@@ -58,14 +58,14 @@ def _polyline(image, pts, color, thickness):
         cv2.polylines(image, [_cv(pts)], False, color, thickness, cv2.LINE_AA, _SHIFT)
 
 
-def _box(current_row: np.ndarray) -> np.ndarray:
+def agent_box(current_row: np.ndarray) -> np.ndarray:
     x, y, h, _, _, length, width, _ = (float(v) for v in current_row)
     c, s = math.cos(h), math.sin(h)
     half = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], np.float64) * [length / 2, width / 2]
     return np.stack([x + c * half[:, 0] - s * half[:, 1], y + s * half[:, 0] + c * half[:, 1]], -1)
 
 
-def _history_scene(sample, i: int) -> np.ndarray:
+def history_in_scene(sample, i: int) -> np.ndarray:
     """Agent i's valid history positions in the scene frame (oldest first)."""
     x, y, h = (float(v) for v in sample.current[i, :3])
     local = sample.history[i, sample.history_valid[i], :2].astype(np.float64)
@@ -169,7 +169,7 @@ def render_sample(sample, *, resolution: float, channels=None, predictions=None,
             _polyline(image, px(sample.future[i, sample.future_valid[i], :2]), FUTURE_COLOR, line)
     for i in interesting:
         color = _lighter(AGENT_COLORS.get(int(sample.type[i]), AGENT_COLORS[4]))
-        _polyline(image, px(_history_scene(sample, i)), color, line)
+        _polyline(image, px(history_in_scene(sample, i)), color, line)
     mode_labels = []
     if predictions is not None:
         trajectory, probability = predictions
@@ -184,7 +184,7 @@ def render_sample(sample, *, resolution: float, channels=None, predictions=None,
                     mode_labels.append((pts[-1], f"{probability[p, k]:.2f}", MODE_COLORS[real_rank % len(MODE_COLORS)]))
     for i in range(sample.num_agents):
         color = AGENT_COLORS.get(int(sample.type[i]), AGENT_COLORS[4])
-        corners = px(_box(sample.current[i]))
+        corners = px(agent_box(sample.current[i]))
         centre = px(sample.current[i, :2])
         extent = float(np.max(np.ptp(corners, axis=0)))
         if extent < 4:  # smaller than a few pixels: a dot shows it better

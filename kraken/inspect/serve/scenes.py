@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 
 from kraken.errors import FormatError, RecordError
-from kraken.inspect.draw import AGENT_COLORS, MAP_LAYERS, MODE_COLORS, _box, _history_scene, prediction_rows, scene_to_pixel
+from kraken.inspect.draw import (AGENT_COLORS, MAP_LAYERS, MODE_COLORS, agent_box, history_in_scene, prediction_rows,
+                                 scene_to_pixel)
 from kraken.inspect.output import Output
 from kraken.inspect.reports import TYPE_NAMES
 from kraken.raster import CHANNEL_NAMES, Raster
@@ -181,7 +182,7 @@ class SceneSource:
         agents = []
         for i in range(sample.num_agents):
             x, y, heading, vx, vy, length, width, _ = (float(v) for v in sample.current[i])
-            corners = px(_box(sample.current[i]))
+            corners = px(agent_box(sample.current[i]))
             centre = px(sample.current[i, :2])
             front = (corners[0] + corners[1]) / 2
             agent = {
@@ -193,7 +194,7 @@ class SceneSource:
                 "difficulty": int(sample.difficulty[i]), "interest": bool(sample.is_interest[i]),
                 "history_valid": int(sample.history_valid[i].sum()),
                 "box": _round(corners), "centre": _round(centre), "front": _round(front),
-                "history": _round(px(_history_scene(sample, i))),
+                "history": _round(px(history_in_scene(sample, i))),
             }
             if sample.has_future:
                 agent["future_valid"] = int(sample.future_valid[i].sum())

@@ -1,7 +1,8 @@
 """The HTTP side: routes, the read-only handler, and `serve` (the standard library's http.server).
 
-Safe by default: binds 127.0.0.1, answers GET and HEAD only, and never turns a URL into a file
-path. Every name in a URL is looked up in a table built at start-up (scenario ids from the shard
+Safe by default: binds 127.0.0.1 (and then answers only requests addressed to a loopback
+name, so a web page that rebinds its DNS name to 127.0.0.1 cannot read the data), answers GET
+and HEAD only, and never turns a URL into a file path. Every name in a URL is looked up in a table built at start-up (scenario ids from the shard
 summaries, channel names from the raster's channel table, static assets listed from the
 package), so `..`, absolute paths and encoded slashes match nothing and get a 404. Errors are
 one-line pages; tracebacks go to the server's log, never to the browser.
@@ -196,6 +197,14 @@ class _Handler(BaseHTTPRequestHandler):
     do_POST = do_PUT = do_DELETE = do_PATCH = _not_allowed
 
     def _answer(self, send_body: bool):
+        allowed = getattr(self.server, "allowed_hosts", None)
+        host = (self.headers.get("Host") or "").lower()
+        if allowed is not None and host not in allowed:
+            # A page elsewhere that rebinds its DNS name to this machine is sent away.
+            body = pages.error_page(403, f"unexpected Host header {host!r}: open the app as "
+                                         f"{sorted(allowed)[0]}").encode()
+            self._send(403, "text/html; charset=utf-8", body, send_body)
+            return
         try:
             status, ctype, body = self.app.handle(self.path)
         except NotFound as err:
@@ -234,6 +243,13 @@ def make_server(app: App, host: str = "127.0.0.1", port: int = 8000, quiet: bool
     server = ThreadingHTTPServer((host, port), handler)
     server.daemon_threads = True
     server.quiet = quiet
+    bound = server.server_address[1]
+    # On a loopback address only the loopback names are answered (DNS rebinding); an address
+    # the user chose to expose (--host 0.0.0.0, a LAN address) answers any name.
+    if host in ("127.0.0.1", "localhost", "::1"):
+        server.allowed_hosts = {f"127.0.0.1:{bound}", f"localhost:{bound}", f"[::1]:{bound}"}
+    else:
+        server.allowed_hosts = None
     return server
 
 

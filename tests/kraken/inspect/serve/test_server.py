@@ -110,6 +110,13 @@ def test_unknown_ids_get_a_404_naming_them_and_writes_are_refused(served_output,
                         (f"/api/raw/{sid}.json", "--raw"), ("/nowhere", "/nowhere")]:
         status, headers, body = app.get(path)
         assert status == 404 and words in body.decode() and b"Traceback" not in body, (path, body)
+    import http.client
+
+    conn = http.client.HTTPConnection("127.0.0.1", app.server.server_address[1], timeout=30)
+    conn.request("GET", "/", headers={"Host": "attacker.example:80"})
+    answer = conn.getresponse()
+    assert answer.status == 403 and b"Host" in answer.read()
+    conn.close()
     status, headers, _ = app.get("/", method="POST")
     assert status == 405 and headers["Allow"] == "GET, HEAD"
     status, _, body = app.get("/static/scene.js", method="HEAD")
