@@ -63,7 +63,7 @@ def index_page(ls: dict, table: dict, query, params: dict, catalog) -> str:
     ])
     extra = {k: v for k, v in m.get("manifest_extra", {}).items()}
     if extra:
-        run += "<p>also in the manifest: " + esc(json.dumps(extra, sort_keys=True)[:2000]) + "</p>"
+        run += "<p>totals and other manifest keys: " + esc(json.dumps(extra, sort_keys=True)[:2000]) + "</p>"
     shard_rows = []
     for s in m["shards"]:
         problem = catalog.shard_errors.get(s["name"])
@@ -160,7 +160,7 @@ def _histogram(hid: str, title: str, counts: dict, unit: str = "") -> str:
         return f'<section class="hist" id="{esc(hid)}"><h3>{esc(title)}</h3><p>none</p></section>'
     top = max(abs(v) for v in counts.values()) or 1
     rows = "".join(
-        f'<tr><th>{esc(str(k))}</th><td><div class="bar" style="width:{max(0.5, 100 * abs(v) / top):.1f}%"></div></td>'
+        f'<tr><th>{esc(str(k))}</th><td><div class="bar" style="width:{(max(0.5, 100 * abs(v) / top) if v else 0):.1f}%"></div></td>'
         f'<td class="n">{v:g}{unit}</td></tr>' for k, v in counts.items())
     return f'<section class="hist" id="{esc(hid)}"><h3>{esc(title)}</h3><table>{rows}</table></section>'
 
@@ -171,7 +171,8 @@ def stats_page(stats: dict, per_scene: dict, counted: str) -> str:
         _histogram("predict-by-type", "tracks to predict by type", stats.get("tracks_to_predict_by_type") or {}),
     ]
     for name, hist in per_scene.items():
-        parts.append(_histogram(f"per-scene-{name}", f"scenes by number of {name} ({counted})", hist))
+        what = {"agents": "agents", "predict": "tracks to predict", "interest": "objects of interest"}.get(name, name)
+        parts.append(_histogram(f"per-scene-{name}", f"scenes by number of {what} ({counted})", hist))
     channels = {k: round(v.get("mean", 0), 5) for k, v in (stats.get("raster_channels") or {}).items()
                 if isinstance(v, dict)}
     parts.append(_histogram("raster-means", "raster channel means (code units)", channels))

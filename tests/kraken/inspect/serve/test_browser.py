@@ -98,6 +98,9 @@ def test_filter_the_index_and_open_a_scene(served_output, run_app, browser):
     assert sorted(int(a.get_attribute("data-id")) for a in agents) == sorted(sample.id.tolist())
     labels = browser.find_elements(By.CSS_SELECTOR, "g.agent text.label")
     assert sum(t.text.startswith("P") for t in labels) == int(sample.is_predict.sum())
+    assert sum(t.text == "I" for t in labels) == int(sample.is_interest.sum())
+    sdc = browser.find_elements(By.CSS_SELECTOR, f"g.agent[data-id='{int(sample.id[sample.is_sdc][0])}'] polygon.body")
+    assert sdc[0].get_attribute("stroke") == "#fff"  # the SDC is outlined
 
 
 def test_channels_time_slider_and_prediction_overlays(served_output, run_app, browser):
