@@ -194,8 +194,8 @@ def test_the_cli_binds_loopback_and_refuses_bad_arguments(served_output, tmp_pat
     bad = subprocess.run([sys.executable, "-m", "kraken", "inspect", "serve", str(tmp_path)], capture_output=True,
                          text=True, timeout=60, cwd=REPO_ROOT)
     assert bad.returncode == 2 and "manifest.json" in bad.stderr and "Traceback" not in bad.stderr
-    three = subprocess.run([sys.executable, "-m", "kraken", "inspect", "serve", str(output), *(
-        a for p in preds + preds[:1] for a in ("--predictions", p))], capture_output=True, text=True, timeout=60, cwd=REPO_ROOT)
+    three = subprocess.run([sys.executable, "-m", "kraken", "inspect", "serve", str(output), "--predictions", *preds,
+                            "--predictions", preds[0]], capture_output=True, text=True, timeout=60, cwd=REPO_ROOT)
     assert three.returncode == 2 and "one or two" in three.stderr
     proc = subprocess.Popen([sys.executable, "-m", "kraken", "inspect", "serve", str(output), "--port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
