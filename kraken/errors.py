@@ -10,7 +10,9 @@ class RecordError(ValueError):
 
     The message names where (file and record index), what (the field) and why. `kind` is a short
     stable code for counters and dead-letter outputs: one of "truncated", "bad_crc",
-    "unreadable", "not_a_scenario", "missing_field", "out_of_range", "non_finite", "empty".
+    "unreadable", "not_a_scenario", "missing_field", "out_of_range", "non_finite", "empty",
+    "wrong_shape" (a tf.Example feature of the wrong length or list type), "mixed_formats" (a
+    record whose format, Scenario or tf.Example, is not its file's).
 
     Attributes:
       kind: the stable reason code.
@@ -30,6 +32,8 @@ class RecordError(ValueError):
         "out_of_range",
         "non_finite",
         "empty",
+        "wrong_shape",
+        "mixed_formats",
     )
 
     def __init__(
