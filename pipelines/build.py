@@ -39,8 +39,10 @@ class BuildShardFn(beam.DoFn):
     that silently lack scenes.
     """
 
-    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config):
+    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config,
+                 input_format: str = "auto"):
         self._output = output
+        self._input_format = input_format
         self._split = split
         self._formats = check_formats(formats)
         self._attrs = dict(attrs)
@@ -75,13 +77,17 @@ class BuildShardFn(beam.DoFn):
 
     def _items(self, task: ShardTask) -> Iterator:
         """The shard's EncodedSamples and dead-letter entries, in input order, one at a time."""
+        from kraken.womd.records import resolve_format
+
         for part in task.parts:
             errors: list[RecordError] = []
+            file_format = resolve_format(self._input_format, part.path)
+            auto = self._input_format == "auto"
             for rec in read_part(part, errors):
                 self._records.inc()
                 self._bytes_read.inc(len(rec.data))
                 try:
-                    sample = featurize_record(rec, self._config, self._split)
+                    sample = featurize_record(rec, self._config, self._split, file_format, auto)
                 except RecordError as err:
                     self._failed.inc()
                     Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
@@ -98,9 +104,10 @@ class BuildShardFn(beam.DoFn):
 class BuildShards(beam.PTransform):
     """ShardTask -> one summary dict per shard (written now or found complete)."""
 
-    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config):
+    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config,
+                 input_format: str = "auto"):
         super().__init__()
-        self._fn = BuildShardFn(output, split, formats, attrs, config)
+        self._fn = BuildShardFn(output, split, formats, attrs, config, input_format)
 
     def expand(self, tasks):
         return tasks | "ReadDecodeFeaturizeWrite" >> beam.ParDo(self._fn)

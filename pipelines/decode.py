@@ -35,18 +35,24 @@ class EncodedSample:
     sample: object
 
 
-def featurize_record(rec: ScenarioRecord, config, split: str) -> EncodedSample:
+def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str = "scenario",
+                     auto: bool = False) -> EncodedSample:
     """Decodes, featurizes and encodes one record.
 
+    Args:
+      input_format: "scenario" or "tf_example", the format of the record's file.
+      auto: that format was detected from the file's first record (kraken.womd.records).
+
     Raises:
-      RecordError: the record is not a usable Scenario (naming file, record and field).
+      RecordError: the record is not a usable scene (naming file, record and field).
     """
     from kraken.features import sample_from_scene
     from kraken.format import encode_members
-    from kraken.womd.decode import scene_from_scenario_bytes
+    from kraken.womd.records import absent_channels, scene_from_record
 
-    scene = scene_from_scenario_bytes(rec.data, path=rec.source, record=rec.record)
-    sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split)
+    scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto)
+    sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split,
+                               input_format=input_format, absent_channels=absent_channels(input_format))
     members = encode_members(sample)
     return EncodedSample(sample.scenario_id, rec.file_index, rec.record, members, sample_stats(sample, members), sample)
 
@@ -54,7 +60,7 @@ def featurize_record(rec: ScenarioRecord, config, split: str) -> EncodedSample:
 def decode_dead_letter(err: RecordError, rec: ScenarioRecord) -> dict:
     """The dead-letter entry of a record that is not a usable Scenario, with its scenario id
     when the bytes still show one."""
-    from kraken.womd.decode import peek_scenario_id
+    from kraken.womd.records import peek_scenario_id
 
     entry = dead_letter(err, "decode", path=rec.source, record=rec.record)
     entry["scenario_id"] = entry["scenario_id"] or peek_scenario_id(rec.data)

@@ -175,6 +175,8 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
             "shards": len(shards),
             "bytes_by_format": dict(sorted(bytes_by_format.items())),
             "bytes_per_scene": {k: (v / scenes if scenes else 0.0) for k, v in sorted(bytes_by_format.items())},
+            "scenes_by_input_format": stats.get("input_formats", {}),
+            "absent_channel_scenes": stats.get("absent_channel_scenes", {}),
         },
         "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
         "shards": shards,

@@ -47,6 +47,9 @@ def make_parser() -> argparse.ArgumentParser:
     parser.add_argument("--output", required=True, help="output folder or URL")
     parser.add_argument("--formats", default="wds,zarr", help="comma-separated subset of wds,zarr (default: both)")
     parser.add_argument("--split", choices=("training", "validation", "testing"), default="training")
+    parser.add_argument("--input-format", choices=("auto", "scenario", "tf_example"), default="auto",
+                        help="WOMD record format: scenario/ or tf_example/ files (default auto: each file "
+                             "as its first record's format)")
     parser.add_argument("--scenes-per-shard", type=int, default=DEFAULT_SCENES_PER_SHARD,
                         help=f"records per shard (default {DEFAULT_SCENES_PER_SHARD})")
     return parser
@@ -117,6 +120,7 @@ def run(argv: list[str] | None = None) -> int:
             formats=tuple(f.strip() for f in args.formats.split(",") if f.strip()),
             scenes_per_shard=args.scenes_per_shard,
             config=FeaturizeConfig(),
+            input_format=args.input_format,
         )
         check_output(output, job.identity())
     except OutputConflict as err:

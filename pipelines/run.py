@@ -35,6 +35,7 @@ class PreprocessJob:
       formats: a subset of ("wds", "zarr").
       scenes_per_shard: records per shard.
       config: the kraken.features.FeaturizeConfig.
+      input_format: "auto" (each file as its first record's format), "scenario" or "tf_example".
     """
 
     inputs: tuple[InputFile, ...]
@@ -43,6 +44,7 @@ class PreprocessJob:
     formats: tuple[str, ...]
     scenes_per_shard: int
     config: object
+    input_format: str = "auto"
 
     def __post_init__(self):
         if self.split not in ("training", "validation", "testing"):
@@ -52,6 +54,8 @@ class PreprocessJob:
             raise ValueError(f"formats should be a non-empty subset of {','.join(FORMATS)}, got {','.join(self.formats)}")
         if self.scenes_per_shard < 1:
             raise ValueError(f"scenes_per_shard should be >= 1, got {self.scenes_per_shard}")
+        if self.input_format not in ("auto", "scenario", "tf_example"):
+            raise ValueError(f"input_format should be auto, scenario or tf_example, got {self.input_format!r}")
 
     def identity(self) -> dict:
         """What must match for two runs to share an OUTPUT (the marker file's content)."""
@@ -95,7 +99,8 @@ def build_pipeline(p: beam.Pipeline, job: PreprocessJob, complete: dict[int, str
     """
     attrs = {"config_hash": job.config.config_hash(), "split": job.split}
     plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, frozenset(complete))
-    written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config)
+    written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config,
+                                                                 job.input_format)
     earlier = p | "ReadCompleteShardSummaries" >> ReadShardSummaries(list(complete.values()))
     summaries = (written, earlier) | "GatherShardSummaries" >> beam.Flatten()
     return {"summaries": summaries, "file_errors": plan["file_errors"], "layout": plan["layout"]} | (

@@ -13,6 +13,9 @@ Accumulator:
     raster_sum, raster_sumsq  per channel, of the stored integer values (velocity in 0.01 m/s)
     bytes                   {member suffix: bytes}
     errors_by_kind          {RecordError kind: count}
+    absent_channels         {raster channel: scenes whose input format cannot fill it}; those
+                            scenes add nothing to that channel's sums (meta.absent_channels)
+    input_formats           {"scenario" / "tf_example": scenes}
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ def empty_stats() -> dict:
         "raster_sumsq": [0] * len(CHANNEL_NAMES),
         "bytes": {},
         "errors_by_kind": {},
+        "absent_channels": {},
+        "input_formats": {},
     }
 
 
@@ -52,6 +57,8 @@ def merge_stats(into: dict, other: dict) -> dict:
     into["raster_pixels"] += other["raster_pixels"]
     for name in ("agents_by_type", "predict_by_type", "bytes", "errors_by_kind"):
         _add_counts(into[name], other[name])
+    for name in ("absent_channels", "input_formats"):  # absent from summaries of older runs
+        _add_counts(into.setdefault(name, {}), other.get(name, {}))
     for name in ("raster_sum", "raster_sumsq"):
         into[name] = [a + b for a, b in zip(into[name], other[name])]
     return into
@@ -84,6 +91,12 @@ def sample_stats(sample, members: dict[str, bytes]) -> dict:
     stats["raster_sum"] = map_sum + vel_sum
     stats["raster_sumsq"] = map_sq + vel_sq
     stats["bytes"] = {suffix: len(data) for suffix, data in members.items()}
+    absent = sample.meta.get("absent_channels", [])
+    for name in absent:
+        i = CHANNEL_NAMES.index(name)
+        stats["raster_sum"][i] = stats["raster_sumsq"][i] = 0
+    stats["absent_channels"] = {name: 1 for name in absent}
+    stats["input_formats"] = {sample.meta.get("input_format", "scenario"): 1}
     return stats
 
 
@@ -96,12 +109,16 @@ def error_stats(kind: str) -> dict:
 
 def finalize_stats(acc: dict) -> dict:
     """stats.json: the counts, plus per-channel mean and standard deviation (float)."""
-    n = acc["raster_pixels"]
     channels = {}
+    absent = acc.get("absent_channels", {})
+    per_scene_pixels = acc["raster_pixels"] // acc["scenes"] if acc["scenes"] else 0
     for name, total, sq in zip(CHANNEL_NAMES, acc["raster_sum"], acc["raster_sumsq"]):
+        # A channel's moments are over the scenes that could fill it.
+        n = acc["raster_pixels"] - absent.get(name, 0) * per_scene_pixels
         mean = total / n if n else 0.0
         var = max(sq / n - mean * mean, 0.0) if n else 0.0
-        channels[name] = {"mean": mean, "std": math.sqrt(var), "sum": total, "sumsq": sq}
+        channels[name] = {"mean": mean, "std": math.sqrt(var), "sum": total, "sumsq": sq,
+                          "absent_scenes": absent.get(name, 0)}
     per_scene = {k: v / acc["scenes"] for k, v in sorted(acc["bytes"].items())} if acc["scenes"] else {}
     return {
         "scenes": acc["scenes"],
@@ -110,7 +127,9 @@ def finalize_stats(acc: dict) -> dict:
         "errors_by_kind": dict(sorted(acc["errors_by_kind"].items())),
         "member_bytes": dict(sorted(acc["bytes"].items())),
         "member_bytes_per_scene": per_scene,
-        "raster_pixels_per_channel": n,
+        "raster_pixels_per_channel": acc["raster_pixels"],
+        "input_formats": dict(sorted(acc.get("input_formats", {}).items())),
+        "absent_channel_scenes": dict(sorted(absent.items())),
         "raster_channels": channels,
     }
 

@@ -4,6 +4,10 @@ Examples:
   kraken synth --out data/synth --files 2 --scenes-per-file 8 --seed 0
   kraken synth --out data/synth-test --files 4 --scenes-per-file 100 --seed 1 --split testing --workers 2
   python -m kraken synth --out data/synth-gz --files 1 --scenes-per-file 10 --seed 0 --compression gzip
+  kraken synth --out data/synth-tfex --files 2 --scenes-per-file 8 --seed 0 --format tf_example
+
+--format tf_example writes the same scenes as WOMD's tf_example/ records, converted by Waymo's
+rules (kraken/synth/tf_example.py): same seed, same scenes, other format.
 
 Files are named like WOMD's (`training.tfrecord-00000-of-00002`); with --compression gzip the
 names stay the same and readers detect GZIP from the file's magic bytes.
@@ -32,6 +36,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--split", choices=("training", "validation", "testing"), default="training")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: min(files, cpu count))")
     parser.add_argument("--compression", choices=("none", "gzip"), default="none")
+    parser.add_argument("--format", choices=("scenario", "tf_example"), default="scenario",
+                        help="record format (default scenario)")
     parser.set_defaults(run=run)
     return parser
 
@@ -48,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         split=args.split,
         workers=args.workers,
         compression=None if args.compression == "none" else "GZIP",
+        record_format=args.format,
     )
     seconds = time.perf_counter() - start
     scenes = sum(r.scenes for r in results)

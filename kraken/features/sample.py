@@ -40,9 +40,15 @@ class FeaturizeConfig:
 
 def sample_from_scene(
     scene: Scene, config: FeaturizeConfig = FeaturizeConfig(), *, source: str = "", record: int = -1,
-    split: str = "training",
+    split: str = "training", input_format: str = "scenario", absent_channels: tuple[str, ...] = (),
 ) -> Sample:
     """Featurizes one decoded scenario.
+
+    Args:
+      input_format: the WOMD format the scene was read from ("scenario" or "tf_example"),
+        written to meta.input_format.
+      absent_channels: raster channels the input format cannot fill (kraken.womd.records.
+        absent_channels), written to meta.absent_channels; the raster still has all 17.
 
     Raises:
       RecordError: kind "empty" for a scenario without map features, "missing_field" when the
@@ -65,6 +71,8 @@ def sample_from_scene(
         "config_hash": config.config_hash(),
         "origin": [float(v) for v in raster.center],
         "raster_angle": float(raster.angle),
+        "input_format": input_format,
+        "absent_channels": sorted(absent_channels),
     }
     # The sample holds exactly what the shard will hold (kraken.format.quantize), so encoding
     # and decoding it round-trips bit for bit.

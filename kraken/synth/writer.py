@@ -26,22 +26,31 @@ def file_name(split: str, file_index: int, num_files: int) -> str:
     return f"{split}.tfrecord-{file_index:05d}-of-{num_files:05d}"
 
 
-def scenario_records(seed: int, split: str, file_index: int, scenes_per_file: int) -> Iterator[bytes]:
-    """Serialized Scenario protos of one file's scenes, generated one at a time."""
-    from kraken.womd.encode import scenario_bytes_from_scene
+FORMATS = ("scenario", "tf_example")
+
+
+def scenario_records(seed: int, split: str, file_index: int, scenes_per_file: int,
+                     record_format: str = "scenario") -> Iterator[bytes]:
+    """Serialized records of one file's scenes, generated one at a time: Scenario protos, or
+    the tf.Examples Waymo's conversion makes of them (kraken.synth.tf_example)."""
+    if record_format == "tf_example":
+        from kraken.synth.tf_example import tf_example_bytes_from_scene as serialize
+    else:
+        from kraken.womd.encode import scenario_bytes_from_scene as serialize
 
     for scene_index in range(scenes_per_file):
-        yield scenario_bytes_from_scene(generate_scene(seed, split, file_index, scene_index))
+        yield serialize(generate_scene(seed, split, file_index, scene_index))
 
 
 def write_file(
-    out_dir: str, seed: int, split: str, file_index: int, num_files: int, scenes_per_file: int, compression: str | None
+    out_dir: str, seed: int, split: str, file_index: int, num_files: int, scenes_per_file: int, compression: str | None,
+    record_format: str = "scenario",
 ) -> FileResult:
     """Generates and writes one file (atomically: a half-written file never has the final name)."""
     from kraken.womd.tfrecord import write_records
 
     path = os.path.join(out_dir, file_name(split, file_index, num_files))
-    count = write_records(path, scenario_records(seed, split, file_index, scenes_per_file), compression)
+    count = write_records(path, scenario_records(seed, split, file_index, scenes_per_file, record_format), compression)
     return FileResult(path, count, os.path.getsize(path))
 
 
@@ -58,6 +67,7 @@ def write_files(
     split: str = "training",
     workers: int | None = None,
     compression: str | None = None,
+    record_format: str = "scenario",
 ) -> list[FileResult]:
     """Writes `num_files` files of `scenes_per_file` scenes each; the bytes do not depend on `workers`.
 
@@ -69,6 +79,7 @@ def write_files(
       split: "training", "validation" or "testing" (11 steps per scene).
       workers: processes; default min(F, cpu count). 1 runs in this process.
       compression: None or "GZIP".
+      record_format: "scenario" (Scenario protos) or "tf_example" (WOMD's tf.Example records).
 
     Returns:
       One FileResult per file, in file order.
@@ -82,12 +93,14 @@ def write_files(
         raise ValueError(
             f"files should be >= 1, scenes per file >= 0 and seed >= 0, got {num_files}, {scenes_per_file}, {seed}"
         )
+    if record_format not in FORMATS:
+        raise ValueError(f"record_format should be one of {FORMATS}, got {record_format!r}")
     if workers is None:
         workers = min(num_files, os.cpu_count() or 1)
     if workers < 1:
         raise ValueError(f"workers should be >= 1, got {workers}")
     os.makedirs(out_dir, exist_ok=True)
-    jobs = [(out_dir, seed, split, i, num_files, scenes_per_file, compression) for i in range(num_files)]
+    jobs = [(out_dir, seed, split, i, num_files, scenes_per_file, compression, record_format) for i in range(num_files)]
     if workers == 1 or num_files == 1:
         return [write_file(*job) for job in jobs]
     # spawn: no inherited threads or state, the same on every platform.

@@ -284,20 +284,25 @@ def _varints(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
     return values, counts
 
 
-def is_tf_example(data: bytes) -> bool:
+def is_tf_example(data: bytes, size: int | None = None) -> bool:
     """Whether a record is a tf.train.Example rather than a Scenario, from its first bytes.
 
     An Example's first field is `features` (1, length-delimited) and spans the whole record (a
     serializer writes it once). A Scenario's field 1 is timestamps_seconds: fixed64, or a
     packed run followed by the other fields, never the whole record.
+
+    Args:
+      data: the record, or its first (at least 11) bytes when `size` is given.
+      size: the record's length, when `data` is only its head.
     """
+    size = len(data) if size is None else size
     if len(data) < 2 or data[0] != (1 << 3) | LEN:
         return False
     try:
         length, start = wire.read_varint(data, 1, min(len(data), 11))
     except WireError:
         return False
-    return start + length == len(data)
+    return start + length == size
 
 
 def peek_example_scenario_id(data: bytes) -> str | None:

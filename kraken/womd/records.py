@@ -1,0 +1,105 @@
+"""Which WOMD format a record or file holds (Scenario or tf.Example), and decoding either.
+
+`--input-format auto` reads each file as the format of its first record; a later record of
+the other format is refused ("mixed_formats") naming its record. An explicit format refuses
+records of the other one the same way, saying which format they are.
+"""
+
+from __future__ import annotations
+
+import gzip
+import struct
+
+from kraken.errors import RecordError
+from kraken.scene import Scene
+
+__all__ = ["INPUT_FORMATS", "FORMATS", "record_format", "file_format", "resolve_format", "scene_from_record",
+           "peek_scenario_id", "absent_channels"]
+
+FORMATS = ("scenario", "tf_example")
+INPUT_FORMATS = ("auto", *FORMATS)
+_NAMES = {"scenario": "Scenario", "tf_example": "tf.Example"}
+_HEAD = 16
+
+
+def record_format(data: bytes, size: int | None = None) -> str:
+    """"tf_example" or "scenario", from the record's first bytes (see tf_example.is_tf_example)."""
+    from kraken.womd.tf_example import is_tf_example
+
+    return "tf_example" if is_tf_example(data, size) else "scenario"
+
+
+def file_format(path: str) -> str | None:
+    """The format of a TFRecord file's first record (reading only its first bytes), or None for
+    an empty or unreadable file (its records, if any, report the problem when read)."""
+    from kraken.womd.tfrecord import detect_compression, open_for_reading
+
+    try:
+        with open_for_reading(path) as raw:
+            head = raw.read(2)
+            raw.seek(0)
+            stream = gzip.GzipFile(fileobj=raw) if detect_compression(path, head) == "GZIP" else raw
+            header = stream.read(12)
+            if len(header) < 12:
+                return None
+            (length,) = struct.unpack("<Q", header[:8])
+            return record_format(stream.read(min(length, _HEAD)), length)
+    except (OSError, EOFError, ValueError):
+        return None
+
+
+def resolve_format(input_format: str, path: str) -> str:
+    """The format to read `path` as: `input_format`, or for "auto" its first record's."""
+    if input_format not in INPUT_FORMATS:
+        raise ValueError(f"input_format should be one of {', '.join(INPUT_FORMATS)}, got {input_format!r}")
+    if input_format != "auto":
+        return input_format
+    return file_format(path) or "scenario"
+
+
+def scene_from_record(data: bytes, fmt: str, *, path: str | None = None, record: int | None = None,
+                      auto: bool = False) -> Scene:
+    """Decodes one record of a file read as `fmt` ("scenario" or "tf_example").
+
+    Args:
+      auto: `fmt` came from the file's first record (--input-format auto), which words the
+        error for a record of the other format.
+
+    Raises:
+      RecordError: the record is not a usable scene, or not of the format `fmt` ("mixed_formats"
+        under auto, "not_a_scenario" for an explicit format).
+    """
+    own = record_format(data)
+    if own != fmt:
+        if auto:
+            raise RecordError("mixed_formats", f"this record is a {_NAMES[own]}, but the file's first record is a "
+                              f"{_NAMES[fmt]} (a file must hold one format)", path=path, record=record)
+        raise RecordError("not_a_scenario", f"this record is a {_NAMES[own]}, not a {_NAMES[fmt]} "
+                          f"(--input-format {fmt}; use {own} or auto)", path=path, record=record)
+    if fmt == "tf_example":
+        from kraken.womd.tf_example import scene_from_tf_example_bytes
+
+        return scene_from_tf_example_bytes(data, path=path, record=record)
+    from kraken.womd.decode import scene_from_scenario_bytes
+
+    return scene_from_scenario_bytes(data, path=path, record=record)
+
+
+def peek_scenario_id(data: bytes) -> str | None:
+    """The scenario id of a record of either format, or None when it cannot be read."""
+    if record_format(data) == "tf_example":
+        from kraken.womd.tf_example import peek_example_scenario_id
+
+        return peek_example_scenario_id(data)
+    from kraken.womd.decode import peek_scenario_id as peek
+
+    return peek(data)
+
+
+def absent_channels(fmt: str) -> tuple[str, ...]:
+    """Raster channels a scene of this format cannot fill (kraken.raster.CHANNEL_NAMES)."""
+    if fmt == "tf_example":
+        from kraken.womd.tf_example import ABSENT_CHANNELS
+
+        return ABSENT_CHANNELS
+    return ()
