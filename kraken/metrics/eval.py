@@ -159,13 +159,14 @@ def _iter_ground_truth(path: str) -> Iterator[tuple[str, GroundTruth | None]]:
         for i in range(len(shard)):
             yield shard.scenario_ids[i], (lambda i=i: ground_truth_from_sample(shard[i]))
     else:
-        from kraken.womd.decode import peek_scenario_id, scene_from_scenario_bytes
+        from kraken.womd.records import peek_scenario_id, resolve_format, scene_from_record
         from kraken.womd.tfrecord import read_records
 
+        fmt = resolve_format("auto", path)  # Scenario or tf.Example, as the file's first record
         for record in read_records(path):
             sid = peek_scenario_id(record.data)
             yield sid, (lambda data=record.data, i=record.index: ground_truth_from_scene(
-                scene_from_scenario_bytes(data, path=path, record=i)))
+                scene_from_record(data, fmt, path=path, record=i, auto=True)))
 
 
 def load_ground_truth(data, scenario_ids: Iterable[str] | None = None) -> dict[str, GroundTruth]:

@@ -1,8 +1,11 @@
-"""`kraken inspect raw FILE...`: one line (or JSON object) per WOMD scenario record.
+"""`kraken inspect raw FILE...`: one line (or JSON object) per WOMD record (Scenario or tf.Example).
 
 Examples:
   kraken inspect raw data/sample/training.tfrecord-00000-of-00002
   kraken inspect raw ../shared/womd/motion_data_one_scenario.tfrecord --json
+  kraken inspect raw uncompressed/tf_example/validation/validation_tfexample.tfrecord-00000-of-00150
+
+Each file is read as the format of its first record (--input-format auto) unless told.
 
 A record that cannot be read or decoded gets a line with its error; the exit status is 1 when
 any record was bad, 0 otherwise.
@@ -28,9 +31,11 @@ def add_parser(verbs) -> None:
                            description=__doc__.splitlines()[0])
     raw.add_argument("files", nargs="+", metavar="FILE", help="TFRecord files (plain or GZIP, local or URL)")
     raw.add_argument("--json", action="store_true", help="one JSON object per record")
+    raw.add_argument("--input-format", choices=("auto", "scenario", "tf_example"), default="auto",
+                     help="record format (default auto: each file as its first record's)")
 
 
-def raw_summary(scene: Scene, record_bytes: int, crc_ok: bool) -> dict:
+def raw_summary(scene: Scene, record_bytes: int, crc_ok: bool, input_format: str = "scenario") -> dict:
     """What `inspect raw` reports about one decoded record."""
     import numpy as np
 
@@ -57,6 +62,7 @@ def raw_summary(scene: Scene, record_bytes: int, crc_ok: bool) -> dict:
         "objects_of_interest": [int(v) for v in scene.objects_of_interest],
         "record_bytes": record_bytes,
         "crc_ok": crc_ok,
+        "format": input_format,
     }
 
 
@@ -71,12 +77,12 @@ def _line(path: str, index: int, summary: dict) -> str:
         f"current={summary['current_time_index']} sdc={summary['sdc_track_index']} "
         f"tracks={summary['tracks']} ({types}) map={summary['map_features']} ({kinds}) "
         f"points={summary['map_points']} predict=[{ttp or '-'}] interest=[{ooi}] "
-        f"bytes={summary['record_bytes']} crc={'ok' if summary['crc_ok'] else 'BAD'}"
+        f"bytes={summary['record_bytes']} crc={'ok' if summary['crc_ok'] else 'BAD'} format={summary['format']}"
     )
 
 
 def run(args) -> int:
-    from kraken.womd.decode import peek_scenario_id, scene_from_scenario_bytes
+    from kraken.womd.records import peek_scenario_id, resolve_format, scene_from_record
     from kraken.womd.tfrecord import read_records
 
     bad = 0
@@ -94,16 +100,18 @@ def run(args) -> int:
         return True
 
     for path in args.files:
+        fmt = resolve_format(args.input_format, path)
         for record in read_records(path, verify=False, handler=report):
             try:
-                scene = scene_from_scenario_bytes(record.data, path=path, record=record.index)
+                scene = scene_from_record(record.data, fmt, path=path, record=record.index,
+                                          auto=args.input_format == "auto")
             except RecordError as err:
                 if err.scenario_id is None:
                     err = RecordError(err.kind, err.reason, path=path, record=record.index,
                                       field=err.field, scenario_id=peek_scenario_id(record.data))
                 report(err)
                 continue
-            summary = raw_summary(scene, len(record.data), record.crc_ok)
+            summary = raw_summary(scene, len(record.data), record.crc_ok, fmt)
             if not record.crc_ok:
                 bad += 1
             if args.json:

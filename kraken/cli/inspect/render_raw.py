@@ -3,6 +3,11 @@
 Examples:
   kraken inspect render-raw ../shared/womd/motion_data_one_scenario.tfrecord -o raw.png
   kraken inspect render-raw data/synth/training.tfrecord-00000-of-00002 --record 3 --rotate -o r.png
+  kraken inspect render-raw data/synth-tfex/training.tfrecord-00000-of-00002 -o tfex.png
+
+Scenario and tf.Example files are both read (the format of the file's first record, unless
+--input-format says); a tf.Example has no speed limits, so its lane_speed_limit channel is
+reported absent.
 
 The record is featurized as the pipeline would (kraken.features, default config) and drawn as
 `kraken inspect render` draws a stored scene.
@@ -18,7 +23,9 @@ __all__ = ["add_parser", "run"]
 
 def add_parser(verbs) -> None:
     p = verbs.add_parser("render-raw", help="draw one raw WOMD record to a PNG", description=__doc__.splitlines()[0])
-    p.add_argument("file", metavar="FILE", help="WOMD scenario TFRecord file (plain or GZIP)")
+    p.add_argument("file", metavar="FILE", help="WOMD Scenario or tf.Example TFRecord file (plain or GZIP)")
+    p.add_argument("--input-format", choices=("auto", "scenario", "tf_example"), default="auto",
+                   help="record format (default auto: the file's first record's)")
     p.add_argument("--record", type=int, default=0, help="record index in the file (default 0)")
     p.add_argument("--rotate", action="store_true", help="rotate the raster to the SDC heading")
     p.add_argument("--split", default="training", choices=("training", "validation", "testing"),
@@ -31,30 +38,36 @@ def run(args) -> int:
 
     from kraken.features import FeaturizeConfig, sample_from_scene
     from kraken.inspect.draw import render_sample, write_png
-    from kraken.womd.decode import scene_from_scenario_bytes
+    from kraken.womd.records import absent_channels, resolve_format, scene_from_record
     from kraken.womd.tfrecord import read_records
 
     channels = parse_channels(args.channels)
     if args.record < 0:
         raise ValueError(f"--record should be >= 0, got {args.record}")
+    fmt = resolve_format(args.input_format, args.file)
     for record in read_records(args.file):
         if record.index == args.record:
-            scene = scene_from_scenario_bytes(record.data, path=args.file, record=record.index)
+            scene = scene_from_record(record.data, fmt, path=args.file, record=record.index,
+                                      auto=args.input_format == "auto")
             break
     else:
         raise ValueError(f"--record should be a record of {args.file}, got {args.record}: past the end")
     config = FeaturizeConfig()
     if args.rotate:
         config = dataclasses.replace(config, raster=dataclasses.replace(config.raster, rotate_to_sdc=True))
-    sample = sample_from_scene(scene, config, source=args.file, record=args.record, split=args.split)
+    absent = absent_channels(fmt)
+    sample = sample_from_scene(scene, config, source=args.file, record=args.record, split=args.split,
+                               input_format=fmt, absent_channels=absent)
     image = render_sample(sample, resolution=config.raster.resolution, channels=channels, scale=args.scale,
                           title=f"{sample.scenario_id} #{args.record}")
     write_png(args.out, image)
     report = {"scenario_id": sample.scenario_id, "record": args.record, "out": args.out,
-              "width": int(image.shape[1]), "height": int(image.shape[0]), "agents": sample.num_agents}
+              "width": int(image.shape[1]), "height": int(image.shape[0]), "agents": sample.num_agents,
+              "input_format": fmt, "absent_channels": list(absent)}
     if args.json:
         emit_json(report)
     else:
-        print(f"{sample.scenario_id} (record {args.record} of {args.file}, {sample.num_agents} agents) -> {args.out} "
-              f"({report['width']}x{report['height']})")
+        missing = f"; absent in this format: {', '.join(absent)}" if absent else ""
+        print(f"{sample.scenario_id} (record {args.record} of {args.file}, {fmt}, {sample.num_agents} agents) -> "
+              f"{args.out} ({report['width']}x{report['height']}){missing}")
     return 0

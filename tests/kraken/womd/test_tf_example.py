@@ -1,0 +1,235 @@
+"""tf.Example records: the wire decoder against TensorFlow's parser, the conversion, bad records."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kraken.errors import RecordError
+from kraken.synth.scenario import generate_scene
+from kraken.synth.tf_example import (
+    example_bytes_from_features,
+    tf_example_bytes_from_scene,
+    tf_example_features_from_scene,
+)
+from kraken.womd.records import peek_scenario_id, record_format, scene_from_record
+from kraken.womd.tf_example import is_tf_example, parse_example, scene_from_tf_example_bytes
+
+# Scenes of the three splits from several seeds: the class of input, not one example.
+SCENES = [("training", 0, 0), ("validation", 3, 1), ("testing", 5, 2), ("training", 11, 3)]
+
+
+def _scene(split, seed, index):
+    return generate_scene(seed, split, 0, index)
+
+
+def _real_scene(path):
+    from kraken.womd.decode import scene_from_scenario_bytes
+    from kraken.womd.tfrecord import read_records
+
+    return scene_from_scenario_bytes(next(iter(read_records(str(path)))).data)
+
+
+def assert_agents_equal(scenario_scene, example_scene):
+    """The agents of one scene read from both formats: equal within float32 rounding."""
+    a, b = scenario_scene.tracks, example_scene.tracks
+    assert example_scene.scenario_id == scenario_scene.scenario_id
+    row_of = {int(i): r for r, i in enumerate(a.id)}
+    rows = np.array([row_of[int(i)] for i in b.id])
+    steps = example_scene.num_steps
+    assert steps == scenario_scene.num_steps
+    assert example_scene.current_time_index == scenario_scene.current_time_index
+    np.testing.assert_array_equal(b.object_type, a.object_type[rows])
+    valid = a.valid[rows, :steps]
+    np.testing.assert_array_equal(b.valid, valid)
+    for name in ("x", "y", "z", "length", "width", "height", "heading", "vx", "vy"):
+        np.testing.assert_array_equal(getattr(b, name)[valid].astype(np.float32),
+                                      getattr(a, name)[rows, :steps][valid].astype(np.float32), err_msg=name)
+    assert b.id[example_scene.sdc_track_index] == a.id[scenario_scene.sdc_track_index]
+    want = dict(zip(a.id[scenario_scene.tracks_to_predict].tolist(), scenario_scene.difficulty.tolist()))
+    got = dict(zip(b.id[example_scene.tracks_to_predict].tolist(), example_scene.difficulty.tolist()))
+    # Waymo keeps the tracks_to_predict valid at the current step (WOMD's all are).
+    assert got == {k: v for k, v in want.items() if a.valid[row_of[k], scenario_scene.current_time_index]}
+    assert set(example_scene.objects_of_interest.tolist()) == set(scenario_scene.objects_of_interest.tolist())
+    np.testing.assert_allclose(example_scene.timestamps, scenario_scene.timestamps[:steps], atol=2e-6)
+    # Agents beyond the 128 slots are the context agents farthest from the SDC.
+    assert b.num_tracks == min(128, a.num_tracks)
+
+
+@pytest.mark.parametrize("split,seed,index", SCENES)
+def test_a_scene_reads_the_same_from_both_formats(split, seed, index):
+    scene = _scene(split, seed, index)
+    assert_agents_equal(scene, scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene)))
+
+
+def test_the_real_scene_reads_the_same_from_both_formats(womd_fixture_path):
+    scene = _real_scene(womd_fixture_path)
+    example = scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene))
+    assert_agents_equal(scene, example)
+    # Every map feature survives the sampling, with its id and kind; points are 1 m apart.
+    assert sorted(example.roadgraph.id.tolist()) == sorted(scene.roadgraph.id.tolist())
+    kinds = dict(zip(scene.roadgraph.id.tolist(), scene.roadgraph.kind.tolist()))
+    assert all(kinds[i] == k for i, k in zip(example.roadgraph.id.tolist(), example.roadgraph.kind.tolist()))
+    assert not example.roadgraph.speed_limit_mph.any()
+
+
+def test_roadgraph_sample_count_comes_from_the_record():
+    scene = _scene("training", 2, 0)
+    for samples in (20000, 30000, 1000):
+        features = parse_example(tf_example_bytes_from_scene(scene, max_roadgraph_samples=samples))
+        assert len(features["roadgraph_samples/xyz"]) == 3 * samples
+        decoded = scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene, max_roadgraph_samples=samples))
+        assert decoded.roadgraph.num_points == min(samples, int(features["roadgraph_samples/valid"].sum()))
+    # A truncated roadgraph keeps the priority order: lanes first.
+    small = scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene, max_roadgraph_samples=1000))
+    assert set(small.roadgraph.kind.tolist()) == {3}
+
+
+def test_any_feature_order_and_unpacked_lists_decode_the_same():
+    scene = _scene("training", 4, 1)
+    features = tf_example_features_from_scene(scene)
+    want = scene_from_tf_example_bytes(example_bytes_from_features(features))
+    from kraken.womd import wire
+
+    def field(number, payload):
+        return bytes([(number << 3) | wire.LEN]) + wire.encode_varint(len(payload)) + payload
+
+    entries = []
+    for key in sorted(features, reverse=True):
+        value = features[key]
+        if isinstance(value, list):
+            body = field(1, b"".join(field(1, v) for v in value))
+        elif value.dtype == np.float32:  # unpacked: one fixed32 field per value
+            body = field(2, b"".join(b"\x0d" + v.tobytes() for v in value.astype("<f4")))
+        else:  # unpacked varints, and the list split across two fields
+            half = len(value) // 2
+            body = field(3, b"".join(b"\x08" + wire.encode_varint(int(v)) for v in value[:half])
+                         + field(1, b"".join(wire.encode_varint(int(v)) for v in value[half:])))
+        entries.append(field(1, field(1, key.encode()) + field(2, body)))
+    data = field(1, b"".join(entries))
+    got = scene_from_tf_example_bytes(data)
+    assert_agents_equal(scene, got)
+    np.testing.assert_array_equal(got.roadgraph.points.values, want.roadgraph.points.values)
+    assert record_format(data) == "tf_example"
+
+
+def test_formats_are_told_apart_from_the_first_bytes(womd_fixture_path):
+    from kraken.womd.encode import scenario_bytes_from_scene
+    from kraken.womd.tfrecord import read_records
+
+    scene = _scene("validation", 1, 0)
+    example = tf_example_bytes_from_scene(scene)
+    real = next(iter(read_records(str(womd_fixture_path)))).data
+    for data in (scenario_bytes_from_scene(scene), real):
+        assert not is_tf_example(data) and record_format(data) == "scenario"
+    assert is_tf_example(example) and is_tf_example(example[:16], len(example))
+    assert peek_scenario_id(example) == scene.scenario_id
+    assert peek_scenario_id(real) == "637f20cafde22ff8"
+    with pytest.raises(RecordError, match="is a Scenario, but the file's first record is a tf.Example") as err:
+        scene_from_record(real, "tf_example", path="f.tfrecord", record=3, auto=True)
+    assert err.value.kind == "mixed_formats" and err.value.record == 3
+    with pytest.raises(RecordError, match="is a tf.Example, not a Scenario"):
+        scene_from_record(example, "scenario", path="f.tfrecord", record=0)
+
+
+def _broken(change, seed=6):
+    features = tf_example_features_from_scene(_scene("training", seed, 0))
+    change(features)
+    return example_bytes_from_features(features)
+
+
+def _drop(key):
+    return lambda f: f.pop(key)
+
+
+def _cut(key, n):
+    return lambda f: f.__setitem__(key, f[key][:-n])
+
+
+def _nan_in_valid_state(f):
+    valid = np.flatnonzero(f["state/past/valid"] == 1)
+    f["state/past/x"] = f["state/past/x"].copy()
+    f["state/past/x"][valid[3]] = np.nan
+
+
+def _as_ints(key):
+    return lambda f: f.__setitem__(key, f[key].astype(np.int64))
+
+
+@pytest.mark.parametrize("change,kind,field", [
+    (_drop("state/current/x"), "missing_field", "state/current/x"),
+    (_drop("roadgraph_samples/xyz"), "missing_field", "roadgraph_samples/xyz"),
+    (_drop("scenario/id"), "missing_field", "scenario/id"),
+    (_drop("state/is_sdc"), "missing_field", "state/is_sdc"),
+    (_cut("state/future/y", 7), "wrong_shape", "state/future/y"),
+    (_cut("roadgraph_samples/valid", 1), "wrong_shape", "roadgraph_samples/valid"),
+    (_cut("traffic_light_state/past/state", 16), "wrong_shape", "traffic_light_state/past/state"),
+    (_as_ints("state/current/bbox_yaw"), "wrong_shape", "state/current/bbox_yaw"),
+    (_nan_in_valid_state, "non_finite", "state/past/x["),
+])
+def test_bad_records_name_the_feature(change, kind, field):
+    data = _broken(change)
+    with pytest.raises(RecordError) as err:
+        scene_from_tf_example_bytes(data, path="some.tfrecord", record=4)
+    assert err.value.kind == kind
+    assert err.value.field.startswith(field)
+    assert "some.tfrecord" in str(err.value) and "record 4" in str(err.value)
+
+
+def test_bytes_that_are_no_example_are_refused():
+    rng = np.random.default_rng(0)
+    good = tf_example_bytes_from_scene(_scene("training", 7, 0))
+    for _ in range(20):
+        data = bytearray(good[: rng.integers(20, len(good))])
+        with pytest.raises(RecordError):
+            scene_from_tf_example_bytes(bytes(data), path="cut", record=0)
+
+
+@pytest.mark.etl
+@pytest.mark.parametrize("samples", [20000, 30000])
+def test_features_equal_tensorflows_parse_with_the_official_spec(samples, womd_fixture_path):
+    """Field by field against tf.io.parse_single_example with the tutorial's feature spec."""
+    import tensorflow as tf
+
+    from tests.kraken.womd.tf_example_spec import features_description
+
+    records = [tf_example_bytes_from_scene(_scene(*s), max_roadgraph_samples=samples) for s in SCENES[:3]]
+    records.append(tf_example_bytes_from_scene(_real_scene(womd_fixture_path), max_roadgraph_samples=samples))
+    spec = features_description(samples)
+    for data in records:
+        ours = parse_example(data)
+        theirs = tf.io.parse_single_example(data, spec)
+        for key, feature in spec.items():
+            want = theirs[key].numpy()
+            np.testing.assert_array_equal(ours[key].reshape(want.shape), want, err_msg=key)
+        # Every other feature too, read with TensorFlow's own proto classes.
+        proto = tf.train.Example.FromString(data)
+        assert set(proto.features.feature) == set(ours)
+        for key, feature in proto.features.feature.items():
+            kind = feature.WhichOneof("kind")
+            want = list(getattr(feature, kind).value)
+            got = ours[key] if kind == "bytes_list" else ours[key].tolist()
+            if kind == "float_list":
+                want = np.array(want, np.float32).tolist()
+            assert got == want, key
+
+
+@pytest.mark.etl
+def test_tensorflows_serialization_decodes_to_the_same_scene():
+    """Bytes written by TensorFlow's protobuf (its own layout and field order) read the same."""
+    import tensorflow as tf
+
+    scene = _scene("validation", 8, 2)
+    features = tf_example_features_from_scene(scene)
+    proto = tf.train.Example()
+    for key in sorted(features, key=lambda k: k[::-1]):
+        value = features[key]
+        entry = proto.features.feature[key]
+        if isinstance(value, list):
+            entry.bytes_list.value.extend(value)
+        elif value.dtype == np.float32:
+            entry.float_list.value.extend(value.tolist())
+        else:
+            entry.int64_list.value.extend(value.tolist())
+    data = proto.SerializeToString()
+    assert_agents_equal(scene, scene_from_tf_example_bytes(data))
