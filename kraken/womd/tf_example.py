@@ -127,12 +127,12 @@ def _entries(data: bytes) -> dict:
     return out
 
 
-def _float_values(data: bytes, arr: np.ndarray, key: str, a: int, b: int) -> np.ndarray:
-    # The common layout: one packed run of little-endian floats.
+def _float_values(data: bytes, key: str, a: int, b: int) -> np.ndarray:
+    # The common layout: one packed run of little-endian floats, returned as a read-only view.
     if b > a and data[a] == (1 << 3) | LEN:
         length, start = wire.read_varint(data, a + 1, b)
         if start + length == b and length % 4 == 0:
-            return np.frombuffer(data, "<f4", length // 4, start).astype(np.float32)
+            return np.frombuffer(data, "<f4", length // 4, start)
     parts = []
     for number, wire_type, va, vb in wire.fields(data, a, b):
         if number != 1:
@@ -145,7 +145,7 @@ def _float_values(data: bytes, arr: np.ndarray, key: str, a: int, b: int) -> np.
             parts.append(np.frombuffer(data, "<f4", 1, va))
         else:
             raise WireError(f"feature {key!r}: float value has wire type {wire_type}", va)
-    return np.concatenate(parts).astype(np.float32) if parts else np.zeros(0, np.float32)
+    return np.concatenate(parts).astype(np.float32) if parts else np.zeros(0, np.float32)  # "<f4" -> native
 
 
 def _int64_spans(data: bytes, key: str, a: int, b: int) -> list:
@@ -164,26 +164,43 @@ def _int64_spans(data: bytes, key: str, a: int, b: int) -> list:
     return spans
 
 
+class _MinusOneTail:
+    """An int64 feature that ends in `count` values of -1 (padding), kept unexpanded until needed."""
+
+    def __init__(self, head: np.ndarray, count: int):
+        self.head, self.count = head, count
+
+    def __len__(self) -> int:
+        return len(self.head) + self.count
+
+    def expand(self) -> np.ndarray:
+        return np.concatenate([self.head, np.full(self.count, -1, np.int64)])
+
+
 def parse_example(data: bytes) -> dict:
     """Every feature of a serialized tf.train.Example as a flat array, in the record's order.
 
     Returns:
-      key -> float32 array (FloatList), int64 array (Int64List) or list of bytes (BytesList);
-      a feature with no list set is an empty float32 array (as TensorFlow reads it).
+      key -> float32 array (FloatList; often a read-only view of `data`), int64 array
+      (Int64List) or list of bytes (BytesList); a feature with no list set is an empty float32
+      array (as TensorFlow reads it).
 
     Raises:
       WireError: the bytes are not a well-formed Example.
     """
+    return {k: v.expand() if isinstance(v, _MinusOneTail) else v for k, v in _parse(data).items()}
+
+
+def _parse(data: bytes) -> dict:
+    """parse_example, with int64 features that end in padding as _MinusOneTail."""
     data = bytes(data)
     entries = _entries(data)
-    arr = None
+    arr = np.frombuffer(data, np.uint8)
     out = {}
     int_keys, int_spans = [], []
     for key, (kind, a, b) in entries.items():
         if kind == _FLOAT:
-            if arr is None:
-                arr = wire.as_padded_array(data)
-            out[key] = _float_values(data, arr, key, a, b)
+            out[key] = _float_values(data, key, a, b)
         elif kind == _INT64:
             spans = _int64_spans(data, key, a, b)
             int_keys.append((key, len(spans)))
@@ -193,8 +210,6 @@ def parse_example(data: bytes) -> dict:
         else:
             out[key] = np.zeros(0, np.float32)
     if int_spans:
-        if arr is None:
-            arr = wire.as_padded_array(data)
         # Padding (-1, ten bytes each) ends most fixed-size features: count it by comparing
         # bytes, and decode only what comes before it.
         tails = [_minus_one_tail(data, a, b) for a, b in int_spans]
@@ -205,12 +220,15 @@ def parse_example(data: bytes) -> dict:
         np.cumsum(counts, out=bounds[1:])
         i = 0
         for key, n in int_keys:
-            parts = []
-            for j in range(i, i + n):
-                parts.append(values[bounds[j] : bounds[j + 1]])
-                if tails[j]:
+            if n == 1:
+                head = values[bounds[i] : bounds[i + 1]]
+                out[key] = _MinusOneTail(head, tails[i]) if tails[i] else head
+            else:
+                parts = []
+                for j in range(i, i + n):
+                    parts.append(values[bounds[j] : bounds[j + 1]])
                     parts.append(np.full(tails[j], -1, np.int64))
-            out[key] = parts[0] if len(parts) == 1 else np.concatenate(parts)
+                out[key] = np.concatenate(parts)
             i += n
     return out
 
@@ -328,6 +346,8 @@ class _Features:
 
     def get(self, key: str, dtype, required: bool = True):
         value = self.values.get(key)
+        if isinstance(value, _MinusOneTail):
+            value = self.values[key] = value.expand()
         if value is None:
             if required:
                 _fail("missing_field", f"the record has no feature {key!r}", key)
@@ -337,6 +357,14 @@ class _Features:
             got = "bytes" if isinstance(value, list) else value.dtype
             _fail("wrong_shape", f"feature {key!r} should be a {want} list, got {got}", key)
         return value.astype(want, copy=False)
+
+    def selected(self, key: str, keep: np.ndarray) -> np.ndarray:
+        """values[keep] of an int64 feature with one value per `keep` entry, without expanding
+        its padding when `keep` selects none of it."""
+        value = self.values.get(key)
+        if isinstance(value, _MinusOneTail) and len(value) == len(keep) and not keep[len(value.head):].any():
+            return value.head[keep[: len(value.head)]]
+        return self.rows(key, np.int64, len(keep), width=1)[:, 0][keep]
 
     def rows(self, key: str, dtype, rows: int, required: bool = True, width: int | None = None):
         """The feature as (rows, width); width is inferred unless given."""
@@ -426,8 +454,8 @@ def _roadgraph(f: _Features) -> RoadGraph:
     samples = len(xyz) // 3
     xyz = xyz.reshape(samples, 3)
     valid = f.rows("roadgraph_samples/valid", np.int64, samples, width=1)[:, 0] == 1
-    ids = f.rows("roadgraph_samples/id", np.int64, samples, width=1)[:, 0][valid]
-    types = f.rows("roadgraph_samples/type", np.int64, samples, width=1)[:, 0][valid]
+    ids = f.selected("roadgraph_samples/id", valid)
+    types = f.selected("roadgraph_samples/type", valid)
     _check_finite("roadgraph_samples/xyz", xyz, valid[:, None])
     points = xyz[valid].astype(np.float64)
     bad = np.flatnonzero((types < 0) | (types > 20) | (types == 4))
@@ -581,7 +609,7 @@ def scene_from_tf_example_bytes(data: bytes, *, path: str | None = None, record:
     """
     scenario_id = None
     try:
-        values = parse_example(data)
+        values = _parse(data)
         sid = values.get("scenario/id")
         if isinstance(sid, list) and len(sid) == 1:
             scenario_id = sid[0].decode("utf-8", "replace")
