@@ -12,12 +12,13 @@ from pipelines.stats import SceneStatsFn, empty_stats, error_stats, finalize_sta
 pytestmark = pytest.mark.etl
 
 
-def _sample(seed):
+def _sample(seed, input_format="scenario", absent=()):
     rng = np.random.default_rng(seed)
     raster_map = (rng.random((11, 8, 8)) < 0.1).astype(np.uint8) * rng.integers(1, 255, (11, 8, 8)).astype(np.uint8)
     velocity = rng.integers(-3000, 3000, (6, 8, 8)).astype(np.int16) * (rng.random((6, 8, 8)) < 0.1)
     return types.SimpleNamespace(raster_map=raster_map, raster_velocity=velocity.astype(np.int16),
-                                 type=np.array([1, 1, 2, 3], np.int8), is_predict=np.array([1, 0, 1, 0], bool))
+                                 type=np.array([1, 1, 2, 3], np.int8), is_predict=np.array([1, 0, 1, 0], bool),
+                                 meta={"input_format": input_format, "absent_channels": list(absent)})
 
 
 def test_sample_stats_match_numpy():
@@ -54,3 +55,26 @@ def test_merging_in_any_grouping_gives_identical_results():
     left = fn.merge_accumulators([fn.merge_accumulators(parts[:2]), fn.merge_accumulators(parts[2:])])
     right = fn.merge_accumulators([fn.merge_accumulators(parts[4:]), parts[3], fn.merge_accumulators(parts[:3])])
     assert finalize_stats(one) == finalize_stats(left) == finalize_stats(right)
+
+
+def test_a_channel_absent_in_some_scenes_has_its_moments_over_the_others():
+    from kraken.raster import CHANNEL_NAMES
+
+    samples = [_sample(0), _sample(1), _sample(2, "tf_example", ["lane_speed_limit"])]
+    acc = empty_stats()
+    for s in samples:
+        merge_stats(acc, sample_stats(s, {}))
+    out = finalize_stats(acc)
+    i = CHANNEL_NAMES.index("lane_speed_limit")
+    present = np.stack([s.raster_map[i].astype(np.float64) for s in samples[:2]])
+    assert out["raster_channels"]["lane_speed_limit"]["mean"] == pytest.approx(present.mean())
+    assert out["raster_channels"]["lane_speed_limit"]["std"] == pytest.approx(present.std())
+    assert out["raster_channels"]["lane_speed_limit"]["absent_scenes"] == 1
+    lane = np.stack([s.raster_map[0].astype(np.float64) for s in samples])
+    assert out["raster_channels"]["lane"]["mean"] == pytest.approx(lane.mean())
+    assert out["absent_channel_scenes"] == {"lane_speed_limit": 1}
+    assert out["input_formats"] == {"scenario": 2, "tf_example": 1}
+    # Accumulators of older runs (without the new keys) still merge.
+    old = sample_stats(_sample(3), {})
+    del old["absent_channels"], old["input_formats"]
+    assert merge_stats(acc, old)["scenes"] == 4
