@@ -115,7 +115,12 @@ def densify_polylines(uv: np.ndarray, same_next: np.ndarray, lo: float, hi: floa
     if len(long_seg) == 0:
         return uv, np.arange(n, dtype=np.int64)
     a, b = uv[long_seg], uv[long_seg + 1]
-    t0, t1 = clip_segments(a, b, lo, hi)
+    # Segments with both ends in the square clip to [0, 1] exactly: clip only the others
+    # (tf.Example lanes, sampled 1 m apart, have almost every segment long and inside).
+    t0, t1 = np.zeros(len(a)), np.ones(len(a))
+    crossing = np.flatnonzero(((a < lo) | (a > hi) | (b < lo) | (b > hi)).any(axis=1))
+    if len(crossing):
+        t0[crossing], t1[crossing] = clip_segments(a[crossing], b[crossing], lo, hi)
     span = np.maximum(t1 - t0, 0.0)
     extra = np.ceil(length[long_seg] * span / max_step).astype(np.int64)
     counts = np.ones(n, np.int64)

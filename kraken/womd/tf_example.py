@@ -26,8 +26,9 @@ What the format lacks, and how the scene shows it:
   No speed limits (0), no entry/exit lanes, neighbours or boundaries (empty rows).
 - Signals: up to the record's slots per step (16); past and current always, future when the
   record has it.
-- Timestamps: `timestamp_micros` where some agent or signal is valid (float32 seconds x 1e6,
-  truncated), the rest spaced 0.1 s from the nearest known step.
+- Timestamps: the signals' `timestamp_micros` (float32 seconds x 1e6, truncated; set for
+  every step the Scenario had a signal row), else the agents' where some agent is valid,
+  the rest spaced 0.1 s from the nearest known step.
 - A record without any valid future state (the testing split) gives the current step as the
   last step, as a testing Scenario has.
 """
@@ -83,6 +84,8 @@ STATE_FIELDS = (
 _WINDOWS = ("past", "current", "future")
 
 _BYTES, _FLOAT, _INT64 = 1, 2, 3
+# Decoded only when the signals' timestamps leave a step unknown (most of them are -1).
+_LATER = frozenset(f"state/{w}/timestamp_micros" for w in _WINDOWS)
 _FLOAT_TAG = (1 << 3) | FIXED32
 _INT64_TAG = (1 << 3) | VARINT
 
@@ -191,24 +194,47 @@ def parse_example(data: bytes) -> dict:
     return {k: v.expand() if isinstance(v, _MinusOneTail) else v for k, v in _parse(data).items()}
 
 
-def _parse(data: bytes) -> dict:
-    """parse_example, with int64 features that end in padding as _MinusOneTail."""
+def _parse(data: bytes, later: frozenset = frozenset()) -> dict:
+    """parse_example, with int64 features that end in padding as _MinusOneTail, and those
+    named in `later` left undecoded (_Later) until asked for."""
     data = bytes(data)
     entries = _entries(data)
     arr = np.frombuffer(data, np.uint8)
     out = {}
-    int_keys, int_spans = [], []
+    ints = {}
     for key, (kind, a, b) in entries.items():
         if kind == _FLOAT:
             out[key] = _float_values(data, key, a, b)
         elif kind == _INT64:
             spans = _int64_spans(data, key, a, b)
-            int_keys.append((key, len(spans)))
-            int_spans.extend(spans)
+            if key in later:
+                out[key] = _Later(data, arr, key, spans)
+            else:
+                ints[key] = spans
         elif kind == _BYTES:
             out[key] = [data[va:vb] for n, w, va, vb in wire.fields(data, a, b) if n == 1 and w == LEN]
         else:
             out[key] = np.zeros(0, np.float32)
+    out.update(_decode_ints(data, arr, ints))
+    return out
+
+
+class _Later:
+    """An int64 feature not decoded yet."""
+
+    def __init__(self, data: bytes, arr: np.ndarray, key: str, spans: list):
+        self.data, self.arr, self.key, self.spans = data, arr, key, spans
+
+    def expand(self) -> np.ndarray:
+        value = _decode_ints(self.data, self.arr, {self.key: self.spans})[self.key]
+        return value.expand() if isinstance(value, _MinusOneTail) else value
+
+
+def _decode_ints(data: bytes, arr: np.ndarray, ints: dict) -> dict:
+    """key -> int64 values (or _MinusOneTail) of int64 features given by their varint spans."""
+    int_keys = [(key, len(spans)) for key, spans in ints.items()]
+    int_spans = [span for spans in ints.values() for span in spans]
+    out = {}
     if int_spans:
         # Padding (-1, ten bytes each) ends most fixed-size features: count it by comparing
         # bytes, and decode only what comes before it.
@@ -346,7 +372,7 @@ class _Features:
 
     def get(self, key: str, dtype, required: bool = True):
         value = self.values.get(key)
-        if isinstance(value, _MinusOneTail):
+        if isinstance(value, (_MinusOneTail, _Later)):
             value = self.values[key] = value.expand()
         if value is None:
             if required:
@@ -415,9 +441,6 @@ def _tracks(f: _Features):
             _check_finite(key, values, valid & keep[:, None])
             columns.setdefault(suffix, []).append(values)
         columns.setdefault("valid", []).append(valid)
-        stamps = f.rows(f"state/{window}/timestamp_micros", np.int64, slots, required=False, width=steps[window])
-        columns.setdefault("timestamp_micros", []).append(
-            np.full((slots, steps[window]), INVALID, np.int64) if stamps is None else stamps)
     joined = {name: np.concatenate(parts, axis=1)[keep] for name, parts in columns.items()}
     _check_finite("state/id", ids, keep)
     if not np.all(ids[keep] == np.round(ids[keep])) or np.abs(ids[keep]).max(initial=0) > 2**24:
@@ -435,7 +458,18 @@ def _tracks(f: _Features):
         **{field: joined[suffix].astype(np.float64 if field in Tracks.FLOAT64_FIELDS else np.float32)
            for suffix, field in STATE_FIELDS},
     )
-    return tracks, keep, steps, joined["timestamp_micros"]
+    return tracks, keep, steps
+
+
+def _agent_micros(f: _Features, keep: np.ndarray, steps: dict) -> np.ndarray:
+    """state/*/timestamp_micros of the kept agents, (agents, steps); -1 where unknown."""
+    parts = []
+    for window in _WINDOWS:
+        if steps[window]:
+            stamps = f.rows(f"state/{window}/timestamp_micros", np.int64, len(keep), required=False,
+                            width=steps[window])
+            parts.append(np.full((len(keep), steps[window]), INVALID, np.int64) if stamps is None else stamps)
+    return np.concatenate(parts, axis=1)[keep]
 
 
 def _agent_flags(f: _Features, keep: np.ndarray, name: str, required: bool) -> np.ndarray | None:
@@ -533,8 +567,12 @@ def _signals(f: _Features, steps: dict) -> tuple[TrafficSignals, np.ndarray]:
     return signals, np.concatenate(stamps)
 
 
-def _timestamps(agent_micros: np.ndarray, signal_micros: np.ndarray, current: int) -> np.ndarray:
-    known = np.maximum(agent_micros.max(axis=0, initial=INVALID), signal_micros)
+def _timestamps(agent_micros, signal_micros: np.ndarray, current: int) -> np.ndarray:
+    """Seconds per step from the signals' timestamp_micros, else the agents' (`agent_micros()`
+    is called only when some step's signal time is unknown), else 0.1 s from a known step."""
+    known = signal_micros
+    if (known < 0).any():
+        known = np.maximum(agent_micros().max(axis=0, initial=INVALID), signal_micros)
     seconds = known / 1e6
     have = np.flatnonzero(known >= 0)
     steps = np.arange(len(known))
@@ -553,7 +591,7 @@ def _scene(values: dict) -> Scene:
         scenario_id = scenario_id[0].decode("utf-8")
     except UnicodeDecodeError:
         _fail("not_a_scenario", "scenario/id is not UTF-8", "scenario/id")
-    tracks, keep, steps, agent_micros = _tracks(f)
+    tracks, keep, steps = _tracks(f)
     current = steps["past"]
     is_sdc = _agent_flags(f, keep, "state/is_sdc", True)
     sdc = np.flatnonzero(is_sdc == 1)
@@ -567,7 +605,7 @@ def _scene(values: dict) -> Scene:
     interest_ids = np.zeros(0, np.int32) if interest is None else tracks.id[interest == 1]
     roadgraph = _roadgraph(f)
     signals, signal_micros = _signals(f, steps)
-    timestamps = _timestamps(agent_micros, signal_micros, current)
+    timestamps = _timestamps(lambda: _agent_micros(f, keep, steps), signal_micros, current)
     num_steps = len(timestamps)
     if steps["future"] and not tracks.valid[:, current + 1 :].any():
         # No observed future (the testing split): end at the current step, as its Scenario does.
@@ -609,7 +647,7 @@ def scene_from_tf_example_bytes(data: bytes, *, path: str | None = None, record:
     """
     scenario_id = None
     try:
-        values = _parse(data)
+        values = _parse(data, _LATER)
         sid = values.get("scenario/id")
         if isinstance(sid, list) and len(sid) == 1:
             scenario_id = sid[0].decode("utf-8", "replace")

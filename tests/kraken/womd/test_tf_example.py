@@ -233,3 +233,16 @@ def test_tensorflows_serialization_decodes_to_the_same_scene():
             entry.int64_list.value.extend(value.tolist())
     data = proto.SerializeToString()
     assert_agents_equal(scene, scene_from_tf_example_bytes(data))
+
+
+def test_timestamps_come_from_the_agents_when_no_signal_step_has_one():
+    from kraken.scene import Ragged, TrafficSignals
+    from tests.helpers import replace
+
+    scene = _scene("training", 9, 0)
+    no_signals = TrafficSignals(Ragged(np.zeros(1, np.int64), np.zeros(0, np.int64)), np.zeros(0, np.int8),
+                                np.zeros((0, 3)))
+    scene = replace(scene, signals=no_signals)
+    decoded = scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene))
+    assert decoded.signals.lane.offsets[-1] == 0 and decoded.signals.num_steps == scene.num_steps
+    np.testing.assert_allclose(decoded.timestamps, scene.timestamps, atol=2e-6)
