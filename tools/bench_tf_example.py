@@ -14,7 +14,9 @@ median over --repeat rounds:
   featurize+encode  kraken.features.sample_from_scene + kraken.format.encode_members of the
          scene read from the Scenario and of the one read from the tf.Example
 It prints `ours - parse` (the issue's budget: at most 3 ms), naive/ours, and the
-tf.Example/Scenario featurize+encode ratio (target: at most 1.20).
+tf.Example/Scenario featurize+encode ratio (target: at most 1.20), each twice: from wall time
+and from this thread's CPU time (time.thread_time), which a loaded machine inflates far less
+(a preempted call keeps counting wall time, not CPU time).
 """
 
 from __future__ import annotations
@@ -51,17 +53,24 @@ def naive_scene(example_pb2, data: bytes):
     return scene
 
 
-def interleaved_ms(methods: dict, repeat: int) -> dict:
+def interleaved_ms(methods: dict, repeat: int, clock=time.perf_counter) -> dict:
     """Median ms of each method, the methods called in turn in every round (after a warm-up)."""
     times = {name: [] for name in methods}
     for fn in methods.values():
         fn()
     for _ in range(repeat):
         for name, fn in methods.items():
-            start = time.perf_counter()
+            start = clock()
             fn()
-            times[name].append(time.perf_counter() - start)
+            times[name].append(clock() - start)
     return {name: 1000.0 * float(np.median(t)) for name, t in times.items()}
+
+
+def line(label: str, decode: dict, featurize: dict) -> str:
+    return (f"  {label:4s} parse {decode['parse']:.2f} ms  naive {decode['naive']:.2f} ms  ours {decode['ours']:.2f} ms  "
+            f"ours-parse {decode['ours'] - decode['parse']:+.2f} ms  naive/ours {decode['naive'] / decode['ours']:.2f}x  |  "
+            f"featurize+encode scenario {featurize['scenario']:.1f} ms  tf_example {featurize['tf_example']:.1f} ms  "
+            f"ratio {featurize['tf_example'] / featurize['scenario']:.3f}")
 
 
 def main() -> None:
@@ -80,27 +89,29 @@ def main() -> None:
         scene = scene_from_scenario_bytes(record.data)
         data = tf_example_bytes_from_scene(scene)
         from_example = tf_example.scene_from_tf_example_bytes(data)
-        decode = interleaved_ms({
+        decoders = {
             "parse": lambda: example_pb2.Example.FromString(data),
             "naive": lambda: naive_scene(example_pb2, data),
             "ours": lambda: tf_example.scene_from_tf_example_bytes(data),
-        }, args.repeat)
-        featurize = interleaved_ms({
+        }
+        featurizers = {
             "scenario": lambda: encode_members(sample_from_scene(scene, config)),
             "tf_example": lambda: encode_members(sample_from_scene(from_example, config, input_format="tf_example",
                                                                    absent_channels=tf_example.ABSENT_CHANNELS)),
-        }, max(5, args.repeat // 3))
-        rows.append((scene.scenario_id, len(data), decode, featurize))
-        print(f"{scene.scenario_id} {len(data) / 1e6:.2f} MB  parse {decode['parse']:.2f} ms  naive "
-              f"{decode['naive']:.2f} ms  ours {decode['ours']:.2f} ms  ours-parse "
-              f"{decode['ours'] - decode['parse']:+.2f} ms  naive/ours {decode['naive'] / decode['ours']:.2f}x  |  "
-              f"featurize+encode scenario {featurize['scenario']:.1f} ms  tf_example "
-              f"{featurize['tf_example']:.1f} ms  ratio {featurize['tf_example'] / featurize['scenario']:.3f}", flush=True)
-    if len(rows) > 1:
-        over = [d["ours"] - d["parse"] for _, _, d, _ in rows]
-        ratio = [f["tf_example"] / f["scenario"] for _, _, _, f in rows]
-        print(f"median over {len(rows)} records: ours-parse {np.median(over):+.2f} ms (max {max(over):+.2f}), "
-              f"featurize+encode ratio {np.median(ratio):.3f} (max {max(ratio):.3f})")
+        }
+        print(f"{scene.scenario_id} {len(data) / 1e6:.2f} MB tf.Example", flush=True)
+        for label, clock in (("wall", time.perf_counter), ("cpu", time.thread_time)):
+            decode = interleaved_ms(decoders, args.repeat, clock)
+            featurize = interleaved_ms(featurizers, max(5, args.repeat // 3), clock)
+            rows.append((label, decode, featurize))
+            print(line(label, decode, featurize), flush=True)
+    for label in ("wall", "cpu"):
+        mine = [(d, f) for lab, d, f in rows if lab == label]
+        if len(mine) > 1:
+            over = [d["ours"] - d["parse"] for d, _ in mine]
+            ratio = [f["tf_example"] / f["scenario"] for _, f in mine]
+            print(f"{label}: median over {len(mine)} records: ours-parse {np.median(over):+.2f} ms (max "
+                  f"{max(over):+.2f}), featurize+encode ratio {np.median(ratio):.3f} (max {max(ratio):.3f})")
 
 
 if __name__ == "__main__":

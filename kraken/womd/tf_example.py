@@ -430,18 +430,16 @@ def _tracks(f: _Features):
         _fail("wrong_shape", f"state/current/valid should have 1 step per agent, got {steps['current']}",
               "state/current/valid")
     keep = ids != INVALID
-    columns = {}
-    for window in _WINDOWS:
-        if steps[window] == 0 and window == "future":
-            continue
-        valid = windows[window] == 1
-        for suffix, _ in STATE_FIELDS:
-            key = f"state/{window}/{suffix}"
-            values = f.rows(key, np.float32, slots, width=steps[window])
-            _check_finite(key, values, valid & keep[:, None])
-            columns.setdefault(suffix, []).append(values)
-        columns.setdefault("valid", []).append(valid)
-    joined = {name: np.concatenate(parts, axis=1)[keep] for name, parts in columns.items()}
+    present = [w for w in _WINDOWS if steps[w]]
+    joined = {"valid": np.concatenate([windows[w][keep] for w in present], axis=1) == 1}
+    for suffix, _ in STATE_FIELDS:
+        values = np.concatenate([f.rows(f"state/{w}/{suffix}", np.float32, slots, width=steps[w])[keep]
+                                 for w in present], axis=1)
+        if not np.isfinite(values.sum()):  # find the feature and slot to name
+            for w in present:
+                key = f"state/{w}/{suffix}"
+                _check_finite(key, f.rows(key, np.float32, slots, width=steps[w]), (windows[w] == 1) & keep[:, None])
+        joined[suffix] = values
     _check_finite("state/id", ids, keep)
     if not np.all(ids[keep] == np.round(ids[keep])) or np.abs(ids[keep]).max(initial=0) > 2**24:
         _fail("out_of_range", "state/id holds a value that is not a whole number below 2**24", "state/id")
