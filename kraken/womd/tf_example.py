@@ -239,20 +239,29 @@ def _decode_ints(data: bytes, arr: np.ndarray, ints: dict) -> dict:
         # Padding (-1, ten bytes each) ends most fixed-size features: count it by comparing
         # bytes, and decode only what comes before it.
         tails = [_minus_one_tail(data, a, b) for a, b in int_spans]
-        starts = np.array([a for a, _ in int_spans], np.int64)
-        ends = np.array([b for _, b in int_spans], np.int64) - 10 * np.array(tails, np.int64)
-        values, counts = _varints(arr, starts, ends)
+        heads = [(a, b - 10 * t) for (a, b), t in zip(int_spans, tails)]
+        # Flags, types and valid masks are runs of one-byte varints: each byte is a value.
+        one_byte = [b > a and arr[a:b].max() < 0x80 for a, b in heads]
+        rest = [span for span, single in zip(heads, one_byte) if not single]
+        values, counts = _varints(arr, np.array([a for a, _ in rest], np.int64), np.array([b for _, b in rest], np.int64))
         bounds = np.zeros(len(counts) + 1, np.int64)
         np.cumsum(counts, out=bounds[1:])
+        decoded = []
+        r = 0
+        for (a, b), single in zip(heads, one_byte):
+            if single:
+                decoded.append(arr[a:b].astype(np.int64))
+            else:
+                decoded.append(values[bounds[r] : bounds[r + 1]])
+                r += 1
         i = 0
         for key, n in int_keys:
             if n == 1:
-                head = values[bounds[i] : bounds[i + 1]]
-                out[key] = _MinusOneTail(head, tails[i]) if tails[i] else head
+                out[key] = _MinusOneTail(decoded[i], tails[i]) if tails[i] else decoded[i]
             else:
                 parts = []
                 for j in range(i, i + n):
-                    parts.append(values[bounds[j] : bounds[j + 1]])
+                    parts.append(decoded[j])
                     parts.append(np.full(tails[j], -1, np.int64))
                 out[key] = np.concatenate(parts)
             i += n
