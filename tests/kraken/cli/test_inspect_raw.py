@@ -55,3 +55,30 @@ def test_cli_errors_are_one_line_without_traceback(tmp_path):
     done = _kraken("synth", "--out", str(tmp_path), "--files", "0", "--scenes-per-file", "1", "--seed", "0")
     assert done.returncode != 0
     assert "Traceback" not in done.stderr
+
+
+def test_raw_and_render_raw_read_tf_example_files(tmp_path):
+    made = _kraken("synth", "--out", str(tmp_path / "t"), "--files", "1", "--scenes-per-file", "2", "--seed", "5",
+                   "--format", "tf_example")
+    assert made.returncode == 0, made.stderr
+    made = _kraken("synth", "--out", str(tmp_path / "s"), "--files", "1", "--scenes-per-file", "2", "--seed", "5")
+    assert made.returncode == 0, made.stderr
+    (tfex,) = sorted((tmp_path / "t").iterdir())
+    (scen,) = sorted((tmp_path / "s").iterdir())
+    rows = [json.loads(line) for line in _kraken("inspect", "raw", str(tfex), "--json").stdout.splitlines()]
+    want = [json.loads(line) for line in _kraken("inspect", "raw", str(scen), "--json").stdout.splitlines()]
+    assert [r["format"] for r in rows] == ["tf_example"] * 2 and [r["format"] for r in want] == ["scenario"] * 2
+    assert [r["scenario_id"] for r in rows] == [r["scenario_id"] for r in want]
+    assert [r["steps"] for r in rows] == [91, 91]
+    assert [r["map_features"] for r in rows] == [r["map_features"] for r in want]
+    assert all(r["tracks"] == min(128, w["tracks"]) for r, w in zip(rows, want))
+    # Read as the wrong format: every record is refused, saying what it is.
+    wrong = _kraken("inspect", "raw", str(tfex), "--input-format", "scenario", "--json")
+    assert wrong.returncode == 1
+    assert all("is a tf.Example, not a Scenario" in json.loads(line)["message"] for line in wrong.stdout.splitlines())
+    out = tmp_path / "tfex.png"
+    drawn = _kraken("inspect", "render-raw", str(tfex), "--record", "1", "-o", str(out), "--json")
+    assert drawn.returncode == 0, drawn.stderr
+    report = json.loads(drawn.stdout)
+    assert report["input_format"] == "tf_example" and report["absent_channels"] == ["lane_speed_limit"]
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -116,3 +116,27 @@ def test_summary_averages_seen_cells_only(scenes, files):
     s = metrics_summary(m)
     seen = [v for v in s["cells"].values() if v["valid"]]
     assert s["average"]["min_ade"] == pytest.approx(np.mean([v["min_ade"] for v in seen]))
+
+
+def test_tf_example_ground_truth_equals_the_scenarios(scenes, files, tmp_path):
+    from kraken.synth.tf_example import tf_example_bytes_from_scene
+    from kraken.womd.tfrecord import write_records
+
+    data = tmp_path / "validation_tfexample.tfrecord-00000-of-00001"
+    write_records(str(data), [tf_example_bytes_from_scene(s) for s in scenes])
+    want = load_ground_truth(files[1])
+    got = load_ground_truth(str(data))
+    assert list(got) == list(want)
+    for sid, truth in want.items():
+        order = {int(i): k for k, i in enumerate(truth.object_id)}
+        rows = np.array([order[int(i)] for i in got[sid].object_id])
+        assert sorted(got[sid].tracks_to_predict.tolist()) == sorted(truth.tracks_to_predict.tolist())
+        np.testing.assert_array_equal(got[sid].valid, truth.valid[rows])
+        valid = truth.valid[rows]
+        np.testing.assert_allclose(got[sid].trajectory[valid], truth.trajectory[rows][valid], atol=1e-2)
+    # Scored the same (overlap aside: the tf.Example drops the context agents beyond its 128 slots).
+    pred = read_predictions(files[0])
+    a = metrics_summary(evaluate(pred, want))["average"]
+    b = metrics_summary(evaluate(pred, got))["average"]
+    for name in ("min_ade", "min_fde", "miss_rate", "mean_average_precision"):
+        assert b[name] == pytest.approx(a[name], abs=1e-3), name
