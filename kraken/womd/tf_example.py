@@ -269,6 +269,13 @@ def _decode_ints(data: bytes, arr: np.ndarray, ints: dict) -> dict:
 
 
 _MINUS_ONE = b"\xff" * 9 + b"\x01"
+_minus_ones = [_MINUS_ONE * 4096]  # grown on demand; slicing it is far cheaper than b"..." * n
+
+
+def _minus_one_run(count: int) -> bytes:
+    while len(_minus_ones[0]) < 10 * count:
+        _minus_ones[0] += _minus_ones[0]
+    return _minus_ones[0][: 10 * count]
 
 
 def _minus_one_tail(data: bytes, a: int, b: int) -> int:
@@ -279,7 +286,7 @@ def _minus_one_tail(data: bytes, a: int, b: int) -> int:
     lo, hi = 1, most  # lo: a count known to match
     while lo < hi:
         mid = (lo + hi + 1) // 2
-        if data.endswith(_MINUS_ONE * mid, a, b):
+        if data.endswith(_minus_one_run(mid), a, b):
             lo = mid
         else:
             hi = mid - 1
