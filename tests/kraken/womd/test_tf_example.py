@@ -246,3 +246,23 @@ def test_timestamps_come_from_the_agents_when_no_signal_step_has_one():
     decoded = scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene))
     assert decoded.signals.lane.offsets[-1] == 0 and decoded.signals.num_steps == scene.num_steps
     np.testing.assert_allclose(decoded.timestamps, scene.timestamps, atol=2e-6)
+
+
+@pytest.mark.parametrize("compression", [None, "GZIP"])
+def test_a_files_format_comes_from_its_first_record(tmp_path, compression):
+    from kraken.womd.encode import scenario_bytes_from_scene
+    from kraken.womd.records import file_format, resolve_format
+    from kraken.womd.tfrecord import write_records
+
+    scene = _scene("training", 12, 0)
+    example, scenario = tf_example_bytes_from_scene(scene), scenario_bytes_from_scene(scene)
+    write_records(str(tmp_path / "a"), [example, scenario], compression)
+    write_records(str(tmp_path / "b"), [scenario, example], compression)
+    write_records(str(tmp_path / "empty"), [], compression)
+    assert file_format(str(tmp_path / "a")) == "tf_example"
+    assert file_format(str(tmp_path / "b")) == "scenario"
+    assert file_format(str(tmp_path / "empty")) is None
+    assert resolve_format("auto", str(tmp_path / "a")) == "tf_example"
+    assert resolve_format("scenario", str(tmp_path / "a")) == "scenario"
+    with pytest.raises(ValueError, match="input_format"):
+        resolve_format("tfexample", str(tmp_path / "a"))
