@@ -55,7 +55,7 @@ def test_tf_example_inputs_are_deterministic_for_any_worker_count(tfex_reference
     assert tree_digest(explicit) == expected
 
 
-def test_the_absent_speed_limit_is_marked_in_meta_stats_and_manifest(tfex_reference, synth_inputs, tmp_path):
+def test_the_absent_speed_limit_is_marked_in_meta_stats_and_manifest(tfex_reference, synth_inputs, tmp_path, capsys):
     scenes = NUM_FILES * SCENES_PER_FILE
     metas = _metas(tfex_reference)
     assert len(metas) == scenes
@@ -68,6 +68,11 @@ def test_the_absent_speed_limit_is_marked_in_meta_stats_and_manifest(tfex_refere
     assert stats["raster_channels"]["lane"]["sum"] > 0
     totals = json.loads((tfex_reference / "manifest.json").read_text())["totals"]
     assert totals["absent_channel_scenes"] == {"lane_speed_limit": scenes}
+    from kraken.cli import main
+
+    main(["inspect", "stats", str(tfex_reference)])
+    (row,) = [line for line in capsys.readouterr().out.splitlines() if line.strip().startswith("lane_speed_limit")]
+    assert row.endswith(f"absent in {scenes} scenes")
     # The same scenes from Scenario files: every channel present, the same scenario ids.
     out = tmp_path / "scenario"
     assert run_preprocess(synth_inputs / "*", out) == 0

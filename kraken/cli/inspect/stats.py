@@ -44,7 +44,10 @@ def format_stats(r: dict) -> str:
         lines.append(f"raster channels ({r['raster_pixels_per_channel']} pixels each; velocity in 0.01 m/s):")
         lines.append(f"  {'channel':<18} {'mean':>10} {'std':>10} {'sum':>14}")
         for name, c in r["raster_channels"].items():
-            lines.append(f"  {name:<18} {c['mean']:>10.4f} {c['std']:>10.4f} {c['sum']:>14}")
+            # Scenes whose input format cannot fill a channel (tf.Example: speed limits) are
+            # not in its moments; say so rather than show their zeros as data.
+            absent = f"  absent in {c['absent_scenes']} scenes" if c.get("absent_scenes") else ""
+            lines.append(f"  {name:<18} {c['mean']:>10.4f} {c['std']:>10.4f} {c['sum']:>14}{absent}")
     if r["member_bytes_per_scene"]:
         lines.append("bytes per scene: " + ", ".join(f"{k} {v:.0f}" for k, v in r["member_bytes_per_scene"].items()))
     if r["errors_by_reason"]:
