@@ -269,12 +269,12 @@ def _decode_ints(data: bytes, arr: np.ndarray, ints: dict) -> dict:
 
 
 _MINUS_ONE = b"\xff" * 9 + b"\x01"
-_minus_ones = [_MINUS_ONE * 4096]  # grown on demand; slicing it is far cheaper than b"..." * n
+_minus_ones = [memoryview(_MINUS_ONE * 4096)]  # grown on demand; a slice of it copies nothing
 
 
-def _minus_one_run(count: int) -> bytes:
+def _minus_one_run(count: int) -> memoryview:
     while len(_minus_ones[0]) < 10 * count:
-        _minus_ones[0] += _minus_ones[0]
+        _minus_ones[0] = memoryview(bytes(_minus_ones[0]) * 2)
     return _minus_ones[0][: 10 * count]
 
 
