@@ -280,7 +280,7 @@ class SceneSource:
           KeyError: --raw has no file for this scene. ValueError: the record is not there or
           holds another scenario.
         """
-        from kraken.womd.decode import scene_from_scenario_bytes
+        from kraken.womd.records import scene_from_record
         from kraken.womd.tfrecord import read_records
 
         sample = self.sample(scenario_id)
@@ -290,7 +290,9 @@ class SceneSource:
         record = int(sample.meta.get("record", -1))
         for rec in read_records(path):
             if rec.index == record:
-                scene = scene_from_scenario_bytes(rec.data, path=path, record=rec.index)
+                # The sample says which WOMD format its source is (Scenario or tf.Example).
+                scene = scene_from_record(rec.data, sample.meta.get("input_format", "scenario"), path=path,
+                                          record=rec.index)
                 break
         else:
             raise ValueError(f"{path}: has no record {record} (the source of {scenario_id})")
