@@ -16,7 +16,7 @@ from kraken.scene import MapFeatureKind, Scene
 from kraken.womd import wire
 from kraken.womd.decode import BOUNDARY_SEGMENT, LANE_NEIGHBOR, MAP_POINT, OBJECT_STATE, POINTS_FIELD, TYPE_FIELD
 
-__all__ = ["scenario_bytes_from_scene"]
+__all__ = ["LAYOUTS", "scenario_bytes_from_scene", "relayout_scenario"]
 
 _LEN = wire.LEN
 
@@ -147,3 +147,168 @@ def scenario_bytes_from_scene(scene: Scene) -> bytes:
     for index, difficulty in zip(scene.tracks_to_predict, scene.difficulty):
         parts.append(_len_field(11, _varint_field(1, index) + _varint_field(2, difficulty)))
     return b"".join(parts)
+
+
+# Byte layouts ----------------------------------------------------------------------------------
+
+LAYOUTS = ("ascending", "descending", "shuffled")
+
+# Message types by name: field number -> child message type, and the packable repeated scalar
+# fields (number -> wire type of one element). Field numbers from scenario.proto / map.proto.
+_CHILDREN = {
+    "Scenario": {2: "Track", 7: "DynamicMapState", 8: "MapFeature", 11: "RequiredPrediction"},
+    "Track": {3: "ObjectState"},
+    "DynamicMapState": {1: "TrafficSignalLaneState"},
+    "TrafficSignalLaneState": {3: "MapPoint"},
+    "MapFeature": {3: "Lane", 4: "Line", 5: "Line", 7: "StopSign", 8: "Polygon", 9: "Polygon", 10: "Polygon"},
+    "Lane": {8: "MapPoint", 11: "LaneNeighbor", 12: "LaneNeighbor", 13: "BoundarySegment", 14: "BoundarySegment"},
+    "LaneNeighbor": {6: "BoundarySegment"},
+    "Line": {2: "MapPoint"},
+    "StopSign": {2: "MapPoint"},
+    "Polygon": {1: "MapPoint"},
+}
+_REPEATED_SCALARS = {
+    "Scenario": {1: wire.FIXED64, 4: wire.VARINT},
+    "Lane": {9: wire.VARINT, 10: wire.VARINT},
+    "StopSign": {1: wire.VARINT},
+}
+# Repeated message fields (their items keep their order in every layout; other fields are singular).
+_REPEATED_MESSAGES = {
+    "Scenario": {2, 7, 8, 11},
+    "Track": {3},
+    "DynamicMapState": {1},
+    "Lane": {8, 11, 12, 13, 14},
+    "LaneNeighbor": {6},
+    "Line": {2},
+    "Polygon": {1},
+}
+# Field numbers no WOMD message defines, for the unknown fields of the shuffled layout: one-,
+# two- and five-byte tags.
+_UNKNOWN_NUMBERS = (15, 16, 300, 70000, (1 << 29) - 1)
+
+
+def _field_bytes(number: int, wire_type: int, value: bytes) -> bytes:
+    if wire_type == _LEN:
+        return _tag(number, _LEN) + wire.encode_varint(len(value)) + value
+    return _tag(number, wire_type) + value
+
+
+def _unknown_field(rng: np.random.Generator) -> bytes:
+    number = int(rng.choice(_UNKNOWN_NUMBERS))
+    wire_type = int(rng.choice([wire.VARINT, wire.FIXED64, _LEN, wire.FIXED32]))
+    if wire_type == wire.VARINT:
+        value = wire.encode_varint(int(rng.integers(0, 1 << 40)))
+    elif wire_type == wire.FIXED64:
+        value = rng.bytes(8)
+    elif wire_type == wire.FIXED32:
+        value = rng.bytes(4)
+    else:
+        value = rng.bytes(int(rng.integers(0, 12)))
+    return _field_bytes(number, wire_type, value)
+
+
+def _decoy(wire_type: int, rng: np.random.Generator) -> bytes:
+    """A value for an earlier occurrence of a singular scalar field (the last one wins)."""
+    if wire_type == wire.VARINT:
+        return wire.encode_varint(int(rng.integers(0, 2)))
+    return rng.bytes(8 if wire_type == wire.FIXED64 else 4)
+
+
+def _relayout_message(buf: bytes, a: int, b: int, kind: str, layout: str, rng) -> bytes:
+    children = _CHILDREN.get(kind, {})
+    scalars = _REPEATED_SCALARS.get(kind, {})
+    repeated = _REPEATED_MESSAGES.get(kind, set())
+    groups: dict[int, list[bytes]] = {}
+    pos = a
+    while pos < b:
+        start = pos
+        number, wire_type, va, vb, pos = wire.next_field(buf, pos, b)
+        group = groups.setdefault(number, [])
+        if number in children and wire_type == _LEN:
+            group.append(_field_bytes(number, _LEN, _relayout_message(buf, va, vb, children[number], layout, rng)))
+        elif number in scalars and layout == "shuffled":
+            group.extend(_scalar_elements(buf, number, wire_type, va, vb, scalars[number]))
+        else:
+            group.append(buf[start:pos])
+    numbers = sorted(groups, reverse=layout == "descending")
+    if layout != "shuffled":
+        return b"".join(b"".join(groups[n]) for n in numbers)
+    for number in numbers:
+        if number in scalars:
+            groups[number] = _pack_some(number, groups[number], scalars[number], rng)
+        elif number not in repeated and len(groups[number]) == 1 and rng.random() < 0.1:
+            wire_type = groups[number][0][0] & 7
+            if wire_type in (wire.VARINT, wire.FIXED64, wire.FIXED32) and groups[number][0][0] < 0x80:
+                groups[number].insert(0, _tag(number, wire_type) + _decoy(wire_type, rng))
+    if rng.random() < 0.1:
+        groups.setdefault(-1, []).append(_unknown_field(rng))
+    # A uniformly random interleaving of the groups: each field's occurrences keep their order.
+    lists = [groups[n] for n in groups if groups[n]]
+    order = rng.permutation(np.repeat(np.arange(len(lists)), [len(g) for g in lists]))
+    taken = [0] * len(lists)
+    out = []
+    for g in order.tolist():
+        out.append(lists[g][taken[g]])
+        taken[g] += 1
+    return b"".join(out)
+
+
+def _scalar_elements(buf: bytes, number: int, wire_type: int, a: int, b: int, element_type: int) -> list[bytes]:
+    """The elements of a repeated scalar field occurrence (packed or not), each as its own field."""
+    if wire_type != _LEN:
+        return [_tag(number, wire_type) + buf[a:b]]
+    out = []
+    pos = a
+    while pos < b:
+        if element_type == wire.FIXED64:
+            nxt = pos + 8
+        else:
+            _, nxt = wire.read_varint(buf, pos, b)
+        out.append(_tag(number, element_type) + buf[pos:nxt])
+        pos = nxt
+    return out
+
+
+def _pack_some(number: int, elements: list[bytes], element_type: int, rng) -> list[bytes]:
+    """Unpacked elements, or packed in one to three runs, some elements left unpacked between."""
+    if len(elements) < 2 or rng.random() < 0.5:
+        return elements
+    tag = _tag(number, element_type)
+    values = [e[len(tag):] for e in elements]
+    cuts = sorted(rng.choice(np.arange(1, len(values)), size=min(2, len(values) - 1), replace=False).tolist())
+    out = []
+    for lo, hi in zip([0] + cuts, cuts + [len(values)]):
+        if hi - lo == 1 and rng.random() < 0.5:
+            out.append(tag + values[lo])
+        else:
+            out.append(_field_bytes(number, _LEN, b"".join(values[lo:hi])))
+    return out
+
+
+def relayout_scenario(data: bytes, layout: str, seed: int = 0) -> bytes:
+    """The same Scenario in another valid byte layout; the official parser reads the same values.
+
+    Layouts:
+      ascending   every message's fields in field-number order (what protobuf serializers write).
+      descending  every message's fields in decreasing field-number order (a MapFeature's oneof
+                  member before its id), plus an empty top-level field the proto does not define.
+      shuffled    each message's fields in a seeded random interleaving (a repeated field's items
+                  keep their order); repeated scalars unpacked, or packed in several runs mixed with
+                  unpacked elements; an earlier decoy value before some singular scalars (the last
+                  one wins); unknown fields of every wire type and tag size sprinkled in.
+
+    Args:
+      data: a serialized Scenario.
+      layout: one of LAYOUTS.
+      seed: the shuffled layout's seed (the same seed gives the same bytes).
+
+    Raises:
+      ValueError: an unknown layout, or bytes that are not a well-formed protobuf message.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout should be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 13]))
+    out = _relayout_message(data, 0, len(data), "Scenario", layout, rng)
+    if layout == "descending":
+        out = _field_bytes(14, _LEN, b"") + out
+    return out
