@@ -70,21 +70,6 @@ TYPE_FIELD = {MapFeatureKind.LANE: 2, MapFeatureKind.ROAD_LINE: 1, MapFeatureKin
 LANE_LISTS = {9: "entry_lanes", 10: "exit_lanes"}
 LANE_MESSAGES = {11: "left_neighbors", 12: "right_neighbors", 13: "left_boundaries", 14: "right_boundaries"}
 
-# A MapPoint written with x, y and z set (as WOMD writes every point) is 29 bytes with its tag
-# and length: tag 0x1b | 0x09 x:8 | 0x11 y:8 | 0x19 z:8. Runs of them are found by regex (in C)
-# and decoded by strided reads; any other layout falls back to the generic walk.
-MAP_POINT_ENTRY = 29
-_POINT_VALUE_OFFSETS = np.array([3, 12, 21])  # x, y, z after the entry's first byte
-_POINT_RUNS = {
-    number: re.compile(
-        re.escape(bytes([(number << 3) | LEN, 27])) + b"(?:\x09.{8}\x11.{8}\x19.{8})"
-        + b"(?:" + re.escape(bytes([(number << 3) | LEN, 27])) + b"\x09.{8}\x11.{8}\x19.{8})*",
-        re.DOTALL,
-    )
-    for number in set(POINTS_FIELD.values())
-}
-
-
 def _wire_type_error(what: str, got: int, want: int) -> WireError:
     return WireError(f"{what} has wire type {got}, expected {want}", -1)
 
@@ -127,14 +112,49 @@ def _fill_slow(buf: bytes, columns: dict, rows: np.ndarray, starts, ends, schema
             columns[name][row] = values.get(name, default)
 
 
-def _decode_many(buf, arr, starts, ends, schema, stop_tags=()) -> dict:
+class _Slow:
+    """Counts the messages that took the pure-Python path (malformed input, in practice)."""
+
+    def __init__(self):
+        self.messages = 0
+
+    def fields(self, buf: bytes, spans, rows) -> None:
+        """Walks the messages at `rows` in Python: raises the WireError that locates the fault."""
+        for row in rows:
+            self.messages += 1
+            a, b = spans[row]
+            list(wire.fields(buf, int(a), int(b)))
+        if len(rows):
+            raise WireError("field encoding the vectorised reader does not accept", int(spans[rows[0]][0]))
+
+
+def _decode_many(buf, arr, starts, ends, schema, slow: _Slow) -> dict:
     starts = np.asarray(starts, np.int64)
     ends = np.asarray(ends, np.int64)
-    columns, ok, _ = wire.decode_columns(arr, starts, ends, schema, stop_tags)
+    columns, ok = wire.decode_columns(arr, starts, ends, schema)
     if not ok.all():
-        # The general path reads whole messages; fields outside `schema` are ignored.
-        _fill_slow(buf, columns, np.flatnonzero(~ok), starts, ends, schema)
+        bad = np.flatnonzero(~ok)
+        slow.messages += len(bad)
+        _fill_slow(buf, columns, bad, starts, ends, schema)  # raises the located WireError
     return columns
+
+
+def _tags(*pairs) -> tuple[int, ...]:
+    return tuple((number << 3) | wire_type for number, wire_type in pairs)
+
+
+def _span_arrays(spans: list) -> tuple[np.ndarray, np.ndarray]:
+    if not spans:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pairs = np.array(spans, np.int64)
+    return pairs[:, 0].copy(), pairs[:, 1].copy()
+
+
+def _scan(buf, arr, starts, ends, slow: _Slow, **kwargs) -> wire.Scan:
+    scan = wire.scan_messages(arr, starts, ends, **kwargs)
+    if not scan.ok.all():
+        slow.fields(buf, np.stack([starts, ends], axis=-1), np.flatnonzero(~scan.ok))
+    return scan
 
 
 _RUN_TAGS = {(2 << 3) | LEN: "tracks", (7 << 3) | LEN: "dynamic_map_states", (8 << 3) | LEN: "map_features"}
@@ -220,19 +240,18 @@ def _scenario_fields(buf: bytes) -> dict:
     return top
 
 
-def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int) -> Tracks:
+_STATE_TAG = (3 << 3) | LEN
+
+
+def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int, slow: _Slow) -> Tracks:
     n = len(spans)
-    track_start = np.array([a for a, _ in spans], np.int64)
-    track_end = np.array([b for _, b in spans], np.int64)
-    state_tag = (3 << 3) | LEN
-    head, head_ok, first_state = wire.decode_columns(
-        arr, track_start, track_end, (("id", 1, "int32"), ("object_type", 2, "enum")), (state_tag,)
-    )
-    ids, types = head["id"], head["object_type"]
-    starts, ends, _, counts, ok = wire.walk_chains(arr, first_state, track_end, state_tag)
-    ok &= head_ok
-    if not ok.all():
-        starts, ends, counts = _state_spans_slow(buf, spans, starts, ends, counts, ok, ids, types)
+    track_start, track_end = _span_arrays(spans)
+    scan = _scan(buf, arr, track_start, track_end, slow, singular=_tags((1, VARINT), (2, VARINT)),
+                 run_tag=_STATE_TAG)
+    ids = wire.values_at(arr, scan.last[0], "int32")
+    types = wire.values_at(arr, scan.last[1], "enum")
+    owner, pos = scan.run
+    counts = np.bincount(owner, minlength=n)
     bad = np.flatnonzero(counts != num_steps)
     if len(bad):
         i = int(bad[0])
@@ -241,7 +260,8 @@ def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int) -> 
             f"track has {counts[i]} states, expected {num_steps} (one per timestamp)",
             field=f"tracks[{i}].states",
         )
-    cols = _decode_many(buf, arr, starts, ends, OBJECT_STATE)
+    starts, ends = wire.len_spans(arr, pos)
+    cols = _decode_many(buf, arr, starts, ends, OBJECT_STATE, slow)
     shape = (n, num_steps)
     return Tracks(
         id=ids,
@@ -250,319 +270,153 @@ def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int) -> 
     )
 
 
-def _state_spans_slow(buf, spans, starts, ends, counts, ok, ids, types):
-    """Collects state spans of the tracks the lockstep walk could not follow, in pure Python."""
-    per_track = []
-    offset = 0
-    for i, (a, b) in enumerate(spans):
-        c = int(counts[i])
-        if ok[i]:
-            per_track.append((starts[offset : offset + c], ends[offset : offset + c]))
-            offset += c
-            continue
-        s, e = [], []
-        ids[i] = types[i] = 0
-        for number, wire_type, va, vb in wire.fields(buf, a, b):
-            if number == 3:
-                if wire_type != LEN:
-                    raise WireError(f"tracks[{i}].states has wire type {wire_type}", va)
-                s.append(va)
-                e.append(vb)
-            elif number in (1, 2) and wire_type == VARINT:
-                value = _varint_value(buf, va, vb, 32)
-                if number == 1:
-                    ids[i] = value
-                else:
-                    types[i] = value
-        per_track.append((np.array(s, np.int64), np.array(e, np.int64)))
-    starts = np.concatenate([s for s, _ in per_track]) if per_track else np.zeros(0, np.int64)
-    ends = np.concatenate([e for _, e in per_track]) if per_track else np.zeros(0, np.int64)
-    counts = np.array([len(s) for s, _ in per_track], np.int64)
-    return starts, ends, counts
-
-
-LANE_HEAD = (("speed_limit_mph", 1, "double"), ("type", 2, "enum"), ("interpolating", 3, "bool"))
-LINE_HEAD = (("type", 1, "enum"),)
-# Tags of the lane fields after the polyline: entry/exit lanes (packed), neighbours, boundaries.
-LANE_TAIL_TAGS = {(number << 3) | LEN: name for number, name in {**LANE_LISTS, **LANE_MESSAGES}.items()}
-POINT_ENTRY_BYTES = ((1, 27), (2, 0x09), (11, 0x11), (20, 0x19))  # (offset, byte) of a fast entry
-
-
-class _Spans:
-    """Spans (row, start, end) gathered for one ragged member, from the fast and slow paths."""
-
-    def __init__(self):
-        self.parts = []
-
-    def add(self, rows, starts, ends):
-        self.parts.append((np.asarray(rows, np.int64), np.asarray(starts, np.int64), np.asarray(ends, np.int64)))
-
-    def sorted(self):
-        if not self.parts:
-            empty = np.zeros(0, np.int64)
-            return empty, empty, empty
-        rows, starts, ends = (np.concatenate(c) for c in zip(*self.parts))
-        order = np.lexsort((starts, rows))  # by row, then by position: occurrence order
-        return rows[order], starts[order], ends[order]
+# MapFeature's oneof members (field numbers = MapFeatureKind values), their LEN tags.
+_KIND_NUMBERS = tuple(int(k) for k in MapFeatureKind)
+_MEMBER_TAGS = _tags(*((k, LEN) for k in _KIND_NUMBERS))
+# Lane fields: singular speed limit, type, interpolating; repeated entry/exit lanes (packed
+# LEN or unpacked VARINT, both may appear), neighbours and boundaries; runs of polyline points.
+_LANE_SINGULAR = _tags((1, FIXED64), (2, VARINT), (3, VARINT))
+_LANE_LISTS = {name: _tags((number, VARINT), (number, LEN)) for number, name in LANE_LISTS.items()}
+_LANE_MESSAGES = {name: (number << 3) | LEN for number, name in LANE_MESSAGES.items()}
+_LANE_LISTED = tuple(t for tags in _LANE_LISTS.values() for t in tags) + tuple(_LANE_MESSAGES.values())
+_STOP_SIGN_LANES = _tags((1, VARINT), (1, LEN))
 
 
 class _RoadGraphBuilder:
-    """Decodes map features in bulk; features in an unusual layout take a pure-Python path."""
+    """Decodes map features in bulk: each member kind is scanned once, in any field order."""
 
-    def __init__(self, buf: bytes, arr: np.ndarray, spans: list):
-        self.buf, self.arr = buf, arr
-        self.n = n = len(spans)
-        self.ids = np.zeros(n, np.int64)
-        self.kinds = np.zeros(n, np.int8)
-        self.types = np.zeros(n, np.int8)
-        self.speed = np.zeros(n, np.float64)
-        self.interpolating = np.zeros(n, bool)
-        self.point_counts = np.zeros(n, np.int64)
-        self.fast_runs = []  # (rows, first entry position, count) arrays of fast-path rows
-        self.slow_points = {}  # row -> list of ("run", pos, count) / ("point", xyz)
-        self.lists = {name: _Spans() for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes")}
-        self.messages = {name: _Spans() for name in LANE_MESSAGES.values()}
-        self.starts = np.array([a for a, _ in spans], np.int64)
-        self.ends = np.array([b for _, b in spans], np.int64)
+    def __init__(self, buf: bytes, arr: np.ndarray, spans: list, slow: _Slow):
+        self.buf, self.arr, self.slow = buf, arr, slow
+        self.n = len(spans)
+        self.starts, self.ends = _span_arrays(spans)
 
     def decode(self) -> RoadGraph:
-        slow = self._decode_fast()
-        for row in np.flatnonzero(slow):
-            self._walk_feature_slow(int(row))
-        return self._build()
-
-    # Fast path ---------------------------------------------------------------------------------
-
-    def _decode_fast(self) -> np.ndarray:
-        """Decodes what it can in bulk; returns the bool mask of rows left for the slow path."""
-        arr = self.arr
-        # The fast layout is `id` then exactly one oneof member running to the message's end.
-        cols, _, cursor = wire.decode_columns(arr, self.starts, self.ends, (("id", 1, "int64"),))
-        self.ids[:] = cols["id"]
-        tag = arr[cursor].astype(np.int64)
-        length, lsize = wire._varints_at(arr, cursor + 1)
-        ms = cursor + 1 + lsize
-        me = ms + length.astype(np.int64)
-        kinds = (tag >> 3).astype(np.int8)
-        known = _IS_KIND[tag >> 3 & 0x1F] & (tag & 7 == LEN)
-        slow = ~known | (cursor >= self.ends) | (me != self.ends) | (lsize > 10)
-        kinds[slow] = 0
-        self.kinds[:] = kinds
-        slow |= kinds == MapFeatureKind.STOP_SIGN  # a handful per scene; not worth a fast path
-        points_start = np.full(self.n, -1, np.int64)
-
-        lanes = np.flatnonzero(~slow & (kinds == MapFeatureKind.LANE))
-        head, head_ok, cursor = wire.decode_columns(arr, ms[lanes], me[lanes], LANE_HEAD, ((8 << 3) | LEN,))
-        slow[lanes[~head_ok]] = True
-        self.speed[lanes] = head["speed_limit_mph"]
-        self.types[lanes] = head["type"]
-        self.interpolating[lanes] = head["interpolating"]
-        points_start[lanes] = cursor
-
-        lines = np.flatnonzero(~slow & ((kinds == MapFeatureKind.ROAD_LINE) | (kinds == MapFeatureKind.ROAD_EDGE)))
-        head, head_ok, cursor = wire.decode_columns(arr, ms[lines], me[lines], LINE_HEAD, ((2 << 3) | LEN,))
-        slow[lines[~head_ok]] = True
-        self.types[lines] = head["type"]
-        points_start[lines] = cursor
-
-        polygons = np.flatnonzero(~slow & (kinds >= MapFeatureKind.CROSSWALK))
-        points_start[polygons] = ms[polygons]
-
-        rows = np.flatnonzero(~slow)
-        tag = np.array([(POINTS_FIELD.get(k, 0) << 3) | LEN if k else 0 for k in range(11)], np.uint8)
-        run = _point_run_lengths(arr, points_start[rows], me[rows], tag[kinds[rows]])
-        tail = points_start[rows] + MAP_POINT_ENTRY * run
-        self.fast_runs.append((rows, points_start[rows], run))
-        self.point_counts[rows] = run
-        is_lane = kinds[rows] == MapFeatureKind.LANE
-        slow[rows[~is_lane & (tail != me[rows])]] = True
-
-        lane_rows = rows[is_lane]
-        s, e, t, counts, chain_ok = wire.walk_chains(arr, tail[is_lane], me[lane_rows], list(LANE_TAIL_TAGS))
-        slow[lane_rows[~chain_ok]] = True
-        item_rows = np.repeat(lane_rows[chain_ok], counts[chain_ok])
-        for tag_byte, name in LANE_TAIL_TAGS.items():
-            pick = t == tag_byte
-            target = self.lists[name] if name in self.lists else self.messages[name]
-            target.add(item_rows[pick], s[pick], e[pick])
-
-        # Rows that turned out slow must not keep fast-path results.
-        fast_rows, fast_pos, fast_count = self.fast_runs[0]
-        keep = ~slow[fast_rows]
-        self.fast_runs[0] = (fast_rows[keep], fast_pos[keep], fast_count[keep])
-        self._drop_rows(slow)
-        self.point_counts[slow] = 0
-        for field in (self.types, self.speed, self.interpolating):
-            field[slow] = 0
-        return slow
-
-    def _drop_rows(self, slow: np.ndarray) -> None:
-        for spans in (*self.lists.values(), *self.messages.values()):
-            spans.parts = [(r[~slow[r]], a[~slow[r]], b[~slow[r]]) for r, a, b in spans.parts]
-
-    # Slow path ---------------------------------------------------------------------------------
-
-    def _walk_feature_slow(self, row: int) -> None:
-        buf, a, b = self.buf, int(self.starts[row]), int(self.ends[row])
-        kind = member = None
-        for number, wire_type, va, vb in wire.fields(buf, a, b):
-            if number == 1 and wire_type == VARINT:
-                self.ids[row] = _varint_value(buf, va, vb)
-            elif number in POINTS_FIELD_BY_KIND_NUMBER:
-                if wire_type != LEN:
-                    raise WireError(f"map feature member {number} has wire type {wire_type}", va)
-                kind, member = MapFeatureKind(number), (va, vb)  # oneof: the last one wins
-        if kind is None:
+        arr, n = self.arr, self.n
+        scan = _scan(self.buf, arr, self.starts, self.ends, self.slow,
+                     singular=_tags((1, VARINT)) + _MEMBER_TAGS)
+        ids = wire.values_at(arr, scan.last[0], "int64")
+        members = scan.last[1:]
+        which = np.argmax(members, axis=0)  # a oneof: the member given last wins
+        member_pos = members[which, np.arange(n)] if n else np.zeros(0, np.int64)
+        if n and (member_pos < 0).any():
+            row = int(np.flatnonzero(member_pos < 0)[0])
             raise RecordError(
                 "missing_field", "map feature has none of lane, road_line, road_edge, stop_sign, "
                 "crosswalk, speed_bump, driveway", field=f"map_features[{row}]"
             )
-        self.kinds[row] = kind
-        self._walk_member_slow(row, kind, *member)
+        kinds = np.array(_KIND_NUMBERS, np.int8)[which] if n else np.zeros(0, np.int8)
+        ms, me = wire.len_spans(arr, member_pos)
+        types = np.zeros(n, np.int8)
+        speed = np.zeros(n, np.float64)
+        interpolating = np.zeros(n, bool)
+        point_rows, point_pos = [], []  # per kind group: feature row and MapPoint field start
+        lists = {name: ([], []) for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes")}
+        messages = {name: ([], []) for name in LANE_MESSAGES.values()}
 
-    def _walk_member_slow(self, row: int, kind: MapFeatureKind, a: int, b: int) -> None:
-        buf = self.buf
-        points_number = POINTS_FIELD[kind]
-        points_tag = (points_number << 3) | LEN
-        type_number = TYPE_FIELD.get(kind)
-        pieces = self.slow_points.setdefault(row, [])
-        pos = a
-        while pos < b:
-            if buf[pos] == points_tag and kind != MapFeatureKind.STOP_SIGN:
-                match = _POINT_RUNS[points_number].match(buf, pos, b)
-                if match:
-                    count = (match.end() - pos) // MAP_POINT_ENTRY
-                    pieces.append(("run", pos, count))
-                    self.point_counts[row] += count
-                    pos = match.end()
-                    continue
-            number, wire_type, va, vb, pos = wire.next_field(buf, pos, b)
-            if number == points_number and wire_type == LEN:
-                p = _decode_message_py(buf, va, vb, MAP_POINT)
-                xyz = (p.get("x", 0.0), p.get("y", 0.0), p.get("z", 0.0))
-                if kind == MapFeatureKind.STOP_SIGN and pieces:
-                    pieces[-1] = ("point", xyz)  # one optional position: a repeat replaces it
-                    continue
-                pieces.append(("point", xyz))
-                self.point_counts[row] += 1
-            elif number == type_number and wire_type == VARINT:
-                self.types[row] = _varint_value(buf, va, vb, 32)
-            elif kind == MapFeatureKind.LANE:
-                if number == 1 and wire_type == FIXED64:
-                    self.speed[row] = struct.unpack_from("<d", buf, va)[0]
-                elif number == 3 and wire_type == VARINT:
-                    self.interpolating[row] = _varint_value(buf, va, vb) != 0
-                elif number in LANE_LISTS and wire_type in (VARINT, LEN):
-                    self.lists[LANE_LISTS[number]].add([row], [va], [vb])
-                elif number in LANE_MESSAGES and wire_type == LEN:
-                    self.messages[LANE_MESSAGES[number]].add([row], [va], [vb])
-            elif kind == MapFeatureKind.STOP_SIGN and number == 1 and wire_type in (VARINT, LEN):
-                self.lists["stop_sign_lanes"].add([row], [va], [vb])
+        lanes = np.flatnonzero(kinds == MapFeatureKind.LANE)
+        if len(lanes):
+            lane = self._scan(ms[lanes], me[lanes], singular=_LANE_SINGULAR, listed=_LANE_LISTED,
+                              run_tag=(8 << 3) | LEN)
+            speed[lanes] = wire.values_at(arr, lane.last[0], "double")
+            types[lanes] = wire.values_at(arr, lane.last[1], "enum")
+            interpolating[lanes] = wire.values_at(arr, lane.last[2], "bool")
+            point_rows.append(lanes[lane.run[0]])
+            point_pos.append(lane.run[1])
+            for name, tags in _LANE_LISTS.items():
+                self._add_list(lists[name], lanes, lane, tags)
+            for name, tag in _LANE_MESSAGES.items():
+                owner, pos = lane.listed[tag]
+                messages[name][0].append(lanes[owner])
+                messages[name][1].append(pos)
+        lines = np.flatnonzero((kinds == MapFeatureKind.ROAD_LINE) | (kinds == MapFeatureKind.ROAD_EDGE))
+        if len(lines):
+            line = self._scan(ms[lines], me[lines], singular=_tags((1, VARINT)), run_tag=(2 << 3) | LEN)
+            types[lines] = wire.values_at(arr, line.last[0], "enum")
+            point_rows.append(lines[line.run[0]])
+            point_pos.append(line.run[1])
+        polygons = np.flatnonzero(kinds >= MapFeatureKind.CROSSWALK)
+        if len(polygons):
+            polygon = self._scan(ms[polygons], me[polygons], run_tag=(1 << 3) | LEN)
+            point_rows.append(polygons[polygon.run[0]])
+            point_pos.append(polygon.run[1])
+        signs = np.flatnonzero(kinds == MapFeatureKind.STOP_SIGN)
+        if len(signs):
+            sign = self._scan(ms[signs], me[signs], singular=_tags((2, LEN)), listed=_STOP_SIGN_LANES)
+            has = np.flatnonzero(sign.last[0] >= 0)  # one optional position
+            point_rows.append(signs[has])
+            point_pos.append(sign.last[0][has])
+            self._add_list(lists["stop_sign_lanes"], signs, sign, _STOP_SIGN_LANES)
 
-    # Assembly ----------------------------------------------------------------------------------
-
-    def _points(self, offsets: np.ndarray) -> np.ndarray:
-        xyz = np.zeros((int(offsets[-1]), 3), np.float64)
-        run_rows, run_pos, run_count, run_slot = [], [], [], []
-        for rows, pos, count in self.fast_runs:
-            run_rows.append(rows)
-            run_pos.append(pos)
-            run_count.append(count)
-            run_slot.append(offsets[rows])
-        for row, pieces in self.slow_points.items():
-            slot = int(offsets[row])
-            for piece in pieces:
-                if piece[0] == "run":
-                    run_pos.append(np.array([piece[1]], np.int64))
-                    run_count.append(np.array([piece[2]], np.int64))
-                    run_slot.append(np.array([slot], np.int64))
-                    slot += piece[2]
-                else:
-                    xyz[slot] = piece[1]
-                    slot += 1
-        if run_pos:
-            pos, count, slot = (np.concatenate(c) for c in (run_pos, run_count, run_slot))
-            first = np.zeros(len(pos), np.int64)
-            np.cumsum(count[:-1], out=first[1:])
-            # Point k of a run: its entry is MAP_POINT_ENTRY * k bytes after the run's first.
-            k_shift = np.repeat(pos - MAP_POINT_ENTRY * first, count)
-            k = np.arange(int(count.sum()))
-            entry = k_shift + MAP_POINT_ENTRY * k
-            out_shift = np.repeat(slot - first, count)
-            out = k if len(k) == len(xyz) and not out_shift.any() else out_shift + k
-            for col, offset in enumerate(_POINT_VALUE_OFFSETS):
-                xyz[out, col] = wire._gather_le(self.arr, entry + offset, 8, np.float64)
-        return xyz
-
-    def _int_lists(self, name: str) -> Ragged:
-        rows, starts, ends = self.lists[name].sorted()
-        values, counts = wire.decode_varint_stream(self.arr, starts, ends)
-        return Ragged(_offsets(rows, counts, self.n), values)
-
-    def _message_lists(self, names: tuple[str, str], schema, stop_tags=()) -> tuple[Ragged, Ragged]:
-        """Decodes the left and right lists of one message type in a single pass."""
-        spans = [self.messages[name].sorted() for name in names]
-        starts = np.concatenate([s for _, s, _ in spans])
-        ends = np.concatenate([e for _, _, e in spans])
-        cols, ok = wire.decode_varint_messages(self.arr, starts, ends, schema, stop_tags[0] if stop_tags else None)
-        if not ok.all():
-            _fill_slow(self.buf, cols, np.flatnonzero(~ok), starts, ends, schema)
-        values = np.stack([cols[f].astype(np.int64) for f, _, _ in schema], axis=-1).reshape(-1, len(schema))
-        split = len(spans[0][0])
-        return tuple(
-            Ragged(_offsets(rows, np.ones(len(rows), np.int64), self.n), part)
-            for (rows, _, _), part in zip(spans, (values[:split], values[split:]))
-        )
-
-    def _build(self) -> RoadGraph:
-        offsets = np.zeros(self.n + 1, np.int64)
-        np.cumsum(self.point_counts, out=offsets[1:])
-        left_neighbors, right_neighbors = self._message_lists(
-            ("left_neighbors", "right_neighbors"), LANE_NEIGHBOR, (LANE_NEIGHBOR_BOUNDARIES_TAG,)
-        )
-        left_boundaries, right_boundaries = self._message_lists(("left_boundaries", "right_boundaries"), BOUNDARY_SEGMENT)
+        rows = np.concatenate(point_rows) if point_rows else np.zeros(0, np.int64)
+        pos = np.concatenate(point_pos) if point_pos else np.zeros(0, np.int64)
+        order = np.argsort(rows, kind="stable")  # each group lists a feature's points in order
+        rows, pos = rows[order], pos[order]
+        offsets = _offsets(rows, np.ones(len(rows), np.int64), n)
+        starts, ends = wire.len_spans(arr, pos)
+        pc = _decode_many(self.buf, arr, starts, ends, MAP_POINT, self.slow)
+        points = np.stack([pc["x"], pc["y"], pc["z"]], axis=-1).reshape(-1, 3)
+        left_neighbors, right_neighbors = self._message_lists(messages, ("left_neighbors", "right_neighbors"), LANE_NEIGHBOR)
+        left_boundaries, right_boundaries = self._message_lists(messages, ("left_boundaries", "right_boundaries"),
+                                                                BOUNDARY_SEGMENT)
         return RoadGraph(
-            id=self.ids,
-            kind=self.kinds,
-            type=self.types,
-            points=Ragged(offsets, self._points(offsets)),
-            speed_limit_mph=self.speed,
-            interpolating=self.interpolating,
-            entry_lanes=self._int_lists("entry_lanes"),
-            exit_lanes=self._int_lists("exit_lanes"),
-            stop_sign_lanes=self._int_lists("stop_sign_lanes"),
+            id=ids,
+            kind=kinds,
+            type=types,
+            points=Ragged(offsets, points),
+            speed_limit_mph=speed,
+            interpolating=interpolating,
+            entry_lanes=self._int_list(lists["entry_lanes"]),
+            exit_lanes=self._int_list(lists["exit_lanes"]),
+            stop_sign_lanes=self._int_list(lists["stop_sign_lanes"]),
             left_neighbors=left_neighbors,
             right_neighbors=right_neighbors,
             left_boundaries=left_boundaries,
             right_boundaries=right_boundaries,
         )
 
+    def _scan(self, starts, ends, **kwargs) -> wire.Scan:
+        return _scan(self.buf, self.arr, starts, ends, self.slow, **kwargs)
 
-def _point_run_lengths(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, tags: np.ndarray) -> np.ndarray:
-    """Number of leading fast-layout MapPoint entries at each start (see MAP_POINT_ENTRY)."""
-    n_max = np.maximum((ends - starts) // MAP_POINT_ENTRY, 0)
-    total = int(n_max.sum())
-    if total == 0:
-        return np.zeros(len(starts), np.int64)
-    row = np.repeat(np.arange(len(starts)), n_max)
-    first = np.zeros(len(starts), np.int64)
-    np.cumsum(n_max[:-1], out=first[1:])
-    k = np.arange(total) - first[row]
-    pos = starts[row] + MAP_POINT_ENTRY * k
-    good = arr[pos] == tags[row]
-    for offset, byte in POINT_ENTRY_BYTES:
-        good &= arr[pos + offset] == byte
-    run = n_max.copy()
-    bad = np.flatnonzero(~good)
-    if len(bad):
-        bad_rows, first_bad = np.unique(row[bad], return_index=True)
-        run[bad_rows] = k[bad[first_bad]]
-    return run
+    @staticmethod
+    def _add_list(target, rows, scan, tags) -> None:
+        """Adds the occurrences of a repeated int64 field (unpacked VARINT and packed LEN tags)."""
+        for tag in tags:
+            owner, pos = scan.listed[tag]
+            target[0].append(rows[owner])
+            target[1].append(pos)
 
+    def _int_list(self, parts) -> Ragged:
+        arr = self.arr
+        rows = np.concatenate(parts[0]) if parts[0] else np.zeros(0, np.int64)
+        pos = np.concatenate(parts[1]) if parts[1] else np.zeros(0, np.int64)
+        order = np.lexsort((pos, rows))  # by feature, then where they occur
+        rows, pos = rows[order], pos[order]
+        packed = (arr[pos] & 7) == LEN
+        starts, ends = wire.len_spans(arr, pos)
+        _, nbytes = wire._varints_at(arr, pos + 1)
+        starts = np.where(packed, starts, pos + 1)  # an unpacked element: its varint alone
+        ends = np.where(packed, ends, pos + 1 + nbytes)
+        values, counts = wire.decode_varint_stream(arr, starts, ends)
+        return Ragged(_offsets(rows, counts, self.n), values)
 
-POINTS_FIELD_BY_KIND_NUMBER = frozenset(int(k) for k in MapFeatureKind)
-_IS_KIND = np.zeros(32, bool)
-_IS_KIND[[int(k) for k in MapFeatureKind]] = True
+    def _message_lists(self, messages, names: tuple[str, str], schema) -> tuple[Ragged, Ragged]:
+        """Decodes the left and right lists of one message type in a single pass."""
+        arr = self.arr
+        rows, pos = [], []
+        for name in names:
+            r = np.concatenate(messages[name][0]) if messages[name][0] else np.zeros(0, np.int64)
+            p = np.concatenate(messages[name][1]) if messages[name][1] else np.zeros(0, np.int64)
+            order = np.lexsort((p, r))
+            rows.append(r[order])
+            pos.append(p[order])
+        starts, ends = wire.len_spans(arr, np.concatenate(pos))
+        cols = _decode_many(self.buf, arr, starts, ends, schema, self.slow)
+        values = np.stack([cols[f].astype(np.int64) for f, _, _ in schema], axis=-1).reshape(-1, len(schema))
+        split = len(rows[0])
+        return tuple(
+            Ragged(_offsets(r, np.ones(len(r), np.int64), self.n), part)
+            for r, part in zip(rows, (values[:split], values[split:]))
+        )
 
 
 def _offsets(rows: np.ndarray, counts: np.ndarray, n: int) -> np.ndarray:
@@ -573,46 +427,28 @@ def _offsets(rows: np.ndarray, counts: np.ndarray, n: int) -> np.ndarray:
     return offsets
 
 
-def _decode_signals(buf: bytes, arr: np.ndarray, spans: list) -> TrafficSignals:
+def _decode_signals(buf: bytes, arr: np.ndarray, spans: list, slow: _Slow) -> TrafficSignals:
     n = len(spans)
-    starts = np.array([a for a, _ in spans], np.int64)
-    ends = np.array([b for _, b in spans], np.int64)
-    tag = (1 << 3) | LEN
-    item_starts, item_ends, _, counts, ok = wire.walk_chains(arr, starts, ends, tag)
-    if not ok.all():
-        s, e, c = [], [], []
-        offset = 0
-        for i, (a, b) in enumerate(spans):
-            if ok[i]:
-                k = int(counts[i])
-                s.extend(item_starts[offset : offset + k])
-                e.extend(item_ends[offset : offset + k])
-                c.append(k)
-                offset += k
-                continue
-            items = [(va, vb) for number, wt, va, vb in wire.fields(buf, a, b) if number == 1 and wt == LEN]
-            s.extend(va for va, _ in items)
-            e.extend(vb for _, vb in items)
-            c.append(len(items))
-        item_starts, item_ends, counts = np.array(s, np.int64), np.array(e, np.int64), np.array(c, np.int64)
-    cols = _decode_many(buf, arr, item_starts, item_ends, LANE_STATE)
+    starts, ends = _span_arrays(spans)
+    scan = _scan(buf, arr, starts, ends, slow, run_tag=(1 << 3) | LEN)
+    owner, pos = scan.run
+    item_starts, item_ends = wire.len_spans(arr, pos)
+    cols = _decode_many(buf, arr, item_starts, item_ends, LANE_STATE, slow)
     stop = cols["stop_point"]
     has_point = stop[:, 0] >= 0
     points = np.zeros((len(item_starts), 3), np.float64)
     if has_point.any():
-        pc = _decode_many(buf, arr, stop[has_point, 0], stop[has_point, 1], MAP_POINT)
+        pc = _decode_many(buf, arr, stop[has_point, 0], stop[has_point, 1], MAP_POINT, slow)
         points[has_point] = np.stack([pc["x"], pc["y"], pc["z"]], axis=-1)
-    offsets = np.zeros(n + 1, np.int64)
-    np.cumsum(counts, out=offsets[1:])
+    offsets = _offsets(owner, np.ones(len(owner), np.int64), n)
     return TrafficSignals(lane=Ragged(offsets, cols["lane"]), state=cols["state"], stop_point=points)
 
 
-def _decode_required(buf: bytes, spans: list) -> tuple[np.ndarray, np.ndarray]:
+def _decode_required(buf: bytes, arr: np.ndarray, spans: list, slow: _Slow) -> tuple[np.ndarray, np.ndarray]:
     schema = (("track_index", 1, "int32"), ("difficulty", 2, "enum"))
-    rows = [_decode_message_py(buf, a, b, schema) for a, b in spans]
-    index = np.array([r.get("track_index", 0) for r in rows], np.int32)
-    difficulty = np.array([r.get("difficulty", 0) for r in rows], np.int8)
-    return index, difficulty
+    starts, ends = _span_arrays(spans)
+    cols = _decode_many(buf, arr, starts, ends, schema, slow)
+    return cols["track_index"], cols["difficulty"]
 
 
 def peek_scenario_id(data: bytes) -> str | None:
@@ -626,12 +462,19 @@ def peek_scenario_id(data: bytes) -> str | None:
     return None
 
 
-def scene_from_scenario_bytes(data: bytes, *, path: str | None = None, record: int | None = None) -> Scene:
+def scene_from_scenario_bytes(data: bytes, *, path: str | None = None, record: int | None = None,
+                              stats: dict | None = None) -> Scene:
     """Decodes one serialized `waymo.open_dataset.Scenario` into a validated `Scene`.
+
+    Every valid encoding decodes on the vectorised path: any field order, omitted, repeated or
+    unknown fields, repeated scalars packed or not. Only malformed bytes take the pure-Python
+    path (to name the fault), and `stats` shows when it ran.
 
     Args:
       data: the record's bytes.
       path, record: where the bytes came from, named in errors.
+      stats: optional dict; "slow_messages" is set to the number of messages decoded by the
+        pure-Python path (0 for any well-formed record), also when decoding fails.
 
     Returns:
       The scene; it has passed `Scene.validate()` and `check_scene()`.
@@ -640,6 +483,15 @@ def scene_from_scenario_bytes(data: bytes, *, path: str | None = None, record: i
       RecordError: the bytes are not a Scenario, or the Scenario is unusable (see check_scene).
     """
     data = bytes(data)
+    slow = _Slow()
+    try:
+        return _scene_from_bytes(data, path, record, slow)
+    finally:
+        if stats is not None:
+            stats["slow_messages"] = slow.messages
+
+
+def _scene_from_bytes(data: bytes, path, record, slow: _Slow) -> Scene:
     scenario_id = None
     field = None
     try:
@@ -655,13 +507,13 @@ def scene_from_scenario_bytes(data: bytes, *, path: str | None = None, record: i
         arr = wire.as_padded_array(data)
         timestamps = np.array(top["timestamps"], np.float64)
         field = "tracks"
-        tracks = _decode_tracks(data, arr, top["tracks"], len(timestamps))
+        tracks = _decode_tracks(data, arr, top["tracks"], len(timestamps), slow)
         field = "map_features"
-        roadgraph = _RoadGraphBuilder(data, arr, top["map_features"]).decode()
+        roadgraph = _RoadGraphBuilder(data, arr, top["map_features"], slow).decode()
         field = "dynamic_map_states"
-        signals = _decode_signals(data, arr, top["dynamic_map_states"])
+        signals = _decode_signals(data, arr, top["dynamic_map_states"], slow)
         field = "tracks_to_predict"
-        ttp, difficulty = _decode_required(data, top["tracks_to_predict"])
+        ttp, difficulty = _decode_required(data, arr, top["tracks_to_predict"], slow)
     except WireError as err:
         raise RecordError(
             "not_a_scenario", f"not a valid Scenario proto: {err}", path=path, record=record,

@@ -171,41 +171,62 @@ KINDS = {
 }
 
 
-def decode_columns(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, schema, stop_tags=()):
-    """Decodes many messages of one type at once, one column per field.
+def decode_columns(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, schema):
+    """Decodes many messages of one type at once, one column per field, in any field order.
 
-    Relies on fields appearing at most once and in field-number order, as every protobuf
-    serializer writes them; a message that breaks this is reported in `ok` so the caller can
-    decode it another way.
+    Fields may come in any order, repeat (the last occurrence wins) or be unknown (skipped).
+    Many small messages usually share a few exact byte layouts: messages of the most common
+    lengths are matched against the layout of their first member and read with one gather per
+    field; the rest are walked by scan_messages.
 
     Args:
       arr: padded uint8 buffer (see as_padded_array).
       starts, ends: int64 (n,) payload spans of the messages.
-      schema: sequence of (name, field_number, kind) in increasing field number; kind is a key
-        of KINDS. Field numbers must be < 16 (one-byte tags).
-      stop_tags: tag bytes at which a message may stop being decoded (a trailing repeated field
-        the caller does not want).
+      schema: sequence of (name, field_number, kind); kind is a key of KINDS, field numbers < 16.
 
     Returns:
-      (columns, ok, cursor): columns maps name to an (n,) array with the proto default where the
-      field is absent (for "message", the (n, 2) payload span, (-1, -1) when absent); ok is a
-      bool (n,) mask of messages decoded completely (up to a stop tag); cursor is where decoding
-      stopped in each message.
+      (columns, ok): columns maps name to an (n,) array with the proto default where the field is
+      absent (for "message", the (n, 2) payload span, (-1, -1) when absent); ok is a bool (n,)
+      mask of messages that are well-formed (the others need an exact error from elsewhere).
     """
+    starts = np.asarray(starts, np.int64)
+    ends = np.asarray(ends, np.int64)
     n = len(starts)
-    if n >= 64 and not stop_tags and all(kind != "message" for _, _, kind in schema):
-        return _decode_columns_by_template(arr, starts, ends, schema)
-    return _decode_columns_by_cursor(arr, starts, ends, schema, stop_tags)
+    columns = {
+        name: np.full((n, 2), -1, np.int64) if kind == "message" else np.zeros(n, KINDS[kind][1])
+        for name, _, kind in schema
+    }
+    ok = np.ones(n, bool)
+    rest = np.arange(n)
+    if n >= 64 and all(kind != "message" for _, _, kind in schema):
+        rest = _decode_by_templates(arr, starts, ends, schema, columns)
+    if len(rest):
+        tags = tuple((number << 3) | KINDS[kind][0] for _, number, kind in schema)
+        scan = scan_messages(arr, starts[rest], ends[rest], singular=tags)
+        for (name, _, kind), pos in zip(schema, scan.last):
+            if kind == "message":
+                span = np.stack(len_spans(arr, pos), axis=-1)
+                span[pos < 0] = -1
+                columns[name][rest] = span
+            else:
+                columns[name][rest] = values_at(arr, pos, kind)
+        ok[rest] = scan.ok
+    return columns, ok
 
 
 def _template(arr: np.ndarray, start: int, end: int, schema):
-    """The byte layout of one message: [(field index, tag offset, value size)], or None."""
-    layout = []
+    """The byte layout of one message, fields in any order: [(field index, tag offset, value
+    size)], or None when it has a field twice or one outside `schema` (then its bytes would not
+    all be checked by the template)."""
+    by_tag = {(number << 3) | KINDS[kind][0]: index for index, (_, number, kind) in enumerate(schema)}
+    layout, seen = [], set()
     pos = start
-    for index, (_, number, kind) in enumerate(schema):
-        wire_type = KINDS[kind][0]
-        if pos >= end or arr[pos] != (number << 3) | wire_type:
-            continue
+    while pos < end:
+        index = by_tag.get(int(arr[pos]))
+        if index is None or index in seen:
+            return None
+        seen.add(index)
+        wire_type = KINDS[schema[index][2]][0]
         if wire_type == FIXED64:
             size = 8
         elif wire_type == FIXED32:
@@ -221,24 +242,23 @@ def _template(arr: np.ndarray, start: int, end: int, schema):
     return layout if pos == end else None
 
 
-def _decode_columns_by_template(arr, starts, ends, schema):
-    """decode_columns for many small messages: most share a few exact byte layouts.
+def _decode_by_templates(arr, starts, ends, schema, columns) -> np.ndarray:
+    """Fills `columns` for the messages that match a common layout; returns the other rows.
 
-    Messages of the most common lengths are matched against the layout of their first member
-    (tag bytes and varint continuation bits at fixed offsets); matching ones are read with one
-    gather per field and no per-field cursor. The rest take the cursor path.
+    A template checks every tag byte and every varint continuation bit of a message, so a
+    message that matches has exactly that layout.
     """
     n = len(starts)
-    starts = starts.astype(np.int64, copy=False)
     lengths = ends - starts
-    columns = {name: np.zeros(n, KINDS[kind][1]) for name, _, kind in schema}
     done = np.zeros(n, bool)
     if lengths.max(initial=0) < 4096:
         counts = np.bincount(lengths)
         for length in np.argsort(counts)[::-1][:4]:
             if counts[length] < max(16, n // 32):
                 break
-            rows = np.flatnonzero(lengths == length)
+            rows = np.flatnonzero((lengths == length) & ~done)
+            if len(rows) == 0:
+                continue
             layout = _template(arr, int(starts[rows[0]]), int(ends[rows[0]]), schema)
             if layout is None:
                 continue
@@ -254,8 +274,10 @@ def _decode_columns_by_template(arr, starts, ends, schema):
                         match &= high if k < size - 1 else ~high
             if not match.all():
                 rows, base = rows[match], base[match]
+            present = set()
             for index, offset, size in layout:
                 name, _, kind = schema[index]
+                present.add(name)
                 wire_type, dtype = KINDS[kind]
                 if wire_type == VARINT:
                     if size == 1:
@@ -266,61 +288,7 @@ def _decode_columns_by_template(arr, starts, ends, schema):
                 else:
                     columns[name][rows] = _gather_le(arr, base + offset + 1, size, dtype)
             done[rows] = True
-    ok = np.ones(n, bool)
-    cursor = ends.astype(np.int64, copy=True)
-    rest = np.flatnonzero(~done)
-    if len(rest):
-        cols, rest_ok, rest_cursor = _decode_columns_by_cursor(arr, starts[rest], ends[rest], schema, ())
-        for name in columns:
-            columns[name][rest] = cols[name]
-        ok[rest] = rest_ok
-        cursor[rest] = rest_cursor
-    return columns, ok, cursor
-
-
-def _decode_columns_by_cursor(arr, starts, ends, schema, stop_tags):
-    n = len(starts)
-    cursor = starts.astype(np.int64, copy=True)
-    columns = {}
-    ok = np.ones(n, bool)
-    for name, number, kind in schema:
-        wire_type, dtype = KINDS[kind]
-        tag = (number << 3) | wire_type
-        present = (cursor < ends) & (arr[np.minimum(cursor, len(arr) - 1)] == tag)
-        pos = cursor[present] + 1
-        if wire_type == FIXED64:
-            col = np.zeros(n, dtype)
-            col[present] = _gather_le(arr, pos, 8, dtype)
-            step = 9
-        elif wire_type == FIXED32:
-            col = np.zeros(n, dtype)
-            col[present] = _gather_le(arr, pos, 4, dtype)
-            step = 5
-        elif wire_type == VARINT:
-            values, length = _varints_at(arr, pos)
-            ok[np.flatnonzero(present)[length > 10]] = False
-            col = np.zeros(n, dtype)
-            # Casting through int64 keeps negative int32/int64 (10-byte two's complement).
-            col[present] = values.view(np.int64).astype(dtype)
-            step = 1 + length
-        else:  # LEN
-            length, lsize = _varints_at(arr, pos)
-            col = np.full((n, 2), -1, np.int64)
-            begin = pos + lsize
-            col[present, 0] = begin
-            col[present, 1] = begin + length.astype(np.int64)
-            step = 1 + lsize + length.astype(np.int64)
-        columns[name] = col
-        cursor[present] += step
-    done = cursor == ends
-    for tag in stop_tags:
-        done |= (cursor < ends) & (arr[np.minimum(cursor, len(arr) - 1)] == tag)
-    ok &= done
-    for name, number, kind in schema:
-        if kind == "message":
-            col = columns[name]
-            ok &= col[:, 1] <= ends
-    return columns, ok, cursor
+    return np.flatnonzero(~done)
 
 
 def _span_positions(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
@@ -631,3 +599,294 @@ def length_prefixed(data: np.ndarray, offsets: np.ndarray, tags) -> tuple[np.nda
     shift = np.repeat(head + 1 + lsize - offsets[:-1], lengths)
     out[np.arange(len(data)) + shift] = data
     return out, out_offsets
+
+
+# Order-free scanning ---------------------------------------------------------------------------
+#
+# A message's fields may come in any order, repeat (a singular field's last occurrence wins),
+# and include fields the schema does not know (skipped by wire type). scan_messages walks many
+# messages of one type in lockstep: each round reads the next field of every message still
+# open, so rounds = fields per message, whatever their order. Long runs of one repeated message
+# field (a track's states, a polyline's points) would make that hundreds of rounds; a run is
+# instead crossed in one step, its items found beforehand by pointer doubling (_RunChains).
+
+_BIG = 1 << 40
+
+
+def _field_size_table() -> np.ndarray:
+    """Whole-field size (tag + value) from the field's first two bytes, indexed by their
+    little-endian uint16; _BIG where more bytes must be read or the tag is not valid."""
+    b, t = np.meshgrid(np.arange(256), np.arange(256), indexing="ij")
+    wt, number = t & 7, t >> 3
+    size = np.full((256, 256), _BIG, np.int64)
+    size[wt == FIXED64] = 9
+    size[wt == FIXED32] = 5
+    small = b < 0x80
+    size[(wt == VARINT) & small] = 2
+    size[(wt == LEN) & small] = 2 + b[(wt == LEN) & small]
+    size[(number == 0) | (t >= 0x80)] = _BIG
+    return size.reshape(-1)
+
+
+_FIELD_SIZE = _field_size_table()
+
+
+def _field_sizes_general(arr: np.ndarray, pos: np.ndarray):
+    """Field sizes at `pos` read in full; returns (size, one-byte tag or 0, bad)."""
+    tag, tag_len = _varints_at(arr, pos)
+    tag = tag.astype(np.int64)  # at most 5 bytes when valid: no overflow
+    wt = tag & 7
+    bad = (tag_len > 5) | ((tag >> 3) == 0) | ((wt != VARINT) & (wt != FIXED64) & (wt != LEN) & (wt != FIXED32))
+    size = np.where(wt == FIXED64, 8, 4) + tag_len
+    value = pos + tag_len
+    for wire_type in (VARINT, LEN):
+        rows = np.flatnonzero((wt == wire_type) & ~bad)
+        if len(rows):
+            length, nbytes = _varints_at(arr, value[rows])
+            if wire_type == VARINT:
+                size[rows] = tag_len[rows] + nbytes
+            else:
+                length = np.minimum(length, np.uint64(_BIG)).astype(np.int64)
+                size[rows] = tag_len[rows] + nbytes + length
+            bad[rows] |= nbytes > 10
+    one_byte = np.where(tag_len == 1, tag, 0)
+    return size, one_byte, bad
+
+
+class _RunChains:
+    """Every run of `tag` items inside the given spans, found at once.
+
+    Each byte equal to the tag is a candidate item with successor `pos + size`; candidates that
+    no candidate points at are dropped (every run item but a run's first is pointed at, and
+    almost no payload byte is), then pointer doubling gives each candidate the end of the chain
+    of consecutive items it starts. A payload byte that survives may still chain into a real
+    run: items are verified when a run is expanded (RunChains.expand).
+    """
+
+    def __init__(self, arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, tag: int):
+        nonempty = ends > starts
+        self.pos = np.zeros(0, np.int64)
+        if not nonempty.any():
+            return
+        lo, hi = int(starts[nonempty].min()), int(ends[nonempty].max())
+        total = int((ends - starts)[nonempty].sum())
+        if 2 * total > hi - lo:
+            cand = lo + np.flatnonzero(arr[lo:hi] == tag)
+        else:
+            positions = _span_positions(starts[nonempty], ends[nonempty])
+            cand = positions[arr[positions] == tag]
+        order = np.argsort(starts, kind="stable")
+        sorted_starts = starts[order]
+        owner = order[np.maximum(np.searchsorted(sorted_starts, cand, side="right") - 1, 0)]
+        length, nbytes = _varints_at(arr, cand + 1)
+        succ = cand + 1 + nbytes + np.minimum(length, np.uint64(_BIG)).astype(np.int64)
+        keep = (cand >= starts[owner]) & (nbytes <= 10) & (succ <= ends[owner])
+        cand, owner, succ = cand[keep], owner[keep], succ[keep]
+        pointed = np.zeros(hi - lo + 1, bool)
+        pointed[succ - lo] = True
+        keep = pointed[cand - lo]
+        self.pos, self.owner, self.succ = cand[keep], owner[keep], succ[keep]
+        m = len(self.pos)
+        if m == 0:
+            self.last = self.end = np.zeros(0, np.int64)
+            return
+        nxt = np.arange(1, m + 1)
+        nxt_c = np.minimum(nxt, m - 1)
+        hit = (nxt < m) & (self.pos[nxt_c] == self.succ) & (self.owner[nxt_c] == self.owner)
+        miss = np.flatnonzero(~hit)
+        j = np.minimum(np.searchsorted(self.pos, self.succ[miss]), m - 1)
+        far = (self.pos[j] == self.succ[miss]) & (self.owner[j] == self.owner[miss])
+        ptr = np.where(hit, nxt_c, np.arange(m))
+        ptr[miss[far]] = j[far]
+        while True:
+            jumped = ptr[ptr]
+            if np.array_equal(jumped, ptr):
+                break
+            ptr = jumped
+        self.last = ptr
+        self.end = self.succ[ptr]
+
+    def find(self, succ: np.ndarray, owner: np.ndarray):
+        """For items ending at `succ`: (index of the next item, or -1; end of the run)."""
+        m = len(self.pos)
+        if m == 0:
+            return np.full(len(succ), -1), succ.copy()
+        j = np.minimum(np.searchsorted(self.pos, succ), m - 1)
+        hit = (self.pos[j] == succ) & (self.owner[j] == owner)
+        return np.where(hit, j, -1), np.where(hit, self.end[j], succ)
+
+    def expand(self, first: np.ndarray):
+        """Candidate indices of the runs starting at candidates `first` (>= 0), run by run.
+
+        Returns:
+          (indices, counts): concatenated item indices and the number of items of each run.
+        """
+        if len(first) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        stop = np.searchsorted(self.pos, self.end[first])
+        counts = stop - first
+        ids = _ranges(first, counts)
+        run = np.repeat(np.arange(len(first)), counts)
+        keep = self.last[ids] == self.last[first[run]]
+        if not keep.all():
+            ids, run = ids[keep], run[keep]
+            counts = np.bincount(run, minlength=len(first))
+        # Verify each run is a chain: every item's successor is the next item.
+        same = run[1:] == run[:-1]
+        broken = same & (self.succ[ids[:-1]] != self.pos[ids[1:]])
+        if broken.any():
+            parts, new_counts = [], counts.copy()
+            bad_runs = set(run[1:][broken].tolist())
+            offsets = np.concatenate([[0], np.cumsum(counts)])
+            for r in range(len(first)):
+                if r not in bad_runs:
+                    parts.append(ids[offsets[r]:offsets[r + 1]])
+                    continue
+                chain, x = [], int(first[r])
+                while True:  # a payload byte that chained into the run: follow the real chain
+                    chain.append(x)
+                    if self.last[x] == x:
+                        break
+                    x = int(np.searchsorted(self.pos, self.succ[x]))
+                parts.append(np.array(chain, np.int64))
+                new_counts[r] = len(chain)
+            ids, counts = np.concatenate(parts), new_counts
+        return ids, counts
+
+
+def _ranges(first: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(first[i], first[i] + counts[i])."""
+    offsets = np.zeros(len(first), np.int64)
+    np.cumsum(counts[:-1], out=offsets[1:])
+    return np.arange(int(counts.sum())) + np.repeat(first - offsets, counts)
+
+
+class Scan:
+    """What scan_messages found in n messages.
+
+    Attributes:
+      last: (len(singular), n) int64 start of the last occurrence of each singular tag (-1 absent).
+      listed: tag -> (owner, pos) of every occurrence of a listed tag, in message order.
+      run: (owner, pos) of every item of the run tag, in message order.
+      ok: (n,) bool, messages that are a valid field sequence to their end.
+    """
+
+    def __init__(self, last, listed, run, ok):
+        self.last, self.listed, self.run, self.ok = last, listed, run, ok
+
+
+def scan_messages(arr: np.ndarray, starts, ends, singular=(), listed=(), run_tag: int | None = None) -> Scan:
+    """Walks the fields of many messages of one type in lockstep, in any order.
+
+    Args:
+      arr: padded buffer (as_padded_array).
+      starts, ends: payload spans of the messages.
+      singular: one-byte tags whose last occurrence is wanted (a tag fixes the wire type: an
+        occurrence with another wire type is an unknown field, as the official parser has it).
+      listed: one-byte tags of which every occurrence is wanted.
+      run_tag: a one-byte LEN tag of a repeated message field whose items come in long runs.
+
+    Returns:
+      A Scan. Fields with other tags, any tag size, are skipped by their wire type.
+    """
+    starts = np.asarray(starts, np.int64)
+    ends = np.asarray(ends, np.int64)
+    n = len(starts)
+    rows = np.zeros(256, np.intp)
+    for i, tag in enumerate(singular):
+        rows[tag] = i + 1
+    is_listed = np.zeros(256, bool)
+    is_listed[list(listed)] = True
+    slots = np.full((len(singular) + 1) * n, -1, np.int64)
+    chains = _RunChains(arr, starts, ends, run_tag) if run_tag is not None else None
+    u16 = np.ndarray((len(arr) - 1,), "<u2", arr, 0, (1,))
+    bad = np.zeros(n, bool)
+    idx = np.flatnonzero(ends > starts)
+    cur, end = starts[idx], ends[idx]
+    found, segments = [], []
+    k = 0
+    while len(idx):
+        key = u16[cur].astype(np.intp)
+        size = _FIELD_SIZE[key]
+        tag = key & 0xFF
+        slow = np.flatnonzero(size >= _BIG)
+        if len(slow):
+            size[slow], tag[slow], wrong = _field_sizes_general(arr, cur[slow])
+            bad[idx[slow[wrong]]] = True
+            size[slow[wrong]] = _BIG
+        slots[rows[tag] * n + idx] = cur
+        if listed:
+            pick = np.flatnonzero(is_listed[tag])
+            if len(pick):
+                found.append((idx[pick], np.full(len(pick), k), cur[pick], tag[pick]))
+        if chains is not None:
+            pick = np.flatnonzero(tag == run_tag)
+            if len(pick):
+                succ = cur[pick] + size[pick]
+                first, run_end = chains.find(succ, idx[pick])
+                size[pick] = run_end - cur[pick]
+                segments.append((idx[pick], np.full(len(pick), k), cur[pick], succ, first))
+        nxt = cur + size
+        over = nxt > end
+        if over.any():
+            bad[idx[over]] = True
+        live = nxt < end
+        idx, cur, end = idx[live], nxt[live], end[live]
+        k += 1
+    last = slots.reshape(len(singular) + 1, n)[1:]
+    lists = {}
+    if listed:
+        parts = [np.concatenate(c) for c in zip(*found)] if found else [np.zeros(0, np.int64)] * 4
+        order = np.lexsort((parts[1], parts[0]))
+        owner, pos, tags = parts[0][order], parts[2][order], parts[3][order]
+        for tag in listed:
+            pick = tags == tag
+            lists[tag] = (owner[pick], pos[pick])
+    run = None
+    if chains is not None:
+        run = _expand_segments(chains, segments)
+    return Scan(last, lists, run, ~bad)
+
+
+def _expand_segments(chains: _RunChains, segments):
+    """(owner, pos) of every run item, in message order, from the runs the lockstep crossed."""
+    if not segments:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    owner, k, head, _, first = (np.concatenate(c) for c in zip(*segments))
+    order = np.lexsort((k, owner))
+    owner, head, first = owner[order], head[order], first[order]
+    has_rest = first >= 0
+    ids, counts = chains.expand(first[has_rest])
+    rest = np.zeros(len(owner), np.int64)
+    rest[has_rest] = counts
+    # Segment s contributes its head, then its rest items.
+    sizes = 1 + rest
+    offsets = np.zeros(len(owner), np.int64)
+    np.cumsum(sizes[:-1], out=offsets[1:])
+    pos = np.zeros(int(sizes.sum()), np.int64)
+    pos[offsets] = head
+    is_rest = np.ones(len(pos), bool)
+    is_rest[offsets] = False
+    pos[is_rest] = chains.pos[ids]
+    return np.repeat(owner, sizes), pos
+
+
+def len_spans(arr: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Payload (start, end) of the LEN fields with one-byte tags at `pos`."""
+    length, nbytes = _varints_at(arr, pos + 1)
+    start = pos + 1 + nbytes
+    return start, start + length.astype(np.int64)
+
+
+def values_at(arr: np.ndarray, pos: np.ndarray, kind: str) -> np.ndarray:
+    """Values of the scalar fields with one-byte tags at `pos` (-1: absent, the default 0)."""
+    wire_type, dtype = KINDS[kind]
+    present = pos >= 0
+    value = np.where(present, pos + 1, len(arr) - PAD)  # absent: read the zero padding
+    if wire_type == FIXED64 or wire_type == FIXED32:
+        return _gather_le(arr, value, 8 if wire_type == FIXED64 else 4, dtype)
+    first = arr[value]
+    if not np.any(first >= 0x80):
+        return first.astype(dtype)
+    values, _ = _varints_at(arr, value)
+    return values.view(np.int64).astype(dtype)
