@@ -184,6 +184,8 @@ _REPEATED_MESSAGES = {
 }
 # Field numbers no WOMD message defines, for the unknown fields of the shuffled layout: one-,
 # two- and five-byte tags.
+_DECOY_RATE = 0.01
+_UNKNOWN_RATE = 0.01
 _UNKNOWN_NUMBERS = (15, 16, 300, 70000, (1 << 29) - 1)
 
 
@@ -236,11 +238,11 @@ def _relayout_message(buf: bytes, a: int, b: int, kind: str, layout: str, rng) -
     for number in numbers:
         if number in scalars:
             groups[number] = _pack_some(number, groups[number], scalars[number], rng)
-        elif number not in repeated and len(groups[number]) == 1 and rng.random() < 0.1:
+        elif number not in repeated and len(groups[number]) == 1 and rng.random() < _DECOY_RATE:
             wire_type = groups[number][0][0] & 7
             if wire_type in (wire.VARINT, wire.FIXED64, wire.FIXED32) and groups[number][0][0] < 0x80:
                 groups[number].insert(0, _tag(number, wire_type) + _decoy(wire_type, rng))
-    if rng.random() < 0.1:
+    if rng.random() < _UNKNOWN_RATE:
         groups.setdefault(-1, []).append(_unknown_field(rng))
     # A uniformly random interleaving of the groups: each field's occurrences keep their order.
     lists = [groups[n] for n in groups if groups[n]]

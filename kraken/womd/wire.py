@@ -2,8 +2,9 @@
 
 Why not the protobuf runtime: WOMD scenarios hold ~7.5k ObjectState and ~20k MapPoint
 messages; visiting each through the runtime's per-field Python attributes costs ~18 ms per
-scene, against ~2 ms for the C parse itself. Here the few hundred outer messages are walked in
-Python, and the thousands of small inner messages are decoded column by column with numpy.
+scene, against ~2 ms for the C parse itself. Here only the top-level message is walked in
+Python; every other message type is decoded in bulk with numpy, all messages of a type at
+once, whatever order their fields come in (scan_messages, decode_columns).
 
 Wire format (https://protobuf.dev/programming-guides/encoding/): a message is a sequence of
 fields `tag value` where tag = varint(field_number << 3 | wire_type); wire types 0 varint,
@@ -26,9 +27,11 @@ __all__ = [
     "fields",
     "as_padded_array",
     "decode_columns",
+    "scan_messages",
+    "Scan",
+    "len_spans",
+    "values_at",
     "decode_varint_stream",
-    "decode_varint_messages",
-    "walk_chains",
     "encode_varint",
     "encode_columns",
     "length_prefixed",
@@ -135,27 +138,24 @@ def _gather_le(arr: np.ndarray, pos: np.ndarray, nbytes: int, dtype) -> np.ndarr
     return view[pos]
 
 
-def _windows(arr: np.ndarray, width: int) -> np.ndarray:
-    """(len(arr) - width + 1, width) read-only view of every `width`-byte window."""
-    return np.lib.stride_tricks.as_strided(arr, (len(arr) - width + 1, width), (1, 1), writeable=False)
+_SHIFTS = np.arange(10, dtype=np.uint64) * np.uint64(7)
 
 
 def _varints_at(arr: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Decodes the varint at each position; returns (uint64 values, byte lengths, 11 if bad)."""
     first = arr[pos]
-    if not np.any(first >= 0x80):  # the common case: enums, bools, small ints and lengths
-        return first.astype(np.uint64), np.ones(len(pos), np.int64)
-    # Read only as wide a window as the longest varint needs (ids and lengths: 2-3 bytes).
-    for width in (2, 3, 5, 10):
-        window = _windows(arr, width)[pos]
-        last = window < 0x80
-        found = last.any(axis=1)
-        if width == 10 or found.all():
-            break
-    length = np.where(found, last.argmax(axis=1) + 1, 11)
-    keep = np.arange(width) < length[:, None]
-    shifts = (np.arange(width, dtype=np.uint64) * np.uint64(7))[None, :]
-    values = (((window.astype(np.uint64) & np.uint64(0x7F)) << shifts) * keep).sum(axis=1, dtype=np.uint64)
+    more = np.flatnonzero(first >= 0x80)
+    values = first.astype(np.uint64)
+    length = np.ones(len(pos), np.int64)
+    if len(more) == 0:  # the common case: enums, bools, small ints and lengths
+        return values, length
+    window = arr[pos[more, None] + np.arange(10)]  # the 10 bytes a varint may span
+    last = window < 0x80
+    found = last.any(axis=1)
+    size = np.where(found, last.argmax(axis=1) + 1, 11)
+    keep = np.arange(10) < size[:, None]
+    values[more] = (((window & 0x7F).astype(np.uint64) << _SHIFTS) * keep).sum(axis=1, dtype=np.uint64)
+    length[more] = size
     return values, length
 
 
@@ -291,137 +291,6 @@ def _decode_by_templates(arr, starts, ends, schema, columns) -> np.ndarray:
     return np.flatnonzero(~done)
 
 
-def _span_positions(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Every byte position in the spans [starts[i], ends[i]), span after span."""
-    lengths = ends - starts
-    first = np.zeros(len(starts), np.int64)
-    np.cumsum(lengths[:-1], out=first[1:])
-    return np.arange(int(lengths.sum())) + np.repeat(starts - first, lengths)
-
-
-def walk_chains(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, tags):
-    """Splits many runs of length-delimited fields into the items' payload spans.
-
-    Each run buf[starts[i]:ends[i]] is expected to be a sequence of `tag len payload` items with
-    one-byte tags from `tags` and lengths below 128 (ObjectState messages, lane states, a lane's
-    neighbour and boundary lists). Runs must be sorted and disjoint.
-
-    Every item position is found at once by pointer doubling: each byte holding an allowed tag is
-    a candidate item whose successor is `pos + 2 + len`; following successors from the run
-    starts, doubling the jump each round, marks exactly the items of every run in log2(items)
-    rounds (payload bytes that happen to equal a tag are never reached).
-
-    Args:
-      tags: one tag byte or a collection of them.
-
-    Returns:
-      (item_starts, item_ends, item_tags, counts, ok): item payload spans and tags in order,
-      items per run, and a bool mask of runs that followed the expected layout to their end
-      (items of the other runs are left out: decode those another way).
-    """
-    tags = [int(t) for t in np.atleast_1d(tags)]
-    starts = np.asarray(starts, np.int64)
-    ends = np.asarray(ends, np.int64)
-    n = len(starts)
-    nonempty = ends > starts
-    empty_result = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.uint8))
-    if not nonempty.any():
-        return (*empty_result, np.zeros(n, np.int64), np.ones(n, bool))
-    lo, hi = int(starts[nonempty].min()), int(ends[nonempty].max())
-    total = int((ends - starts)[nonempty].sum())
-    if 2 * total > hi - lo:  # runs fill their span (track states): scan it whole
-        positions = None
-        region = arr[lo:hi]
-    else:  # short runs scattered far apart (lane tails among polylines): visit only them
-        positions = _span_positions(starts[nonempty], ends[nonempty])
-        region = arr[positions]
-    is_tag = region == tags[0]
-    for tag in tags[1:]:  # comparisons beat a 256-entry lookup table by ~10x here
-        is_tag |= region == tag
-    cand = lo + np.flatnonzero(is_tag) if positions is None else positions[is_tag]
-    owner = np.searchsorted(starts, cand, side="right") - 1
-    inside = (owner >= 0) & (cand < ends[np.maximum(owner, 0)])
-    cand, owner = cand[inside], owner[inside]
-    length = arr[cand + 1].astype(np.int64)
-    succ = cand + 2 + length
-    run_end = ends[owner]
-    # Drop candidates whose successor is neither a tag nor the run's end: every real item
-    # passes, and almost every payload byte that merely equals a tag does not.
-    at_succ = arr[np.minimum(succ, len(arr) - 1)]
-    follows = succ == run_end
-    for tag in tags:
-        follows |= at_succ == tag
-    keep = (length < 0x80) & (succ <= run_end) & follows
-    cand, owner, length, succ, run_end = cand[keep], owner[keep], length[keep], succ[keep], run_end[keep]
-    fast = _consecutive_chains(arr, cand, owner, length, succ, starts, ends, nonempty)
-    if fast is not None:
-        return fast
-    # Likewise every real item but a run's first is some item's successor; drop candidates no
-    # candidate points at (twice: a false one may have pointed at another), and try again.
-    for _ in range(2):
-        pointed = np.zeros(hi - lo + 1, bool)
-        pointed[np.minimum(succ, hi) - lo] = True
-        pointed[starts[nonempty] - lo] = True
-        keep = pointed[cand - lo]
-        if keep.all():
-            break
-        cand, owner, length, succ, run_end = cand[keep], owner[keep], length[keep], succ[keep], run_end[keep]
-    fast = _consecutive_chains(arr, cand, owner, length, succ, starts, ends, nonempty)
-    if fast is not None:
-        return fast
-    terminal = (length >= 0x80) | (succ >= run_end)
-    succ_index = np.minimum(np.searchsorted(cand, succ), max(len(cand) - 1, 0))
-    linked = ~terminal & (cand[succ_index] == succ) if len(cand) else terminal
-    index = np.arange(len(cand))
-    jump = np.where(linked, succ_index, index)
-    first = np.minimum(np.searchsorted(cand, starts), max(len(cand) - 1, 0))
-    starts_ok = nonempty & (len(cand) > 0) & (cand[first] == starts) if len(cand) else np.zeros(n, bool)
-    member = np.zeros(len(cand), bool)
-    member[first[starts_ok]] = True
-    while True:
-        grown = member.copy()
-        grown[jump[member]] = True
-        if np.array_equal(grown, member):
-            break
-        member = grown
-        jump = jump[jump]
-    # A good run ends with exactly one reached item that stops the chain, and it stops at the end.
-    last = member & ~linked
-    clean_end = last & (length < 0x80) & (succ == run_end)
-    ok = ~nonempty | (
-        starts_ok
-        & (np.bincount(owner[last], minlength=n) == 1)
-        & (np.bincount(owner[clean_end], minlength=n) == 1)
-    )
-    keep = member & ok[owner]
-    item_start = cand[keep] + 2
-    counts = np.bincount(owner[keep], minlength=n)
-    return item_start, item_start + length[keep], arr[cand[keep]], counts, ok
-
-
-def _consecutive_chains(arr, cand, owner, length, succ, starts, ends, nonempty):
-    """walk_chains' common case without pointer doubling, or None when it does not apply.
-
-    After filtering, the candidates are usually exactly the items, each run's items
-    consecutive; that is checked (first item at the run start, each item's successor the next
-    item, the last one ending the run), and any doubt returns None.
-    """
-    n = len(starts)
-    counts = np.bincount(owner, minlength=n)
-    first = np.zeros(n, np.int64)
-    np.cumsum(counts[:-1], out=first[1:])
-    nonzero = counts > 0
-    if not np.array_equal(nonzero, nonempty) or not np.all(cand[first[nonzero]] == starts[nonzero]):
-        return None
-    same_run = owner[1:] == owner[:-1]
-    if not np.all(succ[:-1][same_run] == cand[1:][same_run]):
-        return None
-    if not np.all(succ[first[nonzero] + counts[nonzero] - 1] == ends[nonzero]):
-        return None
-    item_start = cand + 2
-    return item_start, item_start + length, arr[cand], counts, np.ones(n, bool)
-
-
 def decode_varint_stream(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
     """Decodes packed varint fields (each span a run of varints) in one pass.
 
@@ -455,39 +324,6 @@ def decode_varint_stream(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
     values = np.add.reduceat(contrib, first_pos) if len(first_pos) else contrib[:0]
     counts = np.bincount(span_of_byte[last_pos], minlength=len(starts))
     return values.view(np.int64), counts
-
-
-def decode_varint_messages(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, schema, trailing_tag=None):
-    """Decodes many messages whose leading fields are all varints, in one pass.
-
-    A message of varint fields is itself a run of varints (tag, value, tag, value, ...), so one
-    decode_varint_stream call reads them all; the tags are then checked against `schema`.
-
-    Args:
-      schema: (name, field_number, kind) of the varint fields, in order; kinds int32, int64, enum.
-      trailing_tag: a tag that may follow the schema's fields (a field the caller ignores; any
-        bytes after it are ignored too); otherwise the message must end after them.
-
-    Returns:
-      (columns, ok): as decode_columns; messages not ok need another decoder.
-    """
-    n = len(starts)
-    k = 2 * len(schema)
-    values, counts = decode_varint_stream(arr, starts, ends)
-    first = np.zeros(n, np.int64)
-    np.cumsum(counts[:-1], out=first[1:])
-    ok = counts >= k
-    if trailing_tag is None:
-        ok &= counts == k
-    index = np.minimum(first[:, None] + np.arange(k)[None, :], max(len(values) - 1, 0))
-    table = values[index] if len(values) else np.zeros((n, k), np.int64)
-    want = np.array([(number << 3) | VARINT for _, number, _ in schema], np.int64)
-    ok &= np.all(table[:, 0::2] == want[None, :], axis=1)
-    if trailing_tag is not None:
-        nxt = values[np.minimum(first + k, max(len(values) - 1, 0))] if len(values) else np.zeros(n, np.int64)
-        ok &= (counts == k) | (nxt == trailing_tag)
-    columns = {name: table[:, 2 * i + 1].astype(KINDS[kind][1]) for i, (name, _, kind) in enumerate(schema)}
-    return columns, ok
 
 
 def encode_varint(value: int) -> bytes:
@@ -611,6 +447,11 @@ def length_prefixed(data: np.ndarray, offsets: np.ndarray, tags) -> tuple[np.nda
 # instead crossed in one step, its items found beforehand by pointer doubling (_RunChains).
 
 _BIG = 1 << 40
+# When this few messages are left open, a numpy round costs more than reading their remaining
+# fields one by one in Python (a lane's tail of neighbours and lane lists, say).
+_PYTHON_TAIL = 32
+# Strides a round may take through one run (see _Walk._cross_runs).
+_STRIDES = 1
 
 
 def _field_size_table() -> np.ndarray:
@@ -631,134 +472,28 @@ def _field_size_table() -> np.ndarray:
 _FIELD_SIZE = _field_size_table()
 
 
+# By wire type: value bytes of fixed types, whether the size adds a varint's bytes (VARINT, LEN)
+# and a length (LEN); groups (3, 4) and 6, 7 are not valid here.
+_WT_FIXED = np.array([0, 8, 0, 0, 0, 4, 0, 0], np.int64)
+_WT_VARINT = np.array([1, 0, 1, 0, 0, 0, 0, 0], np.int64)
+_WT_LENGTH = np.array([0, 0, 1, 0, 0, 0, 0, 0], np.int64)
+_WT_BAD = np.array([0, 0, 0, 1, 1, 0, 1, 1], bool)
+
+
 def _field_sizes_general(arr: np.ndarray, pos: np.ndarray):
     """Field sizes at `pos` read in full; returns (size, one-byte tag or 0, bad)."""
     tag, tag_len = _varints_at(arr, pos)
     tag = tag.astype(np.int64)  # at most 5 bytes when valid: no overflow
-    wt = tag & 7
-    bad = (tag_len > 5) | ((tag >> 3) == 0) | ((wt != VARINT) & (wt != FIXED64) & (wt != LEN) & (wt != FIXED32))
-    size = np.where(wt == FIXED64, 8, 4) + tag_len
-    value = pos + tag_len
-    for wire_type in (VARINT, LEN):
-        rows = np.flatnonzero((wt == wire_type) & ~bad)
-        if len(rows):
-            length, nbytes = _varints_at(arr, value[rows])
-            if wire_type == VARINT:
-                size[rows] = tag_len[rows] + nbytes
-            else:
-                length = np.minimum(length, np.uint64(_BIG)).astype(np.int64)
-                size[rows] = tag_len[rows] + nbytes + length
-            bad[rows] |= nbytes > 10
-    one_byte = np.where(tag_len == 1, tag, 0)
-    return size, one_byte, bad
-
-
-class _RunChains:
-    """Every run of `tag` items inside the given spans, found at once.
-
-    Each byte equal to the tag is a candidate item with successor `pos + size`; candidates that
-    no candidate points at are dropped (every run item but a run's first is pointed at, and
-    almost no payload byte is), then pointer doubling gives each candidate the end of the chain
-    of consecutive items it starts. A payload byte that survives may still chain into a real
-    run: items are verified when a run is expanded (RunChains.expand).
-    """
-
-    def __init__(self, arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, tag: int):
-        nonempty = ends > starts
-        self.pos = np.zeros(0, np.int64)
-        if not nonempty.any():
-            return
-        lo, hi = int(starts[nonempty].min()), int(ends[nonempty].max())
-        total = int((ends - starts)[nonempty].sum())
-        if 2 * total > hi - lo:
-            cand = lo + np.flatnonzero(arr[lo:hi] == tag)
-        else:
-            positions = _span_positions(starts[nonempty], ends[nonempty])
-            cand = positions[arr[positions] == tag]
-        order = np.argsort(starts, kind="stable")
-        sorted_starts = starts[order]
-        owner = order[np.maximum(np.searchsorted(sorted_starts, cand, side="right") - 1, 0)]
-        length, nbytes = _varints_at(arr, cand + 1)
-        succ = cand + 1 + nbytes + np.minimum(length, np.uint64(_BIG)).astype(np.int64)
-        keep = (cand >= starts[owner]) & (nbytes <= 10) & (succ <= ends[owner])
-        cand, owner, succ = cand[keep], owner[keep], succ[keep]
-        pointed = np.zeros(hi - lo + 1, bool)
-        pointed[succ - lo] = True
-        keep = pointed[cand - lo]
-        self.pos, self.owner, self.succ = cand[keep], owner[keep], succ[keep]
-        m = len(self.pos)
-        if m == 0:
-            self.last = self.end = np.zeros(0, np.int64)
-            return
-        nxt = np.arange(1, m + 1)
-        nxt_c = np.minimum(nxt, m - 1)
-        hit = (nxt < m) & (self.pos[nxt_c] == self.succ) & (self.owner[nxt_c] == self.owner)
-        miss = np.flatnonzero(~hit)
-        j = np.minimum(np.searchsorted(self.pos, self.succ[miss]), m - 1)
-        far = (self.pos[j] == self.succ[miss]) & (self.owner[j] == self.owner[miss])
-        ptr = np.where(hit, nxt_c, np.arange(m))
-        ptr[miss[far]] = j[far]
-        while True:
-            jumped = ptr[ptr]
-            if np.array_equal(jumped, ptr):
-                break
-            ptr = jumped
-        self.last = ptr
-        self.end = self.succ[ptr]
-
-    def find(self, succ: np.ndarray, owner: np.ndarray):
-        """For items ending at `succ`: (index of the next item, or -1; end of the run)."""
-        m = len(self.pos)
-        if m == 0:
-            return np.full(len(succ), -1), succ.copy()
-        j = np.minimum(np.searchsorted(self.pos, succ), m - 1)
-        hit = (self.pos[j] == succ) & (self.owner[j] == owner)
-        return np.where(hit, j, -1), np.where(hit, self.end[j], succ)
-
-    def expand(self, first: np.ndarray):
-        """Candidate indices of the runs starting at candidates `first` (>= 0), run by run.
-
-        Returns:
-          (indices, counts): concatenated item indices and the number of items of each run.
-        """
-        if len(first) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        stop = np.searchsorted(self.pos, self.end[first])
-        counts = stop - first
-        ids = _ranges(first, counts)
-        run = np.repeat(np.arange(len(first)), counts)
-        keep = self.last[ids] == self.last[first[run]]
-        if not keep.all():
-            ids, run = ids[keep], run[keep]
-            counts = np.bincount(run, minlength=len(first))
-        # Verify each run is a chain: every item's successor is the next item.
-        same = run[1:] == run[:-1]
-        broken = same & (self.succ[ids[:-1]] != self.pos[ids[1:]])
-        if broken.any():
-            parts, new_counts = [], counts.copy()
-            bad_runs = set(run[1:][broken].tolist())
-            offsets = np.concatenate([[0], np.cumsum(counts)])
-            for r in range(len(first)):
-                if r not in bad_runs:
-                    parts.append(ids[offsets[r]:offsets[r + 1]])
-                    continue
-                chain, x = [], int(first[r])
-                while True:  # a payload byte that chained into the run: follow the real chain
-                    chain.append(x)
-                    if self.last[x] == x:
-                        break
-                    x = int(np.searchsorted(self.pos, self.succ[x]))
-                parts.append(np.array(chain, np.int64))
-                new_counts[r] = len(chain)
-            ids, counts = np.concatenate(parts), new_counts
-        return ids, counts
-
-
-def _ranges(first: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """Concatenation of arange(first[i], first[i] + counts[i])."""
-    offsets = np.zeros(len(first), np.int64)
-    np.cumsum(counts[:-1], out=offsets[1:])
-    return np.arange(int(counts.sum())) + np.repeat(first - offsets, counts)
+    wt = (tag & 7).astype(np.intp)
+    size = tag_len + _WT_FIXED[wt]
+    bad = _WT_BAD[wt] | (tag_len > 5) | ((tag >> 3) == 0)
+    var = np.flatnonzero(_WT_VARINT[wt])  # the varint value or length after the tag
+    if len(var):
+        length, nbytes = _varints_at(arr, pos[var] + tag_len[var])
+        length = np.minimum(length, np.uint64(_BIG)).astype(np.int64)
+        size[var] += nbytes + _WT_LENGTH[wt[var]] * length
+        bad[var] |= nbytes > 10
+    return size, np.where(tag_len == 1, tag, 0), bad
 
 
 class Scan:
@@ -792,83 +527,179 @@ def scan_messages(arr: np.ndarray, starts, ends, singular=(), listed=(), run_tag
     starts = np.asarray(starts, np.int64)
     ends = np.asarray(ends, np.int64)
     n = len(starts)
-    rows = np.zeros(256, np.intp)
-    for i, tag in enumerate(singular):
-        rows[tag] = i + 1
-    is_listed = np.zeros(256, bool)
-    is_listed[list(listed)] = True
-    slots = np.full((len(singular) + 1) * n, -1, np.int64)
-    chains = _RunChains(arr, starts, ends, run_tag) if run_tag is not None else None
-    u16 = np.ndarray((len(arr) - 1,), "<u2", arr, 0, (1,))
-    bad = np.zeros(n, bool)
+    walk = _Walk(arr, n, singular, listed, run_tag)
     idx = np.flatnonzero(ends > starts)
     cur, end = starts[idx], ends[idx]
-    found, segments = [], []
     k = 0
     while len(idx):
-        key = u16[cur].astype(np.intp)
-        size = _FIELD_SIZE[key]
-        tag = key & 0xFF
+        # Most fields' size is told by their first two bytes (one-byte tags, one-byte varints
+        # and lengths); the others are read in full.
+        size = _FIELD_SIZE[walk.u16[cur].astype(np.intp)]
+        tag = arr[cur].astype(np.intp)
         slow = np.flatnonzero(size >= _BIG)
         if len(slow):
             size[slow], tag[slow], wrong = _field_sizes_general(arr, cur[slow])
-            bad[idx[slow[wrong]]] = True
-            size[slow[wrong]] = _BIG
-        slots[rows[tag] * n + idx] = cur
-        if listed:
-            pick = np.flatnonzero(is_listed[tag])
-            if len(pick):
-                found.append((idx[pick], np.full(len(pick), k), cur[pick], tag[pick]))
-        if chains is not None:
-            pick = np.flatnonzero(tag == run_tag)
-            if len(pick):
-                succ = cur[pick] + size[pick]
-                first, run_end = chains.find(succ, idx[pick])
-                size[pick] = run_end - cur[pick]
-                segments.append((idx[pick], np.full(len(pick), k), cur[pick], succ, first))
-        nxt = cur + size
-        over = nxt > end
-        if over.any():
-            bad[idx[over]] = True
-        live = nxt < end
-        idx, cur, end = idx[live], nxt[live], end[live]
+            if wrong.any():
+                walk.bad[idx[slow[wrong]]] = True
+                size[slow[wrong]] = _BIG
+        idx, cur, end = walk.step(idx, cur, end, size, tag, k)
         k += 1
-    last = slots.reshape(len(singular) + 1, n)[1:]
-    lists = {}
-    if listed:
-        parts = [np.concatenate(c) for c in zip(*found)] if found else [np.zeros(0, np.int64)] * 4
-        order = np.lexsort((parts[1], parts[0]))
-        owner, pos, tags = parts[0][order], parts[2][order], parts[3][order]
-        for tag in listed:
-            pick = tags == tag
-            lists[tag] = (owner[pick], pos[pick])
-    run = None
-    if chains is not None:
-        run = _expand_segments(chains, segments)
-    return Scan(last, lists, run, ~bad)
+        if 0 < len(idx) <= _PYTHON_TAIL:
+            walk.finish_in_python(idx, cur, end, k)
+            break
+    return walk.result()
 
 
-def _expand_segments(chains: _RunChains, segments):
+class _Walk:
+    """The state of one scan_messages call; `step` reads one field of every open message."""
+
+    def __init__(self, arr, n, singular, listed, run_tag):
+        self.arr, self.n = arr, n
+        self.singular, self.listed, self.run_tag = tuple(singular), tuple(listed), run_tag
+        self.rows = np.zeros(256, np.intp)
+        for i, tag in enumerate(self.singular):
+            self.rows[tag] = (i + 1) * n
+        self.is_listed = np.zeros(256, bool)
+        self.is_listed[list(self.listed)] = True
+        self.slots = np.full((len(self.singular) + 1) * n, -1, np.int64)
+        self.u16 = np.ndarray((len(arr) - 1,), "<u2", arr, 0, (1,))
+        self.bad = np.zeros(n, bool)
+        self.found, self.segments = [], []
+
+    def step(self, idx, cur, end, size, tag, k):
+        self.slots[self.rows[tag] + idx] = cur
+        if self.listed:
+            pick = np.flatnonzero(self.is_listed[tag])
+            if len(pick):
+                self.found.append((idx[pick], np.full(len(pick), k * _STRIDES), cur[pick], tag[pick]))
+        if self.run_tag is not None:
+            pick = np.flatnonzero(tag == self.run_tag)
+            if len(pick):
+                size[pick] = self._cross_runs(idx[pick], cur[pick], end[pick], size[pick], k)
+        nxt = cur + size
+        live = nxt < end
+        if not live.all():
+            over = nxt > end
+            if over.any():
+                self.bad[idx[over]] = True
+            return idx[live], nxt[live], end[live]
+        return idx, nxt, end
+
+    def _cross_runs(self, owner, head, end, size, k):
+        """Crosses the runs of items starting at each `head`; returns the bytes crossed.
+
+        Items of one run are mostly the same size (a polyline's points, a track's valid
+        states): the items that follow at that stride are checked (tag and length byte; each
+        check fixes where the next item starts) and taken all at once. Where a run goes on at
+        another size, the same is repeated from there, up to _STRIDES times per round.
+        """
+        arr, tag = self.arr, self.run_tag
+        crossed = np.zeros(len(head), np.int64)
+        active = np.arange(len(head))
+        for inner in range(_STRIDES):
+            e = end[active]
+            count, stride = self._equal_items(head, e, size)
+            self.segments.append((owner[active], np.full(len(active), k * _STRIDES + inner), head,
+                                  np.maximum(stride, size), count))
+            step = np.where(count > 1, count * stride, size)
+            crossed[active] += step
+            nxt = head + step
+            more = np.flatnonzero((nxt < e) & (arr[nxt] == tag))
+            if len(more) == 0:
+                break
+            next_size = _FIELD_SIZE[self.u16[nxt[more]].astype(np.intp)]
+            fast = next_size < _BIG
+            active, head, size = active[more[fast]], nxt[more[fast]], next_size[fast]
+            if len(active) == 0:
+                break
+        return crossed
+
+    def _equal_items(self, head, end, size):
+        """(items, stride) of the run of `size`-byte items at each head (1 and 0: no stride)."""
+        arr = self.arr
+        length = size - 2
+        stride = np.where((size < _BIG) & (length < 0x80) & (arr[head + 1] == length), size, 0)
+        most = np.where(stride > 0, (end - head) // np.maximum(stride, 1), 1)
+        count = np.ones(len(head), np.int64)
+        probe = np.flatnonzero(most > 1)
+        while len(probe):  # check items [count, 2 * count + 8) of the runs still going
+            lo = count[probe]
+            hi = np.minimum(2 * lo + 8, most[probe])
+            which = np.repeat(np.arange(len(probe)), hi - lo)
+            j = _ranges(lo, hi - lo)
+            at = head[probe][which] + j * stride[probe][which]
+            good = (arr[at] == self.run_tag) & (arr[at + 1] == length[probe][which])
+            count[probe] = hi
+            bad = np.flatnonzero(~good)
+            stopped = np.zeros(len(probe), bool)
+            if len(bad):  # the first failed check ends the run
+                rows, first_bad = np.unique(which[bad], return_index=True)
+                count[probe[rows]] = j[bad[first_bad]]
+                stopped[rows] = True
+            probe = probe[~stopped & (hi < most[probe])]
+        return count, stride
+
+    def finish_in_python(self, idx, cur, end, k) -> None:
+        """Reads the remaining fields of the messages `idx` one at a time (same bookkeeping)."""
+        buf = memoryview(self.arr)
+        rows, listed, run_tag = self.rows, self.is_listed, self.run_tag
+        found, segments = [], []
+        for i, pos, stop in zip(idx.tolist(), cur.tolist(), end.tolist()):
+            step = k * _STRIDES
+            try:
+                while pos < stop:
+                    start = pos
+                    _, _, _, _, pos = next_field(buf, pos, stop)
+                    tag = buf[start] if buf[start] < 0x80 else 0
+                    self.slots[rows[tag] + i] = start
+                    if listed[tag]:
+                        found.append((i, step, start, tag))
+                    if tag == run_tag:
+                        size, count = pos - start, 1
+                        if size - 2 < 0x80 and buf[start + 1] == size - 2:
+                            while pos + size <= stop and buf[pos] == tag and buf[pos + 1] == size - 2:
+                                pos += size
+                                count += 1
+                        segments.append((i, step, start, size, count))
+                    step += 1
+            except WireError:
+                self.bad[i] = True
+        if found:
+            self.found.append(tuple(np.array(c, np.int64) for c in zip(*found)))
+        if segments:
+            self.segments.append(tuple(np.array(c, np.int64) for c in zip(*segments)))
+
+    def result(self) -> "Scan":
+        last = self.slots.reshape(len(self.singular) + 1, self.n)[1:]
+        lists = {}
+        if self.listed:
+            parts = [np.concatenate(c) for c in zip(*self.found)] if self.found else [np.zeros(0, np.int64)] * 4
+            order = np.lexsort((parts[1], parts[0]))
+            owner, pos, tags = parts[0][order], parts[2][order], parts[3][order]
+            for tag in self.listed:
+                pick = tags == tag
+                lists[tag] = (owner[pick], pos[pick])
+        run = _expand_segments(self.segments) if self.run_tag is not None else None
+        return Scan(last, lists, run, ~self.bad)
+
+
+def _expand_segments(segments):
     """(owner, pos) of every run item, in message order, from the runs the lockstep crossed."""
     if not segments:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    owner, k, head, _, first = (np.concatenate(c) for c in zip(*segments))
+    owner, k, head, stride, count = (np.concatenate(c) for c in zip(*segments))
     order = np.lexsort((k, owner))
-    owner, head, first = owner[order], head[order], first[order]
-    has_rest = first >= 0
-    ids, counts = chains.expand(first[has_rest])
-    rest = np.zeros(len(owner), np.int64)
-    rest[has_rest] = counts
-    # Segment s contributes its head, then its rest items.
-    sizes = 1 + rest
-    offsets = np.zeros(len(owner), np.int64)
-    np.cumsum(sizes[:-1], out=offsets[1:])
-    pos = np.zeros(int(sizes.sum()), np.int64)
-    pos[offsets] = head
-    is_rest = np.ones(len(pos), bool)
-    is_rest[offsets] = False
-    pos[is_rest] = chains.pos[ids]
-    return np.repeat(owner, sizes), pos
+    owner, head, stride, count = owner[order], head[order], stride[order], count[order]
+    j = _ranges(np.zeros(len(count), np.int64), count)
+    segment = np.repeat(np.arange(len(count)), count)
+    return owner[segment], head[segment] + j * stride[segment]
+
+
+def _ranges(first: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(first[i], first[i] + counts[i])."""
+    offsets = np.zeros(len(first), np.int64)
+    np.cumsum(counts[:-1], out=offsets[1:])
+    return np.arange(int(counts.sum())) + np.repeat(first - offsets, counts)
 
 
 def len_spans(arr: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
