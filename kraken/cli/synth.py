@@ -4,13 +4,19 @@ Examples:
   kraken synth --out data/synth --files 2 --scenes-per-file 8 --seed 0
   kraken synth --out data/synth-test --files 4 --scenes-per-file 100 --seed 1 --split testing --workers 2
   python -m kraken synth --out data/synth-gz --files 1 --scenes-per-file 10 --seed 0 --compression gzip
+  kraken synth --out data/synth-desc --files 1 --scenes-per-file 10 --seed 0 --layout descending
   kraken synth --out data/synth-tfex --files 2 --scenes-per-file 8 --seed 0 --format tf_example
 
 --format tf_example writes the same scenes as WOMD's tf_example/ records, converted by Waymo's
 rules (kraken/synth/tf_example.py): same seed, same scenes, other format.
 
 Files are named like WOMD's (`training.tfrecord-00000-of-00002`); with --compression gzip the
-names stay the same and readers detect GZIP from the file's magic bytes.
+names stay the same and readers detect GZIP from the file's magic bytes. --layout writes the
+same scenes in another valid byte layout: ascending (field-number order, as protobuf
+serializers write), descending (every message's fields in reverse order, the oneof member of
+a map feature before its id, an empty top-level field the proto does not define) or shuffled
+(a seeded random field order in every message, repeated scalars unpacked or split into
+several packed runs, a few decoy values and unknown fields).
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--compression", choices=("none", "gzip"), default="none")
     parser.add_argument("--format", choices=("scenario", "tf_example"), default="scenario",
                         help="record format (default scenario)")
+    parser.add_argument("--layout", choices=("ascending", "descending", "shuffled"), default="ascending",
+                        help="byte layout of the records (the values are the same in each)")
     parser.set_defaults(run=run)
     return parser
 
@@ -55,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         compression=None if args.compression == "none" else "GZIP",
         record_format=args.format,
+        layout=args.layout,
     )
     seconds = time.perf_counter() - start
     scenes = sum(r.scenes for r in results)

@@ -182,10 +182,12 @@ _REPEATED_MESSAGES = {
     "Line": {2},
     "Polygon": {1},
 }
-# Field numbers no WOMD message defines, for the unknown fields of the shuffled layout: one-,
-# two- and five-byte tags.
+# Shares of the shuffled layout's messages given a decoy or an unknown field: sprinkled, not in
+# every message (docs/BENCHMARKS.md, issue 13, measures the cost when many leaf messages have them).
 _DECOY_RATE = 0.01
 _UNKNOWN_RATE = 0.01
+# Field numbers no WOMD message defines, for the unknown fields of the shuffled layout: one-,
+# two- and five-byte tags.
 _UNKNOWN_NUMBERS = (15, 16, 300, 70000, (1 << 29) - 1)
 
 
@@ -297,7 +299,8 @@ def relayout_scenario(data: bytes, layout: str, seed: int = 0) -> bytes:
       shuffled    each message's fields in a seeded random interleaving (a repeated field's items
                   keep their order); repeated scalars unpacked, or packed in several runs mixed with
                   unpacked elements; an earlier decoy value before some singular scalars (the last
-                  one wins); unknown fields of every wire type and tag size sprinkled in.
+                  one wins) and unknown fields of every wire type and tag size, each in about 1 %
+                  of the messages, one unknown field at the top level.
 
     Args:
       data: a serialized Scenario.
@@ -313,4 +316,6 @@ def relayout_scenario(data: bytes, layout: str, seed: int = 0) -> bytes:
     out = _relayout_message(data, 0, len(data), "Scenario", layout, rng)
     if layout == "descending":
         out = _field_bytes(14, _LEN, b"") + out
+    elif layout == "shuffled":
+        out = _unknown_field(rng) + out  # at least one the public proto does not define
     return out

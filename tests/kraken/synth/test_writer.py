@@ -14,6 +14,7 @@ from kraken.synth.writer import file_name, scenario_records, write_files
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.encode import scenario_bytes_from_scene
 from kraken.womd.tfrecord import read_records
+from tests.helpers import assert_scenes_equal
 
 
 def _file_bytes(directory):
@@ -119,3 +120,36 @@ def test_same_bytes_under_the_other_numpy(split):
     assert result.returncode == 0, result.stderr
     mine = hashlib.sha256(b"".join(scenario_records(3, split, 0, 3))).hexdigest()
     assert result.stdout.strip() == mine, f"bytes differ between numpy {np.__version__} and {other}"
+
+
+@pytest.mark.parametrize("layout", ["descending", "shuffled"])
+def test_synth_layouts_hold_the_same_scenes_in_other_bytes(tmp_path, layout):
+    assert main(["synth", "--out", str(tmp_path / "asc"), "--files", "1", "--scenes-per-file", "1",
+                 "--seed", "4", "--workers", "1"]) == 0
+    assert main(["synth", "--out", str(tmp_path / layout), "--files", "1", "--scenes-per-file", "1",
+                 "--seed", "4", "--workers", "1", "--layout", layout]) == 0
+    name = file_name("training", 0, 1)
+    (asc,) = [r.data for r in read_records(str(tmp_path / "asc" / name))]
+    (other,) = [r.data for r in read_records(str(tmp_path / layout / name))]
+    assert other != asc
+    stats = {}
+    decoded = scene_from_scenario_bytes(other, stats=stats)
+    assert stats["slow_messages"] == 0
+    assert_scenes_equal(decoded, generate_scene(4, "training", 0, 0))
+    again = tmp_path / "again"
+    write_files(str(again), num_files=1, scenes_per_file=1, seed=4, workers=1, layout=layout)
+    assert (again / name).read_bytes() == (tmp_path / layout / name).read_bytes()
+    with pytest.raises(ValueError, match="layout"):
+        write_files(str(tmp_path / "bad"), num_files=1, scenes_per_file=1, seed=4, layout="random")
+
+
+@pytest.mark.etl
+def test_official_scenario_proto_parses_every_layout(tmp_path):
+    scenario_pb2 = pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
+    protos = []
+    for layout in ("ascending", "descending", "shuffled"):
+        (result,) = write_files(str(tmp_path / layout), num_files=1, scenes_per_file=1, seed=2, workers=1, layout=layout)
+        proto = scenario_pb2.Scenario.FromString(next(read_records(result.path)).data)
+        proto.DiscardUnknownFields()
+        protos.append(proto)
+    assert protos[0] == protos[1] == protos[2]

@@ -10,7 +10,7 @@ import pytest
 from kraken.errors import RecordError
 from kraken.scene import MapFeatureKind, ObjectType
 from kraken.womd.decode import scene_from_scenario_bytes
-from kraken.womd.encode import scenario_bytes_from_scene
+from kraken.womd.encode import LAYOUTS, relayout_scenario, scenario_bytes_from_scene
 from kraken.womd.tfrecord import read_records
 from kraken.womd.wire import encode_varint
 from tests.helpers import assert_scene_matches_proto, assert_scenes_equal, make_scene, replace
@@ -70,7 +70,7 @@ def test_real_fixture_round_trips_through_our_encoder(real_record):
 
 
 @pytest.mark.etl
-def test_unusual_but_valid_layouts_take_the_general_path(real_record):
+def test_unusual_but_valid_layouts_decode_on_the_fast_path(real_record):
     """Field orders, packings and partial points the official writer never makes still decode."""
     from waymo_open_dataset.protos import scenario_pb2
 
@@ -98,8 +98,107 @@ def test_unusual_but_valid_layouts_take_the_general_path(real_record):
     data = data[len(stamps):] + b"\x0a" + encode_varint(len(packed)) + packed
     official = scenario_pb2.Scenario.FromString(data)
     assert official.tracks[0].id == 4242
-    scene = scene_from_scenario_bytes(data)
+    stats = {}
+    scene = scene_from_scenario_bytes(data, stats=stats)
     assert_scene_matches_proto(scene, official)
+    assert stats == {"slow_messages": 0}
+
+
+def _decode(data: bytes):
+    stats = {}
+    scene = scene_from_scenario_bytes(data, stats=stats)
+    assert stats["slow_messages"] == 0, "a valid encoding took the pure-Python path"
+    return scene
+
+
+@pytest.mark.etl
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_real_fixture_in_every_layout_decodes_like_the_official_parser(real_record, layout):
+    from waymo_open_dataset.protos import scenario_pb2
+
+    reference = scene_from_scenario_bytes(real_record)
+    for seed in (0, 1) if layout == "shuffled" else (0,):
+        data = relayout_scenario(real_record, layout, seed)
+        assert (data == real_record) == (layout == "ascending")
+        official = scenario_pb2.Scenario.FromString(data)
+        scene = _decode(data)
+        assert_scene_matches_proto(scene, official)
+        assert_scenes_equal(scene, reference)
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("seed", range(6))
+def test_every_layout_of_a_scene_decodes_to_the_identical_scene(layout, seed):
+    """Property: any valid byte layout of the same values gives the same Scene (small scenes,
+    many seeds; realistic generated scenes for a few)."""
+    from kraken.synth import generate_scene
+
+    scene = generate_scene(seed, "training", 0, 0) if seed < 2 else make_scene(91 if seed % 2 else 11)
+    data = relayout_scenario(scenario_bytes_from_scene(scene), layout, seed)
+    assert_scenes_equal(_decode(data), scene)
+
+
+@pytest.mark.etl
+@pytest.mark.parametrize("seed", range(3))
+def test_shuffled_synthetic_scenes_match_the_official_parse(seed):
+    from waymo_open_dataset.protos import scenario_pb2
+
+    scene = make_scene()
+    data = relayout_scenario(scenario_bytes_from_scene(scene), "shuffled", seed)
+    assert_scene_matches_proto(_decode(data), scenario_pb2.Scenario.FromString(data))
+
+
+def _len_field(number: int, payload: bytes) -> bytes:
+    return encode_varint((number << 3) | 2) + encode_varint(len(payload)) + payload
+
+
+def _lane_feature(feature_id: int, lane_fields: bytes) -> bytes:
+    return _len_field(8, _len_field(3, lane_fields) + b"\x08" + encode_varint(feature_id))
+
+
+@pytest.mark.etl
+def test_edge_case_encodings_decode_like_the_official_parser():
+    """Split and mixed packed runs, a field given twice, a known field with the wrong wire type
+    (an unknown field to the parser), empty messages, an unknown top-level field."""
+    from waymo_open_dataset.protos import scenario_pb2
+
+    base = scenario_bytes_from_scene(make_scene())
+    point = _len_field(8, b"\x09" + struct.pack("<d", 1.5) + b"\x11" + struct.pack("<d", -2.0))  # no z
+    lane = (
+        b"\x10\x07\x10\x01"  # type 7, then 1: the last wins
+        + _len_field(9, encode_varint(300) + encode_varint(5))  # entry lanes packed in two runs,
+        + b"\x48" + encode_varint(2**40)  # one unpacked between them,
+        + _len_field(9, encode_varint(7))
+        + _len_field(10, b"")  # an empty packed run
+        + point + _len_field(8, b"") + point  # an empty MapPoint between two others
+        + b"\x19" + struct.pack("<d", 3.0)  # field 3 (interpolating, a varint) as fixed64: unknown
+        + _len_field(11, b"")  # an empty neighbour
+        + _len_field(40000, b"anything")  # unknown, 3-byte tag
+    )
+    data = _len_field(2047, b"") + base + _lane_feature(99999, lane)
+    official = scenario_pb2.Scenario.FromString(data)
+    assert list(official.map_features[-1].lane.entry_lanes) == [300, 5, 2**40, 7]
+    scene = _decode(data)
+    assert_scene_matches_proto(scene, official)
+    assert scene.roadgraph.type[-1] == 1 and scene.roadgraph.entry_lanes.row(scene.roadgraph.num_features - 1).tolist() == [300, 5, 2**40, 7]
+
+
+def test_malformed_messages_take_the_python_path_and_are_counted():
+    data = scenario_bytes_from_scene(make_scene()) + _lane_feature(5, b"\x10\x01\x0f\x00")  # wire type 7
+    stats = {}
+    err = _raises_with(data, stats)
+    assert err.kind == "not_a_scenario" and err.field == "map_features" and "wire type 7" in str(err)
+    assert stats["slow_messages"] >= 1
+    stats = {}
+    scene_from_scenario_bytes(scenario_bytes_from_scene(make_scene()), stats=stats)
+    assert stats == {"slow_messages": 0}
+
+
+def _raises_with(data: bytes, stats: dict) -> RecordError:
+    with pytest.raises(RecordError) as info:
+        scene_from_scenario_bytes(data, path="bad.tfrecord", record=3, stats=stats)
+    assert "bad.tfrecord" in str(info.value) and "record 3" in str(info.value)
+    return info.value
 
 
 def _reencoded(scene, **changes) -> bytes:
