@@ -56,6 +56,9 @@ class BuildShardFn(beam.DoFn):
         self._skipped = counter("shards_skipped")
         self._bytes_written = counter("bytes_written")
         self._agents = Metrics.distribution(METRICS_NAMESPACE, "agents_per_scene")
+        # Records the decoder read on its pure-Python path: malformed ones, or a valid layout
+        # the vectorised path missed (a slow input shows here).
+        self._slow = counter("records_decoded_slowly")
 
     def setup(self):
         from pipelines.worker import prepare_process
@@ -86,14 +89,19 @@ class BuildShardFn(beam.DoFn):
             for rec in read_part(part, errors):
                 self._records.inc()
                 self._bytes_read.inc(len(rec.data))
+                decode_stats: dict = {}
                 try:
-                    sample = featurize_record(rec, self._config, self._split, file_format, auto)
+                    sample = featurize_record(rec, self._config, self._split, file_format, auto, decode_stats)
                 except RecordError as err:
+                    if decode_stats.get("slow_messages"):
+                        self._slow.inc()
                     self._failed.inc()
                     Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
                     yield decode_dead_letter(err, rec)
                     continue
                 self._ok.inc()
+                if decode_stats["slow_messages"]:
+                    self._slow.inc()
                 self._agents.update(sum(sample.stats["agents_by_type"].values()))
                 yield sample
             for err in errors:

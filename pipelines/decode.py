@@ -36,12 +36,14 @@ class EncodedSample:
 
 
 def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str = "scenario",
-                     auto: bool = False) -> EncodedSample:
+                     auto: bool = False, decode_stats: dict | None = None) -> EncodedSample:
     """Decodes, featurizes and encodes one record.
 
     Args:
       input_format: "scenario" or "tf_example", the format of the record's file.
       auto: that format was detected from the file's first record (kraken.womd.records).
+      decode_stats: optional dict the decoder fills, also when it fails ("slow_messages": the
+        messages it decoded on its pure-Python path, 0 for any well-formed record).
 
     Raises:
       RecordError: the record is not a usable scene (naming file, record and field).
@@ -50,11 +52,15 @@ def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str 
     from kraken.format import encode_members
     from kraken.womd.records import absent_channels, scene_from_record
 
-    scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto)
+    decode_stats = {} if decode_stats is None else decode_stats
+    scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto,
+                              stats=decode_stats)
     sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split,
                                input_format=input_format, absent_channels=absent_channels(input_format))
     members = encode_members(sample)
-    return EncodedSample(sample.scenario_id, rec.file_index, rec.record, members, sample_stats(sample, members), sample)
+    stats = sample_stats(sample, members)
+    stats["slow_decodes"] = int(decode_stats["slow_messages"] > 0)
+    return EncodedSample(sample.scenario_id, rec.file_index, rec.record, members, stats, sample)
 
 
 def decode_dead_letter(err: RecordError, rec: ScenarioRecord) -> dict:

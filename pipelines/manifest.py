@@ -172,6 +172,7 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
             "scenes_out": scenes,
             "errors": len(dead),
             "errors_by_kind": dict(sorted(kinds.items())),
+            "slow_decodes": stats.get("slow_decodes", 0),
             "shards": len(shards),
             "bytes_by_format": dict(sorted(bytes_by_format.items())),
             "bytes_per_scene": {k: (v / scenes if scenes else 0.0) for k, v in sorted(bytes_by_format.items())},

@@ -154,6 +154,8 @@ def summary_text(manifest: dict, output: str, seconds: float, skipped: int) -> s
     lines = [
         f"preprocess: done in {seconds:.1f} s",
         f"  scenes in {t['records_in']}, out {t['scenes_out']}, errors {t['errors']} ({errors})",
+        f"  decode: {t.get('slow_decodes', 0)} of {t['scenes_out']} scenes took the slow pure-Python path"
+        f" (0 for well-formed input)",
         f"  shards {t['shards']} ({skipped} skipped as already complete), bytes per scene: {per_scene or '-'}",
         f"  {rate:.1f} records/s end to end (this run)",
         f"  outputs: {output}/manifest.json, stats.json, dead_letter.jsonl, shards/",

@@ -16,6 +16,7 @@ Accumulator:
     absent_channels         {raster channel: scenes whose input format cannot fill it}; those
                             scenes add nothing to that channel's sums (meta.absent_channels)
     input_formats           {"scenario" / "tf_example": scenes}
+    slow_decodes            scenes the decoder read on its pure-Python path (0 for valid input)
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def empty_stats() -> dict:
         "errors_by_kind": {},
         "absent_channels": {},
         "input_formats": {},
+        "slow_decodes": 0,
     }
 
 
@@ -55,6 +57,8 @@ def merge_stats(into: dict, other: dict) -> dict:
     """Adds `other` into `into` (exactly: integers only) and returns `into`."""
     into["scenes"] += other["scenes"]
     into["raster_pixels"] += other["raster_pixels"]
+    # .get: summaries written before the count existed (a resumed run) lack it.
+    into["slow_decodes"] = into.get("slow_decodes", 0) + other.get("slow_decodes", 0)
     for name in ("agents_by_type", "predict_by_type", "bytes", "errors_by_kind"):
         _add_counts(into[name], other[name])
     for name in ("absent_channels", "input_formats"):  # absent from summaries of older runs
@@ -125,6 +129,7 @@ def finalize_stats(acc: dict) -> dict:
         "agents_by_type": dict(sorted(acc["agents_by_type"].items())),
         "tracks_to_predict_by_type": dict(sorted(acc["predict_by_type"].items())),
         "errors_by_kind": dict(sorted(acc["errors_by_kind"].items())),
+        "slow_decodes": acc.get("slow_decodes", 0),
         "member_bytes": dict(sorted(acc["bytes"].items())),
         "member_bytes_per_scene": per_scene,
         "raster_pixels_per_channel": acc["raster_pixels"],

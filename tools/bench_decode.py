@@ -1,15 +1,24 @@
-"""Benchmark: Scenario bytes -> Scene, ours against the official parser and a naive loop.
+"""Benchmark: Scenario bytes -> Scene, ours against the official parser and a naive loop, per byte layout.
 
 Usage (ETL environment, it needs the official protos for the baselines):
   .venv-etl/bin/python tools/bench_decode.py ../shared/womd/motion_data_one_scenario.tfrecord
   .venv-etl/bin/python tools/bench_decode.py data/sample/training.tfrecord-00000-of-00002 --records 8
+  .venv-etl/bin/python tools/bench_decode.py ../shared/womd/motion_data_one_scenario.tfrecord --pipeline 400
 
-For each record it times, single-threaded, median over --repeat runs:
-  parse  official `scenario_pb2.Scenario.FromString` (upb), the floor every method pays or beats
-  naive  parse, then a plain per-field Python loop filling the same Scene arrays
+Each record is timed in every layout of kraken.womd.encode.relayout_scenario (ascending: as
+protobuf serializers write, the fixture's own; descending; shuffled), single-threaded, the
+methods and layouts interleaved call by call (a loaded machine slows all alike), median CPU
+time of --repeat rounds:
+  parse  official `scenario_pb2.Scenario.FromString` (upb) of the same bytes, the floor every
+         method pays or beats
+  naive  parse, then a plain per-field Python loop filling the same Scene arrays (ascending only)
   ours   kraken.womd.decode.scene_from_scenario_bytes (no protobuf runtime at all)
-and prints the figures, `ours - parse` (the issue's budget: at most 4 ms on the real record)
-and the naive/ours ratio.
+and prints `ours - parse` (issue 13's budget: at most 4 ms on the real record, in any layout)
+and ours / ours-ascending (at most 1.3x).
+
+--pipeline N also writes N synthetic scenes in each layout (kraken synth --layout) and runs the
+whole preprocessing pipeline on each (2 workers), layouts interleaved, twice: scenes/s end to end
+and the ratio to ascending (target: within 10 %).
 """
 
 from __future__ import annotations
@@ -18,7 +27,6 @@ import argparse
 
 import numpy as np
 
-from timing import median_ms
 from kraken.scene import MapFeatureKind, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.tfrecord import read_records
@@ -95,26 +103,103 @@ def scene_from_proto_naive(p) -> Scene:
     )
 
 
+def interleaved_ms(fns: dict, repeat: int) -> dict:
+    """Median CPU milliseconds of each function (this process's CPU time: steadier than wall time
+    on a shared machine), calling them in turn each round, after one warm-up call."""
+    import statistics
+    import time
+
+    for fn in fns.values():
+        fn()
+    times = {name: [] for name in fns}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            start = time.process_time()
+            fn()
+            times[name].append(time.process_time() - start)
+    return {name: statistics.median(t) * 1e3 for name, t in times.items()}
+
+
+def bench_records(files, records: int, repeat: int) -> None:
+    from waymo_open_dataset.protos import scenario_pb2
+
+    from kraken.womd.encode import LAYOUTS, relayout_scenario
+
+    print(f"{'record':<36} {'layout':<11} {'bytes':>9} {'parse ms':>9} {'naive ms':>9} {'ours ms':>8} "
+          f"{'ours-parse':>10} {'ours/asc':>8} {'slow':>5}")
+    for path in files:
+        for record in read_records(path):
+            if record.index >= records:
+                break
+            layouts = {layout: relayout_scenario(record.data, layout, seed=record.index) for layout in LAYOUTS}
+            fns = {}
+            for layout, data in layouts.items():
+                fns[("parse", layout)] = lambda data=data: scenario_pb2.Scenario.FromString(data)
+                fns[("ours", layout)] = lambda data=data: scene_from_scenario_bytes(data)
+            ms = interleaved_ms(fns, repeat)
+            ascending = layouts["ascending"]
+            naive = interleaved_ms({"naive": lambda: scene_from_proto_naive(scenario_pb2.Scenario.FromString(ascending))},
+                                   max(5, repeat // 5))["naive"]
+            name = f"{path.rsplit('/', 1)[-1]}#{record.index}"
+            for layout, data in layouts.items():
+                stats = {}
+                scene_from_scenario_bytes(data, stats=stats)
+                parse, ours = ms[("parse", layout)], ms[("ours", layout)]
+                naive_text = f"{naive:>9.2f}" if layout == "ascending" else f"{'':>9}"
+                print(f"{name:<36} {layout:<11} {len(data):>9} {parse:>9.2f} {naive_text} {ours:>8.2f} "
+                      f"{ours - parse:>10.2f} {ours / ms[('ours', 'ascending')]:>8.2f} {stats['slow_messages']:>5}")
+
+
+def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
+    """Whole-pipeline scenes/s on the same synthetic scenes in each layout."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from bench_pipeline import REPO, run_pipeline
+    from kraken.womd.encode import LAYOUTS
+
+    inputs = {}
+    files = max(1, scenes // 100)
+    for layout in LAYOUTS:
+        out = REPO / "data" / "bench" / f"layout-{layout}-{scenes}"
+        if len(list(out.glob("*.tfrecord-*"))) != files:
+            subprocess.run([sys.executable, "-m", "kraken", "synth", "--out", str(out), "--files", str(files),
+                            "--scenes-per-file", str(scenes // files), "--seed", "0", "--layout", layout],
+                           check=True, cwd=REPO)
+        inputs[layout] = out
+    load_before = os.getloadavg()[0]
+    rates = {layout: [] for layout in LAYOUTS}
+    for _ in range(rounds):
+        for layout in LAYOUTS:
+            r = run_pipeline(inputs[layout], workers, 128)
+            rates[layout].append(r["scenes"] / r["seconds"])
+            print(f"  {layout}: {r['scenes']} scenes in {r['seconds']:.1f} s", file=sys.stderr, flush=True)
+    print(f"\nPipeline end to end, {scenes} synthetic scenes per layout, {workers} workers, FnApiRunner, "
+          f"layouts interleaved {rounds}x; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
+    print("| layout | input bytes | scenes/s (each run) | best | best / ascending best |")
+    print("| --- | --- | --- | --- | --- |")
+    best_asc = max(rates["ascending"])
+    for layout in LAYOUTS:
+        size = sum(f.stat().st_size for f in inputs[layout].glob("*.tfrecord-*"))
+        runs = ", ".join(f"{r:.1f}" for r in rates[layout])
+        print(f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} |")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="+")
     parser.add_argument("--records", type=int, default=1, help="records per file to time")
     parser.add_argument("--repeat", type=int, default=50)
+    parser.add_argument("--pipeline", type=int, default=0, metavar="N",
+                        help="also run the pipeline on N synthetic scenes in each layout")
+    parser.add_argument("--workers", type=int, default=2, help="pipeline workers (--pipeline)")
+    parser.add_argument("--rounds", type=int, default=2, help="pipeline runs per layout (--pipeline)")
     args = parser.parse_args(argv)
-
-    from waymo_open_dataset.protos import scenario_pb2
-
-    print(f"{'record':<40} {'bytes':>9} {'parse ms':>9} {'naive ms':>9} {'ours ms':>8} {'ours-parse':>10} {'naive/ours':>10}")
-    for path in args.files:
-        for record in read_records(path):
-            if record.index >= args.records:
-                break
-            data = record.data
-            parse = median_ms(lambda: scenario_pb2.Scenario.FromString(data), args.repeat)
-            naive = median_ms(lambda: scene_from_proto_naive(scenario_pb2.Scenario.FromString(data)), max(5, args.repeat // 5))
-            ours = median_ms(lambda: scene_from_scenario_bytes(data), args.repeat)
-            name = f"{path.rsplit('/', 1)[-1]}#{record.index}"
-            print(f"{name:<40} {len(data):>9} {parse:>9.2f} {naive:>9.2f} {ours:>8.2f} {ours - parse:>10.2f} {naive / ours:>10.1f}")
+    bench_records(args.files, args.records, args.repeat)
+    if args.pipeline:
+        bench_pipeline_layouts(args.pipeline, args.workers, args.rounds)
     return 0
 
 

@@ -240,10 +240,12 @@ def _relayout_message(buf: bytes, a: int, b: int, kind: str, layout: str, rng) -
     for number in numbers:
         if number in scalars:
             groups[number] = _pack_some(number, groups[number], scalars[number], rng)
-        elif number not in repeated and len(groups[number]) == 1 and rng.random() < _DECOY_RATE:
-            wire_type = groups[number][0][0] & 7
-            if wire_type in (wire.VARINT, wire.FIXED64, wire.FIXED32) and groups[number][0][0] < 0x80:
-                groups[number].insert(0, _tag(number, wire_type) + _decoy(wire_type, rng))
+    singular = [n for n in numbers if n not in scalars and n not in repeated and len(groups[n]) == 1
+                and groups[n][0][0] < 0x80 and groups[n][0][0] & 7 in (wire.VARINT, wire.FIXED64, wire.FIXED32)]
+    if singular and rng.random() < _DECOY_RATE:  # one field of this message given twice
+        number = singular[int(rng.integers(0, len(singular)))]
+        wire_type = groups[number][0][0] & 7
+        groups[number].insert(0, _tag(number, wire_type) + _decoy(wire_type, rng))
     if rng.random() < _UNKNOWN_RATE:
         groups.setdefault(-1, []).append(_unknown_field(rng))
     # A uniformly random interleaving of the groups: each field's occurrences keep their order.

@@ -58,17 +58,21 @@ def resolve_format(input_format: str, path: str) -> str:
 
 
 def scene_from_record(data: bytes, fmt: str, *, path: str | None = None, record: int | None = None,
-                      auto: bool = False) -> Scene:
+                      auto: bool = False, stats: dict | None = None) -> Scene:
     """Decodes one record of a file read as `fmt` ("scenario" or "tf_example").
 
     Args:
       auto: `fmt` came from the file's first record (--input-format auto), which words the
         error for a record of the other format.
+      stats: optional dict; "slow_messages" is set to the messages the Scenario decoder read on
+        its pure-Python path (kraken.womd.decode; 0 for tf.Example records).
 
     Raises:
       RecordError: the record is not a usable scene, or not of the format `fmt` ("mixed_formats"
         under auto, "not_a_scenario" for an explicit format).
     """
+    if stats is not None:
+        stats["slow_messages"] = 0
     own = record_format(data)
     if own != fmt:
         if auto:
@@ -82,7 +86,7 @@ def scene_from_record(data: bytes, fmt: str, *, path: str | None = None, record:
         return scene_from_tf_example_bytes(data, path=path, record=record)
     from kraken.womd.decode import scene_from_scenario_bytes
 
-    return scene_from_scenario_bytes(data, path=path, record=record)
+    return scene_from_scenario_bytes(data, path=path, record=record, stats=stats)
 
 
 def peek_scenario_id(data: bytes) -> str | None:

@@ -138,6 +138,7 @@ def _gather_le(arr: np.ndarray, pos: np.ndarray, nbytes: int, dtype) -> np.ndarr
     return view[pos]
 
 
+_TEMPLATES_PER_LENGTH = 8
 _SHIFTS = np.arange(10, dtype=np.uint64) * np.uint64(7)
 
 
@@ -245,23 +246,28 @@ def _template(arr: np.ndarray, start: int, end: int, schema):
 def _decode_by_templates(arr, starts, ends, schema, columns) -> np.ndarray:
     """Fills `columns` for the messages that match a common layout; returns the other rows.
 
-    A template checks every tag byte and every varint continuation bit of a message, so a
-    message that matches has exactly that layout.
+    Messages of the most common lengths are matched against the layout of a first member; a
+    template checks every tag byte and every varint continuation bit, so a message that matches
+    has exactly that layout. A few layouts are tried per length (MapPoint's x, y, z come in 6
+    orders), until one is rare: then the scan is cheaper.
     """
     n = len(starts)
     lengths = ends - starts
     done = np.zeros(n, bool)
-    if lengths.max(initial=0) < 4096:
-        counts = np.bincount(lengths)
-        for length in np.argsort(counts)[::-1][:4]:
-            if counts[length] < max(16, n // 32):
+    if lengths.max(initial=0) >= 4096:
+        return np.arange(n)
+    counts = np.bincount(lengths)
+    for length in np.argsort(counts)[::-1][:4]:
+        if counts[length] < max(16, n // 32):
+            break
+        candidates = lengths == length
+        for _ in range(_TEMPLATES_PER_LENGTH):
+            rows = np.flatnonzero(candidates & ~done)
+            if len(rows) < 16:
                 break
-            rows = np.flatnonzero((lengths == length) & ~done)
-            if len(rows) == 0:
-                continue
             layout = _template(arr, int(starts[rows[0]]), int(ends[rows[0]]), schema)
             if layout is None:
-                continue
+                break
             base = starts[rows]
             match = np.ones(len(rows), bool)
             for index, offset, size in layout:
@@ -274,10 +280,8 @@ def _decode_by_templates(arr, starts, ends, schema, columns) -> np.ndarray:
                         match &= high if k < size - 1 else ~high
             if not match.all():
                 rows, base = rows[match], base[match]
-            present = set()
             for index, offset, size in layout:
                 name, _, kind = schema[index]
-                present.add(name)
                 wire_type, dtype = KINDS[kind]
                 if wire_type == VARINT:
                     if size == 1:
@@ -288,6 +292,8 @@ def _decode_by_templates(arr, starts, ends, schema, columns) -> np.ndarray:
                 else:
                     columns[name][rows] = _gather_le(arr, base + offset + 1, size, dtype)
             done[rows] = True
+            if len(rows) < 16:
+                break
     return np.flatnonzero(~done)
 
 
@@ -622,9 +628,9 @@ class _Walk:
         most = np.where(stride > 0, (end - head) // np.maximum(stride, 1), 1)
         count = np.ones(len(head), np.int64)
         probe = np.flatnonzero(most > 1)
-        while len(probe):  # check items [count, 2 * count + 8) of the runs still going
+        while len(probe):  # check items [count, 4 * count + 64) of the runs still going
             lo = count[probe]
-            hi = np.minimum(2 * lo + 8, most[probe])
+            hi = np.minimum(4 * lo + 64, most[probe])
             which = np.repeat(np.arange(len(probe)), hi - lo)
             j = _ranges(lo, hi - lo)
             at = head[probe][which] + j * stride[probe][which]
@@ -656,10 +662,14 @@ class _Walk:
                         found.append((i, step, start, tag))
                     if tag == run_tag:
                         size, count = pos - start, 1
-                        if size - 2 < 0x80 and buf[start + 1] == size - 2:
-                            while pos + size <= stop and buf[pos] == tag and buf[pos + 1] == size - 2:
-                                pos += size
-                                count += 1
+                        most = (stop - start) // size
+                        if size - 2 < 0x80 and buf[start + 1] == size - 2 and most > 1:
+                            # Items at this stride, checked by byte-string slicing (in C).
+                            span = start + most * size
+                            tags = bytes(buf[start:span:size])
+                            lengths = bytes(buf[start + 1:span:size])
+                            count = min(most - len(tags.lstrip(tags[:1])), most - len(lengths.lstrip(lengths[:1])))
+                            pos = start + count * size
                         segments.append((i, step, start, size, count))
                     step += 1
             except WireError:
