@@ -271,3 +271,33 @@ def test_memory_stays_flat_as_the_input_grows(synth_inputs, tmp_path, repo_root)
 
     small, large = peak_rss_mib(3), peak_rss_mib(30)
     assert large - small < 16, f"peak RSS {small} MiB for {3 * len(records)} scenes, {large} MiB for {30 * len(records)}"
+
+
+@pytest.mark.parametrize("layout", ["descending", "shuffled"])
+def test_any_byte_layout_gives_the_same_samples_and_no_slow_decodes(reference, tmp_path, layout, capsys):
+    """The same scenes written in another valid layout: the same samples, all decoded on the
+    vectorised path (the manifest and the summary count slow decodes)."""
+    from kraken.synth.writer import write_files
+
+    write_files(str(tmp_path / "in"), num_files=NUM_FILES, scenes_per_file=2, seed=0, workers=1, layout=layout)
+    out = tmp_path / "out"
+    assert run_preprocess(tmp_path / "in" / "*", out, workers=1) == 0
+    assert "decode: 0 of 4 scenes took the slow pure-Python path" in capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["totals"]["scenes_out"] == 4 and manifest["totals"]["slow_decodes"] == 0
+    assert json.loads((out / "stats.json").read_text())["slow_decodes"] == 0
+
+    def samples(root):
+        found = {}
+        for tar_path in sorted((root / "shards").glob("*.tar")):
+            with tarfile.open(tar_path) as tar:
+                members: dict = {}
+                for m in tar.getmembers():
+                    key, suffix = m.name.split(".", 1)
+                    members.setdefault(key, {})[suffix] = tar.extractfile(m).read()
+            for key, sample_members in members.items():
+                found[key] = {s: b for s, b in sample_members.items() if "meta" not in s}
+        return found
+
+    got, expected = samples(out), samples(reference)
+    assert len(got) == 4 and all(got[key] == expected[key] for key in got)
