@@ -456,8 +456,6 @@ _BIG = 1 << 40
 # When this few messages are left open, a numpy round costs more than reading their remaining
 # fields one by one in Python (a lane's tail of neighbours and lane lists, say).
 _PYTHON_TAIL = 32
-# Strides a round may take through one run (see _Walk._cross_runs).
-_STRIDES = 1
 
 
 def _field_size_table() -> np.ndarray:
@@ -577,7 +575,7 @@ class _Walk:
         if self.listed:
             pick = np.flatnonzero(self.is_listed[tag])
             if len(pick):
-                self.found.append((idx[pick], np.full(len(pick), k * _STRIDES), cur[pick], tag[pick]))
+                self.found.append((idx[pick], np.full(len(pick), k), cur[pick], tag[pick]))
         if self.run_tag is not None:
             pick = np.flatnonzero(tag == self.run_tag)
             if len(pick):
@@ -592,58 +590,41 @@ class _Walk:
         return idx, nxt, end
 
     def _cross_runs(self, owner, head, end, size, k):
-        """Crosses the runs of items starting at each `head`; returns the bytes crossed.
+        """Crosses the run of equal-sized items starting at each `head`; returns the bytes crossed.
 
         Items of one run are mostly the same size (a polyline's points, a track's valid
         states): the items that follow at that stride are checked (tag and length byte; each
-        check fixes where the next item starts) and taken all at once. Where a run goes on at
-        another size, the same is repeated from there, up to _STRIDES times per round.
+        check fixes where the next item starts) and taken all at once. Where the run goes on at
+        another size, the next round takes it from there.
         """
-        arr, tag = self.arr, self.run_tag
-        crossed = np.zeros(len(head), np.int64)
-        active = np.arange(len(head))
-        for inner in range(_STRIDES):
-            e = end[active]
-            count, stride = self._equal_items(head, e, size)
-            self.segments.append((owner[active], np.full(len(active), k * _STRIDES + inner), head,
-                                  np.maximum(stride, size), count))
-            step = np.where(count > 1, count * stride, size)
-            crossed[active] += step
-            nxt = head + step
-            more = np.flatnonzero((nxt < e) & (arr[nxt] == tag))
-            if len(more) == 0:
-                break
-            next_size = _FIELD_SIZE[self.u16[nxt[more]].astype(np.intp)]
-            fast = next_size < _BIG
-            active, head, size = active[more[fast]], nxt[more[fast]], next_size[fast]
-            if len(active) == 0:
-                break
-        return crossed
-
-    def _equal_items(self, head, end, size):
-        """(items, stride) of the run of `size`-byte items at each head (1 and 0: no stride)."""
         arr = self.arr
         length = size - 2
         stride = np.where((size < _BIG) & (length < 0x80) & (arr[head + 1] == length), size, 0)
-        most = np.where(stride > 0, (end - head) // np.maximum(stride, 1), 1)
+        most = (end - head) // np.maximum(stride, 1)
         count = np.ones(len(head), np.int64)
-        probe = np.flatnonzero(most > 1)
+        probe = np.flatnonzero((stride > 0) & (most > 1))
         while len(probe):  # check items [count, 4 * count + 64) of the runs still going
             lo = count[probe]
             hi = np.minimum(4 * lo + 64, most[probe])
-            which = np.repeat(np.arange(len(probe)), hi - lo)
-            j = _ranges(lo, hi - lo)
+            tries = hi - lo
+            which = np.repeat(np.arange(len(probe)), tries)
+            j = _ranges(lo, tries)
             at = head[probe][which] + j * stride[probe][which]
             good = (arr[at] == self.run_tag) & (arr[at + 1] == length[probe][which])
             count[probe] = hi
             bad = np.flatnonzero(~good)
-            stopped = np.zeros(len(probe), bool)
-            if len(bad):  # the first failed check ends the run
-                rows, first_bad = np.unique(which[bad], return_index=True)
-                count[probe[rows]] = j[bad[first_bad]]
-                stopped[rows] = True
-            probe = probe[~stopped & (hi < most[probe])]
-        return count, stride
+            if len(bad):  # the first failed check of a run ends it
+                rows = which[bad]
+                first = np.ones(len(bad), bool)
+                first[1:] = rows[1:] != rows[:-1]
+                count[probe[rows[first]]] = j[bad[first]]
+                going = np.ones(len(probe), bool)
+                going[rows] = False
+                probe = probe[going & (hi < most[probe])]
+            else:
+                probe = probe[hi < most[probe]]
+        self.segments.append((owner, np.full(len(owner), k), head, np.maximum(stride, size), count))
+        return np.where(count > 1, count * stride, size)
 
     def finish_in_python(self, idx, cur, end, k) -> None:
         """Reads the remaining fields of the messages `idx` one at a time (same bookkeeping)."""
@@ -651,7 +632,7 @@ class _Walk:
         rows, listed, run_tag = self.rows, self.is_listed, self.run_tag
         found, segments = [], []
         for i, pos, stop in zip(idx.tolist(), cur.tolist(), end.tolist()):
-            step = k * _STRIDES
+            step = k
             try:
                 while pos < stop:
                     start = pos
