@@ -280,6 +280,7 @@ def _decode_by_templates(arr, starts, ends, schema, columns) -> np.ndarray:
                         match &= high if k < size - 1 else ~high
             if not match.all():
                 rows, base = rows[match], base[match]
+            every = len(rows) == n  # one layout for all: whole columns, no scatter
             for index, offset, size in layout:
                 name, _, kind = schema[index]
                 wire_type, dtype = KINDS[kind]
@@ -288,9 +289,12 @@ def _decode_by_templates(arr, starts, ends, schema, columns) -> np.ndarray:
                         values = arr[base + offset + 1]
                     else:
                         values = _varints_at(arr, base + offset + 1)[0].view(np.int64)
-                    columns[name][rows] = values
                 else:
-                    columns[name][rows] = _gather_le(arr, base + offset + 1, size, dtype)
+                    values = _gather_le(arr, base + offset + 1, size, dtype)
+                if every:
+                    columns[name] = values.astype(dtype, copy=False)
+                else:
+                    columns[name][rows] = values
             done[rows] = True
             if len(rows) < 16:
                 break
