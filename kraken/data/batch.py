@@ -3,13 +3,17 @@
     loader = DataLoader(dataset, batch_size=64, collate_fn=collate, pin_memory=True)
     for batch in loader:
         batch = batch.to("cuda", non_blocking=True)
-        raster = torch.cat([batch.raster_map.float(), batch.raster_velocity.float() * 0.01], 1)
+        raster_map, raster_velocity = batch.rasters()    # dense uint8 / int16, on the GPU
 
-Field names follow docs/FORMAT.md. Rasters keep their stored dtypes (uint8, int16: 3.7 MB a
-scene at S=400 instead of 11 MB as float32); converting to float is the model's first step, on
-the device. Agent arrays keep their contract dtypes too. Agents are padded at the end of the A
-axis to the largest scene of the batch: padded slots are 0 / False, with id and track_index -1,
-and `agent_mask` False. Sample i's agent j is batch slot [i, j], so `target` and every per-agent
+Field names follow docs/FORMAT.md. Rasters travel sparse (kraken.data.raster.RasterBatch, ~5
+bytes a non-zero pixel, ~0.2 MB a scene instead of 3.7 MB) when the samples are
+(Sample.sparse_raster, what ShardStream and ZarrScenes give by default), through
+pin_memory() and .to(device); `rasters()` expands them on the batch's device into exactly the
+dense tensors a batch of dense samples holds in raster_map / raster_velocity (uint8, int16:
+the stored dtypes; converting to float is the model's first step, on the device). Agent
+arrays keep their contract dtypes too. Agents are padded at the end of the A axis to the
+largest scene of the batch: padded slots are 0 / False, with id and track_index -1, and
+`agent_mask` False. Sample i's agent j is batch slot [i, j], so `target` and every per-agent
 index of a sample stay valid in the batch.
 """
 
@@ -20,8 +24,8 @@ from typing import Sequence
 
 import numpy as np
 import torch
-import torch.utils.data
 
+from kraken.data.raster import RasterBatch, collate_rasters, shared_empty
 from kraken.data.views import Item
 
 __all__ = ["Batch", "collate"]
@@ -47,8 +51,8 @@ class Batch:
     """B examples, agents padded to A = the largest agent count among them.
 
     Attributes:
-      raster_map: uint8 (B, 11, S, S) raster channels 0-10.
-      raster_velocity: int16 (B, 6, S, S) channels 11-16, 0.01 m/s.
+      raster_map: uint8 (B, 11, S, S) raster channels 0-10; None when the rasters are sparse.
+      raster_velocity: int16 (B, 6, S, S) channels 11-16, 0.01 m/s; None when sparse.
       agent_mask: bool (B, A) True for real agents, False for padding.
       type: int8 (B, A) ObjectType (0 for padding).
       current: float32 (B, A, 8) x, y, heading, vx, vy, length, width, height; scene frame.
@@ -69,10 +73,12 @@ class Batch:
       scenario_id: list[str] of B scenario ids.
       errors: {(rank, worker): (shards skipped, samples skipped, messages)} as the workers of
         this batch's items last reported them (cumulative; empty without errors).
+      raster: the rasters as their non-zero entries (RasterBatch) when the samples were
+        sparse, else None; `rasters()` and `dense()` expand them.
     """
 
-    raster_map: torch.Tensor
-    raster_velocity: torch.Tensor
+    raster_map: torch.Tensor | None
+    raster_velocity: torch.Tensor | None
     agent_mask: torch.Tensor
     type: torch.Tensor
     current: torch.Tensor
@@ -93,6 +99,7 @@ class Batch:
     stream: torch.Tensor
     scenario_id: list[str]
     errors: dict = dataclasses.field(default_factory=dict)
+    raster: RasterBatch | None = None
 
     def __len__(self) -> int:
         return len(self.scenario_id)
@@ -106,16 +113,46 @@ class Batch:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if isinstance(getattr(self, f.name), torch.Tensor)}
 
-    def _map(self, fn) -> "Batch":
-        return dataclasses.replace(self, **{name: fn(value) for name, value in self.tensors().items()})
+    @property
+    def raster_size(self) -> int:
+        """S, the rasters' side in pixels."""
+        return self.raster.size if self.raster is not None else int(self.raster_map.shape[-1])
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of all its tensors, sparse rasters included (what a worker hands the trainer)."""
+        own = sum(t.numel() * t.element_size() for t in self.tensors().values())
+        return own + (self.raster.nbytes if self.raster is not None else 0)
+
+    def rasters(self, *, reuse: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(raster_map uint8 (B, 11, S, S), raster_velocity int16 (B, 6, S, S)) on the batch's
+        device: the dense fields, or the sparse raster expanded there (RasterBatch.expand;
+        `reuse` as there: for callers that drop the result before the next batch)."""
+        if self.raster is None:
+            return self.raster_map, self.raster_velocity
+        return self.raster.expand(reuse=reuse)
+
+    def dense(self) -> "Batch":
+        """This batch with dense raster_map and raster_velocity (itself when they are already)."""
+        if self.raster is None:
+            return self
+        raster_map, raster_velocity = self.raster.expand()
+        return dataclasses.replace(self, raster_map=raster_map, raster_velocity=raster_velocity, raster=None)
+
+    def _map(self, fn, raster_fn) -> "Batch":
+        changes = {name: fn(value) for name, value in self.tensors().items()}
+        if self.raster is not None:
+            changes["raster"] = raster_fn(self.raster)
+        return dataclasses.replace(self, **changes)
 
     def pin_memory(self) -> "Batch":
         """A copy in page-locked memory; DataLoader(pin_memory=True) calls this."""
-        return self._map(lambda t: t.pin_memory())
+        return self._map(lambda t: t.pin_memory(), lambda r: r.pin_memory())
 
     def to(self, device, non_blocking: bool = False) -> "Batch":
-        """A copy with every tensor on `device` (dtypes unchanged)."""
-        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
+        """A copy with every tensor on `device` (dtypes unchanged; a sparse raster stays sparse)."""
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking),
+                         lambda r: r.to(device, non_blocking=non_blocking))
 
 
 def _tensor(array: np.ndarray) -> torch.Tensor:
@@ -126,19 +163,9 @@ _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int16): torch.int1
 
 
 def _stack(arrays: list[np.ndarray]) -> torch.Tensor:
-    """np.stack into a new tensor; in a DataLoader worker, one in shared memory.
-
-    A batch leaves a worker through shared memory; a tensor that is not there already is copied
-    into it (236 MB of raster for 64 scenes at S=400), so the rasters are stacked straight into
-    shared memory, as torch's default_collate does.
-    """
-    shape = (len(arrays), *arrays[0].shape)
-    dtype = _TORCH_DTYPES.get(arrays[0].dtype)
-    if dtype is None or torch.utils.data.get_worker_info() is None:
-        return torch.from_numpy(np.stack(arrays))
-    elem = torch.empty(0, dtype=dtype)
-    storage = elem._typed_storage()._new_shared(int(np.prod(shape)), device="cpu")
-    out = elem.new(storage).resize_(*shape)
+    """np.stack into a new tensor; in a DataLoader worker, one in shared memory (236 MB of
+    dense raster for 64 scenes at S=400 would be copied there otherwise)."""
+    out = shared_empty((len(arrays), *arrays[0].shape), _TORCH_DTYPES[arrays[0].dtype])
     np.stack(arrays, out=out.numpy())
     return out
 
@@ -146,32 +173,42 @@ def _stack(arrays: list[np.ndarray]) -> torch.Tensor:
 def collate(items: Sequence[Item]) -> Batch:
     """Stacks items into a Batch, padding agents to the largest scene (see the module docstring).
 
+    Sparse samples (Sample.sparse_raster) give a batch with a sparse `raster`, dense ones one
+    with raster_map and raster_velocity.
+
     Raises:
-      ValueError: no items, or items that disagree on raster size, history or future length,
-        or on having a future (testing-split samples mixed with others).
+      ValueError: no items, or items that disagree on raster size or form (sparse or dense),
+        history or future length, or on having a future (testing-split samples mixed with
+        others).
     """
     if not items:
         raise ValueError("collate needs at least one item, got 0")
     samples = [it.sample for it in items]
     first = samples[0]
+    sparse = first.sparse_raster is not None
     for s in samples[1:]:
-        if (s.raster_map.shape != first.raster_map.shape or s.history.shape[1:] != first.history.shape[1:]
+        if (s.sparse_raster is not None) != sparse:
+            raise ValueError(f"items should all have sparse or all dense rasters: {s.scenario_id} has a "
+                             f"{'sparse' if not sparse else 'dense'} one, {first.scenario_id} not")
+        if (s.raster_size != first.raster_size or s.history.shape[1:] != first.history.shape[1:]
                 or s.has_future != first.has_future
                 or (s.has_future and s.future.shape[1:] != first.future.shape[1:])):
             raise ValueError(
                 f"items should agree on raster size, history and future: {s.scenario_id} has raster "
-                f"{s.raster_map.shape}, history {s.history.shape[1:]}, future "
+                f"{s.raster_size}, history {s.history.shape[1:]}, future "
                 f"{None if s.future is None else s.future.shape[1:]}; {first.scenario_id} has "
-                f"{first.raster_map.shape}, {first.history.shape[1:]}, "
+                f"{first.raster_size}, {first.history.shape[1:]}, "
                 f"{None if first.future is None else first.future.shape[1:]}")
     b = len(samples)
     a = max(s.num_agents for s in samples)
     counts = [s.num_agents for s in samples]
     # np.stack writes straight into one new (writable) array that torch then shares.
-    out = {
-        "raster_map": _stack([s.raster_map for s in samples]),
-        "raster_velocity": _stack([s.raster_velocity for s in samples]),
-    }
+    if sparse:
+        out = {"raster_map": None, "raster_velocity": None,
+               "raster": collate_rasters([s.sparse_raster for s in samples])}
+    else:
+        out = {"raster_map": _stack([s.raster_map for s in samples]),
+               "raster_velocity": _stack([s.raster_velocity for s in samples])}
     mask = np.zeros((b, a), np.bool_)
     for i, n in enumerate(counts):
         mask[i, :n] = True

@@ -56,10 +56,10 @@ import torch.utils.data
 
 from kraken.data.errors import ErrorCounts, ShardError, reraise, resolve_handler
 from kraken.data.shards import Shard, expand_shards, read_tar_shard
-from kraken.data.views import Item, check_view, count_items, targets_of
+from kraken.data.views import Item, check_rasters, check_view, count_items, targets_of
 from kraken.errors import FormatError
 from kraken.format import decode_members
-from kraken.format.members import VelocityBuffers
+from kraken.format.members import RasterBuffers
 
 __all__ = ["ShardStream", "derive_seed", "split_by_node", "read_shards", "decode_items", "distributed_info"]
 
@@ -100,10 +100,11 @@ def read_shards(src: Iterator[dict], expected: dict[str, int | None], handler: C
 
 
 def decode_items(src: Iterator[dict], *, view: str, skip: int, handler: Callable, errors: ErrorCounts,
-                 rank: int, worker: int) -> Iterator[Item]:
+                 rank: int, worker: int, rasters: str = "sparse") -> Iterator[Item]:
     """Raw samples -> Items, dropping the first `skip` items of the stream undecoded."""
     index = 0
-    buffers = VelocityBuffers()
+    sparse = check_rasters(rasters) == "sparse"
+    buffers = None if sparse else RasterBuffers()
     for raw in src:
         if index < skip:
             n = count_items(raw, view)
@@ -111,7 +112,7 @@ def decode_items(src: Iterator[dict], *, view: str, skip: int, handler: Callable
                 index += n
                 continue
         try:
-            sample = decode_members(raw, where=raw["__key__"], buffers=buffers)
+            sample = decode_members(raw, where=raw["__key__"], buffers=buffers, sparse=sparse)
         except FormatError as err:
             exn = ShardError(raw["__url__"], "sample", str(err))
             if handler(exn):
@@ -134,6 +135,9 @@ class ShardStream(torch.utils.data.IterableDataset):
         several), or a list of paths / URLs / kraken.data.shards.Shard. URLs: `pipe:...`,
         http(s), and gs://, s3://, ... through fsspec.
       view: "scene" (one item per scene) or "agent" (one per tracks_to_predict agent).
+      rasters: "sparse" (Sample.sparse_raster: the batch carries the non-zero entries and
+        expands them where it is used, kraken.data.raster) or "dense" (raster_map and
+        raster_velocity, as a dense batch holds them).
       seed: base seed of the shard and sample shuffles.
       epoch: the epoch to start at (set_epoch changes it).
       shuffle_shards: shuffle the shard list each epoch (seed(seed, epoch), identical on all ranks).
@@ -148,7 +152,7 @@ class ShardStream(torch.utils.data.IterableDataset):
       ValueError: bad arguments, no shards, or the same shard listed twice.
     """
 
-    def __init__(self, shards, *, view: str = "scene", seed: int = 0, epoch: int = 0, shuffle_shards: bool = True,
+    def __init__(self, shards, *, view: str = "scene", rasters: str = "sparse", seed: int = 0, epoch: int = 0, shuffle_shards: bool = True,
                  shuffle_buffer: int = 256, handler: str | Callable = reraise, rank: int | None = None,
                  world_size: int | None = None):
         super().__init__()
@@ -158,6 +162,7 @@ class ShardStream(torch.utils.data.IterableDataset):
             dup = sorted({u for u in urls if urls.count(u) > 1})
             raise ValueError(f"shards should be listed once each, got {dup[:3]} more than once")
         self.view = check_view(view)
+        self.rasters = check_rasters(rasters)
         if shuffle_buffer < 0:
             raise ValueError(f"shuffle_buffer should be >= 0, got {shuffle_buffer}")
         self.seed, self.epoch = int(seed), int(epoch)
@@ -236,7 +241,8 @@ class ShardStream(torch.utils.data.IterableDataset):
             seed = derive_seed(self.seed, self.epoch, self.rank, worker, "samples")
             stages.append(wds.shuffle(self.shuffle_buffer, initial=self.shuffle_buffer, seed=seed))
         stages.append(wds.filters.pipelinefilter(decode_items)(
-            view=self.view, skip=skip, handler=self.handler, errors=errors, rank=self.rank, worker=worker))
+            view=self.view, skip=skip, handler=self.handler, errors=errors, rank=self.rank, worker=worker,
+            rasters=self.rasters))
         return wds.DataPipeline(*stages)
 
     def __iter__(self) -> Iterator[Item]:

@@ -20,9 +20,10 @@ import numpy as np
 from kraken.errors import FormatError
 from kraken.format import Sample, decode_bundle
 
-__all__ = ["VIEWS", "Item", "items_from_sample", "count_items", "check_view"]
+__all__ = ["VIEWS", "RASTER_FORMS", "Item", "items_from_sample", "count_items", "check_view", "check_rasters"]
 
 VIEWS = ("scene", "agent")
+RASTER_FORMS = ("sparse", "dense")  # how a dataset gives a sample's raster (kraken.data.raster)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +50,12 @@ def check_view(view: str) -> str:
     if view not in VIEWS:
         raise ValueError(f"view should be one of {VIEWS}, got {view!r}")
     return view
+
+
+def check_rasters(rasters: str) -> str:
+    if rasters not in RASTER_FORMS:
+        raise ValueError(f"rasters should be one of {RASTER_FORMS}, got {rasters!r}")
+    return rasters
 
 
 def targets_of(is_predict: np.ndarray, view: str) -> list[int]:

@@ -10,8 +10,10 @@ In agent mode, index i is the i-th (scene, tracks_to_predict agent) pair, scenes
 and agents in agent order. Stores are opened lazily in each process (DataLoader workers included).
 
 Reading goes through kraken.format.zarr_store.ZarrShard, which checks each store (version,
-meta, offsets), keeps its array handles and reads a store's agent arrays whole on first use
-(a few MB per 256-scene shard); `agent_cache` stores keep them, least recently used dropped.
+meta, offsets) once, when it is opened, and then reads a sample as two ranged reads of its
+bundle arrays and decodes them as the stream decodes the tar members (contract v3): nothing is
+cached beyond the open stores' index arrays, so random access costs the same over 4 stores or
+4,000.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import numpy as np
 import torch.utils.data
 
 from kraken.data.shards import Shard, shards_from_manifest
-from kraken.data.views import Item, check_view, targets_of
+from kraken.data.views import Item, check_rasters, check_view, targets_of
+from kraken.errors import FormatError
 from kraken.format.zarr_store import ZarrShard
 
 __all__ = ["ZarrScenes"]
@@ -43,22 +46,19 @@ class ZarrScenes(torch.utils.data.Dataset):
     Args:
       stores: a manifest.json (or its folder), one .zarr path, or a list of them.
       view: "scene" or "agent" (kraken.data.views).
-      agent_cache: how many stores keep their agent arrays in memory (a few MB each).
+      rasters: "sparse" or "dense", as for ShardStream.
 
     Raises:
       FormatError: a store is missing, unreadable or of an unknown contract version (named).
       ValueError: a scenario id appears in two stores.
     """
 
-    def __init__(self, stores, *, view: str = "scene", agent_cache: int = 8):
+    def __init__(self, stores, *, view: str = "scene", rasters: str = "sparse"):
         self.paths = _zarr_paths(stores)
-        if agent_cache < 1:
-            raise ValueError(f"agent_cache should be >= 1, got {agent_cache}")
-        self.agent_cache = agent_cache
-        self._recent: list[int] = []
         if not self.paths:
             raise ValueError(f"stores should name at least one Zarr shard, got {stores!r}")
         self.view = check_view(view)
+        self.rasters = check_rasters(rasters)
         self._stores: dict[int, ZarrShard] = {}
         # index: (store, sample, target) per item, found from each store's meta and is_predict.
         self._items: list[tuple[int, int, int]] = []
@@ -78,8 +78,7 @@ class ZarrScenes(torch.utils.data.Dataset):
 
     @staticmethod
     def _predict_rows(shard: ZarrShard) -> list[np.ndarray]:
-        offsets = shard.agent_offsets
-        is_predict = shard.stored_agent_array("is_predict") if offsets[-1] else np.zeros(0, bool)
+        offsets, is_predict = shard.agent_offsets, shard.is_predict
         return [is_predict[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
 
     def __len__(self) -> int:
@@ -88,23 +87,24 @@ class ZarrScenes(torch.utils.data.Dataset):
     def _store(self, k: int) -> ZarrShard:
         if k not in self._stores:
             self._stores[k] = ZarrShard(self.paths[k])
-        if k in self._recent:
-            self._recent.remove(k)
-        self._recent.append(k)
-        while len(self._recent) > self.agent_cache:
-            self._stores[self._recent.pop(0)].release_agents()
         return self._stores[k]
 
     def __getstate__(self):
         # Open stores stay in their process; a worker opens its own.
-        return {**self.__dict__, "_stores": {}, "_recent": []}
+        return {**self.__dict__, "_stores": {}}
 
     def __getitem__(self, index: int) -> Item:
+        """Item `index`; raises IndexError out of range, FormatError for a sample that does not
+        decode (named by store and index)."""
         if not -len(self) <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} items")
         index %= len(self)
         k, i, target = self._items[index]
-        return Item(self._store(k)[i], target, (-1, -1, index))
+        sample = self._store(k).sample(i, sparse=self.rasters == "sparse")
+        if target >= 0 and not (target < sample.num_agents and sample.is_predict[target]):
+            raise FormatError(f"{self.paths[k]}[{i}]: the store's is_predict index says agent {target} is to be "
+                              "predicted, its agents.ktb does not")
+        return Item(sample, target, (-1, -1, index))
 
     def indices_of(self, scenario_id: str) -> list[int]:
         """The item indices of a scene: one in scene mode, one per predicted agent in agent mode.

@@ -2,16 +2,19 @@
 
 A sample is three tar members named `<key>.<suffix>` with key = scenario id:
     <key>.meta.json    UTF-8 JSON object, keys sorted (Sample.meta)
-    <key>.raster.ktb   KTB1 bundle (kraken.format.bundle): raster_map (dense), and the
-                       velocity channels as their non-zero entries only: velocity_step
-                       (int32, the steps between increasing flat indices into the (6, S, S)
-                       array, the first from 0) and velocity_value (int16), both shuffled; they are non-zero inside agent boxes alone
-                       (~0.1 % of the pixels), and writing 1.9 MB of zeros was a third of the
-                       decode time
+    <key>.raster.ktb   KTB1 bundle (kraken.format.bundle): the raster as its non-zero entries
+                       (contract v3): raster_size (int32 (1,), S), then for the map (11, S, S)
+                       and the velocity (6, S, S) arrays map_step / velocity_step (int32, the
+                       steps between increasing flat indices, the first from 0) and map_value
+                       (uint8) / velocity_value (int16). The map is ~3 % non-zero, the velocity
+                       ~0.1 %: the entries compress smaller than the dense planes and
+                       decompress 3-6x faster, and they are the form a batch carries to the
+                       device (kraken.data) without ever being made dense on the way
     <key>.agents.ktb   KTB1 bundle: the agent arrays, with history and future in fixed point
                        (kraken.format.quantize: history_q, future_dxy, future_heading; the
                        future arrays only when the split has a future)
-`current` and `history_q` are byte-shuffled inside the bundle; everything is zstd level 3.
+`current`, `history_q` and the raster steps and values are byte-shuffled inside the bundles;
+everything is zstd level 3.
 """
 
 from __future__ import annotations
@@ -25,11 +28,11 @@ import numpy as np
 from kraken.errors import FormatError
 from kraken.format.bundle import decode_bundle, encode_bundle
 from kraken.format.quantize import dequantize_future, dequantize_history, quantize_future, quantize_history
-from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, NUM_VELOCITY_CHANNELS, Sample
+from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, NUM_MAP_CHANNELS, NUM_VELOCITY_CHANNELS, Sample, SparseRaster
 
 __all__ = ["MEMBER_SUFFIXES", "encode_members", "decode_members", "decode_meta", "check_key", "stored_agents",
-           "agents_from_stored", "stored_raster", "raster_from_stored", "STORED_AGENT_ARRAYS", "STORED_RASTER_ARRAYS",
-           "VelocityBuffers"]
+           "agents_from_stored", "stored_raster", "raster_from_stored", "sparse_from_stored", "STORED_AGENT_ARRAYS",
+           "STORED_RASTER_ARRAYS", "RasterBuffers"]
 
 MEMBER_SUFFIXES = ("meta.json", "raster.ktb", "agents.ktb")
 # Shuffling helps zstd on these two; the future increments compress as well unshuffled, and
@@ -52,7 +55,7 @@ def encode_members(sample: Sample, *, level: int = 3) -> dict[str, bytes]:
     sample.validate()
     check_key(sample.scenario_id)
     meta = json.dumps(sample.meta, sort_keys=True, separators=(",", ":")).encode()
-    raster = encode_bundle(stored_raster(sample), shuffle=("velocity_step", "velocity_value"), level=level)
+    raster = encode_bundle(stored_raster(sample), shuffle=_RASTER_SHUFFLED, level=level)
     agents = encode_bundle(stored_agents(sample), shuffle=_SHUFFLED, level=level)
     return {"meta.json": meta, "raster.ktb": raster, "agents.ktb": agents}
 
@@ -68,17 +71,19 @@ def decode_meta(data: bytes, where: str = "meta.json") -> dict:
 
 
 def decode_members(members: dict[str, bytes], *, where: str = "sample",
-                   buffers: VelocityBuffers | None = None) -> Sample:
+                   buffers: RasterBuffers | None = None, sparse: bool = False) -> Sample:
     """Rebuilds and validates a Sample from its members (suffix -> bytes).
 
-    raster_map and raster_velocity are read-only (the first is a view of the decompressed
-    bundle, the second may be a reused buffer); copy them to change them.
+    Dense raster_map and raster_velocity are read-only (they may be reused buffers); copy them
+    to change them.
 
     Args:
       members: at least the MEMBER_SUFFIXES; other members are ignored, never decoded.
       where: names the sample (shard and key) in errors.
-      buffers: where raster_velocity comes from when decoding many samples in a row (a stream);
-        None makes a new array.
+      buffers: where the dense rasters come from when decoding many samples in a row (a
+        stream); None makes new arrays.
+      sparse: give the raster as Sample.sparse_raster (its non-zero entries, never made dense)
+        instead of raster_map / raster_velocity.
 
     Raises:
       FormatError: a member is missing or breaks the contract.
@@ -94,9 +99,21 @@ def decode_members(members: dict[str, bytes], *, where: str = "sample",
             f"{where}: contract version {version!r} is not supported (this reader knows version "
             f"{CONTRACT_VERSION}); upgrade kraken or re-run the pipeline"
         )
-    agents = agents_from_stored(decode_bundle(members["agents.ktb"], where=f"{where}.agents.ktb"), f"{where}.agents.ktb")
-    rasters = raster_from_stored(decode_bundle(members["raster.ktb"], where=f"{where}.raster.ktb"),
-                                 f"{where}.raster.ktb", buffers)
+    return sample_from_bundles(meta, members["raster.ktb"], members["agents.ktb"], where=where, buffers=buffers,
+                               sparse=sparse)
+
+
+def sample_from_bundles(meta: dict, raster_ktb: bytes, agents_ktb: bytes, *, where: str,
+                        buffers: RasterBuffers | None = None, sparse: bool = False) -> Sample:
+    """A validated Sample from its meta and its two bundles (decode_members' second half; the
+    Zarr store keeps the same bundles)."""
+    agents = agents_from_stored(decode_bundle(agents_ktb, where=f"{where}.agents.ktb"), f"{where}.agents.ktb")
+    stored = decode_bundle(raster_ktb, where=f"{where}.raster.ktb")
+    if sparse:
+        rasters = {"raster_map": None, "raster_velocity": None,
+                   "sparse_raster": sparse_from_stored(stored, f"{where}.raster.ktb")}
+    else:
+        rasters = raster_from_stored(stored, f"{where}.raster.ktb", buffers)
     sample = Sample(
         scenario_id=str(meta.get("scenario_id")),
         meta=meta,
@@ -116,87 +133,122 @@ def _references(entry: tuple) -> int:
 _UNSHARED = _references((np.empty(0), None))
 
 
-class VelocityBuffers:
-    """Flat int16 velocity arrays, reused from one decoded sample for a later one.
+class RasterBuffers:
+    """Flat dense raster arrays (uint8 map, int16 velocity), reused from one decoded sample for
+    a later one.
 
-    A velocity raster is 1.9 MB of which ~0.1 % is not zero; zeroing a new array for every
-    sample, and the page faults of fresh memory, cost ~15 % of a stream's time. A buffer is
-    reused once nothing outside this pool refers to it (every view, tensor or memoryview of a
-    numpy array holds a reference to it, so CPython's reference count tells), and then only the
-    entries its last sample set are cleared: the arrays handed out are read-only for that reason.
+    A dense raster is 3.7 MB of which ~3 % is not zero; zeroing new arrays for every sample, and
+    the page faults of fresh memory, cost ~15 % of a stream's time. A buffer is reused once
+    nothing outside this pool refers to it (every view, tensor or memoryview of a numpy array
+    holds a reference to it, so CPython's reference count tells), and then only the entries its
+    last sample set are cleared: the arrays handed out are read-only for that reason.
 
-    The oldest buffer is the one checked (items are usually released in the order they came);
-    at most `size` are kept. Not thread-safe: one per stream.
+    The oldest buffer of a kind is the one checked (items are usually released in the order
+    they came); at most `size` of each kind are kept. Not thread-safe: one per stream.
     """
 
     def __init__(self, size: int = 64):
         self.size = size
-        self._buffers: collections.deque = collections.deque()  # (array, indices it set), oldest first
+        self._buffers: dict = {}  # (length, dtype) -> deque of (array, indices it set), oldest first
 
-    def zeros(self, length: int, index: np.ndarray) -> np.ndarray:
+    def zeros(self, length: int, index: np.ndarray, dtype=np.int16) -> np.ndarray:
         """A writable zero array of `length` whose entries at `index` the caller then sets."""
-        if self._buffers and len(self._buffers[0][0]) == length and _references(self._buffers[0]) == _UNSHARED:
-            array, set_before = self._buffers.popleft()
+        pool = self._buffers.setdefault((length, np.dtype(dtype)), collections.deque())
+        if pool and _references(pool[0]) == _UNSHARED:
+            array, set_before = pool.popleft()
             array.flags.writeable = True
             array[set_before] = 0
         else:
-            array = np.zeros(length, np.int16)
-            if len(self._buffers) >= self.size:
-                self._buffers.popleft()  # still in use: its owner frees it
-        self._buffers.append((array, index))
+            array = np.zeros(length, dtype)
+            if len(pool) >= self.size:
+                pool.popleft()  # still in use: its owner frees it
+        pool.append((array, index))
         return array
 
 
-STORED_RASTER_ARRAYS = ("raster_map", "velocity_step", "velocity_value")
+STORED_RASTER_ARRAYS = ("raster_size", "map_step", "map_value", "velocity_step", "velocity_value")
 _STORED_RASTER_SET = frozenset(STORED_RASTER_ARRAYS)
+_RASTER_SHUFFLED = ("map_step", "velocity_step", "velocity_value")
 
 
 def flat_nonzero(flat: np.ndarray) -> np.ndarray:
-    """np.flatnonzero of a 1-D int16 array, in increasing order.
+    """np.flatnonzero of a 1-D array, in increasing order.
 
-    Tests four values at a time as 64-bit words first: a velocity raster is ~0.1 % non-zero,
-    and numpy 1.23's flatnonzero over its 960,000 int16 values took 1.5 ms, this 0.46 ms.
+    int16 (velocity): tests four values at a time as 64-bit words first: a velocity raster is
+    ~0.1 % non-zero, and numpy 1.23's flatnonzero over its 960,000 values took 1.5 ms, this
+    0.46 ms. Others through a bool mask, which numpy's nonzero has a fast path for (uint8
+    directly took 6.7 ms for a map, the mask 0.7 ms).
     """
     if flat.dtype != np.int16 or flat.size % 4 or not flat.flags.c_contiguous:
-        return np.flatnonzero(flat)
+        return np.flatnonzero(flat != 0)
     words = np.flatnonzero(flat.view(np.uint64))
     candidates = (words[:, None] * 4 + np.arange(4)).reshape(-1)
     return candidates[flat[candidates] != 0]
 
 
-def stored_raster(sample: Sample) -> dict:
-    """The raster arrays as raster.ktb stores them (dense map, sparse velocity)."""
-    flat = sample.raster_velocity.reshape(-1)
-    index = flat_nonzero(flat)
+def _steps(index: np.ndarray) -> np.ndarray:
     # Steps between increasing indices are small and compress; the indices themselves do not.
-    step = np.diff(index, prepend=0).astype(np.int32)
-    return {"raster_map": sample.raster_map, "velocity_step": step, "velocity_value": flat[index]}
+    return np.diff(index, prepend=0).astype(np.int32)
 
 
-def raster_from_stored(stored: dict, where: str, buffers: VelocityBuffers | None = None) -> dict:
-    """raster_map and the dense raster_velocity (read-only) from the stored arrays.
+def stored_raster(sample: Sample) -> dict:
+    """The raster arrays as raster.ktb stores them (non-zero entries, see the module docstring)."""
+    sparse = sample.sparse_raster
+    if sparse is None:
+        flat_map, flat_velocity = sample.raster_map.reshape(-1), sample.raster_velocity.reshape(-1)
+        map_index, velocity_index = flat_nonzero(flat_map), flat_nonzero(flat_velocity)
+        sparse = SparseRaster(int(sample.raster_map.shape[-1]), map_index, flat_map[map_index], velocity_index,
+                              flat_velocity[velocity_index])
+    return {"raster_size": np.array([sparse.size], np.int32),
+            "map_step": _steps(sparse.map_index), "map_value": sparse.map_value,
+            "velocity_step": _steps(sparse.velocity_index), "velocity_value": sparse.velocity_value}
+
+
+def sparse_from_stored(stored: dict, where: str) -> SparseRaster:
+    """The SparseRaster of the stored arrays (indices rebuilt from the steps).
 
     Raises:
-      FormatError: arrays missing or unexpected, or velocity entries that do not fit the raster.
+      FormatError: arrays missing or unexpected, or entries that do not fit the raster.
     """
     if stored.keys() != _STORED_RASTER_SET:
         raise FormatError(f"{where}: holds {sorted(stored)}, expected {sorted(STORED_RASTER_ARRAYS)}")
-    raster_map, step, value = stored["raster_map"], stored["velocity_step"], stored["velocity_value"]
-    if raster_map.ndim != 3:
-        raise FormatError(f"{where}: raster_map should be (11, S, S), got {raster_map.shape}")
-    shape = (NUM_VELOCITY_CHANNELS, *raster_map.shape[1:])
-    if step.dtype != np.int32 or value.dtype != np.int16 or step.shape != value.shape or step.ndim != 1:
-        raise FormatError(f"{where}: velocity_step / velocity_value should be int32 / int16 (n,), got "
-                          f"{step.dtype} {step.shape} / {value.dtype} {value.shape}")
-    size = shape[0] * shape[1] * shape[2]
-    index = np.cumsum(step, dtype=np.int64)
-    if len(step) and (step[0] < 0 or (len(step) > 1 and step[1:].min() <= 0) or index[-1] >= size):
-        raise FormatError(f"{where}: velocity_step should give increasing indices within [0, {size})")
-    # A new array is calloc'd: only the pages holding agents are touched.
-    velocity = np.zeros(size, np.int16) if buffers is None else buffers.zeros(size, index)
-    velocity[index] = value
-    velocity.flags.writeable = False
-    return {"raster_map": raster_map, "raster_velocity": velocity.reshape(shape)}
+    size = stored["raster_size"]
+    if size.dtype != np.int32 or size.shape != (1,) or size[0] <= 0:
+        raise FormatError(f"{where}: raster_size should be int32 (1,) > 0, got {size.dtype} {size.shape} {size[:1]}")
+    s = int(size[0])
+    out = {}
+    for name, dtype, channels in (("map", np.uint8, NUM_MAP_CHANNELS), ("velocity", np.int16, NUM_VELOCITY_CHANNELS)):
+        step, value = stored[f"{name}_step"], stored[f"{name}_value"]
+        if step.dtype != np.int32 or value.dtype != dtype or step.shape != value.shape or step.ndim != 1:
+            raise FormatError(f"{where}: {name}_step / {name}_value should be int32 / {np.dtype(dtype)} (n,), got "
+                              f"{step.dtype} {step.shape} / {value.dtype} {value.shape}")
+        limit = channels * s * s
+        index = np.cumsum(step, dtype=np.int64)
+        if len(step) and (step[0] < 0 or (len(step) > 1 and step[1:].min() <= 0) or index[-1] >= limit):
+            raise FormatError(f"{where}: {name}_step should give increasing indices within [0, {limit})")
+        out[f"{name}_index"], out[f"{name}_value"] = index.astype(np.int32), value
+    return SparseRaster(s, **out)
+
+
+def raster_from_stored(stored: dict, where: str, buffers: RasterBuffers | None = None) -> dict:
+    """raster_map and raster_velocity, dense and read-only, from the stored arrays.
+
+    Raises:
+      FormatError: arrays missing or unexpected, or entries that do not fit the raster.
+    """
+    sparse = sparse_from_stored(stored, where)
+    s = sparse.size
+    out = {}
+    for name, index, value, channels in (("raster_map", sparse.map_index, sparse.map_value, NUM_MAP_CHANNELS),
+                                         ("raster_velocity", sparse.velocity_index, sparse.velocity_value,
+                                          NUM_VELOCITY_CHANNELS)):
+        size = channels * s * s
+        # A new array is calloc'd: only the pages holding entries are touched.
+        flat = np.zeros(size, value.dtype) if buffers is None else buffers.zeros(size, index, value.dtype)
+        flat[index] = value
+        flat.flags.writeable = False
+        out[name] = flat.reshape(channels, s, s)
+    return out
 
 
 def stored_agents(sample: Sample) -> dict:

@@ -1,4 +1,4 @@
-"""The per-scene training sample of shard contract v2 (docs/FORMAT.md), as a typed dataclass."""
+"""The per-scene training sample of shard contract v3 (docs/FORMAT.md), as a typed dataclass."""
 
 from __future__ import annotations
 
@@ -17,10 +17,11 @@ __all__ = [
     "FUTURE_FIELDS",
     "META_KEYS",
     "Sample",
+    "SparseRaster",
     "future_in_agent_frame",
 ]
 
-CONTRACT_VERSION = 2
+CONTRACT_VERSION = 3
 NUM_MAP_CHANNELS = 11
 NUM_VELOCITY_CHANNELS = 6
 CURRENT_FIELDS = ("x", "y", "heading", "vx", "vy", "length", "width", "height")
@@ -55,8 +56,71 @@ _ARRAY_SPECS = tuple((name, np.dtype(dtype), shape)
 
 
 @dataclasses.dataclass(frozen=True)
+class SparseRaster:
+    """A raster as its non-zero entries: what raster.ktb stores, and what a batch carries.
+
+    Expanding it gives the dense arrays bit for bit (`dense`); `from_dense` is the inverse.
+    Indices are flat C-order indices into the dense array, increasing; values are not zero.
+
+    Attributes:
+      size: S, the raster's side in pixels.
+      map_index: int32 (n,) into raster_map (11, S, S).
+      map_value: uint8 (n,).
+      velocity_index: int32 (k,) into raster_velocity (6, S, S).
+      velocity_value: int16 (k,) 0.01 m/s.
+    """
+
+    size: int
+    map_index: np.ndarray
+    map_value: np.ndarray
+    velocity_index: np.ndarray
+    velocity_value: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, f).nbytes for f in ("map_index", "map_value", "velocity_index", "velocity_value"))
+
+    @classmethod
+    def from_dense(cls, raster_map: np.ndarray, raster_velocity: np.ndarray) -> "SparseRaster":
+        m, v = raster_map.reshape(-1), raster_velocity.reshape(-1)
+        mi, vi = np.flatnonzero(m != 0), np.flatnonzero(v != 0)
+        return cls(int(raster_map.shape[-1]), mi.astype(np.int32), m[mi], vi.astype(np.int32), v[vi])
+
+    def dense(self) -> tuple[np.ndarray, np.ndarray]:
+        """(raster_map uint8 (11, S, S), raster_velocity int16 (6, S, S)), new arrays."""
+        s = self.size
+        out = []
+        for index, value, dtype, channels in ((self.map_index, self.map_value, np.uint8, NUM_MAP_CHANNELS),
+                                              (self.velocity_index, self.velocity_value, np.int16,
+                                               NUM_VELOCITY_CHANNELS)):
+            flat = np.zeros(channels * s * s, dtype)  # calloc'd: only the touched pages are written
+            flat[index] = value
+            out.append(flat.reshape(channels, s, s))
+        return out[0], out[1]
+
+    def validate(self, where: str) -> None:
+        """Checks dtypes, shapes and that every index lies inside the raster, in increasing order.
+
+        Raises:
+          FormatError: naming `where` and the field.
+        """
+        if not isinstance(self.size, int) or self.size <= 0:
+            raise FormatError(f"{where}: raster size should be a positive int, got {self.size!r}")
+        for name, dtype, channels in (("map", np.uint8, NUM_MAP_CHANNELS), ("velocity", np.int16, NUM_VELOCITY_CHANNELS)):
+            index, value = getattr(self, f"{name}_index"), getattr(self, f"{name}_value")
+            if (not isinstance(index, np.ndarray) or not isinstance(value, np.ndarray) or index.dtype != np.int32
+                    or value.dtype != dtype or index.ndim != 1 or index.shape != value.shape):
+                raise FormatError(f"{where}: {name}_index / {name}_value should be int32 / {np.dtype(dtype)} (n,), got "
+                                  f"{getattr(index, 'dtype', type(index).__name__)} {getattr(index, 'shape', '')} / "
+                                  f"{getattr(value, 'dtype', type(value).__name__)} {getattr(value, 'shape', '')}")
+            size = channels * self.size * self.size
+            if len(index) and (index[0] < 0 or index[-1] >= size or (len(index) > 1 and np.diff(index).min() <= 0)):
+                raise FormatError(f"{where}: {name}_index should be increasing indices within [0, {size})")
+
+
+@dataclasses.dataclass(frozen=True)
 class Sample:
-    """One scene, ready for training: rasters, agents and masks (contract v2).
+    """One scene, ready for training: rasters, agents and masks (contract v3).
 
     Frames (see docs/FORMAT.md): the scene frame has global axes and its origin at
     meta["origin"] (the SDC at the current step); the agent frame has its origin at the agent's
@@ -78,6 +142,9 @@ class Sample:
       history_valid: bool (A, H).
       future: float32 (A, F, 3) FUTURE_FIELDS in the scene frame, or None (testing split).
       future_valid: bool (A, F), or None.
+      sparse_raster: the raster as its non-zero entries, when a reader was asked for that form
+        (kraken.data's default); raster_map and raster_velocity are then None. `dense()` gives
+        the same sample with dense rasters.
     """
 
     scenario_id: str
@@ -96,6 +163,18 @@ class Sample:
     history_valid: np.ndarray
     future: np.ndarray | None
     future_valid: np.ndarray | None
+    sparse_raster: SparseRaster | None = None
+
+    @property
+    def raster_size(self) -> int:
+        return self.sparse_raster.size if self.sparse_raster is not None else int(self.raster_map.shape[-1])
+
+    def dense(self) -> "Sample":
+        """This sample with dense raster_map and raster_velocity (itself when they are already)."""
+        if self.sparse_raster is None:
+            return self
+        raster_map, raster_velocity = self.sparse_raster.dense()
+        return dataclasses.replace(self, raster_map=raster_map, raster_velocity=raster_velocity, sparse_raster=None)
 
     @property
     def num_agents(self) -> int:
@@ -132,10 +211,21 @@ class Sample:
                 f"{where}: contract version {version!r} is not supported (this reader knows "
                 f"version {CONTRACT_VERSION}); upgrade kraken or re-run the pipeline"
             )
-        size = self.raster_map.shape[-1] if self.raster_map.ndim == 3 else -1
+        sparse = self.sparse_raster
+        if sparse is not None:
+            if self.raster_map is not None or self.raster_velocity is not None:
+                raise FormatError(f"{where}: has both sparse_raster and dense raster_map / raster_velocity")
+            if not isinstance(sparse, SparseRaster):
+                raise FormatError(f"{where}: sparse_raster should be a SparseRaster, got {type(sparse).__name__}")
+            sparse.validate(where)
+            size = sparse.size
+        else:
+            size = self.raster_map.shape[-1] if isinstance(self.raster_map, np.ndarray) and self.raster_map.ndim == 3 else -1
         dims = {"S": size, "A": len(self.id), "H": self.history.shape[1] if self.history.ndim == 3 else -1,
                 "F": self.future.shape[1] if self.future is not None and self.future.ndim == 3 else -1}
         for name, dtype, shape in _ARRAY_SPECS:
+            if sparse is not None and name in RASTER_ARRAYS:
+                continue
             value = getattr(self, name)
             if name in FUTURE_ARRAYS and self.future is None:
                 if value is not None:

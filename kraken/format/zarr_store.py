@@ -1,34 +1,53 @@
 """One shard of samples as a Zarr store (v2 on-disk format), for random access by index or id.
 
-Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"):
-    .zattrs           {"kraken_contract_version": 2, "num_samples": N, "meta": [meta of each
+Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"), contract v3:
+    .zattrs           {"kraken_contract_version": 3, "num_samples": N, "meta": [meta of each
                        sample, in order], plus the writer's attrs (config hash, split, ...)}
-    raster_map        uint8 (N, 11, S, S), one chunk per sample
-    raster_velocity   int16 (N, 6, S, S), one chunk per sample
-    agent_offsets     int64 (N + 1,): sample i owns agent rows agent_offsets[i]:agent_offsets[i+1]
-    <agent array>     (M, ...) each of STORED_AGENT_ARRAYS (fixed point, as in agents.ktb),
-                      chunks of AGENT_CHUNK rows; the future arrays only when the split has one
-Ragged agents are CSR rows rather than padding: no space is spent on empty slots, and a
-sample's agents are one contiguous slice. Every chunk is zstd level 3. zarr 2.18 writes and
-reads it, zarr 3 reads it (and writes it with zarr_format=2).
+    raster_ktb        uint8 (R,): every sample's raster.ktb bundle (the tar member's bytes),
+                       back to back; no compressor (the bundles are zstd); chunk_bytes(R)
+                       chunks: the fewest of at most MAX_CHUNK_BYTES, of equal size (zarr pads
+                       the last chunk of an uncompressed array to full size: this keeps the
+                       padding under one byte per chunk)
+    agents_ktb        uint8 (G,): every sample's agents.ktb bundle, the same way
+    member_offsets    int64 (N + 1, 2): sample i's bundles are raster_ktb[o[i, 0]:o[i + 1, 0]]
+                       and agents_ktb[o[i, 1]:o[i + 1, 1]]
+    agent_offsets     int64 (N + 1,): sample i owns agents agent_offsets[i]:agent_offsets[i+1]
+    is_predict        bool (M,): the tracks_to_predict mask of those agents, so that an agent
+                       view is indexed without decoding a bundle
+The index arrays are zstd level 3, one chunk. A sample read from the store is therefore the
+same Sample, bit for bit, as one read from the tar. zarr 2.18 writes and reads it, zarr 3 reads
+it (and writes it with zarr_format=2).
+
+Reading one sample costs two ranged reads of the local chunk files (`ZarrShard` reads them with
+os.pread when a bundle array has the layout above, and through zarr otherwise, e.g. a store
+re-chunked or compressed by another tool) and the decode of the two bundles.
 
 Writes go to `<path>.partial` and are renamed into place, so a store that exists is complete.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 
 import numpy as np
 
 from kraken.errors import FormatError
-from kraken.format.members import STORED_AGENT_ARRAYS, agents_from_stored, stored_agents
-from kraken.format.sample import CONTRACT_VERSION, RASTER_ARRAYS, Sample
+from kraken.format.members import RasterBuffers, decode_meta, encode_members, sample_from_bundles
+from kraken.format.sample import CONTRACT_VERSION, Sample
 
-__all__ = ["write_zarr_shard", "ZarrShard", "AGENT_CHUNK"]
+__all__ = ["write_zarr_shard", "ZarrShard", "MAX_CHUNK_BYTES", "BUNDLE_ARRAYS", "chunk_bytes"]
 
-AGENT_CHUNK = 4096
+MAX_CHUNK_BYTES = 1 << 24
+BUNDLE_ARRAYS = ("raster_ktb", "agents_ktb")  # column 0 and 1 of member_offsets
+_SUFFIX = {"raster_ktb": "raster.ktb", "agents_ktb": "agents.ktb"}
+
+
+def chunk_bytes(length: int) -> int:
+    """The chunk size of a bundle array of `length` bytes (see the module docstring)."""
+    count = max(1, -(-length // MAX_CHUNK_BYTES))
+    return max(1, -(-length // count))
 
 
 def _zarr_major() -> int:
@@ -37,17 +56,17 @@ def _zarr_major() -> int:
     return int(zarr.__version__.split(".")[0])
 
 
-def _create(group, name: str, data: np.ndarray | None, chunks: tuple, shape=None, dtype=None):
+def _create(group, name: str, data: np.ndarray, chunks: tuple, compress: bool = True):
     import numcodecs
 
-    compressor = numcodecs.Zstd(level=3)
-    if data is not None:
-        shape, dtype = data.shape, data.dtype
+    compressor = numcodecs.Zstd(level=3) if compress else None
     if _zarr_major() >= 3:
-        array = group.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=compressor)
+        array = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
+                                   compressors=compressor, fill_value=0)
     else:
-        array = group.create_dataset(name, shape=shape, dtype=dtype, chunks=chunks, compressor=compressor)
-    if data is not None and data.size:
+        array = group.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressor=compressor,
+                                     fill_value=0)
+    if data.size:
         array[...] = data
     return array
 
@@ -56,66 +75,100 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
     """Writes samples, in order, as one store at `path` (a local directory).
 
     Args:
-      samples: an iterable of Samples, consumed once; only one sample's rasters are held at a
-        time (samples may be decoded lazily).
+      samples: an iterable of Samples, or of their members (dicts suffix -> bytes, as
+        kraken.format.encode_members gives them: a writer that has them need not encode
+        twice); consumed once.
       attrs: extra store attributes (config hash, split, ...).
-      num_samples: how many samples `samples` yields, when known: the raster arrays are then
-        made at their full size once instead of grown sample by sample (each growth rewrites
-        the array's metadata).
+      num_samples: accepted for callers of contract v2's writer, which preallocated; unused.
 
     Returns:
       The number of samples written.
 
     Raises:
-      FormatError: no samples, or samples that disagree on raster size or agent arrays.
+      FormatError: no samples, or samples whose members break the contract.
     """
     import zarr
 
+    from kraken.format.bundle import decode_bundle
+
+    del num_samples
     tmp = f"{path}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
-    group = zarr.open_group(tmp, mode="w", **({"zarr_format": 2} if _zarr_major() >= 3 else {}))
-    rasters = {}
-    metas, stored, names = [], [], None
-    for i, sample in enumerate(samples):
-        sample.validate()
-        for name in RASTER_ARRAYS:
-            value = getattr(sample, name)
-            if name not in rasters:
-                rasters[name] = _create(group, name, None, (1, *value.shape), (num_samples or 0, *value.shape),
-                                        value.dtype)
-            array = rasters[name]
-            if array.shape[1:] != value.shape:
-                raise FormatError(f"{path}: sample {sample.scenario_id} has {name} {value.shape}, "
-                                  f"the first had {array.shape[1:]}")
-            if i >= array.shape[0]:
-                array.resize((i + 1, *value.shape))
-            array[i] = value
-        arrays = stored_agents(sample)
-        if names is None:
-            names = list(arrays)
-        elif list(arrays) != names:
-            raise FormatError(f"{path}: sample {sample.scenario_id} has agent arrays {list(arrays)}, the first {names}")
-        stored.append(arrays)
-        metas.append(sample.meta)
+    metas: list[dict] = []
+    bundles = {name: [] for name in BUNDLE_ARRAYS}
+    agents, is_predict = [0], []
+    for item in samples:
+        members = encode_members(item) if isinstance(item, Sample) else item
+        meta = decode_meta(members["meta.json"], f"{path}: meta.json")
+        if meta.get("contract_version") != CONTRACT_VERSION:
+            raise FormatError(f"{path}: sample {meta.get('scenario_id')!r} has contract version "
+                              f"{meta.get('contract_version')!r}, this writer writes {CONTRACT_VERSION}")
+        for name in BUNDLE_ARRAYS:
+            bundles[name].append(members[_SUFFIX[name]])
+        predict = item.is_predict if isinstance(item, Sample) else decode_bundle(
+            members["agents.ktb"], where=f"{path}: {meta.get('scenario_id')}.agents.ktb")["is_predict"]
+        agents.append(agents[-1] + len(predict))
+        is_predict.append(np.asarray(predict, np.bool_))
+        metas.append(meta)
     if not metas:
-        shutil.rmtree(tmp, ignore_errors=True)
         raise FormatError(f"{path}: a shard needs at least one sample")
-    for array in rasters.values():
-        if array.shape[0] != len(metas):  # fewer samples came than announced
-            array.resize((len(metas), *array.shape[1:]))
-    offsets = np.zeros(len(metas) + 1, np.int64)
-    np.cumsum([len(a["id"]) for a in stored], out=offsets[1:])
-    _create(group, "agent_offsets", offsets, (len(offsets),))
-    for name in names:
-        parts = [arrays[name] for arrays in stored]
-        dtype = np.result_type(*[p.dtype for p in parts])  # future_dxy: int32 if any sample needs it
-        data = np.concatenate([p.astype(dtype, copy=False) for p in parts])
-        _create(group, name, data, (AGENT_CHUNK, *data.shape[1:]))
+    group = zarr.open_group(tmp, mode="w", **({"zarr_format": 2} if _zarr_major() >= 3 else {}))
+    offsets = np.zeros((len(metas) + 1, len(BUNDLE_ARRAYS)), np.int64)
+    for column, name in enumerate(BUNDLE_ARRAYS):
+        np.cumsum([len(b) for b in bundles[name]], out=offsets[1:, column])
+        data = np.frombuffer(b"".join(bundles[name]), np.uint8)
+        _create(group, name, data, (chunk_bytes(len(data)),), compress=False)
+    _create(group, "member_offsets", offsets, offsets.shape)
+    _create(group, "agent_offsets", np.array(agents, np.int64), (len(agents),))
+    predict = np.concatenate(is_predict)
+    _create(group, "is_predict", predict, (max(1, len(predict)),))
     group.attrs.update({**(attrs or {}), "kraken_contract_version": CONTRACT_VERSION,
                         "num_samples": len(metas), "meta": metas})
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
     return len(metas)
+
+
+class _Bundles:
+    """Byte ranges of one uint8 bundle array: os.pread on its chunk files when the array has
+    the writer's layout (1-d uint8, no compressor or filters), zarr's own reading otherwise."""
+
+    def __init__(self, group, root: str, name: str):
+        self.name, self.dir = name, os.path.join(root, name)
+        self.array = group[name]
+        self.chunk = None
+        try:
+            with open(os.path.join(self.dir, ".zarray"), "rb") as f:
+                spec = json.load(f)
+        except (OSError, ValueError):
+            spec = {}
+        if (spec.get("zarr_format") == 2 and spec.get("dtype") == "|u1" and spec.get("compressor") is None
+                and not spec.get("filters") and len(spec.get("chunks", ())) == 1 and spec.get("order") == "C"):
+            self.chunk = int(spec["chunks"][0])
+            self.fill = bytes([int(spec.get("fill_value") or 0)])
+        self.length = int(self.array.shape[0])
+
+    def read(self, a: int, b: int) -> bytes:
+        if self.chunk is None:
+            return self.array[a:b].tobytes()
+        parts = []
+        for k in range(a // self.chunk, (b - 1) // self.chunk + 1):  # b > a: bundles are never empty
+            start = max(a, k * self.chunk) - k * self.chunk
+            stop = min(b, (k + 1) * self.chunk) - k * self.chunk
+            try:
+                fd = os.open(os.path.join(self.dir, str(k)), os.O_RDONLY)
+            except FileNotFoundError:  # zarr leaves out a chunk that is all fill value
+                parts.append(self.fill * (stop - start))
+                continue
+            try:
+                data = os.pread(fd, stop - start, start)
+            finally:
+                os.close(fd)
+            if len(data) != stop - start:
+                raise FormatError(f"{self.dir}/{k}: chunk is {start + len(data)} bytes, shorter than its "
+                                  f"{stop} the offsets need")
+            parts.append(data)
+        return parts[0] if len(parts) == 1 else b"".join(parts)
 
 
 class ZarrShard:
@@ -139,60 +192,75 @@ class ZarrShard:
         version = attrs.get("kraken_contract_version")
         if version != CONTRACT_VERSION:
             raise FormatError(f"{self.path}: contract version {version!r} is not supported (this reader knows "
-                              f"version {CONTRACT_VERSION})")
+                              f"version {CONTRACT_VERSION}); re-run the pipeline")
         self.attrs = attrs
-        self.meta = attrs["meta"]
+        self.meta = attrs.get("meta")
+        if not isinstance(self.meta, list) or attrs.get("num_samples") != len(self.meta):
+            raise FormatError(f"{self.path}: .zattrs should hold num_samples and a list of that many metas")
         self.scenario_ids = [m["scenario_id"] for m in self.meta]
         self._index = {sid: i for i, sid in enumerate(self.scenario_ids)}
-        self._offsets = self._group["agent_offsets"][:]
-        self._agent_names = [n for n in STORED_AGENT_ARRAYS if n in self._group]
-        # Opening an array costs ~1 ms under zarr 3: open each once. The agent arrays are a
-        # few MB per shard and chunked by thousands of rows: read them whole on first use.
-        self._rasters = {name: self._group[name] for name in RASTER_ARRAYS}
-        self._agents = None
-        if len(self._offsets) != len(self.meta) + 1:
-            raise FormatError(f"{self.path}: agent_offsets has {len(self._offsets)} entries for {len(self.meta)} samples")
+        n = len(self.meta)
+        try:
+            self._bundles = [_Bundles(self._group, self.path, name) for name in BUNDLE_ARRAYS]
+            self._members = self._group["member_offsets"][:]
+            self._offsets = self._group["agent_offsets"][:]
+            self._is_predict = self._group["is_predict"][:]
+        except (KeyError, FileNotFoundError) as err:
+            raise FormatError(f"{self.path}: lacks an array of contract v3 ({err})") from None
+        m = self._members
+        if (m.shape != (n + 1, len(BUNDLE_ARRAYS)) or m.dtype != np.int64 or (m[0] != 0).any()
+                or (np.diff(m, axis=0) <= 0).any() or [b.length for b in self._bundles] != m[-1].tolist()):
+            raise FormatError(f"{self.path}: member_offsets should be int64 ({n + 1}, 2), increasing from 0 to the "
+                              f"lengths of {BUNDLE_ARRAYS}, got {m.dtype} {m.shape}")
+        o = self._offsets
+        if o.shape != (n + 1,) or o[0] != 0 or (np.diff(o) < 0).any() or o[-1] != len(self._is_predict):
+            raise FormatError(f"{self.path}: agent_offsets should be ({n + 1},) from 0 to the {len(self._is_predict)} "
+                              f"agents of is_predict, got {o.shape}")
 
     def __len__(self) -> int:
         return len(self.meta)
 
     @property
     def agent_offsets(self) -> np.ndarray:
-        """int64 (N + 1,): sample i owns stored agent rows agent_offsets[i]:agent_offsets[i+1]."""
+        """int64 (N + 1,): sample i owns agents agent_offsets[i]:agent_offsets[i+1]."""
         return self._offsets
 
-    def stored_agent_array(self, name: str) -> np.ndarray:
-        """One stored agent array (all rows), from the cache when the agents are loaded."""
-        if self._agents is not None:
-            return self._agents[name]
-        return self._group[name][:]
-
-    def release_agents(self) -> None:
-        """Drops the cached agent arrays (they are read again on the next access)."""
-        self._agents = None
+    @property
+    def is_predict(self) -> np.ndarray:
+        """bool (M,): every sample's is_predict, back to back (see agent_offsets)."""
+        return self._is_predict
 
     def index_of(self, scenario_id: str) -> int:
         if scenario_id not in self._index:
             raise KeyError(f"{self.path}: no scenario {scenario_id!r}")
         return self._index[scenario_id]
 
-    def __getitem__(self, i: int) -> Sample:
+    def _check(self, i: int) -> int:
         if not -len(self) <= i < len(self):
             raise IndexError(f"{self.path}: index {i} out of range for {len(self)} samples")
-        i %= len(self)
-        a, b = int(self._offsets[i]), int(self._offsets[i + 1])
-        where = f"{self.path}[{i}]"
-        if self._agents is None:
-            self._agents = {name: self._group[name][:] for name in self._agent_names}
-        stored = {name: self._agents[name][a:b] for name in self._agent_names}
-        agents = agents_from_stored(stored, where)
-        sample = Sample(
-            scenario_id=self.scenario_ids[i],
-            meta=self.meta[i],
-            **{name: self._rasters[name][i] for name in RASTER_ARRAYS},
-            **{name: agents.get(name) for name in ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest",
-                                                   "difficulty", "current", "history", "history_valid", "future",
-                                                   "future_valid")},
-        )
-        sample.validate(where)
-        return sample
+        return i % len(self)
+
+    def members(self, i: int) -> dict[str, bytes]:
+        """Sample i's members as the tar holds them (meta.json from .zattrs, keys sorted)."""
+        i = self._check(i)
+        meta = json.dumps(self.meta[i], sort_keys=True, separators=(",", ":")).encode()
+        out = {"meta.json": meta}
+        for column, bundles in enumerate(self._bundles):
+            out[_SUFFIX[bundles.name]] = bundles.read(int(self._members[i, column]), int(self._members[i + 1, column]))
+        return out
+
+    def sample(self, i: int, *, sparse: bool = False, buffers: RasterBuffers | None = None) -> Sample:
+        """Sample i, its raster dense or as Sample.sparse_raster (see kraken.format.decode_members).
+
+        Raises:
+          IndexError: i out of range.
+          FormatError: the sample's bundles break the contract (named by store and index).
+        """
+        i = self._check(i)
+        m = self._members
+        raster, agents = (b.read(int(m[i, c]), int(m[i + 1, c])) for c, b in enumerate(self._bundles))
+        return sample_from_bundles(self.meta[i], raster, agents, where=f"{self.path}[{i}] {self.scenario_ids[i]}",
+                                   buffers=buffers, sparse=sparse)
+
+    def __getitem__(self, i: int) -> Sample:
+        return self.sample(i)

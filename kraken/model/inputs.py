@@ -15,7 +15,8 @@ from kraken.raster.channels import (
     channel_index,
 )
 
-__all__ = ["RASTER_FEATURES", "NUM_RASTER_FEATURES", "raster_features", "select_agents", "MPH_TO_MPS", "SPEED_SCALE_MPS"]
+__all__ = ["RASTER_FEATURES", "NUM_RASTER_FEATURES", "raster_features", "batch_raster_features", "select_agents",
+           "MPH_TO_MPS", "SPEED_SCALE_MPS"]
 
 MPH_TO_MPS = 0.44704
 # Speed limits are divided by this (about 45 mph, the largest WOMD limit seen), so they are O(1).
@@ -78,6 +79,18 @@ def raster_features(raster_map: torch.Tensor, raster_velocity: torch.Tensor,
     sin = torch.where(has_lane, torch.sin(angle), 0.0).to(dtype)
     velocity = raster_velocity.to(dtype) * VELOCITY_UNIT_MPS
     return torch.cat([binary, limit[:, None], bike[:, None], cos[:, None], sin[:, None], velocity], dim=1)
+
+
+def batch_raster_features(batch, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """raster_features of a batch, on its device: the model's input step.
+
+    A batch whose rasters travel sparse (kraken.data.Batch.raster) is expanded here, where it
+    is used, on the GPU on a GPU; on the CPU into reused buffers, which live only until the
+    features are made (the dense codes are dropped on return).
+    """
+    raster_map, raster_velocity = batch.rasters(reuse=True) if hasattr(batch, "rasters") else (
+        batch.raster_map, batch.raster_velocity)
+    return raster_features(raster_map, raster_velocity, dtype=dtype)
 
 
 def select_agents(batch, which: str) -> torch.Tensor:

@@ -18,7 +18,7 @@ from kraken.model.blocks import InceptionResNet, UNet, mlp
 from kraken.model.config import PAPER, SMALL, TINY, ModelConfig
 from kraken.model.covariance import floor_std, type_slot
 from kraken.model.crop import crop_patches, patch_scene_xy
-from kraken.model.inputs import NUM_RASTER_FEATURES, raster_features, select_agents
+from kraken.model.inputs import NUM_RASTER_FEATURES, batch_raster_features, select_agents
 
 __all__ = [
     "KrakenOutput",
@@ -194,7 +194,7 @@ class Kraken(nn.Module):
         """
         cfg = self.config
         mask = batch.agent_mask.bool()
-        feats = raster_features(batch.raster_map, batch.raster_velocity, dtype=self.actor_in.weight.dtype)
+        feats = batch_raster_features(batch, dtype=self.actor_in.weight.dtype)
         scene = self.unet(feats)
         # Padded slots get a finite dummy pose: their patches are cut (one grid_sample for the
         # whole batch) and then dropped, so nothing they hold reaches the model.

@@ -300,7 +300,7 @@ def _train(config, out_dir, resume, stop_at, stream, ddp: _Dist) -> dict:
             if not _everyone_has_batch(batch is not None, ddp):
                 break
             if not checked_raster:
-                size = batch.raster_map.shape[-1]
+                size = batch.raster_size
                 if size != config.model.raster_size * config.data.raster_pool:
                     raise ValueError(
                         f"model.raster_size * data.raster_pool should equal the data's raster size {size}, got "

@@ -30,7 +30,7 @@ def _broken_dir(tmp_path, tar_paths, samples):
     write_tar(tmp_path / "pickle.tar", samples[:1], extra={"x.pyd": b"\x80\x04K\x01."})
     members = encode_members(samples[1])
     meta = json.loads(members["meta.json"])
-    meta["contract_version"] = 3
+    meta["contract_version"] = 2  # the previous contract: its shards are refused
     members["meta.json"] = json.dumps(meta).encode()
     write_tar(tmp_path / "version.tar", None, members={samples[1].scenario_id: members})
     bad = {"missing": str(tmp_path / "missing.tar"), "truncated": str(tmp_path / "truncated.tar"),
@@ -42,7 +42,7 @@ def _broken_dir(tmp_path, tar_paths, samples):
     ("missing", "no such shard"),
     ("truncated", "cannot read the tar"),
     ("pickle", "member x.pyd is a pickle"),
-    ("version", "contract version 3 is not supported"),
+    ("version", "contract version 2 is not supported"),
 ])
 def test_bad_shard_stops_with_its_name(tmp_path, tar_paths, samples, kind, message):
     from kraken.data import ShardError, ShardStream

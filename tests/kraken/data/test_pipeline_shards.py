@@ -44,9 +44,10 @@ def test_stream_and_zarr_read_the_pipeline_output(pipeline_output):
     assert len(items) == len(zarr) > 0
     assert Counter((it.sample.scenario_id, it.target) for it in items).most_common(1)[0][1] == 1
     for item in items:
-        a = collate([item]).tensors()
-        b = collate([zarr[zarr.index_of(item.sample.scenario_id, item.target)]]).tensors()
+        a = collate([item]).dense().tensors()
+        b = collate([zarr[zarr.index_of(item.sample.scenario_id, item.target)]]).dense().tensors()
+        assert "raster_map" in a and set(a) == set(b)
         for name in a:
             if name != "stream":
                 assert torch.equal(a[name], b[name]), name
-    assert items[0].sample.raster_map.shape == (11, 400, 400)  # the pipeline's default raster
+    assert items[0].sample.raster_size == 400  # the pipeline's default raster

@@ -10,8 +10,8 @@ pytestmark = pytest.mark.train
 def _assert_batches_equal(a, b):
     import torch
 
-    ta, tb = a.tensors(), b.tensors()
-    assert set(ta) == set(tb)
+    ta, tb = a.dense().tensors(), b.dense().tensors()
+    assert set(ta) == set(tb) and "raster_map" in ta
     for name in ta:
         if name == "stream":
             continue  # where the item came from differs by design

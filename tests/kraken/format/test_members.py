@@ -67,12 +67,14 @@ def test_encoding_is_deterministic():
     assert a == b
 
 
-def test_unknown_contract_version_is_refused_first():
+@pytest.mark.parametrize("version", [2, 4])
+def test_unknown_contract_version_is_refused_first(version):
+    # 2: the previous contract (dense raster_map in raster.ktb); 4: one from the future.
     members = encode_members(sample_from_scene(make_scene()))
     meta = json.loads(members["meta.json"])
-    meta["contract_version"] = 3
+    meta["contract_version"] = version
     members = {**members, "meta.json": json.dumps(meta).encode(), "agents.ktb": b"garbage"}
-    with pytest.raises(FormatError, match="contract version 3 is not supported") as info:
+    with pytest.raises(FormatError, match=f"contract version {version} is not supported") as info:
         decode_members(members, where="training-000003.tar:00c0ffee00c0ffee")
     assert "training-000003.tar:00c0ffee00c0ffee" in str(info.value)
 
@@ -80,9 +82,14 @@ def test_unknown_contract_version_is_refused_first():
 def test_wrong_dtype_or_shape_is_refused():
     members = encode_members(sample_from_scene(make_scene()))
     rasters = decode_bundle(members["raster.ktb"])
-    bad = {**rasters, "raster_map": rasters["raster_map"].astype(np.int16)}
-    with pytest.raises(FormatError, match="raster_map should be uint8"):
-        decode_members({**members, "raster.ktb": encode_bundle(bad)})
+    bad = {**rasters, "map_value": rasters["map_value"].astype(np.int16)}
+    for sparse in (False, True):
+        with pytest.raises(FormatError, match="map_step / map_value should be int32 / uint8"):
+            decode_members({**members, "raster.ktb": encode_bundle(bad)}, sparse=sparse)
+    with pytest.raises(FormatError, match="raster_size"):
+        decode_members({**members, "raster.ktb": encode_bundle({**rasters, "raster_size": np.array([0], np.int32)})})
+    with pytest.raises(FormatError, match="holds .*expected"):
+        decode_members({**members, "raster.ktb": encode_bundle({"raster_map": np.zeros((11, 4, 4), np.uint8)})})
     agents = dict(decode_bundle(members["agents.ktb"]))
     agents["history_q"] = agents["history_q"][:, :5]
     with pytest.raises(FormatError, match="history_q"):
@@ -112,12 +119,12 @@ def test_rotated_raster_config_changes_the_hash_in_meta():
     assert sample.meta["config_hash"] == FeaturizeConfig().config_hash()
 
 
-def test_velocity_buffers_reuse_an_array_only_once_nothing_else_holds_it(synthetic_scenes):
-    from kraken.format.members import VelocityBuffers
+def test_raster_buffers_reuse_an_array_only_once_nothing_else_holds_it(synthetic_scenes):
+    from kraken.format.members import RasterBuffers
 
     samples = [sample_from_scene(scene, source="x", record=i) for i, scene in enumerate(synthetic_scenes[:4])]
     members = [encode_members(s) for s in samples]
-    buffers = VelocityBuffers()
+    buffers = RasterBuffers()
     first = decode_members(members[0], buffers=buffers)
     second = decode_members(members[1], buffers=buffers)
     assert not np.shares_memory(first.raster_velocity, second.raster_velocity)
@@ -132,10 +139,11 @@ def test_velocity_buffers_reuse_an_array_only_once_nothing_else_holds_it(synthet
     assert fourth.raster_velocity.__array_interface__["data"][0] == address
     np.testing.assert_array_equal(fourth.raster_velocity, samples[3].raster_velocity)  # nothing left of the first
     for sample, original in zip((second, third, fourth), samples[1:]):
-        np.testing.assert_array_equal(sample.raster_velocity, original.raster_velocity)
-        assert not sample.raster_velocity.flags.writeable
-        with pytest.raises(ValueError):
-            sample.raster_velocity.flags.writeable = True
+        for name in ("raster_map", "raster_velocity"):
+            np.testing.assert_array_equal(getattr(sample, name), getattr(original, name))
+            assert not getattr(sample, name).flags.writeable
+            with pytest.raises(ValueError):
+                getattr(sample, name).flags.writeable = True
 
 
 @pytest.mark.parametrize("size", [0, 4, 960_000, 7, 13])
