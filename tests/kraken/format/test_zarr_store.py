@@ -101,3 +101,65 @@ def test_samples_written_in_the_etl_env_read_identically_here(tmp_path):
         assert_scenes_equal(shard[i], from_wds)
         np.testing.assert_array_equal(from_wds.future, np.load(tmp_path / f"{sid}.future.npy", allow_pickle=False))
         np.testing.assert_array_equal(from_wds.raster_map, np.load(tmp_path / f"{sid}.raster_map.npy", allow_pickle=False))
+
+
+def test_a_store_holds_the_tar_members_and_reads_them_in_any_chunk_layout(tmp_path):
+    """The store's bundles are the tar members byte for byte; rechunked or compressed by another
+    tool, the store reads the same (ranged reads across chunks, or zarr's own reading)."""
+    import shutil
+
+    import zarr
+
+    from kraken.format.zarr_store import BUNDLE_ARRAYS, _create
+
+    samples = _samples(3)
+    path = tmp_path / "s.zarr"
+    write_zarr_shard(str(path), samples)
+    shard = ZarrShard(str(path))
+    assert [b.chunk for b in shard._bundles] == [b.length for b in shard._bundles]  # one chunk, no padding
+    for i, sample in enumerate(samples):
+        assert shard.members(i) == encode_members(sample)
+        sparse = shard.sample(i, sparse=True)
+        assert sparse.raster_map is None and sparse.sparse_raster is not None
+        assert_scenes_equal(sparse.dense(), sample)
+    for compress, chunk in ((False, 1000), (True, 777)):
+        other = tmp_path / f"other-{compress}.zarr"
+        shutil.copytree(path, other)
+        group = zarr.open_group(str(other), mode="r+")
+        for name in BUNDLE_ARRAYS:
+            data = np.asarray(group[name][:])
+            shutil.rmtree(other / name)
+            _create(group, name, data, (chunk,), compress=compress)
+        again = ZarrShard(str(other))
+        assert [b.chunk for b in again._bundles] == ([None, None] if compress else [chunk, chunk])
+        for i, sample in enumerate(samples):
+            assert again.members(i) == shard.members(i)
+            assert_scenes_equal(again[i], sample)
+
+
+def test_damaged_bundle_chunks_are_named(tmp_path):
+    samples = _samples(2)
+    path = tmp_path / "s.zarr"
+    write_zarr_shard(str(path), samples)
+    chunk = path / "raster_ktb" / "0"
+    data = chunk.read_bytes()
+    chunk.write_bytes(data[: len(data) - 10])
+    shard = ZarrShard(str(path))
+    shard[0]  # the first sample's bundle is intact
+    with pytest.raises(FormatError, match=r"raster_ktb/0: chunk is .* shorter"):
+        shard[-1]
+    chunk.write_bytes(b"\0" * len(data))
+    with pytest.raises(FormatError, match=r"s.zarr\[0\] .*raster.ktb: not a KTB1 bundle"):
+        ZarrShard(str(path))[0]
+    chunk.unlink()  # zarr reads a missing chunk as fill value: the same error, not a crash
+    with pytest.raises(FormatError, match="not a KTB1 bundle"):
+        ZarrShard(str(path))[-1]
+
+
+def test_stores_of_contract_v2_are_refused(tmp_path):
+    path = tmp_path / "old.zarr"
+    write_zarr_shard(str(path), _samples(1))
+    attrs = json.loads((path / ".zattrs").read_text())
+    (path / ".zattrs").write_text(json.dumps({**attrs, "kraken_contract_version": 2}))
+    with pytest.raises(FormatError, match="contract version 2 is not supported.*re-run the pipeline"):
+        ZarrShard(str(path))
