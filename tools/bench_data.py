@@ -1,20 +1,30 @@
 """Benchmark: the training-side datasets (kraken.data) on realistic 400 x 400 shards.
 
 Usage (train environment):
-  OMP_NUM_THREADS=1 .venv-train/bin/python tools/bench_data.py --scenes 32 --copies 16 --repeat 3
+  OMP_NUM_THREADS=1 .venv-train/bin/python tools/bench_data.py --scenes 32 --copies 32 --repeat 3
 
 Builds --scenes synthetic scenes (kraken.synth, seed --seed) featurized at the contract's 400 px,
 and writes them --copies times under new keys into tar shards of --per-shard samples and the same
-samples into Zarr stores, in a temporary folder. Then measures, printing a markdown table:
+samples into Zarr stores, in a temporary folder. Then measures, printing a markdown table and the
+load average around each row (the machine may be shared):
 
   floor        read the tars (tarfile) and zstd-decompress every .ktb member's body; no arrays
                (run back to back with the stream, so their ratio is taken under the same load)
-  decode       kraken.format.decode_members on members already in memory
-  stream       ShardStream, scene mode, one process (tar read + shuffle buffer + decode)
-  loader       DataLoader(ShardStream, 2 workers, batch 64, collate): batches/s, after the first
-  zarr         ZarrScenes[i] in random order, one process
+  decode       kraken.format.decode_members on members in memory, sparse and dense rasters
+  stream       ShardStream, scene mode, one process (tar read + shuffle buffer + decode), sparse
+               rasters (the default) and dense ones
+  loader       DataLoader(ShardStream, 1 and --workers workers, batch 64, collate), samples/s
+               after the first batch; sparse batches are expanded in this (the trainer's) process,
+               as the model's input step does on the CPU, and that time is included; dense
+               batches (rasters="dense", what every batch was before contract v3) for comparison
+  bytes        tensor bytes per sample of the batches the workers hand over, raster and all
+  expand       RasterBatch.expand on the CPU per batch of 64: into reused buffers (the model's
+               input step) and into fresh tensors
+  zarr         ZarrScenes[i] in random order, one process, sparse and dense
+  gpu          with a CUDA device only: pin + host-to-device copy of a sparse and a dense batch,
+               and the expansion on the device
 
-Per-core figures run in this one process; the loader uses two worker processes.
+Per-core figures run in this one process; the loaders use worker processes.
 """
 
 from __future__ import annotations
@@ -106,6 +116,64 @@ def timed_pairs(first, second, repeat: int) -> tuple[float, float, float]:
             statistics.median(p[0] / p[1] for p in pairs))
 
 
+def load() -> str:
+    return "%.1f" % os.getloadavg()[0]
+
+
+def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool) -> tuple[float, float, float, float]:
+    """(median samples/s, min, max, tensor bytes per sample) of a DataLoader over ds, after its
+    first batch of each epoch; sparse batches expanded here when `expand`."""
+    from torch.utils.data import DataLoader
+
+    from kraken.data import collate
+
+    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
+    rates, nbytes, items_seen = [], 0, 0
+    for epoch in range(repeat):
+        ds.set_epoch(epoch)
+        it = iter(loader)
+        next(it)
+        t, items = time.perf_counter(), 0
+        for batch in it:
+            items += len(batch)
+            nbytes += batch.nbytes
+            items_seen += len(batch)
+            if expand and batch.raster is not None:
+                m, v = batch.rasters(reuse=True)
+                del m, v
+        rates.append(items / (time.perf_counter() - t))
+        del it
+    return statistics.median(rates), min(rates), max(rates), nbytes / max(items_seen, 1)
+
+
+def gpu_rows(sparse, dense, repeat: int) -> list[tuple]:
+    import torch
+
+    def timed_cuda(fn):
+        fn()
+        torch.cuda.synchronize()
+        times = []
+        for _ in range(repeat * 5):
+            t = time.perf_counter()
+            fn()
+            torch.cuda.synchronize()
+            times.append(time.perf_counter() - t)
+        return statistics.median(times)
+
+    rows = []
+    ps, pd = sparse.pin_memory(), dense.pin_memory()
+    h2d_s = timed_cuda(lambda: ps.to("cuda", non_blocking=True))
+    h2d_d = timed_cuda(lambda: pd.to("cuda", non_blocking=True))
+    on_gpu = ps.to("cuda")
+    exp = timed_cuda(lambda: on_gpu.rasters())
+    b = len(sparse)
+    rows.append((f"GPU ({torch.cuda.get_device_name()}): pinned batch of {b} to the device, sparse",
+                 f"{1e3 * h2d_s:.2f} ms", f"dense {1e3 * h2d_d:.2f} ms ({h2d_d / h2d_s:.1f}x)"))
+    rows.append((f"GPU: RasterBatch.expand on the device, batch of {b}", f"{1e3 * exp:.2f} ms",
+                 f"sparse copy + expand {1e3 * (h2d_s + exp):.2f} ms vs dense copy {1e3 * h2d_d:.2f} ms"))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=32, help="distinct synthetic scenes")
@@ -118,9 +186,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     import torch
-    from torch.utils.data import DataLoader
 
-    from kraken.data import ShardStream, ZarrScenes, collate, read_tar_shard
+    from kraken.data import Item, ShardStream, ZarrScenes, collate, read_tar_shard
     from kraken.format import decode_members
 
     torch.set_num_threads(1)
@@ -129,56 +196,82 @@ def main(argv=None) -> int:
         tars, stores, total = build(out, args.scenes, args.copies, args.per_shard, args.seed)
         mb = sum(os.path.getsize(p) for p in tars) / 1e6
         print(f"built {total} samples ({args.scenes} distinct, 400 px) in {len(tars)} shards, {mb:.1f} MB of tar, "
-              f"in {time.perf_counter() - t:.0f} s")
+              f"in {time.perf_counter() - t:.0f} s; {os.cpu_count()} CPUs, load average {load()}")
         rows = []
 
         assert floor(tars) == total
 
-        def stream():
-            n = sum(1 for _ in ShardStream(tars, view="scene", seed=0, shuffle_buffer=256))
-            assert n == total
+        def stream(rasters):
+            def run():
+                n = sum(1 for _ in ShardStream(tars, view="scene", rasters=rasters, seed=0, shuffle_buffer=256))
+                assert n == total
+            return run
 
-        floor_s, stream_s, ratio = timed_pairs(lambda: floor(tars), stream, args.repeat)
+        floor_s, stream_s, ratio = timed_pairs(lambda: floor(tars), stream("sparse"), args.repeat)
         rows.append(("floor: tar read + zstd decompress of every member", f"{total / floor_s:,.0f} samples/s",
-                     f"{1e3 * floor_s / total:.2f} ms"))
+                     f"{1e3 * floor_s / total:.2f} ms", load()))
 
         raw = [r for p in tars[:2] for r in read_tar_shard(p)]
-        def decode_all():
-            for r in raw:
-                decode_members(r)  # not kept: a list of 128 decoded rasters would time page faults
+        for sparse in (True, False):
+            def decode_all():
+                for r in raw:
+                    decode_members(r, sparse=sparse)  # not kept: a list of decoded rasters would time page faults
 
-        s = timed(decode_all, args.repeat)
-        rows.append(("decode_members (members in memory)", f"{len(raw) / s:,.0f} samples/s",
-                     f"{1e3 * s / len(raw):.2f} ms"))
-        rows.append(("ShardStream, scene mode, 1 process (read + shuffle + decode)", f"{total / stream_s:,.0f} samples/s",
+            s = timed(decode_all, args.repeat)
+            rows.append((f"decode_members, {'sparse' if sparse else 'dense'} rasters (members in memory)",
+                         f"{len(raw) / s:,.0f} samples/s", f"{1e3 * s / len(raw):.2f} ms", load()))
+        rows.append(("ShardStream, scene mode, 1 process, sparse rasters (read + shuffle + decode)",
+                     f"{total / stream_s:,.0f} samples/s",
                      f"{1e3 * stream_s / total:.2f} ms; {ratio:.0%} of the floor (median of {args.repeat} "
-                     "back-to-back pairs)"))
+                     "back-to-back pairs)", load()))
+        s = timed(stream("dense"), args.repeat)
+        rows.append(("ShardStream, scene mode, 1 process, dense rasters", f"{total / s:,.0f} samples/s",
+                     f"{1e3 * s / total:.2f} ms", load()))
 
-        ds = ShardStream(tars, view="scene", seed=0, shuffle_buffer=256)
-        loader = DataLoader(ds, batch_size=args.batch_size, num_workers=args.workers, collate_fn=collate)
-        rates = []
-        for epoch in range(args.repeat):
-            ds.set_epoch(epoch)
-            it = iter(loader)
-            next(it)
-            t, n, items = time.perf_counter(), 0, 0
-            for batch in it:
-                n += 1
-                items += len(batch)
-            rates.append((n / (time.perf_counter() - t), items / (time.perf_counter() - t)))
-        b, i = statistics.median(r[0] for r in rates), statistics.median(r[1] for r in rates)
-        rows.append((f"DataLoader, {args.workers} workers, batch {args.batch_size}, collate", f"{b:.1f} batches/s",
-                     f"{i:,.0f} samples/s"))
+        for workers in (1, args.workers):
+            for rasters in ("sparse", "dense"):
+                ds = ShardStream(tars, view="scene", rasters=rasters, seed=0, shuffle_buffer=256)
+                rate, lo, hi, per = loader_rate(ds, workers, args.batch_size, args.repeat, expand=True)
+                what = "expanded here, included" if rasters == "sparse" else "dense batches (before v3: all)"
+                rows.append((f"DataLoader, {workers} worker{'s' * (workers > 1)}, batch {args.batch_size}, collate, "
+                             f"{rasters} ({what})", f"**{rate:,.0f} samples/s**",
+                             f"{rate / args.batch_size:.1f} batches/s; {lo:,.0f}-{hi:,.0f} over {args.repeat} epochs; "
+                             f"{per / 1e6:.3f} MB a sample from the workers", load()))
 
-        zarr = ZarrScenes(stores)
-        order = np.random.default_rng(0).permutation(len(zarr))[: min(len(zarr), 256)]
-        s = timed(lambda: [zarr[int(k)] for k in order], args.repeat)
-        rows.append(("ZarrScenes[i], random order, 1 process", f"{len(order) / s:,.0f} samples/s",
-                     f"{1e3 * s / len(order):.2f} ms"))
+        items = list(ShardStream(tars, view="scene", seed=0, shuffle_buffer=0))[: args.batch_size]
+        sparse_batch = collate(items)
+        dense_batch = collate([Item(it.sample.dense()) for it in items])
+        b = len(items)
+        raster_bytes = sparse_batch.raster.nbytes / b
+        dense_raster = (dense_batch.raster_map.nbytes + dense_batch.raster_velocity.nbytes) / b
+        rows.append(("bytes a sample, worker -> trainer: raster", f"{raster_bytes / 1e6:.3f} MB sparse",
+                     f"dense {dense_raster / 1e6:.3f} MB ({dense_raster / raster_bytes:.0f}x)", ""))
+        rows.append(("bytes a sample, worker -> trainer: whole batch (agents padded to the batch's largest scene)",
+                     f"{sparse_batch.nbytes / b / 1e6:.3f} MB sparse", f"dense {dense_batch.nbytes / b / 1e6:.3f} MB",
+                     ""))
+        reuse = timed(lambda: sparse_batch.rasters(reuse=True), args.repeat * 5)
+        fresh = timed(lambda: sparse_batch.rasters(), args.repeat * 3)
+        rows.append((f"RasterBatch.expand on the CPU, batch of {b}, into reused buffers (the model's input step)",
+                     f"{1e3 * reuse:.1f} ms", f"{1e3 * reuse / b:.2f} ms a sample; fresh tensors {1e3 * fresh:.1f} ms",
+                     load()))
+
+        for rasters in ("sparse", "dense"):
+            zarr = ZarrScenes(stores, rasters=rasters)
+            order = np.random.default_rng(0).permutation(len(zarr))[: min(len(zarr), 512)]
+            zarr[0]
+            s = timed(lambda: [zarr[int(k)] for k in order], args.repeat)
+            rows.append((f"ZarrScenes[i], random order over {len(stores)} stores, 1 process, {rasters}",
+                         f"**{len(order) / s:,.0f} samples/s**", f"{1e3 * s / len(order):.2f} ms", load()))
+
+        if torch.cuda.is_available():
+            rows += [(*r, load()) for r in gpu_rows(sparse_batch, dense_batch, args.repeat)]
+        else:
+            rows.append(("GPU: host-to-device and expansion on the device", "not measured",
+                         "no CUDA device in this run", ""))
 
     print()
-    print("| measure | rate | per sample / note |")
-    print("| --- | --- | --- |")
+    print("| measure | rate | per sample / note | load |")
+    print("| --- | --- | --- | --- |")
     for row in rows:
         print("| " + " | ".join(row) + " |")
     return 0

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from kraken.format import CONTRACT_VERSION
+
 from tests.pipelines.conftest import (
     NUM_FILES,
     SCENES_PER_FILE,
@@ -48,7 +50,7 @@ def test_outputs_are_complete_and_described(reference, synth_inputs):
     assert manifest["totals"]["errors"] == 0
     assert [s["name"] for s in manifest["shards"]] == [f"training-{i:06d}" for i in range(NUM_SHARDS)]
     assert [i["path"] for i in manifest["inputs"]] == sorted(str(p) for p in synth_inputs.iterdir())
-    assert manifest["config_hash"] and manifest["contract_version"] == 2 and "kraken" in manifest["code_version"]
+    assert manifest["config_hash"] and manifest["contract_version"] == CONTRACT_VERSION and "kraken" in manifest["code_version"]
     stats = json.loads((reference / "stats.json").read_text())
     assert stats["scenes"] == NUM_SCENES and sum(stats["agents_by_type"].values()) > NUM_SCENES
     assert (reference / "dead_letter.jsonl").read_text() == ""

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kraken.format import CONTRACT_VERSION
+
 REPO_ROOT = Path(__file__).resolve().parents[3]
 ETL_PYTHON = REPO_ROOT / ".venv-etl" / "bin" / "python"
 REAL_ID = "637f20cafde22ff8"
@@ -60,11 +62,11 @@ def test_ls_lists_the_manifest_and_flags_damaged_shards(outputs, tmp_path):
     a, _ = outputs
     r = _json("ls", a)
     assert r["scenes"] == 10 and r["num_shards"] == 3 and [s["scenes"] for s in r["shards"]] == [4, 4, 2]
-    assert r["contract_version"] == 2 and r["split"] == "training" and r["formats"] == ["wds", "zarr"]
+    assert r["contract_version"] == CONTRACT_VERSION and r["split"] == "training" and r["formats"] == ["wds", "zarr"]
     assert r["config"]["raster"]["size"] == 400 and len(r["config_hash"]) == 16
     assert all(s["status"] == "ok" for s in r["shards"]) and r["problems"] == []
     text = _kraken("ls", a)
-    assert text.returncode == 0 and "training-000000" in text.stdout and "contract v2" in text.stdout
+    assert text.returncode == 0 and "training-000000" in text.stdout and f"contract v{CONTRACT_VERSION}" in text.stdout
     broken = tmp_path / "broken"
     shutil.copytree(a, broken)
     (broken / "shards" / "training-000001.tar").unlink()
@@ -78,7 +80,7 @@ def test_ls_lists_the_manifest_and_flags_damaged_shards(outputs, tmp_path):
 def test_show_the_real_scene(outputs):
     a, _ = outputs
     r = _json("show", a, REAL_ID)
-    assert r["scenario_id"] == REAL_ID and r["meta"]["contract_version"] == 2
+    assert r["scenario_id"] == REAL_ID and r["meta"]["contract_version"] == CONTRACT_VERSION
     assert set(r["bytes"]) == {"meta.json", "raster.ktb", "agents.ktb"} and r["total_bytes"] == sum(r["bytes"].values())
     agents = r["agents"]
     assert len(agents) == r["masks"]["agents"] == 50
