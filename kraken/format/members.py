@@ -223,10 +223,11 @@ def sparse_from_stored(stored: dict, where: str) -> SparseRaster:
             raise FormatError(f"{where}: {name}_step / {name}_value should be int32 / {np.dtype(dtype)} (n,), got "
                               f"{step.dtype} {step.shape} / {value.dtype} {value.shape}")
         limit = channels * s * s
-        index = np.cumsum(step, dtype=np.int64)
-        if len(step) and (step[0] < 0 or (len(step) > 1 and step[1:].min() <= 0) or index[-1] >= limit):
+        # Positive steps summing below the limit: the int32 running sum cannot overflow.
+        if len(step) and (step[0] < 0 or (len(step) > 1 and step[1:].min() <= 0)
+                          or int(step.sum(dtype=np.int64)) >= limit):
             raise FormatError(f"{where}: {name}_step should give increasing indices within [0, {limit})")
-        out[f"{name}_index"], out[f"{name}_value"] = index.astype(np.int32), value
+        out[f"{name}_index"], out[f"{name}_value"] = np.cumsum(step, dtype=np.int32), value
     return SparseRaster(s, **out)
 
 

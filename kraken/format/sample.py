@@ -114,7 +114,7 @@ class SparseRaster:
                                   f"{getattr(index, 'dtype', type(index).__name__)} {getattr(index, 'shape', '')} / "
                                   f"{getattr(value, 'dtype', type(value).__name__)} {getattr(value, 'shape', '')}")
             size = channels * self.size * self.size
-            if len(index) and (index[0] < 0 or index[-1] >= size or (len(index) > 1 and np.diff(index).min() <= 0)):
+            if len(index) and (index[0] < 0 or index[-1] >= size or bool((index[1:] <= index[:-1]).any())):
                 raise FormatError(f"{where}: {name}_index should be increasing indices within [0, {size})")
 
 

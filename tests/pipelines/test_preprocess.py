@@ -14,7 +14,6 @@ from pathlib import Path
 import pytest
 
 from kraken.format import CONTRACT_VERSION
-
 from tests.pipelines.conftest import (
     NUM_FILES,
     SCENES_PER_FILE,

@@ -88,6 +88,12 @@ def test_wrong_dtype_or_shape_is_refused():
             decode_members({**members, "raster.ktb": encode_bundle(bad)}, sparse=sparse)
     with pytest.raises(FormatError, match="raster_size"):
         decode_members({**members, "raster.ktb": encode_bundle({**rasters, "raster_size": np.array([0], np.int32)})})
+    for name, step in (("map", [3, 0]), ("map", [-1]), ("velocity", [2**31 - 1, 2**31 - 1]), ("map", [11 * 400 * 400])):
+        value = np.ones(len(step), np.uint8 if name == "map" else np.int16)
+        bad = {**rasters, f"{name}_step": np.array(step, np.int32), f"{name}_value": value}
+        for sparse in (False, True):
+            with pytest.raises(FormatError, match=f"{name}_step should give increasing indices within"):
+                decode_members({**members, "raster.ktb": encode_bundle(bad)}, sparse=sparse)
     with pytest.raises(FormatError, match="holds .*expected"):
         decode_members({**members, "raster.ktb": encode_bundle({"raster_map": np.zeros((11, 4, 4), np.uint8)})})
     agents = dict(decode_bundle(members["agents.ktb"]))
