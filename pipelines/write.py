@@ -214,7 +214,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                 merge_stats(stats, item.stats)
                 if tar is not None:
                     tar.write(item.key, item.members)
-                yield item.sample
+                yield item.members  # the Zarr store keeps the same bundles (contract v3)
 
         try:
             pending = samples()
