@@ -13,8 +13,8 @@ A sample is three tar members named `<key>.<suffix>` with key = scenario id:
     <key>.agents.ktb   KTB1 bundle: the agent arrays, with history and future in fixed point
                        (kraken.format.quantize: history_q, future_dxy, future_heading; the
                        future arrays only when the split has a future)
-`current`, `history_q` and the raster steps and values are byte-shuffled inside the bundles;
-everything is zstd level 3.
+`current`, `history_q`, `velocity_step` and `velocity_value` are byte-shuffled inside the
+bundles; everything is zstd level 3.
 """
 
 from __future__ import annotations
@@ -168,7 +168,9 @@ class RasterBuffers:
 
 STORED_RASTER_ARRAYS = ("raster_size", "map_step", "map_value", "velocity_step", "velocity_value")
 _STORED_RASTER_SET = frozenset(STORED_RASTER_ARRAYS)
-_RASTER_SHUFFLED = ("map_step", "velocity_step", "velocity_value")
+# Not map_step: unshuffling its ~40k steps cost 11 % of a sparse decode and saved 13 % of the
+# member's bytes (9.6 against 11.0 KB), the trade contract v2 made for the future increments.
+_RASTER_SHUFFLED = ("velocity_step", "velocity_value")
 
 
 def flat_nonzero(flat: np.ndarray) -> np.ndarray:
