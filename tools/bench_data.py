@@ -33,6 +33,7 @@ import argparse
 import dataclasses
 import io
 import os
+import resource
 import statistics
 import struct
 import tarfile
@@ -120,30 +121,52 @@ def load() -> str:
     return "%.1f" % os.getloadavg()[0]
 
 
-def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool) -> tuple[float, float, float, float]:
-    """(median samples/s, min, max, tensor bytes per sample) of a DataLoader over ds, after its
-    first batch of each epoch; sparse batches expanded here when `expand`."""
+def cpu_seconds() -> float:
+    """CPU time of this process and of its reaped children (the DataLoader workers of an epoch
+    once its iterator is gone): what the work costs whatever else loads the machine."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def timed_cpu(fn, repeat: int) -> tuple[float, float]:
+    """(median wall seconds, median CPU seconds of this process) of fn() over repeat runs."""
+    walls, cpus = [], []
+    for _ in range(repeat):
+        t, c = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus)
+
+
+def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool) -> tuple:
+    """(median samples/s, min, max, tensor bytes per sample, CPU seconds per sample) of a
+    DataLoader over ds: rates after the first batch of each epoch, CPU over whole epochs (this
+    process and the workers, their start included); sparse batches expanded here when `expand`."""
     from torch.utils.data import DataLoader
 
     from kraken.data import collate
 
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
-    rates, nbytes, items_seen = [], 0, 0
+    rates, nbytes, items_seen, cpu, samples = [], 0, 0, [], 0
     for epoch in range(repeat):
         ds.set_epoch(epoch)
+        c, samples = cpu_seconds(), 0
         it = iter(loader)
-        next(it)
+        samples += len(next(it))
         t, items = time.perf_counter(), 0
         for batch in it:
             items += len(batch)
+            samples += len(batch)
             nbytes += batch.nbytes
             items_seen += len(batch)
             if expand and batch.raster is not None:
                 m, v = batch.rasters(reuse=True)
                 del m, v
         rates.append(items / (time.perf_counter() - t))
-        del it
-    return statistics.median(rates), min(rates), max(rates), nbytes / max(items_seen, 1)
+        del it  # joins the workers: their CPU time is counted from here
+        cpu.append((cpu_seconds() - c) / samples)
+    return statistics.median(rates), min(rates), max(rates), nbytes / max(items_seen, 1), statistics.median(cpu)
 
 
 def gpu_rows(sparse, dense, repeat: int) -> list[tuple]:
@@ -217,26 +240,31 @@ def main(argv=None) -> int:
                 for r in raw:
                     decode_members(r, sparse=sparse)  # not kept: a list of decoded rasters would time page faults
 
-            s = timed(decode_all, args.repeat)
+            s, c = timed_cpu(decode_all, args.repeat)
             rows.append((f"decode_members, {'sparse' if sparse else 'dense'} rasters (members in memory)",
-                         f"{len(raw) / s:,.0f} samples/s", f"{1e3 * s / len(raw):.2f} ms", load()))
+                         f"{len(raw) / s:,.0f} samples/s", f"{1e3 * s / len(raw):.2f} ms; CPU {1e3 * c / len(raw):.2f} ms "
+                         f"({len(raw) / c:,.0f} a CPU-second)", load()))
         rows.append(("ShardStream, scene mode, 1 process, sparse rasters (read + shuffle + decode)",
                      f"{total / stream_s:,.0f} samples/s",
                      f"{1e3 * stream_s / total:.2f} ms; {ratio:.0%} of the floor (median of {args.repeat} "
                      "back-to-back pairs)", load()))
-        s = timed(stream("dense"), args.repeat)
+        s, c = timed_cpu(stream("sparse"), args.repeat)
+        rows.append(("ShardStream, scene mode, 1 process, sparse rasters: CPU time", f"{total / c:,.0f} a CPU-second",
+                     f"wall {total / s:,.0f} samples/s in this run", load()))
+        s, c = timed_cpu(stream("dense"), args.repeat)
         rows.append(("ShardStream, scene mode, 1 process, dense rasters", f"{total / s:,.0f} samples/s",
-                     f"{1e3 * s / total:.2f} ms", load()))
+                     f"{1e3 * s / total:.2f} ms; {total / c:,.0f} a CPU-second", load()))
 
         for workers in (1, args.workers):
             for rasters in ("sparse", "dense"):
                 ds = ShardStream(tars, view="scene", rasters=rasters, seed=0, shuffle_buffer=256)
-                rate, lo, hi, per = loader_rate(ds, workers, args.batch_size, args.repeat, expand=True)
+                rate, lo, hi, per, cpu = loader_rate(ds, workers, args.batch_size, args.repeat, expand=True)
                 what = "expanded here, included" if rasters == "sparse" else "dense batches (before v3: all)"
                 rows.append((f"DataLoader, {workers} worker{'s' * (workers > 1)}, batch {args.batch_size}, collate, "
                              f"{rasters} ({what})", f"**{rate:,.0f} samples/s**",
                              f"{rate / args.batch_size:.1f} batches/s; {lo:,.0f}-{hi:,.0f} over {args.repeat} epochs; "
-                             f"{per / 1e6:.3f} MB a sample from the workers", load()))
+                             f"{per / 1e6:.3f} MB a sample from the workers; {1e3 * cpu:.2f} CPU-ms a sample "
+                             f"(trainer + workers): {2 / cpu:,.0f} samples/s on 2 free cores", load()))
 
         items = list(ShardStream(tars, view="scene", seed=0, shuffle_buffer=0))[: args.batch_size]
         sparse_batch = collate(items)
@@ -249,19 +277,20 @@ def main(argv=None) -> int:
         rows.append(("bytes a sample, worker -> trainer: whole batch (agents padded to the batch's largest scene)",
                      f"{sparse_batch.nbytes / b / 1e6:.3f} MB sparse", f"dense {dense_batch.nbytes / b / 1e6:.3f} MB",
                      ""))
-        reuse = timed(lambda: sparse_batch.rasters(reuse=True), args.repeat * 5)
-        fresh = timed(lambda: sparse_batch.rasters(), args.repeat * 3)
+        reuse, reuse_cpu = timed_cpu(lambda: sparse_batch.rasters(reuse=True), args.repeat * 5)
+        fresh, fresh_cpu = timed_cpu(lambda: sparse_batch.rasters(), args.repeat * 3)
         rows.append((f"RasterBatch.expand on the CPU, batch of {b}, into reused buffers (the model's input step)",
-                     f"{1e3 * reuse:.1f} ms", f"{1e3 * reuse / b:.2f} ms a sample; fresh tensors {1e3 * fresh:.1f} ms",
-                     load()))
+                     f"{1e3 * reuse:.1f} ms", f"CPU {1e3 * reuse_cpu:.1f} ms, {1e3 * reuse_cpu / b:.2f} ms a sample; "
+                     f"fresh tensors {1e3 * fresh:.1f} ms (CPU {1e3 * fresh_cpu:.1f} ms)", load()))
 
         for rasters in ("sparse", "dense"):
             zarr = ZarrScenes(stores, rasters=rasters)
             order = np.random.default_rng(0).permutation(len(zarr))[: min(len(zarr), 512)]
             zarr[0]
-            s = timed(lambda: [zarr[int(k)] for k in order], args.repeat)
+            s, c = timed_cpu(lambda: [zarr[int(k)] for k in order], args.repeat)
             rows.append((f"ZarrScenes[i], random order over {len(stores)} stores, 1 process, {rasters}",
-                         f"**{len(order) / s:,.0f} samples/s**", f"{1e3 * s / len(order):.2f} ms", load()))
+                         f"**{len(order) / s:,.0f} samples/s**", f"{1e3 * s / len(order):.2f} ms; CPU "
+                         f"{1e3 * c / len(order):.2f} ms ({len(order) / c:,.0f} a CPU-second)", load()))
 
         if torch.cuda.is_available():
             rows += [(*r, load()) for r in gpu_rows(sparse_batch, dense_batch, args.repeat)]
