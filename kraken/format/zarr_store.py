@@ -12,8 +12,10 @@ Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"), contract
     member_offsets    int64 (N + 1, 2): sample i's bundles are raster_ktb[o[i, 0]:o[i + 1, 0]]
                        and agents_ktb[o[i, 1]:o[i + 1, 1]]
     agent_offsets     int64 (N + 1,): sample i owns agents agent_offsets[i]:agent_offsets[i+1]
-    is_predict        bool (M,): the tracks_to_predict mask of those agents, so that an agent
-                       view is indexed without decoding a bundle
+    type, is_predict, is_interest
+                      int8 / bool / bool (M,): those agents' type, tracks_to_predict and
+                       objects_of_interest masks (INDEX_AGENT_ARRAYS), so that an agent view or
+                       a catalogue is built without decoding a bundle
 The index arrays are zstd level 3, one chunk. A sample read from the store is therefore the
 same Sample, bit for bit, as one read from the tar. zarr 2.18 writes and reads it, zarr 3 reads
 it (and writes it with zarr_format=2).
@@ -37,11 +39,12 @@ from kraken.errors import FormatError
 from kraken.format.members import RasterBuffers, decode_meta, encode_members, sample_from_bundles
 from kraken.format.sample import CONTRACT_VERSION, Sample
 
-__all__ = ["write_zarr_shard", "ZarrShard", "MAX_CHUNK_BYTES", "BUNDLE_ARRAYS", "chunk_bytes"]
+__all__ = ["write_zarr_shard", "ZarrShard", "MAX_CHUNK_BYTES", "BUNDLE_ARRAYS", "INDEX_AGENT_ARRAYS", "chunk_bytes"]
 
 MAX_CHUNK_BYTES = 1 << 24
 BUNDLE_ARRAYS = ("raster_ktb", "agents_ktb")  # column 0 and 1 of member_offsets
 _SUFFIX = {"raster_ktb": "raster.ktb", "agents_ktb": "agents.ktb"}
+INDEX_AGENT_ARRAYS = {"type": np.int8, "is_predict": np.bool_, "is_interest": np.bool_}
 
 
 def chunk_bytes(length: int) -> int:
@@ -96,7 +99,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
     shutil.rmtree(tmp, ignore_errors=True)
     metas: list[dict] = []
     bundles = {name: [] for name in BUNDLE_ARRAYS}
-    agents, is_predict = [0], []
+    agents, index = [0], {name: [] for name in INDEX_AGENT_ARRAYS}
     for item in samples:
         members = encode_members(item) if isinstance(item, Sample) else item
         meta = decode_meta(members["meta.json"], f"{path}: meta.json")
@@ -105,10 +108,11 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
                               f"{meta.get('contract_version')!r}, this writer writes {CONTRACT_VERSION}")
         for name in BUNDLE_ARRAYS:
             bundles[name].append(members[_SUFFIX[name]])
-        predict = item.is_predict if isinstance(item, Sample) else decode_bundle(
-            members["agents.ktb"], where=f"{path}: {meta.get('scenario_id')}.agents.ktb")["is_predict"]
-        agents.append(agents[-1] + len(predict))
-        is_predict.append(np.asarray(predict, np.bool_))
+        arrays = item if isinstance(item, Sample) else decode_bundle(
+            members["agents.ktb"], where=f"{path}: {meta.get('scenario_id')}.agents.ktb")
+        for name, dtype in INDEX_AGENT_ARRAYS.items():
+            index[name].append(np.asarray(arrays[name] if isinstance(arrays, dict) else getattr(arrays, name), dtype))
+        agents.append(agents[-1] + len(index["type"][-1]))
         metas.append(meta)
     if not metas:
         raise FormatError(f"{path}: a shard needs at least one sample")
@@ -120,8 +124,9 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
         _create(group, name, data, (chunk_bytes(len(data)),), compress=False)
     _create(group, "member_offsets", offsets, offsets.shape)
     _create(group, "agent_offsets", np.array(agents, np.int64), (len(agents),))
-    predict = np.concatenate(is_predict)
-    _create(group, "is_predict", predict, (max(1, len(predict)),))
+    for name, parts in index.items():
+        data = np.concatenate(parts)
+        _create(group, name, data, (max(1, len(data)),))
     group.attrs.update({**(attrs or {}), "kraken_contract_version": CONTRACT_VERSION,
                         "num_samples": len(metas), "meta": metas})
     shutil.rmtree(path, ignore_errors=True)
@@ -204,7 +209,7 @@ class ZarrShard:
             self._bundles = [_Bundles(self._group, self.path, name) for name in BUNDLE_ARRAYS]
             self._members = self._group["member_offsets"][:]
             self._offsets = self._group["agent_offsets"][:]
-            self._is_predict = self._group["is_predict"][:]
+            self._index_arrays = {name: self._group[name][:] for name in INDEX_AGENT_ARRAYS}
         except (KeyError, FileNotFoundError) as err:
             raise FormatError(f"{self.path}: lacks an array of contract v3 ({err})") from None
         m = self._members
@@ -213,9 +218,10 @@ class ZarrShard:
             raise FormatError(f"{self.path}: member_offsets should be int64 ({n + 1}, 2), increasing from 0 to the "
                               f"lengths of {BUNDLE_ARRAYS}, got {m.dtype} {m.shape}")
         o = self._offsets
-        if o.shape != (n + 1,) or o[0] != 0 or (np.diff(o) < 0).any() or o[-1] != len(self._is_predict):
-            raise FormatError(f"{self.path}: agent_offsets should be ({n + 1},) from 0 to the {len(self._is_predict)} "
-                              f"agents of is_predict, got {o.shape}")
+        counts = {len(a) for a in self._index_arrays.values()}
+        if o.shape != (n + 1,) or o[0] != 0 or (np.diff(o) < 0).any() or counts != {int(o[-1])}:
+            raise FormatError(f"{self.path}: agent_offsets should be ({n + 1},) from 0 to the agents of "
+                              f"{tuple(INDEX_AGENT_ARRAYS)} ({sorted(counts)}), got {o.shape} ending at {o[-1:]}")
 
     def __len__(self) -> int:
         return len(self.meta)
@@ -228,7 +234,24 @@ class ZarrShard:
     @property
     def is_predict(self) -> np.ndarray:
         """bool (M,): every sample's is_predict, back to back (see agent_offsets)."""
-        return self._is_predict
+        return self._index_arrays["is_predict"]
+
+    def stored_agent_array(self, name: str) -> np.ndarray:
+        """One stored agent array (kraken.format.members.STORED_AGENT_ARRAYS) of every sample,
+        back to back (see agent_offsets): from the index arrays for INDEX_AGENT_ARRAYS, else by
+        decoding every sample's agents bundle."""
+        from kraken.format.bundle import decode_bundle
+
+        if name in self._index_arrays:
+            return self._index_arrays[name]
+        parts = []
+        for i in range(len(self)):
+            raw = self._bundles[1].read(int(self._members[i, 1]), int(self._members[i + 1, 1]))
+            stored = decode_bundle(raw, where=f"{self.path}[{i}] {self.scenario_ids[i]}.agents.ktb")
+            if name not in stored:
+                raise KeyError(f"{self.path}: no stored agent array {name!r}")
+            parts.append(stored[name])
+        return np.concatenate(parts)
 
     def index_of(self, scenario_id: str) -> int:
         if scenario_id not in self._index:

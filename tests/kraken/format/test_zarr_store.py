@@ -122,6 +122,13 @@ def test_a_store_holds_the_tar_members_and_reads_them_in_any_chunk_layout(tmp_pa
         sparse = shard.sample(i, sparse=True)
         assert sparse.raster_map is None and sparse.sparse_raster is not None
         assert_scenes_equal(sparse.dense(), sample)
+    from kraken.format.members import stored_agents
+
+    for name in ("type", "is_predict", "is_interest", "history_q", "future_dxy"):  # index arrays, then bundles
+        np.testing.assert_array_equal(shard.stored_agent_array(name),
+                                      np.concatenate([stored_agents(s)[name] for s in samples]), err_msg=name)
+    offsets = shard.agent_offsets
+    assert offsets.tolist() == np.cumsum([0] + [s.num_agents for s in samples]).tolist()
     for compress, chunk in ((False, 1000), (True, 777)):
         other = tmp_path / f"other-{compress}.zarr"
         shutil.copytree(path, other)

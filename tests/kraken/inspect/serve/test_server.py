@@ -11,6 +11,7 @@ import sys
 import numpy as np
 import pytest
 
+from kraken.format import CONTRACT_VERSION
 from tests.kraken.inspect.serve.conftest import REPO_ROOT, scene_ids
 
 
@@ -21,7 +22,7 @@ def test_index_lists_the_run_the_shards_and_a_filtered_page_of_scenes(served_out
     status, headers, body = app.get("/")
     html = body.decode()
     assert status == 200 and headers["Content-Type"].startswith("text/html")
-    assert "contract" in html and "v2" in html and json.loads((output / "manifest.json").read_text())["config_hash"] in html
+    assert "contract" in html and f"v{CONTRACT_VERSION}" in html and json.loads((output / "manifest.json").read_text())["config_hash"] in html
     assert html.count('data-shard="training-') == 3 and html.count('<tr data-id="') == len(ids)
     # Filters: by id substring, by shard, and by counts (which need the agents read).
     status, _, body = app.get(f"/?q={ids[5][:6]}")
