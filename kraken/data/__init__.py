@@ -17,6 +17,7 @@ Imports torch and webdataset (train environment only); kraken.format stays frame
 from kraken.data.batch import Batch, collate
 from kraken.data.errors import ErrorCounts, ShardError, reraise, skip
 from kraken.data.position import PositionTracker, StreamPosition, gather_position
+from kraken.data.raster import RasterBatch
 from kraken.data.shards import Shard, expand_shards, read_tar_shard, shards_from_manifest
 from kraken.data.stream import ShardStream
 from kraken.data.views import VIEWS, Item, items_from_sample
@@ -27,6 +28,7 @@ __all__ = [
     "ErrorCounts",
     "Item",
     "PositionTracker",
+    "RasterBatch",
     "Shard",
     "ShardError",
     "ShardStream",

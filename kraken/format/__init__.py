@@ -13,6 +13,7 @@ from kraken.format.sample import (
     FUTURE_FIELDS,
     HISTORY_FIELDS,
     Sample,
+    SparseRaster,
     future_in_agent_frame,
 )
 
@@ -24,6 +25,7 @@ __all__ = [
     "HISTORY_FIELDS",
     "MEMBER_SUFFIXES",
     "Sample",
+    "SparseRaster",
     "check_key",
     "decode_bundle",
     "decode_members",
