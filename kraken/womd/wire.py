@@ -199,8 +199,10 @@ def decode_columns(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, schema
     }
     ok = np.ones(n, bool)
     rest = np.arange(n)
-    if n >= 64 and all(kind != "message" for _, _, kind in schema):
+    if n >= _TEMPLATE_MIN and all(kind != "message" for _, _, kind in schema):
         rest = _decode_by_templates(arr, starts, ends, schema, columns)
+    if len(rest) and _ascending(arr, int(starts[rest[0]]), int(ends[rest[0]]), schema):
+        rest = _decode_ascending(arr, starts, ends, schema, columns, rest)
     if len(rest):
         tags = tuple((number << 3) | KINDS[kind][0] for _, number, kind in schema)
         scan = scan_messages(arr, starts[rest], ends[rest], singular=tags)
@@ -213,6 +215,83 @@ def decode_columns(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, schema
                 columns[name][rest] = values_at(arr, pos, kind)
         ok[rest] = scan.ok
     return columns, ok
+
+
+def _ascending(arr: np.ndarray, start: int, end: int, schema) -> bool:
+    """Whether one message has its schema fields in schema order, each at most once, then only
+    higher-numbered ones: if its first message does, the others likely do too."""
+    buf = memoryview(arr)
+    wanted = {number: (number << 3) | KINDS[kind][0] for _, number, kind in schema}
+    top = max(wanted)
+    last = 0
+    try:
+        for number, wire_type, _, _ in fields(buf, start, end):
+            if number > top:
+                last = top + 1
+            elif number <= last or (number << 3) | wire_type != wanted.get(number):
+                return False
+            else:
+                last = number
+    except WireError:
+        return False
+    return True
+
+
+def _decode_ascending(arr, starts, ends, schema, columns, rows) -> np.ndarray:
+    """Fills `columns` at `rows` for the messages whose fields come in schema order, each at
+    most once (what serializers write), with one cursor per message; returns the other rows."""
+    if len(rows) != len(starts):
+        starts, ends = starts[rows], ends[rows]
+    cursor = starts.copy()
+    values = []
+    for name, number, kind in schema:
+        wire_type, dtype = KINDS[kind]
+        # A cursor at its end reads the next message's byte; one past the buffer (an overrun
+        # length) reads its last byte: both are dropped by the check after.
+        present = np.flatnonzero(arr[np.minimum(cursor, len(arr) - 1)] == (number << 3) | wire_type)
+        present = present[cursor[present] < ends[present]]
+        pos = cursor[present] + 1
+        if wire_type == FIXED64 or wire_type == FIXED32:
+            size = 8 if wire_type == FIXED64 else 4
+            value = _gather_le(arr, pos, size, dtype)
+            step = 1 + size
+        elif wire_type == VARINT:
+            raw, length = _varints_at(arr, pos)
+            value = raw.view(np.int64).astype(dtype)
+            step = 1 + length  # 11 when bad: the cursor then overruns
+        else:
+            length, lsize = _varints_at(arr, pos)
+            begin = pos + lsize
+            value = np.stack([begin, begin + np.minimum(length, np.uint64(_BIG)).astype(np.int64)], axis=-1)
+            step = 1 + lsize + (value[:, 1] - begin)
+        values.append((name, present, value))
+        cursor[present] += step
+    # Trailing fields numbered above the schema's (a neighbour's boundaries) are unknown fields
+    # whatever their order among themselves: skip them.
+    top = max(number for _, number, _ in schema)
+    u16 = np.ndarray((len(arr) - 1,), "<u2", arr, 0, (1,))
+    open_ = np.flatnonzero(cursor < ends)
+    for _ in range(16):
+        if not len(open_):
+            break
+        at = cursor[open_]
+        size = _FIELD_SIZE[u16[at].astype(np.intp)]
+        skip = (size < _BIG) & ((arr[at] >> 3) > top)
+        open_ = open_[skip]
+        cursor[open_] += size[skip]
+        open_ = open_[cursor[open_] < ends[open_]]
+    good = cursor == ends
+    if good.all():
+        for name, present, value in values:
+            columns[name][rows[present]] = value
+        return rows[:0]
+    for name, present, value in values:
+        keep = good[present]
+        columns[name][rows[present[keep]]] = value[keep]
+    return rows[~good]
+
+
+_TEMPLATE_MIN = 2048
 
 
 def _template(arr: np.ndarray, start: int, end: int, schema):
