@@ -199,7 +199,10 @@ def decode_columns(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, schema
     }
     ok = np.ones(n, bool)
     rest = np.arange(n)
-    if n >= _TEMPLATE_MIN and all(kind != "message" for _, _, kind in schema):
+    # Ascending messages (what serializers write) are cheapest walked with a cursor, unless
+    # there are so many that templates win; other layouts take the templates.
+    walk_all = 0 < n < _TEMPLATE_MIN and _ascending(arr, int(starts[0]), int(ends[0]), schema)
+    if n >= 64 and not walk_all and all(kind != "message" for _, _, kind in schema):
         rest = _decode_by_templates(arr, starts, ends, schema, columns)
     if len(rest) and _ascending(arr, int(starts[rest[0]]), int(ends[rest[0]]), schema):
         rest = _decode_ascending(arr, starts, ends, schema, columns, rest)
