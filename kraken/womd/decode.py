@@ -250,14 +250,38 @@ def _scenario_fields(buf: bytes) -> dict:
 _STATE_TAG = (3 << 3) | LEN
 
 
+def _tracks_ascending(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
+    """(ids, types, (owner, state pos)) when every track is an optional id, an optional type,
+    then only states (as serializers write it), else None."""
+    cursor = starts.copy()
+    heads = []
+    for tag, kind in ((1 << 3) | VARINT, "int32"), ((2 << 3) | VARINT, "enum"):
+        present = np.flatnonzero((arr[cursor] == tag) & (cursor < ends))
+        values, size = wire._varints_at(arr, cursor[present] + 1)
+        if (size > 10).any():
+            return None
+        column = np.zeros(len(starts), wire.KINDS[kind][1])
+        column[present] = values.view(np.int64).astype(column.dtype)
+        heads.append(column)
+        cursor[present] += 1 + size
+    if (cursor > ends).any():
+        return None
+    items = wire.chain_items(arr, cursor, ends, _STATE_TAG)
+    return None if items is None else (heads[0], heads[1], items)
+
+
 def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int, slow: _Slow) -> Tracks:
     n = len(spans)
     track_start, track_end = _span_arrays(spans)
-    scan = _scan(buf, arr, track_start, track_end, slow, singular=_tags((1, VARINT), (2, VARINT)),
-                 run_tag=_STATE_TAG)
-    ids = wire.values_at(arr, scan.last[0], "int32")
-    types = wire.values_at(arr, scan.last[1], "enum")
-    owner, pos = scan.run
+    ascending = _tracks_ascending(arr, track_start, track_end)
+    if ascending is not None:
+        ids, types, (owner, pos) = ascending
+    else:
+        scan = _scan(buf, arr, track_start, track_end, slow, singular=_tags((1, VARINT), (2, VARINT)),
+                     run_tag=_STATE_TAG)
+        ids = wire.values_at(arr, scan.last[0], "int32")
+        types = wire.values_at(arr, scan.last[1], "enum")
+        owner, pos = scan.run
     counts = np.bincount(owner, minlength=n)
     bad = np.flatnonzero(counts != num_steps)
     if len(bad):

@@ -29,6 +29,7 @@ __all__ = [
     "decode_columns",
     "scan_messages",
     "Scan",
+    "chain_items",
     "len_spans",
     "values_at",
     "decode_varint_stream",
@@ -758,6 +759,64 @@ class _Walk:
                 lists[tag] = (owner[pick], pos[pick])
         run = _expand_segments(self.segments) if self.run_tag is not None else None
         return Scan(last, lists, run, ~self.bad)
+
+
+def chain_items(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, tag: int):
+    """Positions of the items when each span is exactly a run of `tag len payload` fields with
+    one-byte lengths (a track's states, what serializers write), else None (use scan_messages).
+
+    Spans must be sorted and disjoint, and fill most of [starts[0], ends[-1]). Every byte equal
+    to `tag` is a candidate item whose successor is `pos + 2 + len`; the candidates reached from
+    the span starts must be, span by span, one chain from its start to its end.
+
+    Returns:
+      (owner, pos): the span and the field start of every item, in order.
+    """
+    nonempty = ends > starts
+    if not nonempty.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    lo, hi = int(starts[nonempty][0]), int(ends[nonempty][-1])
+    if 2 * int((ends - starts)[nonempty].sum()) < hi - lo:
+        return None
+    cand = lo + np.flatnonzero(arr[lo:hi] == tag)
+    owner = np.searchsorted(starts, cand, side="right") - 1
+    inside = (owner >= 0) & (cand < ends[np.maximum(owner, 0)])
+    cand, owner = cand[inside], owner[inside]
+    length = arr[cand + 1].astype(np.int64)
+    succ = cand + 2 + length
+    run_end = ends[owner]
+    keep = (length < 0x80) & (succ <= run_end) & ((succ == run_end) | (arr[np.minimum(succ, len(arr) - 1)] == tag))
+    cand, owner, succ = cand[keep], owner[keep], succ[keep]
+    if not len(cand):
+        return None
+    # Keep the candidates reached from a span start by following successors (pointer doubling:
+    # after round r every candidate within 2**r items of a start is marked).
+    after = np.minimum(np.searchsorted(cand, succ), len(cand) - 1)
+    jump = np.where((cand[after] == succ) & (succ < ends[owner]), after, np.arange(len(cand)))
+    first = np.minimum(np.searchsorted(cand, starts[nonempty]), len(cand) - 1)
+    if not np.all(cand[first] == starts[nonempty]):
+        return None
+    member = np.zeros(len(cand), bool)
+    member[first] = True
+    while True:
+        grown = member.copy()
+        grown[jump[member]] = True
+        if np.array_equal(grown, member):
+            break
+        member = grown
+        jump = jump[jump]
+    cand, owner, succ = cand[member], owner[member], succ[member]
+    n = len(starts)
+    counts = np.bincount(owner, minlength=n)
+    first = np.zeros(n, np.int64)
+    np.cumsum(counts[:-1], out=first[1:])
+    has = counts > 0
+    if not np.array_equal(has, nonempty) or not np.all(cand[first[has]] == starts[has]):
+        return None
+    same = owner[1:] == owner[:-1]
+    if not np.all(succ[:-1][same] == cand[1:][same]) or not np.all(succ[first[has] + counts[has] - 1] == ends[has]):
+        return None
+    return owner, cand
 
 
 def _expand_segments(segments):

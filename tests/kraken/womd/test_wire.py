@@ -163,6 +163,45 @@ def test_scan_messages_crosses_runs_whatever_their_sizes_and_neighbours(seed):
     assert got == expected
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_chain_items_finds_pure_runs_or_declines(seed):
+    """Spans that are only `tag len payload` items (payloads full of tag bytes) give every item
+    in order; a span with anything else in it makes chain_items decline, never guess."""
+    rng = np.random.default_rng(seed)
+    tag = 0x1A
+    spans, expected = [], []
+    for _ in range(int(rng.integers(1, 60))):
+        items = []
+        for _ in range(int(rng.integers(0, 100))):
+            size = int(rng.choice([0, 3, 11, 59, 59, 59, 127]))
+            items.append(rng.choice([tag, 0x0B, 0x3B, 7, 2, 59, 0x80], size=size).astype(np.uint8).tobytes())
+        spans.append(items)
+    intruder = int(rng.integers(0, len(spans))) if seed % 2 else None
+    messages, want = [], []
+    for i, items in enumerate(spans):
+        fields = [_field(3, wire.LEN, p) for p in items]
+        if i == intruder:  # another field, or an item too long for a one-byte length
+            extra = _field(1, wire.VARINT, b"\x05") if seed % 4 == 1 else _field(3, wire.LEN, bytes(200))
+            fields.insert(int(rng.integers(0, len(fields) + 1)), extra)
+        messages.append(b"".join(fields))
+        want.append(items)
+    data = b"".join(messages)
+    starts = np.cumsum([0] + [len(m) for m in messages[:-1]]).astype(np.int64)
+    ends = starts + np.array([len(m) for m in messages], np.int64)
+    arr = wire.as_padded_array(data)
+    found = wire.chain_items(arr, starts, ends, tag)
+    if intruder is not None:
+        assert found is None
+        return
+    assert found is not None
+    owner, pos = found
+    a, b = wire.len_spans(arr, pos)
+    got = [[] for _ in messages]
+    for o, x, y in zip(owner.tolist(), a.tolist(), b.tolist()):
+        got[o].append(data[x:y])
+    assert got == want
+
+
 @pytest.mark.parametrize("values", [[0, 1, 127, 128, 300, 2**31, 2**63 - 1, -1, -(2**40)], []])
 def test_varint_stream_round_trip(values):
     spans = [b"".join(wire.encode_varint(v) for v in values), b"", wire.encode_varint(5)]
