@@ -248,34 +248,57 @@ def _scenario_fields(buf: bytes) -> dict:
 
 
 _STATE_TAG = (3 << 3) | LEN
+_TRACK_HEADS = (((1 << 3) | VARINT, "int32"), ((2 << 3) | VARINT, "enum"))
 
 
-def _tracks_ascending(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
-    """(ids, types, (owner, state pos)) when every track is an optional id, an optional type,
-    then only states (as serializers write it), else None."""
+def _is_heads_then_run(arr: np.ndarray, start: int, end: int, heads, run_tag: int) -> bool:
+    allowed = [tag for tag, _ in heads]
+    buf = memoryview(arr)
+    pos = start
+    try:
+        while pos < end:
+            tag = buf[pos]
+            if tag == run_tag:
+                allowed = []
+            elif tag in allowed:
+                allowed = allowed[allowed.index(tag) + 1:]
+            else:
+                return False
+            _, _, _, _, pos = wire.next_field(buf, pos, end)
+    except WireError:
+        return False
+    return True
+
+
+def _heads_then_run(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, heads, run_tag: int):
+    """The layout serializers write for a track, a road line or a signal step: optional varint
+    fields `heads` ((tag, kind), in order), then only items of `run_tag`. Returns (columns, (owner,
+    item pos)) when every message is so, else None (the caller scans them)."""
+    if not len(starts) or not _is_heads_then_run(arr, int(starts[0]), int(ends[0]), heads, run_tag):
+        return None  # the first message says the others are likely in another layout too
     cursor = starts.copy()
-    heads = []
-    for tag, kind in ((1 << 3) | VARINT, "int32"), ((2 << 3) | VARINT, "enum"):
+    columns = []
+    for tag, kind in heads:
         present = np.flatnonzero((arr[cursor] == tag) & (cursor < ends))
         values, size = wire._varints_at(arr, cursor[present] + 1)
         if (size > 10).any():
             return None
         column = np.zeros(len(starts), wire.KINDS[kind][1])
         column[present] = values.view(np.int64).astype(column.dtype)
-        heads.append(column)
+        columns.append(column)
         cursor[present] += 1 + size
     if (cursor > ends).any():
         return None
-    items = wire.chain_items(arr, cursor, ends, _STATE_TAG)
-    return None if items is None else (heads[0], heads[1], items)
+    items = wire.chain_items(arr, cursor, ends, run_tag)
+    return None if items is None else (columns, items)
 
 
 def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int, slow: _Slow) -> Tracks:
     n = len(spans)
     track_start, track_end = _span_arrays(spans)
-    ascending = _tracks_ascending(arr, track_start, track_end)
+    ascending = _heads_then_run(arr, track_start, track_end, _TRACK_HEADS, _STATE_TAG)
     if ascending is not None:
-        ids, types, (owner, pos) = ascending
+        (ids, types), (owner, pos) = ascending
     else:
         scan = _scan(buf, arr, track_start, track_end, slow, singular=_tags((1, VARINT), (2, VARINT)),
                      run_tag=_STATE_TAG)
@@ -361,15 +384,19 @@ class _RoadGraphBuilder:
                 messages[name][1].append(pos)
         lines = np.flatnonzero((kinds == MapFeatureKind.ROAD_LINE) | (kinds == MapFeatureKind.ROAD_EDGE))
         if len(lines):
-            line = self._scan(ms[lines], me[lines], singular=_tags((1, VARINT)), run_tag=(2 << 3) | LEN)
-            types[lines] = wire.values_at(arr, line.last[0], "enum")
-            point_rows.append(lines[line.run[0]])
-            point_pos.append(line.run[1])
+            line = _heads_then_run(arr, ms[lines], me[lines], (((1 << 3) | VARINT, "enum"),), (2 << 3) | LEN)
+            if line is None:
+                scan = self._scan(ms[lines], me[lines], singular=_tags((1, VARINT)), run_tag=(2 << 3) | LEN)
+                line = ([wire.values_at(arr, scan.last[0], "enum")], scan.run)
+            types[lines] = line[0][0]
+            point_rows.append(lines[line[1][0]])
+            point_pos.append(line[1][1])
         polygons = np.flatnonzero(kinds >= MapFeatureKind.CROSSWALK)
         if len(polygons):
-            polygon = self._scan(ms[polygons], me[polygons], run_tag=(1 << 3) | LEN)
-            point_rows.append(polygons[polygon.run[0]])
-            point_pos.append(polygon.run[1])
+            polygon = _heads_then_run(arr, ms[polygons], me[polygons], (), (1 << 3) | LEN)
+            owner, pos = polygon[1] if polygon else self._scan(ms[polygons], me[polygons], run_tag=(1 << 3) | LEN).run
+            point_rows.append(polygons[owner])
+            point_pos.append(pos)
         signs = np.flatnonzero(kinds == MapFeatureKind.STOP_SIGN)
         if len(signs):
             sign = self._scan(ms[signs], me[signs], singular=_tags((2, LEN)), listed=_STOP_SIGN_LANES)
@@ -461,8 +488,8 @@ def _offsets(rows: np.ndarray, counts: np.ndarray, n: int) -> np.ndarray:
 def _decode_signals(buf: bytes, arr: np.ndarray, spans: list, slow: _Slow) -> TrafficSignals:
     n = len(spans)
     starts, ends = _span_arrays(spans)
-    scan = _scan(buf, arr, starts, ends, slow, run_tag=(1 << 3) | LEN)
-    owner, pos = scan.run
+    steps = _heads_then_run(arr, starts, ends, (), (1 << 3) | LEN)
+    owner, pos = steps[1] if steps else _scan(buf, arr, starts, ends, slow, run_tag=(1 << 3) | LEN).run
     item_starts, item_ends = wire.len_spans(arr, pos)
     cols = _decode_many(buf, arr, item_starts, item_ends, LANE_STATE, slow)
     stop = cols["stop_point"]

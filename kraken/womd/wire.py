@@ -765,7 +765,7 @@ def chain_items(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, tag: int)
     """Positions of the items when each span is exactly a run of `tag len payload` fields with
     one-byte lengths (a track's states, what serializers write), else None (use scan_messages).
 
-    Spans must be sorted and disjoint, and fill most of [starts[0], ends[-1]). Every byte equal
+    Spans must be sorted and disjoint. Every byte equal
     to `tag` is a candidate item whose successor is `pos + 2 + len`; the candidates reached from
     the span starts must be, span by span, one chain from its start to its end.
 
@@ -776,9 +776,11 @@ def chain_items(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, tag: int)
     if not nonempty.any():
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     lo, hi = int(starts[nonempty][0]), int(ends[nonempty][-1])
-    if 2 * int((ends - starts)[nonempty].sum()) < hi - lo:
-        return None
-    cand = lo + np.flatnonzero(arr[lo:hi] == tag)
+    if 2 * int((ends - starts)[nonempty].sum()) >= hi - lo:  # spans fill the region: read it whole
+        cand = lo + np.flatnonzero(arr[lo:hi] == tag)
+    else:  # spans far apart (road lines among lanes): only their bytes
+        inside = _ranges(starts[nonempty], (ends - starts)[nonempty])
+        cand = inside[arr[inside] == tag]
     owner = np.searchsorted(starts, cand, side="right") - 1
     inside = (owner >= 0) & (cand < ends[np.maximum(owner, 0)])
     cand, owner = cand[inside], owner[inside]
