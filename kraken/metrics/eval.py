@@ -209,7 +209,7 @@ def apply_gmp(predictions, ground_truth: dict[str, GroundTruth], config: GmpConf
         if len(rows) and sid in ground_truth:
             speed[rows] = current_speed(ground_truth[sid], predictions.object_id[rows])
     traj, prob, alive = greedy_mode_processing(predictions.trajectory, predictions.probability, speed,
-                                               predictions.object_type, config)
+                                               predictions.object_type, config, heading=predictions.heading)
     best = np.argmax(np.where(alive, prob, -1.0), axis=1)
     fill = traj[np.arange(len(best)), best]
     traj = np.where(alive[:, :, None, None], traj, fill[:, None])

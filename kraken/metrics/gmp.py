@@ -7,11 +7,15 @@ import enum
 
 import numpy as np
 
-from kraken.metrics.boxes import trajectory_headings
+from kraken.metrics.boxes import average_angle, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 
-__all__ = ["Criterion", "Elimination", "GmpTypeConfig", "GmpConfig", "coincidence_matrix", "greedy_mode_processing",
-           "greedy_merge", "op_points"]
+__all__ = ["Criterion", "Elimination", "GmpTypeConfig", "GmpConfig", "STILL_STEP_M", "mode_headings",
+           "coincidence_matrix", "greedy_mode_processing", "greedy_merge", "op_points"]
+
+# A mode whose point moves less than this (m) between consecutive op points (0.5 s) has no
+# direction of its own there.
+STILL_STEP_M = 0.05
 
 
 class Criterion(str, enum.Enum):
@@ -75,16 +79,55 @@ def _speed_scale(speed: np.ndarray, cfg: MotionMetricsConfig) -> np.ndarray:
     return cfg.speed_scale_lower + (cfg.speed_scale_upper - cfg.speed_scale_lower) * frac
 
 
-def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionMetricsConfig = CHALLENGE_CONFIG):
+def mode_headings(traj: np.ndarray, agent_heading=None, still_step_m: float = STILL_STEP_M) -> np.ndarray:
+    """Heading of each point of each mode, for orienting GMP windows.
+
+    The op's rule (`trajectory_headings`) where the mode moves; where a segment between
+    consecutive points is shorter than still_step_m, its direction is the last moving
+    segment's before it, or the agent's current heading when none has moved yet (a mode that
+    stands still keeps the pose the agent has, instead of atan2(0, 0) = 0, the scene's x axis).
+
+    Args:
+      traj: float (..., K, P, 2) modes.
+      agent_heading: float (...,) each agent's current heading in traj's frame; None: 0.
+      still_step_m: the segment length below which a mode counts as not moving.
+
+    Returns:
+      float64 (..., K, P).
+    """
+    traj = np.asarray(traj, np.float64)
+    if agent_heading is None:
+        return trajectory_headings(traj)
+    d = np.diff(traj, axis=-2)
+    moving = np.hypot(d[..., 0], d[..., 1]) >= still_step_m
+    direction = np.arctan2(d[..., 1], d[..., 0])
+    # Forward-fill over still segments: index of the last moving segment so far (-1: none).
+    index = np.broadcast_to(np.arange(d.shape[-2]), moving.shape)
+    last = np.maximum.accumulate(np.where(moving, index, -1), axis=-1)
+    start = np.broadcast_to(np.asarray(agent_heading, np.float64)[..., None, None], moving.shape)
+    direction = np.where(last >= 0, np.take_along_axis(direction, np.maximum(last, 0), axis=-1), start)
+    heading = np.empty(traj.shape[:-1], np.float64)
+    heading[..., 0] = direction[..., 0]
+    heading[..., -1] = direction[..., -1]
+    if traj.shape[-2] > 2:
+        heading[..., 1:-1] = average_angle(direction[..., 1:], direction[..., :-1])
+    return heading
+
+
+def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionMetricsConfig = CHALLENGE_CONFIG,
+                       agent_heading=None):
     """Whether mode j lies inside mode i's scaled hit window, at every compared point.
 
     The window at a measurement step is the Waymo one (lateral and longitudinal thresholds
     times the speed scale of the agent's current speed, times `threshold`), oriented along mode
-    i's own heading there, since the ground-truth heading is unknown at inference.
+    i's own heading there (`mode_headings`), since the ground-truth heading is unknown at
+    inference.
 
     Args:
       traj: float (..., K, P, 2) modes in the op's point layout.
       speed: float (...,) current speed of each agent, m/s.
+      agent_heading: float (...,) current heading of each agent in traj's frame, for modes
+        that do not move; None: 0 (the frame's x axis).
 
     Returns:
       bool (..., K, K), [i, j] true when j coincides with i (the diagonal is true).
@@ -94,7 +137,7 @@ def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionM
     steps = metrics.step_configurations
     if type_config.criterion is Criterion.FINAL:
         steps = steps[-1:]
-    heading = trajectory_headings(traj)
+    heading = mode_headings(traj, agent_heading)
     out = np.ones(traj.shape[:-2] + (traj.shape[-3],), bool)
     for step in steps:
         s = step.measurement_step
@@ -106,7 +149,7 @@ def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionM
     return out
 
 
-def greedy_mode_processing(traj, prob, speed, object_type, config: GmpConfig = GmpConfig()):
+def greedy_mode_processing(traj, prob, speed, object_type, config: GmpConfig = GmpConfig(), heading=None):
     """Greedy Mode Processing of marginal predictions.
 
     From the most probable unassigned mode, its bunch is every unassigned mode that coincides
@@ -121,6 +164,8 @@ def greedy_mode_processing(traj, prob, speed, object_type, config: GmpConfig = G
       speed: float (B,) current speed, m/s (scales the hit window).
       object_type: int (B,) Track.ObjectType; types without settings pass through unchanged.
       config: settings per type.
+      heading: float (B,) current heading of each agent in traj's frame (orients the windows
+        of modes that do not move); None: 0, the frame's x axis.
 
     Returns:
       (traj, prob, valid): float64 (B, K, P, 2), float64 (B, K) and bool (B, K). Eliminated
@@ -141,7 +186,8 @@ def greedy_mode_processing(traj, prob, speed, object_type, config: GmpConfig = G
         rows = np.flatnonzero(object_type == t)
         if type_config is None or len(rows) == 0 or type_config.threshold == 0:
             continue
-        coincide = coincidence_matrix(points[rows], speed[rows], type_config, config.metrics)
+        coincide = coincidence_matrix(points[rows], speed[rows], type_config, config.metrics,
+                                      None if heading is None else np.asarray(heading, np.float64)[rows])
         out_traj[rows], out_prob[rows], valid[rows] = greedy_merge(traj[rows], prob[rows], coincide,
                                                                    type_config.elimination)
     return out_traj, out_prob, valid

@@ -7,6 +7,7 @@ import math
 
 __all__ = [
     "AGENT_SETS",
+    "ENCODED_AGENT_SETS",
     "COVARIANCE_MODES",
     "CovarianceConfig",
     "LossConfig",
@@ -23,6 +24,17 @@ __all__ = [
 #   "interest": is_interest, WOMD's objects_of_interest (the interacting pair).
 #   "all":      every real agent (agent_mask).
 AGENT_SETS = ("predict", "interest", "all")
+
+# Which agents are cropped, patch-encoded and attended by the Actor Transformer
+# (`kraken.model.inputs.encoded_agents`):
+#   "interesting": tracks_to_predict + objects_of_interest + the SDC, the paper's "we use
+#                  information on all actors in the scene [through the raster], but evaluate
+#                  embeddings only for the selected interesting objects". At most ~10 a WOMD scene.
+#   "all":         every real agent (WOMD scenes hold up to 128 valid at the current step).
+# Each encoded agent costs one patch crop + Inception-ResNet pass (~0.46 GFLOP at the paper's
+# sizes: a 64-agent scene ~77 GFLOP against ~51 GFLOP with 8) plus attention quadratic in the
+# count; the other agents still reach the model through the raster's occupancy and velocity channels.
+ENCODED_AGENT_SETS = ("interesting", "all")
 
 # The paper's four covariance strategies ("Increasing diversity of predictions", Table of
 # ablations): "waymo" = fixed and tuned to the Waymo hit windows (the paper's baseline),
@@ -58,8 +70,14 @@ class CovarianceConfig:
     Attributes:
       mode: one of COVARIANCE_MODES.
       sigma: "waymo" mode: the per-type overall scale: the standard deviation is sigma times
-        the Waymo miss threshold at that time, times the metric's speed scale. The paper tunes
-        it per type on validation mAP; these defaults are untuned starting points.
+        the Waymo miss threshold at that time, times the metric's speed scale. The paper's
+        sigma scales the inverse covariance Sigma instead ("the overall proportionality
+        coefficient sigma scaling the matrix Sigma"); the two are the same one-parameter
+        family (Sigma scaled by s is the standard deviation scaled by s^(-1/2)), so the tuned
+        optimum is the same model. We scale the standard deviation because it is then in
+        units of the hit window (sigma = 1: one standard deviation is the miss threshold),
+        which makes a value readable and a sweep grid even. Tune it per type on validation
+        mAP (`tools/sweep_sigma.py`, the paper's sigma figure); the defaults are starting points.
       lateral_slope, lateral_intercept: "waymo" mode: the lateral miss threshold as a line in
         time (s), lat(t) = slope * t + intercept. The challenge's windows (1.0, 1.8, 3.0 m at
         3, 5, 8 s) lie exactly on 0.4 t - 0.2.
@@ -69,7 +87,8 @@ class CovarianceConfig:
       speed_lower, speed_upper, scale_lower, scale_upper: the metric's speed scaling from the
         initial speed (WOMD_METRICS.md section 4.3): scale_lower below speed_lower m/s,
         scale_upper above speed_upper, linear between.
-      constant_std: "constant" mode: per-type isotropic standard deviation (m).
+      constant_std: "constant" mode: per-type isotropic standard deviation (m), time- and
+        speed-independent (the paper's "Constant Cov", also tuned per type).
       min_std: "trainable_min" mode: floor (m) on the standard deviation along any axis
         (the paper's 3 cm).
     """
@@ -162,7 +181,9 @@ class ModelConfig:
       lstm_hidden: size of the history part of the actor embedding (LSTM hidden size).
       lstm_layers: LSTM layers.
       agent_attributes: append type one-hot, length, width and speed to the actor embedding
-        (not in the paper, which gets the type only from the raster).
+        (an extra: the paper gets the type only from the raster; off in PAPER).
+      encode_agents: which agents are encoded and attended, one of ENCODED_AGENT_SETS
+        ("interesting" in the paper; see ENCODED_AGENT_SETS for what each costs).
       d_model: attention dimension of both transformers (the paper's 256).
       actor_layers, actor_heads: the Actor Transformer.
       use_actor_transformer: False replaces it by a dense layer (no social interaction).
@@ -177,10 +198,15 @@ class ModelConfig:
       decoder_hidden: hidden widths of each trajectory decoder MLP.
       per_type_decoders: three decoders (vehicle, pedestrian, cyclist; "other" uses the
         vehicle one); False: one shared decoder.
-      decode_agents: which agents get decoded, one of AGENT_SETS (all real agents are
-        always encoded: they feed the Actor Transformer).
+      decode_agents: which agents get decoded, one of AGENT_SETS; they must be encoded
+        ("all" needs encode_agents = "all").
       output_scale_m: decoder position outputs are multiplied by this, so the last layer
         works at unit scale for displacements of tens of metres.
+      cv_anchor: decoder positions are offsets from the agent's constant-velocity
+        extrapolation (current velocity x time, agent frame) instead of from its current
+        position (an extra, not in the paper; off in PAPER). The decoders then learn the
+        deviation from constant velocity, which a small network trained briefly does not
+        otherwise reproduce to the centimetre (docs/MODEL.md).
       loss: the loss (with the covariance mode, which decides whether (a, b, c) are predicted).
     """
 
@@ -198,7 +224,8 @@ class ModelConfig:
     raster_embed_dim: int = 256
     lstm_hidden: int = 128
     lstm_layers: int = 1
-    agent_attributes: bool = True
+    agent_attributes: bool = False
+    encode_agents: str = "interesting"
     d_model: int = 256
     actor_layers: int = 2
     actor_heads: int = 8
@@ -215,6 +242,7 @@ class ModelConfig:
     per_type_decoders: bool = True
     decode_agents: str = "predict"
     output_scale_m: float = 10.0
+    cv_anchor: bool = False
     loss: LossConfig = LossConfig()
 
     def __post_init__(self):
@@ -248,6 +276,11 @@ class ModelConfig:
             raise ValueError(f"dropout should be in [0, 1), got {self.dropout!r}")
         if self.decode_agents not in AGENT_SETS:
             raise ValueError(f"decode_agents should be one of {AGENT_SETS}, got {self.decode_agents!r}")
+        if self.encode_agents not in ENCODED_AGENT_SETS:
+            raise ValueError(f"encode_agents should be one of {ENCODED_AGENT_SETS}, got {self.encode_agents!r}")
+        if self.decode_agents == "all" and self.encode_agents != "all":
+            raise ValueError(f"encode_agents should be 'all' when decode_agents is 'all' (only encoded agents can be "
+                             f"decoded), got {self.encode_agents!r}")
         if not isinstance(self.loss, LossConfig):
             raise ValueError(f"loss should be a LossConfig, got {type(self.loss).__name__}")
         # The loss can only score agents that were decoded.
@@ -316,8 +349,11 @@ SMALL = ModelConfig(
     decoder_hidden=(256,),
 )
 
-# The paper's sizes where it gives them (400 px at 0.75 m, attention dimension 256, six
-# modes, 80 steps); the rest are our choices.
+# The paper's model: its sizes where it gives them (400 px at 0.75 m, attention dimension 256,
+# six modes, 80 steps), its inputs only (raster, local-frame history, global position channels;
+# no agent attributes), its interesting objects encoded, per-type decoders, r = 1.5, the loss on
+# the interesting objects, Waymo-window covariance. Widths it does not give are our choices.
+# Every extra (agent_attributes, encode_agents = "all", cv_anchor) is a switch, off here.
 PAPER = ModelConfig()
 
 PRESETS: dict[str, ModelConfig] = {"tiny": TINY, "small": SMALL, "paper": PAPER}

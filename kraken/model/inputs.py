@@ -16,7 +16,7 @@ from kraken.raster.channels import (
 )
 
 __all__ = ["RASTER_FEATURES", "NUM_RASTER_FEATURES", "raster_features", "batch_raster_features", "select_agents",
-           "MPH_TO_MPS", "SPEED_SCALE_MPS"]
+           "encoded_agents", "MPH_TO_MPS", "SPEED_SCALE_MPS"]
 
 MPH_TO_MPS = 0.44704
 # Speed limits are divided by this (about 45 mph, the largest WOMD limit seen), so they are O(1).
@@ -126,3 +126,26 @@ def select_agents(batch, which: str) -> torch.Tensor:
         single = slots[None, :] == target[:, None]
         chosen = torch.where((target >= 0)[:, None], single, chosen)
     return chosen & mask
+
+
+def encoded_agents(batch, which: str) -> torch.Tensor:
+    """Which agents of a batch are encoded (patch + history) and attended by the Actor Transformer.
+
+    Args:
+      batch: anything with `agent_mask`, `is_predict`, `is_interest`, `is_sdc` bool (B, A).
+      which: "interesting" (tracks_to_predict, objects_of_interest and the SDC: the paper's
+        choice) or "all" (every real agent).
+
+    Returns:
+      bool (B, A), always within agent_mask. Agent-centric samples (`target` >= 0) encode the
+      same set as their scene: the target is a tracks_to_predict agent, so it is always in it.
+
+    Raises:
+      ValueError: unknown `which`.
+    """
+    mask = batch.agent_mask.bool()
+    if which == "all":
+        return mask
+    if which != "interesting":
+        raise ValueError(f"which should be one of 'interesting', 'all', got {which!r}")
+    return mask & (batch.is_predict.bool() | batch.is_interest.bool() | batch.is_sdc.bool())

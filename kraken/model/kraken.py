@@ -16,14 +16,15 @@ from torch import nn
 
 from kraken.model.blocks import InceptionResNet, UNet, mlp
 from kraken.model.config import PAPER, SMALL, TINY, ModelConfig
-from kraken.model.covariance import floor_std, type_slot
+from kraken.model.covariance import STEP_SECONDS, floor_std, type_slot
 from kraken.model.crop import crop_patches, patch_scene_xy
-from kraken.model.inputs import NUM_RASTER_FEATURES, batch_raster_features, select_agents
+from kraken.model.inputs import NUM_RASTER_FEATURES, batch_raster_features, encoded_agents, select_agents
 
 __all__ = [
     "KrakenOutput",
     "modes_to_scene",
     "modes_to_global",
+    "constant_velocity_offsets",
     "HistoryEncoder",
     "TrajectoryDecoder",
     "Kraken",
@@ -183,21 +184,23 @@ class Kraken(nn.Module):
         )
 
     def encode(self, batch) -> torch.Tensor:
-        """Actor embeddings of every real agent.
+        """Actor embeddings of the agents of `config.encode_agents`.
 
         Args:
-          batch: the Batch (raster_map, raster_velocity, agent_mask, type, current, history,
-            history_valid; optional raster_angle float (B,), 0 when absent).
+          batch: the Batch (raster_map, raster_velocity, agent_mask, is_predict, is_interest,
+            is_sdc, type, current, history, history_valid; optional raster_angle float (B,),
+            0 when absent).
 
         Returns:
-          float (B, A, d_model), zeros at padded slots.
+          float (B, A, d_model), zeros at slots not encoded.
         """
         cfg = self.config
-        mask = batch.agent_mask.bool()
+        mask = encoded_agents(batch, cfg.encode_agents)
         feats = batch_raster_features(batch, dtype=self.actor_in.weight.dtype)
         scene = self.unet(feats)
-        # Padded slots get a finite dummy pose: their patches are cut (one grid_sample for the
-        # whole batch) and then dropped, so nothing they hold reaches the model.
+        # Slots not encoded get a finite dummy pose: their patches are cut (one grid_sample for
+        # the whole batch, cheap next to the encoder) and then dropped, so nothing they hold
+        # reaches the model.
         current = torch.where(mask[..., None], batch.current, 0.0).to(scene.dtype)
         pose = current[..., :3]
         raster_angle = getattr(batch, "raster_angle", None)
@@ -216,7 +219,7 @@ class Kraken(nn.Module):
         actors = actors.masked_scatter(mask[..., None], embedded)
         if self.actor_transformer is not None:
             padding = ~mask
-            # A scene with no real agent would attend to nothing (NaN); let it attend to its
+            # A scene with no encoded agent would attend to nothing (NaN); let it attend to its
             # zero slots instead, whose outputs are never read.
             padding = padding & ~padding.all(-1, keepdim=True)
             actors = self.actor_transformer(actors, src_key_padding_mask=padding)
@@ -231,7 +234,7 @@ class Kraken(nn.Module):
         return torch.cat([one_hot, current[:, 5:7] / 5, speed / 10], dim=-1)
 
     def forward(self, batch) -> KrakenOutput:
-        """Encodes every agent, decodes those of `config.decode_agents`.
+        """Encodes the agents of `config.encode_agents`, decodes those of `config.decode_agents`.
 
         Args:
           batch: the Batch (see `encode`; also is_predict, is_interest, target).
@@ -257,6 +260,8 @@ class Kraken(nn.Module):
         traj = torch.stack([o[0] for o in outs])[slot, torch.arange(n, device=emb.device)]
         logits = torch.stack([o[1] for o in outs])[slot, torch.arange(n, device=emb.device)]
         xy = traj[..., :2] * cfg.output_scale_m
+        if cfg.cv_anchor:
+            xy = xy + constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)[:, None]
         if cfg.loss.covariance.predicted:
             a, b, c = traj[..., 2], traj[..., 3], traj[..., 4]
             if cfg.loss.covariance.mode == "trainable_min":
@@ -271,6 +276,18 @@ class Kraken(nn.Module):
             logits=_scatter(decoded, logits),
             decoded=decoded,
         )
+
+
+def constant_velocity_offsets(current: torch.Tensor, future_steps: int) -> torch.Tensor:
+    """Where constant velocity puts each agent, in its own frame: (N, 8) current -> (N, T, 2).
+
+    current holds the scene-frame x, y, heading, vx, vy, ...; step k (0-based) is (k + 1) * 0.1 s ahead.
+    """
+    h, vx, vy = current[:, 2], current[:, 3], current[:, 4]
+    c, s = torch.cos(h), torch.sin(h)
+    v_local = torch.stack([c * vx + s * vy, -s * vx + c * vy], dim=-1)  # (N, 2)
+    t = (torch.arange(future_steps, device=current.device, dtype=current.dtype) + 1) * STEP_SECONDS
+    return v_local[:, None, :] * t[None, :, None]
 
 
 def _scatter(mask: torch.Tensor, values: torch.Tensor) -> torch.Tensor:

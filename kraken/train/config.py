@@ -95,7 +95,9 @@ class OptimConfig:
       weight_decay: Adam's L2 penalty (0 in the paper).
       grad_clip: clip the gradient's global norm to this (0: no clipping).
       plateau_factor: multiply the learning rate by this when the validation loss plateaus.
-      plateau_threshold: relative improvement below which a validation counts as no better.
+      plateau_threshold: absolute improvement of the validation loss below which a validation
+        counts as no better (the paper's "does not improve by 1e-3"; absolute because the NLL
+        can be negative).
       plateau_patience: validations without improvement before the learning rate drops.
       min_lr: the scheduler never goes below this.
     """

@@ -46,11 +46,11 @@ from torch.utils.data import DataLoader
 from kraken.data import PositionTracker, ShardStream, StreamPosition, collate, gather_position
 from kraken.model import kraken_nll
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from kraken.train.config import TrainConfig, config_from_dict, config_to_dict, model_config_hash
+from kraken.train.config import OptimConfig, TrainConfig, config_from_dict, config_to_dict, model_config_hash
 from kraken.train.log import MetricsLog, progress_line
 from kraken.train.modeling import build_model, evaluate, float_output, num_parameters
 
-__all__ = ["train", "MODEL_NAME", "CHECKPOINT_NAME", "BEST_NAME", "METRICS_NAME", "RESUMABLE_CHANGES"]
+__all__ = ["train", "plateau_scheduler", "MODEL_NAME", "CHECKPOINT_NAME", "BEST_NAME", "METRICS_NAME", "RESUMABLE_CHANGES"]
 
 MODEL_NAME = "kraken"
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -150,6 +150,16 @@ def _check_resumable(saved: dict, config: TrainConfig) -> None:
                          f"{', '.join(RESUMABLE_CHANGES)}; differences: " + "; ".join(diffs))
 
 
+def plateau_scheduler(optimizer: torch.optim.Optimizer, optim: OptimConfig):
+    """ReduceLROnPlateau as the paper has it: a validation counts as better only when it beats
+    the best so far by optim.plateau_threshold in absolute terms (Keras' min_delta). A relative
+    threshold (best * (1 - thr)) misbehaves on the NLL, which can be negative: there it accepts
+    a slightly worse loss as an improvement."""
+    return torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimizer, mode="min", factor=optim.plateau_factor, patience=optim.plateau_patience,
+        threshold=optim.plateau_threshold, threshold_mode="abs", min_lr=optim.min_lr)
+
+
 def _autocast_factory(config: TrainConfig, device: torch.device):
     if device.type != "cuda" or not config.amp:
         return None
@@ -199,9 +209,7 @@ def _train(config, out_dir, resume, stop_at, stream, ddp: _Dist) -> dict:
     n_params = num_parameters(model)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.optim.lr, betas=config.optim.betas,
                                  weight_decay=config.optim.weight_decay)
-    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimizer, mode="min", factor=config.optim.plateau_factor, patience=config.optim.plateau_patience,
-        threshold=config.optim.plateau_threshold, threshold_mode="rel", min_lr=config.optim.min_lr)
+    scheduler = plateau_scheduler(optimizer, config.optim)
     autocast = _autocast_factory(config, device)
     scaler = torch.amp.GradScaler("cuda") if autocast is not None and config.amp_dtype == "float16" else None
 

@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig, coincidence_matrix, greedy_mode_processing
+from kraken.metrics.boxes import trajectory_headings
+from kraken.metrics.gmp import (Criterion, Elimination, GmpConfig, GmpTypeConfig, coincidence_matrix,
+                              greedy_mode_processing, mode_headings)
 
 
 def straight(end_y: float, end_x: float = 80.0) -> np.ndarray:
@@ -69,3 +71,29 @@ def test_bad_arguments_raise():
         GmpTypeConfig(threshold=-1.0)
     with pytest.raises(ValueError, match=r"traj should be \(B, K, P, 2\)"):
         greedy_mode_processing(MODES[0], PROB, FAST, np.array([1]))
+
+
+def test_still_modes_are_windowed_along_the_agents_heading():
+    # A standing agent facing +y (heading pi/2) with two still modes 2 m apart along y: along
+    # its heading that is longitudinal (6 m x 0.5 at 8 s: coincide); with the old atan2(0, 0) = 0
+    # heading it was lateral (3 m x 0.5 = 1.5 m: apart).
+    still = np.zeros((16, 2))
+    modes = np.stack([still, still + [0.0, 2.0]])[None]
+    cfg = GmpTypeConfig(Criterion.FINAL, 1.0)
+    slow = np.array([0.0])
+    assert coincidence_matrix(modes, slow, cfg, agent_heading=np.array([np.pi / 2]))[0, 0, 1]
+    assert not coincidence_matrix(modes, slow, cfg, agent_heading=np.array([0.0]))[0, 0, 1]
+    # greedy_mode_processing passes the heading through.
+    _, prob, valid = greedy_mode_processing(modes, np.array([[0.6, 0.4]]), slow, np.array([1]),
+                                            GmpConfig(vehicle=cfg), heading=np.array([np.pi / 2]))
+    assert valid.tolist() == [[True, False]] and prob[0, 0] == pytest.approx(1.0)
+
+
+def test_a_mode_that_stops_keeps_its_last_direction():
+    # Moves along +y for 2 s, then stands: its later points face +y, not the agent's heading 0.
+    t = np.minimum(np.arange(16) + 1, 4) * 2.0
+    mode = np.stack([np.zeros(16), t], axis=-1)
+    h = mode_headings(mode[None, None], np.array([0.0]))[0, 0]
+    np.testing.assert_allclose(h[4:], np.pi / 2)
+    moving = straight(10.0)
+    np.testing.assert_allclose(mode_headings(moving[None, None], np.array([1.0])), trajectory_headings(moving[None, None]))

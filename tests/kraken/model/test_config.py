@@ -40,7 +40,7 @@ def test_bad_fields_name_themselves(changes, field):
 
 
 def test_loss_over_all_agents_needs_all_decoded():
-    config = PAPER.replace(decode_agents="all", loss=LossConfig(agents="all"))
+    config = PAPER.replace(decode_agents="all", encode_agents="all", loss=LossConfig(agents="all"))
     assert config.loss.agents == "all"
 
 
@@ -59,3 +59,22 @@ def test_covariance_checks():
         CovarianceConfig(speed_lower=12.0)
     with pytest.raises(ValueError, match="power"):
         LossConfig(power=0.0)
+
+
+def test_the_paper_preset_is_the_papers_model():
+    # Inputs: raster, local-frame history, global position channels; nothing else.
+    assert PAPER.agent_attributes is False
+    assert PAPER.position_channels is True
+    assert PAPER.cv_anchor is False
+    # Embeddings of the interesting objects only; loss on them; Waymo-window covariance, r = 1.5.
+    assert PAPER.encode_agents == "interesting" and PAPER.decode_agents == "predict"
+    assert PAPER.loss.agents == "predict" and PAPER.loss.power == 1.5 and PAPER.loss.covariance.mode == "waymo"
+    # Attention dimension 256, six modes, 80 steps, both transformers, three decoders, 400 px at 0.75 m.
+    assert (PAPER.d_model, PAPER.num_modes, PAPER.future_steps) == (256, 6, 80)
+    assert PAPER.use_actor_transformer and PAPER.use_mode_transformer and PAPER.per_type_decoders
+    assert (PAPER.raster_size, PAPER.resolution) == (400, 0.75)
+
+
+def test_encode_agents_is_checked():
+    with pytest.raises(ValueError, match="encode_agents should be one of"):
+        PAPER.replace(encode_agents="predict")

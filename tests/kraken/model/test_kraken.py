@@ -47,7 +47,7 @@ def test_builder_output_shapes_and_input_backprop(name, batch_factory):
 def test_padded_agents_change_nothing(mode, batch_factory):
     # "inference" (eval + no_grad) takes PyTorch's fused transformer fast path.
     torch.manual_seed(0)
-    model = kraken_tiny(decode_agents="all", loss=LossConfig(agents="all")).train(mode == "train")
+    model = kraken_tiny(decode_agents="all", encode_agents="all", loss=LossConfig(agents="all")).train(mode == "train")
     torch.set_grad_enabled(mode != "inference")
     try:
         _check_padded_agents_change_nothing(model, batch_factory())
@@ -110,9 +110,11 @@ def test_no_mt_switch_replaces_the_mode_transformer_by_a_dense_layer(batch_facto
     {"use_actor_transformer": False},
     {"per_type_decoders": False},
     {"position_channels": False},
-    {"agent_attributes": False},
+    {"agent_attributes": True},
+    {"cv_anchor": True},
+    {"encode_agents": "all"},
     {"decode_agents": "interest", "loss": LossConfig(agents="interest")},
-    {"decode_agents": "all"},
+    {"decode_agents": "all", "encode_agents": "all"},
 ])
 def test_ablation_switches_run(changes, batch_factory):
     torch.manual_seed(0)
@@ -129,7 +131,7 @@ def test_ablation_switches_run(changes, batch_factory):
 
 def test_other_uses_the_vehicle_decoder(batch_factory):
     torch.manual_seed(0)
-    model = kraken_tiny(decode_agents="all", loss=LossConfig(agents="all")).eval()
+    model = kraken_tiny(decode_agents="all", encode_agents="all", loss=LossConfig(agents="all")).eval()
     batch = batch_factory()
     out = model(batch)
     with torch.no_grad():
@@ -156,7 +158,7 @@ def test_frame_helpers_invert_future_local(batch_factory):
 
 def test_a_scene_without_agents_is_finite(batch_factory):
     torch.manual_seed(0)
-    model = kraken_tiny(decode_agents="all", loss=LossConfig(agents="all"))
+    model = kraken_tiny(decode_agents="all", encode_agents="all", loss=LossConfig(agents="all"))
     batch = batch_factory(agents=(3, 0))
     out = model(batch)
     assert torch.isfinite(out.modes_xy).all() and not out.decoded[1].any()
@@ -173,3 +175,50 @@ def test_nothing_to_decode_gives_a_zero_loss_with_a_graph(batch_factory):
     result = kraken_nll(out, batch, model.config.loss)
     assert result.loss.item() == 0 and not result.mask.any()
     result.loss.backward()  # a step on such a batch is a no-op, not an error
+
+
+def _non_interesting(batch):
+    return batch.agent_mask & ~(batch.is_predict | batch.is_interest | batch.is_sdc)
+
+
+@pytest.mark.parametrize("encode", ["interesting", "all"])
+def test_only_the_interesting_agents_are_encoded(encode, batch_factory):
+    # A bystander (real, but not to predict, of interest or the SDC) reaches the predicted
+    # agents through the Actor Transformer only when every agent is encoded.
+    torch.manual_seed(0)
+    model = kraken_tiny(encode_agents=encode).eval()
+    batch = batch_factory(agents=(6, 5))
+    bystanders = _non_interesting(batch)
+    assert bystanders.any()
+    before = model(batch).modes_xy
+    changed = copy.deepcopy(batch)
+    changed.history[bystanders] += 3.0
+    changed.current[bystanders, 3:5] += 2.0
+    after = model(changed).modes_xy
+    moved = (after - before).abs().amax()
+    assert (moved == 0) if encode == "interesting" else (moved > 1e-4)
+
+
+def test_encoding_all_agents_is_needed_to_decode_all():
+    with pytest.raises(ValueError, match="encode_agents should be 'all'"):
+        kraken_tiny(decode_agents="all", loss=LossConfig(agents="all"))
+
+
+def test_cv_anchor_starts_from_constant_velocity(batch_factory):
+    # With the decoders' position outputs zeroed the anchored model is the constant-velocity
+    # extrapolation; the fake batch's agents move at constant velocity along their heading.
+    torch.manual_seed(0)
+    model = kraken_tiny(cv_anchor=True).eval()
+    with torch.no_grad():
+        for dec in model.decoders:
+            dec.net[-1].weight.zero_()
+            dec.net[-1].bias.zero_()
+    batch = batch_factory()
+    out = model(batch)
+    d = out.decoded
+    expected = batch.future_local[..., 0][d]  # along the heading: speed * t
+    torch.testing.assert_close(out.modes_xy[d][..., 0], expected[:, None].expand(-1, K, -1), atol=1e-4, rtol=0)
+    assert out.modes_xy[d][..., 1].abs().max() < 1e-4
+    plain = kraken_tiny(cv_anchor=False).eval()
+    plain.load_state_dict(model.state_dict())
+    assert plain(batch).modes_xy[d].abs().max() == 0

@@ -146,3 +146,24 @@ def test_kill_and_resume(make_config, tmp_path):
     records = [json.loads(line) for line in log.read_text().splitlines()]
     assert [r["loss"] for r in records if r["kind"] == "train"] == whole
     assert any(r["kind"] == "start" and r["resume"] for r in records)
+
+
+def test_plateau_threshold_is_absolute():
+    # The paper's "does not improve by 1e-3", on a negative NLL: from -100, -99.95 is worse and
+    # -100.0005 too small a gain; neither may reset the patience (a relative threshold took the
+    # first as an improvement). -100.01 is one.
+    import torch
+
+    from kraken.train import OptimConfig
+    from kraken.train.loop import plateau_scheduler
+
+    def lr_after(losses):
+        opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+        sched = plateau_scheduler(opt, OptimConfig(lr=1.0, plateau_patience=2, plateau_threshold=1e-3))
+        for loss in losses:
+            sched.step(loss)
+        return opt.param_groups[0]["lr"]
+
+    assert lr_after([-100.0, -99.95, -99.95, -99.95]) == pytest.approx(0.1)
+    assert lr_after([-100.0, -100.0005, -100.0009, -100.0009]) == pytest.approx(0.1)
+    assert lr_after([-100.0, -100.01, -100.02, -100.03]) == 1.0
