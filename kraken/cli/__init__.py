@@ -19,7 +19,7 @@ from kraken.errors import RecordError
 
 __all__ = ["main"]
 
-SUBCOMMANDS = ("synth", "inspect", "train", "predict", "eval", "tune_gmp", "submit")
+SUBCOMMANDS = ("synth", "inspect", "train", "predict", "eval", "tune_gmp", "submit", "plot", "ablate")
 
 
 def build_parser() -> argparse.ArgumentParser:

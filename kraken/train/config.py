@@ -147,6 +147,9 @@ class TrainConfig:
       amp: mixed precision (torch.autocast) on cuda; ignored on CPU.
       amp_dtype: "bfloat16" (no loss scaling needed) or "float16" (with a GradScaler).
       threads: torch intra-op threads (0: torch's default).
+      max_minutes: stop (validating and checkpointing as at max_steps) once this much wall
+        time has passed since the run (or its resume) started; 0: no limit. A run stopped by it
+        depends on the machine's speed, so it is not reproducible step for step; max_steps is.
     """
 
     model: ModelConfig
@@ -162,6 +165,7 @@ class TrainConfig:
     amp: bool = True
     amp_dtype: str = "bfloat16"
     threads: int = 0
+    max_minutes: float = 0.0
 
     def __post_init__(self):
         for name, kind in (("model", ModelConfig), ("data", DataConfig), ("optim", OptimConfig)):
@@ -172,6 +176,7 @@ class TrainConfig:
         for name in ("max_steps", "validate_every", "checkpoint_every", "threads"):
             _int(name, getattr(self, name), 0)
         _int("log_every", self.log_every, 1)
+        _float("max_minutes", self.max_minutes, strict=False)
         if self.device not in DEVICES:
             raise ValueError(f"device should be one of {DEVICES}, got {self.device!r}")
         if not isinstance(self.amp, bool):

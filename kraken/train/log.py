@@ -18,15 +18,28 @@ class MetricsLog:
     steps after the checkpoint's (written by the run that was killed) are dropped first, so
     the file holds one continuous curve.
 
+    The numeric fields of "train" and "val" records also go to TensorBoard event files in
+    `tensorboard/` beside the JSONL file (tags "train/loss", "val/min_ade", ...); on resume
+    the events after the checkpoint's step are purged the same way (SummaryWriter purge_step).
+
     Args:
       path: the .jsonl file, or None for a no-op log.
       resume_step: keep only records with step <= this (None: start a new file).
+      tensorboard: also write the event files.
     """
 
-    def __init__(self, path: str | Path | None, resume_step: int | None = None):
+    TENSORBOARD_DIR = "tensorboard"
+
+    def __init__(self, path: str | Path | None, resume_step: int | None = None, tensorboard: bool = True):
         self.path = None if path is None else Path(path)
+        self.writer = None
         if self.path is None:
             return
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(self.path.parent / self.TENSORBOARD_DIR),
+                                        purge_step=None if resume_step is None else resume_step + 1)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         kept = []
         if resume_step is not None and self.path.exists():
@@ -44,7 +57,17 @@ class MetricsLog:
         if self.path is not None:
             with open(self.path, "a") as f:
                 f.write(json.dumps(record, allow_nan=True) + "\n")
+        if self.writer is not None and kind in ("train", "val"):
+            for name, value in fields.items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool) and name not in ("epoch",):
+                    self.writer.add_scalar(f"{kind}/{name}", value, int(step))
+            self.writer.flush()
         return record
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
 
 
 def _fmt(value: float) -> str:

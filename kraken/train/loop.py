@@ -9,6 +9,7 @@ Output folder:
     checkpoint.pt    the latest state (written atomically; what --resume reads)
     best.pt          the state with the lowest validation loss so far
     metrics.jsonl    one JSON object a line: kind "start" / "train" / "val" / "end"
+    tensorboard/     the same train and val figures as TensorBoard event files
     config.json      the resolved TrainConfig
 
 Exact resume. A checkpoint holds the model, Adam, the scheduler, the GradScaler, the step and
@@ -58,7 +59,7 @@ BEST_NAME = "best.pt"
 METRICS_NAME = "metrics.jsonl"
 # Fields a resumed run may change: they do not change what is computed, only how long it runs,
 # how often it talks and where.
-RESUMABLE_CHANGES = ("epochs", "max_steps", "log_every", "device", "threads")
+RESUMABLE_CHANGES = ("epochs", "max_steps", "log_every", "device", "threads", "max_minutes")
 
 
 @dataclasses.dataclass
@@ -291,8 +292,11 @@ def _train(config, out_dir, resume, stop_at, stream, ddp: _Dist) -> dict:
         if also_best:
             save_checkpoint(best_path, state)
 
+    out_of_time = False  # set once a step, the same on every rank
+
     def done() -> bool:
-        return bool((config.max_steps and step >= config.max_steps) or (stop_at is not None and step >= stop_at))
+        return bool((config.max_steps and step >= config.max_steps) or (stop_at is not None and step >= stop_at)
+                    or out_of_time)
 
     window_loss, window_n, window_samples, window_t = 0.0, 0, 0, time.perf_counter()
     net.train()
@@ -333,6 +337,8 @@ def _train(config, out_dir, resume, stop_at, stream, ddp: _Dist) -> dict:
             else:
                 optimizer.step()
             step += 1
+            if config.max_minutes:
+                out_of_time = not _everyone_has_batch(time.perf_counter() - start_time < 60 * config.max_minutes, ddp)
             window_loss += float(loss.detach())
             window_n += 1
             window_samples += len(batch)
@@ -348,13 +354,16 @@ def _train(config, out_dir, resume, stop_at, stream, ddp: _Dist) -> dict:
                 if ddp.main:
                     progress_line(step, config.max_steps or None, epoch, mean_loss, lr, rate, stream)
                 window_loss, window_n, window_samples, window_t = 0.0, 0, 0, time.perf_counter()
-            val_due = config.validate_every and step % config.validate_every == 0
+            stopping = done()
+            # A run cut by its time budget validates its last weights, so best.pt considers them.
+            val_due = (config.validate_every and step % config.validate_every == 0) or (
+                stopping and config.max_minutes and val_loader is not None)
             improved = False
             if val_due:
                 improved = bool((validate() or {}).get("improved"))
                 validated_at = step
                 window_t = time.perf_counter()  # keep validation time out of samples/s
-            if val_due or (config.checkpoint_every and step % config.checkpoint_every == 0) or done():
+            if val_due or (config.checkpoint_every and step % config.checkpoint_every == 0) or stopping:
                 checkpoint(gather_position(tracker.position()), epoch, also_best=improved)
                 window_t = time.perf_counter()
         else:
@@ -373,6 +382,7 @@ def _train(config, out_dir, resume, stop_at, stream, ddp: _Dist) -> dict:
 
     seconds = time.perf_counter() - start_time
     log.write("end", step, epoch=epoch, seconds=round(seconds, 3), best_val_loss=best)
+    log.close()
     say(f"kraken train: stopped at step {step} epoch {epoch} after {seconds:.1f} s; best validation loss {best}")
     return {"step": step, "epoch": epoch, "train_losses": train_losses, "val": val_records,
             "num_parameters": n_params, "best_val_loss": best, "seconds": seconds}

@@ -167,3 +167,14 @@ def test_plateau_threshold_is_absolute():
     assert lr_after([-100.0, -99.95, -99.95, -99.95]) == pytest.approx(0.1)
     assert lr_after([-100.0, -100.0005, -100.0009, -100.0009]) == pytest.approx(0.1)
     assert lr_after([-100.0, -100.01, -100.02, -100.03]) == 1.0
+
+
+def test_time_budget_stops_and_validates_the_last_weights(make_config, tmp_path):
+    from kraken.train import train
+
+    # A budget already spent after the first step: the run stops there, validates, keeps best.pt.
+    config = make_config(max_minutes=1e-9, validate_every=5)
+    summary = train(config, tmp_path / "budget", stream=io.StringIO())
+    assert summary["step"] == 1 and summary["epoch"] == 0
+    assert [r["step"] for r in summary["val"]] == [1]
+    assert (tmp_path / "budget" / "best.pt").is_file()

@@ -1,0 +1,124 @@
+"""Sweep the covariance scale per object type and write the tuned values into a config (the paper's sigma figure).
+
+    .venv-train/bin/python tools/sweep_sigma.py --config configs/cpu-small.toml --mode waymo \
+        --values 0.25 0.5 1 2 --train T/manifest.json --validation V/manifest.json --truth 'V-raw/*.tfrecord*' \
+        --out runs/sigma-waymo --write configs/cpu-small-sigma.toml [--seeds 0 1] [--max-minutes 5]
+
+--mode waymo sweeps model.loss.covariance.sigma (the standard deviation in units of the Waymo
+miss threshold), --mode constant sweeps constant_std (metres). Each value is trained once per
+seed for all types at once (the loss is a sum over agents and each type has its own decoder,
+so one run scores every type); each type then takes the value with the best validation mAP
+(averaged over 3/5/8 s and the seeds), ties to the smaller value. The config written is the
+base TOML with the covariance table's mode and tuned per-type tuple set. The runs live in
+OUT/<value>/seedN (kraken.train.ablation.run_one; finished ones are skipped on a rerun);
+OUT/sweep.json and OUT/sweep.png hold the per-type mAP against the value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import tomllib
+from pathlib import Path
+
+from kraken.metrics.eval import load_ground_truth
+from kraken.train.ablation import run_one, variant_config
+
+TYPES = ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")
+FIELD = {"waymo": "sigma", "constant": "constant_std"}
+
+
+def pick(scores: dict[float, dict[str, float]]) -> dict[str, float]:
+    """Per type, the value with the highest mAP (ties: the smaller value); types never scored keep None."""
+    best = {}
+    for t in TYPES:
+        seen = [(v, s[t]) for v, s in sorted(scores.items()) if s.get(t) is not None]
+        best[t] = max(seen, key=lambda vs: (vs[1], -vs[0]))[0] if seen else None
+    return best
+
+
+def write_config(base_text: str, mode: str, values: tuple[float, float, float], note: str) -> str:
+    """The base TOML with [model.loss.covariance] mode and the swept field set (other lines kept)."""
+    field = FIELD[mode]
+    line = f"{field} = [{', '.join(repr(float(v)) for v in values)}]"
+    header = "[model.loss.covariance]"
+    if header not in base_text:
+        base_text = base_text.rstrip("\n") + f"\n\n{header}\n"
+    head, _, tail = base_text.partition(header)
+    # The covariance table runs to the next table header (or the end).
+    m = re.search(r"^\[", tail, re.M)
+    table, rest = (tail[: m.start()], tail[m.start():]) if m else (tail, "")
+    table = re.sub(rf"^(mode|{field}) = .*\n?", "", table, flags=re.M)
+    table = f"\n# {note}\nmode = \"{mode}\"\n{line}\n" + table.lstrip("\n")
+    return head + header + table + rest
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--mode", choices=sorted(FIELD), required=True)
+    ap.add_argument("--values", nargs="+", type=float, required=True)
+    ap.add_argument("--train", required=True)
+    ap.add_argument("--validation", required=True)
+    ap.add_argument("--truth", required=True, help="validation ground truth (TFRecords) for kraken eval")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--write", required=True, help="the tuned config to write")
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument("--max-minutes", type=float)
+    ap.add_argument("--max-steps", type=int)
+    args = ap.parse_args()
+    if any(v <= 0 for v in args.values):
+        raise SystemExit(f"--values should all be > 0, got {args.values}")
+    base_text = Path(args.config).read_text()
+    base = tomllib.loads(base_text)
+    run_length = {k: v for k, v in (("max_minutes", args.max_minutes), ("max_steps", args.max_steps)) if v is not None}
+    gt = load_ground_truth(args.truth)
+    out = Path(args.out)
+    scores: dict[float, dict[str, float]] = {}
+    for value in args.values:
+        changes = {"model": {"loss": {"covariance": {"mode": args.mode, FIELD[args.mode]: [value] * 3}}}}
+        per_type: dict[str, list[float]] = {}
+        for seed in args.seeds:
+            config = variant_config(base, changes, seed, args.train, args.validation, run_length)
+            result = run_one(config, out / f"{value:g}" / f"seed{seed}", gt)
+            for t in TYPES:
+                if t in result:
+                    per_type.setdefault(t, []).append(result[t]["mean_average_precision"])
+        scores[value] = {t: sum(v) / len(v) for t, v in per_type.items()}
+        print(f"sweep {args.mode} {FIELD[args.mode]} = {value:g}: " + ", ".join(f"{t} mAP {s:.4f}" for t, s in scores[value].items()))
+    best = pick(scores)
+    default = getattr(variant_config(base, {}, 0, args.train, args.validation).model.loss.covariance, FIELD[args.mode])
+    tuned = tuple(best[t] if best[t] is not None else default[i] for i, t in enumerate(TYPES))
+    note = (f"Tuned by tools/sweep_sigma.py: {FIELD[args.mode]} per type (vehicle, pedestrian, cyclist) by validation "
+            f"mAP over {sorted(args.values)}, seeds {args.seeds}.")
+    Path(args.write).write_text(write_config(base_text, args.mode, tuned, note))
+    (out / "sweep.json").write_text(json.dumps({"mode": args.mode, "scores": {str(k): v for k, v in scores.items()},
+                                                "tuned": dict(zip(TYPES, tuned))}, indent=1) + "\n")
+    _plot(scores, out / "sweep.png", args.mode)
+    print(f"tuned {FIELD[args.mode]} = {tuned} -> {args.write}; {out / 'sweep.png'}")
+
+
+def _plot(scores, png: Path, mode: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for t in TYPES:
+        pts = [(v, s[t]) for v, s in sorted(scores.items()) if t in s]
+        if pts:
+            ax.plot(*zip(*pts), marker="o", label=t.replace("TYPE_", "").lower())
+    ax.set_xscale("log")
+    ax.set_xlabel(FIELD[mode])
+    ax.set_ylabel("validation mAP (3/5/8 s mean)")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=90, metadata={"Software": None})
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
