@@ -207,9 +207,6 @@ class ModelConfig:
         position (an extra, not in the paper; off in PAPER). The decoders then learn the
         deviation from constant velocity, which a small network trained briefly does not
         otherwise reproduce to the centimetre (docs/MODEL.md).
-      cv_mode: mode 0 is the constant-velocity extrapolation itself (its decoded positions are
-        replaced, its probability is still learned), so the mixture always holds the
-        baseline's main guess: a standing agent keeps a mode that stands (an extra; off in PAPER).
       loss: the loss (with the covariance mode, which decides whether (a, b, c) are predicted).
     """
 
@@ -246,7 +243,6 @@ class ModelConfig:
     decode_agents: str = "predict"
     output_scale_m: float = 10.0
     cv_anchor: bool = False
-    cv_mode: bool = False
     loss: LossConfig = LossConfig()
 
     def __post_init__(self):
@@ -357,7 +353,7 @@ SMALL = ModelConfig(
 # six modes, 80 steps), its inputs only (raster, local-frame history, global position channels;
 # no agent attributes), its interesting objects encoded, per-type decoders, r = 1.5, the loss on
 # the interesting objects, Waymo-window covariance. Widths it does not give are our choices.
-# Every extra (agent_attributes, encode_agents = "all", cv_anchor, cv_mode) is a switch, off here.
+# Every extra (agent_attributes, encode_agents = "all", cv_anchor) is a switch, off here.
 PAPER = ModelConfig()
 
 PRESETS: dict[str, ModelConfig] = {"tiny": TINY, "small": SMALL, "paper": PAPER}

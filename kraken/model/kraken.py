@@ -260,12 +260,8 @@ class Kraken(nn.Module):
         traj = torch.stack([o[0] for o in outs])[slot, torch.arange(n, device=emb.device)]
         logits = torch.stack([o[1] for o in outs])[slot, torch.arange(n, device=emb.device)]
         xy = traj[..., :2] * cfg.output_scale_m
-        if cfg.cv_anchor or cfg.cv_mode:
-            cv = constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)[:, None]
-            if cfg.cv_anchor:
-                xy = xy + cv
-            if cfg.cv_mode:
-                xy = torch.cat([cv, xy[:, 1:]], dim=1)
+        if cfg.cv_anchor:
+            xy = xy + constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)[:, None]
         if cfg.loss.covariance.predicted:
             a, b, c = traj[..., 2], traj[..., 3], traj[..., 4]
             if cfg.loss.covariance.mode == "trainable_min":

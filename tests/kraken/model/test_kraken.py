@@ -112,7 +112,6 @@ def test_no_mt_switch_replaces_the_mode_transformer_by_a_dense_layer(batch_facto
     {"position_channels": False},
     {"agent_attributes": True},
     {"cv_anchor": True},
-    {"cv_mode": True},
     {"encode_agents": "all"},
     {"decode_agents": "interest", "loss": LossConfig(agents="interest")},
     {"decode_agents": "all", "encode_agents": "all"},
@@ -224,14 +223,3 @@ def test_cv_anchor_starts_from_constant_velocity(batch_factory):
     plain.load_state_dict(model.state_dict())
     assert plain(batch).modes_xy[d].abs().max() == 0
 
-
-def test_cv_mode_is_the_constant_velocity_extrapolation(batch_factory):
-    torch.manual_seed(0)
-    model = kraken_tiny(cv_mode=True).eval()
-    batch = batch_factory()
-    out = model(batch)
-    d = out.decoded
-    expected = torch.stack([batch.future_local[..., 0], torch.zeros_like(batch.future_local[..., 0])], dim=-1)[d]
-    torch.testing.assert_close(out.modes_xy[d][:, 0], expected, atol=1e-4, rtol=0)
-    assert (out.modes_xy[d][:, 1:] - expected[:, None]).abs().amax() > 0.1  # the other modes are the network's
-    assert out.logits[d].std() > 0
