@@ -78,3 +78,14 @@ def test_dict_round_trip_and_hash():
     assert config_from_dict(config_to_dict(config)) == config
     assert model_config_hash(TINY) == model_config_hash(config_from_dict(config_to_dict(config)).model)
     assert model_config_hash(TINY) != model_config_hash(SMALL)
+
+
+def test_the_paper_config_is_the_papers_model_and_schedule(repo_root):
+    from kraken.model import PAPER
+    from kraken.train import load_config
+
+    config = load_config(repo_root / "configs" / "paper.toml")
+    assert config.model == PAPER
+    # Adam; x0.1 when the validation loss has not improved by 1e-3 (absolute) in 10 validations.
+    o = config.optim
+    assert (o.plateau_factor, o.plateau_threshold, o.plateau_patience, o.weight_decay, o.grad_clip) == (0.1, 1e-3, 10, 0, 0)
