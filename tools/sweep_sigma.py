@@ -49,7 +49,8 @@ def write_config(base_text: str, mode: str, values: tuple[float, float, float], 
     # The covariance table runs to the next table header (or the end).
     m = re.search(r"^\[", tail, re.M)
     table, rest = (tail[: m.start()], tail[m.start():]) if m else (tail, "")
-    table = re.sub(rf"^(mode|{field}) = .*\n?", "", table, flags=re.M)
+    # Drop the lines being replaced together with the comment lines right above them.
+    table = re.sub(rf"(?:^#.*\n)*^(mode|{field}) = .*\n?", "", table, flags=re.M)
     table = f"\n# {note}\nmode = \"{mode}\"\n{line}\n" + table.lstrip("\n")
     return head + header + table + rest
 
