@@ -12,7 +12,9 @@ class RecordError(ValueError):
     stable code for counters and dead-letter outputs: one of "truncated", "bad_crc",
     "unreadable", "not_a_scenario", "missing_field", "out_of_range", "non_finite", "empty",
     "wrong_shape" (a tf.Example feature of the wrong length or list type), "mixed_formats" (a
-    record whose format, Scenario or tf.Example, is not its file's).
+    record whose format, Scenario or tf.Example, is not its file's),
+    "split_mismatch" (a record whose shape is another split's), "duplicate" (a scenario id seen
+    before in the run's input).
 
     Attributes:
       kind: the stable reason code.
@@ -34,6 +36,8 @@ class RecordError(ValueError):
         "empty",
         "wrong_shape",
         "mixed_formats",
+        "split_mismatch",
+        "duplicate",
     )
 
     def __init__(

@@ -2,7 +2,8 @@
 
 For each task the worker reads the shard's records (pipelines.read.read_part), decodes,
 featurizes and encodes each one (pipelines.decode.featurize_record) and writes the shard
-(pipelines.write.write_shard). Bad records end in the shard's dead letters with their stage.
+(pipelines.write.write_shard). Bad records end in the shard's dead letters with their stage;
+so do the records the planner marked as duplicates (they are read, never decoded).
 
 Why one step per shard and not read | decode | GroupByKey(shard) | write: the only data that
 then crosses workers are the tasks (bytes) and the summaries (kilobytes), never the samples.
@@ -82,6 +83,7 @@ class BuildShardFn(beam.DoFn):
         """The shard's EncodedSamples and dead-letter entries, in input order, one at a time."""
         from kraken.womd.records import resolve_format
 
+        duplicates = {(d.file_index, d.record): d for d in task.duplicates}
         for part in task.parts:
             errors: list[RecordError] = []
             file_format = resolve_format(self._input_format, part.path)
@@ -90,6 +92,12 @@ class BuildShardFn(beam.DoFn):
                 self._records.inc()
                 self._bytes_read.inc(len(rec.data))
                 decode_stats: dict = {}
+                duplicate = duplicates.get((rec.file_index, rec.record))
+                if duplicate is not None:  # the planner saw its id earlier in the input
+                    self._failed.inc()
+                    Metrics.counter(METRICS_NAMESPACE, "errors_duplicate").inc()
+                    yield duplicate.dead_letter()
+                    continue
                 try:
                     sample = featurize_record(rec, self._config, self._split, file_format, auto, decode_stats)
                 except RecordError as err:

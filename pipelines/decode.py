@@ -12,7 +12,7 @@ from kraken.errors import RecordError
 from pipelines.read import ScenarioRecord, dead_letter
 from pipelines.stats import sample_stats
 
-__all__ = ["EncodedSample", "featurize_record", "decode_dead_letter"]
+__all__ = ["EncodedSample", "featurize_record", "check_split", "decode_dead_letter"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,12 +55,44 @@ def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str 
     decode_stats = {} if decode_stats is None else decode_stats
     scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto,
                               stats=decode_stats)
+    check_split(scene, split, path=rec.source, record=rec.record)
     sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split,
                                input_format=input_format, absent_channels=absent_channels(input_format))
     members = encode_members(sample)
     stats = sample_stats(sample, members)
     stats["slow_decodes"] = int(decode_stats["slow_messages"] > 0)
     return EncodedSample(sample.scenario_id, rec.file_index, rec.record, members, stats, sample)
+
+
+def check_split(scene, split: str, *, path: str | None = None, record: int | None = None) -> None:
+    """Refuses a scene whose shape is that of another split.
+
+    Training and validation samples need future steps (the targets); testing records have
+    none. A testing record in a training or validation run, or a record with a future in a
+    testing run, is a `split_mismatch`: its shard's other samples would disagree with it, and
+    what it is meant to be (input or target) is not what the run makes. A testing run does
+    not drop the future to keep it: a testing output feeds challenge submissions, whose
+    scenario ids must be exactly the testing split's, and a record with a future in it means
+    the inputs were mixed up (a glob across split folders); predictions on validation data
+    come from a validation output (the predictor ignores the future).
+
+    Raises:
+      RecordError: kind "split_mismatch", field "timestamps_seconds".
+    """
+    steps, current = scene.num_steps, scene.current_time_index
+    future = steps - current - 1
+    wants_future = split != "testing"
+    if (future > 0) == wants_future:
+        return
+    if wants_future:
+        reason = (f"{steps} steps with the current step at index {current}: no future steps, the shape of a "
+                  f"testing record; a {split} sample needs the future as its target")
+    else:
+        reason = (f"{steps} steps with the current step at index {current}: {future} future steps, the shape of "
+                  "a training or validation record; a testing sample has none (give testing files, or run "
+                  "with --split validation)")
+    raise RecordError("split_mismatch", reason, path=path, record=record, field="timestamps_seconds",
+                      scenario_id=scene.scenario_id)
 
 
 def decode_dead_letter(err: RecordError, rec: ScenarioRecord) -> dict:

@@ -95,7 +95,8 @@ def check_output(output: str, identity: dict) -> None:
                 "Write to another --output, or delete that one to start over."
             )
         return
-    if _is_local(output) and os.path.isdir(output) and os.listdir(output):
+    ours = {".kraken-run.lock", ".kraken-plan.json"}  # pipelines.lock, pipelines.progress
+    if _is_local(output) and os.path.isdir(output) and set(os.listdir(output)) - ours:
         raise OutputConflict(
             f"--output {output} is a non-empty folder without {MARKER}: it is not the output of this "
             "pipeline, and nothing in it will be overwritten. Choose an empty or new folder."
@@ -173,6 +174,7 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
             "errors": len(dead),
             "errors_by_kind": dict(sorted(kinds.items())),
             "slow_decodes": stats.get("slow_decodes", 0),
+            "duplicates": kinds.get("duplicate", 0),
             "shards": len(shards),
             "bytes_by_format": dict(sorted(bytes_by_format.items())),
             "bytes_per_scene": {k: (v / scenes if scenes else 0.0) for k, v in sorted(bytes_by_format.items())},

@@ -30,6 +30,7 @@ import time
 __all__ = ["main", "run", "make_parser", "make_runner", "pipeline_options", "summary_text"]
 
 DEFAULT_SCENES_PER_SHARD = 256
+LOG_LEVELS = ("debug", "info", "warning", "error")
 _FNAPI = "FnApiRunner"
 # Beam knows its Dask runner only by its full name.
 _DASK = "apache_beam.runners.dask.dask_runner.DaskRunner"
@@ -52,12 +53,16 @@ def make_parser() -> argparse.ArgumentParser:
                              "as its first record's format)")
     parser.add_argument("--scenes-per-shard", type=int, default=DEFAULT_SCENES_PER_SHARD,
                         help=f"records per shard (default {DEFAULT_SCENES_PER_SHARD})")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="error",
+                        help="Beam's log level, in the launcher and the local workers (default error: "
+                             "only our progress and summary lines; warning or debug show Beam's start-up "
+                             "warnings and more)")
     return parser
 
 
-def pipeline_options(beam_args: list[str]):
+def pipeline_options(beam_args: list[str], log_level: str = "error"):
     """PipelineOptions from the arguments preprocess does not know, DirectRunner -> FnApiRunner,
-    DaskRunner -> Beam's Dask runner."""
+    DaskRunner -> Beam's Dask runner; workers log at `log_level` unless the arguments say."""
     from apache_beam.options.pipeline_options import PipelineOptions, StandardOptions, WorkerOptions
 
     options = PipelineOptions(beam_args)
@@ -68,25 +73,37 @@ def pipeline_options(beam_args: list[str]):
         standard.runner = _DASK
     worker = options.view_as(WorkerOptions)
     if not any(a.startswith("--default_sdk_harness_log_level") for a in beam_args):
-        # Workers log every bundle at INFO; progress is in the counters and the summary.
-        worker.default_sdk_harness_log_level = "WARNING"
+        # Workers log every bundle at INFO; progress is in the summaries, counters and summary.
+        worker.default_sdk_harness_log_level = log_level.upper()
     return options
 
 
 def make_runner(options):
     """The runner object for `options`: an FnApiRunner that hands the options to its workers
-    (as DirectRunner does) for --runner=FnApiRunner, else None (Beam picks it by name)."""
-    from apache_beam.options.pipeline_options import StandardOptions
+    (as DirectRunner does) for --runner=FnApiRunner, else None (Beam picks it by name).
+
+    With --direct_running_mode=multi_processing its workers are `python -m pipelines.worker`
+    processes (Beam's own command with our log set-up first); the option is then handed to
+    Beam as in_memory, because Beam replaces any worker command it is given in
+    multi_processing mode (the worker count still applies: it starts that many processes)."""
+    from apache_beam.options.pipeline_options import DirectOptions, StandardOptions
 
     if options.view_as(StandardOptions).runner != _FNAPI:
         return None
     from apache_beam.portability.api import beam_provision_api_pb2
     from apache_beam.runners.portability.fn_api_runner import fn_runner
     from apache_beam.runners.portability.portable_runner import JobServiceHandle
+    from apache_beam.transforms import environments
 
+    environment = None
+    direct = options.view_as(DirectOptions)
+    if direct.direct_running_mode == "multi_processing":
+        direct.direct_running_mode = "in_memory"
+        environment = environments.SubprocessSDKEnvironment.from_command_string(
+            f"{sys.executable} -m pipelines.worker")
     encoded = JobServiceHandle.encode_pipeline_options(options.get_all_options())
     info = fn_runner.ExtendedProvisionInfo(beam_provision_api_pb2.ProvisionInfo(pipeline_options=encoded))
-    return fn_runner.FnApiRunner(provision_info=info)
+    return fn_runner.FnApiRunner(default_environment=environment, provision_info=info)
 
 
 def _inspect_hint(manifest: dict, output: str) -> str:
@@ -96,20 +113,25 @@ def _inspect_hint(manifest: dict, output: str) -> str:
 
 
 def run(argv: list[str] | None = None) -> int:
-    """Runs the pipeline; returns the exit status (2 for a refused or bad invocation)."""
-    from pipelines.worker import prepare_process
+    """Runs the pipeline; returns the exit status (2 for a refused or bad invocation, 1 for a
+    run that failed on its output, e.g. a full disk)."""
+    from pipelines.worker import LOG_LEVEL_ENV, prepare_process, quiet_logging
 
     prepare_process()  # no GPUs, here and in the local runner's workers (they inherit it)
+    args, beam_args = make_parser().parse_known_args(argv)
+    os.environ[LOG_LEVEL_ENV] = args.log_level  # for the local workers, before their Beam import
+    quiet_logging(args.log_level)
     import apache_beam as beam
 
     from kraken.features import FeaturizeConfig
+    from pipelines.lock import output_lock
     from pipelines.manifest import OutputConflict, check_output
+    from pipelines.progress import Progress, plan_path
     from pipelines.read import match_inputs
     from pipelines.run import PreprocessJob, build_pipeline
     from pipelines.write import complete_shards, read_text, remove_staging
 
-    args, beam_args = make_parser().parse_known_args(argv)
-    options = pipeline_options(beam_args)
+    options = pipeline_options(beam_args, args.log_level)
     output = args.output.rstrip("/") if "://" in args.output else os.path.abspath(args.output)
     try:
         inputs = match_inputs(args.input)
@@ -122,28 +144,58 @@ def run(argv: list[str] | None = None) -> int:
             config=FeaturizeConfig(),
             input_format=args.input_format,
         )
-        check_output(output, job.identity())
+        with output_lock(output) as lock:
+            check_output(output, job.identity())
+            if lock is None:
+                print(f"preprocess: note: {output} is not locked against a second run (object stores have "
+                      "no flock; see pipelines/lock.py)", file=sys.stderr)
+            remove_staging(output)
+            complete = complete_shards(output, job.split)
+            print(f"preprocess: {len(inputs)} input files, {sum(f.size for f in inputs)} bytes -> {output} "
+                  f"(config {job.config.config_hash()}, {len(complete)} shards already complete)", flush=True)
+            start = time.perf_counter()
+            try:
+                with Progress(output, job.split), beam.Pipeline(runner=make_runner(options), options=options) as p:
+                    build_pipeline(p, job, complete)
+            except Exception as err:  # noqa: BLE001 - only an OSError from the workers is explained
+                reason = _output_failure(err)
+                if reason is None:
+                    raise
+                print(f"preprocess: failed: {reason}\n  the shards committed so far are kept (each has its "
+                      "summary); fix the output and rerun the same command to resume", file=sys.stderr)
+                return 1
+            seconds = time.perf_counter() - start
+            dask_client = getattr(p.result, "client", None)
+            if dask_client is not None:
+                dask_client.close()  # Beam's Dask runner leaves its client connected to the cluster
+            remove_staging(output)
+            _remove(plan_path(output))
+            manifest = json.loads(read_text(f"{output}/manifest.json"))
     except OutputConflict as err:
         print(f"preprocess: refused: {err}", file=sys.stderr)
         return 2
-    except ValueError as err:
+    except (ValueError, OSError) as err:
         print(f"preprocess: {err}", file=sys.stderr)
         return 2
-    remove_staging(output)
-    complete = complete_shards(output, job.split)
-    print(f"preprocess: {len(inputs)} input files, {sum(f.size for f in inputs)} bytes -> {output} "
-          f"(config {job.config.config_hash()}, {len(complete)} shards already complete)", flush=True)
-    start = time.perf_counter()
-    with beam.Pipeline(runner=make_runner(options), options=options) as p:
-        build_pipeline(p, job, complete)
-    seconds = time.perf_counter() - start
-    dask_client = getattr(p.result, "client", None)
-    if dask_client is not None:
-        dask_client.close()  # Beam's Dask runner leaves its client connected to the cluster
-    remove_staging(output)
-    manifest = json.loads(read_text(f"{output}/manifest.json"))
     print(summary_text(manifest, output, seconds, len(complete)))
     return 0
+
+
+def _output_failure(err: BaseException) -> str | None:
+    """The OSError line of a failed run (a worker's error arrives as text inside Beam's), else None."""
+    if isinstance(err, OSError):
+        return str(err)
+    lines = [line.strip() for line in str(err).splitlines()]
+    found = [line for line in lines if line.startswith(("OSError: [Errno", "PermissionError: [Errno",
+                                                         "FileNotFoundError: [Errno"))]
+    return found[-1].split(": ", 1)[1] if found else None
+
+
+def _remove(path: str) -> None:
+    from apache_beam.io.filesystems import FileSystems
+
+    if FileSystems.exists(path):
+        FileSystems.delete([path])
 
 
 def summary_text(manifest: dict, output: str, seconds: float, skipped: int) -> str:
@@ -153,7 +205,8 @@ def summary_text(manifest: dict, output: str, seconds: float, skipped: int) -> s
     rate = (t["records_in"] / seconds) if seconds > 0 else 0.0
     lines = [
         f"preprocess: done in {seconds:.1f} s",
-        f"  scenes in {t['records_in']}, out {t['scenes_out']}, errors {t['errors']} ({errors})",
+        f"  scenes in {t['records_in']}, out {t['scenes_out']}, errors {t['errors']} ({errors}), "
+        f"duplicates {t.get('duplicates', 0)}",
         f"  decode: {t.get('slow_decodes', 0)} of {t['scenes_out']} scenes took the slow pure-Python path"
         f" (0 for well-formed input)",
         f"  shards {t['shards']} ({skipped} skipped as already complete), bytes per scene: {per_scene or '-'}",

@@ -5,13 +5,18 @@ How the read is laid out (shard assignment: pipelines/shard.py):
 1. `match_inputs` (at construction, in the launcher) expands the patterns with Beam's
    FileSystems and sorts the paths: a file's index is its position in that sorted list.
 2. `ScanRecordFraming` reads only the framing of each file (12-byte headers, then a seek past
-   the data) and gives the byte offset of every record: one cheap pass, no decoding.
+   the data) and gives the byte offset of every record: one cheap pass, no decoding. It also
+   reads each record's scenario id (top-level field 5: the walk seeks over the fields before
+   it, so it touches the bytes up to the id, not the rest of the record).
 3. `PlanShardLayout` turns the per-file record counts into a `ShardLayout`: record r of file f
    has the global index start[f] + r, and global index g belongs to shard g // scenes_per_shard.
-   That is a pure function of the input bytes, whatever the runner or worker count.
+   That is a pure function of the input bytes, whatever the runner or worker count. From the
+   ids it finds the duplicates (pipelines.shard.find_duplicates): every occurrence of an id
+   after its first in input order, wherever it is.
 4. `MakeShardTasks` cuts the files at shard boundaries into one `ShardTask` per shard (its
-   `FilePart`s: file, byte offset, first record, count), leaving out the shards that are
-   already complete (resume), and `DistributeShardTasks` spreads them over the workers.
+   `FilePart`s: file, byte offset, first record, count, and the shard's duplicates), leaving
+   out the shards that are already complete (resume), and `DistributeShardTasks` spreads them
+   over the workers. A duplicate keeps its slot and becomes a dead letter in its shard.
 5. The worker that builds a shard (pipelines/build.py) seeks to each part's offset and streams
    its records with `read_part`, one in memory at a time.
 
@@ -32,14 +37,17 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
 from kraken.errors import RecordError
+from kraken.womd import wire
+from kraken.womd.decode import peek_scenario_id
 from kraken.womd.tfrecord import detect_compression, masked_crc, open_for_reading, read_records
-from pipelines.shard import ShardLayout, plan_layout
+from pipelines.shard import ShardLayout, find_duplicates, plan_layout
 
 __all__ = [
     "InputFile",
     "FileFraming",
     "FilePart",
     "ShardTask",
+    "Duplicate",
     "ScenarioRecord",
     "match_inputs",
     "scan_framing",
@@ -80,12 +88,14 @@ class FileFraming:
       slots: record positions the reader will meet: complete records, plus one for a record
         the framing breaks at (bad length CRC, truncation), which is reported when read.
       offsets: byte offset of each slot's header; empty for GZIP (no seeking into a stream).
+      ids: each slot's scenario id, None where it cannot be read (the record fails later).
     """
 
     file: InputFile
     compression: str | None
     slots: int
     offsets: tuple[int, ...] = ()
+    ids: tuple[str | None, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,12 +117,41 @@ class FilePart:
 
 
 @dataclasses.dataclass(frozen=True)
+class Duplicate:
+    """A record whose scenario id appeared earlier in the input (the earlier copy is kept).
+
+    Attributes:
+      file_index, path, record: this copy.
+      scenario_id: the id.
+      kept_path, kept_record: the first occurrence in input order, the one that is kept.
+    """
+
+    file_index: int
+    path: str
+    record: int
+    scenario_id: str
+    kept_path: str
+    kept_record: int
+
+    def dead_letter(self) -> dict:
+        err = RecordError(
+            "duplicate",
+            f"this scenario id appears earlier in the input, at {self.kept_path} record {self.kept_record}; "
+            "that copy is kept and this one left out",
+            path=self.path, record=self.record, field="scenario_id", scenario_id=self.scenario_id,
+        )
+        return {**dead_letter(err, "plan"), "duplicate_of": {"source": self.kept_path, "record": self.kept_record}}
+
+
+@dataclasses.dataclass(frozen=True)
 class ShardTask:
-    """Everything needed to build one shard: its number and the parts of the inputs it holds,
-    in input order. A few hundred bytes: this, not the records, is what moves between workers."""
+    """Everything needed to build one shard: its number, the parts of the inputs it holds, in
+    input order, and which of their records are duplicates. A few hundred bytes: this, not the
+    records, is what moves between workers."""
 
     shard: int
     parts: tuple[FilePart, ...]
+    duplicates: tuple[Duplicate, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,13 +221,14 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
         if compression == "GZIP":
             # No offsets into a gzip stream: count the slots by reading it through.
             errors: list[RecordError] = []
-            slots = 0
-            for _ in read_records(file.path, compression="GZIP", verify=False, handler=errors.append, opener=open_for_reading):
-                slots += 1
-            slots += sum(1 for e in errors if e.record is not None)
-            return FileFraming(file, "GZIP", slots), [e for e in errors if e.record is None]
+            ids: list[str | None] = []
+            for rec in read_records(file.path, compression="GZIP", verify=False, handler=errors.append, opener=open_for_reading):
+                ids.append(peek_scenario_id(rec.data))
+            ids.extend(None for e in errors if e.record is not None)
+            return FileFraming(file, "GZIP", len(ids), (), tuple(ids)), [e for e in errors if e.record is None]
         raw.seek(0)
         offsets: list[int] = []
+        ids: list[str | None] = []
         pos = 0
         try:
             while True:
@@ -196,28 +236,71 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
                 if not header:
                     break
                 offsets.append(pos)
+                ids.append(None)
                 if len(header) < _HEADER.size:
                     break  # truncated header: the reader reports it
                 length, length_crc = _HEADER.unpack(header)
                 end = pos + _HEADER.size + length + _FOOTER_SIZE
                 if masked_crc(header[:8]) != length_crc or end > file.size:
                     break  # broken framing / truncated data: one slot, reported when read
+                ids[-1] = _peek_scenario_id(raw, pos + _HEADER.size, length)
                 pos = end
                 raw.seek(pos)
         except OSError as err:
             return FileFraming(file, None, 0), [RecordError("unreadable", f"cannot read: {err}", path=file.path)]
-        return FileFraming(file, None, len(offsets), tuple(offsets)), []
+        return FileFraming(file, None, len(offsets), tuple(offsets), tuple(ids)), []
 
 
-def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]], complete: frozenset = frozenset()) -> list[ShardTask]:
+_SCENARIO_ID = 5  # waymo.open_dataset.Scenario.scenario_id
+
+
+def _peek_scenario_id(raw, start: int, length: int) -> str | None:
+    """The scenario id of the record whose data spans [start, start + length) of `raw`, reading
+    only field headers up to it (seeking over the values), or None when it cannot be read.
+
+    The walk does not assume field order (any valid encoding may put the id anywhere); in
+    the order protobuf writers use (by field number) it stops after the tracks, about a third
+    into a real record."""
+    pos, end = start, start + length
+    try:
+        while pos < end:
+            raw.seek(pos)
+            head = raw.read(min(20, end - pos))
+            tag, p = wire.read_varint(head, 0, len(head))
+            number, wire_type = tag >> 3, tag & 7
+            if wire_type == wire.LEN:
+                size, p = wire.read_varint(head, p, len(head))
+                if number == _SCENARIO_ID:
+                    raw.seek(pos + p)
+                    return raw.read(size).decode("utf-8") if pos + p + size <= end else None
+                pos += p + size
+            elif wire_type == wire.VARINT:
+                _, p = wire.read_varint(head, p, len(head))
+                pos += p
+            elif wire_type in (wire.FIXED64, wire.FIXED32):
+                pos += p + (8 if wire_type == wire.FIXED64 else 4)
+            else:
+                return None
+    except (wire.WireError, UnicodeDecodeError):
+        return None
+    return None
+
+
+def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]], complete: frozenset = frozenset(),
+                duplicates: dict | None = None) -> list[ShardTask]:
     """One task per shard still to write: its parts of each input file (records cut at shard
-    boundaries), leaving out complete shards.
+    boundaries) and its duplicates, leaving out complete shards.
 
     Args:
       layout: the shard layout.
       offsets: file index -> record offsets (FileFraming.offsets; empty for GZIP files).
       complete: shard numbers already written (their records are not read again).
+      duplicates: pipelines.shard.find_duplicates of the inputs.
     """
+    by_shard: dict[int, list[Duplicate]] = {}
+    for (f, record), (sid, kept_f, kept_record) in sorted((duplicates or {}).items()):
+        by_shard.setdefault(layout.shard_of(f, record), []).append(
+            Duplicate(f, layout.files[f][0], record, sid, layout.files[kept_f][0], kept_record))
     tasks = []
     for shard in range(layout.num_shards):
         if shard in complete:
@@ -227,7 +310,7 @@ def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]], comple
             path, compression, _ = layout.files[f]
             offset = 0 if compression == "GZIP" else offsets[f][first]
             parts.append(FilePart(f, path, compression, offset, first, count))
-        tasks.append(ShardTask(shard, tuple(parts)))
+        tasks.append(ShardTask(shard, tuple(parts), tuple(by_shard.get(shard, ()))))
     return tasks
 
 
@@ -273,7 +356,7 @@ def read_part(part: FilePart, errors: list) -> Iterator[ScenarioRecord]:
 
 
 class _LayoutFn(beam.CombineFn):
-    """Collects every file's framing into (ShardLayout, offsets by file index)."""
+    """Collects every file's framing into (ShardLayout, offsets by file index, duplicates)."""
 
     def __init__(self, scenes_per_shard: int):
         self._scenes_per_shard = scenes_per_shard
@@ -289,7 +372,8 @@ class _LayoutFn(beam.CombineFn):
         return [f for acc in accs for f in acc]
 
     def extract_output(self, acc):
-        return plan_layout(acc, self._scenes_per_shard), {f.file.index: f.offsets for f in acc}
+        return (plan_layout(acc, self._scenes_per_shard), {f.file.index: f.offsets for f in acc},
+                find_duplicates(acc))
 
 
 class ScanFramingFn(beam.DoFn):
@@ -311,7 +395,7 @@ class ScanFramingFn(beam.DoFn):
 
 class PlanShards(beam.PTransform):
     """Input files -> {"tasks": ShardTask (distributed over the workers), "file_errors": entry,
-    "layout": (ShardLayout, offsets)}. Reads only the framing of the inputs, never their records.
+    "layout": (ShardLayout, offsets, duplicates)}. Reads only the framing of the inputs, never their records.
 
     Args:
       files: the sorted inputs (`match_inputs`).
@@ -341,7 +425,8 @@ class PlanShards(beam.PTransform):
         )
         tasks = (
             layout
-            | "MakeShardTasks" >> beam.FlatMap(lambda lo, complete: shard_tasks(lo[0], lo[1], complete), self._complete)
+            | "MakeShardTasks" >> beam.FlatMap(lambda lo, complete: shard_tasks(lo[0], lo[1], complete, lo[2]),
+                                               self._complete)
             | "DistributeShardTasks" >> beam.Reshuffle()
         )
         return {"tasks": tasks, "file_errors": file_errors, "layout": layout}

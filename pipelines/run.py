@@ -18,6 +18,7 @@ import apache_beam as beam
 
 from pipelines.build import BuildShards
 from pipelines.manifest import WriteManifest, code_version
+from pipelines.progress import write_plan
 from pipelines.read import InputFile, PlanShards
 from pipelines.write import FORMATS, ReadShardSummaries
 
@@ -99,6 +100,7 @@ def build_pipeline(p: beam.Pipeline, job: PreprocessJob, complete: dict[int, str
     """
     attrs = {"config_hash": job.config.config_hash(), "split": job.split}
     plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, frozenset(complete))
+    _ = plan["layout"] | "RecordPlanForProgress" >> beam.Map(write_plan, job.output, frozenset(complete))
     written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config,
                                                                  job.input_format)
     earlier = p | "ReadCompleteShardSummaries" >> ReadShardSummaries(list(complete.values()))

@@ -19,7 +19,7 @@ import bisect
 import dataclasses
 from typing import Iterable
 
-__all__ = ["ShardLayout", "plan_layout", "shard_name"]
+__all__ = ["ShardLayout", "plan_layout", "find_duplicates", "shard_name"]
 
 
 def shard_name(split: str, shard: int) -> str:
@@ -80,3 +80,22 @@ def plan_layout(framings: Iterable, scenes_per_shard: int) -> ShardLayout:
     )
 
 
+def find_duplicates(framings: Iterable) -> dict[tuple[int, int], tuple[str, int, int]]:
+    """Every record whose scenario id occurred earlier in input order (file index, then record).
+
+    Returns:
+      (file index, record) of each later occurrence -> (scenario id, file index, record) of the
+      first, which is the copy kept. A pure function of the sorted input: the same records are
+      kept whatever the runner, the worker count or the shards already written. Records whose
+      id cannot be read (FileFraming.ids None) are never duplicates; they fail when decoded.
+    """
+    first: dict[str, tuple[int, int]] = {}
+    later: dict[tuple[int, int], tuple[str, int, int]] = {}
+    for framing in sorted(framings, key=lambda f: f.file.index):
+        for record, sid in enumerate(framing.ids):
+            if sid is None:
+                continue
+            seen = first.setdefault(sid, (framing.file.index, record))
+            if seen != (framing.file.index, record):
+                later[(framing.file.index, record)] = (sid, *seen)
+    return later

@@ -1,4 +1,9 @@
-"""Process set-up for every pipeline worker (and the launcher): no GPUs.
+"""Process set-up for every pipeline worker (and the launcher): no GPUs, Beam's logs quiet.
+
+`python -m pipelines.worker` is the local FnApiRunner's worker process (pipelines.preprocess
+starts its multi-processing workers with it instead of Beam's sdk_worker_main): it sets the log
+level before Beam is imported, so that Beam's import-time warnings (`crcmod package not
+found`, printed once per process) follow --log-level like everything else.
 
 Glibc's allocator is left at its defaults, on purpose. An earlier design held whole shards of
 samples, and fixing the mmap and trim thresholds (64 KB / 128 KB) kept its heap from
@@ -9,9 +14,14 @@ peak RSS at 30 and 300 scenes in one process was 201 and 204 MiB without it (193
 
 from __future__ import annotations
 
+import logging
 import os
+import sys
 
-__all__ = ["prepare_process"]
+__all__ = ["prepare_process", "LOG_LEVEL_ENV", "quiet_logging", "main"]
+
+# The launcher's --log-level, for the worker processes it starts (they inherit its environment).
+LOG_LEVEL_ENV = "KRAKEN_LOG_LEVEL"
 
 
 def prepare_process() -> None:
@@ -20,3 +30,23 @@ def prepare_process() -> None:
     Nothing in the pipeline needs a GPU; if TensorFlow were ever imported it must not take one.
     """
     os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
+
+
+def quiet_logging(level: str) -> None:
+    """Root logger at `level` ("debug", "info", "warning", "error") with a stderr handler;
+    called before Beam is imported, so that its import-time warnings obey it too."""
+    logging.basicConfig(format="%(levelname)s:%(name)s:%(message)s")
+    logging.getLogger().setLevel(level.upper())
+
+
+def main() -> None:
+    """A Beam SDK worker process (the local FnApiRunner starts it with a shell command)."""
+    prepare_process()
+    quiet_logging(os.environ.get(LOG_LEVEL_ENV, "error"))
+    from apache_beam.runners.worker import sdk_worker_main
+
+    sdk_worker_main.main(sys.argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -81,9 +81,14 @@ def write_text(path: str, text: str) -> None:
     if _is_local(path):
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         tmp = f"{os.path.dirname(path) or '.'}/.{os.path.basename(path)}.tmp-{uuid.uuid4().hex}"
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except OSError as err:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+            raise OSError(err.errno, f"cannot write {path}: {err.strerror or err}") from None
         return
     with FileSystems.create(path, mime_type="application/json", compression_type=CompressionTypes.UNCOMPRESSED) as f:
         f.write(data)
@@ -193,6 +198,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
     name = shard_name(split, shard)
     directory = shards_dir(output)
     keys: list[str] = []
+    sources: dict[str, tuple[str, int]] = {}
     dead: list[dict] = []
     stats = empty_stats()
     if _is_local(directory):
@@ -210,6 +216,12 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                     dead.append(item)
                     merge_stats(stats, error_stats(item["kind"]))
                     continue
+                if item.key in sources:  # the planner's id differed from the decoded one: still one copy
+                    entry = _duplicate_in_shard(item, sources[item.key])
+                    dead.append(entry)
+                    merge_stats(stats, error_stats(entry["kind"]))
+                    continue
+                sources[item.key] = (item.sample.meta["source"], item.record)
                 keys.append(item.key)
                 merge_stats(stats, item.stats)
                 if tar is not None:
@@ -232,6 +244,11 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
         files = _staged_files(name, staging) if keys else []  # every record failed: the summary alone
         for entry_name in sorted({f["path"].split("/")[0] for f in files}):
             _publish(os.path.join(staging, entry_name), FileSystems.join(directory, entry_name))
+    except OSError as err:
+        # A full or read-only output: nothing of this shard carries its final name without a
+        # summary that says so, and the rerun writes it again.
+        raise OSError(err.errno, f"cannot write shard {name} to {directory}: {err.strerror or err}"
+                      f" (at {err.filename or staging})") from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     summary = {
@@ -245,6 +262,17 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
     }
     write_text(summary_path(output, split, shard), json.dumps(summary, sort_keys=True, indent=1) + "\n")
     return summary
+
+
+def _duplicate_in_shard(item: EncodedSample, kept: tuple[str, int]) -> dict:
+    source = item.sample.meta["source"]
+    return {
+        "source": source, "record": item.record, "scenario_id": item.key, "kind": "duplicate",
+        "field": "scenario_id", "stage": "write",
+        "message": f"{source}: record {item.record}: scenario {item.key}: field scenario_id: this scenario id "
+                   f"is already in the shard, from {kept[0]} record {kept[1]}; that copy is kept [duplicate]",
+        "duplicate_of": {"source": kept[0], "record": kept[1]},
+    }
 
 
 def _staged_files(name: str, staging: str) -> list[dict]:
