@@ -221,7 +221,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                     dead.append(entry)
                     merge_stats(stats, error_stats(entry["kind"]))
                     continue
-                sources[item.key] = (item.sample.meta["source"], item.record)
+                sources[item.key] = (_source(item), item.record)
                 keys.append(item.key)
                 merge_stats(stats, item.stats)
                 if tar is not None:
@@ -264,8 +264,13 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
     return summary
 
 
+def _source(item: EncodedSample) -> str:
+    meta = getattr(item.sample, "meta", None) or {}
+    return meta.get("source") or f"input file {item.file_index}"
+
+
 def _duplicate_in_shard(item: EncodedSample, kept: tuple[str, int]) -> dict:
-    source = item.sample.meta["source"]
+    source = _source(item)
     return {
         "source": source, "record": item.record, "scenario_id": item.key, "kind": "duplicate",
         "field": "scenario_id", "stage": "write",

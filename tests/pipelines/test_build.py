@@ -20,7 +20,7 @@ def task(tmp_path):
     from kraken.womd.encode import scenario_bytes_from_scene
     from kraken.womd.tfrecord import record_frame
 
-    scene = make_scene(11)
+    scene = make_scene(12)  # one step after the current one: a training-shaped record, small
     good = [scenario_bytes_from_scene(replace(scene, scenario_id=f"s{i:015d}")) for i in (2, 1)]
     frames = [record_frame(good[0]), record_frame(b"\x08\x01 not a scenario"), record_frame(good[1])]
     (tmp_path / "in.tfrecord").write_bytes(b"".join(frames))
