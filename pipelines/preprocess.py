@@ -157,8 +157,8 @@ def run(argv: list[str] | None = None) -> int:
             try:
                 with Progress(output, job.split), beam.Pipeline(runner=make_runner(options), options=options) as p:
                     build_pipeline(p, job, complete)
-            except Exception as err:  # noqa: BLE001 - only an OSError from the workers is explained
-                reason = _output_failure(err)
+            except Exception as err:  # noqa: BLE001 - only the failures a rerun can mend are explained
+                reason = _run_failure(err)
                 if reason is None:
                     raise
                 print(f"preprocess: failed: {reason}\n  the shards committed so far are kept (each has its "
@@ -181,14 +181,24 @@ def run(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _output_failure(err: BaseException) -> str | None:
-    """The OSError line of a failed run (a worker's error arrives as text inside Beam's), else None."""
+# How the local runners report a worker process that died (killed, out of memory).
+_WORKER_DIED = ("Channel closed prematurely", "Worker subprocess exited")
+
+
+def _run_failure(err: BaseException) -> str | None:
+    """What went wrong, for the failures that a rerun resumes from: an OSError writing the output
+    (a worker's error arrives as text inside Beam's) or a worker process that died; else None
+    (a bug: the traceback is the report)."""
     if isinstance(err, OSError):
         return str(err)
     lines = [line.strip() for line in str(err).splitlines()]
     found = [line for line in lines if line.startswith(("OSError: [Errno", "PermissionError: [Errno",
                                                          "FileNotFoundError: [Errno"))]
-    return found[-1].split(": ", 1)[1] if found else None
+    if found:
+        return found[-1].split(": ", 1)[1]
+    if any(marker in str(err) for marker in _WORKER_DIED):
+        return f"a worker process ended in the middle of a shard (killed, or out of memory?): {str(err).splitlines()[0]}"
+    return None
 
 
 def _remove(path: str) -> None:

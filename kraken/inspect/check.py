@@ -128,7 +128,7 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
         if e.get("kind") not in RecordError.KINDS:
             problems.append(f"dead_letter.jsonl: line {i + 1} has kind {e.get('kind')!r}, not one of {RecordError.KINDS}")
         kinds[e.get("kind")] = kinds.get(e.get("kind"), 0) + 1
-        if e.get("scenario_id") in seen:
+        if e.get("scenario_id") in seen and e.get("kind") != "duplicate":  # a duplicate's kept copy is in
             problems.append(f"dead_letter.jsonl: line {i + 1}: scenario {e['scenario_id']} failed but is in {seen[e['scenario_id']]}")
     if totals.get("errors") != len(dead):
         problems.append(f"dead_letter.jsonl: {len(dead)} entries; the manifest counts {totals.get('errors')} errors")

@@ -50,6 +50,14 @@ def synth_inputs(tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def reference(synth_inputs, tmp_path_factory) -> Path:
+    """One uninterrupted 2-worker run over the synthetic inputs."""
+    out = tmp_path_factory.mktemp("reference") / "out"
+    assert run_preprocess(synth_inputs / "*", out) == 0
+    return out
+
+
 def _scene_bytes(scene) -> bytes:
     from kraken.womd.encode import scenario_bytes_from_scene
 

@@ -49,3 +49,25 @@ def test_bad_records_become_dead_letters_naming_file_record_scenario_and_field()
     assert "tracks[1].states[50].center_x" in nan["message"] and "/in/x.tfrecord" in nan["message"]
     garbage = _dead(ScenarioRecord("/in/x.tfrecord", 0, 2, b"\x08\x01 not a scenario"))
     assert (garbage["record"], garbage["kind"], garbage["scenario_id"]) == (2, "not_a_scenario", None)
+
+
+@pytest.mark.parametrize("num_steps, current", [(11, 10), (91, 10), (12, 10), (1, 0), (20, 19), (20, 5)])
+def test_a_record_whose_shape_is_another_splits_is_a_split_mismatch(num_steps, current):
+    """Training and validation need future steps, testing has none: the rule is by shape, for any
+    step count and current index, in both directions."""
+    from kraken.features import FeaturizeConfig
+
+    scene = make_scene(num_steps)
+    scene = replace(scene, current_time_index=current, scenario_id="shape00000000000")
+    has_future = num_steps > current + 1
+    for split in ("training", "validation", "testing"):
+        rec = _record(scene, 3)
+        if has_future == (split != "testing"):
+            assert featurize_record(rec, FeaturizeConfig(), split).key == "shape00000000000"
+            continue
+        with pytest.raises(RecordError) as info:
+            featurize_record(rec, FeaturizeConfig(), split)
+        entry = decode_dead_letter(info.value, rec)
+        assert (entry["kind"], entry["field"], entry["record"], entry["scenario_id"]) == (
+            "split_mismatch", "timestamps_seconds", 3, "shape00000000000")
+        assert f"{num_steps} steps" in entry["message"] and "/in/x.tfrecord" in entry["message"]

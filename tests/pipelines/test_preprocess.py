@@ -29,14 +29,6 @@ NUM_SCENES = NUM_FILES * SCENES_PER_FILE
 NUM_SHARDS = -(-NUM_SCENES // SCENES_PER_SHARD)
 
 
-@pytest.fixture(scope="module")
-def reference(synth_inputs, tmp_path_factory) -> Path:
-    """One uninterrupted 2-worker run over the synthetic inputs."""
-    out = tmp_path_factory.mktemp("reference") / "out"
-    assert run_preprocess(synth_inputs / "*", out) == 0
-    return out
-
-
 def _tar_keys(path: Path) -> list[str]:
     with tarfile.open(path) as tar:
         return sorted({m.name.split(".", 1)[0] for m in tar.getmembers()})

@@ -1,0 +1,103 @@
+"""Cheap distinct scenarios from a few: each clone is a source scenario with a new id and a rigid
+transform (rotation about the origin, then a shift) of every coordinate.
+
+Synthesising a realistic scene costs ~180 ms; a clone costs one encode (the source is decoded
+once), so 10,000 distinct scenes for a benchmark take minutes, not half an hour. A clone is a
+real Scenario proto with different bytes and a different raster (the raster's axes are the
+global frame's, and the map turns under them); its agents' local-frame features are the
+source's up to rounding, which a pipeline benchmark does not mind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import multiprocessing
+import os
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from kraken.scene import Scene
+
+__all__ = ["clone_id", "rigid_transform", "cloned_records", "write_clone_files"]
+
+
+def clone_id(seed: int, index: int) -> str:
+    """The scenario id of clone `index`: 16 hex digits of sha256 (WOMD ids are 16 hex digits)."""
+    return hashlib.sha256(f"kraken-clone:{seed}:{index}".encode()).hexdigest()[:16]
+
+
+def _rotate(x: np.ndarray, y: np.ndarray, c: float, s: float) -> tuple[np.ndarray, np.ndarray]:
+    return c * x - s * y, s * x + c * y
+
+
+def rigid_transform(scene: Scene, scenario_id: str, angle: float, shift: tuple[float, float]) -> Scene:
+    """`scene` with a new id, every point rotated by `angle` (radians) about the origin and then
+    shifted by `shift` (metres); headings turn by `angle`, velocities rotate."""
+    c, s = float(np.cos(angle)), float(np.sin(angle))
+    dx, dy = shift
+    tr = scene.tracks
+    x, y = _rotate(tr.x, tr.y, c, s)
+    vx, vy = _rotate(tr.vx, tr.vy, c, s)
+    heading = (np.angle(np.exp(1j * (tr.heading.astype(np.float64) + angle)))).astype(tr.heading.dtype)
+    tracks = dataclasses.replace(tr, x=(x + dx).astype(tr.x.dtype), y=(y + dy).astype(tr.y.dtype),
+                                 vx=vx.astype(tr.vx.dtype), vy=vy.astype(tr.vy.dtype), heading=heading)
+
+    def moved(points: np.ndarray) -> np.ndarray:
+        out = points.copy()
+        px, py = _rotate(points[:, 0], points[:, 1], c, s)
+        out[:, 0], out[:, 1] = px + dx, py + dy
+        return out
+
+    rg = scene.roadgraph
+    roadgraph = dataclasses.replace(rg, points=dataclasses.replace(rg.points, values=moved(rg.points.values)))
+    signals = dataclasses.replace(scene.signals, stop_point=moved(scene.signals.stop_point))
+    out = dataclasses.replace(scene, scenario_id=scenario_id, tracks=tracks, roadgraph=roadgraph, signals=signals)
+    out.validate()
+    return out
+
+
+def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int) -> Iterator[bytes]:
+    """Serialized clones `first` .. `first + count - 1`: clone i is source i % len(sources), with
+    id clone_id(seed, i) and a rotation and shift drawn from (seed, i)."""
+    from kraken.womd.decode import scene_from_scenario_bytes
+    from kraken.womd.encode import scenario_bytes_from_scene
+
+    if not sources:
+        raise ValueError("sources should hold at least one serialized Scenario, got none")
+    scenes: dict[int, Scene] = {}
+    for i in range(first, first + count):
+        k = i % len(sources)
+        if k not in scenes:
+            scenes[k] = scene_from_scenario_bytes(sources[k], record=k)
+        rng = np.random.default_rng([seed, i])
+        angle = float(rng.uniform(-np.pi, np.pi))
+        shift = (float(rng.uniform(-5000.0, 5000.0)), float(rng.uniform(-5000.0, 5000.0)))
+        yield scenario_bytes_from_scene(rigid_transform(scenes[k], clone_id(seed, i), angle, shift))
+
+
+def _write_one(job: tuple) -> tuple[str, int, int]:
+    from kraken.womd.tfrecord import write_records
+
+    path, sources, seed, first, count = job
+    written = write_records(path, cloned_records(sources, seed, first, count))
+    return path, written, os.path.getsize(path)
+
+
+def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int, scenes_per_file: int, seed: int,
+                      split: str = "training", workers: int | None = None) -> list[tuple[str, int, int]]:
+    """Writes num_files x scenes_per_file clones of `sources`, named like WOMD's files; the bytes
+    do not depend on `workers`. Returns (path, scenes, bytes) per file."""
+    from kraken.synth.writer import file_name
+
+    if num_files < 1 or scenes_per_file < 1:
+        raise ValueError(f"num_files and scenes_per_file should be >= 1, got {num_files} and {scenes_per_file}")
+    os.makedirs(out_dir, exist_ok=True)
+    jobs = [(os.path.join(out_dir, file_name(split, f, num_files)), list(sources), seed, f * scenes_per_file,
+             scenes_per_file) for f in range(num_files)]
+    workers = min(num_files, workers or os.cpu_count() or 1)
+    if workers == 1:
+        return [_write_one(job) for job in jobs]
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        return pool.map(_write_one, jobs)
