@@ -30,7 +30,7 @@ import time
 __all__ = ["main", "run", "make_parser", "make_runner", "pipeline_options", "summary_text"]
 
 DEFAULT_SCENES_PER_SHARD = 256
-LOG_LEVELS = ("debug", "info", "warning", "error")
+LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 _FNAPI = "FnApiRunner"
 # Beam knows its Dask runner only by its full name.
 _DASK = "apache_beam.runners.dask.dask_runner.DaskRunner"
@@ -53,14 +53,14 @@ def make_parser() -> argparse.ArgumentParser:
                              "as its first record's format)")
     parser.add_argument("--scenes-per-shard", type=int, default=DEFAULT_SCENES_PER_SHARD,
                         help=f"records per shard (default {DEFAULT_SCENES_PER_SHARD})")
-    parser.add_argument("--log-level", choices=LOG_LEVELS, default="error",
-                        help="Beam's log level, in the launcher and the local workers (default error: "
-                             "only our progress and summary lines; warning or debug show Beam's start-up "
-                             "warnings and more)")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default="critical",
+                        help="Beam's log level, in the launcher and the local workers (default critical: "
+                             "only our progress, summary and failure lines; warning or debug show Beam's "
+                             "start-up warnings and more)")
     return parser
 
 
-def pipeline_options(beam_args: list[str], log_level: str = "error"):
+def pipeline_options(beam_args: list[str], log_level: str = "critical"):
     """PipelineOptions from the arguments preprocess does not know, DirectRunner -> FnApiRunner,
     DaskRunner -> Beam's Dask runner; workers log at `log_level` unless the arguments say."""
     from apache_beam.options.pipeline_options import PipelineOptions, StandardOptions, WorkerOptions

@@ -46,8 +46,10 @@ def progress_line(plan: dict | None, shards: int, records: int, scenes: int, err
                   elapsed: float) -> str:
     """One progress line; `new_records` are the records this run committed in `elapsed` s."""
     rate = new_records / elapsed if elapsed > 0 else 0.0
-    if plan is None:
+    if plan is None and not shards:
         return f"preprocess: planning (scanning the inputs' framing), {elapsed:.0f} s"
+    if plan is None:  # some runners (Dask) may write the plan late
+        return f"preprocess: shards {shards}/?, scenes {scenes} ({errors} dead letters), {rate:.1f} scenes/s"
     left = plan["records"] - records
     eta = _eta(left / rate) if rate > 0 else "-"
     return (f"preprocess: shards {shards}/{plan['shards']}, scenes {scenes} ({errors} dead letters), "

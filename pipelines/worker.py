@@ -3,7 +3,8 @@
 `python -m pipelines.worker` is the local FnApiRunner's worker process (pipelines.preprocess
 starts its multi-processing workers with it instead of Beam's sdk_worker_main): it sets the log
 level before Beam is imported, so that Beam's import-time warnings (`crcmod package not
-found`, printed once per process) follow --log-level like everything else.
+found`, printed once per process) follow --log-level like everything else, and at the default
+level (critical) it also mutes the tracebacks Beam prints itself.
 
 Glibc's allocator is left at its defaults, on purpose. An earlier design held whole shards of
 samples, and fixing the mmap and trim thresholds (64 KB / 128 KB) kept its heap from
@@ -33,7 +34,7 @@ def prepare_process() -> None:
 
 
 def quiet_logging(level: str) -> None:
-    """Root logger at `level` ("debug", "info", "warning", "error") with a stderr handler;
+    """Root logger at `level` ("debug", "info", "warning", "error", "critical"), stderr handler;
     called before Beam is imported, so that its import-time warnings obey it too."""
     logging.basicConfig(format="%(levelname)s:%(name)s:%(message)s")
     logging.getLogger().setLevel(level.upper())
@@ -42,7 +43,12 @@ def quiet_logging(level: str) -> None:
 def main() -> None:
     """A Beam SDK worker process (the local FnApiRunner starts it with a shell command)."""
     prepare_process()
-    quiet_logging(os.environ.get(LOG_LEVEL_ENV, "error"))
+    level = os.environ.get(LOG_LEVEL_ENV, "critical")
+    quiet_logging(level)
+    if level == "critical":
+        # Beam also prints a failed bundle's traceback to the worker's stderr; the same text
+        # reaches the launcher in the bundle's response, which explains it or re-raises it.
+        sys.stderr = open(os.devnull, "w")  # noqa: SIM115 - for the life of the process
     from apache_beam.runners.worker import sdk_worker_main
 
     sdk_worker_main.main(sys.argv)
