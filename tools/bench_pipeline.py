@@ -2,6 +2,10 @@
 
     .venv-etl/bin/python tools/bench_pipeline.py                    # 200 and 2000 scenes, 1 and 2 workers
     .venv-etl/bin/python tools/bench_pipeline.py --sizes 200 --workers 2 --profile 20
+    .venv-etl/bin/python tools/bench_pipeline.py --scale-inputs data/bench/clones10k --workers 2 \
+        --scenes-per-shard 256 --small-files 4 --kill-at 0.5          # issue 12: 10k realistic
+    .venv-etl/bin/python tools/bench_pipeline.py --clone-from 'data/bench/small/*' --clone-files 100 \
+        --scenes-per-file 1000 --scenes-per-shard 1000 --small-files 10 --workers 2 --inspect  # 100k small
 
 Measures, on synthetic WOMD scenes (kraken synth, seed 0, realistic size ~0.9 MB/scene):
 - end-to-end wall time of `python -m pipelines.preprocess` (launcher start included) and the
@@ -17,8 +21,10 @@ Inputs are cached under data/bench/ (generation takes ~50 ms a scene).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -70,16 +76,35 @@ def _hwm_kib(pid: int) -> tuple[int, str] | None:
     return None
 
 
-def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int) -> dict:
-    out = REPO / "data" / "bench" / f"out-{inputs.name}-w{workers}"
-    shutil.rmtree(out, ignore_errors=True)
+def _committed(out: Path) -> tuple[int, int | None]:
+    """(shards committed, shards planned or None) of a running output."""
+    try:
+        done = sum(1 for n in os.listdir(out / "shards") if n.endswith(".summary.json"))
+    except OSError:
+        done = 0
+    try:
+        planned = json.loads((out / ".kraken-plan.json").read_text())["shards"]
+    except (OSError, ValueError):
+        planned = None
+    return done, planned
+
+
+def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | None = None, keep: bool = False,
+                 kill_at: float | None = None) -> dict:
+    """One `python -m pipelines.preprocess` run; with kill_at, SIGKILLs the whole run once that
+    fraction of its shards is committed (the result then says how many)."""
+    out = out or REPO / "data" / "bench" / f"out-{inputs.name}-w{workers}"
+    if kill_at is None and not keep:
+        shutil.rmtree(out, ignore_errors=True)
     mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
     cmd = [sys.executable, "-m", "pipelines.preprocess", "--input", str(inputs / "*"), "--output", str(out),
            "--scenes-per-shard", str(scenes_per_shard), "--runner=FnApiRunner", f"--direct_num_workers={workers}", *mode]
     env = {**os.environ, "CUDA_VISIBLE_DEVICES": ""}
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            start_new_session=True)
     peaks: dict[int, tuple[int, str]] = {}
+    killed: list[int] = []
 
     def poll():
         while proc.poll() is None:
@@ -87,6 +112,11 @@ def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int) -> dict:
                 got = _hwm_kib(pid)
                 if got and got[0] >= peaks.get(pid, (0, ""))[0]:
                     peaks[pid] = got
+            if kill_at is not None and not killed:
+                done, planned = _committed(out)
+                if planned and done >= kill_at * planned:
+                    os.killpg(proc.pid, 9)
+                    killed.append(done)
             time.sleep(0.1)
 
     thread = threading.Thread(target=poll, daemon=True)
@@ -94,15 +124,124 @@ def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int) -> dict:
     stdout, _ = proc.communicate()
     seconds = time.perf_counter() - start
     thread.join()
+    if killed:
+        return {"seconds": seconds, "killed_after_shards": killed[0], "planned": _committed(out)[1]}
     if proc.returncode:
         raise SystemExit(f"pipeline failed ({proc.returncode}):\n{stdout}")
     manifest = json.loads((out / "manifest.json").read_text())
     launcher = peaks.get(proc.pid, (0, ""))[0]
     worker_peaks = sorted((kib for pid, (kib, cmd) in peaks.items()
-                           if "sdk_worker_main" in cmd and not cmd.startswith("/bin/sh")), reverse=True)
-    shutil.rmtree(out, ignore_errors=True)
-    return {"seconds": seconds, "scenes": manifest["totals"]["scenes_out"], "launcher_mib": launcher / 1024,
-            "worker_mib": [k / 1024 for k in worker_peaks], "bytes_per_scene": manifest["totals"]["bytes_per_scene"]}
+                           if ("sdk_worker_main" in cmd or "pipelines.worker" in cmd) and not cmd.startswith("/bin/sh")),
+                          reverse=True)
+    result = {"seconds": seconds, "scenes": manifest["totals"]["scenes_out"], "launcher_mib": launcher / 1024,
+              "worker_mib": [k / 1024 for k in worker_peaks], "bytes_per_scene": manifest["totals"]["bytes_per_scene"],
+              "bytes_on_disk": sum(f.stat().st_size for f in out.rglob("*") if f.is_file()),
+              "skipped": int(re.search(r"(\d+) shards already complete", stdout).group(1))}
+    if not keep:
+        shutil.rmtree(out, ignore_errors=True)
+    return result
+
+
+def clone_inputs(sources: str, files: int, scenes_per_file: int, seed: int) -> Path:
+    """files x scenes_per_file clones (kraken synth --clone-from) of the scenarios in `sources`, cached."""
+    out = REPO / "data" / "bench" / f"clones-{files}x{scenes_per_file}-s{seed}"
+    if len(list(out.glob("*.tfrecord-*"))) != files:
+        shutil.rmtree(out, ignore_errors=True)
+        subprocess.run([sys.executable, "-m", "kraken", "synth", "--clone-from", sources, "--out", str(out),
+                        "--files", str(files), "--scenes-per-file", str(scenes_per_file), "--seed", str(seed)],
+                       check=True, cwd=REPO)
+    return out
+
+
+def _digest(root: Path) -> str:
+    """sha256 over every file's path and bytes (hidden ones excluded, like the tests' tree_digest)."""
+    h = hashlib.sha256()
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        rel = path.relative_to(root)
+        if any(part.startswith(".") for part in rel.parts):
+            continue
+        h.update(str(rel).encode() + b"\0")
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(1 << 22), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def _timed(cmd: list[str]) -> tuple[float, str]:
+    start = time.perf_counter()
+    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    if done.returncode:
+        raise SystemExit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout}{done.stderr}")
+    return time.perf_counter() - start, done.stdout
+
+
+_EPOCH = """
+import sys, time
+from kraken.data import ShardStream
+start = time.perf_counter()
+n = sum(1 for _ in ShardStream(sys.argv[1], shuffle_buffer=0))
+print(n, time.perf_counter() - start)
+"""
+
+
+def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, kill_at: float, inspect: bool) -> None:
+    """Issue 12's scale runs: a subset run (RSS baseline), the full run, a run SIGKILLed at
+    kill_at and its resume (bytes compared), and optionally inspect / ShardStream timings."""
+    load_before = os.getloadavg()[0]
+    files = sorted(inputs.glob("*.tfrecord-*"))
+    rows = []
+    if small_files:
+        subset = REPO / "data" / "bench" / f"{inputs.name}-first{small_files}"
+        shutil.rmtree(subset, ignore_errors=True)
+        subset.mkdir(parents=True)
+        for f in files[:small_files]:
+            (subset / f.name).symlink_to(f)
+        r = run_pipeline(subset, workers, scenes_per_shard)
+        rows.append(("subset", r))
+        shutil.rmtree(subset)
+    full_out = REPO / "data" / "bench" / f"out-{inputs.name}-full"
+    shutil.rmtree(full_out, ignore_errors=True)
+    r = run_pipeline(inputs, workers, scenes_per_shard, out=full_out, keep=True)
+    rows.append(("full", r))
+    print("| run | scenes | wall s | scenes/s | launcher peak RSS MiB | worker peak RSS MiB | bytes on disk |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, r in rows:
+        print(f"| {name} | {r['scenes']} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | {r['launcher_mib']:.0f} | "
+              f"{', '.join(f'{m:.0f}' for m in r['worker_mib'])} | {r['bytes_on_disk'] / 1e6:.1f} MB |", flush=True)
+    manifest_kb = (full_out / "manifest.json").stat().st_size / 1024
+    stats_kb = (full_out / "stats.json").stat().st_size / 1024
+    print(f"\nmanifest.json {manifest_kb:.0f} KiB, stats.json {stats_kb:.0f} KiB", flush=True)
+
+    resumed_out = REPO / "data" / "bench" / f"out-{inputs.name}-resumed"
+    shutil.rmtree(resumed_out, ignore_errors=True)
+    k = run_pipeline(inputs, workers, scenes_per_shard, out=resumed_out, kill_at=kill_at)
+    again = run_pipeline(inputs, workers, scenes_per_shard, out=resumed_out, keep=True)
+    same = _digest(resumed_out) == _digest(full_out)
+    print(f"\nSIGKILL after {k['seconds']:.1f} s with {k['killed_after_shards']} of {k['planned']} shards committed; "
+          f"the rerun skipped {again['skipped']} shards, took {again['seconds']:.1f} s, and its output is "
+          f"{'byte-identical to' if same else 'DIFFERENT from'} the uninterrupted run's", flush=True)
+    shutil.rmtree(resumed_out, ignore_errors=True)
+
+    if inspect:
+        manifest = json.loads((full_out / "manifest.json").read_text())
+        sid = json.loads((full_out / "shards" / f"{manifest['shards'][-1]['name']}.summary.json").read_text())["keys"][-1]
+        kraken = [sys.executable, "-m", "kraken", "inspect"]
+        t_ls, _ = _timed([*kraken, "ls", str(full_out)])
+        t_show, _ = _timed([*kraken, "show", str(full_out), sid])
+        t_val, text = _timed([*kraken, "validate", str(full_out)])
+        print(f"\nkraken inspect: ls {t_ls:.2f} s, show (last scene) {t_show:.2f} s, validate {t_val:.1f} s "
+              f"({manifest['totals']['scenes_out'] / t_val:.0f} scenes/s); validate says: "
+              f"{text.strip().splitlines()[-1] if text.strip() else '-'}", flush=True)
+        train_py = REPO / ".venv-train" / "bin" / "python"
+        if train_py.exists():
+            t, out = _timed([str(train_py), "-c", _EPOCH, str(full_out / "manifest.json")])
+            n, inner = out.split()
+            print(f"ShardStream epoch: {n} scenes in {float(inner):.1f} s ({int(n) / float(inner):.0f} scenes/s; "
+                  f"{t:.1f} s with start-up)", flush=True)
+    shutil.rmtree(full_out, ignore_errors=True)
+    print(f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
+          f"{os.getloadavg()[0]:.1f} after (shared with other users' jobs); runner FnApiRunner, {workers} workers, "
+          f"--scenes-per-shard {scenes_per_shard}.")
 
 
 def profile(inputs: Path, n: int) -> dict:
@@ -167,7 +306,20 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes-per-file", type=int, default=100, help="input file size (WOMD: ~490)")
     parser.add_argument("--scenes-per-shard", type=int, default=128)
     parser.add_argument("--profile", type=int, default=50, help="scenes to profile in-process (0: skip)")
+    scale_args = parser.add_argument_group("scale runs (issue 12)")
+    scale_args.add_argument("--scale-inputs", type=Path, help="run the scale benchmark on this folder's files")
+    scale_args.add_argument("--clone-from", help="make the scale inputs: clones of these files' scenarios")
+    scale_args.add_argument("--clone-files", type=int, default=40)
+    scale_args.add_argument("--clone-seed", type=int, default=1)
+    scale_args.add_argument("--small-files", type=int, default=0, help="also run on the first K files (RSS baseline)")
+    scale_args.add_argument("--kill-at", type=float, default=0.5, help="SIGKILL the second run at this fraction")
+    scale_args.add_argument("--inspect", action="store_true", help="time kraken inspect and a ShardStream epoch")
     args = parser.parse_args(argv)
+    if args.clone_from or args.scale_inputs:
+        inputs = args.scale_inputs or clone_inputs(args.clone_from, args.clone_files,
+                                                   args.scenes_per_file, args.clone_seed)
+        scale(inputs, max(args.workers), args.scenes_per_shard, args.small_files, args.kill_at, args.inspect)
+        return 0
 
     rows, results = [], {}
     load_before = os.getloadavg()[0]

@@ -53,6 +53,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="byte layout of the records (the values are the same in each)")
     parser.add_argument("--clone-from", metavar="GLOB", default=None,
                         help="clone the scenarios of these TFRecord files instead of synthesising (uncompressed out)")
+    parser.add_argument("--small", action="store_true",
+                        help="with --clone-from: clone a small cut of each (SDC + 1 track, 8 short map features; ~15 KB)")
     parser.set_defaults(run=run)
     return parser
 
@@ -94,7 +96,7 @@ def _clone(args: argparse.Namespace, start: float) -> int:
         print(f"synth: --clone-from {args.clone_from!r} holds no records", file=sys.stderr)
         return 2
     results = write_clone_files(args.out, sources, num_files=args.files, scenes_per_file=args.scenes_per_file,
-                                seed=args.seed, split=args.split, workers=args.workers)
+                                seed=args.seed, split=args.split, workers=args.workers, small=args.small)
     seconds = time.perf_counter() - start
     scenes = sum(r[1] for r in results)
     print(f"synth: {len(results)} files, {scenes} clones of {len(sources)} scenarios, {sum(r[2] for r in results)} "

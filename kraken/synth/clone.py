@@ -20,7 +20,7 @@ import numpy as np
 
 from kraken.scene import Scene
 
-__all__ = ["clone_id", "rigid_transform", "cloned_records", "write_clone_files"]
+__all__ = ["clone_id", "rigid_transform", "small_scene", "cloned_records", "write_clone_files"]
 
 
 def clone_id(seed: int, index: int) -> str:
@@ -58,9 +58,59 @@ def rigid_transform(scene: Scene, scenario_id: str, angle: float, shift: tuple[f
     return out
 
 
-def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int) -> Iterator[bytes]:
+def _take(ragged, rows: np.ndarray):
+    from kraken.scene import Ragged
+
+    return Ragged.from_rows([ragged.row(int(i)) for i in rows], ragged.values.dtype, ragged.values.shape[1:])
+
+
+def small_scene(scene: Scene, max_tracks: int = 2, max_features: int = 8, max_points: int = 10) -> Scene:
+    """A small but valid scene cut from `scene`: the SDC and the first tracks to predict (up to
+    `max_tracks` tracks), the `max_features` map features nearest the SDC with at most
+    `max_points` points each, no signals. For bookkeeping benchmarks (~15 KB a record, most of
+    it the tracks' 91 states, instead of ~0.9 MB)."""
+    sdc = scene.sdc_track_index
+    rows = [sdc] + [int(r) for r in scene.tracks_to_predict if r != sdc]
+    rows = sorted(dict.fromkeys(rows[:max_tracks]))
+    new_row = {old: new for new, old in enumerate(rows)}
+    tr = scene.tracks
+    tracks = type(tr)(**{f.name: getattr(tr, f.name)[rows] for f in dataclasses.fields(tr)})
+    predict = [(new_row[int(r)], d) for r, d in zip(scene.tracks_to_predict, scene.difficulty) if int(r) in new_row]
+    kept_ids = set(tracks.id.tolist())
+
+    rg = scene.roadgraph
+    c = scene.current_time_index
+    centre = np.array([tr.x[sdc, c], tr.y[sdc, c]])
+    owner = np.repeat(np.arange(rg.points.num_rows), rg.points.lengths)
+    dist = np.full(rg.points.num_rows, np.inf)
+    np.minimum.at(dist, owner, np.hypot(*(rg.points.values[:, :2] - centre).T))
+    features = np.sort(np.argsort(dist, kind="stable")[:max_features])
+    fields = {}
+    for f in dataclasses.fields(rg):
+        value = getattr(rg, f.name)
+        fields[f.name] = _take(value, features) if hasattr(value, "offsets") else value[features]
+    points = fields["points"]
+    fields["points"] = type(points).from_rows(
+        [points.row(i)[:: max(1, -(-len(points.row(i)) // max_points))] for i in range(points.num_rows)],
+        points.values.dtype, points.values.shape[1:])
+    sig = scene.signals
+    no_signals = type(sig)(lane=type(sig.lane)(np.zeros(sig.lane.num_rows + 1, np.int64), sig.lane.values[:0]),
+                           state=sig.state[:0], stop_point=sig.stop_point[:0])
+    out = dataclasses.replace(
+        scene, tracks=tracks, roadgraph=type(rg)(**fields), signals=no_signals,
+        tracks_to_predict=np.array([r for r, _ in predict], np.int32),
+        difficulty=np.array([d for _, d in predict], np.int8),
+        sdc_track_index=new_row[sdc],
+        objects_of_interest=np.array([i for i in scene.objects_of_interest if int(i) in kept_ids], np.int32),
+    )
+    out.validate()
+    return out
+
+
+def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int, small: bool = False) -> Iterator[bytes]:
     """Serialized clones `first` .. `first + count - 1`: clone i is source i % len(sources), with
-    id clone_id(seed, i) and a rotation and shift drawn from (seed, i)."""
+    id clone_id(seed, i) and a rotation and shift drawn from (seed, i); with `small`, of the
+    source's small_scene."""
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.encode import scenario_bytes_from_scene
 
@@ -71,6 +121,8 @@ def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int) 
         k = i % len(sources)
         if k not in scenes:
             scenes[k] = scene_from_scenario_bytes(sources[k], record=k)
+            if small:
+                scenes[k] = small_scene(scenes[k])
         rng = np.random.default_rng([seed, i])
         angle = float(rng.uniform(-np.pi, np.pi))
         shift = (float(rng.uniform(-5000.0, 5000.0)), float(rng.uniform(-5000.0, 5000.0)))
@@ -80,13 +132,14 @@ def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int) 
 def _write_one(job: tuple) -> tuple[str, int, int]:
     from kraken.womd.tfrecord import write_records
 
-    path, sources, seed, first, count = job
-    written = write_records(path, cloned_records(sources, seed, first, count))
+    path, sources, seed, first, count, small = job
+    written = write_records(path, cloned_records(sources, seed, first, count, small))
     return path, written, os.path.getsize(path)
 
 
 def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int, scenes_per_file: int, seed: int,
-                      split: str = "training", workers: int | None = None) -> list[tuple[str, int, int]]:
+                      split: str = "training", workers: int | None = None, small: bool = False,
+                      ) -> list[tuple[str, int, int]]:
     """Writes num_files x scenes_per_file clones of `sources`, named like WOMD's files; the bytes
     do not depend on `workers`. Returns (path, scenes, bytes) per file."""
     from kraken.synth.writer import file_name
@@ -95,7 +148,7 @@ def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int,
         raise ValueError(f"num_files and scenes_per_file should be >= 1, got {num_files} and {scenes_per_file}")
     os.makedirs(out_dir, exist_ok=True)
     jobs = [(os.path.join(out_dir, file_name(split, f, num_files)), list(sources), seed, f * scenes_per_file,
-             scenes_per_file) for f in range(num_files)]
+             scenes_per_file, small) for f in range(num_files)]
     workers = min(num_files, workers or os.cpu_count() or 1)
     if workers == 1:
         return [_write_one(job) for job in jobs]
