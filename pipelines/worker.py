@@ -45,11 +45,12 @@ def main() -> None:
     prepare_process()
     level = os.environ.get(LOG_LEVEL_ENV, "critical")
     quiet_logging(level)
+    from apache_beam.runners.worker import sdk_worker_main  # an import error still shows
+
     if level == "critical":
         # Beam also prints a failed bundle's traceback to the worker's stderr; the same text
         # reaches the launcher in the bundle's response, which explains it or re-raises it.
         sys.stderr = open(os.devnull, "w")  # noqa: SIM115 - for the life of the process
-    from apache_beam.runners.worker import sdk_worker_main
 
     sdk_worker_main.main(sys.argv)
 
