@@ -252,33 +252,44 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
 
 
 _SCENARIO_ID = 5  # waymo.open_dataset.Scenario.scenario_id
+_PEEK_WINDOW = 1 << 16
 
 
 def _peek_scenario_id(raw, start: int, length: int) -> str | None:
     """The scenario id of the record whose data spans [start, start + length) of `raw`, reading
-    only field headers up to it (seeking over the values), or None when it cannot be read.
+    only field headers up to it (in windows of _PEEK_WINDOW bytes; a value that leaves the
+    window is seeked over), or None when it cannot be read.
 
     The walk does not assume field order (any valid encoding may put the id anywhere); in
     the order protobuf writers use (by field number) it stops after the tracks, about a third
     into a real record."""
     pos, end = start, start + length
+    window, at = b"", start  # the bytes raw[at : at + len(window)]
     try:
         while pos < end:
-            raw.seek(pos)
-            head = raw.read(min(20, end - pos))
-            tag, p = wire.read_varint(head, 0, len(head))
+            off = pos - at
+            if off + 20 > len(window) and at + len(window) < end:  # a header is at most 20 bytes
+                raw.seek(pos)
+                window, at, off = raw.read(min(_PEEK_WINDOW, end - pos)), pos, 0
+            limit = min(len(window), end - at)
+            tag, p = wire.read_varint(window, off, limit)
             number, wire_type = tag >> 3, tag & 7
             if wire_type == wire.LEN:
-                size, p = wire.read_varint(head, p, len(head))
+                size, p = wire.read_varint(window, p, limit)
                 if number == _SCENARIO_ID:
-                    raw.seek(pos + p)
-                    return raw.read(size).decode("utf-8") if pos + p + size <= end else None
-                pos += p + size
+                    if at + p + size > end:
+                        return None
+                    if p + size <= len(window):
+                        return window[p : p + size].decode("utf-8")
+                    raw.seek(at + p)
+                    return raw.read(size).decode("utf-8")
+                pos = at + p + size
             elif wire_type == wire.VARINT:
-                _, p = wire.read_varint(head, p, len(head))
-                pos += p
-            elif wire_type in (wire.FIXED64, wire.FIXED32):
-                pos += p + (8 if wire_type == wire.FIXED64 else 4)
+                pos = at + wire.read_varint(window, p, limit)[1]
+            elif wire_type == wire.FIXED64:
+                pos = at + p + 8
+            elif wire_type == wire.FIXED32:
+                pos = at + p + 4
             else:
                 return None
     except (wire.WireError, UnicodeDecodeError):

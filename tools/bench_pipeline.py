@@ -244,6 +244,44 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
           f"--scenes-per-shard {scenes_per_shard}.")
 
 
+def scan_cost(inputs: Path, repeats: int = 3) -> None:
+    """The planner's framing scan with the scenario-id walk, against the scan alone and against
+    reading every record whole to take its id (the naive way), interleaved A/B/C."""
+    import pipelines.read as read
+    from kraken.womd.decode import peek_scenario_id
+    from kraken.womd.tfrecord import read_records
+
+    files = read.match_inputs([str(inputs / "*.tfrecord-*")])
+    walk = read._peek_scenario_id
+
+    def with_ids():
+        return sum(len(read.scan_framing(f)[0].ids) for f in files)
+
+    def framing_only():
+        read._peek_scenario_id = lambda raw, start, length: None
+        try:
+            return sum(read.scan_framing(f)[0].slots for f in files)
+        finally:
+            read._peek_scenario_id = walk
+
+    def whole_records():
+        return sum(1 for f in files for rec in read_records(f.path, verify=False) if peek_scenario_id(rec.data))
+
+    times = {"framing only": [], "framing + id walk (the planner)": [], "whole records + id": []}
+    for _ in range(repeats):
+        for name, fn in zip(times, (framing_only, with_ids, whole_records)):
+            start = time.perf_counter()
+            n = fn()
+            times[name].append(time.perf_counter() - start)
+    base = min(times["framing + id walk (the planner)"])
+    print(f"\nPlanner scan of {n} records in {len(files)} files ({sum(f.size for f in files) / 1e9:.2f} GB, page cache "
+          f"warm), best of {repeats}, interleaved\n")
+    print("| scan | seconds | records/s | ratio to the planner |")
+    print("| --- | --- | --- | --- |")
+    for name, ts in times.items():
+        print(f"| {name} | {min(ts):.2f} | {n / min(ts):,.0f} | {min(ts) / base:.2f} |")
+
+
 def profile(inputs: Path, n: int) -> dict:
     """Milliseconds per scene of each step, in this process, on the first n scenes."""
     import glob
@@ -314,7 +352,11 @@ def main(argv=None) -> int:
     scale_args.add_argument("--small-files", type=int, default=0, help="also run on the first K files (RSS baseline)")
     scale_args.add_argument("--kill-at", type=float, default=0.5, help="SIGKILL the second run at this fraction")
     scale_args.add_argument("--inspect", action="store_true", help="time kraken inspect and a ShardStream epoch")
+    scale_args.add_argument("--scan-only", action="store_true", help="only time the planner's scan of the inputs")
     args = parser.parse_args(argv)
+    if args.scan_only:
+        scan_cost(args.scale_inputs)
+        return 0
     if args.clone_from or args.scale_inputs:
         inputs = args.scale_inputs or clone_inputs(args.clone_from, args.clone_files,
                                                    args.scenes_per_file, args.clone_seed)

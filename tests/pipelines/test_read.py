@@ -109,3 +109,41 @@ def test_plan_shards_gives_one_task_per_shard_still_to_write(files, tmp_path):
         errors = out["file_errors"] | beam.Map(lambda e: (e["kind"], e["source"], e["record"]))
         assert_that(errors, equal_to([("unreadable", gone.path, None)]), label="CheckFileErrors")
         assert_that(out["layout"] | beam.Map(lambda lo: lo[0].num_shards), equal_to([4]), label="CheckLayout")
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("window", [24, 300, 1 << 16])
+def test_the_planner_reads_each_records_scenario_id_in_any_field_order(seed, window, tmp_path, monkeypatch):
+    """Top-level fields shuffled, unknown fields of every wire type added, the id anywhere: the
+    framing scan finds the id the decoder finds, whatever window the walk reads in; a record
+    too short to hold its id gives None, not an error."""
+    import numpy as np
+
+    import pipelines.read as read
+    from kraken.womd import wire
+    from kraken.womd.decode import scene_from_scenario_bytes
+    from kraken.womd.tfrecord import write_records
+
+    monkeypatch.setattr(read, "_PEEK_WINDOW", window)
+    rng = np.random.default_rng(seed)
+    unknown = [b"\x98\x06" + wire.encode_varint(300), b"\xa1\x06" + bytes(8), b"\xad\x06" + bytes(4),
+               b"\xb2\x06\x03abc"]  # fields 99..102: varint, fixed64, fixed32, bytes
+    records = []
+    for data in _records(3):
+        fields = [data[a:b] for a, b in _field_spans(data)] + unknown
+        records.append(b"".join(fields[i] for i in rng.permutation(len(fields))))
+    cut = records[0][: records[0].index(b"\x2a\x10s000000000000000") + 5]  # ends inside the id
+    write_records(str(tmp_path / "x.tfrecord"), [*records, cut])
+    (framing,) = [scan_framing(f)[0] for f in match_inputs([str(tmp_path / "x.tfrecord")])]
+    assert framing.ids == (*(scene_from_scenario_bytes(r).scenario_id for r in records), None)
+
+
+def _field_spans(data: bytes):
+    """(start, end) of each top-level field, header included."""
+    from kraken.womd import wire
+
+    pos = 0
+    while pos < len(data):
+        *_, nxt = wire.next_field(data, pos, len(data))
+        yield pos, nxt
+        pos = nxt
