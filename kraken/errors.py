@@ -14,7 +14,8 @@ class RecordError(ValueError):
     "wrong_shape" (a tf.Example feature of the wrong length or list type), "mixed_formats" (a
     record whose format, Scenario or tf.Example, is not its file's),
     "split_mismatch" (a record whose shape is another split's), "duplicate" (a scenario id seen
-    before in the run's input).
+    before in the run's input), "unexpected" (an error the decoder or featurizer did not
+    anticipate: a bug to report, caught so that one record cannot stop a run).
 
     Attributes:
       kind: the stable reason code.
@@ -38,6 +39,7 @@ class RecordError(ValueError):
         "mixed_formats",
         "split_mismatch",
         "duplicate",
+        "unexpected",
     )
 
     def __init__(

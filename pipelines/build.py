@@ -36,8 +36,10 @@ class BuildShardFn(beam.DoFn):
     """ShardTask -> the shard's summary (a dict), after writing its files; a shard whose summary
     exists already (a retried bundle, a resumed run) is neither read nor written again.
 
-    Only RecordError is caught: anything else is a bug, and failing loudly beats writing shards
-    that silently lack scenes.
+    A record that raises anything but a RecordError while it is decoded or featurized (a bug,
+    or an input nobody anticipated) becomes a dead letter of kind "unexpected" with the
+    exception in its message: one record must not stop a run, and the summary's error counts
+    keep it from being silent. Errors writing the shard are not caught (pipelines/write.py).
     """
 
     def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config,
@@ -106,6 +108,13 @@ class BuildShardFn(beam.DoFn):
                     self._failed.inc()
                     Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
                     yield decode_dead_letter(err, rec)
+                    continue
+                except Exception as err:  # noqa: BLE001 - see the class docstring
+                    self._failed.inc()
+                    Metrics.counter(METRICS_NAMESPACE, "errors_unexpected").inc()
+                    yield decode_dead_letter(RecordError(
+                        "unexpected", f"{type(err).__name__}: {err} (not anticipated by the decoder or featurizer: "
+                        "please report it with this record)", path=rec.source, record=rec.record), rec)
                     continue
                 self._ok.inc()
                 if decode_stats["slow_messages"]:

@@ -58,3 +58,26 @@ def test_a_complete_shard_is_neither_read_nor_rewritten(task, tmp_path):
     (tmp_path / "in.tfrecord").write_bytes(b"")  # would fail if it were read again
     assert list(_fn(out, ("wds",)).process(task)) == [summary]
     assert tar.read_bytes() == b"changed"
+
+
+def test_a_record_that_breaks_the_featurizer_unexpectedly_is_a_dead_letter_not_a_failed_run(tmp_path):
+    """An agent type outside WOMD's enum passes the decoder here and used to crash the shard's
+    statistics; whatever the cause, one record ends in the dead letters and its shard is written."""
+    import numpy as np
+
+    from kraken.womd.encode import scenario_bytes_from_scene
+    from kraken.womd.tfrecord import write_records
+
+    scene = make_scene(12)
+    odd_types = scene.tracks.object_type.copy()
+    odd_types[1] = 81
+    odd = replace(scene, scenario_id="oddtype000000000", tracks=replace(scene.tracks, object_type=odd_types.astype(np.int8)))
+    write_records(str(tmp_path / "in.tfrecord"), [scenario_bytes_from_scene(replace(scene, scenario_id=f"s{i:015d}"))
+                                                  if i != 1 else scenario_bytes_from_scene(odd) for i in range(3)])
+    framings = [scan_framing(f)[0] for f in match_inputs([str(tmp_path / "in.tfrecord")])]
+    (task,) = shard_tasks(plan_layout(framings, 8), {f.file.index: f.offsets for f in framings})
+    (summary,) = _fn(tmp_path / "out").process(task)
+    assert summary["keys"] == ["s000000000000000", "s000000000000002"]
+    (dead,) = summary["dead_letter"]
+    assert (dead["record"], dead["scenario_id"]) == (1, "oddtype000000000")
+    assert dead["kind"] in ("unexpected", "out_of_range") and dead["message"]
