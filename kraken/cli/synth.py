@@ -55,6 +55,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         help="clone the scenarios of these TFRecord files instead of synthesising (uncompressed out)")
     parser.add_argument("--small", action="store_true",
                         help="with --clone-from: clone a small cut of each (SDC + 1 track, 8 short map features; ~15 KB)")
+    parser.add_argument("--ids-only", action="store_true",
+                        help="with --clone-from: change only the scenario id (no transform; microseconds a clone)")
     parser.set_defaults(run=run)
     return parser
 
@@ -96,7 +98,8 @@ def _clone(args: argparse.Namespace, start: float) -> int:
         print(f"synth: --clone-from {args.clone_from!r} holds no records", file=sys.stderr)
         return 2
     results = write_clone_files(args.out, sources, num_files=args.files, scenes_per_file=args.scenes_per_file,
-                                seed=args.seed, split=args.split, workers=args.workers, small=args.small)
+                                seed=args.seed, split=args.split, workers=args.workers, small=args.small,
+                                ids_only=args.ids_only)
     seconds = time.perf_counter() - start
     scenes = sum(r[1] for r in results)
     print(f"synth: {len(results)} files, {scenes} clones of {len(sources)} scenarios, {sum(r[2] for r in results)} "

@@ -20,7 +20,7 @@ import numpy as np
 
 from kraken.scene import Scene
 
-__all__ = ["clone_id", "rigid_transform", "small_scene", "cloned_records", "write_clone_files"]
+__all__ = ["clone_id", "rigid_transform", "small_scene", "with_scenario_id", "cloned_records", "write_clone_files"]
 
 
 def clone_id(seed: int, index: int) -> str:
@@ -107,18 +107,43 @@ def small_scene(scene: Scene, max_tracks: int = 2, max_features: int = 8, max_po
     return out
 
 
-def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int, small: bool = False) -> Iterator[bytes]:
+def with_scenario_id(data: bytes, scenario_id: str) -> bytes:
+    """A serialized Scenario with its scenario_id (top-level field 5) replaced, nothing else
+    touched: the cheapest distinct copy (microseconds), for bookkeeping benchmarks.
+
+    Raises:
+      ValueError: the bytes hold no scenario_id field.
+    """
+    from kraken.womd import wire
+
+    for number, wire_type, a, b in wire.fields(data, 0, len(data)):
+        if number == 5 and wire_type == wire.LEN:
+            head = a - len(wire.encode_varint(b - a))  # the tag byte(s) and the length before the value
+            new = scenario_id.encode()
+            return data[:head] + wire.encode_varint(len(new)) + new + data[b:]
+    raise ValueError("data should be a serialized Scenario with a scenario_id, got none")
+
+
+def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int, small: bool = False,
+                   ids_only: bool = False) -> Iterator[bytes]:
     """Serialized clones `first` .. `first + count - 1`: clone i is source i % len(sources), with
     id clone_id(seed, i) and a rotation and shift drawn from (seed, i); with `small`, of the
-    source's small_scene."""
+    source's small_scene; with `ids_only`, the source (or its small cut) with only the id new."""
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.encode import scenario_bytes_from_scene
 
     if not sources:
         raise ValueError("sources should hold at least one serialized Scenario, got none")
     scenes: dict[int, Scene] = {}
+    cuts: dict[int, bytes] = {}
     for i in range(first, first + count):
         k = i % len(sources)
+        if ids_only:
+            if k not in cuts:
+                scene = scene_from_scenario_bytes(sources[k], record=k)
+                cuts[k] = scenario_bytes_from_scene(small_scene(scene)) if small else sources[k]
+            yield with_scenario_id(cuts[k], clone_id(seed, i))
+            continue
         if k not in scenes:
             scenes[k] = scene_from_scenario_bytes(sources[k], record=k)
             if small:
@@ -132,14 +157,14 @@ def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int, 
 def _write_one(job: tuple) -> tuple[str, int, int]:
     from kraken.womd.tfrecord import write_records
 
-    path, sources, seed, first, count, small = job
-    written = write_records(path, cloned_records(sources, seed, first, count, small))
+    path, sources, seed, first, count, small, ids_only = job
+    written = write_records(path, cloned_records(sources, seed, first, count, small, ids_only))
     return path, written, os.path.getsize(path)
 
 
 def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int, scenes_per_file: int, seed: int,
                       split: str = "training", workers: int | None = None, small: bool = False,
-                      ) -> list[tuple[str, int, int]]:
+                      ids_only: bool = False) -> list[tuple[str, int, int]]:
     """Writes num_files x scenes_per_file clones of `sources`, named like WOMD's files; the bytes
     do not depend on `workers`. Returns (path, scenes, bytes) per file."""
     from kraken.synth.writer import file_name
@@ -148,7 +173,7 @@ def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int,
         raise ValueError(f"num_files and scenes_per_file should be >= 1, got {num_files} and {scenes_per_file}")
     os.makedirs(out_dir, exist_ok=True)
     jobs = [(os.path.join(out_dir, file_name(split, f, num_files)), list(sources), seed, f * scenes_per_file,
-             scenes_per_file, small) for f in range(num_files)]
+             scenes_per_file, small, ids_only) for f in range(num_files)]
     workers = min(num_files, workers or os.cpu_count() or 1)
     if workers == 1:
         return [_write_one(job) for job in jobs]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from kraken.synth.clone import cloned_records, rigid_transform, small_scene, write_clone_files
+from kraken.synth.clone import cloned_records, rigid_transform, small_scene, with_scenario_id, write_clone_files
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.encode import scenario_bytes_from_scene
 from tests.helpers import make_scene
@@ -51,3 +51,15 @@ def test_a_small_scene_is_valid_small_and_keeps_the_sdc():
     data = scenario_bytes_from_scene(small)
     assert len(data) < len(scenario_bytes_from_scene(scene))
     sample_from_scene(scene_from_scenario_bytes(data))  # featurizes: a usable scene
+
+
+def test_an_id_only_clone_changes_the_id_and_nothing_else():
+    data = scenario_bytes_from_scene(make_scene())
+    scene = scene_from_scenario_bytes(data)
+    for new in ("x", "abcdef0123456789", "a-much-longer-id-than-before-" * 5):  # the length varint grows
+        clone = scene_from_scenario_bytes(with_scenario_id(data, new))
+        assert clone.scenario_id == new
+        assert np.array_equal(clone.tracks.x, scene.tracks.x) and np.array_equal(
+            clone.roadgraph.points.values, scene.roadgraph.points.values)
+    ids = [scene_from_scenario_bytes(c).scenario_id for c in cloned_records([data], 5, 0, 3, ids_only=True)]
+    assert len(set(ids)) == 3
