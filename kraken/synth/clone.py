@@ -140,8 +140,8 @@ def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int, 
         k = i % len(sources)
         if ids_only:
             if k not in cuts:
-                scene = scene_from_scenario_bytes(sources[k], record=k)
-                cuts[k] = scenario_bytes_from_scene(small_scene(scene)) if small else sources[k]
+                cuts[k] = (scenario_bytes_from_scene(small_scene(scene_from_scenario_bytes(sources[k], record=k)))
+                           if small else sources[k])
             yield with_scenario_id(cuts[k], clone_id(seed, i))
             continue
         if k not in scenes:
@@ -172,8 +172,13 @@ def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int,
     if num_files < 1 or scenes_per_file < 1:
         raise ValueError(f"num_files and scenes_per_file should be >= 1, got {num_files} and {scenes_per_file}")
     os.makedirs(out_dir, exist_ok=True)
+    if small:  # cut once here, not once per file
+        from kraken.womd.decode import scene_from_scenario_bytes
+        from kraken.womd.encode import scenario_bytes_from_scene
+
+        sources = [scenario_bytes_from_scene(small_scene(scene_from_scenario_bytes(s))) for s in sources]
     jobs = [(os.path.join(out_dir, file_name(split, f, num_files)), list(sources), seed, f * scenes_per_file,
-             scenes_per_file, small, ids_only) for f in range(num_files)]
+             scenes_per_file, False, ids_only) for f in range(num_files)]
     workers = min(num_files, workers or os.cpu_count() or 1)
     if workers == 1:
         return [_write_one(job) for job in jobs]
