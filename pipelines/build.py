@@ -27,13 +27,14 @@ from apache_beam.metrics import Metrics
 from kraken.errors import RecordError
 from pipelines.decode import decode_dead_letter, featurize_record
 from pipelines.read import METRICS_NAMESPACE, ShardTask, dead_letter, read_part
-from pipelines.write import check_formats, read_text, summary_path, write_shard
+from pipelines.write import check_formats, compact_summary, read_text, summary_path, write_shard
 
 __all__ = ["BuildShardFn", "BuildShards"]
 
 
 class BuildShardFn(beam.DoFn):
-    """ShardTask -> the shard's summary (a dict), after writing its files; a shard whose summary
+    """ShardTask -> the shard's summary (a dict, compacted: pipelines.write.compact_summary), after
+    writing its files; a shard whose summary
     exists already (a retried bundle, a resumed run) is neither read nor written again.
 
     A record that raises anything but a RecordError while it is decoded or featurized (a bug,
@@ -72,14 +73,14 @@ class BuildShardFn(beam.DoFn):
         done = summary_path(self._output, self._split, task.shard)
         if FileSystems.exists(done):
             self._skipped.inc()
-            yield json.loads(read_text(done))
+            yield compact_summary(json.loads(read_text(done)))
             return
         expected = sum(part.count for part in task.parts)
         summary = write_shard(self._output, self._split, self._formats, self._attrs, task.shard,
                               self._items(task), expected)
         self._written.inc()
         self._bytes_written.inc(sum(f["bytes"] for f in summary["files"]))
-        yield summary
+        yield compact_summary(summary)
 
     def _items(self, task: ShardTask) -> Iterator:
         """The shard's EncodedSamples and dead-letter entries, in input order, one at a time."""

@@ -33,8 +33,7 @@ from apache_beam.transforms import combiners
 
 import kraken
 from pipelines.stats import SceneStatsFn, error_stats
-from kraken.inspect.output import tree_sha256
-from pipelines.write import dead_letter_sort_key, read_text, write_text
+from pipelines.write import compact_summary, dead_letter_sort_key, read_text, write_text
 
 __all__ = [
     "MANIFEST_VERSION",
@@ -114,18 +113,8 @@ def _is_local(path: str) -> bool:
 
 
 def _shard_entry(summary: dict, first_record: int) -> dict:
-    files = []
-    zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
-    for f in summary["files"]:
-        if ".zarr/" not in f["path"]:
-            files.append({"path": f["path"], "bytes": f["bytes"], "sha256": f["sha256"]})
-    if zarr:
-        files.append({
-            "path": zarr[0]["path"].split("/")[0],
-            "bytes": sum(f["bytes"] for f in zarr),
-            "files": len(zarr),
-            "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
-        })
+    files = [{k: f[k] for k in ("path", "bytes", "sha256", "files", "tree_sha256") if k in f}
+             for f in compact_summary(summary)["files"]]
     return {
         "shard": summary["shard"],
         "name": summary["name"],

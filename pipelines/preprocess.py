@@ -128,7 +128,7 @@ def run(argv: list[str] | None = None) -> int:
     from pipelines.manifest import OutputConflict, check_output
     from pipelines.progress import Progress, plan_path
     from pipelines.read import match_inputs
-    from pipelines.run import PreprocessJob, build_pipeline
+    from pipelines.run import PreprocessJob
     from pipelines.write import complete_shards, read_text, remove_staging
 
     options = pipeline_options(beam_args, args.log_level)
@@ -144,6 +144,10 @@ def run(argv: list[str] | None = None) -> int:
             config=FeaturizeConfig(),
             input_format=args.input_format,
         )
+    except ValueError as err:
+        print(f"preprocess: {err}", file=sys.stderr)
+        return 2
+    try:
         with output_lock(output) as lock:
             check_output(output, job.identity())
             if lock is None:
@@ -154,31 +158,42 @@ def run(argv: list[str] | None = None) -> int:
             print(f"preprocess: {len(inputs)} input files, {sum(f.size for f in inputs)} bytes -> {output} "
                   f"(config {job.config.config_hash()}, {len(complete)} shards already complete)", flush=True)
             start = time.perf_counter()
-            try:
-                with Progress(output, job.split), beam.Pipeline(runner=make_runner(options), options=options) as p:
-                    build_pipeline(p, job, complete)
-            except Exception as err:  # noqa: BLE001 - only the failures a rerun can mend are explained
-                reason = _run_failure(err)
-                if reason is None:
-                    raise
-                print(f"preprocess: failed: {reason}\n  the shards committed so far are kept (each has its "
-                      "summary); fix the output and rerun the same command to resume", file=sys.stderr)
+            failure = _run_pipeline(beam, make_runner(options), options, job, complete, Progress)
+            if failure is not None:
+                print(f"preprocess: failed: {failure}\n  the shards committed so far are kept (each has its "
+                      "summary); fix the cause and rerun the same command to resume", file=sys.stderr)
                 return 1
             seconds = time.perf_counter() - start
-            dask_client = getattr(p.result, "client", None)
-            if dask_client is not None:
-                dask_client.close()  # Beam's Dask runner leaves its client connected to the cluster
             remove_staging(output)
             _remove(plan_path(output))
             manifest = json.loads(read_text(f"{output}/manifest.json"))
-    except OutputConflict as err:
+    except OutputConflict as err:  # another configuration's output, or another run is writing it
         print(f"preprocess: refused: {err}", file=sys.stderr)
         return 2
-    except (ValueError, OSError) as err:
+    except OSError as err:  # OUTPUT cannot be created, locked or read
         print(f"preprocess: {err}", file=sys.stderr)
         return 2
     print(summary_text(manifest, output, seconds, len(complete)))
     return 0
+
+
+def _run_pipeline(beam, runner, options, job, complete: dict, progress) -> str | None:
+    """Builds and runs the pipeline; returns None when it finished, else the reason of a failure
+    that a rerun resumes from (re-raises anything else: a bug, whose traceback is the report)."""
+    from pipelines.run import build_pipeline
+
+    try:
+        with progress(job.output, job.split), beam.Pipeline(runner=runner, options=options) as p:
+            build_pipeline(p, job, complete)
+    except Exception as err:  # noqa: BLE001 - explained or re-raised
+        reason = _run_failure(err)
+        if reason is None:
+            raise
+        return reason
+    dask_client = getattr(p.result, "client", None)
+    if dask_client is not None:
+        dask_client.close()  # Beam's Dask runner leaves its client connected to the cluster
+    return None
 
 
 # How the local runners report a worker process that died (killed, out of memory).

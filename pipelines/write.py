@@ -35,7 +35,7 @@ import apache_beam as beam
 from apache_beam.io.filesystem import BeamIOError, CompressionTypes
 from apache_beam.io.filesystems import FileSystems
 
-from kraken.inspect.output import sha256_file, tree_files
+from kraken.inspect.output import sha256_file, tree_files, tree_sha256
 from pipelines.decode import EncodedSample
 from pipelines.shard import shard_name
 from pipelines.stats import empty_stats, error_stats, merge_stats
@@ -48,6 +48,7 @@ __all__ = [
     "summary_path",
     "check_formats",
     "ReadShardSummaries",
+    "compact_summary",
     "complete_shards",
     "dead_letter_sort_key",
     "shards_dir",
@@ -291,8 +292,26 @@ def _staged_files(name: str, staging: str) -> list[dict]:
     return files
 
 
+def compact_summary(summary: dict) -> dict:
+    """What the manifest needs of a shard summary: the same, with a Zarr store's per-chunk file
+    list (~100 KB of JSON for 256 scenes) folded into one entry (bytes, files, tree_sha256).
+    The summaries of every shard meet in one place to make the manifest; folded, 2,000 shards
+    are a few MB there instead of hundreds. Idempotent."""
+    zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
+    if not zarr:
+        return summary
+    files = [f for f in summary["files"] if ".zarr/" not in f["path"]]
+    files.append({
+        "path": zarr[0]["path"].split("/")[0],
+        "bytes": sum(f["bytes"] for f in zarr),
+        "files": len(zarr),
+        "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
+    })
+    return {**summary, "files": files}
+
+
 class ReadShardSummaries(beam.PTransform):
-    """The summaries of shards completed by an earlier run (paths listed at construction)."""
+    """The (compacted) summaries of shards completed by an earlier run (paths listed at construction)."""
 
     def __init__(self, paths: list[str]):
         super().__init__()
@@ -302,7 +321,7 @@ class ReadShardSummaries(beam.PTransform):
         return (
             pbegin
             | "ListCompleteShards" >> beam.Create(self._paths)
-            | "LoadShardSummary" >> beam.Map(lambda path: json.loads(read_text(path)))
+            | "LoadShardSummary" >> beam.Map(lambda path: compact_summary(json.loads(read_text(path))))
         )
 
 

@@ -195,7 +195,7 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
         shutil.rmtree(subset, ignore_errors=True)
         subset.mkdir(parents=True)
         for f in files[:small_files]:
-            (subset / f.name).symlink_to(f)
+            (subset / f.name).symlink_to(f.resolve())
         r = run_pipeline(subset, workers, scenes_per_shard)
         rows.append(("subset", r))
         shutil.rmtree(subset)
