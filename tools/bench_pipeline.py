@@ -153,18 +153,19 @@ def clone_inputs(sources: str, files: int, scenes_per_file: int, seed: int) -> P
     return out
 
 
-def _digest(root: Path) -> str:
-    """sha256 over every file's path and bytes (hidden ones excluded, like the tests' tree_digest)."""
-    h = hashlib.sha256()
+def _digest(root: Path) -> dict[str, str]:
+    """relative path -> sha256 of every file (hidden ones excluded, like the tests' tree_digest)."""
+    out = {}
     for path in sorted(p for p in root.rglob("*") if p.is_file()):
         rel = path.relative_to(root)
         if any(part.startswith(".") for part in rel.parts):
             continue
-        h.update(str(rel).encode() + b"\0")
+        h = hashlib.sha256()
         with path.open("rb") as f:
             for block in iter(lambda: f.read(1 << 22), b""):
                 h.update(block)
-    return h.hexdigest()
+        out[str(rel)] = h.hexdigest()
+    return out
 
 
 def _timed(cmd: list[str]) -> tuple[float, str]:
@@ -216,10 +217,13 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
     shutil.rmtree(resumed_out, ignore_errors=True)
     k = run_pipeline(inputs, workers, scenes_per_shard, out=resumed_out, kill_at=kill_at)
     again = run_pipeline(inputs, workers, scenes_per_shard, out=resumed_out, keep=True)
-    same = _digest(resumed_out) == _digest(full_out)
+    mine, theirs = _digest(resumed_out), _digest(full_out)
+    differ = sorted(p for p in set(mine) | set(theirs) if mine.get(p) != theirs.get(p))
     print(f"\nSIGKILL after {k['seconds']:.1f} s with {k['killed_after_shards']} of {k['planned']} shards committed; "
           f"the rerun skipped {again['skipped']} shards, took {again['seconds']:.1f} s, and its output is "
-          f"{'byte-identical to' if same else 'DIFFERENT from'} the uninterrupted run's", flush=True)
+          f"{'byte-identical to' if not differ else 'DIFFERENT from'} the uninterrupted run's ({len(mine)} files"
+          f"{'; differing: ' + ', '.join(differ[:5]) if differ else ''}; commit nothing between the runs: the "
+          "manifest records `git describe`)", flush=True)
     shutil.rmtree(resumed_out, ignore_errors=True)
 
     if inspect:
