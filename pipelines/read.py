@@ -6,8 +6,9 @@ How the read is laid out (shard assignment: pipelines/shard.py):
    FileSystems and sorts the paths: a file's index is its position in that sorted list.
 2. `ScanRecordFraming` reads only the framing of each file (12-byte headers, then a seek past
    the data) and gives the byte offset of every record: one cheap pass, no decoding. It also
-   reads each record's scenario id (top-level field 5: the walk seeks over the fields before
-   it, so it touches the bytes up to the id, not the rest of the record).
+   reads each record's scenario id (a Scenario's top-level field 5: the walk seeks over the
+   fields before it, so it touches the bytes up to the id, not the rest of the record; a
+   tf.Example's `scenario/id` feature from the whole record).
 3. `PlanShardLayout` turns the per-file record counts into a `ShardLayout`: record r of file f
    has the global index start[f] + r, and global index g belongs to shard g // scenes_per_shard.
    That is a pure function of the input bytes, whatever the runner or worker count. From the
@@ -38,7 +39,7 @@ from apache_beam.metrics import Metrics
 
 from kraken.errors import RecordError
 from kraken.womd import wire
-from kraken.womd.decode import peek_scenario_id
+from kraken.womd.records import peek_scenario_id, record_format
 from kraken.womd.tfrecord import detect_compression, masked_crc, open_for_reading, read_records
 from pipelines.shard import ShardLayout, find_duplicates, plan_layout
 
@@ -243,7 +244,7 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
                 end = pos + _HEADER.size + length + _FOOTER_SIZE
                 if masked_crc(header[:8]) != length_crc or end > file.size:
                     break  # broken framing / truncated data: one slot, reported when read
-                ids[-1] = _peek_scenario_id(raw, pos + _HEADER.size, length)
+                ids[-1] = _record_id(raw, pos + _HEADER.size, length)
                 pos = end
                 raw.seek(pos)
         except OSError as err:
@@ -253,6 +254,17 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
 
 _SCENARIO_ID = 5  # waymo.open_dataset.Scenario.scenario_id
 _PEEK_WINDOW = 1 << 16
+
+
+def _record_id(raw, start: int, length: int) -> str | None:
+    """The scenario id of the record at [start, start + length) of `raw`, of either format: a
+    Scenario's by the header walk below, a tf.Example's (`scenario/id`, a feature of a map with
+    no order to walk by) from the whole record."""
+    raw.seek(start)
+    if record_format(raw.read(min(length, 16)), length) == "tf_example":
+        raw.seek(start)
+        return peek_scenario_id(raw.read(length))
+    return _peek_scenario_id(raw, start, length)
 
 
 def _peek_scenario_id(raw, start: int, length: int) -> str | None:

@@ -111,3 +111,18 @@ def test_a_testing_run_keeps_testing_records_and_dead_letters_the_rest(tmp_path)
 
     stores = [ZarrShard(str(p)) for p in sorted((out / "shards").glob("*.zarr"))]
     assert [sid for s in stores for sid in s.scenario_ids] == [f"test{i:012d}" for i in range(4)]
+
+
+def test_duplicates_among_tf_example_inputs_are_found_at_plan_time(tmp_path):
+    from kraken.synth.writer import write_files
+
+    write_files(str(tmp_path / "in"), num_files=1, scenes_per_file=4, seed=0, workers=1, record_format="tf_example")
+    (original,) = sorted((tmp_path / "in").iterdir())
+    shutil.copyfile(original, tmp_path / "in" / "z-copy.tfrecord")
+    out = tmp_path / "out"
+    assert run_preprocess(tmp_path / "in" / "*", out, workers=1) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    dead = [json.loads(line) for line in (out / "dead_letter.jsonl").read_text().splitlines()]
+    assert manifest["totals"]["duplicates"] == 4 and manifest["totals"]["scenes_out"] == 4
+    assert {(e["kind"], e["stage"], e["source"]) for e in dead} == {("duplicate", "plan", str(tmp_path / "in" / "z-copy.tfrecord"))}
+    assert all(e["duplicate_of"]["source"] == str(original) for e in dead)
