@@ -21,6 +21,7 @@ shard is rewritten.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import itertools
 import json
@@ -200,6 +201,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
     directory = shards_dir(output)
     keys: list[str] = []
     sources: dict[str, tuple[str, int]] = {}
+    published: list[str] = []
     dead: list[dict] = []
     stats = empty_stats()
     if _is_local(directory):
@@ -244,25 +246,39 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                 tar.close()
         files = _staged_files(name, staging) if keys else []  # every record failed: the summary alone
         for entry_name in sorted({f["path"].split("/")[0] for f in files}):
-            _publish(os.path.join(staging, entry_name), FileSystems.join(directory, entry_name))
+            dest = FileSystems.join(directory, entry_name)
+            published.append(dest)  # before the move: a move that fails half way is taken back too
+            _publish(os.path.join(staging, entry_name), dest)
+        summary = {
+            "shard": shard,
+            "name": name,
+            "scenes": len(keys),
+            "keys": keys,
+            "files": files,
+            "stats": stats,
+            "dead_letter": sorted(dead, key=dead_letter_sort_key),
+        }
+        write_text(summary_path(output, split, shard), json.dumps(summary, sort_keys=True, indent=1) + "\n")
     except OSError as err:
-        # A full or read-only output: nothing of this shard carries its final name without a
-        # summary that says so, and the rerun writes it again.
+        # A full or read-only output: take back what this shard published, so that nothing
+        # carries its final name without the summary that commits it; the rerun writes it again.
+        for dest in published:
+            _unpublish(dest)
         raise OSError(err.errno, f"cannot write shard {name} to {directory}: {err.strerror or err}"
                       f" (at {err.filename or staging})") from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    summary = {
-        "shard": shard,
-        "name": name,
-        "scenes": len(keys),
-        "keys": keys,
-        "files": files,
-        "stats": stats,
-        "dead_letter": sorted(dead, key=dead_letter_sort_key),
-    }
-    write_text(summary_path(output, split, shard), json.dumps(summary, sort_keys=True, indent=1) + "\n")
     return summary
+
+
+def _unpublish(dest: str) -> None:
+    """Best effort: removes a published shard file or store (local output only)."""
+    if _is_local(dest):
+        if os.path.isdir(dest):
+            shutil.rmtree(dest, ignore_errors=True)
+        elif os.path.exists(dest):
+            with contextlib.suppress(OSError):
+                os.remove(dest)
 
 
 def _source(item: EncodedSample) -> str:
