@@ -7,12 +7,24 @@ import os
 
 from kraken.inspect.output import Output, tree_size
 
-__all__ = ["ls_report", "show_report", "stats_report", "SPEED_BINS", "TYPE_NAMES"]
+__all__ = ["ls_report", "show_report", "stats_report", "fmt_bytes", "SPEED_BINS", "TYPE_NAMES"]
 
 # ObjectType codes (kraken.scene.codes), spelled out here so `ls` and `show` need no enum import.
 TYPE_NAMES = {0: "unset", 1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
 # Edges of the agent-speed histogram, m/s; the last bin is open.
 SPEED_BINS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0)
+
+
+def fmt_bytes(n) -> str:
+    """A byte count for people: 1.5 MiB; "-" for unknown."""
+    if n is None:
+        return "-"
+    n = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if abs(n) < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} TiB"
 
 
 def _shard_status(out: Output, shard: dict) -> tuple[dict, list[str]]:

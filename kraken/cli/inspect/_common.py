@@ -5,18 +5,9 @@ from __future__ import annotations
 import json
 import sys
 
+from kraken.inspect.reports import fmt_bytes
+
 __all__ = ["fmt_bytes", "emit_json", "add_json", "open_output"]
-
-
-def fmt_bytes(n) -> str:
-    if n is None:
-        return "-"
-    n = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} TiB"
 
 
 def emit_json(obj) -> None:

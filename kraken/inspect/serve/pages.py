@@ -6,22 +6,12 @@ import html
 import json
 import urllib.parse
 
+from kraken.inspect.reports import fmt_bytes
 from kraken.inspect.serve.catalog import COUNT_COLUMNS, SORT_COLUMNS
 
 __all__ = ["page", "index_page", "scene_page", "dead_letters_page", "stats_page", "error_page", "fmt_bytes"]
 
 esc = html.escape
-
-
-def fmt_bytes(n) -> str:
-    if n is None:
-        return "-"
-    n = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} TiB"
 
 
 def page(title: str, body: str, *, scripts: tuple[str, ...] = ()) -> str:
