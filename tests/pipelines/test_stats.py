@@ -35,7 +35,7 @@ def test_sample_stats_match_numpy():
     names = list(out["raster_channels"])
     from kraken.raster import CHANNEL_NAMES
 
-    assert names == sorted(CHANNEL_NAMES) or set(names) == set(CHANNEL_NAMES)
+    assert names == list(CHANNEL_NAMES)  # the raster's channel order, not sorted, none missing
     for i, name in enumerate(CHANNEL_NAMES):
         assert out["raster_channels"][name]["mean"] == pytest.approx(mean[i])
         assert out["raster_channels"][name]["std"] == pytest.approx(std[i])

@@ -40,8 +40,11 @@ def test_bad_fields_name_themselves(changes, field):
 
 
 def test_loss_over_all_agents_needs_all_decoded():
-    config = PAPER.replace(decode_agents="all", encode_agents="all", loss=LossConfig(agents="all"))
-    assert config.loss.agents == "all"
+    with pytest.raises(ValueError, match="loss.agents should equal decode_agents"):
+        PAPER.replace(loss=LossConfig(agents="all"))  # decode_agents is "predict"
+    with pytest.raises(ValueError, match="encode_agents should be 'all' when decode_agents is 'all'"):
+        PAPER.replace(decode_agents="all", loss=LossConfig(agents="all"))
+    PAPER.replace(decode_agents="all", encode_agents="all", loss=LossConfig(agents="all"))  # accepted
 
 
 @pytest.mark.parametrize("mode", COVARIANCE_MODES)
