@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import re
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -37,10 +43,33 @@ def test_sdc_invalid_at_the_current_step_is_refused():
     assert info.value.kind == "missing_field"
 
 
-def test_config_hash_is_stable_and_tracks_every_field():
-    assert FeaturizeConfig().config_hash() == FeaturizeConfig().config_hash()
-    assert len(FeaturizeConfig().config_hash()) == 16
-    assert FeaturizeConfig(raster=RasterConfig(rotate_to_sdc=True)).config_hash() != FeaturizeConfig().config_hash()
+def _changed(value):
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, (int, float)):
+        return value * 2
+    return value[:-1]  # a tuple of options: one fewer
+
+
+@pytest.mark.parametrize("part, name", [(part, f.name) for part in ("raster", "agents")
+                                        for f in dataclasses.fields(getattr(FeaturizeConfig(), part))])
+def test_config_hash_tracks_every_field(part, name):
+    base = FeaturizeConfig()
+    sub = getattr(base, part)
+    changed = dataclasses.replace(base, **{part: dataclasses.replace(sub, **{name: _changed(getattr(sub, name))})})
+    assert changed.config_hash() != base.config_hash()
+    assert re.fullmatch(r"[0-9a-f]{16}", changed.config_hash())
+
+
+def test_config_hash_is_the_same_in_another_process():
+    # Shards written by one run are checked against the hash of another: it must not depend on
+    # the process (builtin hash() would, through PYTHONHASHSEED).
+    config = FeaturizeConfig(raster=RasterConfig(rotate_to_sdc=True))
+    code = ("from kraken.features import FeaturizeConfig; from kraken.raster import RasterConfig; "
+            "print(FeaturizeConfig(raster=RasterConfig(rotate_to_sdc=True)).config_hash())")
+    hashes = {subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONHASHSEED": seed},
+                             capture_output=True, text=True, check=True).stdout.strip() for seed in ("1", "2")}
+    assert hashes == {config.config_hash()}
 
 
 def test_same_scene_same_sample():

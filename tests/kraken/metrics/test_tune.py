@@ -41,13 +41,21 @@ def test_candidates_start_with_off():
 def test_tuning_never_loses_to_raw_and_picks_per_type(validation):
     pred, gt, _ = validation
     config, report = tune_gmp(pred, gt, thresholds=(0.5, 1.0, 2.0))
-    for name in ("vehicle", "pedestrian", "cyclist"):
-        if report["raw"][name] is not None:
-            assert report["best"][name] >= report["raw"][name]
-            chosen = gmp_config_to_dict(config)[name]
-            scores = [c["scores"][name] for c in report["candidates"] if c["setting"] == chosen]
-            assert scores[0] == pytest.approx(report["best"][name])
     assert len(report["candidates"]) == 1 + 3 * 2 * 3
+    assert report["candidates"][0]["setting"]["threshold"] == 0  # the first candidate is GMP off
+    tuned = 0
+    for name in ("vehicle", "pedestrian", "cyclist"):
+        scores = [c["scores"][name] for c in report["candidates"]]
+        if report["raw"][name] is None:
+            continue
+        # raw is the score without GMP; best is the highest score of any candidate, and the
+        # setting chosen for the type is one that scored it.
+        assert report["raw"][name] == scores[0]
+        assert report["best"][name] == max(s for s in scores if s is not None)
+        chosen = gmp_config_to_dict(config)[name]
+        assert chosen in [c["setting"] for c, s in zip(report["candidates"], scores) if s == report["best"][name]]
+        tuned += report["best"][name] > report["raw"][name]
+    assert tuned >= 1  # on these noisy synthetic predictions some GMP setting helps some type
 
 
 def test_cli_tune_gmp_writes_a_config_eval_reads(validation, tmp_path, capsys):
