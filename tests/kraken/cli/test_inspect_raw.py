@@ -52,9 +52,21 @@ def test_raw_reports_bad_records_and_keeps_going(tmp_path):
 
 
 def test_cli_errors_are_one_line_without_traceback(tmp_path):
+    # A bad value for a valid argument: exit status 2 (README: "2 for bad arguments"), one line
+    # naming the verb and the argument, no usage dump and no traceback.
     done = _kraken("synth", "--out", str(tmp_path), "--files", "0", "--scenes-per-file", "1", "--seed", "0")
-    assert done.returncode != 0
-    assert "Traceback" not in done.stderr
+    assert done.returncode == 2
+    (line,) = done.stderr.splitlines()
+    assert line.startswith("kraken synth: error: files should be >= 1") and line.endswith("got 0, 1, 0")
+    # Bad files: exit status 1, one line per problem naming the file, the record and the kind.
+    garbage = tmp_path / "garbage.tfrecord"
+    garbage.write_bytes(b"these bytes are not a TFRecord frame")
+    missing = tmp_path / "missing.tfrecord"
+    done = _kraken("inspect", "raw", str(garbage), str(missing))
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    first, second = done.stdout.splitlines()
+    assert first.startswith(f"{garbage}#0 ERROR {garbage}: record 0: ") and first.endswith("[bad_crc]")
+    assert second.startswith(f"{missing}#- ERROR {missing}: cannot open") and second.endswith("[unreadable]")
 
 
 def test_raw_and_render_raw_read_tf_example_files(tmp_path):

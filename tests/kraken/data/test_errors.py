@@ -117,7 +117,11 @@ def test_corrupt_sample_is_counted_as_a_sample(tmp_path, samples):
     assert info.value.kind == "sample" and str(path) in str(info.value)
     items = _items(ShardStream([str(path)], shuffle_buffer=0, handler="skip"))
     assert sorted(it.sample.scenario_id for it in items) == sorted(set(members) - {bad_key})
-    assert items[-1].errors is None or items[-1].errors[1] == 1
+    # The count reaches the loop with the items after the skip: no bad shard, one bad sample,
+    # and its message names the shard, the sample's member and the kind.
+    shards, skipped_samples, (message,) = items[-1].errors
+    assert (shards, skipped_samples) == (0, 1)
+    assert message.startswith(f"{path}: {bad_key}.raster.ktb: ") and message.endswith("[sample]")
 
 
 def test_unknown_members_are_ignored_and_incomplete_samples_refused(tmp_path, samples):
