@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import apache_beam as beam
 import pytest
-from apache_beam.options.pipeline_options import PipelineOptions
 
 from pipelines.preprocess import make_runner, pipeline_options
 from pipelines.read import InputFile
@@ -44,7 +43,36 @@ def test_pipeline_builds_for(runner):
     assert set(LABELS) <= labels
 
 
-def test_direct_runner_means_the_fnapi_runner():
-    options = pipeline_options(["--runner=DirectRunner", "--direct_num_workers=2"])
-    assert type(make_runner(options)).__name__ == "FnApiRunner"
-    assert PipelineOptions(["--runner=DirectRunner"]).get_all_options()["runner"] == "DirectRunner"
+@pytest.mark.parametrize("args", [[], ["--runner=DirectRunner"], ["--runner=SwitchingDirectRunner"]])
+def test_direct_runner_means_the_fnapi_runner(args):
+    options = pipeline_options([*args, "--direct_num_workers=2"])
+    assert options.get_all_options()["runner"] == "FnApiRunner"
+    runner = make_runner(options)
+    assert type(runner).__name__ == "FnApiRunner"
+    assert type(runner._default_environment).__name__ == "EmbeddedPythonEnvironment"  # in-process workers
+    # The workers get the options as DirectRunner would hand them over, the log level included.
+    handed = runner._provision_info.provision_info.pipeline_options.fields
+    assert handed["beam:option:direct_num_workers:v1"].string_value == "2"
+    assert handed["beam:option:default_sdk_harness_log_level:v1"].string_value == "CRITICAL"
+
+
+def test_dask_runner_is_beams_dask_runner_by_its_path():
+    options = pipeline_options(["--runner=DaskRunner"])
+    assert options.get_all_options()["runner"] == "apache_beam.runners.dask.dask_runner.DaskRunner"
+    assert make_runner(options) is None
+
+
+def test_worker_log_level_is_ours_unless_the_arguments_say():
+    assert pipeline_options([], log_level="warning").get_all_options()["default_sdk_harness_log_level"] == "WARNING"
+    given = pipeline_options(["--default_sdk_harness_log_level=DEBUG"], log_level="warning")
+    assert given.get_all_options()["default_sdk_harness_log_level"] == "DEBUG"
+
+
+def test_multi_processing_workers_run_our_worker_module():
+    options = pipeline_options(["--direct_running_mode=multi_processing", "--direct_num_workers=2"])
+    runner = make_runner(options)
+    assert runner._default_environment.command_string.endswith(" -m pipelines.worker")
+    # Handed to Beam as in_memory (Beam would replace our worker command otherwise).
+    assert options.get_all_options()["direct_running_mode"] == "in_memory"
+    handed = runner._provision_info.provision_info.pipeline_options.fields
+    assert handed["beam:option:direct_running_mode:v1"].string_value == "in_memory"
