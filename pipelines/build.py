@@ -25,15 +25,16 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
 from kraken.errors import RecordError
+from kraken.format.manifest import compact_summary
 from pipelines.decode import decode_dead_letter, featurize_record
 from pipelines.read import METRICS_NAMESPACE, ShardTask, dead_letter, read_part
-from pipelines.write import check_formats, compact_summary, read_text, summary_path, write_shard
+from pipelines.write import check_formats, read_text, summary_path, write_shard
 
 __all__ = ["BuildShardFn", "BuildShards"]
 
 
 class BuildShardFn(beam.DoFn):
-    """ShardTask -> the shard's summary (a dict, compacted: pipelines.write.compact_summary), after
+    """ShardTask -> the shard's summary (a dict, compacted: kraken.format.manifest.compact_summary), after
     writing its files; a shard whose summary
     exists already (a retried bundle, a resumed run) is neither read nor written again.
 

@@ -1,4 +1,7 @@
-"""What a run leaves beside its shards: manifest.json, stats.json, dead_letter.jsonl, and the marker.
+"""Writes what a run leaves beside its shards: manifest.json, stats.json, dead_letter.jsonl, the marker.
+
+Their names and contents are kraken.format.manifest's (the one place for the output layout,
+shared with every reader); this module claims OUTPUT and writes them from the Beam job.
 
 OUTPUT/
     kraken-output.json   written first, before any shard: the run's identity (featurize config
@@ -32,21 +35,16 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.transforms import combiners
 
 import kraken
+from kraken.format.manifest import MANIFEST, MARKER, build_manifest, encode_json
 from pipelines.stats import SceneStatsFn, error_stats
-from pipelines.write import compact_summary, dead_letter_sort_key, read_text, write_text
+from pipelines.write import read_text, write_text
 
 __all__ = [
-    "MANIFEST_VERSION",
-    "MARKER",
     "OutputConflict",
     "code_version",
     "check_output",
-    "build_manifest",
     "WriteManifest",
 ]
-
-MANIFEST_VERSION = 1
-MARKER = "kraken-output.json"
 
 
 class OutputConflict(ValueError):
@@ -68,10 +66,6 @@ def code_version() -> dict:
     if described:
         out["git"] = described
     return out
-
-
-def _json(obj) -> str:
-    return json.dumps(obj, sort_keys=True, indent=1) + "\n"
 
 
 def check_output(output: str, identity: dict) -> None:
@@ -100,7 +94,7 @@ def check_output(output: str, identity: dict) -> None:
             f"--output {output} is a non-empty folder without {MARKER}: it is not the output of this "
             "pipeline, and nothing in it will be overwritten. Choose an empty or new folder."
         )
-    write_text(marker_path, _json(identity))
+    write_text(marker_path, encode_json(identity))
 
 
 def _short(value) -> str:
@@ -110,72 +104,6 @@ def _short(value) -> str:
 
 def _is_local(path: str) -> bool:
     return "://" not in path
-
-
-def _shard_entry(summary: dict, first_record: int) -> dict:
-    files = [{k: f[k] for k in ("path", "bytes", "sha256", "files", "tree_sha256") if k in f}
-             for f in compact_summary(summary)["files"]]
-    return {
-        "shard": summary["shard"],
-        "name": summary["name"],
-        "scenes": summary["scenes"],
-        "errors": len(summary["dead_letter"]),
-        "first_record": first_record,
-        "files": sorted(files, key=lambda f: f["path"]),
-    }
-
-
-def build_manifest(identity: dict, header: dict, summaries: list[dict], file_errors: list[dict],
-                   layout, stats: dict) -> tuple[dict, list[dict]]:
-    """The manifest and the sorted dead letters, from everything the run produced.
-
-    Raises:
-      RuntimeError: a planned shard has no summary (a bug: every shard is written or skipped).
-    """
-    by_shard = {s["shard"]: s for s in summaries}
-    missing = [i for i in range(layout.num_shards) if i not in by_shard]
-    if missing or len(by_shard) != layout.num_shards:
-        raise RuntimeError(f"shards {missing[:10]} of {layout.num_shards} have no summary")
-    shards = [_shard_entry(by_shard[i], i * layout.scenes_per_shard) for i in range(layout.num_shards)]
-    dead = sorted([e for s in summaries for e in s["dead_letter"]] + list(file_errors), key=dead_letter_sort_key)
-    scenes = sum(s["scenes"] for s in shards)
-    bytes_by_format: dict[str, int] = {}
-    for s in shards:
-        for f in s["files"]:
-            fmt = "zarr" if f["path"].endswith(".zarr") else "wds"
-            bytes_by_format[fmt] = bytes_by_format.get(fmt, 0) + f["bytes"]
-    kinds: dict[str, int] = {}
-    for e in dead:
-        kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
-    inputs = [
-        {"path": path, "bytes": size, "records": slots, "compression": compression}
-        for (path, size), (_, compression, slots) in zip(identity["inputs"], layout.files)
-    ]
-    manifest = {
-        "kraken_manifest_version": MANIFEST_VERSION,
-        **header,
-        "inputs": inputs,
-        "totals": {
-            "input_files": len(inputs),
-            "input_bytes": sum(i["bytes"] for i in inputs),
-            "records_in": layout.total,
-            "scenes_out": scenes,
-            "errors": len(dead),
-            "errors_by_kind": dict(sorted(kinds.items())),
-            "slow_decodes": stats.get("slow_decodes", 0),
-            "duplicates": kinds.get("duplicate", 0),
-            "shards": len(shards),
-            "bytes_by_format": dict(sorted(bytes_by_format.items())),
-            "bytes_per_scene": {k: (v / scenes if scenes else 0.0) for k, v in sorted(bytes_by_format.items())},
-            "scenes_by_input_format": stats.get("input_formats", {}),
-            "absent_channel_scenes": stats.get("absent_channel_scenes", {}),
-        },
-        "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
-        "shards": shards,
-    }
-    if stats["scenes"] != scenes:
-        raise RuntimeError(f"the statistics count {stats['scenes']} scenes, the shards {scenes}")
-    return manifest, dead
 
 
 class WriteManifest(beam.PTransform):
@@ -217,7 +145,7 @@ class WriteManifest(beam.PTransform):
         join = FileSystems.join
         write_text(join(self._output, "dead_letter.jsonl"),
                    "".join(json.dumps(e, sort_keys=True) + "\n" for e in dead))
-        write_text(join(self._output, "stats.json"), _json(stats))
+        write_text(join(self._output, "stats.json"), encode_json(stats))
         # Last: a manifest that exists describes a finished run.
-        write_text(join(self._output, "manifest.json"), _json(manifest))
+        write_text(join(self._output, MANIFEST), encode_json(manifest))
         return manifest["totals"]

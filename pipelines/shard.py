@@ -9,7 +9,7 @@ Why this and not a hash: it needs no global sort, only the per-file record count
 framing scan (12-byte headers and seeks, no decoding; pipelines.read) gives cheaply; a resumed
 run recomputes exactly the same layout, so it can skip the finished shards before reading
 them; and a shard's content does not depend on the runner, the worker count or the order in
-which bundles run. A record that turns out to be bad still holds its slot: it is reported in
+which bundles run (the shards' names: kraken.format.manifest.shard_name). A record that turns out to be bad still holds its slot: it is reported in
 its shard's dead letters, and the shards after it do not move.
 """
 
@@ -19,12 +19,7 @@ import bisect
 import dataclasses
 from typing import Iterable
 
-__all__ = ["ShardLayout", "plan_layout", "find_duplicates", "shard_name"]
-
-
-def shard_name(split: str, shard: int) -> str:
-    """The base name of a shard's files: `{split}-{shard:06d}` (then .tar, .zarr, .summary.json)."""
-    return f"{split}-{shard:06d}"
+__all__ = ["ShardLayout", "plan_layout", "find_duplicates"]
 
 
 @dataclasses.dataclass(frozen=True)

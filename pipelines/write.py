@@ -1,11 +1,10 @@
 """Shard files: write each shard once, atomically, reproducibly (pipelines/build.py calls it).
 
-Files of shard `{split}-{shard:06d}` under OUTPUT/shards/:
-    NAME.tar            WebDataset tar (--formats wds): members `<key>.<suffix>`, samples in
-                        input order and each one's suffixes sorted, fixed headers (USTAR,
-                        mtime 0, uid/gid 0, no user or group names, mode 0644), so the bytes
-                        depend only on the input
-    NAME.zarr/          Zarr v2 store (--formats zarr; kraken.format.zarr_store)
+Files of shard `{split}-{shard:06d}` under OUTPUT/shards/ (the layout and its byte rules are
+kraken.format's: format/manifest.py names the files, format/tar.py writes the tar,
+format/zarr_store.py the store, format/digest.py the digests):
+    NAME.tar            WebDataset tar (--formats wds)
+    NAME.zarr/          Zarr v2 store (--formats zarr)
     NAME.summary.json   the shard's summary: scenes, every file with its size and sha256,
                         statistics accumulator, dead letters. Written last: it is the commit
                         marker. A shard is complete exactly when its summary exists.
@@ -22,12 +21,10 @@ shard is rewritten.
 from __future__ import annotations
 
 import contextlib
-import io
 import itertools
 import json
 import os
 import shutil
-import tarfile
 import tempfile
 import uuid
 from typing import Iterable, Iterator
@@ -36,30 +33,27 @@ import apache_beam as beam
 from apache_beam.io.filesystem import BeamIOError, CompressionTypes
 from apache_beam.io.filesystems import FileSystems
 
-from kraken.inspect.output import sha256_file, tree_files, tree_sha256
+from kraken.format.digest import sha256_file, tree_files
+from kraken.format.manifest import (FORMAT_SUFFIXES, SHARDS_DIR, SUMMARY_SUFFIX, compact_summary, dead_letter_sort_key,
+                                    encode_json, shard_name)
+from kraken.format.tar import TarShardWriter
 from pipelines.decode import EncodedSample
-from pipelines.shard import shard_name
 from pipelines.stats import empty_stats, error_stats, merge_stats
 
 __all__ = [
     "FORMATS",
-    "SUMMARY_SUFFIX",
-    "TarShardWriter",
     "write_shard",
     "summary_path",
     "check_formats",
     "ReadShardSummaries",
-    "compact_summary",
     "complete_shards",
-    "dead_letter_sort_key",
     "shards_dir",
     "write_text",
     "read_text",
     "remove_staging",
 ]
 
-FORMATS = ("wds", "zarr")
-SUMMARY_SUFFIX = ".summary.json"
+FORMATS = tuple(FORMAT_SUFFIXES)  # ("wds", "zarr"), the canonical order
 STAGING = ".staging"
 
 
@@ -68,13 +62,7 @@ def _is_local(path: str) -> bool:
 
 
 def shards_dir(output: str) -> str:
-    return FileSystems.join(output, "shards")
-
-
-def dead_letter_sort_key(entry: dict) -> tuple:
-    record = entry.get("record")
-    return (entry.get("source") or "", -1 if record is None else record, entry.get("stage") or "",
-            entry.get("kind") or "", entry.get("message") or "")
+    return FileSystems.join(output, SHARDS_DIR)
 
 
 def write_text(path: str, text: str) -> None:
@@ -102,44 +90,6 @@ def read_text(path: str) -> str:
             return f.read().decode()
     with FileSystems.open(path, compression_type=CompressionTypes.UNCOMPRESSED) as f:
         return f.read().decode()
-
-
-class TarShardWriter:
-    """A WebDataset tar writer with fixed headers; refuses samples without a key.
-
-        with TarShardWriter(path) as tar:
-            tar.write(key, {"meta.json": b"...", "raster.ktb": b"..."})
-
-    Members go in suffix order; samples in the order they are written.
-    """
-
-    def __init__(self, path: str):
-        self._file = open(path, "wb")
-        self._tar = tarfile.open(fileobj=self._file, mode="w", format=tarfile.USTAR_FORMAT)
-
-    def write(self, key: str, members: dict[str, bytes]) -> None:
-        if not key:
-            raise ValueError(f"a sample needs a non-empty key (the scenario id), got {key!r}")
-        for suffix in sorted(members):
-            data = members[suffix]
-            info = tarfile.TarInfo(f"{key}.{suffix}")
-            info.size = len(data)
-            info.mtime = 0
-            info.mode = 0o644
-            info.uid = info.gid = 0
-            info.uname = info.gname = ""
-            info.type = tarfile.REGTYPE
-            self._tar.addfile(info, io.BytesIO(data))
-
-    def close(self) -> None:
-        self._tar.close()
-        self._file.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def _tree_entries(root: str) -> list[dict]:
@@ -258,7 +208,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
             "stats": stats,
             "dead_letter": sorted(dead, key=dead_letter_sort_key),
         }
-        write_text(summary_path(output, split, shard), json.dumps(summary, sort_keys=True, indent=1) + "\n")
+        write_text(summary_path(output, split, shard), encode_json(summary))
     except OSError as err:
         # A full or read-only output: take back what this shard published, so that nothing
         # carries its final name without the summary that commits it; the rerun writes it again.
@@ -306,24 +256,6 @@ def _staged_files(name: str, staging: str) -> list[dict]:
     if os.path.isdir(store):
         files.extend(_tree_entries(store))
     return files
-
-
-def compact_summary(summary: dict) -> dict:
-    """What the manifest needs of a shard summary: the same, with a Zarr store's per-chunk file
-    list (~100 KB of JSON for 256 scenes) folded into one entry (bytes, files, tree_sha256).
-    The summaries of every shard meet in one place to make the manifest; folded, 2,000 shards
-    are a few MB there instead of hundreds. Idempotent."""
-    zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
-    if not zarr:
-        return summary
-    files = [f for f in summary["files"] if ".zarr/" not in f["path"]]
-    files.append({
-        "path": zarr[0]["path"].split("/")[0],
-        "bytes": sum(f["bytes"] for f in zarr),
-        "files": len(zarr),
-        "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
-    })
-    return {**summary, "files": files}
 
 
 class ReadShardSummaries(beam.PTransform):

@@ -297,7 +297,7 @@ def profile(inputs: Path, n: int) -> dict:
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.tfrecord import read_records
     from pipelines.stats import sample_stats
-    from pipelines.write import TarShardWriter
+    from kraken.format.tar import TarShardWriter
 
     config = FeaturizeConfig()
     times = dict.fromkeys(("read", "decode", "featurize", "encode", "stats", "tar", "zarr"), 0.0)

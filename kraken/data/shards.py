@@ -1,5 +1,8 @@
 """Shard lists (manifest, paths, brace patterns, URLs) and reading one tar shard, checked whole.
 
+The manifest, the tar and its member names are read by kraken.format (manifest.py, tar.py),
+as by every other reader; this module adds URLs and the checks a training run needs.
+
 Where shards come from:
     shards_from_manifest("out/manifest.json")        the pipeline's manifest (pipelines/manifest.py):
                                                       shard names, scene counts, files under
@@ -16,15 +19,15 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
 import os
 import posixpath
 import re
-import tarfile
 
 from kraken.data.errors import PICKLE_SUFFIXES, ShardError
 from kraken.errors import FormatError
 from kraken.format import CONTRACT_VERSION, MEMBER_SUFFIXES, decode_meta
+from kraken.format.manifest import FORMAT_SUFFIXES, MANIFEST, decode_manifest, shard_paths
+from kraken.format.tar import TruncatedTar, read_tar, split_member_name
 
 __all__ = ["Shard", "expand_shards", "shards_from_manifest", "open_url", "read_tar_shard", "RawSample"]
 
@@ -91,30 +94,23 @@ def shards_from_manifest(path: str, fmt: str = "wds") -> list[Shard]:
     Raises:
       ValueError: not a manifest this reader knows, or fmt unknown.
     """
-    if fmt not in ("wds", "zarr"):
+    if fmt not in FORMAT_SUFFIXES:
         raise ValueError(f"fmt should be 'wds' or 'zarr', got {fmt!r}")
     if not path.endswith(".json"):
-        path = posixpath.join(path, "manifest.json") if _is_url(path) else os.path.join(path, "manifest.json")
+        path = posixpath.join(path, MANIFEST) if _is_url(path) else os.path.join(path, MANIFEST)
     try:
-        manifest = json.loads(_read_text(path))
-    except (OSError, ValueError) as err:
+        text = _read_text(path)
+    except OSError as err:
         raise ValueError(f"{path}: cannot read the manifest ({err})") from None
-    version = manifest.get("kraken_manifest_version")
-    if version != 1:
-        raise ValueError(f"{path}: kraken_manifest_version should be 1, got {version!r}")
+    manifest = decode_manifest(text, path)
     contract = manifest.get("contract_version")
     if contract != CONTRACT_VERSION:
         raise ValueError(f"{path}: shards of contract version {contract!r}; this reader knows {CONTRACT_VERSION}")
     base = path.rsplit("/", 1)[0] if "/" in path else "."
-    shards_dir = manifest.get("files", {}).get("shards", "shards/").rstrip("/")
-    suffix = ".tar" if fmt == "wds" else ".zarr"
-    out = []
-    for entry in manifest["shards"]:
-        for f in entry["files"]:
-            if f["path"].endswith(suffix):
-                out.append(Shard(f"{base}/{shards_dir}/{f['path']}", int(entry["scenes"])))
+    out = [Shard(f"{base}/{rel}", scenes) for rel, scenes in shard_paths(manifest, fmt)]
     if not out:
-        raise ValueError(f"{path}: the manifest lists no {suffix} shards (formats written: see its config)")
+        raise ValueError(f"{path}: the manifest lists no {FORMAT_SUFFIXES[fmt]} shards (formats written: see its "
+                         "config)")
     return out
 
 
@@ -140,50 +136,9 @@ def open_url(url: str):
         raise ShardError(url, "missing", f"cannot open the shard ({err})") from None
 
 
-def _suffix_of(name: str) -> tuple[str | None, str | None]:
-    # webdataset's rule: the key is everything up to the first dot of the base name.
-    base = name.rsplit("/", 1)[-1]
-    if "." not in base:
-        return None, None
-    dirname = name[: len(name) - len(base)]
-    key, suffix = base.split(".", 1)
-    return dirname + key, suffix
-
-
-_BLOCK = 512
-_ZERO_BLOCK = bytes(_BLOCK)
-
-
-def _plain_tar_members(data: bytes) -> list[tuple[str, bytes]] | None:
-    """The (name, bytes) of a plain, uncompressed USTAR archive of regular files, as tarfile
-    reads it; None for anything else (compressed, pax or GNU headers, links, a bad checksum,
-    truncated), which is left to tarfile. The pipeline writes plain archives, and tarfile's
-    Python header parsing cost more than decompressing a sample's agents."""
-    if not data:
-        return None
-    out, offset = [], 0
-    try:
-        while offset < len(data):
-            header = data[offset : offset + _BLOCK]
-            if header == _ZERO_BLOCK:  # end of archive
-                break
-            checksum = sum(header) - sum(header[148:156]) + 8 * ord(" ")
-            if (len(header) < _BLOCK or header[257:265] != b"ustar\x0000" or header[156:157] not in (b"0", b"\0")
-                    or header[345] or header[124] & 0x80 or int(header[148:156].strip(b" \0"), 8) != checksum):
-                return None
-            name = header[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
-            size = int(header[124:136].strip(b" \0") or b"0", 8)
-            start = offset + _BLOCK
-            # webdataset skips "__...__" names and tarfile makes a name ending in "/" a directory
-            if name.startswith("__") or name.endswith("/") or start + size > len(data):
-                return None
-            out.append((name, data[start : start + size]))
-            offset = start + -(-size // _BLOCK) * _BLOCK
-            if offset > len(data):  # cut inside the padding
-                return None
-    except ValueError:  # a field that is not octal
-        return None
-    return out
+def _reason(err: Exception, url: str) -> str:
+    text = str(err)  # ShardError names the url itself
+    return text[len(url) + 2:] if text.startswith(f"{url}: ") else f"cannot read the tar ({text})"
 
 
 def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
@@ -202,19 +157,11 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
     Raises:
       ShardError: naming the shard and what is wrong with it.
     """
-    import webdataset as wds
-
     stream = open_url(url)
     samples: dict[str, RawSample] = {}
     try:
-        data = stream.read()
-        members = _plain_tar_members(data)
-        if members is None:
-            # webdataset's own member iterator (any compression, every header kind); errors reach us.
-            members = ((m["fname"], m["data"]) for m in
-                       wds.tariterators.tar_file_iterator(io.BytesIO(data), handler=wds.reraise_exception))
-        for name, body in members:
-            key, suffix = _suffix_of(name)
+        for name, body in read_tar(stream.read(), url):
+            key, suffix = split_member_name(name)
             if key is None:
                 continue
             last = suffix.rsplit(".", 1)[-1].lower()
@@ -229,10 +176,10 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
                 sample[suffix] = body
     except ShardError:
         raise
-    except (tarfile.TarError, EOFError, OSError, ValueError) as err:
-        text = str(err).split(" @ ", 1)[0]
-        kind = "truncated" if "unexpected end" in text or isinstance(err, EOFError) else "unreadable"
-        raise ShardError(url, kind, f"cannot read the tar ({text}); re-copy or regenerate this shard") from None
+    except TruncatedTar as err:
+        raise ShardError(url, "truncated", _reason(err, url)) from None
+    except (FormatError, OSError) as err:
+        raise ShardError(url, "unreadable", _reason(err, url)) from None
     finally:
         if isinstance(stream, io.IOBase) or hasattr(stream, "close"):
             stream.close()

@@ -26,6 +26,7 @@ import torch.utils.data
 from kraken.data.shards import Shard, shards_from_manifest
 from kraken.data.views import Item, check_rasters, check_view, targets_of
 from kraken.errors import FormatError
+from kraken.format.manifest import MANIFEST
 from kraken.format.zarr_store import ZarrShard
 
 __all__ = ["ZarrScenes"]
@@ -34,7 +35,7 @@ __all__ = ["ZarrScenes"]
 def _zarr_paths(stores) -> list[str]:
     if isinstance(stores, (str, os.PathLike)):
         stores = str(stores)
-        if stores.endswith(".json") or os.path.isfile(os.path.join(stores, "manifest.json")):
+        if stores.endswith(".json") or os.path.isfile(os.path.join(stores, MANIFEST)):
             return [s.url for s in shards_from_manifest(stores, "zarr")]
         return [stores]
     return [s.url if isinstance(s, Shard) else str(s) for s in stores]

@@ -9,7 +9,7 @@ Drawing (`kraken.inspect.draw`, OpenCV) and checking (`kraken.inspect.check`) ar
 modules, imported only by the verbs that need them, so `ls` and `show` stay light.
 """
 
-from kraken.inspect.output import Output, iter_tar_members, tree_sha256_of
+from kraken.inspect.output import Output, iter_tar_members
 from kraken.inspect.reports import ls_report, show_report, stats_report
 
-__all__ = ["Output", "iter_tar_members", "tree_sha256_of", "ls_report", "show_report", "stats_report"]
+__all__ = ["Output", "iter_tar_members", "ls_report", "show_report", "stats_report"]

@@ -8,7 +8,9 @@ import numpy as np
 
 from kraken.errors import FormatError, RecordError
 from kraken.format import CONTRACT_VERSION, decode_members
-from kraken.inspect.output import Output, iter_tar_members, sha256_file, tree_sha256_of
+from kraken.format.digest import sha256_file, tree_sha256_of
+from kraken.format.manifest import format_of
+from kraken.inspect.output import Output, iter_tar_members
 
 __all__ = ["validate_output", "diff_outputs", "FLOAT_FIELDS"]
 
@@ -20,7 +22,7 @@ _ARRAYS = ("raster_map", "raster_velocity", "track_index", "id", "type", "is_sdc
 def _check_files(out: Output, shard: dict, problems: list[str]) -> None:
     for f in shard["files"]:
         path = out.file_path(f)
-        if f["path"].endswith(".zarr"):
+        if format_of(f["path"]) == "zarr":
             if not os.path.isdir(path):
                 problems.append(f"{f['path']}: missing")
                 continue
@@ -80,7 +82,7 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
                 problems.append(f"{name}.summary.json: {summary.get('scenes')} scenes; the manifest says {shard['scenes']}")
             by_path = {f["path"]: f for f in summary.get("files", [])}
             for f in shard["files"]:
-                if not f["path"].endswith(".zarr") and by_path.get(f["path"], {}).get("sha256") != f.get("sha256"):
+                if format_of(f["path"]) != "zarr" and by_path.get(f["path"], {}).get("sha256") != f.get("sha256"):
                     problems.append(f"{name}.summary.json: {f['path']} sha256 differs from the manifest's")
             summary_dead.extend(summary.get("dead_letter", []))
         tar = out.tar_path(shard)

@@ -1,89 +1,32 @@
 """A finished pipeline output on local disk: its manifest, shard summaries, shards and samples.
 
-Layout (pipelines/manifest.py, pipelines/write.py):
-    OUTPUT/kraken-output.json, manifest.json, stats.json, dead_letter.jsonl
-    OUTPUT/shards/{split}-{shard:06d}.tar, .zarr/, .summary.json
-Only the standard library at import time; numpy and zstandard when samples are decoded, zarr
-only for an output written without WebDataset tars.
+The layout and every byte rule are kraken.format's (format/manifest.py: names, manifest,
+summaries; format/tar.py: the tar and its member names; format/zarr_store.py; format/digest.py);
+this is the lazy, local view of one output that `kraken inspect` works on. Only the standard
+library at import time; numpy and zstandard when samples are decoded, zarr only for an output
+written without WebDataset tars.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import tarfile
 from typing import Iterator
 
-__all__ = ["Output", "iter_tar_members", "tree_files", "tree_sha256", "tree_sha256_of", "sha256_file",
-           "split_member_name"]
+from kraken.errors import FormatError
+from kraken.format.manifest import MANIFEST, MARKER, SUMMARY_SUFFIX, decode_manifest, shard_file, shards_dir
+from kraken.format.tar import read_tar_file, tar_samples
 
-
-def split_member_name(name: str) -> tuple[str, str]:
-    """'dir/<key>.<suffix>' -> (key, suffix): WebDataset splits at the base name's first dot."""
-    key, _, suffix = name.rpartition("/")[2].partition(".")
-    return key, suffix
+__all__ = ["Output", "iter_tar_members"]
 
 
 def iter_tar_members(path: str) -> Iterator[tuple[str, dict[str, bytes]]]:
     """(key, {suffix: bytes}) for each sample of a WebDataset tar, in file order.
 
     Raises:
-      tarfile.TarError, OSError: the file is missing or not a readable tar.
+      FormatError, OSError: the file is missing or not a readable tar.
     """
-    key, members = None, {}
-    with tarfile.open(path, mode="r:") as tar:
-        for info in tar:
-            if not info.isfile():
-                continue
-            k, suffix = split_member_name(info.name)
-            if k != key and key is not None:
-                yield key, members
-                members = {}
-            key = k
-            members[suffix] = tar.extractfile(info).read()
-    if key is not None:
-        yield key, members
-
-
-def sha256_file(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def tree_files(root: str) -> list[tuple[str, str]]:
-    """(path relative to root's parent, full path) of every file under root, sorted by path."""
-    prefix = os.path.basename(root.rstrip("/"))
-    out = []
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames.sort()
-        for name in filenames:
-            full = os.path.join(dirpath, name)
-            out.append((f"{prefix}/{os.path.relpath(full, root).replace(os.sep, '/')}", full))
-    return sorted(out)
-
-
-def tree_sha256(entries) -> str:
-    """One digest for a folder (a manifest's `tree_sha256` of a Zarr store): sha256 over
-    'path sha256\n' lines of its files, in path order; entries are (path, sha256) pairs."""
-    lines = "".join(f"{path} {digest}\n" for path, digest in sorted(entries))
-    return hashlib.sha256(lines.encode()).hexdigest()
-
-
-def tree_sha256_of(root: str) -> tuple[str, int, int]:
-    """(tree sha256, files, bytes) of a folder on disk."""
-    files = tree_files(root)
-    digest = tree_sha256((rel, sha256_file(full)) for rel, full in files)
-    return digest, len(files), sum(os.path.getsize(f) for _, f in files)
-
-
-def tree_size(root: str) -> tuple[int, int]:
-    """(files, bytes) under a folder, without reading them."""
-    files = tree_files(root)
-    return len(files), sum(os.path.getsize(f) for _, f in files)
+    return tar_samples(read_tar_file(path))
 
 
 class Output:
@@ -95,18 +38,18 @@ class Output:
 
     def __init__(self, path: str):
         self.path = str(path).rstrip("/") or "/"
-        manifest = os.path.join(self.path, "manifest.json")
+        manifest = os.path.join(self.path, MANIFEST)
         if not os.path.isfile(manifest):
-            marker = os.path.exists(os.path.join(self.path, "kraken-output.json"))
-            why = ("it has kraken-output.json but no manifest.json: the run has not finished (resume it)"
-                   if marker else "no manifest.json there")
+            marker = os.path.exists(os.path.join(self.path, MARKER))
+            why = (f"it has {MARKER} but no {MANIFEST}: the run has not finished (resume it)"
+                   if marker else f"no {MANIFEST} there")
             raise ValueError(f"OUTPUT should be a finished pipeline output folder, got {self.path!r}: {why}")
-        try:
-            with open(manifest, encoding="utf-8") as f:
-                self.manifest = json.load(f)
-        except ValueError as err:
-            raise ValueError(f"OUTPUT {self.path!r}: manifest.json is not JSON ({err})") from None
-        self.shards_dir = os.path.join(self.path, "shards")
+        with open(manifest, "rb") as f:
+            try:
+                self.manifest = decode_manifest(f.read(), f"OUTPUT {self.path!r}: {MANIFEST}")
+            except FormatError as err:
+                raise ValueError(str(err)) from None
+        self.shards_dir = os.path.join(self.path, shards_dir(self.manifest))
         self._summaries: dict[str, dict | None] = {}
 
     @property
@@ -118,22 +61,21 @@ class Output:
         return os.path.join(self.shards_dir, entry["path"])
 
     def tar_path(self, shard: dict) -> str | None:
-        for f in shard["files"]:
-            if f["path"].endswith(".tar"):
-                return self.file_path(f)
-        return None
+        f = shard_file(shard, "wds")
+        return None if f is None else self.file_path(f)
 
     def zarr_path(self, shard: dict) -> str | None:
-        for f in shard["files"]:
-            if f["path"].endswith(".zarr"):
-                return self.file_path(f)
-        return None
+        f = shard_file(shard, "zarr")
+        return None if f is None else self.file_path(f)
+
+    def summary_path(self, name: str) -> str:
+        return os.path.join(self.shards_dir, name + SUMMARY_SUFFIX)
 
     def summary(self, name: str) -> dict | None:
         """The shard's summary (its commit marker), or None when it is missing or unreadable."""
         if name not in self._summaries:
             try:
-                with open(os.path.join(self.shards_dir, name + ".summary.json"), encoding="utf-8") as f:
+                with open(self.summary_path(name), encoding="utf-8") as f:
                     self._summaries[name] = json.load(f)
             except (OSError, ValueError):
                 self._summaries[name] = None

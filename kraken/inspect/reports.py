@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 import os
 
-from kraken.inspect.output import Output, tree_size
+from kraken.format.digest import tree_size
+from kraken.format.manifest import FORMAT_SUFFIXES, format_of
+from kraken.inspect.output import Output
 
 __all__ = ["ls_report", "show_report", "stats_report", "fmt_bytes", "SPEED_BINS", "TYPE_NAMES"]
 
@@ -32,7 +34,7 @@ def _shard_status(out: Output, shard: dict) -> tuple[dict, list[str]]:
     sizes, problems = {}, []
     for f in shard["files"]:
         path = out.file_path(f)
-        fmt = "zarr" if f["path"].endswith(".zarr") else "wds"
+        fmt = format_of(f["path"])
         if fmt == "zarr":
             if not os.path.isdir(path):
                 problems.append(f"{f['path']} missing")
@@ -50,7 +52,7 @@ def _shard_status(out: Output, shard: dict) -> tuple[dict, list[str]]:
             sizes[fmt] = size
             if size != f["bytes"]:
                 problems.append(f"{f['path']} is {size} bytes; the manifest says {f['bytes']}")
-    if not os.path.isfile(os.path.join(out.shards_dir, shard["name"] + ".summary.json")):
+    if not os.path.isfile(out.summary_path(shard["name"])):
         problems.append(f"{shard['name']}.summary.json missing (the shard is not committed)")
     return sizes, problems
 
@@ -70,7 +72,7 @@ def ls_report(out: Output) -> dict:
     extra = []
     if os.path.isdir(out.shards_dir):
         for name in sorted(os.listdir(out.shards_dir)):
-            if name.endswith((".tar", ".zarr")) and name not in known:
+            if name.endswith(tuple(FORMAT_SUFFIXES.values())) and name not in known:
                 extra.append(name)
     problems.extend(f"{name} is on disk but not in the manifest" for name in extra)
     return {

@@ -1,7 +1,8 @@
 """Scoring a prediction file against ground truth: loading, batching, the metrics table.
 
 Ground truth comes from raw WOMD TFRecords (exact: every state, velocities included) or from
-shards (`*.zarr` stores of kraken.format.zarr_store: the agents valid at the current step, the
+shards (Zarr stores or tars, read through kraken.format; a pipeline output's through its
+manifest: the agents valid at the current step, the
 current state and the future positions and headings; the future velocities, which only the
 trajectory classification of mAP reads, are finite differences of the positions and the
 boxes keep their current size). Both are converted to one `GroundTruth` per scenario in the
@@ -127,12 +128,23 @@ def ground_truth_from_sample(sample) -> GroundTruth:
 
 
 def data_paths(spec: str | Iterable[str]) -> list[str]:
-    """Expands --data: TFRecord files or globs, `*.zarr` shards, or folders holding either (recursively)."""
+    """Expands --data: TFRecord files or globs, `*.zarr` or `*.tar` shards, a pipeline output
+    (its manifest.json or folder: the stores it lists, else its tars), or folders holding
+    TFRecords or stores (recursively)."""
+    from kraken.format.manifest import MANIFEST, decode_manifest, shard_paths
+
     specs = [spec] if isinstance(spec, str) else list(spec)
     out: list[str] = []
     for s in specs:
         matches = sorted(glob.glob(s)) or [s]
         for m in matches:
+            manifest = os.path.join(m, MANIFEST) if os.path.isdir(m) else m
+            if os.path.basename(manifest) == MANIFEST and os.path.isfile(manifest):
+                with open(manifest, "rb") as f:
+                    listed = decode_manifest(f.read(), manifest)
+                out += [os.path.join(os.path.dirname(manifest), rel)
+                        for rel, _ in shard_paths(listed, "zarr") or shard_paths(listed, "wds")]
+                continue
             if m.rstrip("/").endswith(".zarr") or not os.path.isdir(m):
                 if not os.path.exists(m):
                     raise FileNotFoundError(f"--data: no such file or folder: {m}")
@@ -158,6 +170,12 @@ def _iter_ground_truth(path: str) -> Iterator[tuple[str, GroundTruth | None]]:
         shard = ZarrShard(path)
         for i in range(len(shard)):
             yield shard.scenario_ids[i], (lambda i=i: ground_truth_from_sample(shard[i]))
+    elif path.endswith(".tar"):
+        from kraken.format import decode_members
+        from kraken.format.tar import read_tar_file, tar_samples
+
+        for key, members in tar_samples(read_tar_file(path)):
+            yield key, (lambda m=members, k=key: ground_truth_from_sample(decode_members(m, where=f"{path}:{k}")))
     else:
         from kraken.womd.records import peek_scenario_id, resolve_format, scene_from_record
         from kraken.womd.tfrecord import read_records

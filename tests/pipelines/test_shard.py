@@ -6,7 +6,8 @@ import types
 
 import pytest
 
-from pipelines.shard import plan_layout, shard_name
+from kraken.format.manifest import shard_name
+from pipelines.shard import plan_layout
 
 pytestmark = pytest.mark.etl
 

@@ -1,4 +1,4 @@
-"""Shard writers: fixed tar headers, keys required, shards written in input order, atomically."""
+"""write_shard: shards written in input order, atomically (the tar writer itself: tests/kraken/format/test_tar.py)."""
 
 from __future__ import annotations
 
@@ -9,27 +9,9 @@ import pytest
 
 from pipelines.decode import EncodedSample
 from pipelines.stats import empty_stats
-from pipelines.write import TarShardWriter, complete_shards, write_shard
+from pipelines.write import complete_shards, write_shard
 
 pytestmark = pytest.mark.etl
-
-
-def test_tar_headers_are_fixed_and_bytes_reproducible(tmp_path):
-    for name in ("a.tar", "b.tar"):
-        with TarShardWriter(str(tmp_path / name)) as tar:
-            tar.write("k1", {"meta.json": b"{}", "agents.ktb": b"xyz"})
-            tar.write("k2", {"meta.json": b"{}"})
-    assert (tmp_path / "a.tar").read_bytes() == (tmp_path / "b.tar").read_bytes()
-    with tarfile.open(tmp_path / "a.tar") as tar:
-        members = tar.getmembers()
-    assert [m.name for m in members] == ["k1.agents.ktb", "k1.meta.json", "k2.meta.json"]
-    assert {(m.mtime, m.uid, m.gid, m.uname, m.gname, m.mode) for m in members} == {(0, 0, 0, "", "", 0o644)}
-
-
-def test_tar_writer_refuses_samples_without_key(tmp_path):
-    with TarShardWriter(str(tmp_path / "a.tar")) as tar:
-        with pytest.raises(ValueError, match="non-empty key"):
-            tar.write("", {"meta.json": b"{}"})
 
 
 def _sample(key, record):

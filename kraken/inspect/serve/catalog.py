@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tarfile
 import threading
 
 import numpy as np
 
-from kraken.inspect.output import Output, split_member_name
+from kraken.errors import FormatError
+from kraken.format.tar import read_tar_file, split_member_name, tar_samples
+from kraken.inspect.output import Output
 from kraken.inspect.reports import TYPE_NAMES
 
 __all__ = ["Catalog", "SceneRow", "TableQuery", "COUNT_COLUMNS", "SORT_COLUMNS"]
@@ -126,16 +127,15 @@ class Catalog:
         summary = self.out.summary(name)
         if summary is not None and isinstance(summary.get("keys"), list):
             return [str(k) for k in summary["keys"]]
-        # No summary: the tar's member names (headers only), so the scenes can still be looked at.
+        # No summary: the tar's member names, so the scenes can still be looked at.
         tar = self.out.tar_path(shard)
         why = f"{name}.summary.json is missing or not JSON"
         if tar and os.path.isfile(tar):
             try:
-                with tarfile.open(tar, mode="r:") as f:
-                    keys = list(dict.fromkeys(split_member_name(m.name)[0] for m in f if m.isfile()))
+                keys = [key for key, _ in tar_samples(read_tar_file(tar))]
                 self.shard_errors[name] = why + "; scenes listed from the tar"
                 return keys
-            except (tarfile.TarError, OSError) as err:
+            except (FormatError, OSError) as err:
                 why += f"; {os.path.basename(tar)} is not a readable tar ({err})"
         self.shard_errors[name] = why
         return []
@@ -183,12 +183,11 @@ class Catalog:
         if tar is None:
             raise ValueError(f"shard {shard.get('name')} has neither a .tar nor a .zarr file in the manifest")
         out = {}
-        with tarfile.open(tar, mode="r:") as f:
-            for info in f:
-                key, suffix = split_member_name(info.name)
-                if suffix == "agents.ktb" and info.isfile():
-                    stored = decode_bundle(f.extractfile(info).read(), where=f"{os.path.basename(tar)}:{info.name}")
-                    out[key] = _counts(stored["type"], stored["is_predict"], stored["is_interest"])
+        for member, data in read_tar_file(tar):
+            key, suffix = split_member_name(member)
+            if suffix == "agents.ktb":
+                stored = decode_bundle(data, where=f"{os.path.basename(tar)}:{member}")
+                out[key] = _counts(stored["type"], stored["is_predict"], stored["is_interest"])
         return out
 
     @property

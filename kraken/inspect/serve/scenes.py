@@ -13,7 +13,6 @@ import dataclasses
 import glob
 import math
 import os
-import tarfile
 import threading
 
 import cv2
@@ -154,7 +153,7 @@ class SceneSource:
             return decode_members(members, where=f"{name}/{scenario_id}")
         except FileNotFoundError:
             raise ShardError(f"shard {name}: {os.path.basename(path)} is missing") from None
-        except (FormatError, RecordError, tarfile.TarError, OSError, KeyError, ValueError) as err:
+        except (FormatError, RecordError, OSError, KeyError, ValueError) as err:
             raise ShardError(f"shard {name}: {os.path.basename(path)} cannot be read: {err}") from None
 
     # -- layers ------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""read_tar_shard: plain tars are parsed here, every other kind by tarfile, with the same result."""
+"""read_tar_shard: every tar layout gives the same samples (kraken.format.tar reads them, tests/kraken/format/test_tar.py)."""
 
 from __future__ import annotations
 
@@ -19,17 +19,14 @@ def _members(raw):
 
 def test_compressed_and_pax_tars_read_like_plain_ones(tmp_path, samples):
     from kraken.data import read_tar_shard
-    from kraken.data.shards import _plain_tar_members
 
     plain = write_tar(tmp_path / "plain.tar", samples[:3])
     data = plain.read_bytes()
-    assert _plain_tar_members(data) is not None  # what the pipeline writes takes the short route
     (tmp_path / "plain.tar.gz").write_bytes(gzip.compress(data))
     with (tarfile.open(tmp_path / "pax.tar", "w", format=tarfile.PAX_FORMAT, pax_headers={"comment": "pax"}) as out,
           tarfile.open(plain) as src):
         for member in src:
             out.addfile(member, src.extractfile(member))
-    assert _plain_tar_members((tmp_path / "pax.tar").read_bytes()) is None
     expected = _members(read_tar_shard(str(plain)))
     assert len(expected) == 3
     for name in ("plain.tar.gz", "pax.tar"):
