@@ -2,6 +2,7 @@
 #
 #   make preprocess   generate a small synthetic WOMD sample and run the main job on it
 #   make test         run the test suites, each in its own environment
+#   make golden       regenerate the golden outputs in tests/expect/ (after a meant change of output), then check them
 #   make setup        build (or refresh) both environments (and install Chromium for the browser tests); a no-op when they are current
 #   make lock         re-resolve requirements/*.in into the exact pins in requirements/*.txt
 #   make clean        remove generated data and build outputs (keeps the environments)
@@ -55,7 +56,7 @@ PREPROCESS_ARGS ?=
 # top-level package (say pipelines/) is only importable after an editable reinstall.
 PROJECT_FILES := pyproject.toml $(wildcard */__init__.py)
 
-.PHONY: help setup setup-etl setup-train setup-browser test test-etl test-train preprocess lock lock-etl lock-train clean distclean
+.PHONY: help setup setup-etl setup-train setup-browser test test-etl test-train golden preprocess lock lock-etl lock-train clean distclean
 
 help:
 	@sed -n 's/^#   make /  make /p' $(firstword $(MAKEFILE_LIST))
@@ -117,6 +118,17 @@ test-etl: setup-etl
 test-train: setup-train setup-browser
 	@echo '== train suite: $(TRAIN_PY) -m pytest -m "not etl" $(PYTEST_ARGS)'
 	@$(TRAIN_PY) -m pytest -m "not etl" $(PYTEST_ARGS) || { $(PYTEST_OK); }
+
+# Golden outputs (tests/test_expect.py): written in each environment (the ETL one owns the Zarr
+# store and the picture, the train one the metrics), then checked in both, so that a file both
+# write must agree between them. Commit the diff of tests/expect/ with the change that made it.
+GOLDEN_TEST := tests/test_expect.py
+golden: setup-etl setup-train
+	EXPECTTEST_ACCEPT=1 $(ETL_PY) -m pytest -q -m "not train" $(GOLDEN_TEST)
+	EXPECTTEST_ACCEPT=1 $(TRAIN_PY) -m pytest -q -m "not etl" $(GOLDEN_TEST)
+	$(ETL_PY) -m pytest -q -m "not train" $(GOLDEN_TEST)
+	$(TRAIN_PY) -m pytest -q -m "not etl" $(GOLDEN_TEST)
+	git status --short tests/expect
 
 # The synthetic sample is regenerated each time (seconds; the same bytes for the same seed),
 # unless INPUT is given.
