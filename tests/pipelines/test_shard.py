@@ -6,7 +6,6 @@ import types
 
 import pytest
 
-from kraken.format.manifest import shard_name
 from pipelines.shard import plan_layout
 
 pytestmark = pytest.mark.etl
@@ -42,7 +41,3 @@ def test_every_record_is_in_exactly_one_shard():
 
 def test_no_input_gives_no_shards():
     assert plan_layout(_framings(0, 0), 3).num_shards == 0
-
-
-def test_shard_names():
-    assert shard_name("training", 12) == "training-000012"

@@ -140,3 +140,37 @@ def test_tf_example_ground_truth_equals_the_scenarios(scenes, files, tmp_path):
     b = metrics_summary(evaluate(pred, got))["average"]
     for name in ("min_ade", "min_fde", "miss_rate", "mean_average_precision"):
         assert b[name] == pytest.approx(a[name], abs=1e-3), name
+
+
+def test_shard_ground_truth_is_the_same_from_tar_zarr_and_the_manifest(scenes, tmp_path):
+    # The readers of kraken.format: a tar shard, a Zarr store, and a pipeline output (its folder
+    # or its manifest.json, listing the stores) give the same ground truth, the samples'.
+    from kraken.features import FeaturizeConfig, sample_from_scene
+    from kraken.format import encode_members
+    from kraken.format.manifest import encode_json
+    from kraken.format.tar import TarShardWriter
+    from kraken.format.zarr_store import write_zarr_shard
+    from kraken.metrics.eval import ground_truth_from_sample
+    from kraken.raster import RasterConfig
+
+    config = FeaturizeConfig(raster=RasterConfig(size=64))
+    samples = [sample_from_scene(s, config, split="validation") for s in scenes[:3]]
+    (tmp_path / "shards").mkdir()
+    with TarShardWriter(str(tmp_path / "shards" / "validation-000000.tar")) as tar:
+        for s in samples:
+            tar.write(s.scenario_id, encode_members(s))
+    write_zarr_shard(str(tmp_path / "shards" / "validation-000000.zarr"), samples)
+    files = [{"path": "validation-000000.tar"}, {"path": "validation-000000.zarr"}]
+    manifest = {"kraken_manifest_version": 1, "shards": [{"name": "validation-000000", "scenes": 3, "files": files}]}
+    (tmp_path / "manifest.json").write_text(encode_json(manifest))
+    want = {s.scenario_id: ground_truth_from_sample(s) for s in samples}
+    for data in ("shards/validation-000000.tar", "shards/validation-000000.zarr", ".", "manifest.json"):
+        got = load_ground_truth(str(tmp_path / data))
+        assert list(got) == list(want), data
+        for sid, gt in got.items():
+            assert not gt.exact and np.array_equal(gt.trajectory, want[sid].trajectory), (data, sid)
+            assert np.array_equal(gt.tracks_to_predict, want[sid].tracks_to_predict), (data, sid)
+    manifest["kraken_manifest_version"] = 2
+    (tmp_path / "manifest.json").write_text(encode_json(manifest))
+    with pytest.raises(ValueError, match="manifest.json: kraken_manifest_version should be 1, got 2"):
+        load_ground_truth(str(tmp_path))
