@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import tarfile
 
 import cv2
 import numpy as np
 
 from kraken.format import decode_members
+from kraken.format.tar import read_tar_file, tar_samples
 from kraken.format.zarr_store import ZarrShard
 from kraken.raster import CHANNEL_NAMES, Raster, RasterConfig, raster_from_scene, render
 from kraken.womd.decode import scene_from_scenario_bytes
@@ -58,11 +58,7 @@ def _sample_from_shard(path: str, index: int, key: str | None):
     if path.rstrip("/").endswith(".zarr"):
         shard = ZarrShard(path.rstrip("/"))
         return shard[shard.index_of(key) if key else index]
-    members: dict[str, dict[str, bytes]] = {}
-    with tarfile.open(path) as tar:
-        for info in tar:
-            sample_key, _, suffix = info.name.rpartition("/")[2].partition(".")
-            members.setdefault(sample_key, {})[suffix] = tar.extractfile(info).read()
+    members = dict(tar_samples(read_tar_file(path)))
     keys = list(members)
     chosen = key if key else keys[index]
     return decode_members(members[chosen], where=f"{path}:{chosen}")

@@ -101,7 +101,7 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
                     if key in seen:
                         problems.append(f"{where}: scenario id also in {seen[key]}")
                     seen[key] = name
-            except Exception as err:  # tarfile raises several types for a damaged file
+            except (FormatError, OSError) as err:  # kraken.format.tar names the file and why
                 problems.append(f"{name}.tar: not a readable tar ({type(err).__name__}: {err})")
             if len(keys) != shard["scenes"]:
                 problems.append(f"{name}.tar: {len(keys)} samples; the manifest says {shard['scenes']}")
