@@ -136,11 +136,6 @@ def open_url(url: str):
         raise ShardError(url, "missing", f"cannot open the shard ({err})") from None
 
 
-def _reason(err: Exception, url: str) -> str:
-    text = str(err)  # ShardError names the url itself
-    return text[len(url) + 2:] if text.startswith(f"{url}: ") else f"cannot read the tar ({text})"
-
-
 def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
     """Reads a whole tar shard and checks it before any of its samples is used.
 
@@ -176,10 +171,11 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
                 sample[suffix] = body
     except ShardError:
         raise
-    except TruncatedTar as err:
-        raise ShardError(url, "truncated", _reason(err, url)) from None
-    except (FormatError, OSError) as err:
-        raise ShardError(url, "unreadable", _reason(err, url)) from None
+    except FormatError as err:  # the reader names the url; ShardError names it too
+        kind = "truncated" if isinstance(err, TruncatedTar) else "unreadable"
+        raise ShardError(url, kind, str(err).removeprefix(f"{url}: ")) from None
+    except OSError as err:
+        raise ShardError(url, "unreadable", f"cannot read the tar ({err}); re-copy or regenerate this shard") from None
     finally:
         if isinstance(stream, io.IOBase) or hasattr(stream, "close"):
             stream.close()
