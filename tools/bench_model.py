@@ -4,7 +4,8 @@
     .venv-train/bin/python tools/bench_model.py --configs tiny,small --batch 4 --agents 64 --iters 5
     .venv-train/bin/python tools/bench_model.py --device cuda --batch 16
 
-A sample is one scene: a full raster (its preset's size) and `--agents` real agents, of which
+A sample is one scene: a --raster-size px raster at 0.75 m/px (default 400, the featurizer's
+default; the model takes its raster geometry from the data) and `--agents` real agents, of which
 `--predict` are decoded and scored, on synthetic inputs (the cost does not depend on values).
 """
 
@@ -16,6 +17,7 @@ import types
 
 import torch
 
+from kraken.format import RasterGeometry
 from kraken.model import PRESETS, ConstantVelocity, Kraken, kraken_nll
 
 
@@ -44,7 +46,8 @@ def synthetic_batch(size: int, batch: int, agents: int, predict: int, device: st
         origin=torch.zeros(batch, 2, dtype=torch.float64),
         target=torch.full((batch,), -1, dtype=torch.int64),
     )
-    return types.SimpleNamespace(**{k: v.to(device) for k, v in fields.items()})
+    return types.SimpleNamespace(geometry=RasterGeometry(size, 0.75, False),
+                                 **{k: v.to(device) for k, v in fields.items()})
 
 
 def _sync(device: str) -> None:
@@ -77,6 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--predict", type=int, default=8, help="agents per scene decoded and scored")
     parser.add_argument("--iters", type=int, default=2, help="timed steps after one warm-up")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--raster-size", type=int, default=400, help="raster side in pixels (default 400)")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     args = parser.parse_args(argv)
     if args.threads:
@@ -93,11 +97,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, config in rows:
         torch.manual_seed(0)
         model = Kraken(config).to(args.device).train()
-        batch = synthetic_batch(config.raster_size, args.batch, args.agents, args.predict, args.device)
+        batch = synthetic_batch(args.raster_size, args.batch, args.agents, args.predict, args.device)
         rate = bench(model, config.loss, batch, args.iters, args.device)
         count = sum(p.numel() for p in model.parameters())
-        print(f"| {name} | {config.raster_size} px | {count:,} | {rate:.2f} | {1 / rate:.2f} |", flush=True)
-    batch = synthetic_batch(rows[0][1].raster_size, args.batch, args.agents, args.predict, args.device)
+        print(f"| {name} | {args.raster_size} px | {count:,} | {rate:.2f} | {1 / rate:.2f} |", flush=True)
+    batch = synthetic_batch(args.raster_size, args.batch, args.agents, args.predict, args.device)
     rate = bench(ConstantVelocity().to(args.device), rows[0][1].loss, batch, args.iters, args.device)
     print(f"| constant velocity | - | 0 | {rate:.1f} | {1 / rate:.4f} |")
     return 0

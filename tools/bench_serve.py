@@ -47,7 +47,7 @@ def scene_page(output: str, n: int) -> None:
 
     def naive(sid):
         sample = out.sample(sid)[0]
-        cv2.imencode(".png", render_sample(sample, resolution=0.75, scale=2))
+        cv2.imencode(".png", render_sample(sample, scale=2))
 
     rows = []
     for sid in ids:

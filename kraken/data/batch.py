@@ -27,6 +27,7 @@ import torch
 
 from kraken.data.raster import RasterBatch, collate_rasters, shared_empty
 from kraken.data.views import Item
+from kraken.format import RasterGeometry
 
 __all__ = ["Batch", "collate"]
 
@@ -71,6 +72,9 @@ class Batch:
       stream: int64 (B, 3) (rank, worker, index) of each item in its stream (see Item.stream);
         kraken.data.position.PositionTracker reads it to know what was consumed.
       scenario_id: list[str] of B scenario ids.
+      geometry: the raster geometry every sample of the batch shares (size, metres per pixel,
+        rotation; from the samples' meta): a model reads its resolution from here and refuses
+        a geometry it was not trained on.
       errors: {(rank, worker): (shards skipped, samples skipped, messages)} as the workers of
         this batch's items last reported them (cumulative; empty without errors).
       raster: the rasters as their non-zero entries (RasterBatch) when the samples were
@@ -98,6 +102,7 @@ class Batch:
     target: torch.Tensor
     stream: torch.Tensor
     scenario_id: list[str]
+    geometry: RasterGeometry
     errors: dict = dataclasses.field(default_factory=dict)
     raster: RasterBatch | None = None
 
@@ -177,7 +182,7 @@ def collate(items: Sequence[Item]) -> Batch:
     with raster_map and raster_velocity.
 
     Raises:
-      ValueError: no items, or items that disagree on raster size or form (sparse or dense),
+      ValueError: no items, or items that disagree on raster geometry, size or form (sparse or dense),
         history or future length, or on having a future (testing-split samples mixed with
         others).
     """
@@ -190,6 +195,9 @@ def collate(items: Sequence[Item]) -> Batch:
         if (s.sparse_raster is not None) != sparse:
             raise ValueError(f"items should all have sparse or all dense rasters: {s.scenario_id} has a "
                              f"{'sparse' if not sparse else 'dense'} one, {first.scenario_id} not")
+        if s.geometry != first.geometry:
+            raise ValueError(f"items should share one raster geometry: {s.scenario_id} has {s.geometry}, "
+                             f"{first.scenario_id} {first.geometry}")
         if (s.raster_size != first.raster_size or s.history.shape[1:] != first.history.shape[1:]
                 or s.has_future != first.has_future
                 or (s.has_future and s.future.shape[1:] != first.future.shape[1:])):
@@ -233,4 +241,4 @@ def collate(items: Sequence[Item]) -> Batch:
         report = getattr(it, "errors", None)
         if report is not None:
             errors[(it.stream[0], it.stream[1])] = report
-    return Batch(scenario_id=[s.scenario_id for s in samples], errors=errors, **out)
+    return Batch(scenario_id=[s.scenario_id for s in samples], geometry=first.geometry, errors=errors, **out)

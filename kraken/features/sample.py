@@ -16,7 +16,6 @@ from kraken.scene import Scene
 __all__ = ["FeaturizeConfig", "sample_from_scene"]
 
 
-
 @dataclasses.dataclass(frozen=True)
 class FeaturizeConfig:
     """Everything that decides a sample's bytes besides the input.
@@ -71,6 +70,7 @@ def sample_from_scene(
         "config_hash": config.config_hash(),
         "origin": [float(v) for v in raster.center],
         "raster_angle": float(raster.angle),
+        **config.raster.geometry.to_meta(),
         "input_format": input_format,
         "absent_channels": sorted(absent_channels),
     }

@@ -1,8 +1,9 @@
-"""The per-scene training sample of shard contract v3 (docs/FORMAT.md), as a typed dataclass."""
+"""The per-scene training sample of shard contract v4 (docs/FORMAT.md), as a typed dataclass."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -16,18 +17,23 @@ __all__ = [
     "HISTORY_FIELDS",
     "FUTURE_FIELDS",
     "META_KEYS",
+    "RasterGeometry",
     "Sample",
     "SparseRaster",
     "future_in_agent_frame",
 ]
 
-CONTRACT_VERSION = 3
+# v4: the raster geometry (raster_size, raster_resolution, raster_rotate_to_sdc) in every
+# sample's meta, so that a reader (the model, the inspector) need not guess it (docs/FORMAT.md).
+CONTRACT_VERSION = 4
 NUM_MAP_CHANNELS = 11
 NUM_VELOCITY_CHANNELS = 6
 CURRENT_FIELDS = ("x", "y", "heading", "vx", "vy", "length", "width", "height")
 HISTORY_FIELDS = ("x", "y", "heading", "vx", "vy")
 FUTURE_FIELDS = ("x", "y", "heading")
-META_KEYS = ("contract_version", "scenario_id", "split", "source", "record", "config_hash", "origin", "raster_angle")
+GEOMETRY_KEYS = ("raster_size", "raster_resolution", "raster_rotate_to_sdc")
+META_KEYS = ("contract_version", "scenario_id", "split", "source", "record", "config_hash", "origin",
+             "raster_angle", *GEOMETRY_KEYS)
 
 # name -> (dtype, shape with "A" for agents, "S" raster size, "H" history, "F" future steps)
 AGENT_ARRAYS = {
@@ -53,6 +59,59 @@ RASTER_ARRAYS = {
 # (name, dtype, shape) of every array, as validate checks them
 _ARRAY_SPECS = tuple((name, np.dtype(dtype), shape)
                      for name, (dtype, shape) in {**RASTER_ARRAYS, **AGENT_ARRAYS}.items())
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterGeometry:
+    """Which metres of the world a raster's pixels show: what a model trained on it depends on.
+
+    Stored in every sample's meta (GEOMETRY_KEYS); kraken.raster.RasterConfig.geometry gives a
+    featurizer config's. The per-scene centre and angle are meta.origin and meta.raster_angle.
+
+    Attributes:
+      size: S, the raster's height and width in pixels.
+      resolution: metres per pixel.
+      rotate_to_sdc: the raster frame is rotated so the SDC's heading points along +x
+        (meta.raster_angle is then that heading); False: global axes (raster_angle 0).
+    """
+
+    size: int
+    resolution: float
+    rotate_to_sdc: bool
+
+    @classmethod
+    def from_meta(cls, meta: dict, where: str = "meta") -> "RasterGeometry":
+        """The geometry of a sample's meta.
+
+        Raises:
+          FormatError: a key missing or of the wrong type, naming `where` and the key.
+        """
+        missing = [k for k in GEOMETRY_KEYS if k not in meta]
+        if missing:
+            raise FormatError(f"{where}: meta lacks {', '.join(missing)}")
+        size, resolution, rotate = (meta[k] for k in GEOMETRY_KEYS)
+        if isinstance(size, bool) or not isinstance(size, int) or size <= 0:
+            raise FormatError(f"{where}: raster_size should be an int > 0, got {size!r}")
+        if (isinstance(resolution, bool) or not isinstance(resolution, (int, float)) or not math.isfinite(resolution)
+                or resolution <= 0):
+            raise FormatError(f"{where}: raster_resolution should be a finite number > 0 (m/px), got {resolution!r}")
+        if not isinstance(rotate, bool):
+            raise FormatError(f"{where}: raster_rotate_to_sdc should be true or false, got {rotate!r}")
+        return cls(size, float(resolution), rotate)
+
+    def to_meta(self) -> dict:
+        """{raster_size, raster_resolution, raster_rotate_to_sdc}: plain JSON types."""
+        return {"raster_size": int(self.size), "raster_resolution": float(self.resolution),
+                "raster_rotate_to_sdc": bool(self.rotate_to_sdc)}
+
+    @property
+    def extent_m(self) -> float:
+        """Side of the raster in metres."""
+        return self.size * self.resolution
+
+    def __str__(self) -> str:
+        frame = "rotated to the SDC heading" if self.rotate_to_sdc else "global axes"
+        return f"{self.size} px x {self.resolution:g} m/px ({self.extent_m:g} m, {frame})"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +179,7 @@ class SparseRaster:
 
 @dataclasses.dataclass(frozen=True)
 class Sample:
-    """One scene, ready for training: rasters, agents and masks (contract v3).
+    """One scene, ready for training: rasters, agents and masks (contract v4).
 
     Frames (see docs/FORMAT.md): the scene frame has global axes and its origin at
     meta["origin"] (the SDC at the current step); the agent frame has its origin at the agent's
@@ -129,7 +188,9 @@ class Sample:
     Attributes:
       scenario_id: the WOMD scenario id, also the WebDataset key.
       meta: contract_version, scenario_id, split, source (file), record (index), config_hash,
-        origin ([x, y] float, metres, global frame), raster_angle (radians).
+        origin ([x, y] float, metres, global frame), raster_angle (radians), and the raster
+        geometry raster_size (int, S), raster_resolution (float, m/px), raster_rotate_to_sdc
+        (bool) (see RasterGeometry and `geometry`).
       raster_map: uint8 (11, S, S) raster channels 0-10 (kraken.raster.channels).
       raster_velocity: int16 (6, S, S) channels 11-16, 0.01 m/s.
       track_index, id: int32 (A,) row in the scenario's tracks; track id.
@@ -169,6 +230,11 @@ class Sample:
     def raster_size(self) -> int:
         return self.sparse_raster.size if self.sparse_raster is not None else int(self.raster_map.shape[-1])
 
+    @property
+    def geometry(self) -> RasterGeometry:
+        """The raster geometry of meta (validate checks it against the rasters' size)."""
+        return RasterGeometry.from_meta(self.meta, f"sample {self.scenario_id}")
+
     def dense(self) -> "Sample":
         """This sample with dense raster_map and raster_velocity (itself when they are already)."""
         if self.sparse_raster is None:
@@ -202,15 +268,16 @@ class Sample:
           FormatError: naming the sample and the field.
         """
         where = where or f"sample {self.scenario_id}"
-        missing = [k for k in META_KEYS if k not in self.meta]
-        if missing:
-            raise FormatError(f"{where}: meta lacks {', '.join(missing)}")
-        version = self.meta["contract_version"]
+        # The version first: an older sample lacks newer keys, and the fix is to re-run.
+        version = self.meta.get("contract_version")
         if version != CONTRACT_VERSION:
             raise FormatError(
                 f"{where}: contract version {version!r} is not supported (this reader knows "
                 f"version {CONTRACT_VERSION}); upgrade kraken or re-run the pipeline"
             )
+        missing = [k for k in META_KEYS if k not in self.meta]
+        if missing:
+            raise FormatError(f"{where}: meta lacks {', '.join(missing)}")
         sparse = self.sparse_raster
         if sparse is not None:
             if self.raster_map is not None or self.raster_velocity is not None:
@@ -221,6 +288,9 @@ class Sample:
             size = sparse.size
         else:
             size = self.raster_map.shape[-1] if isinstance(self.raster_map, np.ndarray) and self.raster_map.ndim == 3 else -1
+        geometry = RasterGeometry.from_meta(self.meta, where)
+        if size >= 0 and geometry.size != size:
+            raise FormatError(f"{where}: meta.raster_size {geometry.size} should equal the rasters' size, got {size}")
         dims = {"S": size, "A": len(self.id), "H": self.history.shape[1] if self.history.ndim == 3 else -1,
                 "F": self.future.shape[1] if self.future is not None and self.future.ndim == 3 else -1}
         for name, dtype, shape in _ARRAY_SPECS:

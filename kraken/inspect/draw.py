@@ -1,8 +1,8 @@
 """A scene as a picture for people: map channels, agent boxes, trajectories, predictions, legend.
 
-Geometry is the raster's (kraken/raster/config.py): a scene-frame point (x, y) is rotated by
--meta.raster_angle into the raster frame, then u = x / res + S/2 (columns), v = S/2 - y / res
-(rows); the image is the raster enlarged `scale` times, with a legend panel on its right.
+Geometry is the raster's, read from the sample's meta (size, resolution, raster_angle): a
+scene-frame point goes to pixels by kraken.raster.config.xy_to_uv, the one definition of it;
+the image is the raster enlarged `scale` times, with a legend panel on its right.
 
 Drawn, bottom to top: map channels (kraken.raster.render colours); ground-truth futures (white)
 and histories (the type's colour, lighter) of the SDC, tracks_to_predict and objects of
@@ -17,7 +17,8 @@ import math
 import cv2
 import numpy as np
 
-from kraken.raster import Raster
+from kraken.format import RasterGeometry
+from kraken.raster import Raster, xy_to_uv
 from kraken.raster import render as render_raster
 from kraken.raster.render import COLORS
 
@@ -37,11 +38,8 @@ _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 def scene_to_pixel(xy: np.ndarray, raster_angle: float, resolution: float, size: int, scale: float = 1.0) -> np.ndarray:
     """Scene-frame points (..., 2) -> continuous image coordinates (..., 2) as (u, v) * scale."""
-    xy = np.asarray(xy, np.float64)
-    c, s = math.cos(raster_angle), math.sin(raster_angle)
-    xr = c * xy[..., 0] + s * xy[..., 1]
-    yr = -s * xy[..., 0] + c * xy[..., 1]
-    return np.stack([xr / resolution + size / 2, size / 2 - yr / resolution], -1) * scale
+    geometry = RasterGeometry(int(size), float(resolution), bool(raster_angle))
+    return xy_to_uv(xy, np.zeros(2), raster_angle, geometry) * scale
 
 
 def _cv(points: np.ndarray) -> np.ndarray:
@@ -130,13 +128,12 @@ def _legend(panel, title_lines, map_layers, predictions_note, has_modes) -> None
             y += 16
 
 
-def render_sample(sample, *, resolution: float, channels=None, predictions=None, scale: int = 2,
+def render_sample(sample, *, channels=None, predictions=None, scale: int = 2,
                   title: str | None = None, note: str | None = None) -> np.ndarray:
     """Draws one sample.
 
     Args:
-      sample: a kraken.format.Sample.
-      resolution: metres per raster pixel (the output's RasterConfig.resolution).
+      sample: a kraken.format.Sample (its meta gives the raster geometry).
       channels: raster channel names to paint under the agents; None paints MAP_LAYERS.
       predictions: None, or (trajectory float (P, K, T, 2) in this sample's scene frame,
         probability float (P, K)) for the agents to draw modes of.
@@ -155,7 +152,7 @@ def render_sample(sample, *, resolution: float, channels=None, predictions=None,
     raster = Raster(map=sample.raster_map, velocity=sample.raster_velocity,
                     center=np.asarray(sample.meta["origin"], np.float64), angle=float(sample.meta["raster_angle"]))
     base = render_raster(raster, layers)
-    size = base.shape[0]
+    size, resolution = base.shape[0], sample.geometry.resolution
     image = np.ascontiguousarray(cv2.resize(base, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST))
     angle = float(sample.meta["raster_angle"])
 

@@ -161,9 +161,12 @@ class LossConfig:
 class ModelConfig:
     """One Kraken architecture; every ablation of the paper is a switch here.
 
+    The raster's geometry (size, metres per pixel) is not a field: it is the data's, read from
+    each Batch (Batch.geometry, from the samples' meta), so a model cannot be configured for a
+    raster other than the one it is fed. A trained model records the geometry it saw in its
+    checkpoint and refuses data of another (kraken.train).
+
     Attributes:
-      raster_size: raster side in pixels (S).
-      resolution: raster metres per pixel.
       unet_channels: channels of the UNet levels, finest first (one 2x down-sampling per
         extra level).
       unet_out_channels: channels of the UNet's output feature map (what patches are cut from).
@@ -210,8 +213,6 @@ class ModelConfig:
       loss: the loss (with the covariance mode, which decides whether (a, b, c) are predicted).
     """
 
-    raster_size: int = 400
-    resolution: float = 0.75
     unet_channels: tuple[int, ...] = (32, 64, 128, 256)
     unet_out_channels: int = 64
     patch_size: int = 64
@@ -246,11 +247,11 @@ class ModelConfig:
     loss: LossConfig = LossConfig()
 
     def __post_init__(self):
-        for name in ("raster_size", "unet_out_channels", "patch_size", "raster_embed_dim", "lstm_hidden",
+        for name in ("unet_out_channels", "patch_size", "raster_embed_dim", "lstm_hidden",
                      "lstm_layers", "d_model", "actor_layers", "actor_heads", "num_modes", "mode_embed_dim",
                      "mode_layers", "mode_heads", "ff_mult", "future_steps"):
             _positive_int(name, getattr(self, name))
-        for name in ("resolution", "patch_resolution", "position_scale_m", "output_scale_m"):
+        for name in ("patch_resolution", "position_scale_m", "output_scale_m"):
             _positive(name, getattr(self, name))
         if not math.isfinite(self.patch_forward_m):
             raise ValueError(f"patch_forward_m should be finite, got {self.patch_forward_m!r}")
@@ -263,11 +264,6 @@ class ModelConfig:
             raise ValueError(
                 f"encoder_blocks should have one entry per encoder stage ({len(self.encoder_channels)}), "
                 f"got {self.encoder_blocks!r}"
-            )
-        if self.raster_size < 2 ** (len(self.unet_channels) - 1):
-            raise ValueError(
-                f"raster_size should be at least 2**(levels - 1) = {2 ** (len(self.unet_channels) - 1)} "
-                f"for unet_channels {self.unet_channels!r}, got {self.raster_size!r}"
             )
         for d, h, what in ((self.d_model, self.actor_heads, "actor_heads"), (self.d_model, self.mode_heads, "mode_heads")):
             if d % h:
@@ -295,6 +291,17 @@ class ModelConfig:
         """Decoder outputs per mode and step: (x, y) and, when predicted, (a, b, c)."""
         return 5 if self.loss.covariance.predicted else 2
 
+    def check_raster_size(self, size: int) -> None:
+        """Checks that the UNet can take a raster of `size` px (after any pooling).
+
+        Raises:
+          ValueError: naming the size, the UNet levels and the smallest size they take.
+        """
+        smallest = 2 ** (len(self.unet_channels) - 1)
+        if size < smallest:
+            raise ValueError(f"the raster the UNet sees should be at least 2**(levels - 1) = {smallest} px for "
+                             f"unet_channels {self.unet_channels!r}, got {size} px")
+
     @property
     def patch_channels(self) -> int:
         """Channels of the patch fed to the Inception-ResNet encoder."""
@@ -305,10 +312,8 @@ class ModelConfig:
         return dataclasses.replace(self, **changes)
 
 
-# Tests: a 64 px raster and a few channels; seconds on two CPU cores.
+# Tests: a few channels; seconds on two CPU cores on the tests' 64 px rasters.
 TINY = ModelConfig(
-    raster_size=64,
-    resolution=0.75,
     unet_channels=(8, 16),
     unet_out_channels=8,
     patch_size=16,
@@ -328,9 +333,8 @@ TINY = ModelConfig(
     decoder_hidden=(64,),
 )
 
-# Development runs: the full 400 px raster with narrow layers.
+# Development runs: narrow layers (for the pipeline's full 400 px raster).
 SMALL = ModelConfig(
-    raster_size=400,
     unet_channels=(16, 32, 64, 128),
     unet_out_channels=32,
     patch_size=32,
@@ -349,8 +353,8 @@ SMALL = ModelConfig(
     decoder_hidden=(256,),
 )
 
-# The paper's model: its sizes where it gives them (400 px at 0.75 m, attention dimension 256,
-# six modes, 80 steps), its inputs only (raster, local-frame history, global position channels;
+# The paper's model: its sizes where it gives them (attention dimension 256, six modes, 80 steps;
+# its 400 px at 0.75 m raster is the featurizer's default, configs/featurize/default.toml), its inputs only (raster, local-frame history, global position channels;
 # no agent attributes), its interesting objects encoded, per-type decoders, r = 1.5, the loss on
 # the interesting objects, Waymo-window covariance. Widths it does not give are our choices.
 # Every extra (agent_attributes, encode_agents = "all", cv_anchor) is a switch, off here.

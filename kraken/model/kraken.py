@@ -188,8 +188,8 @@ class Kraken(nn.Module):
 
         Args:
           batch: the Batch (raster_map, raster_velocity, agent_mask, is_predict, is_interest,
-            is_sdc, type, current, history, history_valid; optional raster_angle float (B,),
-            0 when absent).
+            is_sdc, type, current, history, history_valid, geometry (the raster's metres per
+            pixel); optional raster_angle float (B,), 0 when absent).
 
         Returns:
           float (B, A, d_model), zeros at slots not encoded.
@@ -198,13 +198,16 @@ class Kraken(nn.Module):
         mask = encoded_agents(batch, cfg.encode_agents)
         feats = batch_raster_features(batch, dtype=self.actor_in.weight.dtype)
         scene = self.unet(feats)
+        # The feature map covers the raster's field of view (the data's geometry) whatever
+        # pooling the UNet did, so its metres per pixel follow from the sizes.
+        resolution = batch.geometry.resolution * feats.shape[-1] / scene.shape[-1]
         # Slots not encoded get a finite dummy pose: their patches are cut (one grid_sample for
         # the whole batch, cheap next to the encoder) and then dropped, so nothing they hold
         # reaches the model.
         current = torch.where(mask[..., None], batch.current, 0.0).to(scene.dtype)
         pose = current[..., :3]
         raster_angle = getattr(batch, "raster_angle", None)
-        patches = crop_patches(scene, pose, resolution=cfg.resolution, patch_size=cfg.patch_size,
+        patches = crop_patches(scene, pose, resolution=resolution, patch_size=cfg.patch_size,
                                patch_resolution=cfg.patch_resolution, forward_m=cfg.patch_forward_m,
                                raster_angle=0.0 if raster_angle is None else raster_angle)[mask]
         if cfg.position_channels:
@@ -298,12 +301,12 @@ def _scatter(mask: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
 
 
 def kraken_tiny(**overrides) -> Kraken:
-    """The TINY preset (64 px raster; tests). Keyword arguments override config fields."""
+    """The TINY preset (tests). Keyword arguments override config fields."""
     return Kraken(TINY.replace(**overrides))
 
 
 def kraken_small(**overrides) -> Kraken:
-    """The SMALL preset (400 px raster, narrow layers)."""
+    """The SMALL preset (narrow layers)."""
     return Kraken(SMALL.replace(**overrides))
 
 

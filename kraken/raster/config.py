@@ -38,6 +38,7 @@ import math
 
 import numpy as np
 
+from kraken.format.sample import RasterGeometry
 from kraken.scene import SignalState
 
 __all__ = ["RasterConfig", "DEFAULT_CONFIG", "xy_to_uv", "pixel_centers_xy", "frame_of"]
@@ -64,6 +65,8 @@ class RasterConfig:
     unavailable_states: tuple[int, ...] = (SignalState.STOP, SignalState.ARROW_STOP)
 
     def __post_init__(self):
+        if not isinstance(self.rotate_to_sdc, bool):
+            raise ValueError(f"rotate_to_sdc should be true or false, got {self.rotate_to_sdc!r}")
         if not isinstance(self.size, int) or isinstance(self.size, bool) or not 1 <= self.size <= 8192:
             raise ValueError(f"size should be an int in 1..8192, got {self.size!r}")
         if not (isinstance(self.resolution, (int, float)) and math.isfinite(self.resolution) and self.resolution > 0):
@@ -86,6 +89,11 @@ class RasterConfig:
     def extent_m(self) -> float:
         """Side of the raster in metres."""
         return self.size * self.resolution
+
+    @property
+    def geometry(self) -> RasterGeometry:
+        """Size, resolution and rotation: what every sample's meta records of this config."""
+        return RasterGeometry(self.size, float(self.resolution), self.rotate_to_sdc)
 
 
 DEFAULT_CONFIG = RasterConfig()
@@ -121,14 +129,14 @@ def frame_of(scene, config: RasterConfig) -> tuple[np.ndarray, float]:
     return center, angle
 
 
-def xy_to_uv(xy: np.ndarray, center: np.ndarray, angle: float, config: RasterConfig) -> np.ndarray:
-    """Continuous pixel coordinates of global points.
+def xy_to_uv(xy: np.ndarray, center: np.ndarray, angle: float, config: RasterConfig | RasterGeometry) -> np.ndarray:
+    """Continuous pixel coordinates of global points (or scene-frame points, with center (0, 0)).
 
     Args:
       xy: float (..., 2) global x, y in metres.
       center: float64 (2,) raster centre, global frame.
       angle: rotation of the raster frame (radians, counter-clockwise).
-      config: the raster configuration.
+      config: the raster configuration, or a sample's geometry (only size and resolution are read).
 
     Returns:
       float64 (..., 2) (u, v): u along columns, v along rows; the point is in pixel

@@ -3,11 +3,15 @@
 A checkpoint is a dict of tensors and plain Python types only, so torch.load(weights_only=True)
 reads it (no pickled classes run on load):
 
-    {"version": 1, "step": int, "epoch": int, "config": TrainConfig as a plain dict,
+    {"version": 2, "step": int, "epoch": int, "config": TrainConfig as a plain dict,
      "model": state_dict, "optimizer": state_dict, "scheduler": state_dict,
      "scaler": state_dict or None, "data": StreamPosition.to_dict() or None,
      "rng": {"python": ..., "numpy": ..., "torch": ByteTensor, "cuda": [ByteTensor] or []},
-     "best_val_loss": float or None, "num_parameters": int, "model_name": str, "config_hash": str}
+     "best_val_loss": float or None, "num_parameters": int, "model_name": str, "config_hash": str,
+     "raster_geometry": RasterGeometry.to_meta() of the training data, or None before any batch}
+
+Version 2 added raster_geometry: the model's raster is the data's, so the checkpoint keeps what
+it was trained on and training (resume) and prediction refuse data of another geometry.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import torch
 
 __all__ = ["CHECKPOINT_VERSION", "save_checkpoint", "load_checkpoint", "rng_state", "set_rng_state"]
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 
 
 def save_checkpoint(path: str | Path, state: dict) -> None:

@@ -57,9 +57,9 @@ class DataConfig:
       val_max_batches: cap on validation batches per rank per validation (0: the whole set).
       raster_pool: average-pool the raster features by this factor before the UNet (1: off).
         The model then sees an (S / raster_pool) px raster at raster_pool times the data's
-        metres per pixel, so model.raster_size and model.resolution must describe the pooled
-        raster (e.g. 400 px at 0.75 m pooled by 4 -> raster_size 100, resolution 3.0). It
-        makes a 400 px pipeline shard cheap enough to train on CPU.
+        metres per pixel (e.g. 400 px at 0.75 m pooled by 4 -> 100 px at 3.0 m), derived from
+        the data's geometry (Batch.geometry). It makes a 400 px pipeline shard cheap enough to
+        train on CPU.
     """
 
     train: str = ""

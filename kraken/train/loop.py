@@ -45,11 +45,12 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from kraken.data import PositionTracker, ShardStream, StreamPosition, collate, gather_position
+from kraken.format import RasterGeometry
 from kraken.model import kraken_nll
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from kraken.train.config import OptimConfig, TrainConfig, config_from_dict, config_to_dict, model_config_hash
 from kraken.train.log import MetricsLog, progress_line
-from kraken.train.modeling import build_model, evaluate, float_output, num_parameters
+from kraken.train.modeling import build_model, check_geometry, evaluate, float_output, num_parameters
 
 __all__ = ["train", "plateau_scheduler", "MODEL_NAME", "CHECKPOINT_NAME", "BEST_NAME", "METRICS_NAME", "RESUMABLE_CHANGES"]
 
@@ -198,194 +199,281 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False, stop_a
             dist.destroy_process_group()
 
 
-def _train(config, out_dir, resume, stop_at, stream, ddp: _Dist) -> dict:
-    start_time = time.perf_counter()
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    device = _device(config, ddp.local_rank)
-    say = (lambda *a: print(*a, file=stream, flush=True)) if ddp.main else (lambda *a: None)
-
-    _seed_everything(config.seed)
-    model = build_model(config.model, config.data.raster_pool).to(device)
-    n_params = num_parameters(model)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.optim.lr, betas=config.optim.betas,
-                                 weight_decay=config.optim.weight_decay)
-    scheduler = plateau_scheduler(optimizer, config.optim)
-    autocast = _autocast_factory(config, device)
-    scaler = torch.amp.GradScaler("cuda") if autocast is not None and config.amp_dtype == "float16" else None
-
-    train_ds = ShardStream(config.data.train, view=config.data.view, seed=config.seed,
-                           shuffle_buffer=config.data.shuffle_buffer, rank=ddp.rank, world_size=ddp.world)
-    loader = DataLoader(train_ds, batch_size=config.data.batch_size, num_workers=config.data.num_workers,
-                        collate_fn=collate, pin_memory=device.type == "cuda",
-                        generator=torch.Generator().manual_seed(config.seed))
-    val_loader = None
-    if config.data.validation:
-        val_ds = ShardStream(config.data.validation, view="scene", seed=config.seed, shuffle_shards=False,
-                             shuffle_buffer=0, rank=ddp.rank, world_size=ddp.world)
-        val_loader = DataLoader(val_ds, batch_size=config.data.val_batch_size, num_workers=config.data.num_workers,
-                                collate_fn=collate, pin_memory=device.type == "cuda",
-                                generator=torch.Generator().manual_seed(config.seed))
-
-    step, epoch, best, data_position = 0, 0, None, None
-    ckpt_path, best_path = out_dir / CHECKPOINT_NAME, out_dir / BEST_NAME
+def _train(config: TrainConfig, out_dir: Path, resume: bool, stop_at: int | None, stream, ddp: _Dist) -> dict:
+    run = _Run(config, out_dir, stop_at, stream, ddp)
     if resume:
-        state = load_checkpoint(ckpt_path)
-        _check_resumable(state["config"], config)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        if scaler is not None and state.get("scaler"):
-            scaler.load_state_dict(state["scaler"])
-        step, epoch, best = int(state["step"]), int(state["epoch"]), state["best_val_loss"]
-        data_position = state["data"]
+        run.resume()
+    run.start_log(resume)
+    run.net.train()
+    while run.epoch < config.epochs and not run.done():
+        if not run.train_epoch():
+            break  # stopped by max_steps / stop_at / the time budget inside the epoch: the checkpoint is written
+        run.end_epoch()
+        if run.done():
+            break
+    return run.finish()
+
+
+def _loader(shards: str, config: TrainConfig, ddp: _Dist, device: torch.device, *, view: str, batch_size: int,
+            shuffle: bool) -> tuple[ShardStream, DataLoader]:
+    """This rank's ShardStream over `shards` and its DataLoader (training: shuffled; validation:
+    in shard order, unshuffled). The loader gets its own generator, so creating it does not
+    advance the global torch RNG."""
+    ds = ShardStream(shards, view=view, seed=config.seed, shuffle_shards=shuffle,
+                     shuffle_buffer=config.data.shuffle_buffer if shuffle else 0, rank=ddp.rank, world_size=ddp.world)
+    loader = DataLoader(ds, batch_size=batch_size, num_workers=config.data.num_workers, collate_fn=collate,
+                        pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed))
+    return ds, loader
+
+
+class _Run:
+    """One training run: the model, optimizer and loaders, and the state its steps, validations
+    and checkpoints share (step, epoch, best validation loss, the data's raster geometry)."""
+
+    def __init__(self, config: TrainConfig, out_dir: Path, stop_at: int | None, stream, ddp: _Dist):
+        self.start_time = time.perf_counter()
+        self.config, self.out_dir, self.stop_at, self.stream, self.ddp = config, out_dir, stop_at, stream, ddp
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.device = device = _device(config, ddp.local_rank)
+
+        _seed_everything(config.seed)
+        self.model = build_model(config.model, config.data.raster_pool).to(device)
+        self.n_params = num_parameters(self.model)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.optim.lr, betas=config.optim.betas,
+                                          weight_decay=config.optim.weight_decay)
+        self.scheduler = plateau_scheduler(self.optimizer, config.optim)
+        self.autocast = _autocast_factory(config, device)
+        self.scaler = (torch.amp.GradScaler("cuda") if self.autocast is not None and config.amp_dtype == "float16"
+                       else None)
+
+        data = config.data
+        self.train_ds, self.loader = _loader(data.train, config, ddp, device, view=data.view,
+                                             batch_size=data.batch_size, shuffle=True)
+        self.val_loader = None
+        if data.validation:
+            _, self.val_loader = _loader(data.validation, config, ddp, device, view="scene",
+                                         batch_size=data.val_batch_size, shuffle=False)
+
+        self.step, self.epoch, self.best, self.data_position = 0, 0, None, None
+        # The raster geometry of the data, from the first batch (or the checkpoint); every later
+        # batch, training or validation, must have the same.
+        self.geometry: RasterGeometry | None = None
+        self.ckpt_path, self.best_path = out_dir / CHECKPOINT_NAME, out_dir / BEST_NAME
+        self.net = torch.nn.parallel.DistributedDataParallel(self.model) if ddp.active else self.model
+        self.train_losses, self.val_records = [], []
+        self.out_of_time = False  # set once a step, the same on every rank
+        self.validated_at = -1  # the step of the epoch's last validation
+        self.window = _Window()
+        self.log = None
+
+    def say(self, *parts) -> None:
+        if self.ddp.main:
+            print(*parts, file=self.stream, flush=True)
+
+    def resume(self) -> None:
+        """Loads checkpoint.pt: model, optimizer, scheduler, scaler, counters, RNGs, data position."""
+        state = load_checkpoint(self.ckpt_path)
+        _check_resumable(state["config"], self.config)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.scaler is not None and state.get("scaler"):
+            self.scaler.load_state_dict(state["scaler"])
+        self.step, self.epoch, self.best = int(state["step"]), int(state["epoch"]), state["best_val_loss"]
+        if state.get("raster_geometry") is not None:
+            self.geometry = RasterGeometry.from_meta(state["raster_geometry"], f"checkpoint {self.ckpt_path}")
+        self.data_position = state["data"]
         set_rng_state(state["rng"])
-        if data_position is not None:
-            train_ds.resume(StreamPosition.from_dict(data_position))
-    log = MetricsLog(out_dir / METRICS_NAME if ddp.main else None, resume_step=step if resume else None)
-    if ddp.main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
-    say(f"kraken train: {n_params:,} parameters ({n_params / 1e6:.2f} M), device {device}, world size {ddp.world}"
-        f"{f', resuming at step {step} epoch {epoch}' if resume else ''}")
-    log.write("start", step, num_parameters=n_params, world_size=ddp.world, device=str(device), resume=bool(resume),
-              config_hash=model_config_hash(config.model))
+        if self.data_position is not None:
+            self.train_ds.resume(StreamPosition.from_dict(self.data_position))
 
-    net = torch.nn.parallel.DistributedDataParallel(model) if ddp.active else model
-    loss_cfg = config.model.loss
-    train_losses, val_records = [], []
-    checked_raster = False
+    def start_log(self, resume: bool) -> None:
+        config, ddp = self.config, self.ddp
+        self.log = MetricsLog(self.out_dir / METRICS_NAME if ddp.main else None,
+                              resume_step=self.step if resume else None)
+        if ddp.main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
+        n = self.n_params
+        self.say(f"kraken train: {n:,} parameters ({n / 1e6:.2f} M), device {self.device}, world size {ddp.world}"
+                 f"{f', resuming at step {self.step} epoch {self.epoch}' if resume else ''}")
+        self.log.write("start", self.step, num_parameters=n, world_size=ddp.world, device=str(self.device),
+                       resume=bool(resume), config_hash=model_config_hash(config.model))
 
-    def validate() -> dict | None:
-        nonlocal best
-        if val_loader is None:
-            return None
+    def done(self) -> bool:
+        config = self.config
+        return bool((config.max_steps and self.step >= config.max_steps)
+                    or (self.stop_at is not None and self.step >= self.stop_at) or self.out_of_time)
+
+    def check_geometry(self, batch, shards: str) -> None:
+        """The first batch sets the run's raster geometry (checked against the model's UNet and
+        pooling, and against the checkpoint on a resume); every batch must have it."""
+        if self.geometry is None:
+            pool = self.config.data.raster_pool
+            size = batch.geometry.size
+            if size % pool:
+                raise ValueError(f"{shards}: the data's raster size {size} px should be divisible by "
+                                 f"data.raster_pool ({pool})")
+            self.config.model.check_raster_size(size // pool)
+            self.geometry = batch.geometry
+        check_geometry(self.geometry, batch.geometry, shards)
+
+    def _checked(self, batches, shards: str):
+        for batch in batches:
+            self.check_geometry(batch, shards)
+            yield batch
+
+    def train_epoch(self) -> bool:
+        """Trains until the epoch's data runs out (True) or the run is done (False)."""
+        if self.data_position is None or StreamPosition.from_dict(self.data_position).epoch != self.epoch:
+            self.train_ds.set_epoch(self.epoch)
+        self.data_position = None
+        tracker = PositionTracker(self.loader)
+        batches = iter(self.loader)
+        self.validated_at = -1
+        while not self.done():
+            batch = next(batches, None)
+            if not _everyone_has_batch(batch is not None, self.ddp):
+                return True
+            self.check_geometry(batch, self.config.data.train)
+            tracker.update(batch)
+            loss = self.train_step(batch)
+            self.window.add(loss, len(batch))
+            if self.step % self.config.log_every == 0 or self.done():
+                self.log_window()
+            stopping = self.done()
+            # A run cut by its time budget validates its last weights, so best.pt considers them.
+            val_due = (self.config.validate_every and self.step % self.config.validate_every == 0) or (
+                stopping and self.config.max_minutes and self.val_loader is not None)
+            improved = False
+            if val_due:
+                improved = self.validate()
+                self.validated_at = self.step
+                self.window.restart()  # keep validation time out of samples/s
+            if val_due or (self.config.checkpoint_every and self.step % self.config.checkpoint_every == 0) or stopping:
+                self.checkpoint(gather_position(tracker.position()), self.epoch, also_best=improved)
+                self.window.restart()
+        return False
+
+    def train_step(self, batch) -> float:
+        """One optimizer step on `batch`; returns its loss."""
+        config, optimizer, scaler = self.config, self.optimizer, self.scaler
+        batch = batch.to(self.device, non_blocking=True)
+        with (self.autocast() if self.autocast is not None else contextlib.nullcontext()):
+            out = self.net(batch)
+        loss = kraken_nll(float_output(out), batch, config.model.loss).loss
+        optimizer.zero_grad(set_to_none=True)
+        if scaler is not None:
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)
+        else:
+            loss.backward()
+        if config.optim.grad_clip:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), config.optim.grad_clip)
+        if scaler is not None:
+            scaler.step(optimizer)
+            scaler.update()
+        else:
+            optimizer.step()
+        self.step += 1
+        if config.max_minutes:
+            in_time = time.perf_counter() - self.start_time < 60 * config.max_minutes
+            self.out_of_time = not _everyone_has_batch(in_time, self.ddp)
+        return float(loss.detach())
+
+    def log_window(self) -> None:
+        """The "train" record and progress line of the steps since the last one."""
+        w = self.window
+        total_loss, total_n, total_samples = _all_sum([w.loss, w.steps, w.samples], self.ddp)
+        elapsed = time.perf_counter() - w.start
+        mean_loss = total_loss / max(total_n, 1)
+        rate = total_samples / elapsed if elapsed > 0 else math.nan
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.log.write("train", self.step, epoch=self.epoch, loss=mean_loss, lr=lr, samples_per_s=round(rate, 4),
+                       samples=int(total_samples))
+        self.train_losses.append((self.step, mean_loss))
+        if self.ddp.main:
+            progress_line(self.step, self.config.max_steps or None, self.epoch, mean_loss, lr, rate, self.stream)
+        self.window = _Window()
+
+    def validate(self) -> bool:
+        """Validates (when there is validation data), steps the scheduler; True if the loss improved."""
+        if self.val_loader is None:
+            return False
         t0 = time.perf_counter()
-        r = evaluate(model, val_loader, loss_cfg, device, autocast, config.data.val_max_batches)
-        loss_sum, ade_sum, agents = _all_sum([r["loss_sum"], r["ade_sum"], float(r["agents"])], ddp)
+        batches = self._checked(self.val_loader, self.config.data.validation)
+        r = evaluate(self.model, batches, self.config.model.loss, self.device, self.autocast,
+                     self.config.data.val_max_batches)
+        loss_sum, ade_sum, agents = _all_sum([r["loss_sum"], r["ade_sum"], float(r["agents"])], self.ddp)
         val_loss = loss_sum / agents if agents else math.nan
         ade = ade_sum / agents if agents else math.nan
         if math.isfinite(val_loss):
-            scheduler.step(val_loss)
-        record = log.write("val", step, epoch=epoch, loss=val_loss, min_ade=ade, agents=int(agents),
-                           lr=optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t0, 3))
-        val_records.append(record)
-        say(f"validation step {step}: loss {val_loss:.4g} minADE {ade:.3f} m over {int(agents)} agents")
-        improved = math.isfinite(val_loss) and (best is None or val_loss < best)
+            self.scheduler.step(val_loss)
+        record = self.log.write("val", self.step, epoch=self.epoch, loss=val_loss, min_ade=ade, agents=int(agents),
+                                lr=self.optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t0, 3))
+        self.val_records.append(record)
+        self.say(f"validation step {self.step}: loss {val_loss:.4g} minADE {ade:.3f} m over {int(agents)} agents")
+        improved = math.isfinite(val_loss) and (self.best is None or val_loss < self.best)
         if improved:
-            best = val_loss
-        return {"improved": improved}
+            self.best = val_loss
+        return improved
 
-    def checkpoint(position: StreamPosition | None, next_epoch: int, also_best: bool = False) -> None:
-        fp = _check_ranks_agree(model, ddp)
-        if not ddp.main:
+    def checkpoint(self, position: StreamPosition | None, next_epoch: int, also_best: bool = False) -> None:
+        fp = _check_ranks_agree(self.model, self.ddp)
+        if not self.ddp.main:
             return
         state = {
-            "version": CHECKPOINT_VERSION, "step": step, "epoch": next_epoch, "config": config_to_dict(config),
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "scaler": scaler.state_dict() if scaler is not None else None,
+            "version": CHECKPOINT_VERSION, "step": self.step, "epoch": next_epoch,
+            "config": config_to_dict(self.config), "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict() if self.scaler is not None else None,
             "data": None if position is None else position.to_dict(), "rng": rng_state(),
-            "best_val_loss": best, "num_parameters": n_params, "model_name": MODEL_NAME,
-            "config_hash": model_config_hash(config.model), "param_fingerprint": fp,
+            "best_val_loss": self.best, "num_parameters": self.n_params, "model_name": MODEL_NAME,
+            "config_hash": model_config_hash(self.config.model), "param_fingerprint": fp,
+            "raster_geometry": None if self.geometry is None else self.geometry.to_meta(),
         }
-        save_checkpoint(ckpt_path, state)
+        save_checkpoint(self.ckpt_path, state)
         if also_best:
-            save_checkpoint(best_path, state)
+            save_checkpoint(self.best_path, state)
 
-    out_of_time = False  # set once a step, the same on every rank
-
-    def done() -> bool:
-        return bool((config.max_steps and step >= config.max_steps) or (stop_at is not None and step >= stop_at)
-                    or out_of_time)
-
-    window_loss, window_n, window_samples, window_t = 0.0, 0, 0, time.perf_counter()
-    net.train()
-    while epoch < config.epochs and not done():
-        if data_position is None or StreamPosition.from_dict(data_position).epoch != epoch:
-            train_ds.set_epoch(epoch)
-        data_position = None
-        tracker = PositionTracker(loader)
-        batches = iter(loader)
-        validated_at = -1
-        while not done():
-            batch = next(batches, None)
-            if not _everyone_has_batch(batch is not None, ddp):
-                break
-            if not checked_raster:
-                size = batch.raster_size
-                if size != config.model.raster_size * config.data.raster_pool:
-                    raise ValueError(
-                        f"model.raster_size * data.raster_pool should equal the data's raster size {size}, got "
-                        f"{config.model.raster_size} * {config.data.raster_pool}")
-                checked_raster = True
-            tracker.update(batch)
-            batch = batch.to(device, non_blocking=True)
-            with (autocast() if autocast is not None else contextlib.nullcontext()):
-                out = net(batch)
-            loss = kraken_nll(float_output(out), batch, loss_cfg).loss
-            optimizer.zero_grad(set_to_none=True)
-            if scaler is not None:
-                scaler.scale(loss).backward()
-                scaler.unscale_(optimizer)
-            else:
-                loss.backward()
-            if config.optim.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), config.optim.grad_clip)
-            if scaler is not None:
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                optimizer.step()
-            step += 1
-            if config.max_minutes:
-                out_of_time = not _everyone_has_batch(time.perf_counter() - start_time < 60 * config.max_minutes, ddp)
-            window_loss += float(loss.detach())
-            window_n += 1
-            window_samples += len(batch)
-            if step % config.log_every == 0 or done():
-                total_loss, total_n, total_samples = _all_sum([window_loss, window_n, window_samples], ddp)
-                elapsed = time.perf_counter() - window_t
-                mean_loss = total_loss / max(total_n, 1)
-                rate = total_samples / elapsed if elapsed > 0 else math.nan
-                lr = optimizer.param_groups[0]["lr"]
-                log.write("train", step, epoch=epoch, loss=mean_loss, lr=lr, samples_per_s=round(rate, 4),
-                          samples=int(total_samples))
-                train_losses.append((step, mean_loss))
-                if ddp.main:
-                    progress_line(step, config.max_steps or None, epoch, mean_loss, lr, rate, stream)
-                window_loss, window_n, window_samples, window_t = 0.0, 0, 0, time.perf_counter()
-            stopping = done()
-            # A run cut by its time budget validates its last weights, so best.pt considers them.
-            val_due = (config.validate_every and step % config.validate_every == 0) or (
-                stopping and config.max_minutes and val_loader is not None)
-            improved = False
-            if val_due:
-                improved = bool((validate() or {}).get("improved"))
-                validated_at = step
-                window_t = time.perf_counter()  # keep validation time out of samples/s
-            if val_due or (config.checkpoint_every and step % config.checkpoint_every == 0) or stopping:
-                checkpoint(gather_position(tracker.position()), epoch, also_best=improved)
-                window_t = time.perf_counter()
-        else:
-            continue  # stopped by max_steps / stop_at inside the epoch: the checkpoint is written
-        # The epoch ran out.
+    def end_epoch(self) -> None:
+        """The epoch's data ran out: validate (unless just done), and checkpoint the next epoch."""
         improved = False
-        if validated_at != step:
-            improved = bool((validate() or {}).get("improved"))
-        epoch += 1
+        if self.validated_at != self.step:
+            improved = self.validate()
+        self.epoch += 1
         # Always written, even right after a step checkpoint: this one says "next epoch, nothing
         # consumed", which the step checkpoint of the last batch cannot.
-        checkpoint(None, epoch, also_best=improved)
-        window_t = time.perf_counter()
-        if done():
-            break
+        self.checkpoint(None, self.epoch, also_best=improved)
+        self.window.restart()
 
-    seconds = time.perf_counter() - start_time
-    log.write("end", step, epoch=epoch, seconds=round(seconds, 3), best_val_loss=best)
-    log.close()
-    say(f"kraken train: stopped at step {step} epoch {epoch} after {seconds:.1f} s; best validation loss {best}")
-    return {"step": step, "epoch": epoch, "train_losses": train_losses, "val": val_records,
-            "num_parameters": n_params, "best_val_loss": best, "seconds": seconds}
+    def finish(self) -> dict:
+        seconds = time.perf_counter() - self.start_time
+        self.log.write("end", self.step, epoch=self.epoch, seconds=round(seconds, 3), best_val_loss=self.best)
+        self.log.close()
+        self.say(f"kraken train: stopped at step {self.step} epoch {self.epoch} after {seconds:.1f} s; "
+                 f"best validation loss {self.best}")
+        return {"step": self.step, "epoch": self.epoch, "train_losses": self.train_losses, "val": self.val_records,
+                "num_parameters": self.n_params, "best_val_loss": self.best, "seconds": seconds}
+
+
+@dataclasses.dataclass
+class _Window:
+    """Training loss, steps and samples since the last "train" record, and when it began."""
+
+    loss: float = 0.0
+    steps: int = 0
+    samples: int = 0
+    start: float = dataclasses.field(default_factory=time.perf_counter)
+
+    def add(self, loss: float, samples: int) -> None:
+        self.loss += loss
+        self.steps += 1
+        self.samples += samples
+
+    def restart(self) -> None:
+        self.start = time.perf_counter()
 
 
 def config_of_checkpoint(state: dict) -> TrainConfig:

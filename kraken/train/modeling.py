@@ -8,17 +8,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from kraken.format import RasterGeometry
 from kraken.model import Kraken, ModelConfig, kraken_nll, select_agents
 
-__all__ = ["PooledUNet", "build_model", "num_parameters", "min_ade", "float_output", "evaluate"]
+__all__ = ["PooledUNet", "build_model", "check_geometry", "num_parameters", "min_ade", "float_output", "evaluate"]
 
 
 class PooledUNet(nn.Module):
     """Average-pools the float raster features by `factor`, then runs the UNet.
 
-    Kraken crops patches from the UNet's output at ModelConfig.resolution metres per pixel, so
-    with pooling that config must give the pooled raster (raster_size / factor px at factor x
-    the data's resolution); crop_patches reads the size from the feature map itself.
+    Kraken derives the output's metres per pixel from the data's geometry (Batch.geometry) and
+    the output's size, so pooling needs no other setting.
     """
 
     def __init__(self, unet: nn.Module, factor: int):
@@ -38,6 +38,21 @@ def build_model(config: ModelConfig, raster_pool: int = 1) -> Kraken:
     if raster_pool > 1:
         model.unet = PooledUNet(model.unet, raster_pool)
     return model
+
+
+def check_geometry(trained: RasterGeometry, data: RasterGeometry, where: str) -> None:
+    """Refuses data whose raster geometry is not the one a model was trained on.
+
+    A model's convolutions and patch crops are learnt at one size, resolution and rotation; on
+    another raster they run but predict nonsense, so the mismatch is an error.
+
+    Raises:
+      ValueError: naming `where` and both geometries.
+    """
+    if data != trained:
+        raise ValueError(f"{where}: the data's raster is {data}, but the model was trained on {trained}; "
+                         "featurize the data as the model's training data was (kraken preprocess --config), "
+                         "or train a model on this data")
 
 
 def num_parameters(model: nn.Module) -> int:

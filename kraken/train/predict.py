@@ -27,12 +27,13 @@ import torch
 from torch.utils.data import DataLoader
 
 from kraken.data import ShardStream, collate
+from kraken.format import RasterGeometry
 from kraken.format.predictions import Predictions
 from kraken.model import ConstantVelocity, ModelConfig
 from kraken.model.covariance import constant_covariance, waymo_covariance
 from kraken.train.checkpoint import load_checkpoint
 from kraken.train.config import config_from_dict, model_config_hash
-from kraken.train.modeling import build_model, float_output, min_ade, num_parameters
+from kraken.train.modeling import build_model, check_geometry, float_output, min_ade, num_parameters
 
 __all__ = ["Predictor", "load_predictor", "constant_velocity_predictor", "predict_batches", "predict_shards",
            "BASELINES", "mode_headings"]
@@ -51,6 +52,8 @@ class Predictor:
       config_hash: kraken.train.config.model_config_hash of its ModelConfig ("" for baselines).
       model_config: the ModelConfig (None for baselines): decides how Sigma is filled in.
       extra: more meta (checkpoint path, step).
+      geometry: the raster geometry the model was trained on; data of another is refused
+        (None for baselines, which read no raster).
     """
 
     module: torch.nn.Module
@@ -59,6 +62,7 @@ class Predictor:
     config_hash: str
     model_config: ModelConfig | None = None
     extra: dict = dataclasses.field(default_factory=dict)
+    geometry: RasterGeometry | None = None
 
     def meta(self) -> dict:
         return {"name": self.name, "num_parameters": self.num_parameters, "config_hash": self.config_hash,
@@ -66,15 +70,24 @@ class Predictor:
 
 
 def load_predictor(checkpoint: str, device="cpu") -> Predictor:
-    """The model of a training checkpoint (kraken.train.checkpoint), in eval mode."""
+    """The model of a training checkpoint (kraken.train.checkpoint), in eval mode.
+
+    Raises:
+      ValueError: not a checkpoint of this version, or one that records no raster geometry
+        (it saw no data).
+    """
     state = load_checkpoint(checkpoint, map_location=device)
+    if state.get("raster_geometry") is None:
+        raise ValueError(f"checkpoint {str(checkpoint)!r} records no raster geometry (it was written before its "
+                         "first batch): train it for at least one step")
+    geometry = RasterGeometry.from_meta(state["raster_geometry"], f"checkpoint {checkpoint}")
     config = config_from_dict(state["config"])
     module = build_model(config.model, config.data.raster_pool)
     module.load_state_dict(state["model"])
     module.to(device).eval()
     return Predictor(module, state.get("model_name", "kraken"), num_parameters(module),
                      model_config_hash(config.model), config.model,
-                     {"checkpoint": str(checkpoint), "step": int(state["step"])})
+                     {"checkpoint": str(checkpoint), "step": int(state["step"])}, geometry)
 
 
 def constant_velocity_predictor(future_steps: int = 80, power: float = 1.5) -> Predictor:
@@ -137,7 +150,8 @@ def predict_batches(predictor: Predictor, batches, device="cpu", split: str = "v
       "scored_agents"}.
 
     Raises:
-      ValueError: a scenario seen twice (agent-view batches).
+      ValueError: a scenario seen twice (agent-view batches), or a batch of another raster
+        geometry than the model was trained on.
     """
     module = predictor.module.to(device).eval()
     rows = {name: [] for name in ("scenario_index", "object_id", "object_type", "trajectory", "probability",
@@ -145,6 +159,8 @@ def predict_batches(predictor: Predictor, batches, device="cpu", split: str = "v
     scenario_ids, origins, index_of = [], [], {}
     ade_sum, scored = 0.0, 0
     for batch in batches:
+        if predictor.geometry is not None:
+            check_geometry(predictor.geometry, batch.geometry, f"scenario {batch.scenario_id[0]}")
         batch = batch.to(device)
         out = float_output(module(batch))
         keep = batch.is_predict.bool() & batch.agent_mask.bool() & out.decoded

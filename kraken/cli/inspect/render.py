@@ -53,13 +53,12 @@ def run(args) -> int:
     channels = parse_channels(args.channels)
     out = open_output(args.output)
     sample, _, shard = out.sample(args.scenario_id)
-    resolution = float(((out.manifest.get("config") or {}).get("raster") or {}).get("resolution", 0.75))
     preds, note = None, None
     if args.predictions:
         from kraken.format.predictions import read_predictions
 
         preds, note = predictions_for_sample(read_predictions(args.predictions), sample)
-    image = render_sample(sample, resolution=resolution, channels=channels, predictions=preds, scale=args.scale,
+    image = render_sample(sample, channels=channels, predictions=preds, scale=args.scale,
                           note=note)
     write_png(args.out, image)
     report = {"scenario_id": sample.scenario_id, "shard": shard["name"], "out": args.out,

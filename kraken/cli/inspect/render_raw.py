@@ -58,7 +58,7 @@ def run(args) -> int:
     absent = absent_channels(fmt)
     sample = sample_from_scene(scene, config, source=args.file, record=args.record, split=args.split,
                                input_format=fmt, absent_channels=absent)
-    image = render_sample(sample, resolution=config.raster.resolution, channels=channels, scale=args.scale,
+    image = render_sample(sample, channels=channels, scale=args.scale,
                           title=f"{sample.scenario_id} #{args.record}")
     write_png(args.out, image)
     report = {"scenario_id": sample.scenario_id, "record": args.record, "out": args.out,

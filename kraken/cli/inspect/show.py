@@ -4,6 +4,10 @@ Examples:
   kraken inspect show data/shards 637f20cafde22ff8
   kraken inspect show data/shards 637f20cafde22ff8 --json
 
+The raster line gives the geometry the sample was made with (size in pixels, metres per pixel,
+field of view, global axes or rotated to the SDC's heading); --json has it in meta
+(raster_size, raster_resolution, raster_rotate_to_sdc).
+
 Agents table: track index, WOMD id, type, pose (x, y in the scene frame, m; heading, rad),
 speed (m/s), size, history steps valid (of H), future steps valid (of F), and flags: sdc,
 predict:DIFFICULTY, interest.
@@ -12,6 +16,7 @@ predict:DIFFICULTY, interest.
 from __future__ import annotations
 
 from kraken.cli.inspect._common import add_json, emit_json, fmt_bytes, open_output
+from kraken.format import RasterGeometry
 
 __all__ = ["add_parser", "run", "format_show"]
 
@@ -31,6 +36,7 @@ def format_show(r: dict) -> str:
         f"record {meta.get('record')})",
         f"  meta: contract v{meta.get('contract_version')}, config {meta.get('config_hash')}, origin "
         f"({meta['origin'][0]:.2f}, {meta['origin'][1]:.2f}), raster_angle {meta.get('raster_angle'):.4f}",
+        f"  raster: {RasterGeometry.from_meta(meta, r['scenario_id'])}",
     ]
     if r["bytes"]:
         lines.append("  bytes: " + ", ".join(f"{k} {fmt_bytes(v)}" for k, v in r["bytes"].items())

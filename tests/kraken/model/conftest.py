@@ -7,6 +7,8 @@ import dataclasses
 import pytest
 import torch
 
+from kraken.format import RasterGeometry
+
 
 @dataclasses.dataclass
 class FakeBatch:
@@ -28,6 +30,7 @@ class FakeBatch:
     difficulty: "torch.Tensor"
     origin: "torch.Tensor"
     target: "torch.Tensor"
+    geometry: RasterGeometry
 
 
 def make_batch(size: int = 64, agents: tuple[int, ...] = (5, 3), slots: int = 6, seed: int = 0,
@@ -83,7 +86,7 @@ def make_batch(size: int = 64, agents: tuple[int, ...] = (5, 3), slots: int = 6,
         history=history, history_valid=history_valid, future=future, future_local=future_local,
         future_valid=future_valid, is_predict=is_predict, is_sdc=is_sdc, is_interest=is_interest,
         difficulty=is_predict.to(torch.int8), origin=torch.tensor([[1000.0, -2000.0]] * b, dtype=torch.float64),
-        target=torch.full((b,), -1, dtype=torch.int64),
+        target=torch.full((b,), -1, dtype=torch.int64), geometry=RasterGeometry(size, 0.75, False),
     )
 
 

@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from kraken.model.config import COVARIANCE_MODES, PAPER, PRESETS, CovarianceConfig, LossConfig, ModelConfig
+from kraken.model.config import COVARIANCE_MODES, PAPER, PRESETS, TINY, CovarianceConfig, LossConfig, ModelConfig
 
 pytestmark = pytest.mark.train
 
@@ -20,8 +20,7 @@ def test_presets_are_valid_and_frozen(name):
 
 
 def test_paper_preset_matches_the_paper():
-    assert (PAPER.raster_size, PAPER.resolution, PAPER.d_model, PAPER.num_modes, PAPER.future_steps) == (
-        400, 0.75, 256, 6, 80)
+    assert (PAPER.d_model, PAPER.num_modes, PAPER.future_steps) == (256, 6, 80)
     assert PAPER.loss.power == 1.5 and PAPER.loss.covariance.mode == "waymo" and PAPER.loss.agents == "predict"
 
 
@@ -30,7 +29,6 @@ def test_paper_preset_matches_the_paper():
     ({"decode_agents": "some"}, "decode_agents"),
     ({"encoder_blocks": (1,)}, "encoder_blocks"),
     ({"dropout": 1.0}, "dropout"),
-    ({"raster_size": 4}, "raster_size"),
     ({"patch_size": 0}, "patch_size"),
     ({"loss": LossConfig(agents="all")}, "loss.agents"),
 ])
@@ -72,10 +70,18 @@ def test_the_paper_preset_is_the_papers_model():
     # Embeddings of the interesting objects only; loss on them; Waymo-window covariance, r = 1.5.
     assert PAPER.encode_agents == "interesting" and PAPER.decode_agents == "predict"
     assert PAPER.loss.agents == "predict" and PAPER.loss.power == 1.5 and PAPER.loss.covariance.mode == "waymo"
-    # Attention dimension 256, six modes, 80 steps, both transformers, three decoders, 400 px at 0.75 m.
+    # Attention dimension 256, six modes, 80 steps, both transformers, three decoders.
     assert (PAPER.d_model, PAPER.num_modes, PAPER.future_steps) == (256, 6, 80)
     assert PAPER.use_actor_transformer and PAPER.use_mode_transformer and PAPER.per_type_decoders
-    assert (PAPER.raster_size, PAPER.resolution) == (400, 0.75)
+    # The raster is the data's, not the model's: no preset can name another (the paper's
+    # 400 px at 0.75 m is the featurizer's default).
+    assert not {"raster_size", "resolution"} & {f.name for f in dataclasses.fields(ModelConfig)}
+
+
+def test_raster_too_small_for_the_unet_is_refused():
+    TINY.check_raster_size(2)  # two levels: one 2x down-sampling
+    with pytest.raises(ValueError, match="at least 2\\*\\*\\(levels - 1\\) = 8 px .* got 4 px"):
+        PAPER.check_raster_size(4)
 
 
 def test_encode_agents_is_checked():

@@ -25,7 +25,7 @@ def _fields(out: KrakenOutput):
 def test_builder_output_shapes_and_input_backprop(name, batch_factory):
     # Every preset's architecture, on a 64 px raster so the paper-size one runs in seconds.
     torch.manual_seed(0)
-    model = BUILDERS[name](raster_size=64)
+    model = BUILDERS[name]()
     batch = batch_factory()
     batch.current.requires_grad_(True)
     batch.history.requires_grad_(True)

@@ -29,13 +29,6 @@ def test_shipped_configs_load_and_document_every_field(path):
             assert match, f"{path.name}: {table or 'top level'} field {field.name} is not set below a comment"
 
 
-def test_pooled_raster_config_matches_data():
-    from kraken.train import load_config
-
-    config = load_config(CONFIGS[0])
-    assert config.model.raster_size * config.data.raster_pool in (64, 400)
-
-
 def test_overrides_and_unknown_fields(tmp_path):
     from kraken.train import load_config
 
@@ -43,7 +36,7 @@ def test_overrides_and_unknown_fields(tmp_path):
     path.write_text('max_steps = 3\n[data]\ntrain = "x.tar"\n[model]\npreset = "tiny"\n[model.loss]\npower = 1.2\n')
     config = load_config(path, {"data": {"batch_size": 5}, "epochs": 2})
     assert (config.max_steps, config.epochs, config.data.batch_size, config.data.train) == (3, 2, 5, "x.tar")
-    assert config.model.raster_size == 64 and config.model.loss.power == 1.2
+    assert config.model.unet_channels == (8, 16) and config.model.loss.power == 1.2
     path.write_text('[data]\ntrain = "x.tar"\nbatchsize = 3\n')
     with pytest.raises(ValueError, match="data: unknown field.*batchsize"):
         load_config(path)

@@ -18,7 +18,7 @@ def test_build_model_shapes_and_backprop(pool):
 
     from tests.kraken.model.conftest import make_batch
 
-    config = TINY.replace(raster_size=64 // pool, resolution=0.75 * pool)
+    config = TINY
     torch.manual_seed(0)
     model = build_model(config, pool)
     assert num_parameters(model) == num_parameters(build_model(TINY))  # pooling adds no parameters
@@ -38,7 +38,7 @@ def test_pooling_needs_a_divisible_raster():
     from tests.kraken.model.conftest import make_batch
 
     with pytest.raises(ValueError, match="divisible by data.raster_pool \\(3\\), got \\(64, 64\\)"):
-        build_model(TINY.replace(raster_size=21), 3)(make_batch(64))
+        build_model(TINY, 3)(make_batch(64))
 
 
 def test_min_ade_is_the_best_mode_mean_distance():
