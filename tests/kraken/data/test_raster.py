@@ -40,7 +40,8 @@ def _edge_samples(base, size: int = 24, seed: int = 0):
              "raster_velocity": (rng.random(shapes["raster_velocity"]) < 0.05)
              * rng.integers(-32768, 32768, shapes["raster_velocity"])}
     noisy = {"raster_map": noisy["raster_map"].astype(np.uint8), "raster_velocity": noisy["raster_velocity"].astype(np.int16)}
-    return [dataclasses.replace(base, **r) for r in (empty, full, ends, noisy)]
+    meta = {**base.meta, "raster_size": size}  # the meta's geometry must match the rasters
+    return [dataclasses.replace(base, meta=meta, **r) for r in (empty, full, ends, noisy)]
 
 
 def _assert_expands_to_dense(dense_samples):
@@ -107,9 +108,15 @@ def test_collate_refuses_mixed_forms_and_sizes(samples):
         collate([Item(samples[0]), Item(_sparse(samples[1]))])
     small = make_samples(1)[0]
     other = dataclasses.replace(small, raster_map=small.raster_map[:, :32, :32].copy(),
-                                raster_velocity=small.raster_velocity[:, :32, :32].copy())
-    with pytest.raises(ValueError, match="raster size"):
+                                raster_velocity=small.raster_velocity[:, :32, :32].copy(),
+                                meta={**small.meta, "raster_size": 32})
+    with pytest.raises(ValueError, match="one raster geometry: .* has 32 px x 0.75 m/px"):
         collate([Item(_sparse(samples[0])), Item(_sparse(other))])
+    # The same size at another resolution, or rotated: as different to a model.
+    for change in ({"raster_resolution": 0.5}, {"raster_rotate_to_sdc": True}):
+        other = dataclasses.replace(small, meta={**small.meta, **change})
+        with pytest.raises(ValueError, match="one raster geometry"):
+            collate([Item(samples[0]), Item(other)])
 
 
 def test_sparse_batch_keeps_its_form_through_to_and_pin_memory(samples):
