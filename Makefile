@@ -1,6 +1,6 @@
 # Kraken toolkit: user-facing targets.
 #
-#   make preprocess   generate a small synthetic WOMD sample and run the main job on it
+#   make preprocess   generate a small synthetic WOMD sample and run the main job on it (`kraken preprocess`)
 #   make test         run the test suites, each in its own environment
 #   make golden       regenerate the golden outputs in tests/expect/ (after a meant change of output), then check them
 #   make setup        build (or refresh) both environments (and install Chromium for the browser tests); a no-op when they are current
@@ -30,7 +30,9 @@ TRAIN_PY := $(VENV_TRAIN)/bin/python
 # preprocess: with no INPUT, a synthetic sample (SYNTH_FILES x SYNTH_SCENES scenes, seed 0) plus the
 # real WOMD scenario where it exists, through the Beam pipeline on the local FnApiRunner with
 # WORKERS processes. INPUT takes one or more globs (space-separated); OUTPUT, RUNNER, WORKERS
-# and PREPROCESS_ARGS (e.g. "--formats wds --scenes-per-shard 64") override the rest. A rerun
+# and PREPROCESS_ARGS (e.g. "--formats wds --scenes-per-shard 64") override the rest; FEATURIZE
+# names the featurizer config (configs/featurize/*.toml: raster size, resolution, rotation,
+# history; e.g. FEATURIZE=configs/featurize/200px.toml OUTPUT=data/shards-200px). A rerun
 # into the same OUTPUT resumes and skips finished shards. RUNNER=FnApiRunner, not DirectRunner:
 # DirectRunner would first try to download the Prism runner (no network here) before falling
 # back to the same FnApiRunner.
@@ -47,6 +49,7 @@ WORKERS      ?= 2
 # Small shards for the small sample, so that both workers write some.
 SCENES_PER_SHARD ?= 32
 PREPROCESS_ARGS ?=
+FEATURIZE ?= configs/featurize/default.toml
 
 # Each environment has two stamps, so that a change to pyproject.toml reinstalls only the
 # project (seconds) while a change to a lock file rebuilds the environment from scratch (minutes).
@@ -134,8 +137,8 @@ golden: setup-etl setup-train
 # unless INPUT is given.
 preprocess: setup-etl
 	$(if $(filter command line environment,$(origin INPUT)),,$(ETL_PY) -m kraken synth --out $(SAMPLE) --files $(SYNTH_FILES) --scenes-per-file $(SYNTH_SCENES) --seed 0)
-	$(ETL_PY) -m pipelines.preprocess $(foreach i,$(INPUT),--input '$(i)') --output $(OUTPUT) \
-	  --scenes-per-shard $(SCENES_PER_SHARD) --runner=$(RUNNER) --direct_num_workers=$(WORKERS) \
+	$(ETL_PY) -m kraken preprocess $(foreach i,$(INPUT),--input '$(i)') --output $(OUTPUT) \
+	  --config $(FEATURIZE) --scenes-per-shard $(SCENES_PER_SHARD) --runner=$(RUNNER) --direct_num_workers=$(WORKERS) \
 	  $(if $(filter-out 1,$(WORKERS)),--direct_running_mode=multi_processing) $(PREPROCESS_ARGS)
 
 # Re-resolve a lock file in a scratch venv. The local torch wheel's version string is

@@ -1,8 +1,10 @@
-"""`python -m pipelines.preprocess`: WOMD scenario TFRecords -> WebDataset / Zarr training shards.
+"""`kraken preprocess` (or `python -m pipelines.preprocess`): WOMD scenario TFRecords -> WebDataset / Zarr training shards.
 
 Examples:
-  python -m pipelines.preprocess --input 'data/sample/*.tfrecord-*' --output data/shards \\
+  kraken preprocess --input 'data/sample/*.tfrecord-*' --output data/shards \\
       --runner=FnApiRunner --direct_running_mode=multi_processing --direct_num_workers=2
+  kraken preprocess --input 'data/sample/*.tfrecord-*' --output data/shards-200px \\
+      --config configs/featurize/200px.toml
   python -m pipelines.preprocess --input a.tfrecord --input 'more/*.tfrecord' --output out \\
       --formats wds --split validation --scenes-per-shard 128
   python -m pipelines.preprocess \\
@@ -10,7 +12,9 @@ Examples:
       --output gs://MY_BUCKET/kraken/training --runner=DataflowRunner --project=MY_PROJECT \\
       --region=us-central1 --temp_location=gs://MY_BUCKET/tmp --setup_file=./setup.py
 
-Every option this parser does not know goes to Beam's PipelineOptions (--runner, --project,
+--config FILE chooses the featurizer (raster size, resolution, rotation to the SDC, history and
+future length, gap limit; configs/featurize/default.toml documents every field); without it,
+the defaults. Every option this parser does not know goes to Beam's PipelineOptions (--runner, --project,
 --direct_num_workers, ...). `--runner=DirectRunner` (or none) runs on the FnApiRunner, the batch
 engine DirectRunner falls back to anyway, because DirectRunner would first try to download the
 Prism runner. `--runner=DaskRunner --dask_client_address=HOST:8786` runs on a dask.distributed
@@ -27,7 +31,8 @@ import os
 import sys
 import time
 
-__all__ = ["main", "run", "make_parser", "make_runner", "pipeline_options", "summary_text"]
+__all__ = ["main", "run", "run_parsed", "add_arguments", "make_parser", "make_runner", "pipeline_options",
+           "summary_text"]
 
 DEFAULT_SCENES_PER_SHARD = 256
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
@@ -36,13 +41,19 @@ _FNAPI = "FnApiRunner"
 _DASK = "apache_beam.runners.dask.dask_runner.DaskRunner"
 
 
-def make_parser() -> argparse.ArgumentParser:
+def make_parser(prog: str = "python -m pipelines.preprocess") -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m pipelines.preprocess",
+        prog=prog,
         description=__doc__.splitlines()[0],
         epilog=__doc__.split("\n", 2)[2],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    add_arguments(parser)
+    return parser
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of preprocessing (also `kraken preprocess`'s); Beam's are not among them."""
     parser.add_argument("--input", action="append", required=True,
                         help="TFRecord file or glob, local or gs:// (repeatable)")
     parser.add_argument("--output", required=True, help="output folder or URL")
@@ -57,7 +68,9 @@ def make_parser() -> argparse.ArgumentParser:
                         help="Beam's log level, in the launcher and the local workers (default critical: "
                              "only our progress, summary and failure lines; warning or debug show Beam's "
                              "start-up warnings and more)")
-    return parser
+    parser.add_argument("--config", metavar="FILE",
+                        help="featurizer config, TOML (configs/featurize/*.toml; default: the built-in "
+                             "defaults, as configs/featurize/default.toml)")
 
 
 def pipeline_options(beam_args: list[str], log_level: str = "critical"):
@@ -115,15 +128,21 @@ def _inspect_hint(manifest: dict, output: str) -> str:
 def run(argv: list[str] | None = None) -> int:
     """Runs the pipeline; returns the exit status (2 for a refused or bad invocation, 1 for a
     run that failed on its output, e.g. a full disk)."""
+    args, beam_args = make_parser().parse_known_args(argv)
+    return run_parsed(args, beam_args)
+
+
+def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
+    """`run` after argument parsing: `args` of add_arguments, `beam_args` for PipelineOptions."""
     from pipelines.worker import LOG_LEVEL_ENV, prepare_process, quiet_logging
 
     prepare_process()  # no GPUs, here and in the local runner's workers (they inherit it)
-    args, beam_args = make_parser().parse_known_args(argv)
     os.environ[LOG_LEVEL_ENV] = args.log_level  # for the local workers, before their Beam import
     quiet_logging(args.log_level)
     import apache_beam as beam
 
     from kraken.features import FeaturizeConfig
+    from kraken.features.config import load_featurize_config
     from pipelines.lock import output_lock
     from pipelines.manifest import OutputConflict, check_output
     from pipelines.progress import Progress, plan_path
@@ -134,6 +153,7 @@ def run(argv: list[str] | None = None) -> int:
     options = pipeline_options(beam_args, args.log_level)
     output = args.output.rstrip("/") if "://" in args.output else os.path.abspath(args.output)
     try:
+        config = load_featurize_config(args.config) if args.config else FeaturizeConfig()
         inputs = match_inputs(args.input)
         job = PreprocessJob(
             inputs=tuple(inputs),
@@ -141,10 +161,10 @@ def run(argv: list[str] | None = None) -> int:
             split=args.split,
             formats=tuple(f.strip() for f in args.formats.split(",") if f.strip()),
             scenes_per_shard=args.scenes_per_shard,
-            config=FeaturizeConfig(),
+            config=config,
             input_format=args.input_format,
         )
-    except ValueError as err:
+    except (ValueError, FileNotFoundError) as err:
         print(f"preprocess: {err}", file=sys.stderr)
         return 2
     try:

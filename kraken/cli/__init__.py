@@ -5,6 +5,7 @@ Each subcommand module exposes `add_parser(subparsers)` and `run(args) -> int`.
 Examples:
   kraken synth --out data/synth --files 2 --scenes-per-file 8 --seed 0
   kraken inspect raw data/synth/training.tfrecord-00000-of-00002
+  kraken preprocess --input 'data/synth/*.tfrecord-*' --output data/shards --config configs/featurize/default.toml
   kraken train --config configs/cpu-small.toml --out runs/cpu-small
   kraken predict --checkpoint runs/cpu-small/best.pt --data data/demo/val/manifest.json --out val.ktb
 """
@@ -19,7 +20,7 @@ from kraken.errors import RecordError
 
 __all__ = ["main"]
 
-SUBCOMMANDS = ("synth", "inspect", "train", "predict", "eval", "tune_gmp", "submit", "plot", "ablate")
+SUBCOMMANDS = ("synth", "preprocess", "inspect", "train", "predict", "eval", "tune_gmp", "submit", "plot", "ablate")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    # Only `preprocess` takes arguments it does not know: Beam's pipeline options.
+    if unknown and not getattr(args, "passes_unknown_args", False):
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+    args.unknown_args = unknown
     try:
         return args.run(args)
     except (RecordError, ValueError, FileNotFoundError, NotImplementedError) as err:

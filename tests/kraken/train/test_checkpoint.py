@@ -47,9 +47,11 @@ def test_rejects_other_files(tmp_path):
 
     from kraken.train import load_checkpoint
 
-    torch.save({"version": 99}, tmp_path / "other.pt")
-    with pytest.raises(ValueError, match="version 1, got version 99"):
-        load_checkpoint(tmp_path / "other.pt")
+    # 1: a checkpoint from before the raster geometry was recorded; 99: from the future.
+    for version in (1, 99):
+        torch.save({"version": version}, tmp_path / "other.pt")
+        with pytest.raises(ValueError, match=f"version 2, got version {version}"):
+            load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(FileNotFoundError, match="missing.pt"):
         load_checkpoint(tmp_path / "missing.pt")
 
