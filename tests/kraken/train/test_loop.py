@@ -83,16 +83,17 @@ def test_resume_refuses_another_config(reference, tmp_path):
 
 
 def test_raster_pool_and_size_check(make_config, tmp_path):
-    from kraken.model import TINY
     from kraken.train import train
 
-    # 64 px data pooled 2x: the model sees 32 px at twice the resolution.
-    pooled = make_config(data={"raster_pool": 2, "validation": ""}, model=TINY.replace(raster_size=32, resolution=1.5),
-                         max_steps=2)
+    # 64 px data pooled 2x: the model sees 32 px at twice the resolution, derived from the data.
+    pooled = make_config(data={"raster_pool": 2, "validation": ""}, max_steps=2)
     assert train(pooled, tmp_path / "pooled", stream=io.StringIO())["step"] == 2
-    wrong = make_config(data={"raster_pool": 2, "validation": ""}, max_steps=1)
-    with pytest.raises(ValueError, match="model.raster_size \\* data.raster_pool should equal .* 64, got 64 \\* 2"):
-        train(wrong, tmp_path / "wrong", stream=io.StringIO())
+    odd = make_config(data={"raster_pool": 3, "validation": ""}, max_steps=1)
+    with pytest.raises(ValueError, match="raster size 64 px should be divisible by data.raster_pool \\(3\\)"):
+        train(odd, tmp_path / "odd", stream=io.StringIO())
+    tiny = make_config(data={"raster_pool": 64, "validation": ""}, max_steps=1)
+    with pytest.raises(ValueError, match="at least 2\\*\\*\\(levels - 1\\) = 2 px .* got 1 px"):
+        train(tiny, tmp_path / "tiny", stream=io.StringIO())
 
 
 def test_workers_resume(make_config, tmp_path):
