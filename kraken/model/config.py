@@ -354,8 +354,8 @@ SMALL = ModelConfig(
 )
 
 # The paper's model: its sizes where it gives them (attention dimension 256, six modes, 80 steps;
-# its 400 px at 0.75 m raster is the featurizer's default, configs/featurize/default.toml), its inputs only (raster, local-frame history, global position channels;
-# no agent attributes), its interesting objects encoded, per-type decoders, r = 1.5, the loss on
+# its 400 px at 0.75 m raster is the featurizer's default, configs/featurize/default.toml), its
+# inputs only (raster, local-frame history, global position channels; no agent attributes), its interesting objects encoded, per-type decoders, r = 1.5, the loss on
 # the interesting objects, Waymo-window covariance. Widths it does not give are our choices.
 # Every extra (agent_attributes, encode_agents = "all", cv_anchor) is a switch, off here.
 PAPER = ModelConfig()

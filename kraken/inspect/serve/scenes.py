@@ -108,7 +108,6 @@ class SceneSource:
         self.shard_of = shard_of
         self.predictions = list(predictions)
         self.raw = raw or {}
-        self.resolution = float(((out.manifest.get("config") or {}).get("raster") or {}).get("resolution", 0.75))
         self._shards = {s.get("name"): s for s in out.shards}
         self._samples: collections.OrderedDict = collections.OrderedDict()
         self._stores: collections.OrderedDict = collections.OrderedDict()
@@ -173,10 +172,10 @@ class SceneSource:
         """Agents, trajectories, predictions and metrics in raster pixels, for the scene page."""
         sample = self.sample(scenario_id)
         angle = float(sample.meta["raster_angle"])
-        size = int(sample.raster_map.shape[-1])
+        size, resolution = int(sample.raster_map.shape[-1]), sample.geometry.resolution
 
         def px(xy):
-            return scene_to_pixel(xy, angle, self.resolution, size)
+            return scene_to_pixel(xy, angle, resolution, size)
 
         agents = []
         for i in range(sample.num_agents):
@@ -205,7 +204,7 @@ class SceneSource:
             "shard": shard,
             "meta": sample.meta,
             "size": size,
-            "resolution": self.resolution,
+            "resolution": resolution,
             "north_up": abs(angle) < 1e-9,
             "layers": [{"name": n, "default": n in DEFAULT_LAYERS, "swatch": "#%02x%02x%02x" % LAYER_SWATCH.get(n, (200, 200, 200))}
                        for n in LAYER_ORDER],
@@ -300,8 +299,8 @@ class SceneSource:
         t = scene.tracks
         origin = np.asarray(sample.meta["origin"], np.float64)
         angle = float(sample.meta["raster_angle"])
-        size = int(sample.raster_map.shape[-1])
-        uv = scene_to_pixel(np.stack([t.x - origin[0], t.y - origin[1]], -1), angle, self.resolution, size)
+        size, resolution = int(sample.raster_map.shape[-1]), sample.geometry.resolution
+        uv = scene_to_pixel(np.stack([t.x - origin[0], t.y - origin[1]], -1), angle, resolution, size)
         tracks = []
         for j in range(t.num_tracks):
             valid = t.valid[j]
@@ -311,8 +310,8 @@ class SceneSource:
                 "v": [round(float(v), 2) if ok else None for v, ok in zip(uv[j, :, 1], valid)],
                 # heading in the picture: the raster's rotation taken off (v points down)
                 "a": [round(float(h) - angle, 3) if ok else None for h, ok in zip(t.heading[j], valid)],
-                "l": [round(float(v) / self.resolution, 2) for v in t.length[j]],
-                "w": [round(float(v) / self.resolution, 2) for v in t.width[j]],
+                "l": [round(float(v) / resolution, 2) for v in t.length[j]],
+                "w": [round(float(v) / resolution, 2) for v in t.width[j]],
             })
         return {"scenario_id": scenario_id, "source": path, "record": record, "steps": int(t.num_steps),
                 "current": int(scene.current_time_index), "tracks": tracks}
