@@ -3,14 +3,15 @@
 Examples:
   kraken inspect render-raw ../shared/womd/motion_data_one_scenario.tfrecord -o raw.png
   kraken inspect render-raw data/synth/training.tfrecord-00000-of-00002 --record 3 --rotate -o r.png
+  kraken inspect render-raw data/synth/training.tfrecord-00000-of-00002 --config configs/featurize/200px.toml -o r.png
   kraken inspect render-raw data/synth-tfex/training.tfrecord-00000-of-00002 -o tfex.png
 
 Scenario and tf.Example files are both read (the format of the file's first record, unless
 --input-format says); a tf.Example has no speed limits, so its lane_speed_limit channel is
 reported absent.
 
-The record is featurized as the pipeline would (kraken.features, default config) and drawn as
-`kraken inspect render` draws a stored scene.
+The record is featurized as the pipeline would (kraken.features; with --config, as `kraken
+preprocess --config` would) and drawn as `kraken inspect render` draws a stored scene.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ def add_parser(verbs) -> None:
     p.add_argument("--input-format", choices=("auto", "scenario", "tf_example"), default="auto",
                    help="record format (default auto: the file's first record's)")
     p.add_argument("--record", type=int, default=0, help="record index in the file (default 0)")
-    p.add_argument("--rotate", action="store_true", help="rotate the raster to the SDC heading")
+    p.add_argument("--config", metavar="FILE", help="featurizer config, TOML (configs/featurize/*.toml; default: "
+                                                    "the built-in defaults)")
+    p.add_argument("--rotate", action="store_true", help="rotate the raster to the SDC heading (over --config)")
     p.add_argument("--split", default="training", choices=("training", "validation", "testing"),
                    help="split of the file (testing: no future)")
     add_picture_args(p)
@@ -37,6 +40,7 @@ def run(args) -> int:
     import dataclasses
 
     from kraken.features import FeaturizeConfig, sample_from_scene
+    from kraken.features.config import load_featurize_config
     from kraken.inspect.draw import render_sample, write_png
     from kraken.womd.records import absent_channels, resolve_format, scene_from_record
     from kraken.womd.tfrecord import read_records
@@ -52,7 +56,7 @@ def run(args) -> int:
             break
     else:
         raise ValueError(f"--record should be a record of {args.file}, got {args.record}: past the end")
-    config = FeaturizeConfig()
+    config = load_featurize_config(args.config) if args.config else FeaturizeConfig()
     if args.rotate:
         config = dataclasses.replace(config, raster=dataclasses.replace(config.raster, rotate_to_sdc=True))
     absent = absent_channels(fmt)

@@ -103,3 +103,12 @@ def test_other_subcommands_still_refuse_unknown_arguments(capsys):
     with pytest.raises(SystemExit) as info:
         main(["inspect", "ls", "somewhere", "--runner=FnApiRunner"])
     assert info.value.code == 2 and "unrecognized arguments: --runner=FnApiRunner" in capsys.readouterr().err
+
+
+def test_render_raw_featurizes_with_the_config(inputs, tmp_path, capsys):
+    record = next(inputs.iterdir())
+    capsys.readouterr()
+    assert main(["inspect", "render-raw", str(record), "--config", str(CONFIG_200), "--scale", "1",
+                 "-o", str(tmp_path / "r.png"), "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["height"] == 200  # the picture is the raster, once enlarged
