@@ -203,7 +203,7 @@ def _train(config: TrainConfig, out_dir: Path, resume: bool, stop_at: int | None
     run = _Run(config, out_dir, stop_at, stream, ddp)
     if resume:
         run.resume()
-    run.start_log(resume)
+    run.start(resume)
     run.net.train()
     while run.epoch < config.epochs and not run.done():
         if not run.train_epoch():
@@ -260,7 +260,7 @@ class _Run:
         # batch, training or validation, must have the same.
         self.geometry: RasterGeometry | None = None
         self.ckpt_path, self.best_path = out_dir / CHECKPOINT_NAME, out_dir / BEST_NAME
-        self.net = torch.nn.parallel.DistributedDataParallel(self.model) if ddp.active else self.model
+        self.net = None  # the model, behind DistributedDataParallel under torchrun (`start`)
         self.train_losses, self.val_records = [], []
         self.out_of_time = False  # set once a step, the same on every rank
         self.validated_at = -1  # the step of the epoch's last validation
@@ -288,7 +288,9 @@ class _Run:
         if self.data_position is not None:
             self.train_ds.resume(StreamPosition.from_dict(self.data_position))
 
-    def start_log(self, resume: bool) -> None:
+    def start(self, resume: bool) -> None:
+        """Opens the metrics log, writes config.json and the start line; wraps the model for DDP
+        (after a resume has loaded its weights)."""
         config, ddp = self.config, self.ddp
         self.log = MetricsLog(self.out_dir / METRICS_NAME if ddp.main else None,
                               resume_step=self.step if resume else None)
@@ -300,6 +302,8 @@ class _Run:
                  f"{f', resuming at step {self.step} epoch {self.epoch}' if resume else ''}")
         self.log.write("start", self.step, num_parameters=n, world_size=ddp.world, device=str(self.device),
                        resume=bool(resume), config_hash=model_config_hash(config.model))
+        self.net = torch.nn.parallel.DistributedDataParallel(self.model) if ddp.active else self.model
+        self.window.restart()
 
     def done(self) -> bool:
         config = self.config
