@@ -1,7 +1,7 @@
 """One shard of samples as a Zarr store (v2 on-disk format), for random access by index or id.
 
-Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"), contract v3:
-    .zattrs           {"kraken_contract_version": 3, "num_samples": N, "meta": [meta of each
+Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"), contract v4 (as v3):
+    .zattrs           {"kraken_contract_version": 4, "num_samples": N, "meta": [meta of each
                        sample, in order], plus the writer's attrs (config hash, split, ...)}
     raster_ktb        uint8 (R,): every sample's raster.ktb bundle (the tar member's bytes),
                        back to back; no compressor (the bundles are zstd); chunk_bytes(R)
@@ -211,7 +211,7 @@ class ZarrShard:
             self._offsets = self._group["agent_offsets"][:]
             self._index_arrays = {name: self._group[name][:] for name in INDEX_AGENT_ARRAYS}
         except (KeyError, FileNotFoundError) as err:
-            raise FormatError(f"{self.path}: lacks an array of contract v3 ({err})") from None
+            raise FormatError(f"{self.path}: lacks an array of contract v{CONTRACT_VERSION} ({err})") from None
         m = self._members
         if (m.shape != (n + 1, len(BUNDLE_ARRAYS)) or m.dtype != np.int64 or (m[0] != 0).any()
                 or (np.diff(m, axis=0) <= 0).any() or [b.length for b in self._bundles] != m[-1].tolist()):
