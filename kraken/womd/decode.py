@@ -4,24 +4,23 @@ Field numbers follow waymo_open_dataset/protos/scenario.proto and map.proto (pro
 result equals what the official `scenario_pb2.Scenario` parser reports, field for field; the
 tests check that on the real fixture and on synthetic scenes, in every byte layout.
 
-Only the top-level Scenario is walked in Python. Every other message type is decoded in bulk,
-all its messages at once, by kraken.womd.wire.scan_messages / decode_columns: any field order,
-omitted fields (defaults), unknown fields and known ones with another wire type (skipped, as
-the official parser does), a singular field given twice (the last wins; for a singular
-message field the last occurrence wins instead of being merged), repeated scalars packed, not
-packed, or both. Bytes that are not a valid message (overruns, bad varints, groups, field 0)
-go to the pure-Python reader, which names the fault; `stats` counts those messages.
+Every message type is decoded in bulk, all its messages at once, by the compiled walk of
+kraken.womd.bulk (the top-level Scenario too): any field order, omitted fields (defaults),
+unknown fields and known ones with another wire type (skipped, as the official parser does), a
+singular field given twice (the last wins; for a singular message field the last occurrence
+wins instead of being merged), repeated scalars packed, not packed, or both, a oneof member
+before the id. Bytes that are not a valid message (overruns, bad varints, groups, field 0) go
+to the pure-Python reader, which names the fault; `stats` counts those messages.
 """
 
 from __future__ import annotations
 
-import re
 import struct
 
 import numpy as np
 
 from kraken.errors import RecordError
-from kraken.scene import MapFeatureKind, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
+from kraken.scene import MapFeatureKind, ObjectType, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.womd import wire
 from kraken.womd.wire import FIXED64, LEN, VARINT, WireError
 
@@ -136,9 +135,11 @@ class _Slow:
 
 
 def _decode_many(buf, arr, starts, ends, schema, slow: _Slow) -> dict:
+    from kraken.womd import bulk  # numba loads only when a Scenario is decoded (see _scan)
+
     starts = np.asarray(starts, np.int64)
     ends = np.asarray(ends, np.int64)
-    columns, ok = wire.decode_columns(arr, starts, ends, schema)
+    columns, ok = bulk.decode_columns(arr, starts, ends, schema)
     if not ok.all():
         bad = np.flatnonzero(~ok)
         slow.messages += len(bad)
@@ -150,162 +151,101 @@ def _tags(*pairs) -> tuple[int, ...]:
     return tuple((number << 3) | wire_type for number, wire_type in pairs)
 
 
-def _span_arrays(spans: list) -> tuple[np.ndarray, np.ndarray]:
-    if not spans:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    pairs = np.array(spans, np.int64)
-    return pairs[:, 0].copy(), pairs[:, 1].copy()
+def _scan(buf, arr, starts, ends, slow: _Slow, singular=(), listed=()):
+    """kraken.womd.bulk.scan_messages; a malformed message raises the WireError that locates it."""
+    # Imported here: encode.py and tf_example.py import this module for its schemas and checks,
+    # and need no numba.
+    from kraken.womd import bulk
 
-
-def _scan(buf, arr, starts, ends, slow: _Slow, **kwargs) -> wire.Scan:
-    scan = wire.scan_messages(arr, starts, ends, **kwargs)
+    starts = np.asarray(starts, np.int64)
+    ends = np.asarray(ends, np.int64)
+    scan = bulk.scan_messages(arr, starts, ends, singular, listed)
     if not scan.ok.all():
         slow.fields(buf, np.stack([starts, ends], axis=-1), np.flatnonzero(~scan.ok))
     return scan
 
 
-_RUN_TAGS = {(2 << 3) | LEN: "tracks", (7 << 3) | LEN: "dynamic_map_states", (8 << 3) | LEN: "map_features"}
-_TIMESTAMP_RUN = re.compile(b"(?:\x09.{8})+", re.DOTALL)
+def _in_order(owner, where, value, *packed):
+    """(owner, value) of a repeated scalar field's elements in field order, from its unpacked
+    occurrences (owner, end position, value) and its packed runs (owner, end, values per run,
+    concatenated values)."""
+    if packed and len(packed[0]):
+        p_owner, p_where, counts, p_values = packed
+        owner = np.concatenate([owner, np.repeat(p_owner, counts)])
+        where = np.concatenate([where, np.repeat(p_where, counts)])
+        value = np.concatenate([value, p_values])
+        order = np.lexsort((where, owner))  # stable: a run's elements keep their order
+        owner, value = owner[order], value[order]
+    return owner, value
 
 
-def _scenario_fields(buf: bytes) -> dict:
-    """Walks the top-level Scenario message."""
-    top = {
-        "timestamps": [], "tracks": [], "objects_of_interest": [], "dynamic_map_states": [],
-        "map_features": [], "tracks_to_predict": [], "scenario_id": None, "sdc_track_index": None,
-        "current_time_index": None,
+def _repeated_varints(arr: np.ndarray, scan, number: int):
+    """(owner, int64 value) of every element of repeated varint field `number`, packed (LEN)
+    and unpacked (VARINT) occurrences both, in field order."""
+    unpacked, packed = scan.listed[(number << 3) | VARINT], scan.listed[(number << 3) | LEN]
+    values, counts = wire.decode_varint_stream(arr, packed.value, packed.stop) if len(packed) else (None, None)
+    return _in_order(unpacked.owner, unpacked.stop, unpacked.value, packed.owner, packed.stop, counts, values)
+
+
+def _timestamps(buf: bytes, top) -> np.ndarray:
+    """timestamps_seconds, repeated double: unpacked in proto2 (what WOMD writes), packed allowed."""
+    from kraken.womd.bulk import as_kind
+
+    unpacked, packed = top.listed[(1 << 3) | FIXED64], top.listed[(1 << 3) | LEN]
+    runs = []
+    for a, b in zip(packed.value.tolist(), packed.stop.tolist()):
+        if (b - a) % 8:
+            raise WireError(f"packed timestamps_seconds of {b - a} bytes, not a multiple of 8", a)
+        runs.append(np.frombuffer(buf, "<f8", (b - a) // 8, a))
+    counts = np.array([len(r) for r in runs], np.int64)
+    values = np.concatenate(runs) if runs else None
+    _, out = _in_order(unpacked.owner, unpacked.stop, as_kind(unpacked.value, "double"),
+                       packed.owner, packed.stop, counts, values)
+    return out.astype(np.float64)
+
+
+_TOP_SINGULAR = _tags((5, LEN), (6, VARINT), (10, VARINT))  # scenario_id, sdc_track_index, current_time_index
+_TOP_MESSAGES = {"tracks": (2 << 3) | LEN, "dynamic_map_states": (7 << 3) | LEN, "map_features": (8 << 3) | LEN,
+                 "tracks_to_predict": (11 << 3) | LEN}
+# Fields 12 and 13 (lidar, camera tokens) and unknown fields are not part of the model.
+_TOP_LISTED = _tags((1, FIXED64), (1, LEN), (4, VARINT), (4, LEN)) + tuple(_TOP_MESSAGES.values())
+
+
+def _scenario_fields(buf: bytes, arr: np.ndarray, slow: _Slow) -> dict:
+    """The top-level Scenario message: its scalars, and the spans of its repeated messages
+    (kraken.womd.bulk.Items)."""
+    top = _scan(buf, arr, [0], [len(buf)], slow, _TOP_SINGULAR, _TOP_LISTED)
+    present = top.at[:, 0] >= 0
+    scenario_id = None
+    if present[0]:
+        a, b = int(top.value[0, 0]), int(top.stop[0, 0])
+        try:
+            scenario_id = buf[a:b].decode("utf-8")
+        except UnicodeDecodeError:
+            raise WireError("scenario_id is not UTF-8", a) from None
+    as_int32 = top.value[:, 0].astype(np.int32).tolist()
+    fields = {
+        "scenario_id": scenario_id,
+        "sdc_track_index": as_int32[1] if present[1] else None,
+        "current_time_index": as_int32[2] if present[2] else None,
+        "timestamps": _timestamps(buf, top),
+        "objects_of_interest": _repeated_varints(arr, top, 4)[1].astype(np.int32),
     }
-    end = len(buf)
-    pos = 0
-    while pos < end:
-        # Hundreds of tracks, signal steps and map features follow one another: take a run of
-        # them with a tight loop before going back to the general field reader.
-        tag = buf[pos]
-        name = _RUN_TAGS.get(tag)
-        if name is not None:
-            spans = top[name]
-            run_start = pos
-            while pos + 3 < end and buf[pos] == tag:
-                length = buf[pos + 1]
-                start = pos + 2
-                if length >= 0x80:  # messages of 128 B to 2 MB: two or three length bytes
-                    second = buf[pos + 2]
-                    if second < 0x80:
-                        length = (length & 0x7F) | (second << 7)
-                        start = pos + 3
-                    else:
-                        length, start = wire.read_varint(buf, pos + 1, end)
-                if start + length > end:
-                    break  # the general reader below reports it
-                spans.append((start, start + length))
-                pos = start + length
-            if pos != run_start:
-                continue
-        if tag == 0x09:  # a run of unpacked timestamps_seconds: 0x09 + 8 bytes each
-            match = _TIMESTAMP_RUN.match(buf, pos)
-            if match:
-                count = (match.end() - pos) // 9
-                top["timestamps"].extend(struct.unpack_from("<" + "xd" * count, buf, pos))
-                pos = match.end()
-                continue
-        number, wire_type, a, b, pos = wire.next_field(buf, pos, end)
-        if number == 1:  # timestamps_seconds, repeated double: unpacked in proto2, packed allowed
-            if wire_type == FIXED64:
-                top["timestamps"].append(struct.unpack_from("<d", buf, a)[0])
-            elif wire_type == LEN and (b - a) % 8 == 0:
-                top["timestamps"].extend(struct.unpack_from(f"<{(b - a) // 8}d", buf, a))
-            else:
-                raise _wire_type_error("timestamps_seconds", wire_type, FIXED64)
-        elif number in (2, 7, 8, 11):
-            if wire_type != LEN:
-                raise _wire_type_error(f"field {number}", wire_type, LEN)
-            name = {2: "tracks", 7: "dynamic_map_states", 8: "map_features", 11: "tracks_to_predict"}[number]
-            top[name].append((a, b))
-        elif number == 4:  # objects_of_interest, repeated int32
-            if wire_type == VARINT:
-                top["objects_of_interest"].append(_varint_value(buf, a, b, 32))
-            elif wire_type == LEN:
-                pos = a
-                while pos < b:
-                    value, nxt = wire.read_varint(buf, pos, b)
-                    top["objects_of_interest"].append(_varint_value(buf, pos, nxt, 32))
-                    pos = nxt
-            else:
-                raise _wire_type_error("objects_of_interest", wire_type, VARINT)
-        elif number == 5:
-            if wire_type != LEN:
-                raise _wire_type_error("scenario_id", wire_type, LEN)
-            try:
-                top["scenario_id"] = buf[a:b].decode("utf-8")
-            except UnicodeDecodeError:
-                raise WireError("scenario_id is not UTF-8", a) from None
-        elif number in (6, 10):
-            if wire_type != VARINT:
-                raise _wire_type_error(f"field {number}", wire_type, VARINT)
-            top["sdc_track_index" if number == 6 else "current_time_index"] = _varint_value(buf, a, b, 32)
-        # Fields 12 and 13 (lidar, camera tokens) and unknown fields are not part of the model.
-    return top
+    fields.update({name: top.listed[tag] for name, tag in _TOP_MESSAGES.items()})
+    return fields
 
 
-_STATE_TAG = (3 << 3) | LEN
-_TRACK_HEADS = (((1 << 3) | VARINT, "int32"), ((2 << 3) | VARINT, "enum"))
+_TRACK_SINGULAR = _tags((1, VARINT), (2, VARINT))  # id, object_type
+_TRACK_STATES = (3 << 3) | LEN
 
 
-def _is_heads_then_run(arr: np.ndarray, start: int, end: int, heads, run_tag: int) -> bool:
-    allowed = [tag for tag, _ in heads]
-    buf = memoryview(arr)
-    pos = start
-    try:
-        while pos < end:
-            tag = buf[pos]
-            if tag == run_tag:
-                allowed = []
-            elif tag in allowed:
-                allowed = allowed[allowed.index(tag) + 1:]
-            else:
-                return False
-            _, _, _, _, pos = wire.next_field(buf, pos, end)
-    except WireError:
-        return False
-    return True
+def _decode_tracks(buf: bytes, arr: np.ndarray, items, num_steps: int, slow: _Slow) -> Tracks:
+    from kraken.womd.bulk import as_kind
 
-
-def _heads_then_run(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray, heads, run_tag: int):
-    """The layout serializers write for a track, a road line or a signal step: optional varint
-    fields `heads` ((tag, kind), in order), then only items of `run_tag`. Returns (columns, (owner,
-    item pos)) when every message is so, else None (the caller scans them)."""
-    if not len(starts) or not _is_heads_then_run(arr, int(starts[0]), int(ends[0]), heads, run_tag):
-        return None  # the first message says the others are likely in another layout too
-    cursor = starts.copy()
-    columns = []
-    for tag, kind in heads:
-        present = np.flatnonzero((arr[cursor] == tag) & (cursor < ends))
-        values, size = wire._varints_at(arr, cursor[present] + 1)
-        if (size > 10).any():
-            return None
-        column = np.zeros(len(starts), wire.KINDS[kind][1])
-        column[present] = values.view(np.int64).astype(column.dtype)
-        columns.append(column)
-        cursor[present] += 1 + size
-    if (cursor > ends).any():
-        return None
-    items = wire.chain_items(arr, cursor, ends, run_tag)
-    return None if items is None else (columns, items)
-
-
-def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int, slow: _Slow) -> Tracks:
-    n = len(spans)
-    track_start, track_end = _span_arrays(spans)
-    ascending = _heads_then_run(arr, track_start, track_end, _TRACK_HEADS, _STATE_TAG)
-    if ascending is not None:
-        (ids, types), (owner, pos) = ascending
-    else:
-        scan = _scan(buf, arr, track_start, track_end, slow, singular=_tags((1, VARINT), (2, VARINT)),
-                     run_tag=_STATE_TAG)
-        ids = wire.values_at(arr, scan.last[0], "int32")
-        types = wire.values_at(arr, scan.last[1], "enum")
-        owner, pos = scan.run
-    counts = np.bincount(owner, minlength=n)
+    n = len(items)
+    scan = _scan(buf, arr, items.value, items.stop, slow, _TRACK_SINGULAR, (_TRACK_STATES,))
+    states = scan.listed[_TRACK_STATES]
+    counts = np.bincount(states.owner, minlength=n)
     bad = np.flatnonzero(counts != num_steps)
     if len(bad):
         i = int(bad[0])
@@ -314,12 +254,17 @@ def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int, slo
             f"track has {counts[i]} states, expected {num_steps} (one per timestamp)",
             field=f"tracks[{i}].states",
         )
-    starts, ends = wire.len_spans(arr, pos)
-    cols = _decode_many(buf, arr, starts, ends, OBJECT_STATE, slow)
+    types = scan.value[1]
+    bad = np.flatnonzero((types < 0) | (types > max(ObjectType)))
+    if len(bad):
+        i = int(bad[0])
+        raise RecordError("out_of_range", f"object_type should be one of {[int(t) for t in ObjectType]} "
+                          f"(ObjectType), got {types[i]}", field=f"tracks[{i}].object_type")
+    cols = _decode_many(buf, arr, states.value, states.stop, OBJECT_STATE, slow)
     shape = (n, num_steps)
     return Tracks(
-        id=ids,
-        object_type=types,
+        id=as_kind(scan.value[0], "int32"),
+        object_type=as_kind(types, "enum"),
         **{name: cols[name].reshape(shape) for name, _, _ in OBJECT_STATE},
     )
 
@@ -328,147 +273,142 @@ def _decode_tracks(buf: bytes, arr: np.ndarray, spans: list, num_steps: int, slo
 _KIND_NUMBERS = tuple(int(k) for k in MapFeatureKind)
 _MEMBER_TAGS = _tags(*((k, LEN) for k in _KIND_NUMBERS))
 # Lane fields: singular speed limit, type, interpolating; repeated entry/exit lanes (packed
-# LEN or unpacked VARINT, both may appear), neighbours and boundaries; runs of polyline points.
+# LEN or unpacked VARINT, both may appear), neighbours and boundaries; polyline points.
 _LANE_SINGULAR = _tags((1, FIXED64), (2, VARINT), (3, VARINT))
-_LANE_LISTS = {name: _tags((number, VARINT), (number, LEN)) for number, name in LANE_LISTS.items()}
 _LANE_MESSAGES = {name: (number << 3) | LEN for number, name in LANE_MESSAGES.items()}
-_LANE_LISTED = tuple(t for tags in _LANE_LISTS.values() for t in tags) + tuple(_LANE_MESSAGES.values())
-_STOP_SIGN_LANES = _tags((1, VARINT), (1, LEN))
+_LANE_LISTED = (_tags(*((number, wt) for number in LANE_LISTS for wt in (VARINT, LEN)))
+                + tuple(_LANE_MESSAGES.values()) + _tags((POINTS_FIELD[MapFeatureKind.LANE], LEN)))
 
 
 class _RoadGraphBuilder:
-    """Decodes map features in bulk: each member kind is scanned once, in any field order."""
+    """Decodes map features in bulk: the features, then each member kind, then all their map
+    points and lists at once."""
 
-    def __init__(self, buf: bytes, arr: np.ndarray, spans: list, slow: _Slow):
+    def __init__(self, buf: bytes, arr: np.ndarray, items, slow: _Slow):
         self.buf, self.arr, self.slow = buf, arr, slow
-        self.n = len(spans)
-        self.starts, self.ends = _span_arrays(spans)
+        self.n = n = len(items)
+        self.starts, self.ends = items.value, items.stop
+        self.types = np.zeros(n, np.int8)
+        self.speed = np.zeros(n, np.float64)
+        self.interpolating = np.zeros(n, bool)
+        # Per kind group: feature rows, and the payload spans of their MapPoints / list elements.
+        self.points = []
+        self.lists = {name: [] for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes")}
+        self.messages = {name: [] for name in LANE_MESSAGES.values()}
 
     def decode(self) -> RoadGraph:
-        arr, n = self.arr, self.n
-        scan = _scan(self.buf, arr, self.starts, self.ends, self.slow,
-                     singular=_tags((1, VARINT)) + _MEMBER_TAGS)
-        ids = wire.values_at(arr, scan.last[0], "int64")
-        members = scan.last[1:]
-        which = np.argmax(members, axis=0)  # a oneof: the member given last wins
-        member_pos = members[which, np.arange(n)] if n else np.zeros(0, np.int64)
-        if n and (member_pos < 0).any():
-            row = int(np.flatnonzero(member_pos < 0)[0])
-            raise RecordError(
-                "missing_field", "map feature has none of lane, road_line, road_edge, stop_sign, "
-                "crosswalk, speed_bump, driveway", field=f"map_features[{row}]"
-            )
-        kinds = np.array(_KIND_NUMBERS, np.int8)[which] if n else np.zeros(0, np.int8)
-        ms, me = wire.len_spans(arr, member_pos)
-        types = np.zeros(n, np.int8)
-        speed = np.zeros(n, np.float64)
-        interpolating = np.zeros(n, bool)
-        point_rows, point_pos = [], []  # per kind group: feature row and MapPoint field start
-        lists = {name: ([], []) for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes")}
-        messages = {name: ([], []) for name in LANE_MESSAGES.values()}
+        from kraken.womd.bulk import as_kind
 
-        lanes = np.flatnonzero(kinds == MapFeatureKind.LANE)
-        if len(lanes):
-            lane = self._scan(ms[lanes], me[lanes], singular=_LANE_SINGULAR, listed=_LANE_LISTED,
-                              run_tag=(8 << 3) | LEN)
-            speed[lanes] = wire.values_at(arr, lane.last[0], "double")
-            types[lanes] = wire.values_at(arr, lane.last[1], "enum")
-            interpolating[lanes] = wire.values_at(arr, lane.last[2], "bool")
-            point_rows.append(lanes[lane.run[0]])
-            point_pos.append(lane.run[1])
-            for name, tags in _LANE_LISTS.items():
-                self._add_list(lists[name], lanes, lane, tags)
-            for name, tag in _LANE_MESSAGES.items():
-                owner, pos = lane.listed[tag]
-                messages[name][0].append(lanes[owner])
-                messages[name][1].append(pos)
-        lines = np.flatnonzero((kinds == MapFeatureKind.ROAD_LINE) | (kinds == MapFeatureKind.ROAD_EDGE))
-        if len(lines):
-            line = _heads_then_run(arr, ms[lines], me[lines], (((1 << 3) | VARINT, "enum"),), (2 << 3) | LEN)
-            if line is None:
-                scan = self._scan(ms[lines], me[lines], singular=_tags((1, VARINT)), run_tag=(2 << 3) | LEN)
-                line = ([wire.values_at(arr, scan.last[0], "enum")], scan.run)
-            types[lines] = line[0][0]
-            point_rows.append(lines[line[1][0]])
-            point_pos.append(line[1][1])
-        polygons = np.flatnonzero(kinds >= MapFeatureKind.CROSSWALK)
-        if len(polygons):
-            polygon = _heads_then_run(arr, ms[polygons], me[polygons], (), (1 << 3) | LEN)
-            owner, pos = polygon[1] if polygon else self._scan(ms[polygons], me[polygons], run_tag=(1 << 3) | LEN).run
-            point_rows.append(polygons[owner])
-            point_pos.append(pos)
-        signs = np.flatnonzero(kinds == MapFeatureKind.STOP_SIGN)
-        if len(signs):
-            sign = self._scan(ms[signs], me[signs], singular=_tags((2, LEN)), listed=_STOP_SIGN_LANES)
-            has = np.flatnonzero(sign.last[0] >= 0)  # one optional position
-            point_rows.append(signs[has])
-            point_pos.append(sign.last[0][has])
-            self._add_list(lists["stop_sign_lanes"], signs, sign, _STOP_SIGN_LANES)
-
-        rows = np.concatenate(point_rows) if point_rows else np.zeros(0, np.int64)
-        pos = np.concatenate(point_pos) if point_pos else np.zeros(0, np.int64)
+        ids, kinds, ms, me = self._features()
+        for rows, read in ((np.flatnonzero(kinds == MapFeatureKind.LANE), self._lanes),
+                           (np.flatnonzero((kinds == MapFeatureKind.ROAD_LINE) | (kinds == MapFeatureKind.ROAD_EDGE)),
+                            self._lines),
+                           (np.flatnonzero(kinds >= MapFeatureKind.CROSSWALK), self._polygons),
+                           (np.flatnonzero(kinds == MapFeatureKind.STOP_SIGN), self._stop_signs)):
+            if len(rows):
+                read(rows, ms[rows], me[rows])
+        rows, starts, ends = self._concat(self.points)
         order = np.argsort(rows, kind="stable")  # each group lists a feature's points in order
-        rows, pos = rows[order], pos[order]
-        offsets = _offsets(rows, np.ones(len(rows), np.int64), n)
-        starts, ends = wire.len_spans(arr, pos)
-        pc = _decode_many(self.buf, arr, starts, ends, MAP_POINT, self.slow)
+        pc = _decode_many(self.buf, self.arr, starts[order], ends[order], MAP_POINT, self.slow)
         points = np.stack([pc["x"], pc["y"], pc["z"]], axis=-1).reshape(-1, 3)
-        left_neighbors, right_neighbors = self._message_lists(messages, ("left_neighbors", "right_neighbors"), LANE_NEIGHBOR)
-        left_boundaries, right_boundaries = self._message_lists(messages, ("left_boundaries", "right_boundaries"),
+        offsets = _offsets(rows, np.ones(len(rows), np.int64), self.n)
+        left_neighbors, right_neighbors = self._message_lists(("left_neighbors", "right_neighbors"), LANE_NEIGHBOR)
+        left_boundaries, right_boundaries = self._message_lists(("left_boundaries", "right_boundaries"),
                                                                 BOUNDARY_SEGMENT)
         return RoadGraph(
-            id=ids,
+            id=as_kind(ids, "int64"),
             kind=kinds,
-            type=types,
+            type=self.types,
             points=Ragged(offsets, points),
-            speed_limit_mph=speed,
-            interpolating=interpolating,
-            entry_lanes=self._int_list(lists["entry_lanes"]),
-            exit_lanes=self._int_list(lists["exit_lanes"]),
-            stop_sign_lanes=self._int_list(lists["stop_sign_lanes"]),
+            speed_limit_mph=self.speed,
+            interpolating=self.interpolating,
+            entry_lanes=self._int_list("entry_lanes"),
+            exit_lanes=self._int_list("exit_lanes"),
+            stop_sign_lanes=self._int_list("stop_sign_lanes"),
             left_neighbors=left_neighbors,
             right_neighbors=right_neighbors,
             left_boundaries=left_boundaries,
             right_boundaries=right_boundaries,
         )
 
-    def _scan(self, starts, ends, **kwargs) -> wire.Scan:
-        return _scan(self.buf, self.arr, starts, ends, self.slow, **kwargs)
+    def _features(self):
+        """(id, kind, member payload start, end) of every feature."""
+        n = self.n
+        scan = self._scan(self.starts, self.ends, _tags((1, VARINT)) + _MEMBER_TAGS)
+        which = np.argmax(scan.at[1:], axis=0)  # a oneof: the member given last wins
+        rows = 1 + which
+        columns = np.arange(n)
+        missing = np.flatnonzero(scan.at[rows, columns] < 0)
+        if len(missing):
+            raise RecordError(
+                "missing_field", "map feature has none of lane, road_line, road_edge, stop_sign, "
+                "crosswalk, speed_bump, driveway", field=f"map_features[{int(missing[0])}]"
+            )
+        kinds = np.array(_KIND_NUMBERS, np.int8)[which]
+        return scan.value[0], kinds, scan.value[rows, columns], scan.stop[rows, columns]
+
+    def _lanes(self, rows, starts, ends) -> None:
+        from kraken.womd.bulk import as_kind
+
+        lane = self._scan(starts, ends, _LANE_SINGULAR, _LANE_LISTED)
+        self.speed[rows] = as_kind(lane.value[0], "double")
+        self.types[rows] = as_kind(lane.value[1], "enum")
+        self.interpolating[rows] = as_kind(lane.value[2], "bool")
+        self._add_points(rows, lane.listed[_LANE_LISTED[-1]])
+        for number, name in LANE_LISTS.items():
+            owner, values = _repeated_varints(self.arr, lane, number)
+            self.lists[name].append((rows[owner], values))
+        for name, tag in _LANE_MESSAGES.items():
+            items = lane.listed[tag]
+            self.messages[name].append((rows[items.owner], items.value, items.stop))
+
+    def _lines(self, rows, starts, ends) -> None:
+        from kraken.womd.bulk import as_kind
+
+        tag = (POINTS_FIELD[MapFeatureKind.ROAD_LINE] << 3) | LEN
+        line = self._scan(starts, ends, _tags((TYPE_FIELD[MapFeatureKind.ROAD_LINE], VARINT)), (tag,))
+        self.types[rows] = as_kind(line.value[0], "enum")
+        self._add_points(rows, line.listed[tag])
+
+    def _polygons(self, rows, starts, ends) -> None:
+        tag = (POINTS_FIELD[MapFeatureKind.CROSSWALK] << 3) | LEN
+        self._add_points(rows, self._scan(starts, ends, (), (tag,)).listed[tag])
+
+    def _stop_signs(self, rows, starts, ends) -> None:
+        lane_tags = _tags((1, VARINT), (1, LEN))
+        sign = self._scan(starts, ends, _tags((POINTS_FIELD[MapFeatureKind.STOP_SIGN], LEN)), lane_tags)
+        has = np.flatnonzero(sign.at[0] >= 0)  # one optional position
+        self.points.append((rows[has], sign.value[0, has], sign.stop[0, has]))
+        owner, values = _repeated_varints(self.arr, sign, 1)
+        self.lists["stop_sign_lanes"].append((rows[owner], values))
+
+    def _add_points(self, rows, items) -> None:
+        self.points.append((rows[items.owner], items.value, items.stop))
+
+    def _scan(self, starts, ends, singular=(), listed=()):
+        return _scan(self.buf, self.arr, starts, ends, self.slow, singular, listed)
 
     @staticmethod
-    def _add_list(target, rows, scan, tags) -> None:
-        """Adds the occurrences of a repeated int64 field (unpacked VARINT and packed LEN tags)."""
-        for tag in tags:
-            owner, pos = scan.listed[tag]
-            target[0].append(rows[owner])
-            target[1].append(pos)
+    def _concat(parts, width: int = 3):
+        if not parts:
+            return tuple(np.zeros(0, np.int64) for _ in range(width))
+        return tuple(np.concatenate(column) for column in zip(*parts))
 
-    def _int_list(self, parts) -> Ragged:
-        arr = self.arr
-        rows = np.concatenate(parts[0]) if parts[0] else np.zeros(0, np.int64)
-        pos = np.concatenate(parts[1]) if parts[1] else np.zeros(0, np.int64)
-        order = np.lexsort((pos, rows))  # by feature, then where they occur
-        rows, pos = rows[order], pos[order]
-        packed = (arr[pos] & 7) == LEN
-        starts, ends = wire.len_spans(arr, pos)
-        _, nbytes = wire._varints_at(arr, pos + 1)
-        starts = np.where(packed, starts, pos + 1)  # an unpacked element: its varint alone
-        ends = np.where(packed, ends, pos + 1 + nbytes)
-        values, counts = wire.decode_varint_stream(arr, starts, ends)
-        return Ragged(_offsets(rows, counts, self.n), values)
+    def _int_list(self, name: str) -> Ragged:
+        rows, values = self._concat(self.lists[name], 2)
+        order = np.argsort(rows, kind="stable")  # by feature; each group is in field order
+        return Ragged(_offsets(rows, np.ones(len(rows), np.int64), self.n), values[order])
 
-    def _message_lists(self, messages, names: tuple[str, str], schema) -> tuple[Ragged, Ragged]:
+    def _message_lists(self, names: tuple[str, str], schema) -> tuple[Ragged, Ragged]:
         """Decodes the left and right lists of one message type in a single pass."""
-        arr = self.arr
-        rows, pos = [], []
+        rows, starts, ends = [], [], []
         for name in names:
-            r = np.concatenate(messages[name][0]) if messages[name][0] else np.zeros(0, np.int64)
-            p = np.concatenate(messages[name][1]) if messages[name][1] else np.zeros(0, np.int64)
-            order = np.lexsort((p, r))
+            r, a, b = self._concat(self.messages[name])
+            order = np.argsort(r, kind="stable")
             rows.append(r[order])
-            pos.append(p[order])
-        starts, ends = wire.len_spans(arr, np.concatenate(pos))
-        cols = _decode_many(self.buf, arr, starts, ends, schema, self.slow)
+            starts.append(a[order])
+            ends.append(b[order])
+        cols = _decode_many(self.buf, self.arr, np.concatenate(starts), np.concatenate(ends), schema, self.slow)
         values = np.stack([cols[f].astype(np.int64) for f, _, _ in schema], axis=-1).reshape(-1, len(schema))
         split = len(rows[0])
         return tuple(
@@ -485,27 +425,23 @@ def _offsets(rows: np.ndarray, counts: np.ndarray, n: int) -> np.ndarray:
     return offsets
 
 
-def _decode_signals(buf: bytes, arr: np.ndarray, spans: list, slow: _Slow) -> TrafficSignals:
-    n = len(spans)
-    starts, ends = _span_arrays(spans)
-    steps = _heads_then_run(arr, starts, ends, (), (1 << 3) | LEN)
-    owner, pos = steps[1] if steps else _scan(buf, arr, starts, ends, slow, run_tag=(1 << 3) | LEN).run
-    item_starts, item_ends = wire.len_spans(arr, pos)
-    cols = _decode_many(buf, arr, item_starts, item_ends, LANE_STATE, slow)
+def _decode_signals(buf: bytes, arr: np.ndarray, items, slow: _Slow) -> TrafficSignals:
+    tag = (1 << 3) | LEN  # DynamicMapState.lane_states
+    states = _scan(buf, arr, items.value, items.stop, slow, (), (tag,)).listed[tag]
+    cols = _decode_many(buf, arr, states.value, states.stop, LANE_STATE, slow)
     stop = cols["stop_point"]
     has_point = stop[:, 0] >= 0
-    points = np.zeros((len(item_starts), 3), np.float64)
+    points = np.zeros((len(states), 3), np.float64)
     if has_point.any():
         pc = _decode_many(buf, arr, stop[has_point, 0], stop[has_point, 1], MAP_POINT, slow)
         points[has_point] = np.stack([pc["x"], pc["y"], pc["z"]], axis=-1)
-    offsets = _offsets(owner, np.ones(len(owner), np.int64), n)
+    offsets = _offsets(states.owner, np.ones(len(states), np.int64), len(items))
     return TrafficSignals(lane=Ragged(offsets, cols["lane"]), state=cols["state"], stop_point=points)
 
 
-def _decode_required(buf: bytes, arr: np.ndarray, spans: list, slow: _Slow) -> tuple[np.ndarray, np.ndarray]:
+def _decode_required(buf: bytes, arr: np.ndarray, items, slow: _Slow) -> tuple[np.ndarray, np.ndarray]:
     schema = (("track_index", 1, "int32"), ("difficulty", 2, "enum"))
-    starts, ends = _span_arrays(spans)
-    cols = _decode_many(buf, arr, starts, ends, schema, slow)
+    cols = _decode_many(buf, arr, items.value, items.stop, schema, slow)
     return cols["track_index"], cols["difficulty"]
 
 
@@ -553,17 +489,18 @@ def _scene_from_bytes(data: bytes, path, record, slow: _Slow) -> Scene:
     scenario_id = None
     field = None
     try:
-        top = _scenario_fields(data)
+        arr = np.frombuffer(data, np.uint8)
+        top = _scenario_fields(data, arr, slow)
         scenario_id = top["scenario_id"]
-        if scenario_id is None or not top["timestamps"] or not top["tracks"]:
-            missing = [name for name, key in (("scenario_id", "scenario_id"), ("timestamps_seconds", "timestamps"), ("tracks", "tracks")) if not top[key]]
+        if scenario_id is None or not len(top["timestamps"]) or not len(top["tracks"]):
+            missing = [name for name, key in (("scenario_id", "scenario_id"), ("timestamps_seconds", "timestamps"),
+                                              ("tracks", "tracks")) if top[key] is None or not len(top[key])]
             raise RecordError(
                 "not_a_scenario",
                 f"missing {', '.join(missing)}: these bytes are not a WOMD Scenario",
                 field=missing[0],
             )
-        arr = wire.as_padded_array(data)
-        timestamps = np.array(top["timestamps"], np.float64)
+        timestamps = top["timestamps"]
         field = "tracks"
         tracks = _decode_tracks(data, arr, top["tracks"], len(timestamps), slow)
         field = "map_features"
@@ -597,7 +534,7 @@ def _scene_from_bytes(data: bytes, path, record, slow: _Slow) -> Scene:
         signals=signals,
         tracks_to_predict=ttp,
         difficulty=difficulty,
-        objects_of_interest=np.array(top["objects_of_interest"], np.int32),
+        objects_of_interest=top["objects_of_interest"],
     )
     try:
         scene.validate()

@@ -248,6 +248,16 @@ def test_indices_out_of_range_are_reported():
     _raises(_reencoded(scene, current_time_index=91), "out_of_range", "current_time_index")
 
 
+@pytest.mark.parametrize("value", [5, 9, 127, -1])
+def test_an_object_type_outside_the_enum_is_out_of_range(value):
+    scene = make_scene()
+    types = scene.tracks.object_type.copy()
+    types[1] = value
+    err = _raises(_reencoded(scene, tracks=replace(scene.tracks, object_type=types)), "out_of_range",
+                  "tracks[1].object_type")
+    assert str(value) in str(err)
+
+
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf, 3e7])
 def test_bad_track_coordinates_are_reported(value):
     scene = make_scene()
