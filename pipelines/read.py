@@ -38,8 +38,8 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
 from kraken.errors import RecordError
-from kraken.womd import wire
-from kraken.womd.records import peek_scenario_id, record_format
+from kraken.womd import records
+from kraken.womd.records import record_format
 from kraken.womd.tfrecord import detect_compression, masked_crc, open_for_reading, read_records
 from pipelines.shard import ShardLayout, find_duplicates, plan_layout
 
@@ -224,7 +224,7 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
             errors: list[RecordError] = []
             ids: list[str | None] = []
             for rec in read_records(file.path, compression="GZIP", verify=False, handler=errors.append, opener=open_for_reading):
-                ids.append(peek_scenario_id(rec.data))
+                ids.append(records.peek_scenario_id(rec.data))
             ids.extend(None for e in errors if e.record is not None)
             return FileFraming(file, "GZIP", len(ids), (), tuple(ids)), [e for e in errors if e.record is None]
         raw.seek(0)
@@ -252,61 +252,15 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
         return FileFraming(file, None, len(offsets), tuple(offsets), tuple(ids)), []
 
 
-_SCENARIO_ID = 5  # waymo.open_dataset.Scenario.scenario_id
-_PEEK_WINDOW = 1 << 16
-
-
 def _record_id(raw, start: int, length: int) -> str | None:
     """The scenario id of the record at [start, start + length) of `raw`, of either format: a
-    Scenario's by the header walk below, a tf.Example's (`scenario/id`, a feature of a map with
-    no order to walk by) from the whole record."""
+    Scenario's by the header walk (kraken.womd.records.peek_scenario_id_at), a tf.Example's
+    (`scenario/id`, a feature of a map with no order to walk by) from the whole record."""
     raw.seek(start)
     if record_format(raw.read(min(length, 16)), length) == "tf_example":
         raw.seek(start)
-        return peek_scenario_id(raw.read(length))
-    return _peek_scenario_id(raw, start, length)
-
-
-def _peek_scenario_id(raw, start: int, length: int) -> str | None:
-    """The scenario id of the record whose data spans [start, start + length) of `raw`, reading
-    only field headers up to it (in windows of _PEEK_WINDOW bytes; a value that leaves the
-    window is seeked over), or None when it cannot be read.
-
-    The walk does not assume field order (any valid encoding may put the id anywhere); in
-    the order protobuf writers use (by field number) it stops after the tracks, about a third
-    into a real record."""
-    pos, end = start, start + length
-    window, at = b"", start  # the bytes raw[at : at + len(window)]
-    try:
-        while pos < end:
-            off = pos - at
-            if off + 20 > len(window) and at + len(window) < end:  # a header is at most 20 bytes
-                raw.seek(pos)
-                window, at, off = raw.read(min(_PEEK_WINDOW, end - pos)), pos, 0
-            limit = min(len(window), end - at)
-            tag, p = wire.read_varint(window, off, limit)
-            number, wire_type = tag >> 3, tag & 7
-            if wire_type == wire.LEN:
-                size, p = wire.read_varint(window, p, limit)
-                if number == _SCENARIO_ID:
-                    if at + p + size > end:
-                        return None
-                    if p + size <= len(window):
-                        return window[p : p + size].decode("utf-8")
-                    raw.seek(at + p)
-                    return raw.read(size).decode("utf-8")
-                pos = at + p + size
-            elif wire_type == wire.VARINT:
-                pos = at + wire.read_varint(window, p, limit)[1]
-            elif wire_type == wire.FIXED64:
-                pos = at + p + 8
-            elif wire_type == wire.FIXED32:
-                pos = at + p + 4
-            else:
-                return None
-    except (wire.WireError, UnicodeDecodeError):
-        return None
-    return None
+        return records.peek_scenario_id(raw.read(length))
+    return records.peek_scenario_id_at(raw, start, length)
 
 
 def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]], complete: frozenset = frozenset(),

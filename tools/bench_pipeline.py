@@ -252,24 +252,24 @@ def scan_cost(inputs: Path, repeats: int = 3) -> None:
     """The planner's framing scan with the scenario-id walk, against the scan alone and against
     reading every record whole to take its id (the naive way), interleaved A/B/C."""
     import pipelines.read as read
-    from kraken.womd.decode import peek_scenario_id
+    from kraken.womd import records
     from kraken.womd.tfrecord import read_records
 
     files = read.match_inputs([str(inputs / "*.tfrecord-*")])
-    walk = read._peek_scenario_id
+    walk = records.peek_scenario_id_at
 
     def with_ids():
         return sum(len(read.scan_framing(f)[0].ids) for f in files)
 
     def framing_only():
-        read._peek_scenario_id = lambda raw, start, length: None
+        records.peek_scenario_id_at = lambda raw, start, length: None
         try:
             return sum(read.scan_framing(f)[0].slots for f in files)
         finally:
-            read._peek_scenario_id = walk
+            records.peek_scenario_id_at = walk
 
     def whole_records():
-        return sum(1 for f in files for rec in read_records(f.path, verify=False) if peek_scenario_id(rec.data))
+        return sum(1 for f in files for rec in read_records(f.path, verify=False) if records.peek_scenario_id(rec.data))
 
     times = {"framing only": [], "framing + id walk (the planner)": [], "whole records + id": []}
     for _ in range(repeats):

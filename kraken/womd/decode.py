@@ -24,7 +24,7 @@ from kraken.scene import MapFeatureKind, ObjectType, Ragged, RoadGraph, Scene, T
 from kraken.womd import wire
 from kraken.womd.wire import FIXED64, LEN, VARINT, WireError
 
-__all__ = ["scene_from_scenario_bytes", "check_scene", "peek_scenario_id", "MAX_ABS_COORDINATE"]
+__all__ = ["scene_from_scenario_bytes", "check_scene", "MAX_ABS_COORDINATE"]
 
 # Larger coordinates are not a place on Earth's surface in any metric frame; they would also
 # lose all sub-metre precision once a featurizer works in float32.
@@ -443,17 +443,6 @@ def _decode_required(buf: bytes, arr: np.ndarray, items, slow: _Slow) -> tuple[n
     schema = (("track_index", 1, "int32"), ("difficulty", 2, "enum"))
     cols = _decode_many(buf, arr, items.value, items.stop, schema, slow)
     return cols["track_index"], cols["difficulty"]
-
-
-def peek_scenario_id(data: bytes) -> str | None:
-    """The scenario_id of a record, or None when it cannot be read (for error reports)."""
-    try:
-        for number, wire_type, a, b in wire.fields(data, 0, len(data)):
-            if number == 5 and wire_type == LEN:
-                return data[a:b].decode("utf-8")
-    except (WireError, UnicodeDecodeError, IndexError):
-        return None
-    return None
 
 
 def scene_from_scenario_bytes(data: bytes, *, path: str | None = None, record: int | None = None,

@@ -1,4 +1,4 @@
-"""Which WOMD format a record or file holds (Scenario or tf.Example), and decoding either.
+"""WOMD records of either format (Scenario, tf.Example): which one, its scene, its scenario id.
 
 `--input-format auto` reads each file as the format of its first record; a later record of
 the other format is refused ("mixed_formats") naming its record. An explicit format refuses
@@ -8,13 +8,15 @@ records of the other one the same way, saying which format they are.
 from __future__ import annotations
 
 import gzip
+import io
 import struct
 
 from kraken.errors import RecordError
 from kraken.scene import Scene
+from kraken.womd import wire
 
 __all__ = ["INPUT_FORMATS", "FORMATS", "record_format", "file_format", "resolve_format", "scene_from_record",
-           "peek_scenario_id", "absent_channels"]
+           "peek_scenario_id", "peek_scenario_id_at", "absent_channels"]
 
 FORMATS = ("scenario", "tf_example")
 INPUT_FORMATS = ("auto", *FORMATS)
@@ -95,9 +97,53 @@ def peek_scenario_id(data: bytes) -> str | None:
         from kraken.womd.tf_example import peek_example_scenario_id
 
         return peek_example_scenario_id(data)
-    from kraken.womd.decode import peek_scenario_id as peek
+    return peek_scenario_id_at(io.BytesIO(data), 0, len(data))
 
-    return peek(data)
+
+_SCENARIO_ID = 5  # waymo.open_dataset.Scenario.scenario_id
+_PEEK_WINDOW = 1 << 16
+
+
+def peek_scenario_id_at(raw, start: int, length: int) -> str | None:
+    """The scenario id of the Scenario record whose data spans [start, start + length) of the
+    file `raw`, reading only field headers up to it (in windows of _PEEK_WINDOW bytes; a value
+    that leaves the window is seeked over), or None when it cannot be read.
+
+    The walk does not assume field order (any valid encoding may put the id anywhere); in
+    the order protobuf writers use (by field number) it stops after the tracks, about a third
+    into a real record."""
+    pos, end = start, start + length
+    window, at = b"", start  # the bytes raw[at : at + len(window)]
+    try:
+        while pos < end:
+            off = pos - at
+            if off + 20 > len(window) and at + len(window) < end:  # a header is at most 20 bytes
+                raw.seek(pos)
+                window, at, off = raw.read(min(_PEEK_WINDOW, end - pos)), pos, 0
+            limit = min(len(window), end - at)
+            tag, p = wire.read_varint(window, off, limit)
+            number, wire_type = tag >> 3, tag & 7
+            if wire_type == wire.LEN:
+                size, p = wire.read_varint(window, p, limit)
+                if number == _SCENARIO_ID:
+                    if at + p + size > end:
+                        return None
+                    if p + size <= len(window):
+                        return window[p : p + size].decode("utf-8")
+                    raw.seek(at + p)
+                    return raw.read(size).decode("utf-8")
+                pos = at + p + size
+            elif wire_type == wire.VARINT:
+                pos = at + wire.read_varint(window, p, limit)[1]
+            elif wire_type == wire.FIXED64:
+                pos = at + p + 8
+            elif wire_type == wire.FIXED32:
+                pos = at + p + 4
+            else:
+                return None
+    except (wire.WireError, UnicodeDecodeError):
+        return None
+    return None
 
 
 def absent_channels(fmt: str) -> tuple[str, ...]:

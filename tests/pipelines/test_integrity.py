@@ -44,7 +44,7 @@ def _tar_ids(path: Path) -> list[str]:
 def test_duplicates_and_records_of_another_split_are_dead_letters_with_one_kept_copy(synth_inputs, tmp_path):
     from kraken.inspect.check import validate_output
     from kraken.inspect.output import Output
-    from kraken.womd.decode import peek_scenario_id
+    from kraken.womd.records import peek_scenario_id
     from kraken.womd.tfrecord import read_records
 
     inputs = _write_mixed_inputs(tmp_path / "mixed", synth_inputs)

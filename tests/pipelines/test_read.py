@@ -119,12 +119,11 @@ def test_the_planner_reads_each_records_scenario_id_in_any_field_order(seed, win
     too short to hold its id gives None, not an error."""
     import numpy as np
 
-    import pipelines.read as read
-    from kraken.womd import wire
+    from kraken.womd import records, wire
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.tfrecord import write_records
 
-    monkeypatch.setattr(read, "_PEEK_WINDOW", window)
+    monkeypatch.setattr(records, "_PEEK_WINDOW", window)
     rng = np.random.default_rng(seed)
     unknown = [b"\x98\x06" + wire.encode_varint(300), b"\xa1\x06" + bytes(8), b"\xad\x06" + bytes(4),
                b"\xb2\x06\x03abc"]  # fields 99..102: varint, fixed64, fixed32, bytes
