@@ -14,7 +14,8 @@ time of --repeat rounds:
   naive  parse, then a plain per-field Python loop filling the same Scene arrays (ascending only)
   ours   kraken.womd.decode.scene_from_scenario_bytes (no protobuf runtime at all)
 and prints `ours - parse` (issue 13's budget: at most 4 ms on the real record, in any layout)
-and ours / ours-ascending (at most 1.3x).
+and ours / ours-ascending (at most 1.3x). --against REV adds the decoder of a git revision
+(its kraken/womd/decode.py and wire.py, imported beside ours), timed in the same rounds.
 
 --pipeline N also writes N synthetic scenes in each layout (kraken synth --layout) and runs the
 whole preprocessing pipeline on each (2 workers), layouts interleaved, twice: scenes/s end to end
@@ -120,13 +121,39 @@ def interleaved_ms(fns: dict, repeat: int) -> dict:
     return {name: statistics.median(t) * 1e3 for name, t in times.items()}
 
 
-def bench_records(files, records: int, repeat: int) -> None:
+def decoder_at(rev: str):
+    """`scene_from_scenario_bytes` of kraken/womd/decode.py and wire.py at git revision `rev`,
+    imported beside ours (both read the same kraken.scene), for an A/B in one process."""
+    import importlib
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    tag = "".join(c if c.isalnum() else "_" for c in rev)
+    folder = Path(tempfile.mkdtemp(prefix="kraken-decoder-"))
+
+    def source(name: str) -> str:
+        return subprocess.run(["git", "show", f"{rev}:kraken/womd/{name}.py"], cwd=root, check=True,
+                              capture_output=True, text=True).stdout
+
+    (folder / f"wire_{tag}.py").write_text(source("wire"))
+    (folder / f"decode_{tag}.py").write_text(
+        source("decode").replace("from kraken.womd import wire\n", f"import wire_{tag} as wire\n")
+        .replace("from kraken.womd.wire import", f"from wire_{tag} import"))
+    sys.path.insert(0, str(folder))
+    return importlib.import_module(f"decode_{tag}").scene_from_scenario_bytes
+
+
+def bench_records(files, records: int, repeat: int, against=()) -> None:
     from waymo_open_dataset.protos import scenario_pb2
 
     from kraken.womd.encode import LAYOUTS, relayout_scenario
 
+    others = {rev: decoder_at(rev) for rev in against}
     print(f"{'record':<36} {'layout':<11} {'bytes':>9} {'parse ms':>9} {'naive ms':>9} {'ours ms':>8} "
-          f"{'ours-parse':>10} {'ours/asc':>8} {'slow':>5}")
+          f"{'ours-parse':>10} {'ours/asc':>8} {'slow':>5}" + "".join(f" {rev[:10] + ' ms':>13} {'ours/it':>7}" for rev in others))
     for path in files:
         for record in read_records(path):
             if record.index >= records:
@@ -136,6 +163,8 @@ def bench_records(files, records: int, repeat: int) -> None:
             for layout, data in layouts.items():
                 fns[("parse", layout)] = lambda data=data: scenario_pb2.Scenario.FromString(data)
                 fns[("ours", layout)] = lambda data=data: scene_from_scenario_bytes(data)
+                for rev, decode in others.items():
+                    fns[(rev, layout)] = lambda data=data, decode=decode: decode(data)
             ms = interleaved_ms(fns, repeat)
             ascending = layouts["ascending"]
             naive = interleaved_ms({"naive": lambda: scene_from_proto_naive(scenario_pb2.Scenario.FromString(ascending))},
@@ -147,7 +176,8 @@ def bench_records(files, records: int, repeat: int) -> None:
                 parse, ours = ms[("parse", layout)], ms[("ours", layout)]
                 naive_text = f"{naive:>9.2f}" if layout == "ascending" else f"{'':>9}"
                 print(f"{name:<36} {layout:<11} {len(data):>9} {parse:>9.2f} {naive_text} {ours:>8.2f} "
-                      f"{ours - parse:>10.2f} {ours / ms[('ours', 'ascending')]:>8.2f} {stats['slow_messages']:>5}")
+                      f"{ours - parse:>10.2f} {ours / ms[('ours', 'ascending')]:>8.2f} {stats['slow_messages']:>5}"
+                      + "".join(f" {ms[(rev, layout)]:>13.2f} {ours / ms[(rev, layout)]:>7.2f}" for rev in others))
 
 
 def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
@@ -196,8 +226,10 @@ def main(argv=None) -> int:
                         help="also run the pipeline on N synthetic scenes in each layout")
     parser.add_argument("--workers", type=int, default=2, help="pipeline workers (--pipeline)")
     parser.add_argument("--rounds", type=int, default=2, help="pipeline runs per layout (--pipeline)")
+    parser.add_argument("--against", action="append", default=[], metavar="REV",
+                        help="also time the decoder of this git revision, interleaved (repeatable)")
     args = parser.parse_args(argv)
-    bench_records(args.files, args.records, args.repeat)
+    bench_records(args.files, args.records, args.repeat, args.against)
     if args.pipeline:
         bench_pipeline_layouts(args.pipeline, args.workers, args.rounds)
     return 0

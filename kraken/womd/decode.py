@@ -15,8 +15,6 @@ to the pure-Python reader, which names the fault; `stats` counts those messages.
 
 from __future__ import annotations
 
-import struct
-
 import numpy as np
 
 from kraken.errors import RecordError
@@ -76,74 +74,28 @@ TYPE_FIELD = {MapFeatureKind.LANE: 2, MapFeatureKind.ROAD_LINE: 1, MapFeatureKin
 LANE_LISTS = {9: "entry_lanes", 10: "exit_lanes"}
 LANE_MESSAGES = {11: "left_neighbors", 12: "right_neighbors", 13: "left_boundaries", 14: "right_boundaries"}
 
-def _wire_type_error(what: str, got: int, want: int) -> WireError:
-    return WireError(f"{what} has wire type {got}, expected {want}", -1)
-
-
-def _varint_value(buf: bytes, a: int, b: int, bits: int = 64) -> int:
-    """Value of the varint in buf[a:b] as a signed integer of `bits` (int32 or int64 fields)."""
-    value, _ = wire.read_varint(buf, a, b)
-    value &= (1 << bits) - 1
-    return value - (1 << bits) if value >> (bits - 1) else value
-
-
-def _decode_message_py(buf: bytes, a: int, b: int, schema) -> dict:
-    """Decodes one message in pure Python, in any field order (the slow, general path)."""
-    by_number = {number: (name, kind) for name, number, kind in schema}
-    out = {}
-    for number, wire_type, va, vb in wire.fields(buf, a, b):
-        if number not in by_number:
-            continue
-        name, kind = by_number[number]
-        want = wire.KINDS[kind][0]
-        if wire_type != want:
-            raise _wire_type_error(f"field {number} ({name})", wire_type, want)
-        if kind == "double":
-            out[name] = struct.unpack_from("<d", buf, va)[0]
-        elif kind == "float":
-            out[name] = struct.unpack_from("<f", buf, va)[0]
-        elif kind == "message":
-            out[name] = (va, vb)
-        else:
-            out[name] = _varint_value(buf, va, vb, 32 if kind == "int32" else 64)
-    return out
-
-
-def _fill_slow(buf: bytes, columns: dict, rows: np.ndarray, starts, ends, schema) -> None:
-    """Re-decodes the messages at `rows` with the general path, in place."""
-    for row in rows:
-        values = _decode_message_py(buf, int(starts[row]), int(ends[row]), schema)
-        for name, _, kind in schema:
-            default = (-1, -1) if kind == "message" else 0
-            columns[name][row] = values.get(name, default)
-
-
 class _Slow:
-    """Counts the messages that took the pure-Python path (malformed input, in practice)."""
+    """The pure-Python path, for messages the compiled walk flags as malformed: it names the
+    fault, and counts the messages it read."""
 
     def __init__(self):
         self.messages = 0
 
-    def fields(self, buf: bytes, spans, rows) -> None:
+    def raise_fault(self, buf: bytes, starts, ends, rows) -> None:
         """Walks the messages at `rows` in Python: raises the WireError that locates the fault."""
         for row in rows:
             self.messages += 1
-            a, b = spans[row]
-            list(wire.fields(buf, int(a), int(b)))
+            list(wire.fields(buf, int(starts[row]), int(ends[row])))
         if len(rows):
-            raise WireError("field encoding the vectorised reader does not accept", int(spans[rows[0]][0]))
+            raise WireError("field encoding the compiled reader does not accept", int(starts[rows[0]]))
 
 
 def _decode_many(buf, arr, starts, ends, schema, slow: _Slow) -> dict:
     from kraken.womd import bulk  # numba loads only when a Scenario is decoded (see _scan)
 
-    starts = np.asarray(starts, np.int64)
-    ends = np.asarray(ends, np.int64)
     columns, ok = bulk.decode_columns(arr, starts, ends, schema)
     if not ok.all():
-        bad = np.flatnonzero(~ok)
-        slow.messages += len(bad)
-        _fill_slow(buf, columns, bad, starts, ends, schema)  # raises the located WireError
+        slow.raise_fault(buf, starts, ends, np.flatnonzero(~ok))
     return columns
 
 
@@ -157,11 +109,9 @@ def _scan(buf, arr, starts, ends, slow: _Slow, singular=(), listed=()):
     # and need no numba.
     from kraken.womd import bulk
 
-    starts = np.asarray(starts, np.int64)
-    ends = np.asarray(ends, np.int64)
     scan = bulk.scan_messages(arr, starts, ends, singular, listed)
     if not scan.ok.all():
-        slow.fields(buf, np.stack([starts, ends], axis=-1), np.flatnonzero(~scan.ok))
+        slow.raise_fault(buf, starts, ends, np.flatnonzero(~scan.ok))
     return scan
 
 
