@@ -19,7 +19,8 @@ and ours / ours-ascending (at most 1.3x). --against REV adds the decoder of a gi
 
 --pipeline N also writes N synthetic scenes in each layout (kraken synth --layout) and runs the
 whole preprocessing pipeline on each (2 workers), layouts interleaved, twice: scenes/s end to end
-and the ratio to ascending (target: within 10 %).
+and the ratio to ascending (target: within 10 %), and the CPU time a scene of all the run's
+processes (steadier than wall time when other jobs load the machine).
 """
 
 from __future__ import annotations
@@ -164,6 +165,11 @@ def bench_records(files, records: int, repeat: int, against=()) -> None:
                 fns[("parse", layout)] = lambda data=data: scenario_pb2.Scenario.FromString(data)
                 fns[("ours", layout)] = lambda data=data: scene_from_scenario_bytes(data)
                 for rev, decode in others.items():
+                    try:
+                        decode(data)
+                    except ValueError as err:  # an older decoder may refuse a valid layout
+                        print(f"{rev} refuses {layout} record {record.index}: {err}")
+                        continue
                     fns[(rev, layout)] = lambda data=data, decode=decode: decode(data)
             ms = interleaved_ms(fns, repeat)
             ascending = layouts["ascending"]
@@ -177,7 +183,8 @@ def bench_records(files, records: int, repeat: int, against=()) -> None:
                 naive_text = f"{naive:>9.2f}" if layout == "ascending" else f"{'':>9}"
                 print(f"{name:<36} {layout:<11} {len(data):>9} {parse:>9.2f} {naive_text} {ours:>8.2f} "
                       f"{ours - parse:>10.2f} {ours / ms[('ours', 'ascending')]:>8.2f} {stats['slow_messages']:>5}"
-                      + "".join(f" {ms[(rev, layout)]:>13.2f} {ours / ms[(rev, layout)]:>7.2f}" for rev in others))
+                      + "".join(f" {ms[(rev, layout)]:>13.2f} {ours / ms[(rev, layout)]:>7.2f}" if (rev, layout) in ms
+                                else f" {'refused':>13} {'':>7}" for rev in others))
 
 
 def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
@@ -201,20 +208,35 @@ def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
         inputs[layout] = out
     load_before = os.getloadavg()[0]
     rates = {layout: [] for layout in LAYOUTS}
+    cpu = {layout: [] for layout in LAYOUTS}  # CPU ms a scene, all processes of the run
     for _ in range(rounds):
         for layout in LAYOUTS:
+            before = _children_cpu()
             r = run_pipeline(inputs[layout], workers, 128)
             rates[layout].append(r["scenes"] / r["seconds"])
+            cpu[layout].append((_children_cpu() - before) / r["scenes"] * 1e3)
             print(f"  {layout}: {r['scenes']} scenes in {r['seconds']:.1f} s", file=sys.stderr, flush=True)
     print(f"\nPipeline end to end, {scenes} synthetic scenes per layout, {workers} workers, FnApiRunner, "
           f"layouts interleaved {rounds}x; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
-    print("| layout | input bytes | scenes/s (each run) | best | best / ascending best |")
-    print("| --- | --- | --- | --- | --- |")
-    best_asc = max(rates["ascending"])
+    print("| layout | input bytes | scenes/s (each run) | best | best / ascending best "
+          "| CPU ms a scene (each run) | ascending best / best (CPU) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    best_asc, cpu_asc = max(rates["ascending"]), min(cpu["ascending"])
     for layout in LAYOUTS:
         size = sum(f.stat().st_size for f in inputs[layout].glob("*.tfrecord-*"))
         runs = ", ".join(f"{r:.1f}" for r in rates[layout])
-        print(f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} |")
+        cpus = ", ".join(f"{c:.0f}" for c in cpu[layout])
+        print(f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} "
+              f"| {cpus} | {cpu_asc / min(cpu[layout]):.3f} |")
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes and theirs: the launcher and
+    its Beam workers. Steadier than wall time on a loaded machine."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def main(argv=None) -> int:
