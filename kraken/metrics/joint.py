@@ -114,7 +114,8 @@ def collisions(traj1, traj2, size1, size2, config: JointConfig = JointConfig()) 
     return out
 
 
-def joint_modes(traj1, prob1, traj2, prob2, size1, size2, speed1, speed2, config: JointConfig = JointConfig()):
+def joint_modes(traj1, prob1, traj2, prob2, size1, size2, speed1, speed2, config: JointConfig = JointConfig(),
+                heading1=None, heading2=None):
     """Joint modes of R agent pairs.
 
     Args:
@@ -122,6 +123,8 @@ def joint_modes(traj1, prob1, traj2, prob2, size1, size2, speed1, speed2, config
       prob1, prob2: float (R, K) marginal mode probabilities.
       size1, size2: float (R, 2) length, width (collision boxes).
       speed1, speed2: float (R,) current speeds (GMP hit windows).
+      heading1, heading2: float (R,) current headings in the trajectories' frame: the GMP
+        windows of modes that do not move are oriented along them (None: the frame's x axis).
 
     Returns:
       (traj float64 (R, J, 2, T, 2), prob float64 (R, J), valid bool (R, J), combo int64
@@ -148,8 +151,8 @@ def joint_modes(traj1, prob1, traj2, prob2, size1, size2, speed1, speed2, config
     if config.gmp.threshold > 0:
         pts1 = op_points(t1, config.metrics)
         pts2 = op_points(t2, config.metrics)
-        c1 = coincidence_matrix(pts1, speed1, config.gmp, config.metrics)  # [R, K, K]
-        c2 = coincidence_matrix(pts2, speed2, config.gmp, config.metrics)
+        c1 = coincidence_matrix(pts1, speed1, config.gmp, config.metrics, heading1)  # [R, K, K]
+        c2 = coincidence_matrix(pts2, speed2, config.gmp, config.metrics, heading2)
         coincide = c1[:, ii][:, :, ii] & c2[:, jj][:, :, jj]  # [R, C, C]
         coincide &= ok[:, None, :] & ok[:, :, None]
         new_x, new_p, alive = greedy_merge(composite, p_in, coincide, config.gmp.elimination)
@@ -239,7 +242,7 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
     speed = np.array([m[2] for m in meta])  # [Q, 2]
     traj, prob, valid, _ = joint_modes(predictions.trajectory[a], predictions.probability[a], predictions.trajectory[b],
                                        predictions.probability[b], size[:, 0], size[:, 1], speed[:, 0], speed[:, 1],
-                                       config)
+                                       config, predictions.heading[a], predictions.heading[b])
     return JointPredictions(
         scenario_ids=tuple(predictions.scenario_ids),
         scenario_index=np.array([m[0] for m in meta], np.int32),

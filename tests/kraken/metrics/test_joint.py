@@ -86,3 +86,19 @@ def test_all_colliding_keeps_combinations_and_config_round_trips():
     assert joint_config_from_dict(joint_config_to_dict(config)) == config
     with pytest.raises(ValueError, match="unknown keys"):
         joint_config_from_dict({"bogus": 1})
+
+
+def test_joint_gmp_windows_still_modes_along_each_agents_heading():
+    # Agent 1 stands facing +y with two still modes 2 m apart along y: along its heading that is
+    # longitudinal (inside the window, they coincide); along the scene's x axis it is lateral
+    # (1.5 m window at standing speed: apart). Agent 2 drives away with one mode.
+    still = np.zeros((T, 2))
+    t1 = np.stack([still, still + [0.0, 2.0]])[None]
+    t2 = line(50, 0, 10, 0)[None, None]
+    p1, p2 = np.array([[0.6, 0.4]]), np.ones((1, 1))
+    config = JointConfig(collision=CollisionCriterion.NONE, gmp=GmpTypeConfig(threshold=1.0))
+    speeds = (np.zeros(1), np.array([10.0]))
+    _, prob, valid, _ = joint_modes(t1, p1, t2, p2, SIZE, SIZE, *speeds, config, np.array([np.pi / 2]), np.zeros(1))
+    assert valid[0].sum() == 1 and prob[0, 0] == pytest.approx(1.0)
+    _, prob, valid, _ = joint_modes(t1, p1, t2, p2, SIZE, SIZE, *speeds, config, np.zeros(1), np.zeros(1))
+    assert valid[0].sum() == 2 and prob[0, 0] == pytest.approx(0.6)
