@@ -210,6 +210,12 @@ class ModelConfig:
         position (an extra, not in the paper; off in PAPER). The decoders then learn the
         deviation from constant velocity, which a small network trained briefly does not
         otherwise reproduce to the centimetre (docs/MODEL.md).
+      anchor_speeds: with cv_anchor, mode k's anchor is the constant-velocity extrapolation
+        at anchor_speeds[k] times the current speed (one factor per mode); () anchors every
+        mode at 1.0. The constant-velocity baseline's factors (1.0, 0.8, 1.2, 0.6, 1.4, 0.0)
+        give an untrained model the baseline's six modes, a standing one among them.
+      zero_init_decoders: the decoders' output layers start at zero, so an untrained model
+        predicts its anchors (with cv_anchor) with uniform mode probabilities.
       loss: the loss (with the covariance mode, which decides whether (a, b, c) are predicted).
     """
 
@@ -244,6 +250,8 @@ class ModelConfig:
     decode_agents: str = "predict"
     output_scale_m: float = 10.0
     cv_anchor: bool = False
+    anchor_speeds: tuple[float, ...] = ()
+    zero_init_decoders: bool = False
     loss: LossConfig = LossConfig()
 
     def __post_init__(self):
@@ -268,6 +276,12 @@ class ModelConfig:
         for d, h, what in ((self.d_model, self.actor_heads, "actor_heads"), (self.d_model, self.mode_heads, "mode_heads")):
             if d % h:
                 raise ValueError(f"d_model ({d}) should be divisible by {what}, got {h!r}")
+        if not isinstance(self.anchor_speeds, tuple) or any(
+                isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in self.anchor_speeds):
+            raise ValueError(f"anchor_speeds should be a tuple of finite numbers, got {self.anchor_speeds!r}")
+        if self.anchor_speeds and (len(self.anchor_speeds) != self.num_modes or not self.cv_anchor):
+            raise ValueError(f"anchor_speeds should hold one factor per mode ({self.num_modes}) and needs cv_anchor, "
+                             f"got {self.anchor_speeds!r} with cv_anchor={self.cv_anchor}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout should be in [0, 1), got {self.dropout!r}")
         if self.decode_agents not in AGENT_SETS:

@@ -182,6 +182,12 @@ class Kraken(nn.Module):
             TrajectoryDecoder(cfg.d_model, cfg.decoder_hidden, cfg.future_steps, cfg.params_per_step)
             for _ in range(3 if cfg.per_type_decoders else 1)
         )
+        if cfg.zero_init_decoders:
+            for dec in self.decoders:
+                nn.init.zeros_(dec.net[-1].weight)
+                nn.init.zeros_(dec.net[-1].bias)
+        speeds = cfg.anchor_speeds or (1.0,) * cfg.num_modes
+        self.register_buffer("anchor_speeds", torch.tensor(speeds, dtype=torch.float32), persistent=False)
 
     def encode(self, batch) -> torch.Tensor:
         """Actor embeddings of the agents of `config.encode_agents`.
@@ -264,7 +270,8 @@ class Kraken(nn.Module):
         logits = torch.stack([o[1] for o in outs])[slot, torch.arange(n, device=emb.device)]
         xy = traj[..., :2] * cfg.output_scale_m
         if cfg.cv_anchor:
-            xy = xy + constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)[:, None]
+            cv = constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)
+            xy = xy + cv[:, None] * self.anchor_speeds.to(xy.dtype)[None, :, None, None]
         if cfg.loss.covariance.predicted:
             a, b, c = traj[..., 2], traj[..., 3], traj[..., 4]
             if cfg.loss.covariance.mode == "trainable_min":

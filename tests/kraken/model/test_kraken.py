@@ -223,3 +223,30 @@ def test_cv_anchor_starts_from_constant_velocity(batch_factory):
     plain.load_state_dict(model.state_dict())
     assert plain(batch).modes_xy[d].abs().max() == 0
 
+
+def test_untrained_anchored_model_is_the_constant_velocity_baseline(batch_factory):
+    # The baseline's speed factors as anchors and zeroed output layers: every mode is the
+    # baseline's mode of the same index, the probabilities uniform; training moves them.
+    from kraken.model import ConstantVelocity
+
+    factors = (1.0, 0.8, 1.2, 0.6, 1.4, 0.0)
+    torch.manual_seed(0)
+    model = kraken_tiny(cv_anchor=True, anchor_speeds=factors, zero_init_decoders=True).eval()
+    batch = batch_factory()
+    out, cv = model(batch), ConstantVelocity(factors, future_steps=T)(batch)
+    d = out.decoded
+    torch.testing.assert_close(out.modes_xy[d], cv.modes_xy[d], atol=1e-4, rtol=0)
+    assert out.modes_xy[d][:, 5].abs().max() < 1e-4 and out.modes_xy[d][:, 4].abs().max() > 1.0
+    torch.testing.assert_close(out.probabilities()[d], torch.full((int(d.sum()), K), 1 / K))
+    result = kraken_nll(model.train()(batch), batch, model.config.loss)
+    result.loss.backward()
+    assert model.decoders[0].net[-1].weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("bad", [{"anchor_speeds": (1.0, 0.8)}, {"anchor_speeds": (1.0,) * 6, "cv_anchor": False},
+                                 {"anchor_speeds": (1.0, 0.8, 1.2, 0.6, 1.4, float("nan"))}])
+def test_anchor_speeds_are_one_finite_factor_per_mode_with_cv_anchor(bad):
+    changes = {"cv_anchor": True, **bad}
+    with pytest.raises(ValueError, match="anchor_speeds"):
+        kraken_tiny(**changes)
+
