@@ -13,6 +13,7 @@ import dataclasses
 
 import numpy as np
 
+from kraken.geometry import to_frame, wrap_angle
 from kraken.scene import Scene
 
 __all__ = [
@@ -21,7 +22,6 @@ __all__ = [
     "agent_features_from_scene",
     "interpolate_gaps",
     "to_agent_frame",
-    "wrap_angle",
 ]
 
 
@@ -81,11 +81,6 @@ class AgentFeatures:
     future_valid: np.ndarray | None
 
 
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angles wrapped into [-pi, pi)."""
-    return (angle + np.pi) % (2 * np.pi) - np.pi
-
-
 def interpolate_gaps(
     values: np.ndarray, valid: np.ndarray, max_gap: int, angle_columns: tuple[int, ...] = ()
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -134,9 +129,7 @@ def to_agent_frame(xy: np.ndarray, origin: np.ndarray, heading: np.ndarray) -> n
       origin: (A, 2) agent positions.
       heading: (A,) agent headings.
     """
-    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    d = xy - origin[:, None, :]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    return to_frame(xy, origin[:, None, :], heading[:, None])
 
 
 def agent_features_from_scene(scene: Scene, origin: np.ndarray, config: AgentConfig = AgentConfig()) -> AgentFeatures:
@@ -170,8 +163,7 @@ def agent_features_from_scene(scene: Scene, origin: np.ndarray, config: AgentCon
     cur = pose[:, c]
     cur_heading = heading[:, c]
     local_xy = to_agent_frame(hist[..., :2], cur[:, :2], cur_heading)
-    cs, sn = np.cos(cur_heading)[:, None], np.sin(cur_heading)[:, None]
-    local_v = np.stack([cs * hist[..., 3] + sn * hist[..., 4], -sn * hist[..., 3] + cs * hist[..., 4]], axis=-1)
+    local_v = to_frame(hist[..., 3:5], None, cur_heading[:, None])
     local_heading = wrap_angle(hist[..., 2] - cur_heading[:, None])
     history = np.concatenate([local_xy, local_heading[..., None], local_v], axis=-1)
     history = np.where(hist_valid[..., None], history, 0.0).astype(np.float32)

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from kraken.geometry import wrap_angle
+
 __all__ = [
     "POSITION_UNIT",
     "ANGLE_UNIT",
@@ -32,10 +34,6 @@ ANGLE_UNIT = 1e-4
 SPEED_UNIT = 0.01
 _HISTORY_UNITS = np.array([POSITION_UNIT, POSITION_UNIT, ANGLE_UNIT, SPEED_UNIT, SPEED_UNIT])
 _I16 = np.iinfo(np.int16)
-
-
-def _wrap(angle):
-    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 def quantize_history(history: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -61,7 +59,7 @@ def quantize_future(future: np.ndarray, valid: np.ndarray, current: np.ndarray) 
     dxy = np.diff(q, axis=1, prepend=0)
     fits = dxy.size == 0 or (dxy.min() >= _I16.min and dxy.max() <= _I16.max)
     dxy = dxy.astype(np.int16 if fits else np.int32)
-    heading = _wrap(future[..., 2].astype(np.float64) - current[:, None, 2].astype(np.float64))
+    heading = wrap_angle(future[..., 2].astype(np.float64) - current[:, None, 2].astype(np.float64))
     qh = np.clip(np.round(heading / ANGLE_UNIT), _I16.min, _I16.max)
     return dxy, np.where(valid, qh, 0).astype(np.int16)
 

@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from kraken.errors import FormatError
+from kraken.geometry import to_frame, wrap_angle
 
 __all__ = [
     "CONTRACT_VERSION",
@@ -310,9 +311,7 @@ class Sample:
 def future_in_agent_frame(future: np.ndarray, valid: np.ndarray, current: np.ndarray) -> np.ndarray:
     """Scene-frame futures (A, F, 3) -> each agent's frame, from its current pose (A, 8)."""
     h = current[:, 2].astype(np.float64)
-    c, s = np.cos(h)[:, None], np.sin(h)[:, None]
-    dx = future[..., 0] - current[:, None, 0]
-    dy = future[..., 1] - current[:, None, 1]
-    heading = (future[..., 2] - h[:, None] + np.pi) % (2 * np.pi) - np.pi
-    out = np.stack([c * dx + s * dy, -s * dx + c * dy, heading], axis=-1).astype(np.float32)
+    xy = to_frame(future[..., :2], current[:, None, :2], h[:, None])
+    heading = wrap_angle(future[..., 2] - h[:, None])
+    out = np.concatenate([xy, heading[..., None]], axis=-1).astype(np.float32)
     return np.where(valid[..., None], out, np.float32(0))

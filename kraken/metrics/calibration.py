@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from kraken.geometry import to_frame
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import Criterion, GmpTypeConfig, coincidence_matrix, op_points
 
@@ -47,10 +48,8 @@ def hits(points: np.ndarray, gt_xy: np.ndarray, gt_heading: np.ndarray, speed: n
     Returns:
       bool (N, K).
     """
-    d = points - gt_xy[:, None]
-    c, s = np.cos(gt_heading)[:, None], np.sin(gt_heading)[:, None]
-    lon = c * d[..., 0] + s * d[..., 1]
-    lat = -s * d[..., 0] + c * d[..., 1]
+    local = to_frame(points, gt_xy[:, None], gt_heading[:, None])
+    lon, lat = local[..., 0], local[..., 1]
     scale = _speed_scale(speed, cfg)[:, None]
     return (np.abs(lat) <= lateral * scale) & (np.abs(lon) <= longitudinal * scale)
 

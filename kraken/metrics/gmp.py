@@ -7,6 +7,7 @@ import enum
 
 import numpy as np
 
+from kraken.geometry import to_frame
 from kraken.metrics.boxes import average_angle, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 
@@ -141,10 +142,9 @@ def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionM
     out = np.ones(traj.shape[:-2] + (traj.shape[-3],), bool)
     for step in steps:
         s = step.measurement_step
-        d = traj[..., None, :, s, :] - traj[..., :, None, s, :]  # [..., i, j, 2]
-        h = heading[..., :, None, s]
-        lon = np.cos(h) * d[..., 0] + np.sin(h) * d[..., 1]
-        lat = -np.sin(h) * d[..., 0] + np.cos(h) * d[..., 1]
+        # mode j in mode i's frame: [..., i, j, 2]
+        local = to_frame(traj[..., None, :, s, :], traj[..., :, None, s, :], heading[..., :, None, s])
+        lon, lat = local[..., 0], local[..., 1]
         out &= (np.abs(lat) <= step.lateral_miss_threshold * scale) & (np.abs(lon) <= step.longitudinal_miss_threshold * scale)
     return out
 

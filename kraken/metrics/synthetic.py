@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from kraken.geometry import wrap_angle
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 
 __all__ = ["ground_truth_from_scene", "constant_velocity_predictions", "perturbed_predictions", "random_batch",
@@ -126,7 +127,7 @@ def random_batch(rng: np.random.Generator, batch_size: int = 4, num_agents: int 
     y = rng.uniform(-15, 15, (B, A, 1)) + np.cumsum(vy * dt, axis=-1)
     length = np.broadcast_to(rng.uniform(0.5, 5.0, (B, A, 1)), (B, A, TG))
     width = np.broadcast_to(rng.uniform(0.5, 2.5, (B, A, 1)), (B, A, TG))
-    wrapped = (heading + np.pi) % (2 * np.pi) - np.pi
+    wrapped = wrap_angle(heading)
     gt = np.stack([x, y, length, width, wrapped, vx, vy], axis=-1).astype(np.float32)
     valid = rng.random((B, A, TG)) > invalid_p
     valid[rng.random((B, A)) < 0.1] = False  # some agents not present at all

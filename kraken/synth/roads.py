@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from kraken.geometry import wrap_angle
 from kraken.scene.codes import LaneType, MapFeatureKind, RoadEdgeType, RoadLineType
 
 __all__ = [
@@ -30,7 +31,6 @@ __all__ = [
     "Route",
     "RoadNetwork",
     "resample_polyline",
-    "wrap_angle",
     "sample_arms",
     "sample_second_arms",
     "build_network",
@@ -218,11 +218,6 @@ class _Ids:
         self._next += int(self._steps[self._i % len(self._steps)])
         self._i += 1
         return value
-
-
-def wrap_angle(angle):
-    """Wraps angles (float or array) into [-pi, pi) with plain arithmetic (bit-exact everywhere)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 def resample_polyline(points: np.ndarray, spacing: float = SPACING) -> np.ndarray:

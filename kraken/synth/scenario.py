@@ -7,11 +7,12 @@ import math
 
 import numpy as np
 
+from kraken.geometry import from_frame, rotate, wrap_angle
 from kraken.scene.codes import Difficulty, MapFeatureKind, ObjectType
 from kraken.scene.types import Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.synth import agents as agents_mod
 from kraken.synth.agents import DT, Agents
-from kraken.synth.roads import LEFT, RoadNetwork, sample_network, wrap_angle
+from kraken.synth.roads import LEFT, RoadNetwork, sample_network
 from kraken.synth.signals import reported_states, sample_program, true_states
 
 __all__ = ["SPLITS", "CURRENT_TIME_INDEX", "scene_seed", "scenario_id", "generate_scene", "scene_from_rng"]
@@ -229,12 +230,6 @@ def _global_frame(rng) -> dict:
     )
 
 
-def _to_global(xy: np.ndarray, frame: dict) -> np.ndarray:
-    c, s = math.cos(frame["angle"]), math.sin(frame["angle"])
-    x, y = xy[..., 0], xy[..., 1]
-    return np.stack([c * x - s * y + frame["origin"][0], s * x + c * y + frame["origin"][1]], axis=-1)
-
-
 def _ground(xy_local: np.ndarray, frame: dict) -> np.ndarray:
     return frame["z0"] + xy_local[..., 0] * frame["slope"][0] + xy_local[..., 1] * frame["slope"][1]
 
@@ -244,11 +239,10 @@ def _tracks(everyone: Agents, valid, order, track_ids, frame, num_steps, rng) ->
     velocity = np.zeros_like(xy)
     velocity[:, 1:] = np.diff(xy, axis=1) / DT
     velocity[:, 0] = velocity[:, 1]
-    c, s = math.cos(frame["angle"]), math.sin(frame["angle"])
-    vx = c * velocity[..., 0] - s * velocity[..., 1]
-    vy = s * velocity[..., 0] + c * velocity[..., 1]
+    velocity = rotate(velocity, frame["angle"])
+    vx, vy = velocity[..., 0], velocity[..., 1]
     size = everyone.size[order]
-    world = _to_global(xy, frame)
+    world = from_frame(xy, frame["origin"], frame["angle"])
     z = _ground(xy, frame) + size[:, 2:3] / 2
     heading = wrap_angle(everyone.heading[order] + frame["angle"])
     v = valid[order][:, :num_steps]
@@ -288,7 +282,7 @@ def _map_points(features, frame) -> Ragged:
     flat = np.isin([f.kind for f in features], (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP, MapFeatureKind.DRIVEWAY))
     centres = np.add.reduceat(local, offsets[:-1], axis=0) / lengths[:, None]
     z = np.where(np.repeat(flat, lengths), np.repeat(_ground(centres, frame), lengths), z)
-    return Ragged(offsets, np.column_stack([_to_global(local, frame), z]))
+    return Ragged(offsets, np.column_stack([from_frame(local, frame["origin"], frame["angle"]), z]))
 
 
 def _roadgraph(net: RoadNetwork, frame) -> RoadGraph:
@@ -321,7 +315,7 @@ def _signals(net: RoadNetwork, controlled, shown, stop_points, frame, num_steps)
     m = len(controlled)
     lane_ids = np.array([net.routes[k].connector_id for k in controlled], np.int64)
     offsets = (np.arange(num_steps + 1) * m).astype(np.int64)
-    stop = np.column_stack([_to_global(stop_points, frame), _ground(stop_points, frame)]) if m else np.zeros((0, 3))
+    stop = np.column_stack([from_frame(stop_points, frame["origin"], frame["angle"]), _ground(stop_points, frame)]) if m else np.zeros((0, 3))
     return TrafficSignals(
         lane=Ragged(offsets, np.tile(lane_ids, num_steps)),
         state=shown[:, :num_steps].T.reshape(-1).astype(np.int8),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kraken.features import AgentConfig, agent_features_from_scene, interpolate_gaps, sample_from_scene
-from kraken.features.agents import wrap_angle
+from kraken.geometry import wrap_angle
 from kraken.format.quantize import ANGLE_UNIT, POSITION_UNIT
 from tests.helpers import make_scene, replace
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kraken.scene import MapFeatureKind
-from kraken.synth.roads import MAP_RADIUS, sample_network, wrap_angle
+from kraken.synth.roads import MAP_RADIUS, sample_network
 
 
 @pytest.fixture(scope="module")
@@ -60,10 +60,3 @@ def test_map_stays_within_the_radius(networks):
         assert np.hypot(points[:, 0], points[:, 1]).max() < MAP_RADIUS + 15.0
         steps = np.concatenate([np.linalg.norm(np.diff(f.points, axis=0), axis=1) for f in net.features if f.kind == MapFeatureKind.LANE])
         assert steps.max() < 0.8
-
-
-def test_wrap_angle():
-    angles = np.array([-7.0, -np.pi, 0.0, 3.0, np.pi, 10.0])
-    wrapped = wrap_angle(angles)
-    assert (wrapped >= -np.pi).all() and (wrapped < np.pi).all()
-    np.testing.assert_allclose(np.cos(wrapped), np.cos(angles), atol=1e-12)
