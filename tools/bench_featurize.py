@@ -28,11 +28,12 @@ from timing import median_ms
 from kraken.features import FeaturizeConfig, agent_features_from_scene, sample_from_scene
 from kraken.format import decode_members, encode_members
 from kraken.raster import raster_from_scene
+from kraken.scene.timeline import FUTURE_STEPS, HISTORY_STEPS
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.tfrecord import read_records
 
 
-def agents_naive(scene, origin, history=11, future=80):
+def agents_naive(scene, origin, history=HISTORY_STEPS, future=FUTURE_STEPS):
     """Per agent and step: rotate each history point and copy each future point in Python."""
     tr = scene.tracks
     c = scene.current_time_index

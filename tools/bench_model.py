@@ -19,6 +19,7 @@ import torch
 
 from kraken.format import RasterGeometry
 from kraken.model import PRESETS, ConstantVelocity, Kraken, kraken_nll
+from kraken.scene.timeline import FUTURE_STEPS, HISTORY_STEPS
 
 
 def synthetic_batch(size: int, batch: int, agents: int, predict: int, device: str) -> types.SimpleNamespace:
@@ -36,11 +37,11 @@ def synthetic_batch(size: int, batch: int, agents: int, predict: int, device: st
         raster_map=raster_map, raster_velocity=raster_velocity,
         agent_mask=torch.ones(batch, agents, dtype=torch.bool),
         type=torch.randint(1, 5, (batch, agents), generator=g), current=current,
-        history=torch.randn(batch, agents, 11, 5, generator=g),
-        history_valid=torch.ones(batch, agents, 11, dtype=torch.bool),
-        future=torch.randn(batch, agents, 80, 3, generator=g) * 20,
-        future_local=torch.randn(batch, agents, 80, 3, generator=g) * 20,
-        future_valid=torch.ones(batch, agents, 80, dtype=torch.bool),
+        history=torch.randn(batch, agents, HISTORY_STEPS, 5, generator=g),
+        history_valid=torch.ones(batch, agents, HISTORY_STEPS, dtype=torch.bool),
+        future=torch.randn(batch, agents, FUTURE_STEPS, 3, generator=g) * 20,
+        future_local=torch.randn(batch, agents, FUTURE_STEPS, 3, generator=g) * 20,
+        future_valid=torch.ones(batch, agents, FUTURE_STEPS, dtype=torch.bool),
         is_predict=slots < predict, is_sdc=slots == 0, is_interest=slots < 2,
         difficulty=torch.zeros(batch, agents, dtype=torch.int8),
         origin=torch.zeros(batch, 2, dtype=torch.float64),

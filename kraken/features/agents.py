@@ -15,6 +15,7 @@ import numpy as np
 
 from kraken.geometry import to_frame, wrap_angle
 from kraken.scene import Scene
+from kraken.scene.timeline import FUTURE_STEPS, HISTORY_STEPS
 
 __all__ = [
     "AgentConfig",
@@ -34,8 +35,8 @@ class AgentConfig:
         linear interpolation; longer gaps stay invalid.
     """
 
-    history_steps: int = 11
-    future_steps: int = 80
+    history_steps: int = HISTORY_STEPS
+    future_steps: int = FUTURE_STEPS
     max_gap: int = 5
 
     def __post_init__(self):

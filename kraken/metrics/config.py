@@ -8,6 +8,8 @@ import re
 import struct
 from typing import Any, Mapping
 
+from kraken.scene.timeline import CURRENT_INDEX, FUTURE_STEPS, STEPS_PER_SECOND
+
 __all__ = [
     "MeasurementStep",
     "MotionMetricsConfig",
@@ -65,10 +67,10 @@ class MotionMetricsConfig:
       max_predictions: modes scored per object (K); extra modes are ignored.
     """
 
-    track_steps_per_second: int = 10
+    track_steps_per_second: int = STEPS_PER_SECOND
     prediction_steps_per_second: int = 2
-    track_history_samples: int = 10
-    track_future_samples: int = 80
+    track_history_samples: int = CURRENT_INDEX
+    track_future_samples: int = FUTURE_STEPS
     speed_lower_bound: float = 1.4
     speed_upper_bound: float = 11.0
     speed_scale_lower: float = 0.5

@@ -26,13 +26,14 @@ import numpy as np
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import GmpConfig, greedy_mode_processing, op_points
 from kraken.metrics.motion import MotionMetrics, MotionMetricsAccumulator
+from kraken.scene.timeline import CURRENT_INDEX, FUTURE_STEPS, NUM_STEPS, STEP_SECONDS, STEPS_PER_SECOND
 
 __all__ = ["GroundTruth", "ground_truth_from_scene", "ground_truth_from_sample", "load_ground_truth",
            "data_paths", "current_speed", "apply_gmp", "marginal_batches", "evaluate", "metrics_summary",
            "format_table", "synthetic_predictions"]
 
-_TG = 91
-_C = 10
+_TG = NUM_STEPS
+_C = CURRENT_INDEX
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +103,7 @@ def ground_truth_from_sample(sample) -> GroundTruth:
         xy = np.concatenate([cur[:, None, :2], fut[:, :F, :2]], axis=1)  # [A, F+1, 2]
         ok = np.concatenate([np.ones((A, 1), bool), fv[:, :F]], axis=1)
         # Velocities by differences with the previous step where both are observed, else the next.
-        back = np.diff(xy, axis=1) * 10.0  # step k+1 minus step k
+        back = np.diff(xy, axis=1) * STEPS_PER_SECOND  # step k+1 minus step k
         vel = np.zeros((A, F, 2))
         has_back = ok[:, :-1] & ok[:, 1:]
         vel[has_back] = back[has_back]
@@ -423,7 +424,7 @@ def synthetic_predictions(scenes, seed: int = 0, num_modes: int = 6, speed_sigma
     from kraken.format.predictions import Predictions
 
     rng = np.random.default_rng(seed)
-    T, dt = 80, 0.1
+    T, dt = FUTURE_STEPS, STEP_SECONDS
     t = (np.arange(T) + 1) * dt
     rows = {k: [] for k in ("scenario_index", "object_id", "object_type", "trajectory", "probability", "heading")}
     origins, ids = [], []

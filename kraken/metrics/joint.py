@@ -18,6 +18,7 @@ import numpy as np
 from kraken.metrics.boxes import box_corners, boxes_overlap, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import GmpTypeConfig, coincidence_matrix, greedy_merge, op_points
+from kraken.scene.timeline import NUM_STEPS
 
 __all__ = ["CollisionCriterion", "JointConfig", "JointPredictions", "collisions", "joint_modes",
            "joint_predictions", "joint_batches", "joint_config_to_dict", "joint_config_from_dict"]
@@ -270,8 +271,8 @@ def joint_batches(jp: JointPredictions, ground_truth: dict, config: MotionMetric
         out = {
             "prediction_trajectory": points[rows][:, None].astype(np.float32),  # [B, 1, J, 2, 16, 2]
             "prediction_score": jp.probability[rows][:, None].astype(np.float32),
-            "ground_truth_trajectory": np.full((B, A, 91, 7), -1.0, np.float32),
-            "ground_truth_is_valid": np.zeros((B, A, 91), bool),
+            "ground_truth_trajectory": np.full((B, A, NUM_STEPS, 7), -1.0, np.float32),
+            "ground_truth_is_valid": np.zeros((B, A, NUM_STEPS), bool),
             "prediction_ground_truth_indices": np.zeros((B, 1, 2), np.int64),
             "prediction_ground_truth_indices_mask": np.ones((B, 1, 2), bool),
             "object_type": np.full((B, A), -1, np.int64),

@@ -7,9 +7,10 @@ import math
 import torch
 from torch import nn
 
-from kraken.model.covariance import STEP_SECONDS, axis_variance_factor
+from kraken.model.covariance import axis_variance_factor
 from kraken.model.inputs import select_agents
 from kraken.model.kraken import KrakenOutput
+from kraken.scene.timeline import FUTURE_STEPS, STEP_SECONDS
 
 __all__ = ["ConstantVelocity"]
 
@@ -27,7 +28,7 @@ class ConstantVelocity(nn.Module):
       power: the displacement power r that (a, b, c) assume.
     """
 
-    def __init__(self, speed_factors: tuple[float, ...] = (1.0, 0.8, 1.2, 0.6, 1.4, 0.0), future_steps: int = 80,
+    def __init__(self, speed_factors: tuple[float, ...] = (1.0, 0.8, 1.2, 0.6, 1.4, 0.0), future_steps: int = FUTURE_STEPS,
                  decode_agents: str = "predict", std0: float = 0.5, std_rate: float = 0.5, power: float = 1.5):
         super().__init__()
         if not speed_factors:

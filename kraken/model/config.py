@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from kraken.scene.timeline import FUTURE_STEPS
+
 __all__ = [
     "AGENT_SETS",
     "ENCODED_AGENT_SETS",
@@ -244,7 +246,7 @@ class ModelConfig:
     mode_heads: int = 8
     ff_mult: int = 4
     dropout: float = 0.0
-    future_steps: int = 80
+    future_steps: int = FUTURE_STEPS
     decoder_hidden: tuple[int, ...] = (512, 512)
     per_type_decoders: bool = True
     decode_agents: str = "predict"

@@ -27,9 +27,9 @@ import torch.nn.functional as F
 
 from kraken.model.config import CovarianceConfig, LossConfig
 from kraken.scene.codes import ObjectType
+from kraken.scene.timeline import STEP_SECONDS
 
 __all__ = [
-    "STEP_SECONDS",
     "axis_variance_factor",
     "abc_from_axes",
     "axes_from_abc",
@@ -41,7 +41,6 @@ __all__ = [
     "inverse_covariance",
 ]
 
-STEP_SECONDS = 0.1  # future step k (0-based) is (k + 1) * 0.1 s after the current step
 
 
 def axis_variance_factor(power: float) -> float:

@@ -16,9 +16,10 @@ from torch import nn
 
 from kraken.model.blocks import InceptionResNet, UNet, mlp
 from kraken.model.config import PAPER, SMALL, TINY, ModelConfig
-from kraken.model.covariance import STEP_SECONDS, floor_std, type_slot
+from kraken.model.covariance import floor_std, type_slot
 from kraken.model.crop import crop_patches, patch_scene_xy
 from kraken.model.inputs import NUM_RASTER_FEATURES, batch_raster_features, encoded_agents, select_agents
+from kraken.scene.timeline import STEP_SECONDS
 
 __all__ = [
     "KrakenOutput",

@@ -20,6 +20,8 @@ import tarfile
 
 import numpy as np
 
+from kraken.scene.timeline import FUTURE_STEPS
+
 __all__ = ["KINDS", "MAX_TRAJECTORIES", "SubmissionMetadata", "format_num_parameters", "expected_objects",
            "select_rows", "build_submission", "write_submission", "read_submission", "validate_submission",
            "submission_protos"]
@@ -140,8 +142,8 @@ def _points(traj: np.ndarray) -> np.ndarray:
     """(..., 80, 2) every track step after the current one -> (..., 16, 2) steps 15, 20, ..., 90."""
     if traj.shape[-2] == _NUM_POINTS:
         return traj
-    if traj.shape[-2] != 80:
-        raise ValueError(f"trajectories should have 80 (10 Hz) or 16 (2 Hz) points, got {traj.shape[-2]}")
+    if traj.shape[-2] != FUTURE_STEPS:
+        raise ValueError(f"trajectories should have {FUTURE_STEPS} (10 Hz) or 16 (2 Hz) points, got {traj.shape[-2]}")
     return traj[..., _RATIO - 1 :: _RATIO, :]
 
 

@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from kraken.scene.codes import ObjectType
+from kraken.scene.timeline import STEP_SECONDS
 from kraken.synth.roads import LEFT, RIGHT, STRAIGHT, RoadNetwork, Route
 from kraken.synth.signals import is_caution, must_stop
 
@@ -29,7 +30,6 @@ __all__ = [
     "concat_agents",
 ]
 
-DT = 0.1
 MAX_SPEED = 18.0
 TURN_SPEED = 6.5
 NO_SIGNAL = -1
@@ -264,13 +264,13 @@ def simulate_vehicles(
         ratio = ratio * ratio
         crowd = desired_gap / np.maximum(gap, 0.1)
         acc = accel * (1.0 - ratio * ratio - crowd * crowd)
-        v_next = np.maximum(v + np.clip(acc, -8.0, accel) * DT, 0.0)
-        step = np.minimum((v + v_next) / 2 * DT, np.maximum(gap, 0.0))  # never run into the obstacle
-        v = np.minimum(v_next, step / DT * 2.0)
+        v_next = np.maximum(v + np.clip(acc, -8.0, accel) * STEP_SECONDS, 0.0)
+        step = np.minimum((v + v_next) / 2 * STEP_SECONDS, np.maximum(gap, 0.0))  # never run into the obstacle
+        v = np.minimum(v_next, step / STEP_SECONDS * 2.0)
         s = s + step
 
         standing = (v < 0.3) & (to_stop < 3.0)
-        stood = np.where(standing & at_sign, stood + DT, stood)
+        stood = np.where(standing & at_sign, stood + STEP_SECONDS, stood)
         released |= stood >= hold
         done = (then >= 0) & (s > r_length[cur])
         if done.any():  # on along the next route, from its start
@@ -339,9 +339,9 @@ def parked_vehicles(net: RoadNetwork, num_steps: int, rng: np.random.Generator, 
 def _linear_walkers(start: np.ndarray, direction: np.ndarray, speed: np.ndarray, num_steps: int, rng) -> tuple:
     """Straight-line walks with a gentle speed wobble; heading along the walk."""
     count = len(start)
-    times = np.arange(num_steps) * DT
+    times = np.arange(num_steps) * STEP_SECONDS
     wobble = 1.0 + 0.08 * exact(math.sin, rng.uniform(0.5, 1.5, count)[:, None] * times[None, :] + rng.uniform(0, 6.3, count)[:, None])
-    distance = np.cumsum(speed[:, None] * wobble * DT, axis=1) - speed[:, None] * wobble[:, :1] * DT
+    distance = np.cumsum(speed[:, None] * wobble * STEP_SECONDS, axis=1) - speed[:, None] * wobble[:, :1] * STEP_SECONDS
     xy = start[:, None, :] + distance[..., None] * direction[:, None, :]
     heading = np.repeat(np.arctan2(direction[:, 1], direction[:, 0])[:, None], num_steps, axis=1)
     return xy, heading
@@ -394,7 +394,7 @@ def cyclists(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Genera
     lengths = np.array([net.routes[k].length for k in route_index])
     speed = rng.uniform(3.0, 6.0, count)
     s0 = rng.uniform(0.1, 0.9, count) * lengths
-    times = np.arange(num_steps) * DT
+    times = np.arange(num_steps) * STEP_SECONDS
     s = s0[:, None] + speed[:, None] * times[None, :]
     lateral = np.full(count, 0.0 if bike_routes else -1.2) + rng.normal(0, 0.15, count)
     xy, heading, present = route_poses(net, route_index, s, lateral)

@@ -9,18 +9,16 @@ import numpy as np
 
 from kraken.geometry import from_frame, rotate, wrap_angle
 from kraken.scene.codes import Difficulty, MapFeatureKind, ObjectType
+from kraken.scene.timeline import CURRENT_INDEX, HISTORY_STEPS, NUM_STEPS, STEP_SECONDS
 from kraken.scene.types import Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.synth import agents as agents_mod
-from kraken.synth.agents import DT, Agents
+from kraken.synth.agents import Agents
 from kraken.synth.roads import LEFT, RoadNetwork, sample_network
 from kraken.synth.signals import reported_states, sample_program, true_states
 
-__all__ = ["SPLITS", "CURRENT_TIME_INDEX", "scene_seed", "scenario_id", "generate_scene", "scene_from_rng"]
+__all__ = ["SPLITS", "scene_seed", "scenario_id", "generate_scene", "scene_from_rng"]
 
 SPLITS = ("training", "validation", "testing")
-CURRENT_TIME_INDEX = 10
-FULL_STEPS = 91
-TESTING_STEPS = 11
 MAX_TRACKS = 250
 MAX_PREDICT = 8
 
@@ -43,11 +41,11 @@ def scenario_id(seed: int, split: str, file_index: int, scene_index: int) -> str
 def generate_scene(seed: int, split: str, file_index: int, scene_index: int) -> Scene:
     """Generates the scene at (seed, split, file, scene); same arguments, same scene."""
     rng = np.random.default_rng(scene_seed(seed, split, file_index, scene_index))
-    steps = TESTING_STEPS if split == "testing" else FULL_STEPS
+    steps = HISTORY_STEPS if split == "testing" else NUM_STEPS
     return scene_from_rng(rng, scenario_id(seed, split, file_index, scene_index), steps)
 
 
-def scene_from_rng(rng: np.random.Generator, scene_id: str, num_steps: int = FULL_STEPS) -> Scene:
+def scene_from_rng(rng: np.random.Generator, scene_id: str, num_steps: int = NUM_STEPS) -> Scene:
     """Builds a scene: road network, signals, agents, observation, selection, global frame.
 
     The whole 9 s are simulated even for the testing split (11 steps) so that the agents
@@ -62,11 +60,11 @@ def scene_from_rng(rng: np.random.Generator, scene_id: str, num_steps: int = FUL
       A validated Scene.
     """
     net = sample_network(rng)
-    times = np.arange(FULL_STEPS) * DT
+    times = np.arange(NUM_STEPS) * STEP_SECONDS
     feature_by_id = {f.id: f for f in net.features}
 
     # Each signalized intersection runs its own two-phase program.
-    controlled, programs = [], [np.zeros((0, FULL_STEPS), np.int8)]
+    controlled, programs = [], [np.zeros((0, NUM_STEPS), np.int8)]
     for junction, signalized in enumerate(net.signalized):
         if not signalized:
             continue
@@ -104,8 +102,8 @@ def scene_from_rng(rng: np.random.Generator, scene_id: str, num_steps: int = FUL
 
     scene = Scene(
         scenario_id=scene_id,
-        timestamps=np.round(np.arange(num_steps) * DT, 1),
-        current_time_index=CURRENT_TIME_INDEX,
+        timestamps=np.round(np.arange(num_steps) * STEP_SECONDS, 1),
+        current_time_index=CURRENT_INDEX,
         sdc_track_index=sdc_row,
         tracks=tracks,
         roadgraph=roadgraph,
@@ -127,7 +125,7 @@ def _simulate_agents(net: RoadNetwork, signal_of_route, states, rng) -> Agents:
     size = agents_mod.vehicle_sizes(len(route_index), rng)
     then = agents_mod.continuations(net, route_index, rng)
     on_route, s = agents_mod.simulate_vehicles(
-        net, route_index, then, s_start, size[:, 0], signal_of_route, states, FULL_STEPS, rng
+        net, route_index, then, s_start, size[:, 0], signal_of_route, states, NUM_STEPS, rng
     )
     xy, heading, present = agents_mod.route_poses(net, on_route, s, rng.normal(0.0, 0.15, len(route_index)))
     moving_vehicles = Agents(
@@ -139,15 +137,15 @@ def _simulate_agents(net: RoadNetwork, signal_of_route, states, rng) -> Agents:
         moving=np.linalg.norm(xy[:, -1] - xy[:, 0], axis=-1) > 1.0,
         route=route_index,
     )
-    parked = agents_mod.parked_vehicles(net, FULL_STEPS, rng, occupancy=rng.uniform(0.35, 0.9))
-    walkers = agents_mod.pedestrians(net, int(rng.integers(3, 32)), FULL_STEPS, rng)
-    riders = agents_mod.cyclists(net, int(rng.choice(7, p=[0.2, 0.25, 0.2, 0.15, 0.1, 0.05, 0.05])), FULL_STEPS, rng)
+    parked = agents_mod.parked_vehicles(net, NUM_STEPS, rng, occupancy=rng.uniform(0.35, 0.9))
+    walkers = agents_mod.pedestrians(net, int(rng.integers(3, 32)), NUM_STEPS, rng)
+    riders = agents_mod.cyclists(net, int(rng.choice(7, p=[0.2, 0.25, 0.2, 0.15, 0.1, 0.05, 0.05])), NUM_STEPS, rng)
     return agents_mod.concat_agents([moving_vehicles, parked, walkers, riders])
 
 
 def _pick_sdc(everyone: Agents, rng) -> int:
     """A moving vehicle that stays on the map all 9 s and is near the intersection now."""
-    current = everyone.xy[:, CURRENT_TIME_INDEX]
+    current = everyone.xy[:, CURRENT_INDEX]
     near = np.linalg.norm(current, axis=1)
     travelled = np.linalg.norm(everyone.xy[:, -1] - everyone.xy[:, 0], axis=1)
     base = (everyone.object_type == ObjectType.VEHICLE) & everyone.present.all(axis=1) & (everyone.route >= 0)
@@ -165,7 +163,7 @@ def _pick_predictions(everyone: Agents, valid, order, sdc_row, rng):
     Returns:
       (rows, difficulty codes, objects_of_interest rows), rows index `order`.
     """
-    now = CURRENT_TIME_INDEX
+    now = CURRENT_INDEX
     v = valid[order]
     future_share = v[:, now + 1 :].mean(axis=1)
     xy = everyone.xy[order]
@@ -196,7 +194,7 @@ def _pick_predictions(everyone: Agents, valid, order, sdc_row, rng):
 
 def _crossing_pair(xy: np.ndarray, candidates: np.ndarray, rng) -> list[int]:
     """Two agents whose future paths cross (not follow) each other, closest in time first."""
-    now = CURRENT_TIME_INDEX
+    now = CURRENT_INDEX
     if len(candidates) < 2:
         return []
     candidates = candidates[:60]
@@ -237,7 +235,7 @@ def _ground(xy_local: np.ndarray, frame: dict) -> np.ndarray:
 def _tracks(everyone: Agents, valid, order, track_ids, frame, num_steps, rng) -> Tracks:
     xy = everyone.xy[order]
     velocity = np.zeros_like(xy)
-    velocity[:, 1:] = np.diff(xy, axis=1) / DT
+    velocity[:, 1:] = np.diff(xy, axis=1) / STEP_SECONDS
     velocity[:, 0] = velocity[:, 1]
     velocity = rotate(velocity, frame["angle"])
     vx, vy = velocity[..., 0], velocity[..., 1]

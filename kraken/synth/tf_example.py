@@ -31,6 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from kraken.scene import MapFeatureKind, ObjectType, Scene
+from kraken.scene.timeline import FUTURE_STEPS, HISTORY_STEPS
 from kraken.womd import wire
 from kraken.womd.tf_example import INVALID, ROADGRAPH_KIND_TYPES, ROADGRAPH_TYPE_OFFSET
 
@@ -38,8 +39,6 @@ __all__ = ["tf_example_bytes_from_scene", "tf_example_features_from_scene", "exa
 
 MAX_AGENTS = 128
 MAX_MODELED = 8
-PAST_STEPS = 11  # including the current step
-FUTURE_STEPS = 80
 MAX_ROADGRAPH_SAMPLES = 30000
 SOURCE_SPACING = 0.5
 POLYLINE_SPACING = 1.0
@@ -83,7 +82,7 @@ def _state_features(scene: Scene, out: dict) -> None:
     rows = np.array([-1 if r is None else r for r in slots], np.int64)
     real = rows >= 0
     safe = np.where(real, rows, 0)
-    steps = PAST_STEPS + FUTURE_STEPS
+    steps = HISTORY_STEPS + FUTURE_STEPS
     last = steps - 1
     t_index = last - (steps - 1 - np.arange(steps))  # scenario step of each window step
     exists = t_index < tracks.num_steps
@@ -108,8 +107,8 @@ def _state_features(scene: Scene, out: dict) -> None:
         "valid": valid.astype(np.int64),
         "timestamp_micros": np.where(valid & exists[None, :], _micros(ts)[None, :], INVALID).astype(np.int64),
     }
-    windows = {"past": slice(0, PAST_STEPS - 1), "current": slice(PAST_STEPS - 1, PAST_STEPS),
-               "future": slice(PAST_STEPS, steps)}
+    windows = {"past": slice(0, HISTORY_STEPS - 1), "current": slice(HISTORY_STEPS - 1, HISTORY_STEPS),
+               "future": slice(HISTORY_STEPS, steps)}
     for window, cols in windows.items():
         for name, values in fields.items():
             out[f"state/{window}/{name}"] = values[:, cols].reshape(-1)
@@ -236,7 +235,7 @@ def _roadgraph_features(scene: Scene, out: dict, max_samples: int) -> None:
 
 def _signal_features(scene: Scene, out: dict) -> None:
     sig = scene.signals
-    steps = PAST_STEPS + FUTURE_STEPS
+    steps = HISTORY_STEPS + FUTURE_STEPS
     shape = (steps, MAX_SIGNALS)
     x, y, z = (np.full(shape, INVALID, np.float32) for _ in range(3))
     state, lane, valid = np.full(shape, INVALID, np.int64), np.full(shape, INVALID, np.int64), np.zeros(shape, np.int64)
@@ -251,8 +250,8 @@ def _signal_features(scene: Scene, out: dict) -> None:
         state[t, :n] = sig.state[a : a + n]
         lane[t, :n] = sig.lane.values[a : a + n]
         valid[t, :n] = 1
-    windows = {"past": slice(0, PAST_STEPS - 1), "current": slice(PAST_STEPS - 1, PAST_STEPS),
-               "future": slice(PAST_STEPS, steps)}
+    windows = {"past": slice(0, HISTORY_STEPS - 1), "current": slice(HISTORY_STEPS - 1, HISTORY_STEPS),
+               "future": slice(HISTORY_STEPS, steps)}
     for window, rows in windows.items():
         prefix = f"traffic_light_state/{window}/"
         for name, values in (("x", x), ("y", y), ("z", z), ("state", state), ("id", lane), ("valid", valid)):
@@ -269,8 +268,8 @@ def tf_example_features_from_scene(scene: Scene, *, max_roadgraph_samples: int =
     """
     if not 0 <= scene.sdc_track_index < scene.tracks.num_tracks:
         raise ValueError(f"scene {scene.scenario_id}: sdc_track_index {scene.sdc_track_index} is out of range")
-    if scene.current_time_index != PAST_STEPS - 1:
-        raise ValueError(f"scene {scene.scenario_id}: current_time_index should be {PAST_STEPS - 1} for the "
+    if scene.current_time_index != HISTORY_STEPS - 1:
+        raise ValueError(f"scene {scene.scenario_id}: current_time_index should be {HISTORY_STEPS - 1} for the "
                          f"tf.Example windows, got {scene.current_time_index}")
     out = {"scenario/id": [scene.scenario_id.encode("utf-8")]}
     _roadgraph_features(scene, out, max_roadgraph_samples)

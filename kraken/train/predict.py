@@ -31,6 +31,7 @@ from kraken.format import RasterGeometry
 from kraken.format.predictions import Predictions
 from kraken.model import ConstantVelocity, ModelConfig
 from kraken.model.covariance import constant_covariance, waymo_covariance
+from kraken.scene.timeline import FUTURE_STEPS
 from kraken.train.checkpoint import load_checkpoint
 from kraken.train.config import config_from_dict, model_config_hash
 from kraken.train.modeling import build_model, check_geometry, float_output, min_ade, num_parameters
@@ -90,7 +91,7 @@ def load_predictor(checkpoint: str, device="cpu") -> Predictor:
                      {"checkpoint": str(checkpoint), "step": int(state["step"])}, geometry)
 
 
-def constant_velocity_predictor(future_steps: int = 80, power: float = 1.5) -> Predictor:
+def constant_velocity_predictor(future_steps: int = FUTURE_STEPS, power: float = 1.5) -> Predictor:
     """kraken.model.ConstantVelocity (six speed factors, every tracks_to_predict agent)."""
     module = ConstantVelocity(future_steps=future_steps, decode_agents="predict", power=power).eval()
     return Predictor(module, "constant-velocity", 0, "")

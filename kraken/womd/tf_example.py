@@ -39,6 +39,7 @@ import numpy as np
 
 from kraken.errors import RecordError
 from kraken.scene import LaneType, MapFeatureKind, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
+from kraken.scene.timeline import STEP_SECONDS
 from kraken.womd import wire
 from kraken.womd.decode import check_scene
 from kraken.womd.wire import FIXED32, LEN, VARINT, WireError
@@ -591,9 +592,9 @@ def _timestamps(agent_micros, signal_micros: np.ndarray, current: int) -> np.nda
     have = np.flatnonzero(known >= 0)
     steps = np.arange(len(known))
     if len(have) == 0:
-        return (steps - current) * 0.1 + current * 0.1
+        return (steps - current) * STEP_SECONDS + current * STEP_SECONDS
     nearest = have[np.abs(steps[:, None] - have[None, :]).argmin(axis=1)]
-    return np.where(known >= 0, seconds, seconds[nearest] + 0.1 * (steps - nearest))
+    return np.where(known >= 0, seconds, seconds[nearest] + STEP_SECONDS * (steps - nearest))
 
 
 def _scene(values: dict) -> Scene:
