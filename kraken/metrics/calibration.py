@@ -31,11 +31,6 @@ _TYPES = {1: "vehicle", 2: "pedestrian", 3: "cyclist"}
 _C = CURRENT_INDEX
 
 
-def _speed_scale(speed: np.ndarray, cfg: MotionMetricsConfig) -> np.ndarray:
-    frac = np.clip((speed - cfg.speed_lower_bound) / (cfg.speed_upper_bound - cfg.speed_lower_bound), 0.0, 1.0)
-    return cfg.speed_scale_lower + (cfg.speed_scale_upper - cfg.speed_scale_lower) * frac
-
-
 def hits(points: np.ndarray, gt_xy: np.ndarray, gt_heading: np.ndarray, speed: np.ndarray, lateral: float,
          longitudinal: float, cfg: MotionMetricsConfig = CHALLENGE_CONFIG) -> np.ndarray:
     """Whether each mode's point is a Waymo hit.
@@ -51,7 +46,7 @@ def hits(points: np.ndarray, gt_xy: np.ndarray, gt_heading: np.ndarray, speed: n
     """
     local = to_frame(points, gt_xy[:, None], gt_heading[:, None])
     lon, lat = local[..., 0], local[..., 1]
-    scale = _speed_scale(speed, cfg)[:, None]
+    scale = cfg.speed_scale(speed)[:, None]
     return (np.abs(lat) <= lateral * scale) & (np.abs(lon) <= longitudinal * scale)
 
 

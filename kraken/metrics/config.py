@@ -8,9 +8,15 @@ import re
 import struct
 from typing import Any, Mapping
 
+import numpy as np
+
 from kraken.scene.timeline import CURRENT_INDEX, FUTURE_STEPS, STEPS_PER_SECOND
 
 __all__ = [
+    "SPEED_LOWER_BOUND",
+    "SPEED_UPPER_BOUND",
+    "SPEED_SCALE_LOWER",
+    "SPEED_SCALE_UPPER",
     "MeasurementStep",
     "MotionMetricsConfig",
     "CHALLENGE_CONFIG",
@@ -21,6 +27,16 @@ __all__ = [
     "config_to_text",
     "config_to_proto_bytes",
 ]
+
+
+# The challenge's speed scaling of the miss thresholds (motion_metrics.proto's defaults;
+# WOMD_METRICS.md 4.3): SPEED_SCALE_LOWER at and below SPEED_LOWER_BOUND m/s of initial speed,
+# SPEED_SCALE_UPPER at and above SPEED_UPPER_BOUND, linear between. The model's "waymo"
+# covariance (kraken.model.config.CovarianceConfig) defaults to the same.
+SPEED_LOWER_BOUND = 1.4
+SPEED_UPPER_BOUND = 11.0
+SPEED_SCALE_LOWER = 0.5
+SPEED_SCALE_UPPER = 1.0
 
 
 def _f32(value: float) -> float:
@@ -71,10 +87,10 @@ class MotionMetricsConfig:
     prediction_steps_per_second: int = 2
     track_history_samples: int = CURRENT_INDEX
     track_future_samples: int = FUTURE_STEPS
-    speed_lower_bound: float = 1.4
-    speed_upper_bound: float = 11.0
-    speed_scale_lower: float = 0.5
-    speed_scale_upper: float = 1.0
+    speed_lower_bound: float = SPEED_LOWER_BOUND
+    speed_upper_bound: float = SPEED_UPPER_BOUND
+    speed_scale_lower: float = SPEED_SCALE_LOWER
+    speed_scale_upper: float = SPEED_SCALE_UPPER
     step_configurations: tuple[MeasurementStep, ...] = ()
     max_predictions: int = 6
 
@@ -140,6 +156,13 @@ class MotionMetricsConfig:
     @property
     def measurement_steps(self) -> tuple[int, ...]:
         return tuple(s.measurement_step for s in self.step_configurations)
+
+    def speed_scale(self, speed: np.ndarray) -> np.ndarray:
+        """The miss-threshold scale at each initial speed (m/s): speed_scale_lower up to
+        speed_lower_bound, speed_scale_upper from speed_upper_bound, linear between."""
+        lo, hi = self.speed_lower_bound, self.speed_upper_bound
+        frac = np.clip((speed - lo) / (hi - lo), 0.0, 1.0)
+        return self.speed_scale_lower + (self.speed_scale_upper - self.speed_scale_lower) * frac
 
     def track_step(self, prediction_index):
         """Track index of prediction point `prediction_index` (int or int array): (i+1)*ratio + current."""

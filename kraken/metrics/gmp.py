@@ -74,12 +74,6 @@ class GmpConfig:
         return {1: self.vehicle, 2: self.pedestrian, 3: self.cyclist}.get(int(object_type))
 
 
-def _speed_scale(speed: np.ndarray, cfg: MotionMetricsConfig) -> np.ndarray:
-    lo, hi = cfg.speed_lower_bound, cfg.speed_upper_bound
-    frac = np.clip((speed - lo) / (hi - lo), 0.0, 1.0)
-    return cfg.speed_scale_lower + (cfg.speed_scale_upper - cfg.speed_scale_lower) * frac
-
-
 def mode_headings(traj: np.ndarray, agent_heading=None, still_step_m: float = STILL_STEP_M) -> np.ndarray:
     """Heading of each point of each mode, for orienting GMP windows.
 
@@ -134,7 +128,7 @@ def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionM
       bool (..., K, K), [i, j] true when j coincides with i (the diagonal is true).
     """
     traj = np.asarray(traj, np.float64)
-    scale = _speed_scale(np.asarray(speed, np.float64), metrics)[..., None, None] * type_config.threshold
+    scale = metrics.speed_scale(np.asarray(speed, np.float64))[..., None, None] * type_config.threshold
     steps = metrics.step_configurations
     if type_config.criterion is Criterion.FINAL:
         steps = steps[-1:]

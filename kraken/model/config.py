@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from kraken.metrics.config import SPEED_LOWER_BOUND, SPEED_SCALE_LOWER, SPEED_SCALE_UPPER, SPEED_UPPER_BOUND
 from kraken.scene.timeline import FUTURE_STEPS
 
 __all__ = [
@@ -101,10 +102,10 @@ class CovarianceConfig:
     lateral_intercept: float = -0.2
     longitudinal_ratio: float = 2.0
     min_threshold: float = 0.1
-    speed_lower: float = 1.4
-    speed_upper: float = 11.0
-    scale_lower: float = 0.5
-    scale_upper: float = 1.0
+    speed_lower: float = SPEED_LOWER_BOUND
+    speed_upper: float = SPEED_UPPER_BOUND
+    scale_lower: float = SPEED_SCALE_LOWER
+    scale_upper: float = SPEED_SCALE_UPPER
     constant_std: tuple[float, float, float] = (1.0, 0.5, 0.7)
     min_std: float = 0.03
 

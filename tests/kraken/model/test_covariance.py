@@ -58,6 +58,15 @@ def test_speed_scale_is_the_metrics():
     torch.testing.assert_close(got, torch.tensor([0.5, 0.5, 0.75, 1.0, 1.0]))
 
 
+def test_speed_scale_follows_the_challenge_config():
+    # One definition of the scaling: the model's default is the metric's (to float32).
+    from kraken.metrics.config import CHALLENGE_CONFIG
+
+    speed = np.linspace(-1.0, 20.0, 211)
+    got = speed_scale(torch.tensor(speed, dtype=torch.float32), CovarianceConfig())
+    np.testing.assert_allclose(got.numpy(), CHALLENGE_CONFIG.speed_scale(speed), rtol=1e-6, atol=1e-7)
+
+
 def test_waymo_covariance_follows_the_hit_windows():
     cfg = CovarianceConfig(sigma=(1.0, 0.5, 0.25))
     power = 1.5
