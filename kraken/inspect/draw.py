@@ -21,12 +21,12 @@ from kraken.format import RasterGeometry
 from kraken.raster import Raster, xy_to_uv
 from kraken.raster import render as render_raster
 from kraken.raster.render import COLORS
+from kraken.scene.codes import ObjectType
 
 __all__ = ["render_sample", "predictions_for_sample", "prediction_rows", "agent_box", "history_in_scene", "write_png", "scene_to_pixel", "MAP_LAYERS", "AGENT_COLORS", "LEGEND_WIDTH", "MODE_COLORS"]
 
 MAP_LAYERS = ("road_area", "crosswalk", "speed_bump", "lane", "lane_available", "stop_sign")
-AGENT_COLORS = {1: COLORS["vehicle"], 2: COLORS["pedestrian"], 3: COLORS["cyclist"], 4: (170, 170, 170)}
-TYPE_LABELS = {1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
+AGENT_COLORS = {ObjectType.VEHICLE: COLORS["vehicle"], ObjectType.PEDESTRIAN: COLORS["pedestrian"], ObjectType.CYCLIST: COLORS["cyclist"], ObjectType.OTHER: (170, 170, 170)}
 FUTURE_COLOR = (255, 255, 255)
 SDC_COLOR = (255, 255, 255)
 # Predicted modes by rank of probability (most likely first).
@@ -102,10 +102,10 @@ def _legend(panel, title_lines, map_layers, predictions_note, has_modes) -> None
         cv2.putText(panel, label, (40, y), _FONT, 0.42, (230, 230, 230), 1, cv2.LINE_AA)
         y += 18
 
-    for code in (1, 2, 3, 4):
-        swatch(AGENT_COLORS[code], TYPE_LABELS[code])
+    for code, color in AGENT_COLORS.items():
+        swatch(color, code.name.lower())
     swatch(SDC_COLOR, "SDC (outline)", "outline")
-    swatch(_lighter(AGENT_COLORS[1]), "history (1.1 s)", "line")
+    swatch(_lighter(AGENT_COLORS[ObjectType.VEHICLE]), "history (1.1 s)", "line")
     swatch(FUTURE_COLOR, "ground-truth future", "line")
     cv2.putText(panel, "P1 / P2", (8, y), _FONT, 0.4, (255, 255, 120), 1, cv2.LINE_AA)
     cv2.putText(panel, "to predict, difficulty", (70, y), _FONT, 0.42, (230, 230, 230), 1, cv2.LINE_AA)
@@ -165,7 +165,7 @@ def render_sample(sample, *, channels=None, predictions=None, scale: int = 2,
         for i in interesting:
             _polyline(image, px(sample.future[i, sample.future_valid[i], :2]), FUTURE_COLOR, line)
     for i in interesting:
-        color = _lighter(AGENT_COLORS.get(int(sample.type[i]), AGENT_COLORS[4]))
+        color = _lighter(AGENT_COLORS.get(int(sample.type[i]), AGENT_COLORS[ObjectType.OTHER]))
         _polyline(image, px(history_in_scene(sample, i)), color, line)
     mode_labels = []
     if predictions is not None:
@@ -180,7 +180,7 @@ def render_sample(sample, *, channels=None, predictions=None, scale: int = 2,
                 if real_rank < 3:
                     mode_labels.append((pts[-1], f"{probability[p, k]:.2f}", MODE_COLORS[real_rank % len(MODE_COLORS)]))
     for i in range(sample.num_agents):
-        color = AGENT_COLORS.get(int(sample.type[i]), AGENT_COLORS[4])
+        color = AGENT_COLORS.get(int(sample.type[i]), AGENT_COLORS[ObjectType.OTHER])
         corners = px(agent_box(sample.current[i]))
         centre = px(sample.current[i, :2])
         extent = float(np.max(np.ptp(corners, axis=0)))

@@ -11,7 +11,8 @@ from kraken.inspect.output import Output
 
 __all__ = ["ls_report", "show_report", "stats_report", "fmt_bytes", "SPEED_BINS", "TYPE_NAMES"]
 
-# ObjectType codes (kraken.scene.codes), spelled out here so `ls` and `show` need no enum import.
+# ObjectType codes (kraken.scene.codes), spelled out here so `ls` and `show` need no enum import
+# (kraken.scene imports numpy); tests/kraken/scene/test_codes.py holds them to the enum.
 TYPE_NAMES = {0: "unset", 1: "vehicle", 2: "pedestrian", 3: "cyclist", 4: "other"}
 # Edges of the agent-speed histogram, m/s; the last bin is open.
 SPEED_BINS = (0.0, 0.5, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0)

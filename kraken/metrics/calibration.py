@@ -22,12 +22,13 @@ import numpy as np
 from kraken.geometry import to_frame
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import Criterion, GmpTypeConfig, coincidence_matrix, op_points
+from kraken.scene.codes import ObjectType
 from kraken.scene.timeline import CURRENT_INDEX
 
 __all__ = ["hits", "roc_auc", "mode_calibration", "format_calibration", "PROBABILITY_BINS"]
 
 PROBABILITY_BINS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0001)
-_TYPES = {1: "vehicle", 2: "pedestrian", 3: "cyclist"}
+_TYPES = {t: t.name.lower() for t in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST)}
 _C = CURRENT_INDEX
 
 

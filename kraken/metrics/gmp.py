@@ -10,6 +10,7 @@ import numpy as np
 from kraken.geometry import to_frame
 from kraken.metrics.boxes import average_angle, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
+from kraken.scene.codes import ObjectType
 
 __all__ = ["Criterion", "Elimination", "GmpTypeConfig", "GmpConfig", "STILL_STEP_M", "mode_headings",
            "coincidence_matrix", "greedy_mode_processing", "greedy_merge", "op_points"]
@@ -71,7 +72,7 @@ class GmpConfig:
     metrics: MotionMetricsConfig = CHALLENGE_CONFIG
 
     def for_type(self, object_type: int) -> GmpTypeConfig | None:
-        return {1: self.vehicle, 2: self.pedestrian, 3: self.cyclist}.get(int(object_type))
+        return {ObjectType.VEHICLE: self.vehicle, ObjectType.PEDESTRIAN: self.pedestrian, ObjectType.CYCLIST: self.cyclist}.get(int(object_type))
 
 
 def mode_headings(traj: np.ndarray, agent_heading=None, still_step_m: float = STILL_STEP_M) -> np.ndarray:
@@ -175,7 +176,7 @@ def greedy_mode_processing(traj, prob, speed, object_type, config: GmpConfig = G
     points = op_points(traj, config.metrics)
     B, K = prob.shape
     out_traj, out_prob, valid = traj.copy(), prob.copy(), np.ones((B, K), bool)
-    for t in (1, 2, 3):
+    for t in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST):
         type_config = config.for_type(t)
         rows = np.flatnonzero(object_type == t)
         if type_config is None or len(rows) == 0 or type_config.threshold == 0:

@@ -14,6 +14,7 @@ import numpy as np
 
 from kraken.metrics.boxes import box_corners, boxes_overlap, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_from_proto_bytes
+from kraken.scene.codes import ObjectType
 
 __all__ = [
     "TrajectoryType",
@@ -28,7 +29,7 @@ __all__ = [
 ]
 
 # Track.ObjectType codes (scenario.proto), in the op's output order.
-_VEHICLE, _PEDESTRIAN, _CYCLIST = 1, 2, 3
+_VEHICLE, _PEDESTRIAN, _CYCLIST = ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST
 OUTPUT_OBJECT_TYPES = (_VEHICLE, _PEDESTRIAN, _CYCLIST)
 _TYPE_NAMES = {_VEHICLE: "TYPE_VEHICLE", _PEDESTRIAN: "TYPE_PEDESTRIAN", _CYCLIST: "TYPE_CYCLIST"}
 # Which type buckets an object with several agents: UNSET 0 < OTHER 1 < VEHICLE 2 < PEDESTRIAN 3 < CYCLIST 4.

@@ -6,6 +6,7 @@ import numpy as np
 
 from kraken.geometry import wrap_angle
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
+from kraken.scene.codes import ObjectType
 
 __all__ = ["ground_truth_from_scene", "constant_velocity_predictions", "perturbed_predictions", "random_batch",
            "stack_batch"]
@@ -132,7 +133,8 @@ def random_batch(rng: np.random.Generator, batch_size: int = 4, num_agents: int 
     valid = rng.random((B, A, TG)) > invalid_p
     valid[rng.random((B, A)) < 0.1] = False  # some agents not present at all
     gt[~valid] = -1.0
-    object_type = rng.choice([1, 1, 2, 3, 4], (B, A)).astype(np.int64)
+    vehicle, pedestrian, cyclist, other = ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST, ObjectType.OTHER
+    object_type = rng.choice([vehicle, vehicle, pedestrian, cyclist, other], (B, A)).astype(np.int64)
     object_type[~valid.any(-1)] = -1
     object_id = rng.permutation(1000)[: B * A].reshape(B, A).astype(np.int64)
 

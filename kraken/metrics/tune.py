@@ -21,12 +21,13 @@ import numpy as np
 
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_from_dict
 from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
+from kraken.scene.codes import ObjectType
 
 __all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict", "load_gmp_config", "save_gmp_config",
            "candidates", "tune_gmp"]
 
 DEFAULT_THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
-_TYPES = {"vehicle": 1, "pedestrian": 2, "cyclist": 3}
+_TYPES = {t.name.lower(): t for t in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST)}
 _OFF = GmpTypeConfig(threshold=0.0)
 
 

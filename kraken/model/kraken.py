@@ -19,6 +19,7 @@ from kraken.model.config import PAPER, SMALL, TINY, ModelConfig
 from kraken.model.covariance import floor_std, type_slot
 from kraken.model.crop import crop_patches, patch_scene_xy
 from kraken.model.inputs import NUM_RASTER_FEATURES, batch_raster_features, encoded_agents, select_agents
+from kraken.scene.codes import ObjectType
 from kraken.scene.timeline import STEP_SECONDS
 
 __all__ = [
@@ -239,7 +240,8 @@ class Kraken(nn.Module):
     @staticmethod
     def _attributes(object_type: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
         t = object_type.long()
-        one_hot = torch.stack([t == 1, t == 2, t == 3, (t != 1) & (t != 2) & (t != 3)], dim=-1).to(current.dtype)
+        v, p, c = ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST
+        one_hot = torch.stack([t == v, t == p, t == c, (t != v) & (t != p) & (t != c)], dim=-1).to(current.dtype)
         speed = torch.linalg.vector_norm(current[:, 3:5], dim=-1, keepdim=True)
         return torch.cat([one_hot, current[:, 5:7] / 5, speed / 10], dim=-1)
 

@@ -38,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 
 from kraken.errors import RecordError
-from kraken.scene import LaneType, MapFeatureKind, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
+from kraken.scene import LaneType, MapFeatureKind, ObjectType, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.scene.timeline import STEP_SECONDS
 from kraken.womd import wire
 from kraken.womd.decode import check_scene
@@ -464,7 +464,7 @@ def _tracks(f: _Features):
     if len(types) != slots:
         _fail("wrong_shape", f"state/type should have {slots} values (one per state/id), got {len(types)}", "state/type")
     types = types[keep]
-    if not np.all(np.isin(types, np.arange(5))):
+    if not np.all(np.isin(types, list(ObjectType))):
         _fail("out_of_range", "state/type holds a value that is not an ObjectType code (0-4)", "state/type")
     tracks = Tracks(
         id=ids[keep].astype(np.int32),

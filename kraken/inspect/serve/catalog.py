@@ -19,6 +19,7 @@ from kraken.errors import FormatError
 from kraken.format.tar import read_tar_file, split_member_name, tar_samples
 from kraken.inspect.output import Output
 from kraken.inspect.reports import TYPE_NAMES
+from kraken.scene.codes import ObjectType
 
 __all__ = ["Catalog", "SceneRow", "TableQuery", "COUNT_COLUMNS", "SORT_COLUMNS"]
 
@@ -84,7 +85,7 @@ class TableQuery:
 
 def _counts(types: np.ndarray, predict: np.ndarray, interest: np.ndarray) -> dict:
     out = {"agents": int(len(types)), "predict": int(predict.sum()), "interest": int(interest.sum())}
-    for code in (1, 2, 3):
+    for code in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST):
         out[TYPE_NAMES[code]] = int((types == code).sum())
     return out
 
