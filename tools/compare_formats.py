@@ -20,13 +20,14 @@ import argparse
 import numpy as np
 
 from kraken.features import FeaturizeConfig, sample_from_scene
+from kraken.format.sample import AGENT_ARRAYS
 from kraken.raster import CHANNEL_NAMES
 from kraken.synth.tf_example import tf_example_bytes_from_scene
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.tf_example import ABSENT_CHANNELS, scene_from_tf_example_bytes
 
-AGENT_FIELDS = ("id", "type", "is_sdc", "is_predict", "is_interest", "difficulty", "current", "history",
-                "history_valid", "future", "future_valid")
+# Every agent array but track_index (the tf.Example's agent slots are not the Scenario's track rows).
+AGENT_FIELDS = tuple(name for name in AGENT_ARRAYS if name != "track_index")
 
 
 def scenes(args):

@@ -28,23 +28,16 @@ import torch
 from kraken.data.raster import RasterBatch, collate_rasters, shared_empty
 from kraken.data.views import Item
 from kraken.format import RasterGeometry
+from kraken.format.sample import AGENT_ARRAYS, FUTURE_ARRAYS
 
 __all__ = ["Batch", "collate"]
 
-# name -> (numpy dtype, trailing shape source, pad value); trailing shapes come from the samples.
-_AGENT_FIELDS = {
-    "type": (np.int8, 0),
-    "current": (np.float32, 0),
-    "history": (np.float32, 0),
-    "history_valid": (np.bool_, False),
-    "is_sdc": (np.bool_, False),
-    "is_predict": (np.bool_, False),
-    "is_interest": (np.bool_, False),
-    "difficulty": (np.int8, 0),
-    "track_index": (np.int32, -1),
-    "id": (np.int32, -1),
-}
-_FUTURE_FIELDS = {"future": (np.float32, 0), "future_local": (np.float32, 0), "future_valid": (np.bool_, False)}
+# name -> (numpy dtype, pad value): the samples' agent arrays (kraken.format.sample.AGENT_ARRAYS)
+# and the derived future_local; trailing shapes come from the samples.
+_PAD = {"track_index": -1, "id": -1}  # every other field pads with 0 / False
+_AGENT_FIELDS = {name: (dtype, _PAD.get(name, 0)) for name, (dtype, _) in AGENT_ARRAYS.items()
+                 if name not in FUTURE_ARRAYS}
+_FUTURE_FIELDS = {**{name: (AGENT_ARRAYS[name][0], 0) for name in FUTURE_ARRAYS}, "future_local": (np.float32, 0)}
 
 
 @dataclasses.dataclass

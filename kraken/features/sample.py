@@ -9,7 +9,7 @@ import json
 from kraken.errors import RecordError
 from kraken.features.agents import AgentConfig, agent_features_from_scene
 from kraken.format.quantize import dequantize_future, dequantize_history, quantize_future, quantize_history
-from kraken.format.sample import CONTRACT_VERSION, Sample
+from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, Sample
 from kraken.raster import RasterConfig, raster_from_scene
 from kraken.scene import Scene
 
@@ -81,23 +81,9 @@ def sample_from_scene(
     if agents.future is not None:
         future = dequantize_future(*quantize_future(agents.future, agents.future_valid, agents.current),
                                    agents.future_valid, agents.current)
-    sample = Sample(
-        scenario_id=scene.scenario_id,
-        meta=meta,
-        raster_map=raster.map,
-        raster_velocity=raster.velocity,
-        track_index=agents.track_index,
-        id=agents.id,
-        type=agents.type,
-        is_sdc=agents.is_sdc,
-        is_predict=agents.is_predict,
-        is_interest=agents.is_interest,
-        difficulty=agents.difficulty,
-        current=agents.current,
-        history=history,
-        history_valid=agents.history_valid,
-        future=future,
-        future_valid=agents.future_valid,
-    )
+    arrays = {name: getattr(agents, name) for name in AGENT_ARRAYS}
+    arrays.update(history=history, future=future)
+    sample = Sample(scenario_id=scene.scenario_id, meta=meta, raster_map=raster.map, raster_velocity=raster.velocity,
+                    **arrays)
     sample.validate()
     return sample

@@ -10,13 +10,13 @@ from kraken.errors import FormatError, RecordError
 from kraken.format import CONTRACT_VERSION, decode_members
 from kraken.format.digest import sha256_file, tree_sha256_of
 from kraken.format.manifest import format_of
+from kraken.format.sample import AGENT_ARRAYS, RASTER_ARRAYS
 from kraken.inspect.output import Output, iter_tar_members
 
 __all__ = ["validate_output", "diff_outputs", "FLOAT_FIELDS"]
 
 FLOAT_FIELDS = ("current", "history", "future")
-_ARRAYS = ("raster_map", "raster_velocity", "track_index", "id", "type", "is_sdc", "is_predict", "is_interest",
-           "difficulty", "current", "history", "history_valid", "future", "future_valid")
+_ARRAYS = (*RASTER_ARRAYS, *AGENT_ARRAYS)
 
 
 def _check_files(out: Output, shard: dict, problems: list[str]) -> None:

@@ -94,3 +94,19 @@ def test_pin_memory_and_to(samples):
     with pytest.warns(UserWarning) if not torch.cuda.is_available() else contextlib.nullcontext():
         batches = list(loader)
     assert [type(b) for b in batches] == [Batch, Batch]
+
+
+def test_every_agent_array_of_the_contract_reaches_the_batch(samples):
+    # kraken.format.sample.AGENT_ARRAYS is the one list of agent fields: a field added there
+    # arrives in the batch with its stored dtype, each sample's values in its rows, then padding.
+    from kraken.data import Item, collate
+    from kraken.format.sample import AGENT_ARRAYS
+
+    batch = collate([Item(s) for s in samples[:3]])
+    for name, (dtype, _) in AGENT_ARRAYS.items():
+        value = getattr(batch, name).numpy()
+        assert value.dtype == dtype, name
+        for i, sample in enumerate(samples[:3]):
+            n = sample.num_agents
+            np.testing.assert_array_equal(value[i, :n], getattr(sample, name), err_msg=name)
+            assert (value[i, n:] == (-1 if name in ("track_index", "id") else 0)).all(), name

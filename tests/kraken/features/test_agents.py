@@ -126,3 +126,16 @@ def test_history_does_not_depend_on_the_global_frame():
 def test_config_is_checked():
     with pytest.raises(ValueError, match="max_gap"):
         AgentConfig(max_gap=-1)
+
+
+def test_agent_features_are_the_contracts_agent_arrays():
+    # The featurizer's output names and dtypes are the shard contract's (kraken.format.sample).
+    import dataclasses
+
+    from kraken.format.sample import AGENT_ARRAYS
+
+    scene = make_scene()
+    agents = agent_features_from_scene(scene, _origin(scene))
+    assert [f.name for f in dataclasses.fields(agents)] == list(AGENT_ARRAYS)
+    for name, (dtype, _) in AGENT_ARRAYS.items():
+        assert getattr(agents, name).dtype == dtype, name
