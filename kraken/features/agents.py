@@ -13,6 +13,7 @@ import dataclasses
 
 import numpy as np
 
+from kraken.format.sample import AgentArrays
 from kraken.geometry import to_frame, wrap_angle
 from kraken.scene import Scene
 from kraken.scene.timeline import FUTURE_STEPS, HISTORY_STEPS
@@ -48,8 +49,9 @@ class AgentConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class AgentFeatures:
-    """Features of the A agents valid at the current step, in track order.
+class AgentFeatures(AgentArrays):
+    """Features of the A agents valid at the current step, in track order: the contract's agent
+    arrays (kraken.format.sample.AgentArrays declares the fields), before quantization.
 
     Attributes:
       track_index: int32 (A,) row in the scenario's tracks.
@@ -67,19 +69,6 @@ class AgentFeatures:
         where invalid. None for the testing split.
       future_valid: bool (A, F) observed (never interpolated). None for the testing split.
     """
-
-    track_index: np.ndarray
-    id: np.ndarray
-    type: np.ndarray
-    is_sdc: np.ndarray
-    is_predict: np.ndarray
-    is_interest: np.ndarray
-    difficulty: np.ndarray
-    current: np.ndarray
-    history: np.ndarray
-    history_valid: np.ndarray
-    future: np.ndarray | None
-    future_valid: np.ndarray | None
 
 
 def interpolate_gaps(

@@ -19,6 +19,8 @@ __all__ = [
     "FUTURE_FIELDS",
     "META_KEYS",
     "RasterGeometry",
+    "AGENT_ARRAYS",
+    "AgentArrays",
     "Sample",
     "SparseRaster",
     "future_in_agent_frame",
@@ -179,7 +181,30 @@ class SparseRaster:
 
 
 @dataclasses.dataclass(frozen=True)
-class Sample:
+class AgentArrays:
+    """The agent arrays of one scene, AGENT_ARRAYS in order: A agents valid at the current step,
+    in track order (dtypes and shapes: AGENT_ARRAYS; meanings and frames: Sample).
+
+    The one declaration of these fields: a Sample is one, and so is the featurizer's
+    kraken.features.AgentFeatures.
+    """
+
+    track_index: np.ndarray
+    id: np.ndarray
+    type: np.ndarray
+    is_sdc: np.ndarray
+    is_predict: np.ndarray
+    is_interest: np.ndarray
+    difficulty: np.ndarray
+    current: np.ndarray
+    history: np.ndarray
+    history_valid: np.ndarray
+    future: np.ndarray | None
+    future_valid: np.ndarray | None
+
+
+@dataclasses.dataclass(frozen=True)
+class Sample(AgentArrays):
     """One scene, ready for training: rasters, agents and masks (contract v4).
 
     Frames (see docs/FORMAT.md): the scene frame has global axes and its origin at
@@ -213,18 +238,6 @@ class Sample:
     meta: dict
     raster_map: np.ndarray
     raster_velocity: np.ndarray
-    track_index: np.ndarray
-    id: np.ndarray
-    type: np.ndarray
-    is_sdc: np.ndarray
-    is_predict: np.ndarray
-    is_interest: np.ndarray
-    difficulty: np.ndarray
-    current: np.ndarray
-    history: np.ndarray
-    history_valid: np.ndarray
-    future: np.ndarray | None
-    future_valid: np.ndarray | None
     sparse_raster: SparseRaster | None = None
 
     @property
