@@ -39,6 +39,7 @@ import math
 import numpy as np
 
 from kraken.format.sample import RasterGeometry
+from kraken.geometry import to_frame
 from kraken.scene import SignalState
 
 __all__ = ["RasterConfig", "DEFAULT_CONFIG", "xy_to_uv", "pixel_centers_xy", "frame_of"]
@@ -144,8 +145,7 @@ def xy_to_uv(xy: np.ndarray, center: np.ndarray, angle: float, config: RasterCon
     """
     d = np.asarray(xy, np.float64) - center
     if angle:
-        c, s = math.cos(angle), math.sin(angle)
-        d = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+        d = to_frame(d, None, angle)
     half = config.size / 2.0
     scale = 1.0 / config.resolution
     return np.stack([d[..., 0] * scale + half, half - d[..., 1] * scale], axis=-1)
