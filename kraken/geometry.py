@@ -33,7 +33,9 @@ def wrap_angle(angle: Angle) -> Angle:
     """Angles wrapped into [-pi, pi): (angle + pi) mod 2 pi - pi.
 
     Elementwise in the input's dtype (a float32 array stays float32, though numpy 1.23 makes a
-    0-d one float64); a Python float gives a Python float. Not the same bits as arctan2(sin, cos), which some other code uses.
+    0-d one float64); a Python float gives a Python float. For float32 it gives the bits of the
+    official metrics op's fmod-based wrap (kraken.metrics.motion); it does not give those of
+    arctan2(sin, cos), and angles just below pi may wrap to -pi.
     """
     return (angle + np.pi) % (2 * np.pi) - np.pi
 

@@ -101,3 +101,10 @@ def test_matches_official_proto():
     assert config_from_json(json_format.MessageToJson(proto)) == CHALLENGE_CONFIG
     parsed = text_format.Parse(config_to_text(CHALLENGE_CONFIG), motion_metrics_pb2.MotionMetricsConfig())
     assert parsed == proto
+
+
+def test_speed_scale_is_flat_outside_the_bounds_and_linear_between():
+    speed = np.array([0.0, 1.0, 1.4, 6.2, 11.0, 30.0])
+    np.testing.assert_allclose(CHALLENGE_CONFIG.speed_scale(speed), [0.5, 0.5, 0.5, 0.75, 1.0, 1.0], rtol=1e-6)
+    other = dataclasses.replace(CHALLENGE_CONFIG, speed_lower_bound=2.0, speed_upper_bound=4.0, speed_scale_lower=0.2)
+    np.testing.assert_allclose(other.speed_scale(np.array([1.0, 3.0, 5.0])), [0.2, 0.6, 1.0], rtol=1e-6)
