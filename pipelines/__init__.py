@@ -1,1 +1,1 @@
-"""Apache Beam pipelines of the Kraken toolkit: `python -m pipelines.preprocess` (see pipelines/run.py)."""
+"""Apache Beam pipelines of the Kraken toolkit: `python -m pipelines.preprocess` (see pipelines/job.py)."""

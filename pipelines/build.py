@@ -1,7 +1,7 @@
 """BuildShards: ShardTask -> the shard's files and summary, one shard at a time per worker.
 
 For each task the worker reads the shard's records (pipelines.read.read_part), decodes,
-featurizes and encodes each one (pipelines.decode.featurize_record) and writes the shard
+featurizes and encodes each one (pipelines.featurize.featurize_record) and writes the shard
 (pipelines.write.write_shard). Bad records end in the shard's dead letters with their stage;
 so do the records the planner marked as duplicates (they are read, never decoded).
 
@@ -26,7 +26,7 @@ from apache_beam.metrics import Metrics
 
 from kraken.errors import RecordError
 from kraken.format.manifest import compact_summary
-from pipelines.decode import decode_dead_letter, featurize_record
+from pipelines.featurize import decode_dead_letter, featurize_record
 from pipelines.read import METRICS_NAMESPACE, ShardTask, dead_letter, read_part
 from pipelines.write import check_formats, read_text, summary_path, write_shard
 

@@ -147,7 +147,7 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
     from pipelines.manifest import OutputConflict, check_output
     from pipelines.progress import Progress, plan_path
     from pipelines.read import match_inputs
-    from pipelines.run import PreprocessJob
+    from pipelines.job import PreprocessJob
     from pipelines.write import complete_shards, read_text, remove_staging
 
     options = pipeline_options(beam_args, args.log_level)
@@ -200,7 +200,7 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
 def _run_pipeline(beam, runner, options, job, complete: dict, progress) -> str | None:
     """Builds and runs the pipeline; returns None when it finished, else the reason of a failure
     that a rerun resumes from (re-raises anything else: a bug, whose traceback is the report)."""
-    from pipelines.run import build_pipeline
+    from pipelines.job import build_pipeline
 
     try:
         with progress(job.output, job.split), beam.Pipeline(runner=runner, options=options) as p:

@@ -37,7 +37,7 @@ from kraken.format.digest import sha256_file, tree_files
 from kraken.format.manifest import (FORMAT_SUFFIXES, SHARDS_DIR, SUMMARY_SUFFIX, compact_summary, dead_letter_sort_key,
                                     encode_json, shard_name)
 from kraken.format.tar import TarShardWriter
-from pipelines.decode import EncodedSample
+from pipelines.featurize import EncodedSample
 from pipelines.stats import empty_stats, error_stats, merge_stats
 
 __all__ = [

@@ -214,9 +214,9 @@ def test_a_pattern_matching_nothing_is_a_clear_error(tmp_path, capsys):
 def test_the_pipeline_imports_no_tensorflow(synth_inputs, repo_root):
     code = (
         "import sys, glob\n"
-        "import pipelines.preprocess, pipelines.run\n"
+        "import pipelines.preprocess, pipelines.job\n"
         "from pipelines.read import ScenarioRecord\n"
-        "from pipelines.decode import featurize_record\n"
+        "from pipelines.featurize import featurize_record\n"
         "from kraken.features import FeaturizeConfig\n"
         "from kraken.womd.tfrecord import read_records\n"
         f"rec = next(read_records(sorted(glob.glob('{synth_inputs}/*'))[0]))\n"

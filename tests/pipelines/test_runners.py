@@ -7,7 +7,7 @@ import pytest
 
 from pipelines.preprocess import make_runner, pipeline_options
 from pipelines.read import InputFile
-from pipelines.run import PreprocessJob, build_pipeline
+from pipelines.job import PreprocessJob, build_pipeline
 
 pytestmark = pytest.mark.etl
 

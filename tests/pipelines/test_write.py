@@ -7,7 +7,7 @@ import tarfile
 
 import pytest
 
-from pipelines.decode import EncodedSample
+from pipelines.featurize import EncodedSample
 from pipelines.stats import empty_stats
 from pipelines.write import complete_shards, write_shard
 

@@ -2,7 +2,7 @@
 
     PlanShards    match, scan framing, plan the shard layout, one task per shard    (read.py)
     BuildShards   per shard: read its records, decode, featurize, encode         (build.py)
-                  (decode.py), write tar / zarr + summary atomically             (write.py)
+                  (featurize.py), write tar / zarr + summary atomically          (write.py)
     WriteManifest manifest.json, stats.json, dead_letter.jsonl                   (manifest.py)
 
 Unreadable files leave PlanShards on its file-errors output; bad records end in their shard's

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from kraken.errors import RecordError
-from pipelines.decode import decode_dead_letter, featurize_record
+from pipelines.featurize import decode_dead_letter, featurize_record
 from pipelines.read import ScenarioRecord
 from tests.helpers import make_scene, replace
 
