@@ -39,7 +39,7 @@ def make_batches(scenes: int, batch_size: int, seed: int, pin: bool = True):
 
 def run(precision: str, batches, steps: int, device, ddp: bool, preset: str) -> dict:
     from kraken.model import PRESETS, kraken_nll
-    from kraken.train.modeling import build_model, float_output
+    from kraken.train.network import build_model, float_output
 
     torch.manual_seed(0)
     cfg = PRESETS[preset]

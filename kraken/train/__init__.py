@@ -22,7 +22,8 @@ from kraken.train.config import (
 )
 from kraken.train.log import MetricsLog, progress_line
 from kraken.train.loop import BEST_NAME, CHECKPOINT_NAME, METRICS_NAME, train
-from kraken.train.modeling import PooledUNet, build_model, evaluate, min_ade, num_parameters
+from kraken.train.network import PooledUNet, build_model, float_output, num_parameters
+from kraken.train.validation import min_ade, validation_scores
 from kraken.train.predict import (
     BASELINES,
     Predictor,
@@ -55,7 +56,8 @@ __all__ = [
     "train",
     "PooledUNet",
     "build_model",
-    "evaluate",
+    "validation_scores",
+    "float_output",
     "min_ade",
     "num_parameters",
     "BASELINES",

@@ -50,7 +50,8 @@ from kraken.model import kraken_nll
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from kraken.train.config import OptimConfig, TrainConfig, config_from_dict, config_to_dict, model_config_hash
 from kraken.train.log import MetricsLog, progress_line
-from kraken.train.modeling import build_model, check_geometry, evaluate, float_output, num_parameters
+from kraken.train.network import build_model, check_geometry, float_output, num_parameters
+from kraken.train.validation import validation_scores
 
 __all__ = ["train", "plateau_scheduler", "MODEL_NAME", "CHECKPOINT_NAME", "BEST_NAME", "METRICS_NAME", "RESUMABLE_CHANGES"]
 
@@ -407,7 +408,7 @@ class _Run:
             return False
         t0 = time.perf_counter()
         batches = self._checked(self.val_loader, self.config.data.validation)
-        r = evaluate(self.model, batches, self.config.model.loss, self.device, self.autocast,
+        r = validation_scores(self.model, batches, self.config.model.loss, self.device, self.autocast,
                      self.config.data.val_max_batches)
         loss_sum, ade_sum, agents = _all_sum([r["loss_sum"], r["ade_sum"], float(r["agents"])], self.ddp)
         val_loss = loss_sum / agents if agents else math.nan

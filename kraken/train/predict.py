@@ -33,7 +33,8 @@ from kraken.model import ConstantVelocity, ModelConfig
 from kraken.model.covariance import constant_covariance, waymo_covariance
 from kraken.train.checkpoint import load_checkpoint
 from kraken.train.config import config_from_dict, model_config_hash
-from kraken.train.modeling import build_model, check_geometry, float_output, min_ade, num_parameters
+from kraken.train.network import build_model, check_geometry, float_output, num_parameters
+from kraken.train.validation import min_ade
 
 __all__ = ["Predictor", "load_predictor", "constant_velocity_predictor", "predict_batches", "predict_shards",
            "BASELINES", "mode_headings"]
