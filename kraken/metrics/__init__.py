@@ -1,5 +1,6 @@
 """Waymo motion-prediction metrics (minADE, minFDE, miss rate, overlap rate, mAP, soft mAP) in NumPy."""
 
+from kraken.metrics.batch import MotionMetricsBatch
 from kraken.metrics.config import (
     CHALLENGE_CONFIG,
     MeasurementStep,
@@ -25,6 +26,7 @@ from kraken.metrics.motion import (
 )
 
 __all__ = [
+    "MotionMetricsBatch",
     "CHALLENGE_CONFIG",
     "MeasurementStep",
     "MotionMetricsConfig",

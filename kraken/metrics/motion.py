@@ -12,6 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
+from kraken.metrics.batch import MotionMetricsBatch
 from kraken.metrics.boxes import box_corners, boxes_overlap, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_from_proto_bytes
 
@@ -183,20 +184,6 @@ def classify_trajectories(gt: np.ndarray, valid: np.ndarray, current_step: int) 
     return np.where(ok, out, -1).astype(np.int64)
 
 
-def _array(value, name: str, dtype, ndim: int) -> np.ndarray:
-    arr = np.asarray(value)
-    if arr.ndim != ndim:
-        raise ValueError(f"{name} should have {ndim} dimensions, got shape {arr.shape}")
-    if dtype is np.int64 and arr.size and not np.issubdtype(arr.dtype, np.integer):
-        raise ValueError(f"{name} should have an integer dtype (int64), got {arr.dtype}")
-    return arr.astype(dtype, copy=False)
-
-
-def _expect_shape(arr: np.ndarray, name: str, shape: tuple) -> None:
-    if arr.shape != shape:
-        raise ValueError(f"{name} should have shape {shape}, got {arr.shape}")
-
-
 def _merge_scenarios(sid, pt, ps, gt, gv, idx, mask, ot, oid):
     """Merges batch entries that share a scenario id into one entry, as the op does."""
     unique, first, inverse = np.unique(sid, return_index=True, return_inverse=True)
@@ -283,55 +270,26 @@ class MotionMetricsAccumulator:
         scenario_id=None,
     ) -> None:
         """Adds one batch, with the op's arguments (see `motion_metrics`)."""
-        cfg = self.config
-        P, TG, c = cfg.num_prediction_steps, cfg.num_track_steps, cfg.current_step
-        pt = _array(prediction_trajectory, "prediction_trajectory", np.float32, 6)
-        B, M, K, N, T, two = pt.shape
-        if T != P or two != 2:
-            raise ValueError(
-                f"prediction_trajectory should have shape [B, M, K, N, {P}, 2] ({P} = track_future_samples * "
-                f"prediction_steps_per_second / track_steps_per_second), got {pt.shape}"
-            )
-        ps = _array(prediction_score, "prediction_score", np.float32, 3)
-        _expect_shape(ps, "prediction_score", (B, M, K))
-        gt = _array(ground_truth_trajectory, "ground_truth_trajectory", np.float32, 4)
-        A = gt.shape[1]
-        _expect_shape(gt, "ground_truth_trajectory", (B, A, TG, 7))
-        gv = _array(ground_truth_is_valid, "ground_truth_is_valid", bool, 3)
-        _expect_shape(gv, "ground_truth_is_valid", (B, A, TG))
-        idx = _array(prediction_ground_truth_indices, "prediction_ground_truth_indices", np.int64, 3)
-        _expect_shape(idx, "prediction_ground_truth_indices", (B, M, N))
-        mask = _array(prediction_ground_truth_indices_mask, "prediction_ground_truth_indices_mask", bool, 3)
-        _expect_shape(mask, "prediction_ground_truth_indices_mask", (B, M, N))
-        ot = _array(object_type, "object_type", np.int64, 2)
-        _expect_shape(ot, "object_type", (B, A))
-        if object_id is None:
-            oid = np.tile(np.arange(A, dtype=np.int64), (B, 1))
-        else:
-            oid = _array(object_id, "object_id", np.int64, 2)
-            _expect_shape(oid, "object_id", (B, A))
-        if scenario_id is None:
-            sid = np.arange(B).astype(str)
-        else:
-            sid = np.asarray(scenario_id)
-            if sid.dtype.kind == "S":
-                sid = sid.astype(str)
-            _expect_shape(sid, "scenario_id", (B,))
-        bad = mask & ((idx < 0) | (idx >= A))
-        if bad.any():
-            where = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise ValueError(
-                f"prediction_ground_truth_indices should be in [0, {A}) where the mask is set, "
-                f"got {int(idx[where])} at {list(where)}"
-            )
-        if K == 0:
-            return  # no joint predictions: the op stops each scenario before creating a bucket
-        pt, ps, gt, gv, idx, mask, ot, oid = _merge_scenarios(sid, pt, ps, gt, gv, idx, mask, ot, oid)
-        A = gt.shape[1]
+        self.add(MotionMetricsBatch.from_arguments(
+            self.config, prediction_trajectory, prediction_score, ground_truth_trajectory, ground_truth_is_valid,
+            prediction_ground_truth_indices, prediction_ground_truth_indices_mask, object_type, object_id, scenario_id))
 
+    def add(self, batch: MotionMetricsBatch) -> None:
+        """Adds one batch (MotionMetricsBatch.validate is the caller's: its factory runs it)."""
+        if batch.prediction_trajectory.shape[2] == 0:
+            return  # no joint predictions: the op stops each scenario before creating a bucket
+        groups = self._scored_groups(*_merge_scenarios(
+            batch.scenario_id, batch.prediction_trajectory, batch.prediction_score, batch.ground_truth_trajectory,
+            batch.ground_truth_is_valid, batch.prediction_ground_truth_indices,
+            batch.prediction_ground_truth_indices_mask, batch.object_type, batch.object_id))
+        if groups is not None:
+            self._measure(*groups)
+
+    def _scored_groups(self, pt, ps, gt, gv, idx, mask, ot, oid):
+        """The prediction groups to score, each with its agents, object type row and arrays; None if none."""
         gb, gm = np.nonzero(mask.any(-1))  # groups with no masked slot are skipped
         if len(gb) == 0:
-            return
+            return None
         am = mask[gb, gm]  # [G, N]
         ai = np.where(am, idx[gb, gm], 0)
         # An index at an agent with no valid step has no track; the op's id -> track lookup then
@@ -362,10 +320,22 @@ class MotionMetricsAccumulator:
         row = _OUTPUT_INDEX[group_type]
         keep = row >= 0  # OTHER and UNSET objects are computed by the op but never output
         if not keep.any():
-            return
-        gb, gm, am, ai, ids, row = gb[keep], gm[keep], am[keep], ai[keep], ids[keep], row[keep]
+            return None
+        return pt, ps, gt, gv, oid, gb[keep], gm[keep], am[keep], ai[keep], ids[keep], row[keep]
+
+    def _measure(self, pt, ps, gt, gv, oid, gb, gm, am, ai, ids, row) -> None:
+        """Adds the scored groups' errors, overlaps and mAP samples to the pooled sums.
+
+        Args:
+          pt, ps, gt, gv, oid: the batch's arrays, scenarios merged.
+          gb, gm: int (G,) scenario and group of each scored group.
+          am: bool (G, N) used slots; ai: int (G, N) their agents; ids: int64 (G, N) object ids.
+          row: int (G,) output row (object type) of each group.
+        """
+        cfg = self.config
+        P, c = cfg.num_prediction_steps, cfg.current_step
+        K = pt.shape[2]
         self._seen[np.unique(row)] = True
-        num_steps = len(cfg.step_configurations)
         np.add.at(self._objects, (row,), 1)
 
         g64 = gt[gb[:, None], ai].astype(np.float64)  # [G, N, TG, 7]
@@ -402,41 +372,48 @@ class MotionMetricsAccumulator:
         conf_sorted = np.take_along_axis(scores[:, :Kc], order, axis=1)
 
         for j, step in enumerate(cfg.step_configurations):
-            s = step.measurement_step
-            # minADE: valid steps 0..s per agent; every agent needs one.
-            w = vp[:, :, : s + 1]
-            cnt = w.sum(-1)
-            ade_ok = np.all(~am | (cnt > 0), axis=1)
-            agent_ade = (dist[..., : s + 1] * w[:, None]).sum(-1) / np.maximum(cnt, 1)[:, None]
-            ade = (agent_ade * am[:, None]).sum(-1) / num_agents[:, None]
-            self._add(0, row, j, ade.min(1), ade_ok)
-            # minFDE, miss rate and mAP need every agent valid at s.
-            measured = np.all(~am | vp[:, :, s], axis=1)
-            fde = (dist[..., s] * am[:, None]).sum(-1) / num_agents[:, None]
-            self._add(1, row, j, fde.min(1), measured)
-            dx = pred[:, :, :, s, 0] - gp[:, None, :, s, 0]
-            dy = pred[:, :, :, s, 1] - gp[:, None, :, s, 1]
-            h = gp[:, None, :, s, 4]
-            cos_h, sin_h = np.cos(h), np.sin(h)
-            lon = cos_h * dx + sin_h * dy
-            lat = -sin_h * dx + cos_h * dy
-            agent_miss = (np.abs(lat) > step.lateral_miss_threshold * scale[:, None]) | (
-                np.abs(lon) > step.longitudinal_miss_threshold * scale[:, None]
-            )
-            tp = np.all(~am[:, None] | ~agent_miss, axis=2)  # [G, Kc]
-            self._add(2, row, j, np.where(tp.any(1), 0.0, 1.0), measured)
-            self._add(3, row, j, (first_overlap <= s).astype(np.float64), np.ones(len(row), bool))
-            # mAP samples: the first K modes by index, in descending confidence.
-            scored = measured & (bucket >= 0)
-            key = (row * num_steps + j) * _NUM_BUCKETS + bucket
-            np.add.at(self._num_trajectories, key[scored], 1)
-            tp_sorted = np.take_along_axis(tp, order, axis=1)[scored]
-            first = tp_sorted & (np.cumsum(tp_sorted, axis=1) == 1)
-            keys = np.broadcast_to(key[scored][:, None], tp_sorted.shape)
-            conf = conf_sorted[scored]
-            self._samples["hard"].append((keys.ravel(), conf.ravel(), first.ravel()))
-            soft = ~tp_sorted | first  # later matches are dropped, not counted as false positives
-            self._samples["soft"].append((keys[soft], conf[soft], first[soft]))
+            self._add_step(j, step, row, am, num_agents, pred, gp, vp, dist, scale, first_overlap, bucket, order,
+                           conf_sorted)
+
+    def _add_step(self, j, step, row, am, num_agents, pred, gp, vp, dist, scale, first_overlap, bucket, order,
+                  conf_sorted) -> None:
+        """The sums and mAP samples of measurement step `j` (config.step_configurations[j]) of the groups."""
+        s = step.measurement_step
+        num_steps = len(self.config.step_configurations)
+        # minADE: valid steps 0..s per agent; every agent needs one.
+        w = vp[:, :, : s + 1]
+        cnt = w.sum(-1)
+        ade_ok = np.all(~am | (cnt > 0), axis=1)
+        agent_ade = (dist[..., : s + 1] * w[:, None]).sum(-1) / np.maximum(cnt, 1)[:, None]
+        ade = (agent_ade * am[:, None]).sum(-1) / num_agents[:, None]
+        self._add(0, row, j, ade.min(1), ade_ok)
+        # minFDE, miss rate and mAP need every agent valid at s.
+        measured = np.all(~am | vp[:, :, s], axis=1)
+        fde = (dist[..., s] * am[:, None]).sum(-1) / num_agents[:, None]
+        self._add(1, row, j, fde.min(1), measured)
+        dx = pred[:, :, :, s, 0] - gp[:, None, :, s, 0]
+        dy = pred[:, :, :, s, 1] - gp[:, None, :, s, 1]
+        h = gp[:, None, :, s, 4]
+        cos_h, sin_h = np.cos(h), np.sin(h)
+        lon = cos_h * dx + sin_h * dy
+        lat = -sin_h * dx + cos_h * dy
+        agent_miss = (np.abs(lat) > step.lateral_miss_threshold * scale[:, None]) | (
+            np.abs(lon) > step.longitudinal_miss_threshold * scale[:, None]
+        )
+        tp = np.all(~am[:, None] | ~agent_miss, axis=2)  # [G, Kc]
+        self._add(2, row, j, np.where(tp.any(1), 0.0, 1.0), measured)
+        self._add(3, row, j, (first_overlap <= s).astype(np.float64), np.ones(len(row), bool))
+        # mAP samples: the first K modes by index, in descending confidence.
+        scored = measured & (bucket >= 0)
+        key = (row * num_steps + j) * _NUM_BUCKETS + bucket
+        np.add.at(self._num_trajectories, key[scored], 1)
+        tp_sorted = np.take_along_axis(tp, order, axis=1)[scored]
+        first = tp_sorted & (np.cumsum(tp_sorted, axis=1) == 1)
+        keys = np.broadcast_to(key[scored][:, None], tp_sorted.shape)
+        conf = conf_sorted[scored]
+        self._samples["hard"].append((keys.ravel(), conf.ravel(), first.ravel()))
+        soft = ~tp_sorted | first  # later matches are dropped, not counted as false positives
+        self._samples["soft"].append((keys[soft], conf[soft], first[soft]))
 
     def _add(self, metric: int, row: np.ndarray, step: int, value: np.ndarray, ok: np.ndarray) -> None:
         np.add.at(self._sum[metric], (row[ok], step), value[ok])
