@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["RecordError", "FormatError"]
+__all__ = ["UserError", "RecordError", "FormatError", "USER_ERRORS"]
 
 
 class RecordError(ValueError):
@@ -101,3 +101,17 @@ class FormatError(ValueError):
 
     The message names the shard or sample and the member or field.
     """
+
+
+class UserError(ValueError):
+    """A bad argument, setting or input file given by the user (not a bug of ours).
+
+    The message names the argument or file, what was expected and what was received. The CLI
+    prints it (and RecordError, FormatError) as one line without a traceback; any other
+    exception keeps its traceback.
+    """
+
+
+# What the CLI reports as one line: our user-facing errors, and files that are not there or
+# combinations we do not support (both raised for the user's arguments).
+USER_ERRORS = (UserError, RecordError, FormatError, FileNotFoundError, NotImplementedError)

@@ -16,7 +16,7 @@ import argparse
 import importlib
 import sys
 
-from kraken.errors import RecordError
+from kraken.errors import USER_ERRORS
 
 __all__ = ["main"]
 
@@ -40,8 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     args.unknown_args = unknown
     try:
         return args.run(args)
-    except (RecordError, ValueError, FileNotFoundError, NotImplementedError) as err:
-        # Domain and input errors are for the user: print them without a traceback.
+    except USER_ERRORS as err:
+        # The user's mistakes get one line; anything else (a bug) keeps its traceback.
         print(f"kraken {args.command}: error: {err}", file=sys.stderr)
         return 2
     except BrokenPipeError:

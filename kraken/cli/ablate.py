@@ -18,6 +18,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from kraken.errors import UserError
+
 __all__ = ["add_parser", "run"]
 
 
@@ -48,7 +50,7 @@ def run(args) -> int:
         return 0
     missing = [n for n in ("config", "train", "validation", "truth") if not getattr(args, n)]
     if missing:
-        raise ValueError(f"kraken ablate needs --{', --'.join(missing)}")
+        raise UserError(f"kraken ablate needs --{', --'.join(missing)}")
     run_length = {}
     if args.max_minutes is not None:
         run_length["max_minutes"] = args.max_minutes

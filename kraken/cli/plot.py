@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import os
 
+from kraken.errors import UserError
+
 __all__ = ["add_parser", "run"]
 
 
@@ -30,7 +32,7 @@ def run(args) -> int:
 
     labels = args.labels or [os.path.basename(os.path.normpath(r)) or r for r in args.runs]
     if len(labels) != len(args.runs):
-        raise ValueError(f"--labels should give one label per run ({len(args.runs)}), got {len(labels)}")
+        raise UserError(f"--labels should give one label per run ({len(args.runs)}), got {len(labels)}")
     runs = {label: read_metrics(r) for label, r in zip(labels, args.runs)}
     first = args.runs[0] if os.path.isdir(args.runs[0]) else os.path.dirname(args.runs[0]) or "."
     out = plot_runs(runs, args.out or os.path.join(first, "curves.png"), args.title)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 
+from kraken.errors import UserError
+
 __all__ = ["add_parser", "run"]
 
 
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from kraken.train.predict import constant_velocity_predictor, load_predictor, predict_shards
 
     if args.batch_size < 1:
-        raise ValueError(f"--batch-size should be >= 1, got {args.batch_size}")
+        raise UserError(f"--batch-size should be >= 1, got {args.batch_size}")
     start = time.perf_counter()
     predictor = (load_predictor(args.checkpoint, args.device) if args.checkpoint
                  else constant_velocity_predictor())

@@ -15,7 +15,7 @@ back and validated with the official protos before the command reports success.
 
 from __future__ import annotations
 
-import json
+from kraken.errors import UserError
 
 __all__ = ["add_parser", "run"]
 
@@ -54,7 +54,7 @@ def run(args) -> int:
     from kraken.format.predictions import read_predictions
     from kraken.metrics.eval import apply_gmp, load_ground_truth
     from kraken.metrics.gmp import GmpConfig
-    from kraken.metrics.joint import JointConfig, joint_config_from_dict, joint_predictions
+    from kraken.metrics.joint import JointConfig, joint_predictions, load_joint_config
     from kraken.metrics.tune import load_gmp_config
     from kraken.submission import (SubmissionMetadata, build_submission, expected_objects, format_num_parameters,
                                    read_submission, select_rows, validate_submission, write_submission)
@@ -66,7 +66,7 @@ def run(args) -> int:
     if num is None:
         n = predictions.model.get("num_parameters")
         if n is None:
-            raise ValueError(f"{args.predictions}: meta.model.num_parameters is missing; pass --num-model-parameters")
+            raise UserError(f"{args.predictions}: meta.model.num_parameters is missing; pass --num-model-parameters")
         num = format_num_parameters(int(n))
     metadata = SubmissionMetadata(
         account_name=args.account_name, unique_method_name=args.method_name, authors=tuple(args.authors),
@@ -85,10 +85,7 @@ def run(args) -> int:
             traj, prob, _ = apply_gmp(predictions, ground_truth, gmp)
         shards = build_submission(predictions, "motion", metadata, args.scenarios_per_shard, traj, prob, rows)
     else:
-        joint = JointConfig()
-        if args.joint_config:
-            with open(args.joint_config) as f:
-                joint = joint_config_from_dict(json.load(f))
+        joint = load_joint_config(args.joint_config) if args.joint_config else JointConfig()
         jp = joint_predictions(predictions, ground_truth, joint, require_pair=True)
         shards = build_submission(jp, "interaction", metadata, args.scenarios_per_shard)
     names = write_submission(args.out, shards)

@@ -101,15 +101,15 @@ def shards_from_manifest(path: str, fmt: str = "wds") -> list[Shard]:
     try:
         text = _read_text(path)
     except OSError as err:
-        raise ValueError(f"{path}: cannot read the manifest ({err})") from None
+        raise FormatError(f"{path}: cannot read the manifest ({err})") from None
     manifest = decode_manifest(text, path)
     contract = manifest.get("contract_version")
     if contract != CONTRACT_VERSION:
-        raise ValueError(f"{path}: shards of contract version {contract!r}; this reader knows {CONTRACT_VERSION}")
+        raise FormatError(f"{path}: shards of contract version {contract!r}; this reader knows {CONTRACT_VERSION}")
     base = path.rsplit("/", 1)[0] if "/" in path else "."
     out = [Shard(f"{base}/{rel}", scenes) for rel, scenes in shard_paths(manifest, fmt)]
     if not out:
-        raise ValueError(f"{path}: the manifest lists no {FORMAT_SUFFIXES[fmt]} shards (formats written: see its "
+        raise FormatError(f"{path}: the manifest lists no {FORMAT_SUFFIXES[fmt]} shards (formats written: see its "
                          "config)")
     return out
 

@@ -13,7 +13,7 @@ import json
 import os
 from typing import Iterator
 
-from kraken.errors import FormatError
+from kraken.errors import FormatError, UserError
 from kraken.format.manifest import MANIFEST, MARKER, SUMMARY_SUFFIX, decode_manifest, shard_file, shards_dir
 from kraken.format.tar import read_tar_file, tar_samples
 
@@ -43,12 +43,12 @@ class Output:
             marker = os.path.exists(os.path.join(self.path, MARKER))
             why = (f"it has {MARKER} but no {MANIFEST}: the run has not finished (resume it)"
                    if marker else f"no {MANIFEST} there")
-            raise ValueError(f"OUTPUT should be a finished pipeline output folder, got {self.path!r}: {why}")
+            raise UserError(f"OUTPUT should be a finished pipeline output folder, got {self.path!r}: {why}")
         with open(manifest, "rb") as f:
             try:
                 self.manifest = decode_manifest(f.read(), f"OUTPUT {self.path!r}: {MANIFEST}")
             except FormatError as err:
-                raise ValueError(str(err)) from None
+                raise UserError(str(err)) from None
         self.shards_dir = os.path.join(self.path, shards_dir(self.manifest))
         self._summaries: dict[str, dict | None] = {}
 
@@ -120,7 +120,7 @@ class Output:
                 if any(k == scenario_id for k, _ in iter_tar_members(tar)):
                     return shard
         total = sum(s.get("scenes", 0) for s in self.shards)
-        raise ValueError(f"SCENARIO_ID should be a scene of {self.path} ({total} scenes in "
+        raise UserError(f"SCENARIO_ID should be a scene of {self.path} ({total} scenes in "
                          f"{len(self.shards)} shards), got {scenario_id!r}: no shard holds it")
 
     def members(self, shard: dict, scenario_id: str) -> dict[str, bytes] | None:

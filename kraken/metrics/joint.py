@@ -11,16 +11,19 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import json
 from typing import Iterator
 
 import numpy as np
 
+from kraken.errors import UserError
 from kraken.metrics.boxes import box_corners, boxes_overlap, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import GmpTypeConfig, coincidence_matrix, greedy_merge, op_points
 
 __all__ = ["CollisionCriterion", "JointConfig", "JointPredictions", "collisions", "joint_modes",
-           "joint_predictions", "joint_batches", "joint_config_to_dict", "joint_config_from_dict"]
+           "joint_predictions", "joint_batches", "joint_config_to_dict", "joint_config_from_dict",
+           "load_joint_config"]
 
 
 class CollisionCriterion(str, enum.Enum):
@@ -71,11 +74,24 @@ def joint_config_to_dict(config: JointConfig) -> dict:
                     "elimination": config.gmp.elimination.value}}
 
 
+def load_joint_config(path: str) -> JointConfig:
+    """Reads a JointConfig JSON file.
+
+    Raises:
+      UserError: the file is not JSON or not a joint config (naming the file).
+    """
+    with open(path) as f:
+        try:
+            return joint_config_from_dict(json.load(f))
+        except (ValueError, TypeError) as err:  # JSON syntax, unknown keys or bad values: the user's file
+            raise UserError(f"{path}: {err}") from err
+
+
 def joint_config_from_dict(data: dict) -> JointConfig:
     known = {f.name for f in dataclasses.fields(JointConfig)} - {"metrics"}
     extra = set(data) - known
     if extra:
-        raise ValueError(f"joint config: unknown keys {sorted(extra)} (known: {sorted(known)})")
+        raise UserError(f"joint config: unknown keys {sorted(extra)} (known: {sorted(known)})")
     return JointConfig(**data)
 
 
@@ -216,14 +232,14 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
         pair = np.asarray(gt.objects_of_interest if gt is not None else [], np.int64)
         if len(pair) != 2:
             if require_pair:
-                raise ValueError(f"scenario {sid}: objects_of_interest should be 2 agents, got {pair.tolist()}")
+                raise UserError(f"scenario {sid}: objects_of_interest should be 2 agents, got {pair.tolist()}")
             continue
         rows = np.flatnonzero(predictions.scenario_index == s)
         lookup = {int(o): int(r) for o, r in zip(predictions.object_id[rows], rows)}
         missing = [int(o) for o in pair if int(o) not in lookup]
         if missing:
             if require_pair:
-                raise ValueError(f"scenario {sid}: no predictions for interacting agents {missing}")
+                raise UserError(f"scenario {sid}: no predictions for interacting agents {missing}")
             continue
         g = gt.rows(pair)
         size = gt.trajectory[g, c, 2:4]

@@ -19,6 +19,7 @@ import json
 
 import numpy as np
 
+from kraken.errors import UserError
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_from_dict
 from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
 
@@ -51,14 +52,14 @@ def gmp_config_from_dict(data: dict) -> GmpConfig:
     """
     extra = set(data) - set(_TYPES) - {"metrics", "tuning"}
     if extra:
-        raise ValueError(f"GMP config: unknown keys {sorted(extra)} (known: {sorted(_TYPES)}, metrics)")
+        raise UserError(f"GMP config: unknown keys {sorted(extra)} (known: {sorted(_TYPES)}, metrics)")
     kwargs = {}
     for name in _TYPES:
         if name in data:
             d = data[name]
             bad = set(d) - {"criterion", "threshold", "elimination"}
             if bad:
-                raise ValueError(f"GMP config {name}: unknown keys {sorted(bad)}")
+                raise UserError(f"GMP config {name}: unknown keys {sorted(bad)}")
             kwargs[name] = GmpTypeConfig(**d)
     if "metrics" in data:
         kwargs["metrics"] = config_from_dict(data["metrics"])
@@ -66,8 +67,16 @@ def gmp_config_from_dict(data: dict) -> GmpConfig:
 
 
 def load_gmp_config(path: str) -> GmpConfig:
+    """Reads a GMP config JSON file (kraken tune-gmp writes one).
+
+    Raises:
+      UserError: the file is not JSON or not a GMP config (naming the file).
+    """
     with open(path) as f:
-        return gmp_config_from_dict(json.load(f))
+        try:
+            return gmp_config_from_dict(json.load(f))
+        except (ValueError, TypeError) as err:  # JSON syntax, unknown keys or bad values: the user's file
+            raise UserError(f"{path}: {err}") from err
 
 
 def save_gmp_config(path: str, config: GmpConfig, extra: dict | None = None) -> None:

@@ -20,6 +20,8 @@ import tarfile
 
 import numpy as np
 
+from kraken.errors import UserError
+
 __all__ = ["KINDS", "MAX_TRAJECTORIES", "SubmissionMetadata", "format_num_parameters", "expected_objects",
            "select_rows", "build_submission", "write_submission", "read_submission", "validate_submission",
            "submission_protos"]
@@ -64,9 +66,9 @@ class SubmissionMetadata:
         if not self.authors or not all(a.strip() for a in self.authors):
             missing.append("authors")
         if missing:
-            raise ValueError(f"submission metadata: required fields are empty: {', '.join(missing)}")
+            raise UserError(f"submission metadata: required fields are empty: {', '.join(missing)}")
         if self.uses_public_model_pretraining and not self.public_model_names:
-            raise ValueError("submission metadata: uses_public_model_pretraining needs public_model_names")
+            raise UserError("submission metadata: uses_public_model_pretraining needs public_model_names")
 
 
 def format_num_parameters(n: int) -> str:
@@ -132,7 +134,7 @@ def select_rows(predictions, expected: dict[str, tuple[int, ...]], kind: str, se
     if problems:
         more = f" ... and {len(problems) - 5} more" if len(problems) > 5 else ""
         hint = " (pass --select to drop extra agents)" if any("extra" in p for p in problems) else ""
-        raise ValueError(f"predictions do not cover exactly the {want}{hint}: " + "; ".join(problems[:5]) + more)
+        raise UserError(f"predictions do not cover exactly the {want}{hint}: " + "; ".join(problems[:5]) + more)
     return np.array(sorted(keep), np.int64)
 
 

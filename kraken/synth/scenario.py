@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from kraken.errors import UserError
 from kraken.scene.codes import Difficulty, MapFeatureKind, ObjectType
 from kraken.scene.types import Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.synth import agents as agents_mod
@@ -27,9 +28,9 @@ MAX_PREDICT = 8
 def scene_seed(seed: int, split: str, file_index: int, scene_index: int) -> np.random.SeedSequence:
     """The seed sequence of one scene: a pure function of where the scene sits in the output."""
     if split not in SPLITS:
-        raise ValueError(f"split should be one of {SPLITS}, got {split!r}")
+        raise UserError(f"split should be one of {SPLITS}, got {split!r}")
     if min(seed, file_index, scene_index) < 0:
-        raise ValueError(f"seed, file_index and scene_index should be >= 0, got {seed}, {file_index}, {scene_index}")
+        raise UserError(f"seed, file_index and scene_index should be >= 0, got {seed}, {file_index}, {scene_index}")
     return np.random.SeedSequence([seed, SPLITS.index(split), file_index, scene_index])
 
 

@@ -7,6 +7,7 @@ import multiprocessing
 import os
 from typing import Iterator
 
+from kraken.errors import UserError
 from kraken.synth.scenario import SPLITS, generate_scene, scene_seed
 
 __all__ = ["FileResult", "file_name", "scenario_records", "write_file", "write_files"]
@@ -103,23 +104,23 @@ def write_files(
       ValueError: for a bad argument.
     """
     if split not in SPLITS:
-        raise ValueError(f"split should be one of {SPLITS}, got {split!r}")
+        raise UserError(f"split should be one of {SPLITS}, got {split!r}")
     if num_files < 1 or scenes_per_file < 0 or seed < 0:
-        raise ValueError(
+        raise UserError(
             f"files should be >= 1, scenes per file >= 0 and seed >= 0, got {num_files}, {scenes_per_file}, {seed}"
         )
     if record_format not in FORMATS:
-        raise ValueError(f"record_format should be one of {FORMATS}, got {record_format!r}")
+        raise UserError(f"record_format should be one of {FORMATS}, got {record_format!r}")
     from kraken.womd.encode import LAYOUTS
 
     if layout not in LAYOUTS:
-        raise ValueError(f"layout should be one of {', '.join(LAYOUTS)}, got {layout!r}")
+        raise UserError(f"layout should be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if layout != "ascending" and record_format != "scenario":
-        raise ValueError(f"layout applies to scenario records only, got layout {layout!r} with record_format {record_format!r}")
+        raise UserError(f"layout applies to scenario records only, got layout {layout!r} with record_format {record_format!r}")
     if workers is None:
         workers = min(num_files, os.cpu_count() or 1)
     if workers < 1:
-        raise ValueError(f"workers should be >= 1, got {workers}")
+        raise UserError(f"workers should be >= 1, got {workers}")
     os.makedirs(out_dir, exist_ok=True)
     jobs = [(out_dir, seed, split, i, num_files, scenes_per_file, compression, record_format, layout)
             for i in range(num_files)]

@@ -21,6 +21,8 @@ import math
 import tomllib
 from pathlib import Path
 
+from kraken.errors import UserError
+
 __all__ = ["VARIANTS", "EVAL_VARIANTS", "deep_merge", "variant_config", "run_one", "run_ablation",
            "aggregate", "markdown_table", "plot_validation"]
 
@@ -124,7 +126,7 @@ def run_ablation(base, variants, seeds, train: str, validation: str, truth: str,
 
     unknown = sorted(set(variants) - set(VARIANTS) - set(EVAL_VARIANTS))
     if unknown:
-        raise ValueError(f"variants should be among {sorted(VARIANTS) + sorted(EVAL_VARIANTS)}, got {unknown}")
+        raise UserError(f"variants should be among {sorted(VARIANTS) + sorted(EVAL_VARIANTS)}, got {unknown}")
     out = Path(out)
     gt = truth if isinstance(truth, dict) else load_ground_truth(truth)
     results: dict = {}

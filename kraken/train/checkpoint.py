@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kraken.errors import UserError
+
 __all__ = ["CHECKPOINT_VERSION", "save_checkpoint", "load_checkpoint", "rng_state", "set_rng_state"]
 
 CHECKPOINT_VERSION = 2
@@ -73,7 +75,7 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     state = torch.load(path, map_location=map_location, weights_only=True)
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
         got = state.get("version") if isinstance(state, dict) else type(state).__name__
-        raise ValueError(f"checkpoint {str(path)!r} should be a Kraken training checkpoint of version "
+        raise UserError(f"checkpoint {str(path)!r} should be a Kraken training checkpoint of version "
                          f"{CHECKPOINT_VERSION}, got version {got!r}")
     return state
 

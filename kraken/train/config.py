@@ -9,6 +9,7 @@ import math
 import tomllib
 from pathlib import Path
 
+from kraken.errors import UserError
 from kraken.model import PRESETS, CovarianceConfig, LossConfig, ModelConfig
 
 __all__ = [
@@ -243,18 +244,25 @@ def load_config(path: str | Path, overrides: dict | None = None) -> TrainConfig:
     """Reads a TOML training config; `overrides` ({"data": {"train": ...}, "max_steps": 5}) win.
 
     Relative data paths are taken as relative to the current directory (run from the repo root).
+
+    Raises:
+      FileNotFoundError: no such file.
+      UserError: the file is not TOML or its values fail the checks (naming the file).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"config should be a TOML file, got {str(path)!r} (not found)")
-    with open(path, "rb") as f:
-        data = tomllib.load(f)
-    for key, value in (overrides or {}).items():
-        if isinstance(value, dict):
-            data[key] = {**data.get(key, {}), **value}
-        else:
-            data[key] = value
-    return config_from_dict(data)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+        for key, value in (overrides or {}).items():
+            if isinstance(value, dict):
+                data[key] = {**data.get(key, {}), **value}
+            else:
+                data[key] = value
+        return config_from_dict(data)
+    except (ValueError, NotImplementedError) as err:  # TOML syntax, unknown fields, failed checks: the user's file
+        raise UserError(f"{path}: {err}") from err
 
 
 def _plain(value):

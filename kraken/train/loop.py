@@ -45,6 +45,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from kraken.data import PositionTracker, ShardStream, StreamPosition, collate, gather_position
+from kraken.errors import UserError
 from kraken.format import RasterGeometry
 from kraken.model import kraken_nll
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state
@@ -97,7 +98,7 @@ def _device(config: TrainConfig, local_rank: int) -> torch.device:
         kind = "cuda" if torch.cuda.is_available() else "cpu"
     if kind == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError("device should be 'cpu' or 'auto' here: device = 'cuda' but torch sees no CUDA device")
+            raise UserError("device should be 'cpu' or 'auto' here: device = 'cuda' but torch sees no CUDA device")
         torch.cuda.set_device(local_rank)
         return torch.device("cuda", local_rank)
     return torch.device("cpu")
@@ -149,7 +150,7 @@ def _check_resumable(saved: dict, config: TrainConfig) -> None:
     diffs = [f"{k}: {saved.get(k)!r} saved, {v!r} now" for k, v in now.items()
              if k not in RESUMABLE_CHANGES and saved.get(k) != v]
     if diffs:
-        raise ValueError("resume needs the configuration the checkpoint was trained with, except "
+        raise UserError("resume needs the configuration the checkpoint was trained with, except "
                          f"{', '.join(RESUMABLE_CHANGES)}; differences: " + "; ".join(diffs))
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from kraken.errors import UserError
+
 __all__ = ["read_metrics", "plot_runs"]
 
 
@@ -45,7 +47,7 @@ def plot_runs(runs: dict[str, list[dict]], out: str | Path, title: str = "") -> 
     import matplotlib.pyplot as plt
 
     if not any(r.get("kind") in ("train", "val") for records in runs.values() for r in records):
-        raise ValueError(f"runs should hold train or val records, got none in {sorted(runs)}")
+        raise UserError(f"runs should hold train or val records, got none in {sorted(runs)}")
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     panels = (("train", "loss", "training loss"), ("val", "loss", "validation loss"),
               ("val", "min_ade", "validation minADE (m, 80 steps, best of K)"))

@@ -14,6 +14,7 @@ scale bar and a legend. North is up unless the output's rasters are rotated to t
 from __future__ import annotations
 
 from kraken.cli.inspect._common import add_json, emit_json, open_output
+from kraken.errors import UserError
 
 __all__ = ["add_parser", "run", "add_picture_args", "parse_channels"]
 
@@ -34,7 +35,7 @@ def parse_channels(text: str | None):
     names = [c.strip() for c in text.split(",") if c.strip()]
     unknown = [n for n in names if n not in CHANNEL_NAMES]
     if unknown or not names:
-        raise ValueError(f"--channels should be comma-separated names from {', '.join(CHANNEL_NAMES)}; "
+        raise UserError(f"--channels should be comma-separated names from {', '.join(CHANNEL_NAMES)}; "
                          f"got {text!r}")
     return names
 

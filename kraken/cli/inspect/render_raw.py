@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from kraken.cli.inspect._common import emit_json
 from kraken.cli.inspect.render import add_picture_args, parse_channels
+from kraken.errors import UserError
 
 __all__ = ["add_parser", "run"]
 
@@ -47,7 +48,7 @@ def run(args) -> int:
 
     channels = parse_channels(args.channels)
     if args.record < 0:
-        raise ValueError(f"--record should be >= 0, got {args.record}")
+        raise UserError(f"--record should be >= 0, got {args.record}")
     fmt = resolve_format(args.input_format, args.file)
     for record in read_records(args.file):
         if record.index == args.record:
@@ -55,7 +56,7 @@ def run(args) -> int:
                                       auto=args.input_format == "auto")
             break
     else:
-        raise ValueError(f"--record should be a record of {args.file}, got {args.record}: past the end")
+        raise UserError(f"--record should be a record of {args.file}, got {args.record}: past the end")
     config = load_featurize_config(args.config) if args.config else FeaturizeConfig()
     if args.rotate:
         config = dataclasses.replace(config, raster=dataclasses.replace(config.raster, rotate_to_sdc=True))

@@ -14,6 +14,8 @@ the files named here.
 
 from __future__ import annotations
 
+from kraken.errors import UserError
+
 __all__ = ["add_parser", "run"]
 
 
@@ -34,10 +36,10 @@ def run(args) -> int:
     from kraken.inspect.serve import App, serve
 
     if not 0 <= args.port <= 65535:
-        raise ValueError(f"--port should be in 0..65535, got {args.port}")
+        raise UserError(f"--port should be in 0..65535, got {args.port}")
     app = App(args.output, predictions=args.predictions, raw=args.raw)
     try:
         serve(app, args.host, args.port)
     except OSError as err:
-        raise ValueError(f"--host {args.host} --port {args.port}: cannot listen there ({err.strerror or err})") from None
+        raise UserError(f"--host {args.host} --port {args.port}: cannot listen there ({err.strerror or err})") from None
     return 0

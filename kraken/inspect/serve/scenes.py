@@ -18,7 +18,7 @@ import threading
 import cv2
 import numpy as np
 
-from kraken.errors import FormatError, RecordError
+from kraken.errors import FormatError, RecordError, UserError
 from kraken.inspect.draw import (AGENT_COLORS, MAP_LAYERS, MODE_COLORS, agent_box, history_in_scene, prediction_rows,
                                  scene_to_pixel)
 from kraken.inspect.output import Output
@@ -84,7 +84,7 @@ def raw_files(patterns: list[str]) -> dict[str, str]:
     for pattern in patterns:
         matches = sorted(p for p in glob.glob(pattern) if os.path.isfile(p))
         if not matches:
-            raise ValueError(f"--raw should match TFRecord files, got {pattern!r}: no file matches")
+            raise UserError(f"--raw should match TFRecord files, got {pattern!r}: no file matches")
         for path in matches:
             for name in (path, os.path.abspath(path), os.path.basename(path)):
                 out.setdefault(name, path)

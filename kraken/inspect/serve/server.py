@@ -21,6 +21,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
+from kraken.errors import UserError
 from kraken.inspect.output import Output
 from kraken.inspect.reports import ls_report
 from kraken.inspect.serve import pages
@@ -74,13 +75,13 @@ class App:
     def __init__(self, output: str, predictions=(), raw=(), count_in_background: bool = True):
         self.out = Output(output)
         if len(predictions) > 2:
-            raise ValueError(f"--predictions should name one or two files (model and baseline), got {len(predictions)}")
+            raise UserError(f"--predictions should name one or two files (model and baseline), got {len(predictions)}")
         files = []
         for path in predictions:
             try:
                 files.append(load_prediction_file(path))
             except OSError as err:
-                raise ValueError(f"--predictions {path}: cannot be read ({err.strerror or err})") from None
+                raise UserError(f"--predictions {path}: cannot be read ({err.strerror or err})") from None
         self.catalog = Catalog(self.out)
         self.scenes = SceneSource(self.out, self._shard_of, files, raw_files(list(raw)) if raw else {})
         self.static = _static_assets()
