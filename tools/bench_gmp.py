@@ -6,7 +6,7 @@ Usage:
 Builds kraken.synth validation scenes (generate_scene(seed, "validation", 0, i)), predicts
 each tracks_to_predict agent with 6 constant-velocity modes perturbed in speed and yaw rate
 (half of them near-duplicates of an earlier mode) plus noise
-(kraken.metrics.eval.synthetic_predictions), tunes GMP per type on the first half of the scenes
+(kraken.metrics.synthetic.synthetic_predictions), tunes GMP per type on the first half of the scenes
 (kraken.metrics.tune.tune_gmp) and reports raw vs GMP mAP / soft mAP on the second half, and
 with the default GMP settings on all scenes.
 """
@@ -15,19 +15,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from kraken.format.predictions import Predictions  # noqa: E402
-from kraken.metrics.eval import evaluate, ground_truth_from_scene, metrics_summary, synthetic_predictions  # noqa: E402
-from kraken.metrics.gmp import GmpConfig  # noqa: E402
-from kraken.metrics.tune import gmp_config_to_dict, tune_gmp  # noqa: E402
-from kraken.synth import generate_scene  # noqa: E402
+from kraken.format.predictions import Predictions
+from kraken.metrics.eval import metrics_summary, score_predictions
+from kraken.metrics.gmp import GmpConfig
+from kraken.metrics.ground_truth import ground_truth_from_scene
+from kraken.metrics.synthetic import synthetic_predictions
+from kraken.metrics.tune import gmp_config_to_dict, tune_gmp
+from kraken.synth import generate_scene
 
 
 def subset(pred: Predictions, scenarios: set[int]) -> Predictions:
@@ -39,7 +38,7 @@ def subset(pred: Predictions, scenarios: set[int]) -> Predictions:
 
 
 def scores(pred, gt, gmp=None) -> dict:
-    s = metrics_summary(evaluate(pred, gt, gmp=gmp))
+    s = metrics_summary(score_predictions(pred, gt, gmp=gmp))
     return {"mAP": s["average"]["mean_average_precision"], "soft_mAP": s["average"]["soft_mean_average_precision"],
             "miss_rate": s["average"]["miss_rate"], "min_ade": s["average"]["min_ade"],
             "by_type_mAP": {t: v["mean_average_precision"] for t, v in s["by_type"].items()}}

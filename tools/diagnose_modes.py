@@ -15,9 +15,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from kraken.cli.scoring_files import load_ground_truth
 from kraken.format.predictions import read_predictions
 from kraken.metrics.calibration import format_calibration, mode_calibration
-from kraken.metrics.eval import load_ground_truth
 
 
 def main() -> None:

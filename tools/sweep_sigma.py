@@ -22,7 +22,7 @@ import re
 import tomllib
 from pathlib import Path
 
-from kraken.metrics.eval import load_ground_truth
+from kraken.cli.scoring_files import load_ground_truth
 from kraken.train.ablation import run_one, variant_config
 
 TYPES = ("TYPE_VEHICLE", "TYPE_PEDESTRIAN", "TYPE_CYCLIST")

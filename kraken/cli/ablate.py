@@ -40,6 +40,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from kraken.cli.scoring_files import load_ground_truth
     from kraken.train.ablation import EVAL_VARIANTS, VARIANTS, markdown_table, plot_validation, run_ablation
 
     if args.list:
@@ -56,7 +57,8 @@ def run(args) -> int:
         run_length["max_minutes"] = args.max_minutes
     if args.max_steps is not None:
         run_length["max_steps"] = args.max_steps
-    results = run_ablation(args.config, args.variants, args.seeds, args.train, args.validation, args.truth, args.out,
+    truth = load_ground_truth(args.truth)
+    results = run_ablation(args.config, args.variants, args.seeds, args.train, args.validation, truth, args.out,
                            run_length)
     out = Path(args.out)
     groups = ["average"] + sorted({g for r in results.values() for s in r.values() for g in s if g != "average"})

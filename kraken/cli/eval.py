@@ -6,13 +6,14 @@ Examples:
   kraken eval --predictions val.ktb --data womd/validation_interactive --joint
 
 Ground truth: raw WOMD TFRecords (exact) or *.zarr shards (future velocities approximated, see
-kraken.metrics.eval). Prints one row per (type, step) cell plus the averages; --json writes
+kraken.metrics.ground_truth). Prints one row per (type, step) cell plus the averages; --json writes
 the same numbers (cells, by_type, by_step, average).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 __all__ = ["add_parser", "run"]
@@ -35,11 +36,12 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from kraken.cli.scoring_files import load_ground_truth, load_gmp_config, load_joint_config
     from kraken.format.predictions import read_predictions
-    from kraken.metrics.eval import evaluate, format_table, load_ground_truth, metrics_summary, write_json
+    from kraken.metrics.eval import format_table, metrics_summary, score_predictions
     from kraken.metrics.gmp import GmpConfig
-    from kraken.metrics.joint import JointConfig, joint_config_from_dict, joint_config_to_dict
-    from kraken.metrics.tune import gmp_config_to_dict, load_gmp_config
+    from kraken.metrics.joint import JointConfig, joint_config_to_dict
+    from kraken.metrics.tune import gmp_config_to_dict
 
     predictions = read_predictions(args.predictions)
     ground_truth = load_ground_truth(args.data, predictions.scenario_ids)
@@ -48,12 +50,8 @@ def run(args) -> int:
         gmp = GmpConfig() if args.gmp == "default" else load_gmp_config(args.gmp)
     joint = None
     if args.joint or args.joint_config:
-        if args.joint_config:
-            with open(args.joint_config) as f:
-                joint = joint_config_from_dict(json.load(f))
-        else:
-            joint = JointConfig()
-    metrics = evaluate(predictions, ground_truth, gmp=gmp, joint=joint, all_agents=args.all_agents)
+        joint = load_joint_config(args.joint_config) if args.joint_config else JointConfig()
+    metrics = score_predictions(predictions, ground_truth, gmp=gmp, joint=joint, all_agents=args.all_agents)
     summary = metrics_summary(metrics)
     approx = sum(not g.exact for g in ground_truth.values())
     summary["run"] = {
@@ -68,5 +66,13 @@ def run(args) -> int:
         print(f"note: {approx} scenarios scored against shard ground truth (approximate future velocities)",
               file=sys.stderr)
     if args.json:
-        write_json(args.json, summary)
+        _write_json(args.json, summary)
     return 0
+
+
+def _write_json(path: str, data: dict) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"  # written whole, then renamed: no half-written metrics file
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=1, sort_keys=False)
+        f.write("\n")
+    os.replace(tmp, path)

@@ -51,11 +51,11 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from kraken.cli.scoring_files import load_ground_truth, load_gmp_config, load_joint_config
     from kraken.format.predictions import read_predictions
-    from kraken.metrics.eval import apply_gmp, load_ground_truth
+    from kraken.metrics.eval import apply_gmp
     from kraken.metrics.gmp import GmpConfig
-    from kraken.metrics.joint import JointConfig, joint_predictions, load_joint_config
-    from kraken.metrics.tune import load_gmp_config
+    from kraken.metrics.joint import JointConfig, joint_predictions
     from kraken.submission import (SubmissionMetadata, build_submission, expected_objects, format_num_parameters,
                                    read_submission, select_rows, validate_submission, write_submission)
     from kraken.submission.challenge import submission_protos

@@ -33,10 +33,10 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from kraken.cli.scoring_files import load_ground_truth, save_gmp_config
     from kraken.format.predictions import read_predictions
-    from kraken.metrics.eval import load_ground_truth
     from kraken.metrics.gmp import Criterion, Elimination
-    from kraken.metrics.tune import DEFAULT_THRESHOLDS, gmp_config_to_dict, save_gmp_config, tune_gmp
+    from kraken.metrics.tune import DEFAULT_THRESHOLDS, gmp_config_to_dict, tune_gmp
 
     predictions = read_predictions(args.predictions)
     ground_truth = load_ground_truth(args.data, predictions.scenario_ids)

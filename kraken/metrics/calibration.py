@@ -107,7 +107,7 @@ def mode_calibration(predictions, ground_truth: dict, config: MotionMetricsConfi
 
     Args:
       predictions: kraken.format.predictions.Predictions (80 steps a mode).
-      ground_truth: kraken.metrics.eval.load_ground_truth's dict.
+      ground_truth: GroundTruth by scenario id (kraken.metrics.ground_truth).
 
     Returns:
       {"cells": {"vehicle_8": {...}, ...}} with, over the agents whose ground truth is valid

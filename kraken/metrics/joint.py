@@ -11,19 +11,19 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import json
 from typing import Iterator
 
 import numpy as np
 
 from kraken.errors import UserError
+from kraken.metrics.batch import MotionMetricsBatch
 from kraken.metrics.boxes import box_corners, boxes_overlap, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import GmpTypeConfig, coincidence_matrix, greedy_merge, op_points
+from kraken.metrics.ground_truth import NUM_TRACK_STEPS, current_speed, op_ground_truth
 
 __all__ = ["CollisionCriterion", "JointConfig", "JointPredictions", "collisions", "joint_modes",
-           "joint_predictions", "joint_batches", "joint_config_to_dict", "joint_config_from_dict",
-           "load_joint_config"]
+           "joint_predictions", "joint_batches", "joint_config_to_dict", "joint_config_from_dict"]
 
 
 class CollisionCriterion(str, enum.Enum):
@@ -74,24 +74,11 @@ def joint_config_to_dict(config: JointConfig) -> dict:
                     "elimination": config.gmp.elimination.value}}
 
 
-def load_joint_config(path: str) -> JointConfig:
-    """Reads a JointConfig JSON file.
-
-    Raises:
-      UserError: the file is not JSON or not a joint config (naming the file).
-    """
-    with open(path) as f:
-        try:
-            return joint_config_from_dict(json.load(f))
-        except (ValueError, TypeError) as err:  # JSON syntax, unknown keys or bad values: the user's file
-            raise UserError(f"{path}: {err}") from err
-
-
 def joint_config_from_dict(data: dict) -> JointConfig:
     known = {f.name for f in dataclasses.fields(JointConfig)} - {"metrics"}
     extra = set(data) - known
     if extra:
-        raise UserError(f"joint config: unknown keys {sorted(extra)} (known: {sorted(known)})")
+        raise ValueError(f"joint config: unknown keys {sorted(extra)} (known: {sorted(known)})")
     return JointConfig(**data)
 
 
@@ -223,8 +210,6 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
     Raises:
       ValueError: with require_pair, a scenario without a pair, or a pair agent without predictions.
     """
-    from kraken.metrics.eval import current_speed
-
     c = config.metrics.current_step
     sel, meta = [], []
     for s, sid in enumerate(predictions.scenario_ids):
@@ -273,33 +258,32 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
 
 
 def joint_batches(jp: JointPredictions, ground_truth: dict, config: MotionMetricsConfig = CHALLENGE_CONFIG,
-                  batch_scenarios: int = 64) -> Iterator[dict]:
+                  batch_scenarios: int = 64) -> Iterator[MotionMetricsBatch]:
     """The op's arguments for joint scoring (M = 1, N = 2), batch by batch."""
-    from kraken.metrics.eval import _gt_arrays
-
     Q = len(jp.scenario_index)
     points = op_points(jp.trajectory, config) if Q else jp.trajectory  # [Q, J, 2, 16, 2]
     for lo in range(0, Q, batch_scenarios):
         rows = np.arange(lo, min(Q, lo + batch_scenarios))
         gts = [ground_truth[jp.scenario_ids[jp.scenario_index[q]]] for q in rows]
         B, A, J = len(rows), max(len(g.object_id) for g in gts), points.shape[1]
-        out = {
-            "prediction_trajectory": points[rows][:, None].astype(np.float32),  # [B, 1, J, 2, 16, 2]
-            "prediction_score": jp.probability[rows][:, None].astype(np.float32),
-            "ground_truth_trajectory": np.full((B, A, 91, 7), -1.0, np.float32),
-            "ground_truth_is_valid": np.zeros((B, A, 91), bool),
-            "prediction_ground_truth_indices": np.zeros((B, 1, 2), np.int64),
-            "prediction_ground_truth_indices_mask": np.ones((B, 1, 2), bool),
-            "object_type": np.full((B, A), -1, np.int64),
-            "object_id": np.full((B, A), -1, np.int64),
-            "scenario_id": np.array([g.scenario_id for g in gts]),
-        }
+        out = MotionMetricsBatch(
+            prediction_trajectory=points[rows][:, None].astype(np.float32),  # [B, 1, J, 2, 16, 2]
+            prediction_score=jp.probability[rows][:, None].astype(np.float32),
+            ground_truth_trajectory=np.full((B, A, NUM_TRACK_STEPS, 7), -1.0, np.float32),
+            ground_truth_is_valid=np.zeros((B, A, NUM_TRACK_STEPS), bool),
+            prediction_ground_truth_indices=np.zeros((B, 1, 2), np.int64),
+            prediction_ground_truth_indices_mask=np.ones((B, 1, 2), bool),
+            object_type=np.full((B, A), -1, np.int64),
+            object_id=np.full((B, A), -1, np.int64),
+            scenario_id=np.array([g.scenario_id for g in gts]),
+        )
         for b, (q, gt) in enumerate(zip(rows, gts)):
             a = len(gt.object_id)
-            out["ground_truth_trajectory"][b, :a], out["ground_truth_is_valid"][b, :a] = _gt_arrays(
+            out.ground_truth_trajectory[b, :a], out.ground_truth_is_valid[b, :a] = op_ground_truth(
                 gt, jp.origin[jp.scenario_index[q]])
-            out["object_type"][b, :a] = gt.object_type
-            out["object_id"][b, :a] = gt.object_id
-            out["object_id"][b, a:] = -1 - np.arange(A - a)
-            out["prediction_ground_truth_indices"][b, 0] = gt.rows(jp.object_id[q])
+            out.object_type[b, :a] = gt.object_type
+            out.object_id[b, :a] = gt.object_id
+            out.object_id[b, a:] = -1 - np.arange(A - a)
+            out.prediction_ground_truth_indices[b, 0] = gt.rows(jp.object_id[q])
+        out.validate(config)
         yield out

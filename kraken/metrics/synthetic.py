@@ -1,4 +1,5 @@
-"""Op-shaped metric inputs: ground truth from a Scene, noisy predictions, random batches for cross-checks."""
+"""Synthetic metric inputs: op-shaped noisy predictions and random batches (cross-checks), and
+constant-velocity Predictions files of kraken.synth scenes (GMP, calibration and submission tests)."""
 
 from __future__ import annotations
 
@@ -6,11 +7,11 @@ import numpy as np
 
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 
-__all__ = ["ground_truth_from_scene", "constant_velocity_predictions", "perturbed_predictions", "random_batch",
-           "stack_batch"]
+__all__ = ["op_ground_truth_from_scene", "constant_velocity_predictions", "perturbed_predictions", "random_batch",
+           "stack_batch", "synthetic_predictions"]
 
 
-def ground_truth_from_scene(scene) -> dict[str, np.ndarray]:
+def op_ground_truth_from_scene(scene) -> dict[str, np.ndarray]:
     """The op's ground-truth arguments for one `kraken.scene.Scene` (batch axis not added).
 
     Returns:
@@ -45,7 +46,7 @@ def constant_velocity_predictions(scene, rng: np.random.Generator, num_modes: in
       dict of all the op's arguments for one scenario (no batch axis): prediction_trajectory
       [M, K, 1, P, 2], prediction_score [M, K], indices/mask [M, 1] and the ground truth.
     """
-    gt = ground_truth_from_scene(scene)
+    gt = op_ground_truth_from_scene(scene)
     c, P = config.current_step, config.num_prediction_steps
     idx, mask = _marginal_groups(scene, max_groups)
     state = gt["ground_truth_trajectory"][idx[:, 0], c].astype(np.float64)  # [M, 7]
@@ -67,7 +68,7 @@ def perturbed_predictions(scene, rng: np.random.Generator, num_modes: int = 6, m
                           config: MotionMetricsConfig = CHALLENGE_CONFIG) -> dict:
     """Marginal op inputs whose modes are the ground-truth future plus noise of 0.05 to 5 m, so that
     hits, misses and near-threshold cases all occur. Same layout as constant_velocity_predictions."""
-    gt = ground_truth_from_scene(scene)
+    gt = op_ground_truth_from_scene(scene)
     P = config.num_prediction_steps
     idx, mask = _marginal_groups(scene, max_groups)
     steps = config.track_step(np.arange(P))
@@ -170,3 +171,81 @@ def random_batch(rng: np.random.Generator, batch_size: int = 4, num_agents: int 
         "object_type": object_type,
         "object_id": object_id,
     }
+
+
+def synthetic_predictions(scenes, seed: int = 0, num_modes: int = 6, speed_sigma: float = 0.12,
+                          yaw_rate_sigma: float = 0.08, noise: float = 0.3, duplicate_p: float = 0.5,
+                          agents: str = "predict"):
+    """Constant-velocity-plus-noise multimodal predictions of kraken.synth scenes, as a Predictions file.
+
+    Each mode k drives at speed * (1 + speed_sigma * z_k) with yaw rate yaw_rate_sigma * w_k
+    (rad/s) from the agent's current state, plus a smooth random-walk noise (noise m at 8 s).
+    With probability duplicate_p a mode copies an earlier one with a 5 % perturbation, so
+    near-duplicates occur as in a real model's output. Probabilities: a softmax favouring
+    small perturbations, then renormalised.
+
+    Args:
+      scenes: kraken.scene.Scene objects (with futures for scoring).
+      agents: "predict" (tracks_to_predict), "interest" (objects_of_interest too) or "all"
+        (every agent valid at the current step).
+    """
+    from kraken.format.predictions import Predictions
+
+    rng = np.random.default_rng(seed)
+    T, dt = 80, 0.1
+    t = (np.arange(T) + 1) * dt
+    rows = {k: [] for k in ("scenario_index", "object_id", "object_type", "trajectory", "probability", "heading")}
+    origins, ids = [], []
+    for s, scene in enumerate(scenes):
+        tr = scene.tracks
+        c = scene.current_time_index
+        sdc = scene.sdc_track_index
+        origin = np.array([tr.x[sdc, c], tr.y[sdc, c]], np.float64)
+        origins.append(origin)
+        ids.append(scene.scenario_id)
+        if agents == "all":
+            sel = np.flatnonzero(tr.valid[:, c])
+        else:
+            sel = set(np.asarray(scene.tracks_to_predict).tolist())
+            if agents == "interest":
+                sel |= set(np.flatnonzero(np.isin(tr.id, scene.objects_of_interest)).tolist())
+            sel = np.array(sorted(i for i in sel if tr.valid[i, c]), np.int64)
+        for i in sel:
+            x0, y0 = tr.x[i, c] - origin[0], tr.y[i, c] - origin[1]
+            h0 = float(tr.heading[i, c])
+            v0 = float(np.hypot(tr.vx[i, c], tr.vy[i, c]))
+            z = rng.standard_normal(num_modes)
+            w = rng.standard_normal(num_modes)
+            for k in range(1, num_modes):
+                if rng.random() < duplicate_p:
+                    j = rng.integers(0, k)
+                    z[k], w[k] = z[j] * 1.05 + 0.05 * rng.standard_normal(), w[j] * 1.05 + 0.05 * rng.standard_normal()
+            speed = np.maximum(v0 * (1 + speed_sigma * z), 0.0)
+            yaw = h0 + (yaw_rate_sigma * w)[:, None] * t[None]  # [K, T]
+            step = speed[:, None, None] * dt * np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [K, T, 2]
+            walk = np.cumsum(rng.standard_normal((num_modes, T, 2)), axis=1) * noise / np.sqrt(T)
+            traj = np.array([x0, y0]) + np.cumsum(step, axis=1) + walk
+            logits = -0.5 * (z ** 2 + w ** 2) + 0.5 * rng.standard_normal(num_modes)
+            p = np.exp(logits - logits.max())
+            rows["scenario_index"].append(s)
+            rows["object_id"].append(int(tr.id[i]))
+            rows["object_type"].append(int(tr.object_type[i]))
+            rows["trajectory"].append(traj)
+            rows["probability"].append(p / p.sum())
+            rows["heading"].append(h0)
+    P = len(rows["object_id"])
+    prob = np.asarray(rows["probability"], np.float32).reshape(P, num_modes)
+    prob /= prob.sum(1, keepdims=True)
+    return Predictions(
+        scenario_ids=tuple(ids),
+        scenario_index=np.asarray(rows["scenario_index"], np.int32),
+        object_id=np.asarray(rows["object_id"], np.int32),
+        object_type=np.asarray(rows["object_type"], np.int8),
+        origin=np.asarray(origins, np.float64).reshape(len(ids), 2),
+        trajectory=np.asarray(rows["trajectory"], np.float32).reshape(P, num_modes, T, 2),
+        probability=prob,
+        sigma=np.zeros((P, num_modes, T, 3), np.float32),
+        heading=np.asarray(rows["heading"], np.float32),
+        split="validation",
+        model={"name": "constant-velocity-synthetic", "num_parameters": 0, "config_hash": ""},
+    )

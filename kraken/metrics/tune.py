@@ -15,15 +15,13 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 
 import numpy as np
 
-from kraken.errors import UserError
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_from_dict
 from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
 
-__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict", "load_gmp_config", "save_gmp_config",
+__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict", 
            "candidates", "tune_gmp"]
 
 DEFAULT_THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -52,40 +50,18 @@ def gmp_config_from_dict(data: dict) -> GmpConfig:
     """
     extra = set(data) - set(_TYPES) - {"metrics", "tuning"}
     if extra:
-        raise UserError(f"GMP config: unknown keys {sorted(extra)} (known: {sorted(_TYPES)}, metrics)")
+        raise ValueError(f"GMP config: unknown keys {sorted(extra)} (known: {sorted(_TYPES)}, metrics)")
     kwargs = {}
     for name in _TYPES:
         if name in data:
             d = data[name]
             bad = set(d) - {"criterion", "threshold", "elimination"}
             if bad:
-                raise UserError(f"GMP config {name}: unknown keys {sorted(bad)}")
+                raise ValueError(f"GMP config {name}: unknown keys {sorted(bad)}")
             kwargs[name] = GmpTypeConfig(**d)
     if "metrics" in data:
         kwargs["metrics"] = config_from_dict(data["metrics"])
     return GmpConfig(**kwargs)
-
-
-def load_gmp_config(path: str) -> GmpConfig:
-    """Reads a GMP config JSON file (kraken tune-gmp writes one).
-
-    Raises:
-      UserError: the file is not JSON or not a GMP config (naming the file).
-    """
-    with open(path) as f:
-        try:
-            return gmp_config_from_dict(json.load(f))
-        except (ValueError, TypeError) as err:  # JSON syntax, unknown keys or bad values: the user's file
-            raise UserError(f"{path}: {err}") from err
-
-
-def save_gmp_config(path: str, config: GmpConfig, extra: dict | None = None) -> None:
-    data = gmp_config_to_dict(config)
-    if extra:
-        data["tuning"] = extra
-    with open(path, "w") as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
 
 
 def candidates(thresholds=DEFAULT_THRESHOLDS, criteria=tuple(Criterion), eliminations=tuple(Elimination)):
@@ -110,7 +86,7 @@ def tune_gmp(predictions, ground_truth, thresholds=DEFAULT_THRESHOLDS, criteria=
 
     Args:
       predictions: kraken.format.predictions.Predictions (validation, with ground truth).
-      ground_truth: by scenario id (kraken.metrics.eval.load_ground_truth).
+      ground_truth: GroundTruth by scenario id (kraken.metrics.ground_truth).
       metric: "mean_average_precision" or "soft_mean_average_precision".
       progress: called as progress(i, n, candidate, scores) after each candidate.
 
@@ -131,7 +107,7 @@ def tune_gmp(predictions, ground_truth, thresholds=DEFAULT_THRESHOLDS, criteria=
         traj, prob = (None, None) if cand.threshold == 0 else apply_gmp(predictions, ground_truth, gmp)[:2]
         acc = MotionMetricsAccumulator(config)
         for batch in marginal_batches(predictions, ground_truth, traj, prob, config=config):
-            acc.update(**batch)
+            acc.add(batch)
         scores = _type_scores(acc.result(), metric, num_steps)
         table.append(scores)
         if progress is not None:

@@ -1,9 +1,10 @@
 """Ablations: named variants of one base config, trained over seeds, predicted, scored, tabulated.
 
+    from kraken.cli.scoring_files import load_ground_truth
     from kraken.train.ablation import VARIANTS, run_ablation, markdown_table
     results = run_ablation("configs/cpu-small.toml", ["baseline", "no_mode_transformer"], seeds=[0, 1, 2],
-                           train="T/manifest.json", validation="V/manifest.json", truth="V-raw/*.tfrecord*",
-                           out="runs/ablate")
+                           train="T/manifest.json", validation="V/manifest.json",
+                           truth=load_ground_truth("V-raw/*.tfrecord*"), out="runs/ablate")
     print(markdown_table(results))
 
 A variant is a deep override of the base config's tables (VARIANTS), or, for the eval-time
@@ -86,7 +87,7 @@ def run_one(config, out: Path, truth, gmp: bool = False, checkpoint: Path | None
       {"average": {metric: value}, "TYPE_VEHICLE": {...}, ...} (also written to out/metrics.json).
     """
     from kraken.format.predictions import write_predictions
-    from kraken.metrics.eval import evaluate, metrics_summary
+    from kraken.metrics.eval import metrics_summary, score_predictions
     from kraken.metrics.gmp import GmpConfig
     from kraken.train.loop import train
     from kraken.train.predict import load_predictor, predict_shards
@@ -102,13 +103,13 @@ def run_one(config, out: Path, truth, gmp: bool = False, checkpoint: Path | None
         checkpoint = out / "best.pt"
     predictions, _ = predict_shards(load_predictor(str(checkpoint)), config.data.validation)
     write_predictions(str(out / "predictions.ktb"), predictions)
-    metrics = metrics_summary(evaluate(predictions, truth, gmp=GmpConfig() if gmp else None))
+    metrics = metrics_summary(score_predictions(predictions, truth, gmp=GmpConfig() if gmp else None))
     result = _summary(metrics)
     done.write_text(json.dumps(result, indent=1) + "\n")
     return result
 
 
-def run_ablation(base, variants, seeds, train: str, validation: str, truth: str, out: str | Path,
+def run_ablation(base, variants, seeds, train: str, validation: str, truth: dict, out: str | Path,
                  run_length: dict | None = None, say=print) -> dict:
     """Every variant over every seed; returns {variant: {seed: run_one's result}}.
 
@@ -117,18 +118,15 @@ def run_ablation(base, variants, seeds, train: str, validation: str, truth: str,
       variants: names from VARIANTS or EVAL_VARIANTS.
       seeds: training seeds.
       train, validation: shard manifests.
-      truth: ground truth for kraken.metrics.eval.load_ground_truth (the validation TFRecords),
-        or its result (a dict by scenario id).
+      truth: the validation ground truth, GroundTruth by scenario id (kraken.cli.scoring_files
+        loads it from the validation TFRecords or shards).
       out: the ablation folder.
       run_length: top-level overrides of every run (e.g. {"max_minutes": 5}).
     """
-    from kraken.metrics.eval import load_ground_truth
-
     unknown = sorted(set(variants) - set(VARIANTS) - set(EVAL_VARIANTS))
     if unknown:
         raise UserError(f"variants should be among {sorted(VARIANTS) + sorted(EVAL_VARIANTS)}, got {unknown}")
     out = Path(out)
-    gt = truth if isinstance(truth, dict) else load_ground_truth(truth)
     results: dict = {}
     order = [v for v in variants if v in VARIANTS] + [v for v in variants if v in EVAL_VARIANTS]
     for name in order:
@@ -137,8 +135,8 @@ def run_ablation(base, variants, seeds, train: str, validation: str, truth: str,
             config = variant_config(base, VARIANTS[trained], seed, train, validation, run_length)
             ckpt = out / trained / f"seed{seed}" / "best.pt" if name in EVAL_VARIANTS else None
             if ckpt is not None and not ckpt.is_file():
-                run_one(config, out / trained / f"seed{seed}", gt)
-            result = run_one(config, out / name / f"seed{seed}", gt, gmp=gmp, checkpoint=ckpt)
+                run_one(config, out / trained / f"seed{seed}", truth)
+            result = run_one(config, out / name / f"seed{seed}", truth, gmp=gmp, checkpoint=ckpt)
             results.setdefault(name, {})[seed] = result
             say(f"ablate: {name} seed {seed}: " + ", ".join(f"{k} {v:.4f}" for k, v in result["average"].items()))
     return results

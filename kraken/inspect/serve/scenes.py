@@ -239,7 +239,8 @@ class SceneSource:
     def _metrics(self, preds, rows, sample) -> dict:
         """Per predicted agent: minADE, minFDE and miss at 3/5/8 s, by the official definitions
         (kraken.metrics: the same scoring as `kraken eval`, one agent at a time)."""
-        from kraken.metrics.eval import evaluate, ground_truth_from_sample
+        from kraken.metrics.eval import score_predictions
+        from kraken.metrics.ground_truth import ground_truth_from_sample
 
         gt = {sample.scenario_id: ground_truth_from_sample(sample)}
         si = int(preds.scenario_index[rows[0]])
@@ -250,7 +251,7 @@ class SceneSource:
                 object_id=preds.object_id[r:r + 1], object_type=preds.object_type[r:r + 1],
                 origin=preds.origin[si:si + 1], trajectory=preds.trajectory[r:r + 1],
                 probability=preds.probability[r:r + 1], sigma=preds.sigma[r:r + 1], heading=preds.heading[r:r + 1])
-            result = evaluate(one, gt, all_agents=True)
+            result = score_predictions(one, gt, all_agents=True)
             cells = {}
             for label, step in METRIC_STEPS.items():
                 for i, name in enumerate(result.names):

@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from kraken.cli import main
+from kraken.cli.scoring_files import load_gmp_config, load_joint_config
 from kraken.errors import FormatError, RecordError, UserError
 
 
@@ -40,8 +41,6 @@ def test_a_user_error_is_one_line_and_exit_2(tmp_path, capsys, args, command, na
 
 
 def test_a_bad_gmp_config_file_is_named(tmp_path):
-    from kraken.metrics.tune import load_gmp_config
-
     bad = tmp_path / "gmp.json"
     bad.write_text("{not json")
     with pytest.raises(UserError, match="gmp.json"):
@@ -52,8 +51,6 @@ def test_a_bad_gmp_config_file_is_named(tmp_path):
 
 
 def test_a_bad_joint_config_file_is_named(tmp_path):
-    from kraken.metrics.joint import load_joint_config
-
     bad = tmp_path / "joint.json"
     bad.write_text(json.dumps({"num_modes": 0}))
     with pytest.raises(UserError, match="joint.json: every and num_modes should be >= 1"):

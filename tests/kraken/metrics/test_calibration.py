@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from kraken.metrics.calibration import mode_calibration, roc_auc
-from kraken.metrics.eval import ground_truth_from_scene, synthetic_predictions
+from kraken.metrics.ground_truth import ground_truth_from_scene
+from kraken.metrics.synthetic import synthetic_predictions
 from kraken.synth import generate_scene
 
 

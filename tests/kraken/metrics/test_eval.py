@@ -10,8 +10,10 @@ import pytest
 from kraken.cli import main
 from kraken.format.predictions import read_predictions, write_predictions
 from kraken.metrics import motion_metrics
-from kraken.metrics.eval import (apply_gmp, evaluate, ground_truth_from_scene, load_ground_truth, marginal_batches,
-                                 metrics_summary, synthetic_predictions)
+from kraken.cli.scoring_files import load_ground_truth
+from kraken.metrics.eval import apply_gmp, marginal_batches, metrics_summary, score_predictions
+from kraken.metrics.ground_truth import ground_truth_from_scene
+from kraken.metrics.synthetic import synthetic_predictions
 from kraken.metrics.gmp import GmpConfig
 from kraken.metrics.joint import JointConfig
 from kraken.synth import generate_scene
@@ -53,15 +55,15 @@ def test_batches_equal_one_op_call_and_restrict_to_tracks_to_predict(scenes, fil
     batches = list(marginal_batches(pred, gt, batch_scenarios=2))
     assert len(batches) == 3
     n_ttp = sum(len(s.tracks_to_predict) for s in scenes)
-    assert sum(int(b["prediction_ground_truth_indices_mask"].sum()) for b in batches) == n_ttp
+    assert sum(int(b.prediction_ground_truth_indices_mask.sum()) for b in batches) == n_ttp
     whole = next(marginal_batches(pred, gt, batch_scenarios=100))
-    one = motion_metrics(**whole)
-    pooled = evaluate(pred, gt, batch_scenarios=2)
+    one = motion_metrics(**whole.arguments())
+    pooled = score_predictions(pred, gt, batch_scenarios=2)
     for name in pooled.ALL_OUTPUTS:
         np.testing.assert_allclose(getattr(pooled, name), getattr(one, name), atol=1e-6)
     all_pred = synthetic_predictions(scenes, seed=3, agents="all")
-    assert evaluate(all_pred, gt).num_objects.sum() == pooled.num_objects.sum()  # tracks_to_predict only
-    assert evaluate(all_pred, gt, all_agents=True).num_objects.sum() > pooled.num_objects.sum()
+    assert score_predictions(all_pred, gt).num_objects.sum() == pooled.num_objects.sum()  # tracks_to_predict only
+    assert score_predictions(all_pred, gt, all_agents=True).num_objects.sum() > pooled.num_objects.sum()
 
 
 def test_missing_tracks_to_predict_is_an_error(scenes, files):
@@ -74,7 +76,7 @@ def test_missing_tracks_to_predict_is_an_error(scenes, files):
     fewer = dataclasses.replace(pred, **{k: getattr(pred, k)[keep] for k in (
         "scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")})
     with pytest.raises(ValueError, match="have no predictions"):
-        evaluate(fewer, gt)
+        score_predictions(fewer, gt)
 
 
 def test_gmp_keeps_probability_mass_and_mode_count(scenes, files):
@@ -90,7 +92,7 @@ def test_gmp_keeps_probability_mass_and_mode_count(scenes, files):
 def test_joint_scoring_has_one_object_per_pair(scenes, files):
     pred = read_predictions(files[0])
     gt = load_ground_truth(files[1])
-    m = evaluate(pred, gt, joint=JointConfig())
+    m = score_predictions(pred, gt, joint=JointConfig())
     pairs = sum(len(s.objects_of_interest) == 2 for s in scenes)
     num_steps = 3
     assert m.num_objects.reshape(3, num_steps)[:, 0].sum() == pairs
@@ -112,7 +114,7 @@ def test_cli_eval_prints_and_writes_json(files, tmp_path, capsys):
 def test_summary_averages_seen_cells_only(scenes, files):
     pred = read_predictions(files[0])
     gt = load_ground_truth(files[1])
-    m = evaluate(pred, gt)
+    m = score_predictions(pred, gt)
     s = metrics_summary(m)
     seen = [v for v in s["cells"].values() if v["valid"]]
     assert s["average"]["min_ade"] == pytest.approx(np.mean([v["min_ade"] for v in seen]))
@@ -136,8 +138,8 @@ def test_tf_example_ground_truth_equals_the_scenarios(scenes, files, tmp_path):
         np.testing.assert_allclose(got[sid].trajectory[valid], truth.trajectory[rows][valid], atol=1e-2)
     # Scored the same (overlap aside: the tf.Example drops the context agents beyond its 128 slots).
     pred = read_predictions(files[0])
-    a = metrics_summary(evaluate(pred, want))["average"]
-    b = metrics_summary(evaluate(pred, got))["average"]
+    a = metrics_summary(score_predictions(pred, want))["average"]
+    b = metrics_summary(score_predictions(pred, got))["average"]
     for name in ("min_ade", "min_fde", "miss_rate", "mean_average_precision"):
         assert b[name] == pytest.approx(a[name], abs=1e-3), name
 
@@ -150,7 +152,7 @@ def test_shard_ground_truth_is_the_same_from_tar_zarr_and_the_manifest(scenes, t
     from kraken.format.manifest import encode_json
     from kraken.format.tar import TarShardWriter
     from kraken.format.zarr_store import write_zarr_shard
-    from kraken.metrics.eval import ground_truth_from_sample
+    from kraken.metrics.ground_truth import ground_truth_from_sample
     from kraken.raster import RasterConfig
 
     config = FeaturizeConfig(raster=RasterConfig(size=64))

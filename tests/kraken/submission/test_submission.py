@@ -10,7 +10,8 @@ import pytest
 
 from kraken.cli import main
 from kraken.format.predictions import write_predictions
-from kraken.metrics.eval import ground_truth_from_scene, synthetic_predictions
+from kraken.metrics.ground_truth import ground_truth_from_scene
+from kraken.metrics.synthetic import synthetic_predictions
 from kraken.submission import SubmissionMetadata, expected_objects, format_num_parameters, select_rows
 from kraken.synth import generate_scene
 

@@ -12,7 +12,7 @@ pytestmark = pytest.mark.train
 
 @pytest.fixture(scope="module")
 def truth():
-    from kraken.metrics.eval import ground_truth_from_scene
+    from kraken.metrics.ground_truth import ground_truth_from_scene
     from kraken.synth import generate_scene
 
     from tests.kraken.train.conftest import VAL_SCENES
