@@ -391,10 +391,229 @@ def _overlaps(cuts_a: np.ndarray, lo: int, hi: int) -> list[tuple[int, int, int]
     return out
 
 
+def _corner_stations(arms: tuple[ArmSpec, ...], radius: float):
+    """Where each arm's straight curbs end: the corner arcs start `radius` beyond the meeting point.
+
+    Returns:
+      (corner_start_in, corner_start_out, corner, setbacks), float (num_arms,) each: stations on
+      arm i's +n side (corner with arm i+1) and -n side (corner with arm i-1), the larger of
+      the two, and where the lanes start (beyond the crosswalk).
+    """
+    num_arms = len(arms)
+    corner_start_in = np.zeros(num_arms)  # on arm i's +n side (corner with arm i+1)
+    corner_start_out = np.zeros(num_arms)  # on arm i's -n side (corner with arm i-1)
+    for i in range(num_arms):
+        j = (i + 1) % num_arms
+        meet = _curb_meet(arms[i], arms[j])
+        meet_i, meet_j = (None, None) if meet is None else meet
+        corner_start_in[i] = np.nan if meet_i is None else meet_i + radius
+        corner_start_out[j] = np.nan if meet_j is None else meet_j + radius
+    corner = np.fmax(corner_start_in, corner_start_out)
+    corner = np.where(np.isnan(corner), [a.lanes_edge() + 4.0 for a in arms], corner)
+    corner_start_in = np.where(np.isnan(corner_start_in), corner, corner_start_in)
+    corner_start_out = np.where(np.isnan(corner_start_out), corner, corner_start_out)
+    setbacks = corner + CROSSWALK_WIDTH + 1.5
+    return corner_start_in, corner_start_out, corner, setbacks
+
+
+def _side_line(grid: np.ndarray, arm: ArmSpec, offset: float, inward: bool) -> np.ndarray:
+    """The polyline at `offset` metres along arm.n over the arm's stations, inward or outward."""
+    g = grid[::-1] if inward else grid
+    return g[:, None] * arm.u + offset * arm.n
+
+
+def _side_road_lines(features, ids, rng, arm: ArmSpec, side: str, count: int, sign: float, grid: np.ndarray,
+                     cuts: np.ndarray, center_line) -> dict:
+    """Lines delimiting each lane of one side: index k is the line left of lane k; k = count its right.
+
+    Returns:
+      {k: (pieces [(id, g0, g1)], cuts)}; without a median, key 0 is the double yellow centre
+      line, drawn once with the "in" side and passed back in as `center_line` for "out".
+    """
+    inward = side == "in"
+
+    def add_line(offset, line_type, kind=MapFeatureKind.ROAD_LINE):
+        pts = _side_line(grid, arm, sign * offset, inward)
+        pieces = [
+            (_add(features, ids, kind, line_type, pts[cuts[p] : cuts[p + 1] + 1]), cuts[p], cuts[p + 1])
+            for p in range(len(cuts) - 1)
+        ]
+        return pieces, cuts
+
+    lines = {}
+    if arm.median == 0.0:
+        if side == "in":  # one double yellow serves both directions; drawn once
+            lines[0] = add_line(0.0, RoadLineType.SOLID_DOUBLE_YELLOW)
+        else:
+            lines[0] = center_line
+    else:
+        median_edge = _side_line(grid, arm, sign * arm.median / 2, inward)
+        _add_pieces(features, ids, MapFeatureKind.ROAD_EDGE, RoadEdgeType.MEDIAN, median_edge, rng)
+    for k in range(1, count):
+        lines[k] = add_line(arm.median / 2 + k * arm.lane_width, RoadLineType.BROKEN_SINGLE_WHITE)
+    lanes_outer = arm.median / 2 + count * arm.lane_width
+    if arm.bike or arm.parking or rng.random() < 0.5:
+        lines[count] = add_line(lanes_outer, RoadLineType.SOLID_SINGLE_WHITE)
+    if arm.bike and arm.parking:
+        add_line(lanes_outer + BIKE_WIDTH, RoadLineType.SOLID_SINGLE_WHITE)
+    return lines
+
+
+def _side_lanes(features, ids, arm: ArmSpec, i: int, side: str, count: int, sign: float, grid: np.ndarray,
+                lane_cuts: np.ndarray, lane_segments: dict, lane_grid: dict) -> list[list[tuple[int, int, int]]]:
+    """The lane features of one side (vehicle lanes, then a bike lane), cut at `lane_cuts`.
+
+    Returns:
+      per lane, its segments [(id, g0, g1)]; also recorded in lane_segments / lane_grid.
+    """
+    lane_ids = []
+    lanes_outer = arm.median / 2 + count * arm.lane_width
+    lane_offsets = [arm.median / 2 + (k + 0.5) * arm.lane_width for k in range(count)]
+    lane_types = [LaneType.SURFACE_STREET] * count
+    if arm.bike:
+        lane_offsets.append(lanes_outer + BIKE_WIDTH / 2)
+        lane_types.append(LaneType.BIKE_LANE)
+    for k, (offset, lane_type) in enumerate(zip(lane_offsets, lane_types)):
+        pts = _side_line(grid, arm, sign * offset, side == "in")
+        segs = []
+        for p in range(len(lane_cuts) - 1):
+            g0, g1 = lane_cuts[p], lane_cuts[p + 1]
+            speed = arm.speed_mph if lane_type == LaneType.SURFACE_STREET else 0.0
+            fid = _add(features, ids, MapFeatureKind.LANE, lane_type, pts[g0 : g1 + 1], speed)
+            segs.append((fid, int(g0), int(g1)))
+        lane_segments[(i, side, k)] = segs
+        lane_grid[(i, side, k)] = pts
+        lane_ids.append(segs)
+    return lane_ids
+
+
+def _link_side_lanes(features, arm: ArmSpec, side: str, count: int, lane_ids, lines: dict, points_along: int) -> None:
+    """Segment chains, neighbours and boundaries of one side's lanes."""
+    for k, segs in enumerate(lane_ids):
+        for p, (fid, g0, g1) in enumerate(segs):
+            feat = _feature(features, fid)
+            if p + 1 < len(segs):
+                feat.exit_lanes.append(segs[p + 1][0])
+                _feature(features, segs[p + 1][0]).entry_lanes.append(fid)
+            last = g1 - g0
+            vehicle = k < count
+            if vehicle and k > 0:
+                feat.left_neighbors.append((lane_ids[k - 1][p][0], 0, last, 0, last))
+            if vehicle and k + 1 < count:
+                feat.right_neighbors.append((lane_ids[k + 1][p][0], 0, last, 0, last))
+            if not vehicle:
+                continue
+            for target, key in ((feat.left_boundaries, k), (feat.right_boundaries, k + 1)):
+                if key not in lines:
+                    continue
+                (line_ids, cuts) = lines[key]
+                line_type = _feature(features, line_ids[0][0]).type
+                # The centre line is drawn inward (the incoming lanes' direction).
+                flip = key == 0 and side == "out" and arm.median == 0.0
+                lo, hi = (points_along - 1 - g1, points_along - 1 - g0) if flip else (g0, g1)
+                for piece, start, end in _overlaps(cuts, lo, hi):
+                    a, b = (hi - end, hi - start) if flip else (start - lo, end - lo)
+                    target.append((a, b, line_ids[piece][0], line_type))
+
+
+def _side_curb(features, ids, rng, arm: ArmSpec, side: str, count: int, sign: float, setback: float,
+               corner_start: float, has_spur: bool, parking: list, sidewalks: list) -> None:
+    """What lies at and beyond one side's curb: parking spots, a parking lot, the sidewalk, a driveway."""
+    inward = side == "in"
+    u, n = arm.u, arm.n
+    curb = arm.side_curb(count)
+    bike_parking = arm.median / 2 + count * arm.lane_width + (BIKE_WIDTH if arm.bike else 0.0)
+    if arm.parking:
+        spacing = rng.uniform(6.3, 7.5)
+        stations = np.arange(setback + 6.0, arm.length - 3.0, spacing)
+        heading = arm.angle + (np.pi if inward else 0.0)
+        spot_xy = stations[:, None] * u + sign * (bike_parking + PARKING_WIDTH / 2) * n
+        parking.append(np.column_stack([spot_xy, np.full(len(stations), heading)]))
+    lot_start, lot_end = setback + 15.0, min(arm.length - 5.0, setback + rng.uniform(40.0, 75.0))
+    if not has_spur and lot_end - lot_start > 12.0 and rng.random() < 0.35:
+        # An off-street parking lot behind the sidewalk: rows of stalls facing the road
+        # or away from it, with a driveway across the sidewalk.
+        stations = np.arange(lot_start, lot_end, rng.uniform(2.6, 2.9))
+        for row in range(int(rng.integers(1, 4))):
+            offset = curb + SIDEWALK_OFFSET + 5.0 + row * 5.5
+            heading = arm.angle + sign * (math.pi / 2 if row % 2 else -math.pi / 2)
+            spot_xy = stations[:, None] * u + sign * offset * n
+            parking.append(np.column_stack([spot_xy, np.full(len(stations), heading)]))
+        gate = [(lot_start - 6.0, curb), (lot_start, curb), (lot_start, curb + 4.5), (lot_start - 6.0, curb + 4.5)]
+        _add(features, ids, MapFeatureKind.DRIVEWAY, 0, np.array([a * u + sign * c * n for a, c in gate]))
+    walk0 = corner_start * u + sign * (curb + SIDEWALK_OFFSET) * n
+    walk1 = arm.length * u + sign * (curb + SIDEWALK_OFFSET) * n
+    sidewalks.append(np.stack([walk0, walk1]))
+    if rng.random() < 0.35 and arm.length - setback > 25.0:  # a driveway crossing the sidewalk
+        station = rng.uniform(setback + 10.0, arm.length - 8.0)
+        width = rng.uniform(4.0, 7.0)
+        corners = [(station, curb), (station + width, curb), (station + width, curb + 4.5), (station, curb + 4.5)]
+        poly = np.array([a * u + sign * c * n for a, c in corners])
+        _add(features, ids, MapFeatureKind.DRIVEWAY, 0, poly)
+
+
+def _add_crosswalk(features, ids, arm: ArmSpec, corner: float) -> np.ndarray:
+    """The arm's crosswalk polygon; returns the pedestrians' crossing line (2, 2) along its middle."""
+    u, n = arm.u, arm.n
+    near = corner + 0.5
+    far = near + CROSSWALK_WIDTH
+    corners = [(near, -arm.curb_out), (near, arm.curb_in), (far, arm.curb_in), (far, -arm.curb_out)]
+    _add(features, ids, MapFeatureKind.CROSSWALK, 0, np.array([a * u + c * n for a, c in corners]))
+    mid = (near + far) / 2
+    return np.stack([mid * u - (arm.curb_out + 1.0) * n, mid * u + (arm.curb_in + 1.0) * n])
+
+
+def _add_corner_curbs(features, ids, rng, arms, corner_start_in, corner_start_out) -> None:
+    """Corner curbs: arm i's incoming-side curb inwards, around the corner, out along arm i+1."""
+    num_arms = len(arms)
+    for i in range(num_arms):
+        j = (i + 1) % num_arms
+        a, b = arms[i], arms[j]
+        start = corner_start_in[i] * a.u + a.curb_in * a.n
+        end = corner_start_out[j] * b.u - b.curb_out * b.n
+        arc = _hermite_path(start, -a.u, end, b.u)
+        straight_in = np.linspace(a.length, corner_start_in[i], 2)[:, None] * a.u + a.curb_in * a.n
+        straight_out = np.linspace(corner_start_out[j], b.length, 2)[:, None] * b.u - b.curb_out * b.n
+        edge = np.concatenate([resample_polyline(straight_in)[:-1], arc, resample_polyline(straight_out)[1:]])
+        _add_pieces(features, ids, MapFeatureKind.ROAD_EDGE, RoadEdgeType.BOUNDARY, edge, rng)
+
+
+def _add_stop_signs(features, ids, arms, setbacks, lane_segments) -> None:
+    """A stop sign at the entry of each stop-controlled arm, controlling its incoming lanes."""
+    for i, arm in enumerate(arms):
+        if arm.stop_sign:
+            station = setbacks[i] + 1.0
+            position = station * arm.u + (arm.curb_in - 0.3) * arm.n
+            controlled = [lane_segments[(i, "in", k)][-1][0] for k in range(arm.n_in)]
+            _add(features, ids, MapFeatureKind.STOP_SIGN, 0, position[None, :], stop_sign_lanes=controlled)
+
+
+def _add_speed_bumps(features, ids, rng, arms, setbacks) -> None:
+    """Zero to three speed bumps across one direction of the longer arms."""
+    long_arms = [i for i, arm in enumerate(arms) if arm.length - setbacks[i] > 35.0]
+    for _ in range(int(rng.choice([0, 1, 2, 3], p=[0.35, 0.3, 0.2, 0.15])) if long_arms else 0):
+        i = long_arms[int(rng.integers(len(long_arms)))]
+        arm = arms[i]
+        station = rng.uniform(setbacks[i] + 20.0, arm.length - 10.0)
+        depth = rng.uniform(1.0, 3.5)
+        side_in = rng.random() < 0.5
+        inner, outer = (arm.median / 2, arm.median / 2 + arm.n_in * arm.lane_width) if side_in else (
+            -arm.median / 2 - arm.n_out * arm.lane_width,
+            -arm.median / 2,
+        )
+        corners = [(station, inner), (station, outer), (station + depth, outer), (station + depth, inner)]
+        _add(features, ids, MapFeatureKind.SPEED_BUMP, 0, np.array([s * arm.u + c * arm.n for s, c in corners]))
+
+
 def build_network(
     arms: tuple[ArmSpec, ...], signalized: bool, rng: np.random.Generator, ids=None, origin=(0.0, 0.0)
 ) -> RoadNetwork:
     """Builds every map feature and route of the intersection described by `arms`.
+
+    The parts draw from `rng` in a fixed order (a scene's bytes depend on it): corner stations,
+    then per arm and side (in, out) the lane cuts (and a side street), the line cuts, road lines,
+    lanes and what lies at the curb, then the arm's crosswalk; corner curbs; connectors; side
+    streets; stop signs; speed bumps.
 
     Args:
       arms: arm specs sorted counter-clockwise.
@@ -410,23 +629,8 @@ def build_network(
     ids = ids or _Ids(rng)
     origin = np.asarray(origin, np.float64)
     features: list[Feature] = []
-    num_arms = len(arms)
     radius = rng.uniform(*CORNER_RADIUS)
-
-    # Where each arm's straight curbs end: the corner arcs start `radius` beyond the meeting point.
-    corner_start_in = np.zeros(num_arms)  # on arm i's +n side (corner with arm i+1)
-    corner_start_out = np.zeros(num_arms)  # on arm i's -n side (corner with arm i-1)
-    for i in range(num_arms):
-        j = (i + 1) % num_arms
-        meet = _curb_meet(arms[i], arms[j])
-        meet_i, meet_j = (None, None) if meet is None else meet
-        corner_start_in[i] = np.nan if meet_i is None else meet_i + radius
-        corner_start_out[j] = np.nan if meet_j is None else meet_j + radius
-    corner = np.fmax(corner_start_in, corner_start_out)
-    corner = np.where(np.isnan(corner), [a.lanes_edge() + 4.0 for a in arms], corner)
-    corner_start_in = np.where(np.isnan(corner_start_in), corner, corner_start_in)
-    corner_start_out = np.where(np.isnan(corner_start_out), corner, corner_start_out)
-    setbacks = corner + CROSSWALK_WIDTH + 1.5
+    corner_start_in, corner_start_out, corner, setbacks = _corner_stations(arms, radius)
 
     lane_segments: dict[tuple, list[tuple[int, int, int]]] = {}  # (arm, side, lane) -> [(id, g0, g1)]
     lane_grid: dict[tuple, np.ndarray] = {}
@@ -434,17 +638,11 @@ def build_network(
     spurs: list[tuple] = []
 
     for i, arm in enumerate(arms):
-        u, n = arm.u, arm.n
         end = max(arm.length, setbacks[i] + 2.0)  # a short corridor arm keeps a stub of lane
         points_along = max(int(np.ceil((end - setbacks[i]) / SPACING)), 4) + 1
         grid = np.linspace(setbacks[i], end, points_along)  # along-arm stations, inward first
-
-        def line(offset: float, inward: bool, grid=grid, u=u, n=n) -> np.ndarray:
-            g = grid[::-1] if inward else grid
-            return g[:, None] * u + offset * n
-
+        center_line = None
         for side, count, sign in (("in", arm.n_in, 1.0), ("out", arm.n_out, -1.0)):
-            inward = side == "in"
             lane_cuts = _split_counts(points_along, rng, 10, 50)
             if count >= 1 and points_along > 130 and rng.random() < 0.6:
                 # A side street branches off to the right of this side's traffic here.
@@ -455,155 +653,25 @@ def build_network(
                 lane_cuts = np.unique(np.concatenate([lane_cuts[far], forced]))
                 spurs.append((i, side, centre, count))
             line_cuts = _split_counts(points_along, rng, 25, 120)
-
-            def add_line(offset, line_type, kind=MapFeatureKind.ROAD_LINE, cuts=line_cuts):
-                pts = line(sign * offset, inward)
-                pieces = [
-                    (_add(features, ids, kind, line_type, pts[cuts[p] : cuts[p + 1] + 1]), cuts[p], cuts[p + 1])
-                    for p in range(len(cuts) - 1)
-                ]
-                return pieces, cuts
-
-            # Lines delimiting each lane: index k is the line left of lane k; k = count its right.
-            lines = {}
-            if arm.median == 0.0:
-                if side == "in":  # one double yellow serves both directions; drawn once
-                    lines[0] = add_line(0.0, RoadLineType.SOLID_DOUBLE_YELLOW)
-                    arm_center_line = lines[0]
-                else:
-                    lines[0] = arm_center_line
-            else:
-                median_edge = line(sign * arm.median / 2, inward)
-                _add_pieces(features, ids, MapFeatureKind.ROAD_EDGE, RoadEdgeType.MEDIAN, median_edge, rng)
-            for k in range(1, count):
-                lines[k] = add_line(arm.median / 2 + k * arm.lane_width, RoadLineType.BROKEN_SINGLE_WHITE)
-            lanes_outer = arm.median / 2 + count * arm.lane_width
-            if arm.bike or arm.parking or rng.random() < 0.5:
-                lines[count] = add_line(lanes_outer, RoadLineType.SOLID_SINGLE_WHITE)
-            if arm.bike and arm.parking:
-                add_line(lanes_outer + BIKE_WIDTH, RoadLineType.SOLID_SINGLE_WHITE)
-
-            lane_ids = []
-            lane_offsets = [arm.median / 2 + (k + 0.5) * arm.lane_width for k in range(count)]
-            lane_types = [LaneType.SURFACE_STREET] * count
-            if arm.bike:
-                lane_offsets.append(lanes_outer + BIKE_WIDTH / 2)
-                lane_types.append(LaneType.BIKE_LANE)
-            for k, (offset, lane_type) in enumerate(zip(lane_offsets, lane_types)):
-                pts = line(sign * offset, inward)
-                segs = []
-                for p in range(len(lane_cuts) - 1):
-                    g0, g1 = lane_cuts[p], lane_cuts[p + 1]
-                    speed = arm.speed_mph if lane_type == LaneType.SURFACE_STREET else 0.0
-                    fid = _add(features, ids, MapFeatureKind.LANE, lane_type, pts[g0 : g1 + 1], speed)
-                    segs.append((fid, int(g0), int(g1)))
-                lane_segments[(i, side, k)] = segs
-                lane_grid[(i, side, k)] = pts
-                lane_ids.append(segs)
-            # Segment chains, neighbours and boundaries.
-            for k, segs in enumerate(lane_ids):
-                for p, (fid, g0, g1) in enumerate(segs):
-                    feat = _feature(features, fid)
-                    if p + 1 < len(segs):
-                        feat.exit_lanes.append(segs[p + 1][0])
-                        _feature(features, segs[p + 1][0]).entry_lanes.append(fid)
-                    last = g1 - g0
-                    vehicle = k < count
-                    if vehicle and k > 0:
-                        feat.left_neighbors.append((lane_ids[k - 1][p][0], 0, last, 0, last))
-                    if vehicle and k + 1 < count:
-                        feat.right_neighbors.append((lane_ids[k + 1][p][0], 0, last, 0, last))
-                    if not vehicle:
-                        continue
-                    for target, key in ((feat.left_boundaries, k), (feat.right_boundaries, k + 1)):
-                        if key not in lines:
-                            continue
-                        (line_ids, cuts) = lines[key]
-                        line_type = _feature(features, line_ids[0][0]).type
-                        # The centre line is drawn inward (the incoming lanes' direction).
-                        flip = key == 0 and side == "out" and arm.median == 0.0
-                        lo, hi = (points_along - 1 - g1, points_along - 1 - g0) if flip else (g0, g1)
-                        for piece, start, end in _overlaps(cuts, lo, hi):
-                            a, b = (hi - end, hi - start) if flip else (start - lo, end - lo)
-                            target.append((a, b, line_ids[piece][0], line_type))
-
-            curb = arm.side_curb(count)
-            bike_parking = arm.median / 2 + count * arm.lane_width + (BIKE_WIDTH if arm.bike else 0.0)
-            if arm.parking:
-                spacing = rng.uniform(6.3, 7.5)
-                stations = np.arange(setbacks[i] + 6.0, arm.length - 3.0, spacing)
-                heading = arm.angle + (np.pi if inward else 0.0)
-                spot_xy = stations[:, None] * u + sign * (bike_parking + PARKING_WIDTH / 2) * n
-                parking.append(np.column_stack([spot_xy, np.full(len(stations), heading)]))
-            lot_start, lot_end = setbacks[i] + 15.0, min(arm.length - 5.0, setbacks[i] + rng.uniform(40.0, 75.0))
+            lines = _side_road_lines(features, ids, rng, arm, side, count, sign, grid, line_cuts, center_line)
+            if side == "in" and arm.median == 0.0:
+                center_line = lines[0]
+            lane_ids = _side_lanes(features, ids, arm, i, side, count, sign, grid, lane_cuts, lane_segments, lane_grid)
+            _link_side_lanes(features, arm, side, count, lane_ids, lines, points_along)
             has_spur = bool(spurs) and spurs[-1][:2] == (i, side)
-            if not has_spur and lot_end - lot_start > 12.0 and rng.random() < 0.35:
-                # An off-street parking lot behind the sidewalk: rows of stalls facing the road
-                # or away from it, with a driveway across the sidewalk.
-                stations = np.arange(lot_start, lot_end, rng.uniform(2.6, 2.9))
-                for row in range(int(rng.integers(1, 4))):
-                    offset = curb + SIDEWALK_OFFSET + 5.0 + row * 5.5
-                    heading = arm.angle + sign * (math.pi / 2 if row % 2 else -math.pi / 2)
-                    spot_xy = stations[:, None] * u + sign * offset * n
-                    parking.append(np.column_stack([spot_xy, np.full(len(stations), heading)]))
-                gate = [(lot_start - 6.0, curb), (lot_start, curb), (lot_start, curb + 4.5), (lot_start - 6.0, curb + 4.5)]
-                _add(features, ids, MapFeatureKind.DRIVEWAY, 0, np.array([a * u + sign * c * n for a, c in gate]))
-            start = corner_start_in[i] if inward else corner_start_out[i]
-            walk0 = start * u + sign * (curb + SIDEWALK_OFFSET) * n
-            walk1 = arm.length * u + sign * (curb + SIDEWALK_OFFSET) * n
-            sidewalks.append(np.stack([walk0, walk1]))
-            if rng.random() < 0.35 and arm.length - setbacks[i] > 25.0:  # a driveway crossing the sidewalk
-                station = rng.uniform(setbacks[i] + 10.0, arm.length - 8.0)
-                width = rng.uniform(4.0, 7.0)
-                corners = [(station, curb), (station + width, curb), (station + width, curb + 4.5), (station, curb + 4.5)]
-                poly = np.array([a * u + sign * c * n for a, c in corners])
-                _add(features, ids, MapFeatureKind.DRIVEWAY, 0, poly)
-
+            _side_curb(features, ids, rng, arm, side, count, sign, setbacks[i],
+                       corner_start_in[i] if side == "in" else corner_start_out[i], has_spur, parking, sidewalks)
         if arm.crosswalk:
-            near = corner[i] + 0.5
-            far = near + CROSSWALK_WIDTH
-            corners = [(near, -arm.curb_out), (near, arm.curb_in), (far, arm.curb_in), (far, -arm.curb_out)]
-            _add(features, ids, MapFeatureKind.CROSSWALK, 0, np.array([a * u + c * n for a, c in corners]))
-            mid = (near + far) / 2
-            crossings.append(np.stack([mid * u - (arm.curb_out + 1.0) * n, mid * u + (arm.curb_in + 1.0) * n]))
+            crossings.append(_add_crosswalk(features, ids, arm, corner[i]))
 
-    # Corner curbs: arm i's incoming-side curb inwards, around the corner, out along arm i+1.
-    for i in range(num_arms):
-        j = (i + 1) % num_arms
-        a, b = arms[i], arms[j]
-        start = corner_start_in[i] * a.u + a.curb_in * a.n
-        end = corner_start_out[j] * b.u - b.curb_out * b.n
-        arc = _hermite_path(start, -a.u, end, b.u)
-        straight_in = np.linspace(a.length, corner_start_in[i], 2)[:, None] * a.u + a.curb_in * a.n
-        straight_out = np.linspace(corner_start_out[j], b.length, 2)[:, None] * b.u - b.curb_out * b.n
-        edge = np.concatenate([resample_polyline(straight_in)[:-1], arc, resample_polyline(straight_out)[1:]])
-        _add_pieces(features, ids, MapFeatureKind.ROAD_EDGE, RoadEdgeType.BOUNDARY, edge, rng)
-
+    _add_corner_curbs(features, ids, rng, arms, corner_start_in, corner_start_out)
     routes = _build_connectors(arms, features, ids, lane_segments, lane_grid, setbacks, rng)
     for number, (i, side, centre, count) in enumerate(spurs):
         routes += _build_spur(
             number, arms[i], i, side, centre, count, features, ids, lane_segments, lane_grid, rng, parking, sidewalks, origin
         )
-
-    for i, arm in enumerate(arms):
-        if arm.stop_sign:
-            station = setbacks[i] + 1.0
-            position = station * arm.u + (arm.curb_in - 0.3) * arm.n
-            controlled = [lane_segments[(i, "in", k)][-1][0] for k in range(arm.n_in)]
-            _add(features, ids, MapFeatureKind.STOP_SIGN, 0, position[None, :], stop_sign_lanes=controlled)
-    long_arms = [i for i, arm in enumerate(arms) if arm.length - setbacks[i] > 35.0]
-    for _ in range(int(rng.choice([0, 1, 2, 3], p=[0.35, 0.3, 0.2, 0.15])) if long_arms else 0):
-        i = long_arms[int(rng.integers(len(long_arms)))]
-        arm = arms[i]
-        station = rng.uniform(setbacks[i] + 20.0, arm.length - 10.0)
-        depth = rng.uniform(1.0, 3.5)
-        side_in = rng.random() < 0.5
-        inner, outer = (arm.median / 2, arm.median / 2 + arm.n_in * arm.lane_width) if side_in else (
-            -arm.median / 2 - arm.n_out * arm.lane_width,
-            -arm.median / 2,
-        )
-        corners = [(station, inner), (station, outer), (station + depth, outer), (station + depth, inner)]
-        _add(features, ids, MapFeatureKind.SPEED_BUMP, 0, np.array([s * arm.u + c * arm.n for s, c in corners]))
+    _add_stop_signs(features, ids, arms, setbacks, lane_segments)
+    _add_speed_bumps(features, ids, rng, arms, setbacks)
 
     return RoadNetwork(
         arms=arms,
