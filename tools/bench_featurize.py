@@ -23,11 +23,11 @@ import statistics
 import cv2
 import numpy as np
 
-from bench_raster import raster_naive
-from timing import median_ms
 from kraken.features import FeaturizeConfig, agent_features_from_scene, sample_from_scene
 from kraken.format import decode_members, encode_members
 from kraken.raster import raster_from_scene
+from kraken.raster.naive import raster_naive
+from kraken.timing import median_ms
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.tfrecord import read_records
 

@@ -19,12 +19,10 @@ import argparse
 import copy
 import json
 import os
-import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from timing import median_ms  # noqa: E402
+from kraken.timing import median_ms
 
 
 def scene_page(output: str, n: int) -> None:

@@ -17,12 +17,10 @@ import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-
-from kraken.scene import MapFeatureKind, ObjectType, SignalState  # noqa: E402
-from kraken.scene.types import Scene  # noqa: E402
-from kraken.womd.decode import scene_from_scenario_bytes  # noqa: E402
-from kraken.womd.tfrecord import read_records  # noqa: E402
+from kraken.scene import MapFeatureKind, ObjectType, SignalState
+from kraken.scene.types import Scene
+from kraken.womd.decode import scene_from_scenario_bytes
+from kraken.womd.tfrecord import read_records
 
 KINDS = {k.name.lower(): int(k) for k in MapFeatureKind}
 TYPES = {"vehicle": ObjectType.VEHICLE, "pedestrian": ObjectType.PEDESTRIAN, "cyclist": ObjectType.CYCLIST}

@@ -1,8 +1,7 @@
-"""tools/sweep_sigma.py: the per-type pick and the config it writes."""
+"""kraken/train/sweep.py (tools/sweep_sigma.py's pure parts): the per-type pick and the config it writes."""
 
 from __future__ import annotations
 
-import importlib.util
 import tomllib
 
 import pytest
@@ -11,11 +10,10 @@ pytestmark = pytest.mark.train
 
 
 @pytest.fixture(scope="module")
-def sweep(repo_root):
-    spec = importlib.util.spec_from_file_location("sweep_sigma", repo_root / "tools" / "sweep_sigma.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def sweep():
+    from kraken.train import sweep
+
+    return sweep
 
 
 def test_each_type_takes_its_best_value(sweep):

@@ -1,9 +1,11 @@
-"""Timing helper shared by the benchmark scripts in tools/ (imported as a sibling module)."""
+"""Timing helper of the benchmark scripts in tools/ (they import only the package)."""
 
 from __future__ import annotations
 
 import statistics
 import time
+
+__all__ = ["median_ms"]
 
 
 def median_ms(fn, repeat: int, warmup: int = 1) -> float:
