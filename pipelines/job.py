@@ -16,6 +16,7 @@ import dataclasses
 
 import apache_beam as beam
 
+from kraken.errors import UserError
 from pipelines.build import BuildShards
 from pipelines.manifest import WriteManifest, code_version
 from pipelines.progress import write_plan
@@ -49,14 +50,14 @@ class PreprocessJob:
 
     def __post_init__(self):
         if self.split not in ("training", "validation", "testing"):
-            raise ValueError(f"split should be training, validation or testing, got {self.split!r}")
+            raise UserError(f"split should be training, validation or testing, got {self.split!r}")
         bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats:
-            raise ValueError(f"formats should be a non-empty subset of {','.join(FORMATS)}, got {','.join(self.formats)}")
+            raise UserError(f"formats should be a non-empty subset of {','.join(FORMATS)}, got {','.join(self.formats)}")
         if self.scenes_per_shard < 1:
-            raise ValueError(f"scenes_per_shard should be >= 1, got {self.scenes_per_shard}")
+            raise UserError(f"scenes_per_shard should be >= 1, got {self.scenes_per_shard}")
         if self.input_format not in ("auto", "scenario", "tf_example"):
-            raise ValueError(f"input_format should be auto, scenario or tf_example, got {self.input_format!r}")
+            raise UserError(f"input_format should be auto, scenario or tf_example, got {self.input_format!r}")
 
     def identity(self) -> dict:
         """What must match for two runs to share an OUTPUT (the marker file's content)."""

@@ -37,7 +37,7 @@ import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
-from kraken.errors import RecordError
+from kraken.errors import RecordError, UserError
 from kraken.womd import records
 from kraken.womd.records import record_format
 from kraken.womd.tfrecord import detect_compression, masked_crc, open_for_reading, read_records
@@ -190,11 +190,11 @@ def match_inputs(patterns: Iterable[str]) -> list[InputFile]:
     """
     patterns = [str(p) for p in patterns]
     if not patterns:
-        raise ValueError("input should name at least one file pattern, got none")
+        raise UserError("input should name at least one file pattern, got none")
     found: dict[str, int] = {}
     for pattern, result in zip(patterns, FileSystems.match(patterns)):
         if not result.metadata_list:
-            raise ValueError(f"input pattern {pattern!r} matches no file")
+            raise UserError(f"input pattern {pattern!r} matches no file")
         for meta in result.metadata_list:
             path = os.path.abspath(meta.path) if _is_local(meta.path) else meta.path
             found[path] = meta.size_in_bytes
