@@ -13,6 +13,7 @@ from kraken.metrics.config import (
     config_to_text,
 )
 from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig, greedy_mode_processing
+from kraken.metrics.ground_truth import GroundTruth, ground_truth_from_sample, ground_truth_from_scene
 from kraken.metrics.motion import (
     OUTPUT_OBJECT_TYPES,
     MotionMetrics,
@@ -41,6 +42,9 @@ __all__ = [
     "GmpConfig",
     "GmpTypeConfig",
     "greedy_mode_processing",
+    "GroundTruth",
+    "ground_truth_from_sample",
+    "ground_truth_from_scene",
     "OUTPUT_OBJECT_TYPES",
     "MotionMetrics",
     "MotionMetricsAccumulator",
