@@ -108,17 +108,22 @@ def load_ground_truth(data, scenario_ids: Iterable[str] | None = None) -> dict[s
     return out
 
 
+def _read_config(path: str, from_dict):
+    """from_dict(the file's JSON), the file named in the error when it is not JSON or not a config."""
+    with open(path) as f:
+        try:
+            return from_dict(json.load(f))
+        except (ValueError, TypeError) as err:  # JSON syntax, unknown keys or bad values: the user's file
+            raise UserError(f"{path}: {err}") from err
+
+
 def load_gmp_config(path: str) -> GmpConfig:
     """Reads a GMP config JSON file (kraken tune-gmp writes one).
 
     Raises:
       UserError: the file is not JSON or not a GMP config (naming the file).
     """
-    with open(path) as f:
-        try:
-            return gmp_config_from_dict(json.load(f))
-        except (ValueError, TypeError) as err:  # JSON syntax, unknown keys or bad values: the user's file
-            raise UserError(f"{path}: {err}") from err
+    return _read_config(path, gmp_config_from_dict)
 
 
 def save_gmp_config(path: str, config: GmpConfig, extra: dict | None = None) -> None:
@@ -136,8 +141,4 @@ def load_joint_config(path: str) -> JointConfig:
     Raises:
       UserError: the file is not JSON or not a joint config (naming the file).
     """
-    with open(path) as f:
-        try:
-            return joint_config_from_dict(json.load(f))
-        except (ValueError, TypeError) as err:  # JSON syntax, unknown keys or bad values: the user's file
-            raise UserError(f"{path}: {err}") from err
+    return _read_config(path, joint_config_from_dict)
