@@ -20,7 +20,7 @@ import numpy as np
 __all__ = ["NUM_TRACK_STEPS", "CURRENT_STEP", "GroundTruth", "ground_truth_from_scene", "ground_truth_from_sample",
            "current_speed", "op_ground_truth"]
 
-NUM_TRACK_STEPS = 91  # the op's track steps (1.1 s history + 8 s future at 10 Hz)
+NUM_TRACK_STEPS = 91  # the op's track steps at 10 Hz: 10 past, the current one (CURRENT_STEP), 80 future
 CURRENT_STEP = 10
 
 
