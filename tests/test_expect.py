@@ -65,7 +65,7 @@ def case(request, synth_record) -> tuple[str, Path]:
 
 
 def featurize(path: Path):
-    """Record 0 of `path` as pipelines.decode.featurize_record makes it (source: the file's name,
+    """Record 0 of `path` as pipelines.featurize.featurize_record makes it (source: the file's name,
     so that the meta does not hold a temporary path)."""
     fmt = resolve_format("auto", str(path))
     record = next(iter(read_records(str(path))))
@@ -151,7 +151,7 @@ def test_tar_shard_matches_expect(case, tmp_path):
 def test_zarr_shard_and_the_pipeline_match_expect(case, tmp_path):
     from kraken.format.digest import tree_sha256_of
     from kraken.format.zarr_store import write_zarr_shard
-    from pipelines.decode import featurize_record
+    from pipelines.featurize import featurize_record
     from pipelines.read import ScenarioRecord
 
     name, path = case

@@ -2,6 +2,7 @@
 how often the best mode is the most probable, duplicate modes, and how constant-velocity the
 ground truth is. numpy only (both environments).
 
+    from kraken.cli.scoring_files import load_ground_truth
     from kraken.metrics.calibration import mode_calibration, format_calibration
     report = mode_calibration(predictions, load_ground_truth("val/*.tfrecord*"))
     print(format_calibration(report))
