@@ -84,5 +84,8 @@ def test_tools_import_only_the_package_and_the_package_imports_no_tool_or_pipeli
         siblings = {m.split(".")[0] for m, _ in _imports(path)} & tools
         assert siblings == known.get(path.name, set()), \
             f"{path.name} imports the tools {sorted(siblings)}: what tools share belongs in kraken/"
+    # `kraken preprocess` runs the Beam pipeline: that subcommand alone reaches into pipelines/.
+    entry = REPO / "kraken" / "cli" / "preprocess.py"
     for path in sorted((REPO / "kraken").rglob("*.py")):
-        assert not any(m.split(".")[0] in ("pipelines", "tools") for m, _ in _imports(path)), path
+        roots = {m.split(".")[0] for m, _ in _imports(path)}
+        assert "tools" not in roots and ("pipelines" not in roots or path == entry), path

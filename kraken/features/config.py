@@ -18,6 +18,7 @@ import math
 import tomllib
 from pathlib import Path
 
+from kraken.errors import UserError
 from kraken.features.agents import AgentConfig
 from kraken.features.sample import FeaturizeConfig
 from kraken.raster import RasterConfig
@@ -91,7 +92,7 @@ def load_featurize_config(path: str | Path) -> FeaturizeConfig:
 
     Raises:
       FileNotFoundError: no file at `path`.
-      ValueError: not TOML, or a field that featurize_config_from_dict refuses; names the file.
+      UserError: not TOML, or a field that featurize_config_from_dict refuses; names the file.
     """
     path = Path(path)
     if not path.is_file():
@@ -100,5 +101,8 @@ def load_featurize_config(path: str | Path) -> FeaturizeConfig:
         with open(path, "rb") as f:
             data = tomllib.load(f)
     except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from None
-    return featurize_config_from_dict(data, str(path))
+        raise UserError(f"{path}: not valid TOML: {err}") from None
+    try:
+        return featurize_config_from_dict(data, str(path))
+    except ValueError as err:  # the message names the file and the field: the user's file
+        raise UserError(str(err)) from err

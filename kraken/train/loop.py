@@ -319,7 +319,7 @@ class _Run:
             pool = self.config.data.raster_pool
             size = batch.geometry.size
             if size % pool:
-                raise ValueError(f"{shards}: the data's raster size {size} px should be divisible by "
+                raise UserError(f"{shards}: the data's raster size {size} px should be divisible by "
                                  f"data.raster_pool ({pool})")
             self.config.model.check_raster_size(size // pool)
             self.geometry = batch.geometry

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from kraken.errors import UserError
 from kraken.format import RasterGeometry
 from kraken.model import Kraken, ModelConfig
 
@@ -48,10 +49,10 @@ def check_geometry(trained: RasterGeometry, data: RasterGeometry, where: str) ->
     another raster they run but predict nonsense, so the mismatch is an error.
 
     Raises:
-      ValueError: naming `where` and both geometries.
+      UserError: naming `where` and both geometries.
     """
     if data != trained:
-        raise ValueError(f"{where}: the data's raster is {data}, but the model was trained on {trained}; "
+        raise UserError(f"{where}: the data's raster is {data}, but the model was trained on {trained}; "
                          "featurize the data as the model's training data was (kraken preprocess --config), "
                          "or train a model on this data")
 
