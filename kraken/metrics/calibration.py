@@ -2,6 +2,7 @@
 how often the best mode is the most probable, duplicate modes, and how constant-velocity the
 ground truth is. numpy only (both environments).
 
+    from kraken.cli.scoring_files import load_ground_truth
     from kraken.metrics.calibration import mode_calibration, format_calibration
     report = mode_calibration(predictions, load_ground_truth("val/*.tfrecord*"))
     print(format_calibration(report))
@@ -103,7 +104,7 @@ def mode_calibration(predictions, ground_truth: dict, config: MotionMetricsConfi
 
     Args:
       predictions: kraken.format.predictions.Predictions (80 steps a mode).
-      ground_truth: kraken.metrics.eval.load_ground_truth's dict.
+      ground_truth: GroundTruth by scenario id (kraken.metrics.ground_truth).
 
     Returns:
       {"cells": {"vehicle_8": {...}, ...}} with, over the agents whose ground truth is valid

@@ -15,10 +15,12 @@ from typing import Iterator
 
 import numpy as np
 
+from kraken.errors import UserError
+from kraken.metrics.batch import MotionMetricsBatch
 from kraken.metrics.boxes import box_corners, boxes_overlap, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import GmpTypeConfig, coincidence_matrix, greedy_merge, op_points
-from kraken.scene.timeline import NUM_STEPS
+from kraken.metrics.ground_truth import NUM_TRACK_STEPS, current_speed, op_ground_truth
 
 __all__ = ["CollisionCriterion", "JointConfig", "JointPredictions", "collisions", "joint_modes",
            "joint_predictions", "joint_batches", "joint_config_to_dict", "joint_config_from_dict"]
@@ -208,8 +210,6 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
     Raises:
       ValueError: with require_pair, a scenario without a pair, or a pair agent without predictions.
     """
-    from kraken.metrics.eval import current_speed
-
     c = config.metrics.current_step
     sel, meta = [], []
     for s, sid in enumerate(predictions.scenario_ids):
@@ -217,14 +217,14 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
         pair = np.asarray(gt.objects_of_interest if gt is not None else [], np.int64)
         if len(pair) != 2:
             if require_pair:
-                raise ValueError(f"scenario {sid}: objects_of_interest should be 2 agents, got {pair.tolist()}")
+                raise UserError(f"scenario {sid}: objects_of_interest should be 2 agents, got {pair.tolist()}")
             continue
         rows = np.flatnonzero(predictions.scenario_index == s)
         lookup = {int(o): int(r) for o, r in zip(predictions.object_id[rows], rows)}
         missing = [int(o) for o in pair if int(o) not in lookup]
         if missing:
             if require_pair:
-                raise ValueError(f"scenario {sid}: no predictions for interacting agents {missing}")
+                raise UserError(f"scenario {sid}: no predictions for interacting agents {missing}")
             continue
         g = gt.rows(pair)
         size = gt.trajectory[g, c, 2:4]
@@ -258,33 +258,32 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
 
 
 def joint_batches(jp: JointPredictions, ground_truth: dict, config: MotionMetricsConfig = CHALLENGE_CONFIG,
-                  batch_scenarios: int = 64) -> Iterator[dict]:
+                  batch_scenarios: int = 64) -> Iterator[MotionMetricsBatch]:
     """The op's arguments for joint scoring (M = 1, N = 2), batch by batch."""
-    from kraken.metrics.eval import _gt_arrays
-
     Q = len(jp.scenario_index)
     points = op_points(jp.trajectory, config) if Q else jp.trajectory  # [Q, J, 2, 16, 2]
     for lo in range(0, Q, batch_scenarios):
         rows = np.arange(lo, min(Q, lo + batch_scenarios))
         gts = [ground_truth[jp.scenario_ids[jp.scenario_index[q]]] for q in rows]
-        B, A, J = len(rows), max(len(g.object_id) for g in gts), points.shape[1]
-        out = {
-            "prediction_trajectory": points[rows][:, None].astype(np.float32),  # [B, 1, J, 2, 16, 2]
-            "prediction_score": jp.probability[rows][:, None].astype(np.float32),
-            "ground_truth_trajectory": np.full((B, A, NUM_STEPS, 7), -1.0, np.float32),
-            "ground_truth_is_valid": np.zeros((B, A, NUM_STEPS), bool),
-            "prediction_ground_truth_indices": np.zeros((B, 1, 2), np.int64),
-            "prediction_ground_truth_indices_mask": np.ones((B, 1, 2), bool),
-            "object_type": np.full((B, A), -1, np.int64),
-            "object_id": np.full((B, A), -1, np.int64),
-            "scenario_id": np.array([g.scenario_id for g in gts]),
-        }
+        B, A = len(rows), max(len(g.object_id) for g in gts)
+        out = MotionMetricsBatch(
+            prediction_trajectory=points[rows][:, None].astype(np.float32),  # [B, 1, J, 2, 16, 2]
+            prediction_score=jp.probability[rows][:, None].astype(np.float32),
+            ground_truth_trajectory=np.full((B, A, NUM_TRACK_STEPS, 7), -1.0, np.float32),
+            ground_truth_is_valid=np.zeros((B, A, NUM_TRACK_STEPS), bool),
+            prediction_ground_truth_indices=np.zeros((B, 1, 2), np.int64),
+            prediction_ground_truth_indices_mask=np.ones((B, 1, 2), bool),
+            object_type=np.full((B, A), -1, np.int64),
+            object_id=np.full((B, A), -1, np.int64),
+            scenario_id=np.array([g.scenario_id for g in gts]),
+        )
         for b, (q, gt) in enumerate(zip(rows, gts)):
             a = len(gt.object_id)
-            out["ground_truth_trajectory"][b, :a], out["ground_truth_is_valid"][b, :a] = _gt_arrays(
+            out.ground_truth_trajectory[b, :a], out.ground_truth_is_valid[b, :a] = op_ground_truth(
                 gt, jp.origin[jp.scenario_index[q]])
-            out["object_type"][b, :a] = gt.object_type
-            out["object_id"][b, :a] = gt.object_id
-            out["object_id"][b, a:] = -1 - np.arange(A - a)
-            out["prediction_ground_truth_indices"][b, 0] = gt.rows(jp.object_id[q])
+            out.object_type[b, :a] = gt.object_type
+            out.object_id[b, :a] = gt.object_id
+            out.object_id[b, a:] = -1 - np.arange(A - a)
+            out.prediction_ground_truth_indices[b, 0] = gt.rows(jp.object_id[q])
+        out.validate(config)
         yield out

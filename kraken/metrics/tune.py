@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 
 import numpy as np
 
@@ -23,7 +22,7 @@ from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_
 from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
 from kraken.scene.codes import ObjectType
 
-__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict", "load_gmp_config", "save_gmp_config",
+__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict", 
            "candidates", "tune_gmp"]
 
 DEFAULT_THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
@@ -66,20 +65,6 @@ def gmp_config_from_dict(data: dict) -> GmpConfig:
     return GmpConfig(**kwargs)
 
 
-def load_gmp_config(path: str) -> GmpConfig:
-    with open(path) as f:
-        return gmp_config_from_dict(json.load(f))
-
-
-def save_gmp_config(path: str, config: GmpConfig, extra: dict | None = None) -> None:
-    data = gmp_config_to_dict(config)
-    if extra:
-        data["tuning"] = extra
-    with open(path, "w") as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
-
-
 def candidates(thresholds=DEFAULT_THRESHOLDS, criteria=tuple(Criterion), eliminations=tuple(Elimination)):
     """The candidate settings: "off" first, then every (criterion, threshold, elimination)."""
     out = [_OFF]
@@ -102,7 +87,7 @@ def tune_gmp(predictions, ground_truth, thresholds=DEFAULT_THRESHOLDS, criteria=
 
     Args:
       predictions: kraken.format.predictions.Predictions (validation, with ground truth).
-      ground_truth: by scenario id (kraken.metrics.eval.load_ground_truth).
+      ground_truth: GroundTruth by scenario id (kraken.metrics.ground_truth).
       metric: "mean_average_precision" or "soft_mean_average_precision".
       progress: called as progress(i, n, candidate, scores) after each candidate.
 
@@ -123,7 +108,7 @@ def tune_gmp(predictions, ground_truth, thresholds=DEFAULT_THRESHOLDS, criteria=
         traj, prob = (None, None) if cand.threshold == 0 else apply_gmp(predictions, ground_truth, gmp)[:2]
         acc = MotionMetricsAccumulator(config)
         for batch in marginal_batches(predictions, ground_truth, traj, prob, config=config):
-            acc.update(**batch)
+            acc.add(batch)
         scores = _type_scores(acc.result(), metric, num_steps)
         table.append(scores)
         if progress is not None:

@@ -45,12 +45,14 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from kraken.data import PositionTracker, ShardStream, StreamPosition, collate, gather_position
+from kraken.errors import UserError
 from kraken.format import RasterGeometry
 from kraken.model import kraken_nll
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from kraken.train.config import OptimConfig, TrainConfig, config_from_dict, config_to_dict, model_config_hash
 from kraken.train.log import MetricsLog, progress_line
-from kraken.train.modeling import build_model, check_geometry, evaluate, float_output, num_parameters
+from kraken.train.network import build_model, check_geometry, float_output, num_parameters
+from kraken.train.validation import validation_scores
 
 __all__ = ["train", "plateau_scheduler", "MODEL_NAME", "CHECKPOINT_NAME", "BEST_NAME", "METRICS_NAME", "RESUMABLE_CHANGES"]
 
@@ -96,7 +98,7 @@ def _device(config: TrainConfig, local_rank: int) -> torch.device:
         kind = "cuda" if torch.cuda.is_available() else "cpu"
     if kind == "cuda":
         if not torch.cuda.is_available():
-            raise ValueError("device should be 'cpu' or 'auto' here: device = 'cuda' but torch sees no CUDA device")
+            raise UserError("device should be 'cpu' or 'auto' here: device = 'cuda' but torch sees no CUDA device")
         torch.cuda.set_device(local_rank)
         return torch.device("cuda", local_rank)
     return torch.device("cpu")
@@ -148,7 +150,7 @@ def _check_resumable(saved: dict, config: TrainConfig) -> None:
     diffs = [f"{k}: {saved.get(k)!r} saved, {v!r} now" for k, v in now.items()
              if k not in RESUMABLE_CHANGES and saved.get(k) != v]
     if diffs:
-        raise ValueError("resume needs the configuration the checkpoint was trained with, except "
+        raise UserError("resume needs the configuration the checkpoint was trained with, except "
                          f"{', '.join(RESUMABLE_CHANGES)}; differences: " + "; ".join(diffs))
 
 
@@ -317,7 +319,7 @@ class _Run:
             pool = self.config.data.raster_pool
             size = batch.geometry.size
             if size % pool:
-                raise ValueError(f"{shards}: the data's raster size {size} px should be divisible by "
+                raise UserError(f"{shards}: the data's raster size {size} px should be divisible by "
                                  f"data.raster_pool ({pool})")
             self.config.model.check_raster_size(size // pool)
             self.geometry = batch.geometry
@@ -407,7 +409,7 @@ class _Run:
             return False
         t0 = time.perf_counter()
         batches = self._checked(self.val_loader, self.config.data.validation)
-        r = evaluate(self.model, batches, self.config.model.loss, self.device, self.autocast,
+        r = validation_scores(self.model, batches, self.config.model.loss, self.device, self.autocast,
                      self.config.data.val_max_batches)
         loss_sum, ade_sum, agents = _all_sum([r["loss_sum"], r["ade_sum"], float(r["agents"])], self.ddp)
         val_loss = loss_sum / agents if agents else math.nan

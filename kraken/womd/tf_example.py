@@ -38,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 
 from kraken.errors import RecordError
-from kraken.scene import LaneType, MapFeatureKind, ObjectType, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
+from kraken.scene import MapFeatureKind, ObjectType, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.scene.timeline import STEP_SECONDS
 from kraken.womd import wire
 from kraken.womd.decode import check_scene
