@@ -19,6 +19,8 @@ import bisect
 import dataclasses
 from typing import Iterable
 
+import numpy as np
+
 __all__ = ["ShardLayout", "plan_layout", "find_duplicates"]
 
 
@@ -82,15 +84,27 @@ def find_duplicates(framings: Iterable) -> dict[tuple[int, int], tuple[str, int,
       (file index, record) of each later occurrence -> (scenario id, file index, record) of the
       first, which is the copy kept. A pure function of the sorted input: the same records are
       kept whatever the runner, the worker count or the shards already written. Records whose
-      id cannot be read (FileFraming.ids None) are never duplicates; they fail when decoded.
+      id cannot be read (FileFraming.scenario_ids() None) are never duplicates; they fail when
+      decoded.
+
+    One sort of a fixed-width byte array, not a dict of every id: at 100k records the dict
+    would be ~16 MB of objects in one worker, the array is ~2 MB.
     """
-    first: dict[str, tuple[int, int]] = {}
-    later: dict[tuple[int, int], tuple[str, int, int]] = {}
+    keys, where = [], []
     for framing in sorted(framings, key=lambda f: f.file.index):
-        for record, sid in enumerate(framing.ids):
-            if sid is None:
-                continue
-            seen = first.setdefault(sid, (framing.file.index, record))
-            if seen != (framing.file.index, record):
-                later[(framing.file.index, record)] = (sid, *seen)
-    return later
+        # A trailing 0x01 keeps ids that end in NUL bytes exact ("S" arrays strip trailing NULs).
+        readable = [(r, sid.encode("utf-8") + b"\x01") for r, sid in enumerate(framing.scenario_ids()) if sid is not None]
+        if readable:
+            keys.append(np.array([key for _, key in readable], dtype=bytes))
+            where.append(np.array([(framing.file.index, r) for r, _ in readable], dtype=np.int64))
+    if not keys:
+        return {}
+    width = max(k.dtype.itemsize for k in keys)
+    ids = np.concatenate([k.astype(f"S{width}") for k in keys])
+    where = np.concatenate(where)
+    _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)  # first occurrences
+    later = np.flatnonzero(first[inverse] != np.arange(len(ids)))
+    return {
+        (int(where[i, 0]), int(where[i, 1])): (ids[i][:-1].decode("utf-8"), *map(int, where[first[inverse[i]]]))
+        for i in later
+    }

@@ -259,7 +259,7 @@ def scan_cost(inputs: Path, repeats: int = 3) -> None:
     walk = records.peek_scenario_id_at
 
     def with_ids():
-        return sum(len(read.scan_framing(f)[0].ids) for f in files)
+        return sum(len(read.scan_framing(f)[0].scenario_ids()) for f in files)
 
     def framing_only():
         records.peek_scenario_id_at = lambda raw, start, length: None

@@ -45,8 +45,8 @@ def test_match_inputs_sorts_and_rejects_empty_patterns(tmp_path, files):
 def test_scan_framing_counts_slots_and_offsets(files, tmp_path):
     inputs, records = files
     a, b, c = (scan_framing(f) for f in inputs)
-    assert a[0].slots == 3 and a[0].offsets == (0, 16 + len(records[0]), 32 + len(records[0]) + len(records[1]))
-    assert b[0].compression == "GZIP" and b[0].slots == 2 and b[0].offsets == ()
+    assert a[0].slots == 3 and tuple(a[0].offsets) == (0, 16 + len(records[0]), 32 + len(records[0]) + len(records[1]))
+    assert b[0].compression == "GZIP" and b[0].slots == 2 and len(b[0].offsets) == 0
     assert c[0].slots == 3 and not c[1]  # the truncated record holds a slot; the reader reports it
     missing = scan_framing(InputFile(9, str(tmp_path / "gone.tfrecord"), 0))
     assert missing[0].slots == 0 and missing[1][0].kind == "unreadable"
@@ -134,7 +134,7 @@ def test_the_planner_reads_each_records_scenario_id_in_any_field_order(seed, win
     cut = records[0][: records[0].index(b"\x2a\x10s000000000000000") + 5]  # ends inside the id
     write_records(str(tmp_path / "x.tfrecord"), [*records, cut])
     (framing,) = [scan_framing(f)[0] for f in match_inputs([str(tmp_path / "x.tfrecord")])]
-    assert framing.ids == (*(scene_from_scenario_bytes(r).scenario_id for r in records), None)
+    assert framing.scenario_ids() == (*(scene_from_scenario_bytes(r).scenario_id for r in records), None)
 
 
 def _field_spans(data: bytes):

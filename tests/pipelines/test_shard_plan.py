@@ -1,0 +1,66 @@
+"""find_duplicates and the packed framing: exact ids of any content, first occurrence kept."""
+
+from __future__ import annotations
+
+import array
+import pickle
+import tracemalloc
+
+import pytest
+
+from pipelines.read import FileFraming, InputFile, pack_ids, unpack_ids
+from pipelines.shard import find_duplicates
+
+pytestmark = pytest.mark.etl
+
+AWKWARD_IDS = ["", "a", "a\x00", "\x00", "é", "a\x01", "x" * 300, "\u2603\x00\x00"]
+
+
+def framing(index: int, ids: list) -> FileFraming:
+    return FileFraming(InputFile(index, f"/in/{index}.tfrecord", 0), None, len(ids),
+                       array.array("q", range(len(ids))), pack_ids(ids))
+
+
+@pytest.mark.parametrize("ids", [[], [None], ["", None, ""], AWKWARD_IDS, [None] + AWKWARD_IDS + [None]])
+def test_packed_ids_unpack_to_the_same_ids(ids):
+    assert unpack_ids(pack_ids(ids)) == tuple(ids)
+    assert framing(0, ids).scenario_ids() == tuple(ids)
+
+
+def test_duplicates_keep_the_first_copy_in_input_order_whatever_the_order_given():
+    files = [framing(2, ["b", "a", None, "a"]), framing(0, ["a", "c", None]), framing(1, ["c", "d", "b"])]
+    expected = {
+        (1, 0): ("c", 0, 1),
+        (2, 0): ("b", 1, 2),
+        (2, 1): ("a", 0, 0),
+        (2, 3): ("a", 0, 0),
+    }
+    assert find_duplicates(files) == expected
+    assert find_duplicates(files[::-1]) == expected
+
+
+def test_ids_differing_only_in_nul_bytes_or_length_are_distinct_and_exact():
+    assert find_duplicates([framing(0, AWKWARD_IDS), framing(1, [None, None])]) == {}
+    again = find_duplicates([framing(0, AWKWARD_IDS), framing(1, AWKWARD_IDS[::-1])])
+    n = len(AWKWARD_IDS)
+    assert again == {(1, n - 1 - i): (sid, 0, i) for i, sid in enumerate(AWKWARD_IDS)}
+
+
+def test_unreadable_ids_are_never_duplicates():
+    assert find_duplicates([framing(0, [None, None]), framing(1, [None])]) == {}
+    assert find_duplicates([]) == {}
+
+
+def test_a_framing_of_100k_records_takes_tens_of_bytes_a_record_once_unpickled():
+    # The layout step unpickles every file's framing in one process; an object per record
+    # (a str and an int in tuples) took ~113 bytes a record there.
+    ids = [f"{i:016x}" for i in range(100_000)]
+    blob = pickle.dumps(framing(0, ids))
+    tracemalloc.start()
+    try:
+        loaded = pickle.loads(blob)
+        held = tracemalloc.get_traced_memory()[0]
+    finally:
+        tracemalloc.stop()
+    assert loaded.scenario_ids() == tuple(ids)
+    assert held < 100_000 * 30  # 16 id bytes, a separator and an 8-byte offset each
