@@ -28,6 +28,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -169,11 +170,20 @@ def _digest(root: Path) -> dict[str, str]:
 
 
 def _timed(cmd: list[str]) -> tuple[float, str]:
-    start = time.perf_counter()
-    done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-    if done.returncode:
-        raise SystemExit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout}{done.stderr}")
-    return time.perf_counter() - start, done.stdout
+    seconds, out, _ = _timed_with_peak(cmd)
+    return seconds, out
+
+
+def _timed_with_peak(cmd: list[str]) -> tuple[float, str, float]:
+    """Wall seconds, stdout and peak RSS (MiB, GNU time's %M) of one command."""
+    with tempfile.NamedTemporaryFile("r") as peak:
+        start = time.perf_counter()
+        done = subprocess.run(["/usr/bin/time", "-q", "-f", "%M", "-o", peak.name, *cmd], cwd=REPO,
+                              capture_output=True, text=True)
+        seconds = time.perf_counter() - start
+        if done.returncode:
+            raise SystemExit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout}{done.stderr}")
+        return seconds, done.stdout, int(peak.read().split()[-1]) / 1024
 
 
 _EPOCH = """
@@ -197,7 +207,9 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
         subset.mkdir(parents=True)
         for f in files[:small_files]:
             (subset / f.name).symlink_to(f.resolve())
-        r = run_pipeline(subset, workers, scenes_per_shard)
+        subset_out = REPO / "data" / "bench" / f"out-{inputs.name}-first{small_files}"
+        shutil.rmtree(subset_out, ignore_errors=True)
+        r = run_pipeline(subset, workers, scenes_per_shard, out=subset_out, keep=True)
         rows.append(("subset", r))
         shutil.rmtree(subset)
     full_out = REPO / "data" / "bench" / f"out-{inputs.name}-full"
@@ -232,10 +244,13 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
         kraken = [sys.executable, "-m", "kraken", "inspect"]
         t_ls, _ = _timed([*kraken, "ls", str(full_out)])
         t_show, _ = _timed([*kraken, "show", str(full_out), sid])
-        t_val, text = _timed([*kraken, "validate", str(full_out)])
+        t_val, text, val_mib = _timed_with_peak([*kraken, "validate", str(full_out)])
         print(f"\nkraken inspect: ls {t_ls:.2f} s, show (last scene) {t_show:.2f} s, validate {t_val:.1f} s "
-              f"({manifest['totals']['scenes_out'] / t_val:.0f} scenes/s); validate says: "
+              f"({manifest['totals']['scenes_out'] / t_val:.0f} scenes/s, peak RSS {val_mib:.0f} MiB); validate says: "
               f"{text.strip().splitlines()[-1] if text.strip() else '-'}", flush=True)
+        if small_files:  # validate streams: its memory should not grow with the output
+            t_sub, _, sub_mib = _timed_with_peak([*kraken, "validate", str(subset_out)])
+            print(f"validate of the subset output: {t_sub:.1f} s, peak RSS {sub_mib:.0f} MiB", flush=True)
         train_py = REPO / ".venv-train" / "bin" / "python"
         if train_py.exists():
             t, out = _timed([str(train_py), "-c", _EPOCH, str(full_out / "manifest.json")])
@@ -243,6 +258,8 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
             print(f"ShardStream epoch: {n} scenes in {float(inner):.1f} s ({int(n) / float(inner):.0f} scenes/s; "
                   f"{t:.1f} s with start-up)", flush=True)
     shutil.rmtree(full_out, ignore_errors=True)
+    if small_files:
+        shutil.rmtree(subset_out, ignore_errors=True)
     print(f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
           f"{os.getloadavg()[0]:.1f} after (shared with other users' jobs); runner FnApiRunner, {workers} workers, "
           f"--scenes-per-shard {scenes_per_shard}.")
@@ -289,7 +306,6 @@ def scan_cost(inputs: Path, repeats: int = 3) -> None:
 def profile(inputs: Path, n: int) -> dict:
     """Milliseconds per scene of each step, in this process, on the first n scenes."""
     import glob
-    import tempfile
 
     from kraken.features import FeaturizeConfig, sample_from_scene
     from kraken.format import encode_members
