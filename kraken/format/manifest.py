@@ -74,13 +74,15 @@ def dead_letter_sort_key(entry: dict) -> tuple:
 
 
 def compact_summary(summary: dict) -> dict:
-    """What the manifest needs of a shard summary: the same, with a Zarr store's per-chunk file
-    list (~100 KB of JSON for 256 scenes) folded into one entry (bytes, files, tree_sha256).
-    The summaries of every shard meet in one place to make the manifest; folded, 2,000 shards
-    are a few MB there instead of hundreds. Idempotent."""
+    """What the manifest needs of a shard summary: the same, without the scenario ids (`keys`:
+    readers take them from the summary file) and with a Zarr store's per-chunk file list (~100
+    KB of JSON for 256 scenes) folded into one entry (bytes, files, tree_sha256). The summaries
+    of every shard meet in one place to make the manifest, and pass through the launcher on the
+    local runner; compacted, their size grows with the shards, not with the scenes. Idempotent."""
+    compact = {k: v for k, v in summary.items() if k != "keys"}
     zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
     if not zarr:
-        return summary
+        return compact
     files = [f for f in summary["files"] if ".zarr/" not in f["path"]]
     files.append({
         "path": zarr[0]["path"].split("/")[0],
@@ -88,7 +90,7 @@ def compact_summary(summary: dict) -> dict:
         "files": len(zarr),
         "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
     })
-    return {**summary, "files": files}
+    return {**compact, "files": files}
 
 
 def _shard_entry(summary: dict, first_record: int) -> dict:

@@ -3,10 +3,12 @@ whose summary exists is neither read nor written again."""
 
 from __future__ import annotations
 
+import json
 import tarfile
 
 import pytest
 
+from kraken.format.manifest import compact_summary
 from pipelines.build import BuildShardFn
 from pipelines.read import match_inputs, scan_framing, shard_tasks
 from pipelines.shard import plan_layout
@@ -41,13 +43,17 @@ def test_a_shard_holds_its_good_scenes_in_input_order_and_its_dead_letters(task,
     from kraken.format.zarr_store import ZarrShard
 
     (summary,) = _fn(tmp_path / "out").process(task)
-    assert summary["keys"] == ["s000000000000002", "s000000000000001"] and summary["scenes"] == 2
+    # The summary that travels to the manifest leaves the ids out; the committed file has them.
+    on_disk = json.loads((tmp_path / "out" / "shards" / "training-000000.summary.json").read_text())
+    assert summary == compact_summary(on_disk) and "keys" not in summary
+    keys = on_disk["keys"]
+    assert keys == ["s000000000000002", "s000000000000001"] and summary["scenes"] == 2
     assert [(e["record"], e["kind"], e["stage"]) for e in summary["dead_letter"]] == [(1, "not_a_scenario", "decode")]
     shards = tmp_path / "out" / "shards"
     with tarfile.open(shards / "training-000000.tar") as tar:
-        assert [m.name.split(".")[0] for m in tar.getmembers()][::3] == summary["keys"]
+        assert [m.name.split(".")[0] for m in tar.getmembers()][::3] == keys
     store = ZarrShard(str(shards / "training-000000.zarr"))
-    assert len(store) == 2 and [store[i].scenario_id for i in range(2)] == summary["keys"]
+    assert len(store) == 2 and [store[i].scenario_id for i in range(2)] == keys
 
 
 def test_a_complete_shard_is_neither_read_nor_rewritten(task, tmp_path):
@@ -77,7 +83,9 @@ def test_a_record_that_breaks_the_featurizer_unexpectedly_is_a_dead_letter_not_a
     framings = [scan_framing(f)[0] for f in match_inputs([str(tmp_path / "in.tfrecord")])]
     (task,) = shard_tasks(plan_layout(framings, 8), {f.file.index: f.offsets for f in framings})
     (summary,) = _fn(tmp_path / "out").process(task)
-    assert summary["keys"] == ["s000000000000000", "s000000000000002"]
+    assert summary["scenes"] == 2
+    on_disk = json.loads((tmp_path / "out" / "shards" / "training-000000.summary.json").read_text())
+    assert on_disk["keys"] == ["s000000000000000", "s000000000000002"]
     (dead,) = summary["dead_letter"]
     assert (dead["record"], dead["scenario_id"]) == (1, "oddtype000000000")
     assert dead["kind"] in ("unexpected", "out_of_range") and dead["message"]

@@ -46,8 +46,9 @@ def test_compact_summary_folds_a_store_into_one_entry_by_the_tree_digest(tmp_pat
     tar.write_bytes(b"t" * 10)
     files = [{"path": "training-000000.tar", "bytes": 10, "sha256": sha256_file(str(tar))}] + [
         {"path": rel, "bytes": 1, "sha256": sha256_file(full)} for rel, full in tree_files(str(store))]
-    summary = {"shard": 0, "name": "training-000000", "files": files}
+    summary = {"shard": 0, "name": "training-000000", "keys": ["a", "b", "c"], "files": files}
     folded = compact_summary(summary)
+    assert "keys" not in folded and summary["keys"] == ["a", "b", "c"]  # the ids stay in the file
     assert folded["files"] == [files[0], {"path": "training-000000.zarr", "bytes": 3, "files": 3,
                                           "tree_sha256": tree_sha256_of(str(store))[0]}]
     assert compact_summary(folded) == folded
