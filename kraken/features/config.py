@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from pathlib import Path
 
 from kraken.errors import UserError
@@ -23,6 +22,7 @@ from kraken.features.agents import AgentConfig
 from kraken.features.sample import FeaturizeConfig
 from kraken.raster import RasterConfig
 from kraken.scene import SignalState
+from kraken.tomlfile import read_toml
 
 __all__ = ["featurize_config_from_dict", "load_featurize_config"]
 
@@ -94,14 +94,7 @@ def load_featurize_config(path: str | Path) -> FeaturizeConfig:
       FileNotFoundError: no file at `path`.
       UserError: not TOML, or a field that featurize_config_from_dict refuses; names the file.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"featurize config should be a TOML file, got {str(path)!r} (not found)")
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as err:
-        raise UserError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path, "featurize config")
     try:
         return featurize_config_from_dict(data, str(path))
     except ValueError as err:  # the message names the file and the field: the user's file

@@ -6,10 +6,10 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
 from pathlib import Path
 
 from kraken.errors import UserError
+from kraken.tomlfile import read_toml
 from kraken.model import PRESETS, CovarianceConfig, LossConfig, ModelConfig
 
 __all__ = [
@@ -249,12 +249,8 @@ def load_config(path: str | Path, overrides: dict | None = None) -> TrainConfig:
       FileNotFoundError: no such file.
       UserError: the file is not TOML or its values fail the checks (naming the file).
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config should be a TOML file, got {str(path)!r} (not found)")
+    data = read_toml(path, "config")
     try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
         for key, value in (overrides or {}).items():
             if isinstance(value, dict):
                 data[key] = {**data.get(key, {}), **value}
