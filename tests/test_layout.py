@@ -75,14 +75,12 @@ def test_the_cycle_finder_finds_a_cycle():
 
 def test_tools_import_only_the_package_and_the_package_imports_no_tool_or_pipeline():
     tools = {p.stem for p in (REPO / "tools").glob("*.py")}
-    # Left as they are (issue 15, to do): bench_decode --pipeline borrows bench_pipeline's run
-    # harness; its --against REV imports an old revision's decoder from a temporary folder.
-    known = {"bench_decode.py": {"bench_pipeline"}}
+    # bench_decode --against REV imports an old git revision's decoder from a temporary folder.
     for path in sorted((REPO / "tools").glob("*.py")):
         text = path.read_text()
         assert "sys.path" not in text or path.name == "bench_decode.py", f"{path.name} patches sys.path"
         siblings = {m.split(".")[0] for m, _ in _imports(path)} & tools
-        assert siblings == known.get(path.name, set()), \
+        assert not siblings, \
             f"{path.name} imports the tools {sorted(siblings)}: what tools share belongs in kraken/"
     # `kraken preprocess` runs the Beam pipeline: that subcommand alone reaches into pipelines/.
     entry = REPO / "kraken" / "cli" / "preprocess.py"

@@ -3,7 +3,6 @@
 Usage (ETL environment, it needs the official protos for the baselines):
   .venv-etl/bin/python tools/bench_decode.py ../shared/womd/motion_data_one_scenario.tfrecord
   .venv-etl/bin/python tools/bench_decode.py data/sample/training.tfrecord-00000-of-00002 --records 8
-  .venv-etl/bin/python tools/bench_decode.py ../shared/womd/motion_data_one_scenario.tfrecord --pipeline 400
 
 Each record is timed in every layout of kraken.womd.encode.relayout_scenario (ascending: as
 protobuf serializers write, the fixture's own; descending; shuffled), single-threaded, the
@@ -17,10 +16,7 @@ and prints `ours - parse` (issue 13's budget: at most 4 ms on the real record, i
 and ours / ours-ascending (at most 1.3x). --against REV adds the decoder of a git revision
 (its kraken/womd/decode.py and wire.py, imported beside ours), timed in the same rounds.
 
---pipeline N also writes N synthetic scenes in each layout (kraken synth --layout) and runs the
-whole preprocessing pipeline on each (2 workers), layouts interleaved, twice: scenes/s end to end
-and the ratio to ascending (target: within 10 %), and the CPU time a scene of all the run's
-processes (steadier than wall time when other jobs load the machine).
+The whole pipeline on each layout (issue 13's other target) is `tools/bench_pipeline.py --layouts N`.
 """
 
 from __future__ import annotations
@@ -187,73 +183,15 @@ def bench_records(files, records: int, repeat: int, against=()) -> None:
                                 else f" {'refused':>13} {'':>7}" for rev in others))
 
 
-def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
-    """Whole-pipeline scenes/s on the same synthetic scenes in each layout."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    from bench_pipeline import REPO, run_pipeline
-    from kraken.womd.encode import LAYOUTS
-
-    inputs = {}
-    files = max(1, scenes // 100)
-    for layout in LAYOUTS:
-        out = REPO / "data" / "bench" / f"layout-{layout}-{scenes}"
-        if len(list(out.glob("*.tfrecord-*"))) != files:
-            subprocess.run([sys.executable, "-m", "kraken", "synth", "--out", str(out), "--files", str(files),
-                            "--scenes-per-file", str(scenes // files), "--seed", "0", "--layout", layout],
-                           check=True, cwd=REPO)
-        inputs[layout] = out
-    load_before = os.getloadavg()[0]
-    rates = {layout: [] for layout in LAYOUTS}
-    cpu = {layout: [] for layout in LAYOUTS}  # CPU ms a scene, all processes of the run
-    for _ in range(rounds):
-        for layout in LAYOUTS:
-            before = _children_cpu()
-            r = run_pipeline(inputs[layout], workers, 128)
-            rates[layout].append(r["scenes"] / r["seconds"])
-            cpu[layout].append((_children_cpu() - before) / r["scenes"] * 1e3)
-            print(f"  {layout}: {r['scenes']} scenes in {r['seconds']:.1f} s", file=sys.stderr, flush=True)
-    print(f"\nPipeline end to end, {scenes} synthetic scenes per layout, {workers} workers, FnApiRunner, "
-          f"layouts interleaved {rounds}x; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
-    print("| layout | input bytes | scenes/s (each run) | best | best / ascending best "
-          "| CPU ms a scene (each run) | ascending best / best (CPU) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    best_asc, cpu_asc = max(rates["ascending"]), min(cpu["ascending"])
-    for layout in LAYOUTS:
-        size = sum(f.stat().st_size for f in inputs[layout].glob("*.tfrecord-*"))
-        runs = ", ".join(f"{r:.1f}" for r in rates[layout])
-        cpus = ", ".join(f"{c:.0f}" for c in cpu[layout])
-        print(f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} "
-              f"| {cpus} | {cpu_asc / min(cpu[layout]):.3f} |")
-
-
-def _children_cpu() -> float:
-    """CPU seconds (user + system) of the finished child processes and theirs: the launcher and
-    its Beam workers. Steadier than wall time on a loaded machine."""
-    import resource
-
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return usage.ru_utime + usage.ru_stime
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("files", nargs="+")
     parser.add_argument("--records", type=int, default=1, help="records per file to time")
     parser.add_argument("--repeat", type=int, default=50)
-    parser.add_argument("--pipeline", type=int, default=0, metavar="N",
-                        help="also run the pipeline on N synthetic scenes in each layout")
-    parser.add_argument("--workers", type=int, default=2, help="pipeline workers (--pipeline)")
-    parser.add_argument("--rounds", type=int, default=2, help="pipeline runs per layout (--pipeline)")
     parser.add_argument("--against", action="append", default=[], metavar="REV",
                         help="also time the decoder of this git revision, interleaved (repeatable)")
     args = parser.parse_args(argv)
     bench_records(args.files, args.records, args.repeat, args.against)
-    if args.pipeline:
-        bench_pipeline_layouts(args.pipeline, args.workers, args.rounds)
     return 0
 
 

@@ -6,6 +6,7 @@
         --scenes-per-shard 256 --small-files 4 --kill-at 0.5          # issue 12: 10k realistic
     .venv-etl/bin/python tools/bench_pipeline.py --clone-from 'data/bench/small/*' --clone-files 100 \
         --scenes-per-file 1000 --scenes-per-shard 1000 --small-files 10 --workers 2 --inspect  # 100k small
+    .venv-etl/bin/python tools/bench_pipeline.py --layouts 300 --rounds 2 --workers 2  # issue 13: per byte layout
 
 Measures, on synthetic WOMD scenes (kraken synth, seed 0, realistic size ~0.9 MB/scene):
 - end-to-end wall time of `python -m pipelines.preprocess` (launcher start included) and the
@@ -357,6 +358,52 @@ def profile(inputs: Path, n: int) -> dict:
     return {k: 1000 * v / len(records) for k, v in times.items()}
 
 
+def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
+    """Whole-pipeline scenes/s on the same synthetic scenes in each layout."""
+    from kraken.womd.encode import LAYOUTS
+
+    inputs = {}
+    files = max(1, scenes // 100)
+    for layout in LAYOUTS:
+        out = REPO / "data" / "bench" / f"layout-{layout}-{scenes}"
+        if len(list(out.glob("*.tfrecord-*"))) != files:
+            subprocess.run([sys.executable, "-m", "kraken", "synth", "--out", str(out), "--files", str(files),
+                            "--scenes-per-file", str(scenes // files), "--seed", "0", "--layout", layout],
+                           check=True, cwd=REPO)
+        inputs[layout] = out
+    load_before = os.getloadavg()[0]
+    rates = {layout: [] for layout in LAYOUTS}
+    cpu = {layout: [] for layout in LAYOUTS}  # CPU ms a scene, all processes of the run
+    for _ in range(rounds):
+        for layout in LAYOUTS:
+            before = _children_cpu()
+            r = run_pipeline(inputs[layout], workers, 128)
+            rates[layout].append(r["scenes"] / r["seconds"])
+            cpu[layout].append((_children_cpu() - before) / r["scenes"] * 1e3)
+            print(f"  {layout}: {r['scenes']} scenes in {r['seconds']:.1f} s", file=sys.stderr, flush=True)
+    print(f"\nPipeline end to end, {scenes} synthetic scenes per layout, {workers} workers, FnApiRunner, "
+          f"layouts interleaved {rounds}x; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
+    print("| layout | input bytes | scenes/s (each run) | best | best / ascending best "
+          "| CPU ms a scene (each run) | ascending best / best (CPU) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    best_asc, cpu_asc = max(rates["ascending"]), min(cpu["ascending"])
+    for layout in LAYOUTS:
+        size = sum(f.stat().st_size for f in inputs[layout].glob("*.tfrecord-*"))
+        runs = ", ".join(f"{r:.1f}" for r in rates[layout])
+        cpus = ", ".join(f"{c:.0f}" for c in cpu[layout])
+        print(f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} "
+              f"| {cpus} | {cpu_asc / min(cpu[layout]):.3f} |")
+
+
+def _children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes and theirs: the launcher and
+    its Beam workers. Steadier than wall time on a loaded machine."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[200, 2000])
@@ -364,6 +411,10 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes-per-file", type=int, default=100, help="input file size (WOMD: ~490)")
     parser.add_argument("--scenes-per-shard", type=int, default=128)
     parser.add_argument("--profile", type=int, default=50, help="scenes to profile in-process (0: skip)")
+    parser.add_argument("--layouts", type=int, default=0, metavar="N",
+                        help="only the layout comparison (issue 13): N synthetic scenes in each byte layout, "
+                             "interleaved --rounds times, scenes/s and CPU ms a scene")
+    parser.add_argument("--rounds", type=int, default=2, help="runs per layout (--layouts)")
     scale_args = parser.add_argument_group("scale runs (issue 12)")
     scale_args.add_argument("--scale-inputs", type=Path, help="run the scale benchmark on this folder's files")
     scale_args.add_argument("--clone-from", help="make the scale inputs: clones of these files' scenarios")
@@ -374,6 +425,9 @@ def main(argv=None) -> int:
     scale_args.add_argument("--inspect", action="store_true", help="time kraken inspect and a ShardStream epoch")
     scale_args.add_argument("--scan-only", action="store_true", help="only time the planner's scan of the inputs")
     args = parser.parse_args(argv)
+    if args.layouts:
+        bench_pipeline_layouts(args.layouts, max(args.workers), args.rounds)
+        return 0
     if args.scan_only:
         scan_cost(args.scale_inputs)
         return 0
