@@ -27,6 +27,7 @@ import torch
 
 from kraken.data.raster import RasterBatch, collate_rasters, shared_empty
 from kraken.data.views import Item
+from kraken.errors import UserError
 from kraken.format import RasterGeometry
 from kraken.format.sample import AGENT_ARRAYS, FUTURE_ARRAYS
 
@@ -189,12 +190,12 @@ def collate(items: Sequence[Item]) -> Batch:
             raise ValueError(f"items should all have sparse or all dense rasters: {s.scenario_id} has a "
                              f"{'sparse' if not sparse else 'dense'} one, {first.scenario_id} not")
         if s.geometry != first.geometry:
-            raise ValueError(f"items should share one raster geometry: {s.scenario_id} has {s.geometry}, "
+            raise UserError(f"items should share one raster geometry: {s.scenario_id} has {s.geometry}, "
                              f"{first.scenario_id} {first.geometry}")
         if (s.raster_size != first.raster_size or s.history.shape[1:] != first.history.shape[1:]
                 or s.has_future != first.has_future
                 or (s.has_future and s.future.shape[1:] != first.future.shape[1:])):
-            raise ValueError(
+            raise UserError(
                 f"items should agree on raster size, history and future: {s.scenario_id} has raster "
                 f"{s.raster_size}, history {s.history.shape[1:]}, future "
                 f"{None if s.future is None else s.future.shape[1:]}; {first.scenario_id} has "

@@ -57,7 +57,7 @@ import torch.utils.data
 from kraken.data.errors import ErrorCounts, ShardError, reraise, resolve_handler
 from kraken.data.shards import Shard, expand_shards, read_tar_shard
 from kraken.data.views import Item, check_rasters, check_view, count_items, targets_of
-from kraken.errors import FormatError
+from kraken.errors import FormatError, UserError
 from kraken.format import decode_members
 from kraken.format.members import RasterBuffers
 
@@ -202,13 +202,13 @@ class ShardStream(torch.utils.data.IterableDataset):
         the first iteration of that epoch skips what the position says was consumed.
 
         Raises:
-          ValueError: the position was saved with other settings, or does not cover this rank.
+          UserError (a ValueError): the position was saved with other settings, or does not cover this rank.
         """
         mine = self.fingerprint(position.fingerprint.get("num_workers", 1))
         diffs = [f"{k}: {position.fingerprint.get(k)!r} saved, {v!r} here" for k, v in mine.items()
                  if position.fingerprint.get(k) != v]
         if diffs:
-            raise ValueError(f"position was saved with other data settings ({'; '.join(diffs)}); "
+            raise UserError(f"position was saved with other data settings ({'; '.join(diffs)}); "
                              "resume needs the same shards, seed, view, buffer, world size and workers")
         consumed = position.for_rank(self.rank)
         self.epoch = position.epoch
@@ -220,7 +220,7 @@ class ShardStream(torch.utils.data.IterableDataset):
         if self._resume is None or self._resume["epoch"] != self.epoch:
             return {}
         if self._resume["num_workers"] != max(1, num_workers):
-            raise ValueError(f"position was saved with {self._resume['num_workers']} DataLoader workers per rank, "
+            raise UserError(f"position was saved with {self._resume['num_workers']} DataLoader workers per rank, "
                              f"this loader has {max(1, num_workers)}: resume with the same num_workers")
         return self._resume["consumed"]
 
