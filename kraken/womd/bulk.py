@@ -100,18 +100,13 @@ def _walk(buf, starts, ends, role, singular, listed, has_len):
                     ok[i] = False
                     break
                 v = np.int64(raw)
-            elif wire_type == 1:
-                if p + 8 > end:
+            elif wire_type == 1 or wire_type == 5:  # fixed64, fixed32
+                width = 8 if wire_type == 1 else 4
+                if p + width > end:
                     ok[i] = False
                     break
-                v = np.int64(_little_endian(buf, p, 8))
-                p += 8
-            elif wire_type == 5:
-                if p + 4 > end:
-                    ok[i] = False
-                    break
-                v = np.int64(_little_endian(buf, p, 4))
-                p += 4
+                v = np.int64(_little_endian(buf, p, width))
+                p += width
             elif wire_type == 2:
                 length, v = _varint(buf, p, end)
                 if v < 0 or length > np.uint64(end - v):
