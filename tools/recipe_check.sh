@@ -7,6 +7,7 @@
 #
 #   tools/recipe_check.sh                          # TRAIN_SEED=101 VAL_SEED=202 SEED=0 OUT=data/recipe
 #   TRAIN_SEED=7 VAL_SEED=8 SEED=1 OUT=data/recipe-7 tools/recipe_check.sh
+#   CONFIG=my.toml TAG=my SEED=2 tools/recipe_check.sh   # results in $OUT/run-my-seed2
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-data/recipe}
@@ -22,11 +23,11 @@ TRAIN=.venv-train/bin/python
   $ETL -m kraken synth --out "$OUT/raw-val" --files 1 --scenes-per-file 100 --seed "$VAL_SEED" --split validation --workers 1
 [[ -f $OUT/train/manifest.json ]] || make preprocess INPUT="$OUT/raw-train/*.tfrecord-*" OUTPUT="$OUT/train"
 [[ -f $OUT/val/manifest.json ]] || make preprocess INPUT="$OUT/raw-val/*.tfrecord-*" OUTPUT="$OUT/val"
-RUN=$OUT/run-seed$SEED
+RUN=$OUT/run-${TAG:+$TAG-}seed$SEED
 rm -rf "$RUN"
-sed "s/^seed = .*/seed = $SEED/" "$CONFIG" > "$OUT/config-seed$SEED.toml"
+sed "s/^seed = .*/seed = $SEED/" "$CONFIG" > "$RUN.toml"
 start=$(date +%s)
-$TRAIN -m kraken train --config "$OUT/config-seed$SEED.toml" --train "$OUT/train/manifest.json" \
+$TRAIN -m kraken train --config "$RUN.toml" --train "$OUT/train/manifest.json" \
   --validation "$OUT/val/manifest.json" --out "$RUN"
 echo "train wall time: $(( $(date +%s) - start )) s"
 $TRAIN -m kraken predict --checkpoint "$RUN/best.pt" --data "$OUT/val/manifest.json" --out "$RUN/model.ktb"

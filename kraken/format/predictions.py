@@ -1,10 +1,10 @@
-"""Prediction files: what `kraken predict` writes and metrics, GMP and submission read (version 1).
+"""Prediction files: what `kraken predict` writes and metrics, GMP and submission read (version 2).
 
 A prediction file is one KTB1 bundle (kraken.format.bundle), extension `.ktb`. P = predicted
 agents, S = scenarios, K = modes (6), T = future steps (80, at 10 Hz after the current step).
 
 Header meta (JSON object):
-    format "kraken-predictions", version 1, split, scenario_ids [S strings],
+    format "kraken-predictions", version 2, split, scenario_ids [S strings],
     model {"name": str, "num_parameters": int, "config_hash": str} (the submission needs the
     parameter count), and anything else the writer adds.
 Arrays:
@@ -15,12 +15,16 @@ Arrays:
     trajectory      float32 (P, K, T, 2)  mode centres x, y in the scene frame (global axes,
                                           origin at origin[scenario_index]): add origin for the
                                           global frame
-    probability     float32 (P, K)        mode probabilities, summing to 1 per agent
+    probability     float32 (P, K)        mode confidences in [0, 1], summing to at most 1 per
+                                          agent: the mixture weights (sum 1), or a hit-score
+                                          model's P(mode k is the first hit) (the rest is
+                                          P(no mode hits)); mAP ranks modes across agents by them
     sigma           float32 (P, K, T, 3)  a, b, c of each step's inverse covariance (the loss's
                                           parametrisation), in the agent frame
     heading         float32 (P,)          the agent's heading at the current step (rotates the
                                           agent frame of sigma into the scene frame)
-Rows are sorted by (scenario_index, object_id). Readers refuse another format or version.
+Rows are sorted by (scenario_index, object_id). Readers refuse another format or version; version 1
+(probabilities summing to exactly 1) is read as it is a special case of version 2.
 """
 
 from __future__ import annotations
@@ -35,7 +39,8 @@ from kraken.format.bundle import decode_bundle, decode_bundle_meta, encode_bundl
 __all__ = ["PREDICTIONS_FORMAT", "PREDICTIONS_VERSION", "Predictions", "write_predictions", "read_predictions"]
 
 PREDICTIONS_FORMAT = "kraken-predictions"
-PREDICTIONS_VERSION = 1
+PREDICTIONS_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 _ARRAYS = {
     "scenario_index": (np.int32, ("P",)),
     "object_id": (np.int32, ("P",)),
@@ -87,10 +92,13 @@ class Predictions:
                               f"{self.scenario_index.max()}")
         if not np.all(np.isfinite(self.trajectory)) or not np.all(np.isfinite(self.probability)):
             raise FormatError(f"{where}: trajectory or probability holds NaN or inf")
+        if p and self.probability.min() < 0:
+            bad = int(np.argmin(self.probability.min(axis=1)))
+            raise FormatError(f"{where}: probabilities of agent {bad} should be >= 0, got {self.probability[bad]}")
         sums = self.probability.sum(axis=1)
-        if p and not np.allclose(sums, 1.0, atol=1e-3):
-            bad = int(np.argmax(np.abs(sums - 1)))
-            raise FormatError(f"{where}: probabilities of agent {bad} sum to {sums[bad]}, not 1")
+        if p and sums.max() > 1.0 + 1e-3:
+            bad = int(np.argmax(sums))
+            raise FormatError(f"{where}: probabilities of agent {bad} sum to {sums[bad]}, more than 1")
 
 
 def write_predictions(path: str, predictions: Predictions) -> None:
@@ -124,8 +132,8 @@ def read_predictions(path: str) -> Predictions:
     with open(path, "rb") as f:
         data = f.read()
     meta = decode_bundle_meta(data, where=str(path))
-    if meta.get("format") != PREDICTIONS_FORMAT or meta.get("version") != PREDICTIONS_VERSION:
-        raise FormatError(f"{path}: not a {PREDICTIONS_FORMAT} file of version {PREDICTIONS_VERSION} "
+    if meta.get("format") != PREDICTIONS_FORMAT or meta.get("version") not in _READABLE_VERSIONS:
+        raise FormatError(f"{path}: not a {PREDICTIONS_FORMAT} file of version {' or '.join(map(str, _READABLE_VERSIONS))} "
                           f"(format {meta.get('format')!r}, version {meta.get('version')!r})")
     arrays = decode_bundle(data, where=str(path))
     missing = sorted(set(_ARRAYS) - set(arrays))

@@ -29,7 +29,8 @@ from kraken.model.kraken import (
     modes_to_global,
     modes_to_scene,
 )
-from kraken.model.loss import LossResult, kraken_nll, log_normalizer, step_log_density
+from kraken.model.loss import (LossResult, first_hits, hit_score_loss, kraken_nll, log_normalizer, step_log_density,
+                               training_loss)
 
 __all__ = [
     "AGENT_SETS",
@@ -55,6 +56,9 @@ __all__ = [
     "ConstantVelocity",
     "LossResult",
     "kraken_nll",
+    "first_hits",
+    "hit_score_loss",
+    "training_loss",
     "log_normalizer",
     "step_log_density",
 ]

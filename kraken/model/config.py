@@ -143,12 +143,15 @@ class LossConfig:
       covariance: how Sigma is chosen.
       eps: added to X^T Sigma X before the power, so the gradient of u^(r/2) stays finite at
         u = 0 (it is infinite there for r < 2).
+      hit_weight: with ModelConfig.hit_scores, the weight of the hit-score cross-entropy added
+        to the NLL (`kraken.model.loss.hit_score_loss`).
     """
 
     power: float = 1.5
     agents: str = "predict"
     covariance: CovarianceConfig = CovarianceConfig()
     eps: float = 1e-6
+    hit_weight: float = 1.0
 
     def __post_init__(self):
         _positive("power", self.power)
@@ -158,6 +161,9 @@ class LossConfig:
             raise ValueError(f"covariance should be a CovarianceConfig, got {type(self.covariance).__name__}")
         if not (0 <= self.eps < 1e-2):
             raise ValueError(f"eps should be in [0, 0.01), got {self.eps!r}")
+        if isinstance(self.hit_weight, bool) or not isinstance(self.hit_weight, (int, float)) or not (
+                0 <= self.hit_weight < math.inf):
+            raise ValueError(f"hit_weight should be a finite number >= 0, got {self.hit_weight!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,6 +225,12 @@ class ModelConfig:
         give an untrained model the baseline's six modes, a standing one among them.
       zero_init_decoders: the decoders' output layers start at zero, so an untrained model
         predicts its anchors (with cv_anchor) with uniform mode probabilities.
+      hit_scores: a second head scores each mode by the probability that it is the agent's
+        first hit under the challenge's miss rule (the lowest-index mode inside the speed-scaled
+        hit window at 3, 5 and 8 s; one more class for "no mode hits"), trained by
+        cross-entropy beside the NLL (`LossConfig.hit_weight`); predictions carry these scores
+        instead of the mixture weights (an extra, not in the paper; docs/MODEL.md). mAP ranks
+        modes across agents by exactly this: whether the top-scored mode hits.
       loss: the loss (with the covariance mode, which decides whether (a, b, c) are predicted).
     """
 
@@ -255,6 +267,7 @@ class ModelConfig:
     cv_anchor: bool = False
     anchor_speeds: tuple[float, ...] = ()
     zero_init_decoders: bool = False
+    hit_scores: bool = False
     loss: LossConfig = LossConfig()
 
     def __post_init__(self):

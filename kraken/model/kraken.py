@@ -54,6 +54,8 @@ class KrakenOutput:
         are built by the loss).
       logits: float (B, A, K) mode logits (p = softmax).
       decoded: bool (B, A) agents that were decoded.
+      hit_logits: float (B, A, K + 1) logits of which mode is the agent's first hit (class K:
+        none), from a model with `hit_scores`; None otherwise.
     """
 
     modes_xy: torch.Tensor
@@ -62,10 +64,18 @@ class KrakenOutput:
     c: torch.Tensor
     logits: torch.Tensor
     decoded: torch.Tensor
+    hit_logits: torch.Tensor | None = None
 
     def probabilities(self) -> torch.Tensor:
-        """float (B, A, K) mode probabilities."""
+        """float (B, A, K) mode probabilities (the mixture weights)."""
         return torch.softmax(self.logits, dim=-1)
+
+    def scores(self) -> torch.Tensor:
+        """float (B, A, K) the confidence of each mode that predictions carry: the probability that
+        it is the first hit where the model has a hit-score head, else the mixture weight."""
+        if self.hit_logits is None:
+            return self.probabilities()
+        return torch.softmax(self.hit_logits, dim=-1)[..., :-1]
 
     def to_scene(self, current: torch.Tensor) -> torch.Tensor:
         """Mode means in the scene frame; see `modes_to_scene`."""
@@ -129,18 +139,22 @@ class HistoryEncoder(nn.Module):
 
 
 class TrajectoryDecoder(nn.Module):
-    """Dense decoder of one mode embedding: T x params_per_step trajectory parameters + a logit."""
+    """Dense decoder of one mode embedding: T x params_per_step trajectory parameters + a logit
+    (+ a hit-score logit with `hit_scores`)."""
 
-    def __init__(self, d_model: int, hidden: tuple[int, ...], future_steps: int, params_per_step: int):
+    def __init__(self, d_model: int, hidden: tuple[int, ...], future_steps: int, params_per_step: int,
+                 hit_scores: bool = False):
         super().__init__()
         self.future_steps, self.params_per_step = future_steps, params_per_step
-        self.net = mlp(d_model, hidden, future_steps * params_per_step + 1)
+        self.logits = 2 if hit_scores else 1
+        self.net = mlp(d_model, hidden, future_steps * params_per_step + self.logits)
 
     def forward(self, modes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(N, K, d) -> ((N, K, T, params_per_step), (N, K) logits)."""
+        """(N, K, d) -> ((N, K, T, params_per_step), (N, K, logits)): the mixture logit, then the
+        hit-score logit."""
         out = self.net(modes)
-        traj = out[..., :-1].unflatten(-1, (self.future_steps, self.params_per_step))
-        return traj, out[..., -1]
+        traj = out[..., :-self.logits].unflatten(-1, (self.future_steps, self.params_per_step))
+        return traj, out[..., -self.logits:]
 
 
 def _transformer(d_model: int, heads: int, layers: int, ff_mult: int, dropout: float) -> nn.TransformerEncoder:
@@ -181,9 +195,12 @@ class Kraken(nn.Module):
         self.mode_dense = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.ReLU(inplace=True))
         # Decoder: trajectories, one decoder per type slot (vehicle, pedestrian, cyclist).
         self.decoders = nn.ModuleList(
-            TrajectoryDecoder(cfg.d_model, cfg.decoder_hidden, cfg.future_steps, cfg.params_per_step)
+            TrajectoryDecoder(cfg.d_model, cfg.decoder_hidden, cfg.future_steps, cfg.params_per_step, cfg.hit_scores)
             for _ in range(3 if cfg.per_type_decoders else 1)
         )
+        # Hit scores: each decoder scores its modes; "no mode hits" is scored from the agent's embedding.
+        self.miss_heads = (nn.ModuleList(nn.Linear(cfg.d_model, 1) for _ in self.decoders) if cfg.hit_scores
+                           else None)
         if cfg.zero_init_decoders:
             for dec in self.decoders:
                 nn.init.zeros_(dec.net[-1].weight)
@@ -270,7 +287,8 @@ class Kraken(nn.Module):
         outs = [dec(modes) for dec in self.decoders]
         slot = type_slot(batch.type[decoded]) if len(outs) > 1 else torch.zeros(n, dtype=torch.long, device=emb.device)
         traj = torch.stack([o[0] for o in outs])[slot, torch.arange(n, device=emb.device)]
-        logits = torch.stack([o[1] for o in outs])[slot, torch.arange(n, device=emb.device)]
+        heads = torch.stack([o[1] for o in outs])[slot, torch.arange(n, device=emb.device)]  # (N, K, 1 or 2)
+        logits = heads[..., 0]
         xy = traj[..., :2] * cfg.output_scale_m
         if cfg.cv_anchor:
             cv = constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)
@@ -281,6 +299,10 @@ class Kraken(nn.Module):
                 a, b, c = floor_std(a, b, c, cfg.loss.covariance.min_std, cfg.loss.power)
         else:
             a = b = c = traj.new_zeros(traj.shape[:-1])
+        hit_logits = None
+        if self.miss_heads is not None:
+            miss = torch.stack([head(emb) for head in self.miss_heads])[slot, torch.arange(n, device=emb.device)]
+            hit_logits = _scatter(decoded, torch.cat([heads[..., 1], miss], dim=-1))
         return KrakenOutput(
             modes_xy=_scatter(decoded, xy),
             a=_scatter(decoded, a),
@@ -288,6 +310,7 @@ class Kraken(nn.Module):
             c=_scatter(decoded, c),
             logits=_scatter(decoded, logits),
             decoded=decoded,
+            hit_logits=hit_logits,
         )
 
 

@@ -28,12 +28,15 @@ import dataclasses
 import math
 
 import torch
+import torch.nn.functional as F
 
+from kraken.metrics.config import CHALLENGE_CONFIG
 from kraken.model.config import LossConfig
 from kraken.model.covariance import inverse_covariance
 from kraken.model.inputs import select_agents
 
-__all__ = ["log_normalizer", "step_log_density", "LossResult", "kraken_nll"]
+__all__ = ["log_normalizer", "step_log_density", "LossResult", "kraken_nll", "first_hits", "hit_score_loss",
+           "training_loss"]
 
 
 def log_normalizer(power: float) -> float:
@@ -105,3 +108,62 @@ def kraken_nll(output, batch, config: LossConfig) -> LossResult:
     per_agent = torch.where(mask, -torch.logsumexp(joint, dim=-1), 0.0)
     loss = per_agent.sum() / mask.sum().clamp(min=1)
     return LossResult(loss=loss, per_agent=per_agent, mask=mask, log_likelihood=joint)
+
+
+def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which mode is each agent's first hit at each measurement step, by the challenge's miss rule.
+
+    The rule is the metric's (WOMD_METRICS.md 4.3): the error at the measurement time, rotated
+    into the ground-truth heading there, inside the lateral and longitudinal thresholds scaled by
+    the initial speed. "First" is by mode index, so near-duplicate modes that all hit give one
+    target, as the metric counts one true positive per agent.
+
+    Args:
+      modes_xy: float (B, A, K, T, 2) modes in the agent frame.
+      batch: the Batch (future_local, future_valid, current).
+      metrics_config: the measurement steps and thresholds.
+
+    Returns:
+      (first, measured): int64 (B, A, S) the first hitting mode per measurement step (K where
+      none hits) and bool (B, A, S) where the ground truth at that step is valid.
+    """
+    k = modes_xy.shape[2]
+    steps = [metrics_config.track_step(s.measurement_step) - metrics_config.current_step - 1
+             for s in metrics_config.step_configurations]
+    gt = batch.future_local[:, :, steps].to(modes_xy.dtype)  # (B, A, S, 3): x, y, heading
+    err = modes_xy[:, :, :, steps].detach() - gt[:, :, None, :, :2]  # (B, A, K, S, 2)
+    cos, sin = torch.cos(gt[..., 2])[:, :, None], torch.sin(gt[..., 2])[:, :, None]
+    lon = cos * err[..., 0] + sin * err[..., 1]
+    lat = -sin * err[..., 0] + cos * err[..., 1]
+    speed = torch.linalg.vector_norm(batch.current[..., 3:5].to(modes_xy.dtype), dim=-1)
+    c = metrics_config
+    frac = ((speed - c.speed_lower_bound) / (c.speed_upper_bound - c.speed_lower_bound)).clamp(0, 1)
+    scale = (c.speed_scale_lower + (c.speed_scale_upper - c.speed_scale_lower) * frac)[:, :, None, None]
+    lat_thr = torch.tensor([s.lateral_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype,
+                           device=modes_xy.device)
+    lon_thr = torch.tensor([s.longitudinal_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype,
+                           device=modes_xy.device)
+    hit = (lat.abs() <= lat_thr * scale) & (lon.abs() <= lon_thr * scale)  # (B, A, K, S)
+    # argmax returns the first maximal index: the lowest-index hitting mode.
+    first = torch.where(hit.any(2), hit.to(torch.uint8).argmax(2), k)
+    return first, batch.future_valid[:, :, steps].bool()
+
+
+def hit_score_loss(output, batch, config: LossConfig) -> torch.Tensor:
+    """Cross-entropy of the hit-score head against each agent's first hit, averaged over the
+    measurement steps with valid ground truth of the loss's agents (0 when there are none)."""
+    first, measured = first_hits(output.modes_xy, batch)
+    mask = (select_agents(batch, config.agents) & output.decoded)[..., None] & measured  # (B, A, S)
+    logits = output.hit_logits[:, :, None].expand(-1, -1, first.shape[-1], -1)
+    if not mask.any():
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[mask], first[mask])
+
+
+def training_loss(output, batch, config: LossConfig) -> tuple[torch.Tensor, LossResult]:
+    """What training minimises: the NLL, plus `hit_weight` times the hit-score cross-entropy when
+    the model has a hit-score head. Returns (total, the NLL's LossResult)."""
+    nll = kraken_nll(output, batch, config)
+    if output.hit_logits is None:
+        return nll.loss, nll
+    return nll.loss + config.hit_weight * hit_score_loss(output, batch, config), nll

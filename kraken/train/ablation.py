@@ -42,6 +42,8 @@ VARIANTS: dict[str, dict] = {
     "encode_all_agents": {"model": {"encode_agents": "all"}},
     "no_cv_anchor": {"model": {"cv_anchor": False}},
     "no_agent_attributes": {"model": {"agent_attributes": False}},
+    "hit_scores": {"model": {"hit_scores": True}},
+    "no_hit_scores": {"model": {"hit_scores": False}},
 }
 # Scored from another variant's checkpoints: name -> (trained variant, GMP on).
 EVAL_VARIANTS: dict[str, tuple[str, bool]] = {"gmp": ("baseline", True)}

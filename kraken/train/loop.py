@@ -47,7 +47,7 @@ from torch.utils.data import DataLoader
 from kraken.data import PositionTracker, ShardStream, StreamPosition, collate, gather_position
 from kraken.errors import UserError
 from kraken.format import RasterGeometry
-from kraken.model import kraken_nll
+from kraken.model import training_loss
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state
 from kraken.train.config import OptimConfig, TrainConfig, config_from_dict, config_to_dict, model_config_hash
 from kraken.train.log import MetricsLog, progress_line
@@ -368,7 +368,7 @@ class _Run:
         batch = batch.to(self.device, non_blocking=True)
         with (self.autocast() if self.autocast is not None else contextlib.nullcontext()):
             out = self.net(batch)
-        loss = kraken_nll(float_output(out), batch, config.model.loss).loss
+        loss, _ = training_loss(float_output(out), batch, config.model.loss)
         optimizer.zero_grad(set_to_none=True)
         if scaler is not None:
             scaler.scale(loss).backward()

@@ -63,5 +63,6 @@ def num_parameters(model: nn.Module) -> int:
 
 def float_output(output):
     """The KrakenOutput with float tensors in float32 (the loss runs outside autocast)."""
-    return dataclasses.replace(output, **{f.name: getattr(output, f.name).float() for f in dataclasses.fields(output)
-                                          if getattr(output, f.name).is_floating_point()})
+    fields = {f.name: getattr(output, f.name) for f in dataclasses.fields(output)}
+    return dataclasses.replace(output, **{name: value.float() for name, value in fields.items()
+                                          if value is not None and value.is_floating_point()})

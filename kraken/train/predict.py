@@ -171,7 +171,7 @@ def predict_batches(predictor: Predictor, batches, device="cpu", split: str = "v
             ade_sum, scored = ade_sum + float(s), scored + int(n)
         scene_xy = out.to_scene(batch.current.float())
         sigma = _sigma(predictor, out, batch)
-        prob = out.probabilities()
+        prob = out.scores()
         for i, sid in enumerate(batch.scenario_id):
             if sid in index_of:
                 raise ValueError(f"batches should hold each scenario once (scene view), got {sid!r} twice")

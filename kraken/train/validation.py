@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from kraken.model import kraken_nll, select_agents
+from kraken.model import select_agents, training_loss
 from kraken.train.network import float_output
 
 __all__ = ["min_ade", "validation_scores"]
@@ -58,9 +58,9 @@ def validation_scores(model: nn.Module, batches, loss_config, device, autocast=N
         else:
             out = model(batch)
         out = float_output(out)
-        result = kraken_nll(out, batch, loss_config)
+        loss, result = training_loss(out, batch, loss_config)
         count = int(result.mask.sum())
-        loss_sum += float(result.loss) * count
+        loss_sum += float(loss) * count
         s, k = min_ade(out, batch, select_agents(batch, loss_config.agents) & out.decoded)
         ade_sum += float(s)
         agents += count

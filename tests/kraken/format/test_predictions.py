@@ -48,7 +48,21 @@ def test_bad_predictions_are_refused(tmp_path):
     bad = Predictions(**{**pred.__dict__, "probability": pred.probability * 2})
     with pytest.raises(FormatError, match="sum to"):
         write_predictions(str(tmp_path / "x.ktb"), bad)
+    negative = pred.probability.copy()
+    negative[1, 0] = -0.1
+    with pytest.raises(FormatError, match="agent 1 should be >= 0"):
+        write_predictions(str(tmp_path / "x.ktb"), Predictions(**{**pred.__dict__, "probability": negative}))
     other = tmp_path / "other.ktb"
     other.write_bytes(encode_bundle({"a": np.zeros(3)}, meta={"format": "something-else", "version": 1}))
     with pytest.raises(FormatError, match="not a kraken-predictions file"):
         read_predictions(str(other))
+
+
+def test_scores_below_one_round_trip(tmp_path):
+    # A hit-score model's confidences sum to P(some mode hits) < 1; the rest is "no mode hits".
+    pred = _predictions()
+    scores = Predictions(**{**pred.__dict__, "probability": pred.probability * 0.3})
+    write_predictions(str(tmp_path / "s.ktb"), scores)
+    back = read_predictions(str(tmp_path / "s.ktb"))
+    order = np.lexsort((pred.object_id, pred.scenario_index))
+    assert np.array_equal(back.probability, scores.probability[order])

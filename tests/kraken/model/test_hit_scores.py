@@ -1,0 +1,127 @@
+"""Tests for the hit-score head (ModelConfig.hit_scores): its targets follow the challenge's miss
+rule, its loss trains it, and predictions carry its scores."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from kraken.metrics.config import CHALLENGE_CONFIG  # noqa: E402
+from kraken.model.config import LossConfig  # noqa: E402
+from kraken.model.kraken import KrakenOutput, kraken_tiny, modes_to_scene  # noqa: E402
+from kraken.model.loss import first_hits, hit_score_loss, kraken_nll, training_loss  # noqa: E402
+from kraken.train.network import float_output  # noqa: E402
+
+pytestmark = pytest.mark.train
+
+STEPS = (29, 49, 79)  # 3, 5 and 8 s at 10 Hz
+
+
+def _turning_batch(batch_factory, seed=0):
+    """A batch whose ground truth turns (heading changes along the future), so the rotation into the
+    ground-truth heading at the measurement time matters."""
+    batch = batch_factory(seed=seed)
+    turn = torch.linspace(0, 1.2, 80)[None, None] * torch.tensor([[1.0, -0.5, 0.3, 0.8, -1.0, 0.2]] * 2)[..., None]
+    batch.future_local[..., 2] = turn
+    batch.future[..., 2] = batch.current[..., 2:3] + turn
+    return batch
+
+
+def _numpy_first_hits(modes_scene, batch):
+    """The rule of WOMD_METRICS.md 4.3, in the scene frame, with numpy: the reference."""
+    gt = batch.future.double().numpy()
+    v0 = np.hypot(batch.current[..., 3].double().numpy(), batch.current[..., 4].double().numpy())
+    c = CHALLENGE_CONFIG
+    scale = c.speed_scale(v0)
+    b, a, k = modes_scene.shape[:3]
+    first = np.full((b, a, 3), k)
+    for j, (s, step) in enumerate(zip(STEPS, c.step_configurations)):
+        for i in range(b):
+            for n in range(a):
+                for m in range(k):
+                    dx, dy = modes_scene[i, n, m, s] - gt[i, n, s, :2]
+                    h = gt[i, n, s, 2]
+                    lon, lat = np.cos(h) * dx + np.sin(h) * dy, -np.sin(h) * dx + np.cos(h) * dy
+                    if (abs(lat) <= step.lateral_miss_threshold * scale[i, n]
+                            and abs(lon) <= step.longitudinal_miss_threshold * scale[i, n]):
+                        first[i, n, j] = m
+                        break
+    return first
+
+
+def test_first_hits_follow_the_challenge_miss_rule(batch_factory):
+    batch = _turning_batch(batch_factory)
+    g = torch.Generator().manual_seed(3)
+    # Modes around the ground truth, some inside the windows and some outside, in the agent frame.
+    modes = batch.future_local[:, :, None, :, :2] + torch.randn(2, 6, 6, 80, 2, generator=g) * 1.5
+    first, measured = first_hits(modes.double(), batch)
+    expected = _numpy_first_hits(modes_to_scene(modes.double(), batch.current.double()).numpy(), batch)
+    real = batch.agent_mask.numpy()
+    assert np.array_equal(first.numpy()[real], expected[real])
+    assert 0 < (expected[real] < 6).mean() < 1  # both hits and misses occur
+    assert torch.equal(measured, batch.future_valid[:, :, list(STEPS)].bool())
+
+
+def test_first_hits_take_the_lowest_index_and_count_the_threshold_as_a_hit(batch_factory):
+    batch = batch_factory()
+    batch.current[..., 3:5] = 0.0  # standing start: thresholds scaled by 0.5
+    batch.future_local = batch.future_local.double()
+    gt = batch.future_local[:, :, None, :, :2]
+    modes = gt.repeat(1, 1, 6, 1, 1)
+    modes[:, :, 0, :, 0] += 0.5 * 2.0 * 4.0  # far ahead: a miss everywhere
+    modes[:, :, 1, 29, 1] += 0.5 * 1.0  # lateral exactly at the scaled 3 s threshold: a hit
+    first, _ = first_hits(modes, batch)
+    assert (first[batch.agent_mask][:, 0] == 1).all()  # mode 1 hits first at 3 s
+    assert (first[batch.agent_mask][:, 1:] == 1).all()  # modes 1..5 all hit; the first one counts
+    modes[:, :, 1:, :, 1] += 10.0
+    first, _ = first_hits(modes, batch)
+    assert (first[batch.agent_mask] == 6).all()  # no mode hits: class K
+
+
+def test_hit_scores_model_scores_and_training_loss(batch_factory):
+    torch.manual_seed(0)
+    batch = batch_factory()
+    model = kraken_tiny(hit_scores=True)
+    out = model(batch)
+    assert out.hit_logits.shape == (2, 6, 7)
+    scores = out.scores()
+    assert scores.shape == (2, 6, 6)
+    # Scores are P(first hit = k): they sum to P(some mode hits) < 1, and equal the softmax's first K.
+    torch.testing.assert_close(scores, torch.softmax(out.hit_logits, -1)[..., :6])
+    assert (scores.sum(-1) < 1).all()
+    total, nll = training_loss(float_output(out), batch, model.config.loss)
+    ce = hit_score_loss(out, batch, model.config.loss)
+    torch.testing.assert_close(total, nll.loss + ce)
+    total.backward()
+    # The predicted agents of the fake batch are vehicles and cyclists (type slots 0 and 2).
+    assert all(model.miss_heads[i].weight.grad.abs().sum() > 0 for i in (0, 2))
+    assert model.miss_heads[1].weight.grad is None or model.miss_heads[1].weight.grad.abs().sum() == 0
+    # Without the head the scores are the mixture weights and the loss is the NLL.
+    plain = kraken_tiny()(batch)
+    assert plain.hit_logits is None
+    torch.testing.assert_close(plain.scores(), plain.probabilities())
+    torch.testing.assert_close(training_loss(plain, batch, LossConfig())[0], kraken_nll(plain, batch, LossConfig()).loss)
+
+
+def test_hit_score_loss_learns_which_mode_hits(batch_factory):
+    # Fixed modes: mode 2 is the ground truth, the others are far off. A few steps of Adam on the
+    # head alone must make mode 2 the most probable first hit for every scored agent.
+    torch.manual_seed(0)
+    batch = batch_factory()
+    model = kraken_tiny(hit_scores=True)
+    gt = batch.future_local[:, :, None, :, :2]
+    offsets = torch.tensor([30.0, 20.0, 0.0, -20.0, 40.0, 60.0])[None, None, :, None, None]
+    modes = gt + offsets * torch.tensor([1.0, 0.0])
+    opt = torch.optim.Adam(list(model.parameters()), lr=1e-2)
+    for _ in range(60):
+        out = model(batch)
+        out = KrakenOutput(modes, out.a, out.b, out.c, out.logits, out.decoded, out.hit_logits)
+        loss = hit_score_loss(out, batch, model.config.loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    scored = batch.is_predict & batch.agent_mask
+    assert (model(batch).scores()[scored].argmax(-1) == 2).all()
+    assert float(loss.detach()) < 0.1
