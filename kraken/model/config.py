@@ -225,12 +225,13 @@ class ModelConfig:
         give an untrained model the baseline's six modes, a standing one among them.
       zero_init_decoders: the decoders' output layers start at zero, so an untrained model
         predicts its anchors (with cv_anchor) with uniform mode probabilities.
-      hit_scores: a second head scores each mode by the probability that it is the agent's
-        first hit under the challenge's miss rule (the lowest-index mode inside the speed-scaled
-        hit window at 3, 5 and 8 s; one more class for "no mode hits"), trained by
-        cross-entropy beside the NLL (`LossConfig.hit_weight`); predictions carry these scores
-        instead of the mixture weights (an extra, not in the paper; docs/MODEL.md). mAP ranks
-        modes across agents by exactly this: whether the top-scored mode hits.
+      hit_scores: each decoder also scores its modes by the probability that the mode is the
+        agent's first hit under the challenge's miss rule (the lowest-index mode inside the
+        speed-scaled hit window at 3, 5 and 8 s), as a stick-breaking distribution over the K
+        modes and "none" (`kraken.model.kraken.first_hit_log_probs`), trained by cross-entropy
+        beside the NLL (`LossConfig.hit_weight`); predictions carry these scores instead of the
+        mixture weights (an extra, not in the paper; docs/MODEL.md). mAP ranks modes across
+        agents by exactly this: whether the top-scored mode hits.
       loss: the loss (with the covariance mode, which decides whether (a, b, c) are predicted).
     """
 

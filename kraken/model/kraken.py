@@ -13,6 +13,7 @@ import dataclasses
 
 import torch
 from torch import nn
+import torch.nn.functional as F
 
 from kraken.model.blocks import InceptionResNet, UNet, mlp
 from kraken.model.config import PAPER, SMALL, TINY, ModelConfig
@@ -29,6 +30,7 @@ __all__ = [
     "constant_velocity_offsets",
     "HistoryEncoder",
     "TrajectoryDecoder",
+    "first_hit_log_probs",
     "Kraken",
     "kraken_tiny",
     "kraken_small",
@@ -54,8 +56,8 @@ class KrakenOutput:
         are built by the loss).
       logits: float (B, A, K) mode logits (p = softmax).
       decoded: bool (B, A) agents that were decoded.
-      hit_logits: float (B, A, K + 1) logits of which mode is the agent's first hit (class K:
-        none), from a model with `hit_scores`; None otherwise.
+      hit_logits: float (B, A, K) with `hit_scores` (else None): logit of P(mode k hits | no
+        lower-index mode hits); see `first_hit_log_probs`.
     """
 
     modes_xy: torch.Tensor
@@ -75,7 +77,7 @@ class KrakenOutput:
         it is the first hit where the model has a hit-score head, else the mixture weight."""
         if self.hit_logits is None:
             return self.probabilities()
-        return torch.softmax(self.hit_logits, dim=-1)[..., :-1]
+        return first_hit_log_probs(self.hit_logits)[..., :-1].exp()
 
     def to_scene(self, current: torch.Tensor) -> torch.Tensor:
         """Mode means in the scene frame; see `modes_to_scene`."""
@@ -84,6 +86,25 @@ class KrakenOutput:
     def to_global(self, current: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
         """Mode means in the global frame; see `modes_to_global`."""
         return modes_to_global(self.modes_xy, current, origin)
+
+
+def first_hit_log_probs(hit_logits: torch.Tensor) -> torch.Tensor:
+    """log P(the first hit is mode k), k < K, and log P(no mode hits) (index K), by stick-breaking.
+
+    With q_k = sigmoid(hit_logits[..., k]) = P(mode k hits | no lower-index mode hits),
+    P(first = k) = q_k prod_{j<k} (1 - q_j) and P(none) = prod_j (1 - q_j). Near-duplicate modes
+    have nearly equal logits; if they are sure hits the first takes the score and the others
+    get (1 - q) of it, with no separation to learn.
+
+    Args:
+      hit_logits: float (..., K).
+
+    Returns:
+      float (..., K + 1).
+    """
+    miss = F.logsigmoid(-hit_logits)
+    before = torch.cumsum(miss, dim=-1) - miss  # sum over j < k of log(1 - q_j)
+    return torch.cat([F.logsigmoid(hit_logits) + before, miss.sum(-1, keepdim=True)], dim=-1)
 
 
 def modes_to_scene(modes_xy: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
@@ -151,7 +172,7 @@ class TrajectoryDecoder(nn.Module):
 
     def forward(self, modes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(N, K, d) -> ((N, K, T, params_per_step), (N, K, logits)): the mixture logit, then the
-        hit-score logit."""
+        hit logit (`first_hit_log_probs`)."""
         out = self.net(modes)
         traj = out[..., :-self.logits].unflatten(-1, (self.future_steps, self.params_per_step))
         return traj, out[..., -self.logits:]
@@ -198,9 +219,6 @@ class Kraken(nn.Module):
             TrajectoryDecoder(cfg.d_model, cfg.decoder_hidden, cfg.future_steps, cfg.params_per_step, cfg.hit_scores)
             for _ in range(3 if cfg.per_type_decoders else 1)
         )
-        # Hit scores: each decoder scores its modes; "no mode hits" is scored from the agent's embedding.
-        self.miss_heads = (nn.ModuleList(nn.Linear(cfg.d_model, 1) for _ in self.decoders) if cfg.hit_scores
-                           else None)
         if cfg.zero_init_decoders:
             for dec in self.decoders:
                 nn.init.zeros_(dec.net[-1].weight)
@@ -299,10 +317,7 @@ class Kraken(nn.Module):
                 a, b, c = floor_std(a, b, c, cfg.loss.covariance.min_std, cfg.loss.power)
         else:
             a = b = c = traj.new_zeros(traj.shape[:-1])
-        hit_logits = None
-        if self.miss_heads is not None:
-            miss = torch.stack([head(emb) for head in self.miss_heads])[slot, torch.arange(n, device=emb.device)]
-            hit_logits = _scatter(decoded, torch.cat([heads[..., 1], miss], dim=-1))
+        hit_logits = _scatter(decoded, heads[..., 1]) if cfg.hit_scores else None
         return KrakenOutput(
             modes_xy=_scatter(decoded, xy),
             a=_scatter(decoded, a),

@@ -34,6 +34,7 @@ from kraken.metrics.config import CHALLENGE_CONFIG
 from kraken.model.config import LossConfig
 from kraken.model.covariance import inverse_covariance
 from kraken.model.inputs import select_agents
+from kraken.model.kraken import first_hit_log_probs
 
 __all__ = ["log_normalizer", "step_log_density", "LossResult", "kraken_nll", "first_hits", "hit_score_loss",
            "training_loss"]
@@ -150,14 +151,15 @@ def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG) -
 
 
 def hit_score_loss(output, batch, config: LossConfig) -> torch.Tensor:
-    """Cross-entropy of the hit-score head against each agent's first hit, averaged over the
-    measurement steps with valid ground truth of the loss's agents (0 when there are none)."""
+    """Cross-entropy of the hit-score head's first-hit distribution (`first_hit_log_probs`) against
+    each agent's first hit, averaged over the measurement steps with valid ground truth of the
+    loss's agents (0 when there are none)."""
     first, measured = first_hits(output.modes_xy, batch)
     mask = (select_agents(batch, config.agents) & output.decoded)[..., None] & measured  # (B, A, S)
-    logits = output.hit_logits[:, :, None].expand(-1, -1, first.shape[-1], -1)
+    log_p = first_hit_log_probs(output.hit_logits)[:, :, None].expand(-1, -1, first.shape[-1], -1)
     if not mask.any():
-        return logits.sum() * 0.0
-    return F.cross_entropy(logits[mask], first[mask])
+        return log_p.sum() * 0.0
+    return F.nll_loss(log_p[mask], first[mask])
 
 
 def training_loss(output, batch, config: LossConfig) -> tuple[torch.Tensor, LossResult]:

@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 
 from kraken.metrics.config import CHALLENGE_CONFIG  # noqa: E402
 from kraken.model.config import LossConfig  # noqa: E402
-from kraken.model.kraken import KrakenOutput, kraken_tiny, modes_to_scene  # noqa: E402
+from kraken.model.kraken import KrakenOutput, first_hit_log_probs, kraken_tiny, modes_to_scene  # noqa: E402
 from kraken.model.loss import first_hits, hit_score_loss, kraken_nll, training_loss  # noqa: E402
 from kraken.train.network import float_output  # noqa: E402
 
@@ -85,24 +85,38 @@ def test_hit_scores_model_scores_and_training_loss(batch_factory):
     batch = batch_factory()
     model = kraken_tiny(hit_scores=True)
     out = model(batch)
-    assert out.hit_logits.shape == (2, 6, 7)
+    assert out.hit_logits.shape == (2, 6, 6)
     scores = out.scores()
     assert scores.shape == (2, 6, 6)
-    # Scores are P(first hit = k): they sum to P(some mode hits) < 1, and equal the softmax's first K.
-    torch.testing.assert_close(scores, torch.softmax(out.hit_logits, -1)[..., :6])
+    # Scores are P(first hit = k): they sum to P(some mode hits) < 1.
+    torch.testing.assert_close(scores, first_hit_log_probs(out.hit_logits)[..., :6].exp())
     assert (scores.sum(-1) < 1).all()
     total, nll = training_loss(float_output(out), batch, model.config.loss)
     ce = hit_score_loss(out, batch, model.config.loss)
     torch.testing.assert_close(total, nll.loss + ce)
     total.backward()
-    # The predicted agents of the fake batch are vehicles and cyclists (type slots 0 and 2).
-    assert all(model.miss_heads[i].weight.grad.abs().sum() > 0 for i in (0, 2))
-    assert model.miss_heads[1].weight.grad is None or model.miss_heads[1].weight.grad.abs().sum() == 0
+    # The predicted agents of the fake batch are vehicles and cyclists (type slots 0 and 2); each
+    # decoder's hit row (the last output) learns from the cross-entropy.
+    hit_rows = [dec.net[-1].weight.grad[-1] for dec in model.decoders]
+    assert hit_rows[0].abs().sum() > 0 and hit_rows[2].abs().sum() > 0 and hit_rows[1].abs().sum() == 0
     # Without the head the scores are the mixture weights and the loss is the NLL.
     plain = kraken_tiny()(batch)
     assert plain.hit_logits is None
     torch.testing.assert_close(plain.scores(), plain.probabilities())
     torch.testing.assert_close(training_loss(plain, batch, LossConfig())[0], kraken_nll(plain, batch, LossConfig()).loss)
+
+
+def test_first_hit_distribution_by_stick_breaking():
+    logits = torch.tensor([[0.3, -1.0, 2.0, 0.0], [8.0, 8.0, 8.0, 8.0], [-9.0, 9.0, 9.0, -9.0]])
+    p = first_hit_log_probs(logits).exp()
+    torch.testing.assert_close(p.sum(-1), torch.ones(3))  # K modes + "none" is a distribution
+    q = torch.sigmoid(logits)
+    torch.testing.assert_close(p[0, 2], q[0, 2] * (1 - q[0, 0]) * (1 - q[0, 1]))
+    torch.testing.assert_close(p[0, 4], torch.prod(1 - q[0]))
+    # Identical sure modes (duplicates): the first takes the score, the others almost none.
+    assert p[1, 0] > 0.999 and (p[1, 1:4] < 1e-3).all()
+    # The first sure mode after unlikely ones takes it; its duplicate behind it does not.
+    assert p[2, 1] > 0.999 and p[2, 2] < 1e-3
 
 
 def test_hit_score_loss_learns_which_mode_hits(batch_factory):
