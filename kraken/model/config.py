@@ -145,6 +145,9 @@ class LossConfig:
         u = 0 (it is infinite there for r < 2).
       hit_weight: with ModelConfig.hit_scores, the weight of the hit-score cross-entropy added
         to the NLL (`kraken.model.loss.hit_score_loss`).
+      hit_target: what the hit scores learn: "each_step" (the first hit at 3, 5 and 8 s
+        separately, the three targets averaged) or "every_step" (the first mode that hits at all
+        three: one confidence serves every horizon of the metric).
     """
 
     power: float = 1.5
@@ -152,6 +155,7 @@ class LossConfig:
     covariance: CovarianceConfig = CovarianceConfig()
     eps: float = 1e-6
     hit_weight: float = 1.0
+    hit_target: str = "each_step"
 
     def __post_init__(self):
         _positive("power", self.power)
@@ -164,6 +168,8 @@ class LossConfig:
         if isinstance(self.hit_weight, bool) or not isinstance(self.hit_weight, (int, float)) or not (
                 0 <= self.hit_weight < math.inf):
             raise ValueError(f"hit_weight should be a finite number >= 0, got {self.hit_weight!r}")
+        if self.hit_target not in ("each_step", "every_step"):
+            raise ValueError(f"hit_target should be 'each_step' or 'every_step', got {self.hit_target!r}")
 
 
 @dataclasses.dataclass(frozen=True)

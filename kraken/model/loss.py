@@ -111,7 +111,8 @@ def kraken_nll(output, batch, config: LossConfig) -> LossResult:
     return LossResult(loss=loss, per_agent=per_agent, mask=mask, log_likelihood=joint)
 
 
-def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG) -> tuple[torch.Tensor, torch.Tensor]:
+def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG,
+               every_step: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Which mode is each agent's first hit at each measurement step, by the challenge's miss rule.
 
     The rule is the metric's (WOMD_METRICS.md 4.3): the error at the measurement time, rotated
@@ -123,6 +124,8 @@ def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG) -
       modes_xy: float (B, A, K, T, 2) modes in the agent frame.
       batch: the Batch (future_local, future_valid, current).
       metrics_config: the measurement steps and thresholds.
+      every_step: one target per agent instead, the first mode that hits at every measurement
+        step whose ground truth is valid (S = 1 below).
 
     Returns:
       (first, measured): int64 (B, A, S) the first hitting mode per measurement step (K where
@@ -145,16 +148,21 @@ def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG) -
     lon_thr = torch.tensor([s.longitudinal_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype,
                            device=modes_xy.device)
     hit = (lat.abs() <= lat_thr * scale) & (lon.abs() <= lon_thr * scale)  # (B, A, K, S)
+    measured = batch.future_valid[:, :, steps].bool()
+    if every_step:
+        # One target per agent: the first mode that hits at every measured step.
+        hit = (hit | ~measured[:, :, None]).all(-1, keepdim=True) & measured.any(-1)[:, :, None, None]
+        measured = measured.any(-1, keepdim=True)
     # argmax returns the first maximal index: the lowest-index hitting mode.
     first = torch.where(hit.any(2), hit.to(torch.uint8).argmax(2), k)
-    return first, batch.future_valid[:, :, steps].bool()
+    return first, measured
 
 
 def hit_score_loss(output, batch, config: LossConfig) -> torch.Tensor:
     """Cross-entropy of the hit-score head's first-hit distribution (`first_hit_log_probs`) against
     each agent's first hit, averaged over the measurement steps with valid ground truth of the
     loss's agents (0 when there are none)."""
-    first, measured = first_hits(output.modes_xy, batch)
+    first, measured = first_hits(output.modes_xy, batch, every_step=config.hit_target == "every_step")
     mask = (select_agents(batch, config.agents) & output.decoded)[..., None] & measured  # (B, A, S)
     log_p = first_hit_log_probs(output.hit_logits)[:, :, None].expand(-1, -1, first.shape[-1], -1)
     if not mask.any():

@@ -139,3 +139,22 @@ def test_hit_score_loss_learns_which_mode_hits(batch_factory):
     scored = batch.is_predict & batch.agent_mask
     assert (model(batch).scores()[scored].argmax(-1) == 2).all()
     assert float(loss.detach()) < 0.1
+
+
+def test_every_step_target_is_the_first_mode_that_hits_at_all_three(batch_factory):
+    batch = batch_factory()
+    batch.future_local = batch.future_local.double()
+    batch.future_valid[:] = True
+    modes = batch.future_local[:, :, None, :, :2].repeat(1, 1, 6, 1, 1)
+    modes[:, :, 0, 29, 1] += 5.0  # mode 0 misses at 3 s only
+    modes[:, :, 2:, :, 1] += 20.0  # modes 2.. miss everywhere
+    each, measured = first_hits(modes, batch)
+    assert (each[batch.agent_mask] == torch.tensor([1, 0, 0])).all() and measured.shape[-1] == 3
+    every, measured = first_hits(modes, batch, every_step=True)
+    assert every.shape[-1] == 1 and (every[batch.agent_mask] == 1).all() and measured[batch.agent_mask].all()
+    # A step without ground truth does not count against a mode.
+    batch.future_valid[:, :, 29] = False
+    every, _ = first_hits(modes, batch, every_step=True)
+    assert (every[batch.agent_mask] == 0).all()
+    with pytest.raises(ValueError, match="hit_target"):
+        LossConfig(hit_target="sometimes")
