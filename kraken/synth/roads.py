@@ -244,7 +244,7 @@ def _bezier(p0, p1, p2, p3, samples: int = 64) -> np.ndarray:
 
 def _hermite_path(start, start_dir, end, end_dir) -> np.ndarray:
     """A smooth curve leaving `start` along `start_dir` and reaching `end` along `end_dir`."""
-    reach = 0.38 * np.linalg.norm(end - start)
+    reach = 0.38 * math.hypot(*(end - start))
     return resample_polyline(_bezier(start, start + reach * start_dir, end - reach * end_dir, end))
 
 
@@ -901,7 +901,7 @@ def _build_spur(
     main = lane_grid[(i, side, count - 1)]
     segs = lane_segments[(i, side, count - 1)]
     travel = main[1] - main[0]
-    travel = travel / np.linalg.norm(travel)
+    travel = travel / math.hypot(*travel)
     away = np.array([travel[1], -travel[0]])  # right of the main traffic
     lane_offset = arm.median / 2 + (count - 0.5) * arm.lane_width
     base = main[centre] + away * (arm.side_curb(count) - lane_offset)
@@ -909,7 +909,7 @@ def _build_spur(
     park = bool(rng.random() < 0.5)
     curb = width + (PARKING_WIDTH if park else 0.0)
     length = rng.uniform(30.0, 55.0)  # short enough not to reach a neighbouring road
-    while length > 20.0 and np.linalg.norm(origin + base + length * away) > MAP_RADIUS:
+    while length > 20.0 and math.hypot(*(origin + base + length * away)) > MAP_RADIUS:
         length -= 5.0
     if length <= 20.0:
         return []
@@ -944,7 +944,7 @@ def _build_spur(
     # lane their route stops there and carries on along the main road's routes (which stop at
     # the intersection); onto an outgoing lane they follow it as routes through the
     # intersection do.
-    join = float(np.linalg.norm(main[centre + SPUR_HALF] - main[0]))
+    join = math.hypot(*(main[centre + SPUR_HALF] - main[0]))
     merge_tail = main[centre + SPUR_HALF : centre + SPUR_HALF + 1] if side == "in" else main[centre + SPUR_HALF :]
     for path, entry, exit_, tail_in, tail_out, leaving in (
         (turn_in, seg_before, out_segs[0], main[: centre - SPUR_HALF + 1], out_pts, False),
