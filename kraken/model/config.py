@@ -231,6 +231,11 @@ class ModelConfig:
         give an untrained model the baseline's six modes, a standing one among them.
       zero_init_decoders: the decoders' output layers start at zero, so an untrained model
         predicts its anchors (with cv_anchor) with uniform mode probabilities.
+      cv_mode: with cv_anchor, mode 0 is the constant-velocity extrapolation itself (its
+        decoder offset is dropped; its probability, hit score and covariance are still
+        learned). The other modes learn what constant velocity misses. A standing or steadily
+        moving agent then always has one mode on its constant-velocity path, which the small
+        network otherwise bends by the turns it learned from moving agents (docs/MODEL.md).
       hit_scores: each decoder also scores its modes by the probability that the mode is the
         agent's first hit under the challenge's miss rule (the lowest-index mode inside the
         speed-scaled hit window at 3, 5 and 8 s), as a stick-breaking distribution over the K
@@ -274,6 +279,7 @@ class ModelConfig:
     cv_anchor: bool = False
     anchor_speeds: tuple[float, ...] = ()
     zero_init_decoders: bool = False
+    cv_mode: bool = False
     hit_scores: bool = False
     loss: LossConfig = LossConfig()
 
@@ -305,6 +311,8 @@ class ModelConfig:
         if self.anchor_speeds and (len(self.anchor_speeds) != self.num_modes or not self.cv_anchor):
             raise ValueError(f"anchor_speeds should hold one factor per mode ({self.num_modes}) and needs cv_anchor, "
                              f"got {self.anchor_speeds!r} with cv_anchor={self.cv_anchor}")
+        if self.cv_mode and not self.cv_anchor:
+            raise ValueError("cv_mode needs cv_anchor (mode 0 is the constant-velocity anchor with no offset)")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout should be in [0, 1), got {self.dropout!r}")
         if self.decode_agents not in AGENT_SETS:

@@ -225,6 +225,10 @@ class Kraken(nn.Module):
                 nn.init.zeros_(dec.net[-1].bias)
         speeds = cfg.anchor_speeds or (1.0,) * cfg.num_modes
         self.register_buffer("anchor_speeds", torch.tensor(speeds, dtype=torch.float32), persistent=False)
+        learned = torch.ones(cfg.num_modes)
+        if cfg.cv_mode:
+            learned[0] = 0.0
+        self.register_buffer("learned_offsets", learned, persistent=False)
 
     def encode(self, batch) -> torch.Tensor:
         """Actor embeddings of the agents of `config.encode_agents`.
@@ -310,7 +314,7 @@ class Kraken(nn.Module):
         xy = traj[..., :2] * cfg.output_scale_m
         if cfg.cv_anchor:
             cv = constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)
-            xy = xy + cv[:, None] * self.anchor_speeds.to(xy.dtype)[None, :, None, None]
+            xy = xy * self.learned_offsets.to(xy.dtype)[None, :, None, None] + cv[:, None] * self.anchor_speeds.to(xy.dtype)[None, :, None, None]
         if cfg.loss.covariance.predicted:
             a, b, c = traj[..., 2], traj[..., 3], traj[..., 4]
             if cfg.loss.covariance.mode == "trainable_min":

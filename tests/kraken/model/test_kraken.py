@@ -250,3 +250,28 @@ def test_anchor_speeds_are_one_finite_factor_per_mode_with_cv_anchor(bad):
     with pytest.raises(ValueError, match="anchor_speeds"):
         kraken_tiny(**changes)
 
+
+
+def test_cv_mode_keeps_mode_zero_on_the_constant_velocity_path_through_training(batch_factory):
+    # Mode 0 is the baseline's mode 0 whatever the decoder weights; the other modes are learned.
+    from kraken.model import ConstantVelocity
+
+    torch.manual_seed(0)
+    model = kraken_tiny(cv_anchor=True, cv_mode=True, hit_scores=True)
+    batch = batch_factory()
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        kraken_nll(model(batch), batch, model.config.loss).loss.backward()
+        opt.step()
+    out = model.eval()(batch)
+    cv = ConstantVelocity((1.0,) * K, future_steps=T)(batch)
+    d = out.decoded
+    torch.testing.assert_close(out.modes_xy[d][:, 0], cv.modes_xy[d][:, 0], atol=1e-5, rtol=0)
+    assert (out.modes_xy[d][:, 1:] - cv.modes_xy[d][:, 1:]).abs().max() > 1e-2
+    assert model.decoders[0].net[-1].weight.grad.abs().sum() > 0
+
+
+def test_cv_mode_needs_cv_anchor():
+    with pytest.raises(ValueError, match="cv_mode needs cv_anchor"):
+        kraken_tiny(cv_mode=True)
