@@ -7,7 +7,8 @@ Examples:
 
 Ground truth: raw WOMD TFRecords (exact) or *.zarr shards (future velocities approximated, see
 kraken.metrics.ground_truth). Prints one row per (type, step) cell plus the averages; --json writes
-the same numbers (cells, by_type, by_step, average).
+the same numbers (cells, by_type, by_step, average). --buckets adds where mAP comes from: each
+trajectory bucket's AP beside its hit share, the AP a perfect ranking of the same modes would get.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--joint", action="store_true", help="score pairwise joint predictions of the "
                         "objects_of_interest pairs (interaction metrics) built from the marginal ones")
     parser.add_argument("--joint-config", metavar="JOINT.json", help="JointConfig as JSON (implies --joint)")
+    parser.add_argument("--buckets", action="store_true",
+                        help="also print (and with --json write) each trajectory bucket's AP and hit share")
     parser.add_argument("--all-agents", action="store_true",
                         help="score every predicted agent with ground truth, not only tracks_to_predict")
     parser.set_defaults(run=run)
@@ -38,7 +41,7 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from kraken.cli.scoring_files import load_ground_truth, load_gmp_config, load_joint_config
     from kraken.format.predictions import read_predictions
-    from kraken.metrics.eval import format_table, metrics_summary, score_predictions
+    from kraken.metrics.eval import accumulate_predictions, format_buckets, format_table, metrics_summary
     from kraken.metrics.gmp import GmpConfig
     from kraken.metrics.joint import JointConfig, joint_config_to_dict
     from kraken.metrics.tune import gmp_config_to_dict
@@ -51,8 +54,10 @@ def run(args) -> int:
     joint = None
     if args.joint or args.joint_config:
         joint = load_joint_config(args.joint_config) if args.joint_config else JointConfig()
-    metrics = score_predictions(predictions, ground_truth, gmp=gmp, joint=joint, all_agents=args.all_agents)
-    summary = metrics_summary(metrics)
+    acc = accumulate_predictions(predictions, ground_truth, gmp=gmp, joint=joint, all_agents=args.all_agents)
+    summary = metrics_summary(acc.result())
+    if args.buckets:
+        summary["buckets"] = acc.bucket_report()
     approx = sum(not g.exact for g in ground_truth.values())
     summary["run"] = {
         "predictions": args.predictions, "data": args.data, "scenarios": len(ground_truth),
@@ -62,6 +67,9 @@ def run(args) -> int:
         "approximate_ground_truth_scenarios": approx,
     }
     print(format_table(summary))
+    if args.buckets:
+        print()
+        print(format_buckets(summary["buckets"]))
     if approx:
         print(f"note: {approx} scenarios scored against shard ground truth (approximate future velocities)",
               file=sys.stderr)

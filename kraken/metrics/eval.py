@@ -20,7 +20,8 @@ from kraken.metrics.ground_truth import NUM_TRACK_STEPS, GroundTruth, current_sp
 from kraken.metrics.joint import JointConfig, joint_batches, joint_predictions
 from kraken.metrics.motion import MotionMetrics, MotionMetricsAccumulator
 
-__all__ = ["apply_gmp", "marginal_batches", "score_predictions", "metrics_summary", "format_table"]
+__all__ = ["apply_gmp", "marginal_batches", "score_predictions", "accumulate_predictions", "metrics_summary",
+           "format_table", "format_buckets"]
 
 
 def apply_gmp(predictions, ground_truth: dict[str, GroundTruth], config: GmpConfig):
@@ -124,18 +125,26 @@ def score_predictions(predictions, ground_truth: dict[str, GroundTruth], gmp: Gm
         objects_of_interest pairs built from the marginal predictions (scenarios without a
         pair are skipped).
     """
+    return accumulate_predictions(predictions, ground_truth, gmp, joint, all_agents, config, batch_scenarios).result()
+
+
+def accumulate_predictions(predictions, ground_truth: dict[str, GroundTruth], gmp: GmpConfig | None = None,
+                           joint: JointConfig | None = None, all_agents: bool = False,
+                           config: MotionMetricsConfig = CHALLENGE_CONFIG,
+                           batch_scenarios: int = 64) -> MotionMetricsAccumulator:
+    """The accumulator `score_predictions` reads its metrics from (its bucket_report says where mAP goes)."""
     acc = MotionMetricsAccumulator(config)
     if joint is not None:
         jp = joint_predictions(predictions, ground_truth, joint)
         for batch in joint_batches(jp, ground_truth, config=config, batch_scenarios=batch_scenarios):
             acc.add(batch)
-        return acc.result()
+        return acc
     traj = prob = None
     if gmp is not None:
         traj, prob, _ = apply_gmp(predictions, ground_truth, gmp)
     for batch in marginal_batches(predictions, ground_truth, traj, prob, all_agents, batch_scenarios, config):
         acc.add(batch)
-    return acc.result()
+    return acc
 
 
 _METRICS = ("min_ade", "min_fde", "miss_rate", "overlap_rate", "mean_average_precision",
@@ -196,4 +205,15 @@ def format_table(summary: dict, config: MotionMetricsConfig = CHALLENGE_CONFIG) 
         lines.append(row(f"step {s} ({config.seconds(int(s)):g}s, avg)", values))
     if summary["average"]:
         lines.append(row("AVERAGE", summary["average"]))
+    return "\n".join(lines)
+
+
+def format_buckets(rows: list[dict], config: MotionMetricsConfig = CHALLENGE_CONFIG) -> str:
+    """A fixed-width text table of MotionMetricsAccumulator.bucket_report."""
+    head = f"{'cell':<24}{'bucket':<16}{'objects':>8}{'hits':>6}{'hit share':>11}{'AP':>8}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        cell = f"{r['type']}_{r['measurement_step']} ({config.seconds(r['measurement_step']):g}s)"
+        lines.append(f"{cell:<24}{r['bucket']:<16}{r['trajectories']:>8d}{r['hits']:>6d}{r['hit_share']:>11.3f}"
+                     f"{r['average_precision']:>8.3f}")
     return "\n".join(lines)

@@ -467,27 +467,57 @@ class MotionMetricsAccumulator:
             np.minimum.at(first, start + gi[hit], si[hit])
         return first
 
+    def _bucket_samples(self, kind: str):
+        """(key, confidences, is_tp) of each (type row, step, trajectory bucket) with mAP samples."""
+        parts = self._samples[kind]
+        keys = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
+        conf = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.float32)
+        tp = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, bool)
+        order = np.argsort(keys, kind="stable")
+        keys, conf, tp = keys[order], conf[order], tp[order]
+        bounds = np.flatnonzero(np.diff(keys)) + 1
+        for lo, hi in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [len(keys)]])):
+            if hi > lo:
+                yield int(keys[lo]), conf[lo:hi], tp[lo:hi]
+
+    def bucket_report(self) -> list[dict]:
+        """Where mAP comes from: one row per (type, step, trajectory bucket) that has samples.
+
+        Each row has the bucket's AP and its `hit_share`, the share of its trajectories whose
+        modes hold a hit: the AP these trajectories would get if every agent's hitting mode
+        outranked every false positive of the bucket. AP well below hit_share is a ranking
+        problem (the confidences); a low hit_share is a trajectory problem. A cell's mAP is the
+        plain mean of its buckets' APs, so a bucket of seven agents weighs as much as one of two
+        hundred.
+        """
+        num_steps = len(self.config.step_configurations)
+        rows = []
+        for key, conf, tp in self._bucket_samples("hard"):
+            cell, bucket = divmod(key, _NUM_BUCKETS)
+            row, j = divmod(cell, num_steps)
+            n = int(self._num_trajectories[key])
+            rows.append({
+                "type": _TYPE_NAMES[OUTPUT_OBJECT_TYPES[row]],
+                "measurement_step": self.config.step_configurations[j].measurement_step,
+                "bucket": TrajectoryType(bucket).name,
+                "trajectories": n,
+                "hits": int(tp.sum()),
+                "hit_share": float(tp.sum() / n) if n else 0.0,
+                "average_precision": average_precision(conf, tp, n),
+            })
+        return rows
+
     def result(self) -> MotionMetrics:
         """The pooled metrics so far, in the op's layout plus soft mAP."""
         cfg = self.config
         num_steps = len(cfg.step_configurations)
         means = np.where(self._count > 0, self._sum / np.maximum(self._count, 1), 0.0)
         maps = {}
-        for kind, parts in self._samples.items():
-            keys = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, np.int64)
-            conf = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.float32)
-            tp = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, bool)
+        for kind in self._samples:
             ap_sum = np.zeros(3 * num_steps)
             ap_count = np.zeros(3 * num_steps)
-            order = np.argsort(keys, kind="stable")
-            keys, conf, tp = keys[order], conf[order], tp[order]
-            bounds = np.flatnonzero(np.diff(keys)) + 1
-            for lo, hi in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [len(keys)]])):
-                if hi <= lo:
-                    continue
-                key = int(keys[lo])
-                ap = average_precision(conf[lo:hi], tp[lo:hi], int(self._num_trajectories[key]))
-                ap_sum[key // _NUM_BUCKETS] += ap
+            for key, conf, tp in self._bucket_samples(kind):
+                ap_sum[key // _NUM_BUCKETS] += average_precision(conf, tp, int(self._num_trajectories[key]))
                 ap_count[key // _NUM_BUCKETS] += 1
             maps[kind] = np.where(ap_count > 0, ap_sum / np.maximum(ap_count, 1), 0.0).reshape(3, num_steps)
         seen = np.repeat(self._seen, num_steps)

@@ -176,3 +176,31 @@ def test_shard_ground_truth_is_the_same_from_tar_zarr_and_the_manifest(scenes, t
     (tmp_path / "manifest.json").write_text(encode_json(manifest))
     with pytest.raises(ValueError, match="manifest.json: kraken_manifest_version should be 1, got 2"):
         load_ground_truth(str(tmp_path))
+
+
+def test_bucket_report_explains_each_cells_map(scenes, files, tmp_path, capsys):
+    # A cell's mAP is the mean of its buckets' APs; a bucket's hit share bounds its AP, and
+    # reversing every agent's confidences keeps the hits and loses AP (a ranking problem).
+    import dataclasses
+
+    from kraken.metrics.eval import accumulate_predictions
+
+    pred, gt = read_predictions(files[0]), load_ground_truth(files[1])
+    acc = accumulate_predictions(pred, gt)
+    rows, result = acc.bucket_report(), acc.result()
+    assert rows
+    maps = dict(zip(result.names, result.mean_average_precision))
+    for cell in {(r["type"], r["measurement_step"]) for r in rows}:
+        aps = [r["average_precision"] for r in rows if (r["type"], r["measurement_step"]) == cell]
+        assert maps[f"{cell[0]}_{cell[1]}"] == pytest.approx(np.mean(aps), abs=1e-6)
+    for r in rows:
+        assert 0 <= r["hits"] <= r["trajectories"] and r["average_precision"] <= r["hit_share"] + 1e-6
+        assert r["bucket"] in {"STATIONARY", "STRAIGHT", "STRAIGHT_LEFT", "STRAIGHT_RIGHT", "LEFT_U_TURN",
+                               "LEFT_TURN", "RIGHT_TURN"}
+    reversed_scores = dataclasses.replace(pred, probability=pred.probability[..., ::-1].copy())
+    worse = accumulate_predictions(reversed_scores, gt).bucket_report()
+    assert sum(r["average_precision"] for r in worse) < sum(r["average_precision"] for r in rows)
+    out = tmp_path / "m.json"
+    assert main(["eval", "--predictions", files[0], "--data", files[1], "--buckets", "--json", str(out)]) == 0
+    assert "hit share" in capsys.readouterr().out
+    assert json.loads(out.read_text())["buckets"] == rows
