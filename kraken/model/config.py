@@ -232,8 +232,9 @@ class ModelConfig:
       zero_init_decoders: the decoders' output layers start at zero, so an untrained model
         predicts its anchors (with cv_anchor) with uniform mode probabilities.
       cv_mode: with cv_anchor, mode 0 is the constant-velocity extrapolation itself (its
-        decoder offset is dropped; its probability, hit score and covariance are still
-        learned). The other modes learn what constant velocity misses. A standing or steadily
+        decoder offset is dropped) and is not a component of the NLL's mixture (its
+        probability is 0): the NLL trains modes 1..K-1 to cover what constant velocity misses,
+        and only the hit scores (hit_scores) rank mode 0 against them. A standing or steadily
         moving agent then always has one mode on its constant-velocity path, which the small
         network otherwise bends by the turns it learned from moving agents (docs/MODEL.md).
       hit_scores: each decoder also scores its modes by the probability that the mode is the

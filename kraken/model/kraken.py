@@ -311,6 +311,10 @@ class Kraken(nn.Module):
         traj = torch.stack([o[0] for o in outs])[slot, torch.arange(n, device=emb.device)]
         heads = torch.stack([o[1] for o in outs])[slot, torch.arange(n, device=emb.device)]  # (N, K, 1 or 2)
         logits = heads[..., 0]
+        if cfg.cv_mode:
+            # Mode 0 is outside the mixture: a fixed mode that is closer than every untrained one
+            # would take all the NLL's responsibility and starve the learned modes of gradient.
+            logits = torch.cat([torch.full_like(logits[:, :1], OUTSIDE_MIXTURE_LOGIT), logits[:, 1:]], dim=1)
         xy = traj[..., :2] * cfg.output_scale_m
         if cfg.cv_anchor:
             cv = constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)
@@ -331,6 +335,11 @@ class Kraken(nn.Module):
             decoded=decoded,
             hit_logits=hit_logits,
         )
+
+
+# The mixture logit of a mode that is not a mixture component (cv_mode's mode 0): finite, so no
+# 0 * inf reaches a gradient, and e^-1e4 is 0 in every float type.
+OUTSIDE_MIXTURE_LOGIT = -1.0e4
 
 
 def constant_velocity_offsets(current: torch.Tensor, future_steps: int) -> torch.Tensor:

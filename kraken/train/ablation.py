@@ -44,6 +44,8 @@ VARIANTS: dict[str, dict] = {
     "no_agent_attributes": {"model": {"agent_attributes": False}},
     "hit_scores": {"model": {"hit_scores": True}},
     "no_hit_scores": {"model": {"hit_scores": False}},
+    "cv_mode": {"model": {"cv_mode": True}},
+    "no_cv_mode": {"model": {"cv_mode": False}},
 }
 # Scored from another variant's checkpoints: name -> (trained variant, GMP on).
 EVAL_VARIANTS: dict[str, tuple[str, bool]] = {"gmp": ("baseline", True)}

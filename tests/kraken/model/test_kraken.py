@@ -259,7 +259,7 @@ def test_cv_mode_keeps_mode_zero_on_the_constant_velocity_path_through_training(
     torch.manual_seed(0)
     model = kraken_tiny(cv_anchor=True, cv_mode=True, hit_scores=True)
     batch = batch_factory()
-    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     for _ in range(2):
         opt.zero_grad()
         kraken_nll(model(batch), batch, model.config.loss).loss.backward()
@@ -269,6 +269,9 @@ def test_cv_mode_keeps_mode_zero_on_the_constant_velocity_path_through_training(
     d = out.decoded
     torch.testing.assert_close(out.modes_xy[d][:, 0], cv.modes_xy[d][:, 0], atol=1e-5, rtol=0)
     assert (out.modes_xy[d][:, 1:] - cv.modes_xy[d][:, 1:]).abs().max() > 1e-2
+    # Outside the mixture: probability 0, so the NLL is the learned modes' alone.
+    assert out.probabilities()[d][:, 0].max() == 0
+    torch.testing.assert_close(out.probabilities()[d].sum(-1), torch.ones(int(d.sum())))
     assert model.decoders[0].net[-1].weight.grad.abs().sum() > 0
 
 
