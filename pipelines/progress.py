@@ -11,6 +11,8 @@ runner's console shows the "kraken" counters there).
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import json
 import os
 import sys
@@ -22,6 +24,15 @@ __all__ = ["PLAN_NAME", "LOG_INTERVAL_S", "plan_path", "write_plan", "Progress",
 PLAN_NAME = ".kraken-plan.json"
 LOG_INTERVAL_S = 10.0
 _TTY_INTERVAL_S = 0.5
+TRIM_INTERVAL_S = 5.0
+
+
+def _malloc_trim():
+    """glibc's malloc_trim, or None where the C library has none (musl, macOS)."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
 
 
 def plan_path(output: str) -> str:
@@ -79,6 +90,7 @@ class Progress:
             return self
         self._before = set(self._summaries())
         self._start = time.monotonic()
+        self._last_line = self._start
         self._thread = threading.Thread(target=self._loop, name="kraken-progress", daemon=True)
         self._thread.start()
         return self
@@ -120,7 +132,18 @@ class Progress:
 
     def _loop(self) -> None:
         interval = _TTY_INTERVAL_S if self._tty else LOG_INTERVAL_S
-        while not self._stop.wait(interval):
+        # The launcher routes every element through the in-process runner, whose gRPC and proto
+        # buffers are freed in bursts; glibc keeps the freed pages mapped in its arenas, and the
+        # peak RSS then grows with the scene count though no object of ours does. Trimming on
+        # this thread's cadence hands them back (docs/BENCHMARKS.md, issue 12).
+        trim, trimmed = _malloc_trim(), time.monotonic()
+        while not self._stop.wait(min(interval, TRIM_INTERVAL_S)):
+            if trim is not None and time.monotonic() - trimmed >= TRIM_INTERVAL_S:
+                trim(0)
+                trimmed = time.monotonic()
+            if time.monotonic() - self._last_line < interval:
+                continue
+            self._last_line = time.monotonic()
             line = self._poll()
             if self._tty:
                 self._stream.write("\r\x1b[K" + line)
