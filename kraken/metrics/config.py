@@ -157,11 +157,12 @@ class MotionMetricsConfig:
     def measurement_steps(self) -> tuple[int, ...]:
         return tuple(s.measurement_step for s in self.step_configurations)
 
-    def speed_scale(self, speed: np.ndarray) -> np.ndarray:
+    def speed_scale(self, speed):
         """The miss-threshold scale at each initial speed (m/s): speed_scale_lower up to
-        speed_lower_bound, speed_scale_upper from speed_upper_bound, linear between."""
+        speed_lower_bound, speed_scale_upper from speed_upper_bound, linear between. `speed` is
+        a numpy array or a torch tensor (the hit-score targets take it on the model's device)."""
         lo, hi = self.speed_lower_bound, self.speed_upper_bound
-        frac = np.clip((speed - lo) / (hi - lo), 0.0, 1.0)
+        frac = ((speed - lo) / (hi - lo)).clip(0.0, 1.0)
         return self.speed_scale_lower + (self.speed_scale_upper - self.speed_scale_lower) * frac
 
     def track_step(self, prediction_index):

@@ -141,8 +141,7 @@ def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG,
     lat = -sin * err[..., 0] + cos * err[..., 1]
     speed = torch.linalg.vector_norm(batch.current[..., 3:5].to(modes_xy.dtype), dim=-1)
     c = metrics_config
-    frac = ((speed - c.speed_lower_bound) / (c.speed_upper_bound - c.speed_lower_bound)).clamp(0, 1)
-    scale = (c.speed_scale_lower + (c.speed_scale_upper - c.speed_scale_lower) * frac)[:, :, None, None]
+    scale = c.speed_scale(speed)[:, :, None, None]
     lat_thr = torch.tensor([s.lateral_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype,
                            device=modes_xy.device)
     lon_thr = torch.tensor([s.longitudinal_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype,
