@@ -28,7 +28,10 @@ TRIM_INTERVAL_S = 5.0
 
 
 def _malloc_trim():
-    """glibc's malloc_trim, or None where the C library has none (musl, macOS)."""
+    """glibc's malloc_trim, or None where the C library has none (musl, macOS) or where
+    KRAKEN_MALLOC_TRIM=0 turns it off (tools/bench_pipeline.py --trim-ab measures both)."""
+    if os.environ.get("KRAKEN_MALLOC_TRIM", "1") == "0":
+        return None
     try:
         return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
     except (OSError, AttributeError):

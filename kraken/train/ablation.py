@@ -183,13 +183,16 @@ def markdown_table(results: dict, group: str = "average") -> str:
 
 
 def plot_validation(out: str | Path, png: str | Path, variants=None) -> Path:
-    """The validation curves of every trained run under an ablation folder, one PNG."""
+    """The curves of every trained run under an ablation folder, one PNG: one line a variant
+    (the mean over its seeds) with the seeds' min-max band."""
     from kraken.train.plot import plot_runs, read_metrics
 
     out = Path(out)
-    runs = {}
+    runs: dict[str, list] = {}
     for path in sorted(out.glob("*/seed*/metrics.jsonl")):
-        name = f"{path.parent.parent.name}/{path.parent.name}"
-        if variants is None or path.parent.parent.name in variants:
-            runs[name] = read_metrics(path)
-    return plot_runs(runs, png, title=f"validation curves: {out}")
+        variant = path.parent.parent.name
+        if variants is None or variant in variants:
+            runs.setdefault(variant, []).append(read_metrics(path))
+    seeds = sorted({len(v) for v in runs.values()})
+    return plot_runs({f"{k} ({len(v)})" if len(seeds) > 1 else k: v for k, v in runs.items()}, png,
+                     title=f"{out}: mean over {'/'.join(map(str, seeds))} seeds, band = min-max")

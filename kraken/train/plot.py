@@ -30,41 +30,61 @@ def read_metrics(run: str | Path) -> list[dict]:
     return records
 
 
-def plot_runs(runs: dict[str, list[dict]], out: str | Path, title: str = "") -> Path:
+def plot_runs(runs: dict[str, list], out: str | Path, title: str = "") -> Path:
     """One PNG with three panels: training loss, validation loss and validation minADE by step.
 
     Args:
-      runs: label -> records (read_metrics); several runs share the axes (one colour each).
+      runs: label -> records (read_metrics), one colour each; or label -> a list of records
+        lists (the seeds of one ablation variant), drawn as their mean over the steps they share
+        with a min-max band.
       out: the .png path (parents created).
       title: the figure title.
 
     Raises:
-      ValueError: no run holds a train or val record.
+      UserError: no run holds a train or val record.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
-    if not any(r.get("kind") in ("train", "val") for records in runs.values() for r in records):
+    groups = {name: (value if value and isinstance(value[0], list) else [value]) for name, value in runs.items()}
+    if not any(r.get("kind") in ("train", "val") for members in groups.values() for records in members
+               for r in records):
         raise UserError(f"runs should hold train or val records, got none in {sorted(runs)}")
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(17 if len(groups) > 6 else 15, 4.2))
     panels = (("train", "loss", "training loss"), ("val", "loss", "validation loss"),
               ("val", "min_ade", "validation minADE (m, 80 steps, best of K)"))
+    colours = plt.cm.tab20.colors if len(groups) > 10 else [f"C{i}" for i in range(10)]
     for ax, (kind, field, label) in zip(axes, panels):
-        for i, (name, records) in enumerate(runs.items()):
-            pts = [(r["step"], r[field]) for r in records if r.get("kind") == kind and r.get(field) is not None]
-            if pts:
-                ax.plot(*zip(*pts), label=name, color=f"C{i % 10}", lw=1.2)
+        for i, (name, members) in enumerate(groups.items()):
+            curves = [{r["step"]: r[field] for r in records if r.get("kind") == kind and r.get(field) is not None}
+                      for records in members]
+            curves = [c for c in curves if c]
+            if not curves:
+                continue
+            steps = sorted(set.intersection(*(set(c) for c in curves))) or sorted(curves[0])
+            curves = [c for c in curves if all(s in c for s in steps)]
+            values = np.array([[c[s] for s in steps] for c in curves])
+            colour = colours[i % len(colours)]
+            ax.plot(steps, values.mean(0), label=name, color=colour, lw=1.2)
+            if len(curves) > 1:
+                ax.fill_between(steps, values.min(0), values.max(0), color=colour, alpha=0.15, lw=0)
         ax.set_xlabel("step")
         ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
         if field == "loss" and kind == "train":
             ax.set_yscale("symlog", linthresh=10)
-    axes[-1].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
+    if len(groups) > 6:  # beside the panels, not over the curves
+        handles, labels = axes[-1].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="center right", fontsize=8)
+        fig.tight_layout(rect=(0, 0, 0.85, 1))
+    else:
+        axes[-1].legend(fontsize=8)
+        fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     # Fixed metadata: the same records give the same bytes.
