@@ -11,8 +11,6 @@ runner's console shows the "kraken" counters there).
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import json
 import os
 import sys
@@ -24,18 +22,6 @@ __all__ = ["PLAN_NAME", "LOG_INTERVAL_S", "plan_path", "write_plan", "Progress",
 PLAN_NAME = ".kraken-plan.json"
 LOG_INTERVAL_S = 10.0
 _TTY_INTERVAL_S = 0.5
-TRIM_INTERVAL_S = 5.0
-
-
-def _malloc_trim():
-    """glibc's malloc_trim, or None where the C library has none (musl, macOS) or where
-    KRAKEN_MALLOC_TRIM=0 turns it off (tools/bench_pipeline.py --trim-ab measures both)."""
-    if os.environ.get("KRAKEN_MALLOC_TRIM", "1") == "0":
-        return None
-    try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-    except (OSError, AttributeError):
-        return None
 
 
 def plan_path(output: str) -> str:
@@ -93,7 +79,6 @@ class Progress:
             return self
         self._before = set(self._summaries())
         self._start = time.monotonic()
-        self._last_line = self._start
         self._thread = threading.Thread(target=self._loop, name="kraken-progress", daemon=True)
         self._thread.start()
         return self
@@ -135,18 +120,7 @@ class Progress:
 
     def _loop(self) -> None:
         interval = _TTY_INTERVAL_S if self._tty else LOG_INTERVAL_S
-        # The launcher routes every element through the in-process runner, whose gRPC and proto
-        # buffers are freed in bursts; glibc keeps the freed pages mapped in its arenas, and the
-        # peak RSS then grows with the scene count though no object of ours does. Trimming on
-        # this thread's cadence hands them back (docs/BENCHMARKS.md, issue 12).
-        trim, trimmed = _malloc_trim(), time.monotonic()
-        while not self._stop.wait(min(interval, TRIM_INTERVAL_S)):
-            if trim is not None and time.monotonic() - trimmed >= TRIM_INTERVAL_S:
-                trim(0)
-                trimmed = time.monotonic()
-            if time.monotonic() - self._last_line < interval:
-                continue
-            self._last_line = time.monotonic()
+        while not self._stop.wait(interval):
             line = self._poll()
             if self._tty:
                 self._stream.write("\r\x1b[K" + line)

@@ -266,38 +266,6 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
           f"--scenes-per-shard {scenes_per_shard}.")
 
 
-def trim_ab(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, rounds: int) -> None:
-    """Peak RSS of the launcher and workers on the first `small_files` files and on all of them,
-    with the launcher's malloc_trim on (the pipeline's default) and off (the naive way),
-    interleaved on/off `rounds` times."""
-    load_before = os.getloadavg()[0]
-    files = sorted(inputs.glob("*.tfrecord-*"))
-    subset = REPO / "data" / "bench" / f"{inputs.name}-first{small_files}"
-    shutil.rmtree(subset, ignore_errors=True)
-    subset.mkdir(parents=True)
-    for f in files[:small_files]:
-        (subset / f.name).symlink_to(f.resolve())
-    print("| malloc_trim | round | scenes (subset / full) | wall s (full) | launcher peak RSS MiB, subset -> full | "
-          "worker peak RSS MiB, subset -> full |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    try:
-        for round_ in range(rounds):
-            for trim in ("1", "0"):
-                os.environ["KRAKEN_MALLOC_TRIM"] = trim
-                small = run_pipeline(subset, workers, scenes_per_shard)
-                full = run_pipeline(inputs, workers, scenes_per_shard)
-                growth = 100 * (full["launcher_mib"] / small["launcher_mib"] - 1)
-                workers_rss = ", ".join(f"{a:.0f} -> {b:.0f}" for a, b in zip(small["worker_mib"], full["worker_mib"]))
-                print(f"| {'on' if trim == '1' else 'off'} | {round_ + 1} | {small['scenes']} / {full['scenes']} | "
-                      f"{full['seconds']:.0f} | {small['launcher_mib']:.0f} -> {full['launcher_mib']:.0f} "
-                      f"({growth:+.1f} %) | {workers_rss} |", flush=True)
-    finally:
-        os.environ.pop("KRAKEN_MALLOC_TRIM", None)
-        shutil.rmtree(subset, ignore_errors=True)
-    print(f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
-          f"{os.getloadavg()[0]:.1f} after; runner FnApiRunner, {workers} workers, --scenes-per-shard {scenes_per_shard}.")
-
-
 def scan_cost(inputs: Path, repeats: int = 3) -> None:
     """The planner's framing scan with the scenario-id walk, against the scan alone and against
     reading every record whole to take its id (the naive way), interleaved A/B/C."""
@@ -456,18 +424,12 @@ def main(argv=None) -> int:
     scale_args.add_argument("--kill-at", type=float, default=0.5, help="SIGKILL the second run at this fraction")
     scale_args.add_argument("--inspect", action="store_true", help="time kraken inspect and a ShardStream epoch")
     scale_args.add_argument("--scan-only", action="store_true", help="only time the planner's scan of the inputs")
-    scale_args.add_argument("--trim-ab", type=int, metavar="ROUNDS", default=0,
-                            help="only the launcher's malloc_trim A/B: subset and full runs with it on and off "
-                                 "(KRAKEN_MALLOC_TRIM), interleaved ROUNDS times; peak RSS growth of each")
     args = parser.parse_args(argv)
     if args.layouts:
         bench_pipeline_layouts(args.layouts, max(args.workers), args.rounds)
         return 0
     if args.scan_only:
         scan_cost(args.scale_inputs)
-        return 0
-    if args.trim_ab:
-        trim_ab(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.small_files or 10, args.trim_ab)
         return 0
     if args.clone_from or args.scale_inputs:
         inputs = args.scale_inputs or clone_inputs(args.clone_from, args.clone_files,

@@ -282,25 +282,3 @@ def test_progress_counts_the_committed_shards(tmp_path):
         line = progress._poll()
     assert line.startswith("preprocess: shards 2/4, scenes 5 (1 dead letters), ") and "scenes/s, ETA " in line
     assert stream.getvalue() == ""  # not a terminal: a line only every LOG_INTERVAL_S seconds
-
-
-def test_progress_trims_the_launcher_heap_and_keeps_its_line_cadence(tmp_path, monkeypatch):
-    # The poller hands freed native heap back every TRIM_INTERVAL_S and still writes a log line
-    # only every LOG_INTERVAL_S (shortened here to keep the test fast).
-    import io
-    import time
-
-    import pipelines.progress as progress_module
-
-    assert progress_module._malloc_trim() is not None  # glibc, as on the machines we run on
-    calls = []
-    monkeypatch.setattr(progress_module, "_malloc_trim", lambda: calls.append)
-    monkeypatch.setattr(progress_module, "TRIM_INTERVAL_S", 0.05)
-    monkeypatch.setattr(progress_module, "LOG_INTERVAL_S", 0.4)
-    out = tmp_path / "out"
-    (out / "shards").mkdir(parents=True)
-    stream = io.StringIO()
-    with progress_module.Progress(str(out), "training", stream):
-        time.sleep(1.0)
-    assert len(calls) >= 5 and set(calls) == {0}
-    assert 1 <= stream.getvalue().count("\n") <= 3
