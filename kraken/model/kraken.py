@@ -225,10 +225,10 @@ class Kraken(nn.Module):
                 nn.init.zeros_(dec.net[-1].bias)
         speeds = cfg.anchor_speeds or (1.0,) * cfg.num_modes
         self.register_buffer("anchor_speeds", torch.tensor(speeds, dtype=torch.float32), persistent=False)
-        learned = torch.ones(cfg.num_modes)
-        if cfg.cv_mode:
-            learned[0] = 0.0
-        self.register_buffer("learned_offsets", learned, persistent=False)
+        # cv_mode's mode 0: on the constant-velocity anchor, outside the mixture.
+        fixed = torch.zeros(cfg.num_modes, dtype=torch.bool)
+        fixed[0] = cfg.cv_mode
+        self.register_buffer("fixed_modes", fixed, persistent=False)
 
     def encode(self, batch) -> torch.Tensor:
         """Actor embeddings of the agents of `config.encode_agents`.
@@ -311,14 +311,14 @@ class Kraken(nn.Module):
         traj = torch.stack([o[0] for o in outs])[slot, torch.arange(n, device=emb.device)]
         heads = torch.stack([o[1] for o in outs])[slot, torch.arange(n, device=emb.device)]  # (N, K, 1 or 2)
         logits = heads[..., 0]
-        if cfg.cv_mode:
-            # Mode 0 is outside the mixture: a fixed mode that is closer than every untrained one
-            # would take all the NLL's responsibility and starve the learned modes of gradient.
-            logits = torch.cat([torch.full_like(logits[:, :1], OUTSIDE_MIXTURE_LOGIT), logits[:, 1:]], dim=1)
+        # A fixed mode inside the mixture would start closer than every untrained one, take all
+        # of the NLL's responsibility and starve the learned modes of gradient.
+        logits = logits.masked_fill(self.fixed_modes, OUTSIDE_MIXTURE_LOGIT)
         xy = traj[..., :2] * cfg.output_scale_m
         if cfg.cv_anchor:
             cv = constant_velocity_offsets(batch.current[decoded].to(xy.dtype), cfg.future_steps)
-            xy = xy * self.learned_offsets.to(xy.dtype)[None, :, None, None] + cv[:, None] * self.anchor_speeds.to(xy.dtype)[None, :, None, None]
+            xy = xy.masked_fill(self.fixed_modes[:, None, None], 0.0)
+            xy = xy + cv[:, None] * self.anchor_speeds.to(xy.dtype)[None, :, None, None]
         if cfg.loss.covariance.predicted:
             a, b, c = traj[..., 2], traj[..., 3], traj[..., 4]
             if cfg.loss.covariance.mode == "trainable_min":

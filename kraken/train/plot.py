@@ -64,8 +64,9 @@ def plot_runs(runs: dict[str, list], out: str | Path, title: str = "") -> Path:
             curves = [c for c in curves if c]
             if not curves:
                 continue
-            steps = sorted(set.intersection(*(set(c) for c in curves))) or sorted(curves[0])
-            curves = [c for c in curves if all(s in c for s in steps)]
+            steps = sorted(set.intersection(*(set(c) for c in curves)))
+            if not steps:  # the seeds share no step: draw the first alone
+                curves, steps = curves[:1], sorted(curves[0])
             values = np.array([[c[s] for s in steps] for c in curves])
             colour = colours[i % len(colours)]
             ax.plot(steps, values.mean(0), label=name, color=colour, lw=1.2)
