@@ -139,8 +139,7 @@ class WriteManifest(beam.PTransform):
             )
         )
 
-    def _write(self, _, summaries, file_errors, layout_and_offsets, stats):
-        layout = layout_and_offsets[0]
+    def _write(self, _, summaries, file_errors, layout, stats):
         manifest, dead = build_manifest(self._identity, self._header, summaries, file_errors, layout, stats)
         join = FileSystems.join
         write_text(join(self._output, "dead_letter.jsonl"),

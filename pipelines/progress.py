@@ -28,11 +28,10 @@ def plan_path(output: str) -> str:
     return f"{output}/{PLAN_NAME}"
 
 
-def write_plan(layout_and_offsets, output: str, complete: frozenset) -> None:
-    """Records what the run will do (a beam.Map on the planner's layout)."""
+def write_plan(layout, output: str, complete: frozenset) -> None:
+    """Records what the run will do (a beam.Map on the planner's ShardLayout)."""
     from pipelines.write import write_text
 
-    layout = layout_and_offsets[0]
     plan = {"shards": layout.num_shards, "records": layout.total, "already_complete": len(complete)}
     write_text(plan_path(output), json.dumps(plan, sort_keys=True) + "\n")
 

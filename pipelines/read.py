@@ -32,9 +32,11 @@ import array
 import dataclasses
 import os
 import struct
+import zlib
 from typing import Iterable, Iterator
 
 import apache_beam as beam
+import numpy as np
 from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
@@ -109,6 +111,19 @@ class FileFraming:
     def scenario_ids(self) -> tuple[str | None, ...]:
         """Each slot's scenario id, None where it cannot be read (the record fails later)."""
         return unpack_ids(self.packed_ids)
+
+    def __reduce__(self):
+        # Pickled (between workers and, on the local runner, through the launcher, which holds
+        # several copies of each PCollection it buffers) a framing travels compressed: offsets
+        # as record lengths, then ids, zlib'd; ~11 bytes a record on WOMD-like ids, against 25.
+        lengths = np.diff(np.frombuffer(self.offsets, dtype=np.int64), prepend=0)
+        return _framing_from_wire, (self.file, self.compression, self.slots,
+                                    zlib.compress(lengths.tobytes(), 1), zlib.compress(self.packed_ids, 1))
+
+
+def _framing_from_wire(file: InputFile, compression: str | None, slots: int, lengths: bytes, ids: bytes) -> FileFraming:
+    offsets = array.array("q", np.cumsum(np.frombuffer(zlib.decompress(lengths), dtype=np.int64)).tobytes())
+    return FileFraming(file, compression, slots, offsets, zlib.decompress(ids))
 
 
 # Neither byte occurs in UTF-8, so ids of any content (the empty one included) pack unambiguously.
@@ -359,11 +374,19 @@ def read_part(part: FilePart, errors: list) -> Iterator[ScenarioRecord]:
             errors.append(err.located(record=part.first + err.record))
 
 
-class _LayoutFn(beam.CombineFn):
-    """Collects every file's framing into (ShardLayout, offsets by file index, duplicates)."""
+class _PlanFn(beam.CombineFn):
+    """Every file's framing -> (ShardLayout, the ShardTasks of the shards still to write).
 
-    def __init__(self, scenes_per_shard: int):
+    The framing (an offset and an id per record) meets here and goes no further: what leaves is
+    per file and per shard. On the local runner every PCollection passes through the launcher,
+    whose peak RSS grows with what it buffers: with the offsets in the layout output (which
+    three steps read) and the framing pickled raw, 100k small records cost it ~27 MiB over an
+    empty plan; now ~12 (resumed runs of `tools/bench_pipeline.py`'s 100k inputs).
+    """
+
+    def __init__(self, scenes_per_shard: int, complete: frozenset):
         self._scenes_per_shard = scenes_per_shard
+        self._complete = complete
 
     def create_accumulator(self):
         return []
@@ -376,8 +399,9 @@ class _LayoutFn(beam.CombineFn):
         return [f for acc in accs for f in acc]
 
     def extract_output(self, acc):
-        return (plan_layout(acc, self._scenes_per_shard), {f.file.index: f.offsets for f in acc},
-                find_duplicates(acc))
+        layout = plan_layout(acc, self._scenes_per_shard)
+        offsets = {f.file.index: f.offsets for f in acc}
+        return layout, tuple(shard_tasks(layout, offsets, self._complete, find_duplicates(acc)))
 
 
 class ScanFramingFn(beam.DoFn):
@@ -399,7 +423,7 @@ class ScanFramingFn(beam.DoFn):
 
 class PlanShards(beam.PTransform):
     """Input files -> {"tasks": ShardTask (distributed over the workers), "file_errors": entry,
-    "layout": (ShardLayout, offsets, duplicates)}. Reads only the framing of the inputs, never their records.
+    "layout": the ShardLayout}. Reads only the framing of the inputs, never their records.
 
     Args:
       files: the sorted inputs (`match_inputs`).
@@ -422,15 +446,15 @@ class PlanShards(beam.PTransform):
             | "ScanRecordFraming" >> beam.ParDo(ScanFramingFn())
         )
         file_errors = scanned | "TakeFileErrors" >> beam.FlatMap(lambda scan: scan[1])
-        layout = (
+        plan = (
             scanned
             | "TakeFraming" >> beam.Map(lambda scan: scan[0])
-            | "PlanShardLayout" >> beam.CombineGlobally(_LayoutFn(self._scenes_per_shard))
+            | "PlanShardLayout" >> beam.CombineGlobally(_PlanFn(self._scenes_per_shard, self._complete)).without_defaults()
         )
+        layout = plan | "TakeLayout" >> beam.Map(lambda lo_tasks: lo_tasks[0])
         tasks = (
-            layout
-            | "MakeShardTasks" >> beam.FlatMap(lambda lo, complete: shard_tasks(lo[0], lo[1], complete, lo[2]),
-                                               self._complete)
+            plan
+            | "MakeShardTasks" >> beam.FlatMap(lambda lo_tasks: lo_tasks[1])
             | "DistributeShardTasks" >> beam.Reshuffle()
         )
         return {"tasks": tasks, "file_errors": file_errors, "layout": layout}

@@ -108,7 +108,7 @@ def test_plan_shards_gives_one_task_per_shard_still_to_write(files, tmp_path):
         assert_that(shards, equal_to([(0, 1), (2, 2), (3, 1)]), label="CheckTasks")
         errors = out["file_errors"] | beam.Map(lambda e: (e["kind"], e["source"], e["record"]))
         assert_that(errors, equal_to([("unreadable", gone.path, None)]), label="CheckFileErrors")
-        assert_that(out["layout"] | beam.Map(lambda lo: lo[0].num_shards), equal_to([4]), label="CheckLayout")
+        assert_that(out["layout"] | beam.Map(lambda lo: lo.num_shards), equal_to([4]), label="CheckLayout")
 
 
 @pytest.mark.parametrize("seed", range(4))

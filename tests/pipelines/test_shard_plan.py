@@ -6,6 +6,7 @@ import array
 import pickle
 import tracemalloc
 
+import numpy as np
 import pytest
 
 from pipelines.read import FileFraming, InputFile, pack_ids, unpack_ids
@@ -64,3 +65,28 @@ def test_a_framing_of_100k_records_takes_tens_of_bytes_a_record_once_unpickled()
         tracemalloc.stop()
     assert loaded.scenario_ids() == tuple(ids)
     assert held < 100_000 * 30  # 16 id bytes, a separator and an 8-byte offset each
+
+
+@pytest.mark.parametrize("ids", [[], [None], AWKWARD_IDS, [None] + AWKWARD_IDS + [None]])
+def test_a_pickled_framing_loads_back_equal(ids):
+    plain = framing(3, ids)
+    gzip = FileFraming(InputFile(4, "/in/4.tfrecord.gz", 10), "GZIP", len(ids), packed_ids=pack_ids(ids))
+    for f in (plain, gzip):
+        back = pickle.loads(pickle.dumps(f))
+        assert back == f and back.scenario_ids() == tuple(ids) and back.offsets.typecode == "q"
+
+
+def test_a_framing_travels_in_fewer_bytes_than_it_holds():
+    # Every file's framing crosses to the layout step (and, on the local runner, through the
+    # launcher, which buffers copies of it): pickled, it is compressed. WOMD ids are 16 hex
+    # digits; records here are 5 KB to 2 MB long.
+    rng = np.random.default_rng(0)
+    n = 100_000
+    ids = [f"{v:016x}" for v in rng.integers(0, 2**63, n)]
+    offsets = np.concatenate([[0], np.cumsum(rng.integers(5_000, 2_000_000, n - 1))])
+    f = FileFraming(InputFile(0, "/in/0.tfrecord", int(offsets[-1])), None, n, array.array("q", offsets.tobytes()),
+                    pack_ids(ids))
+    held = len(f.packed_ids) + 8 * n
+    wire = len(pickle.dumps(f))
+    assert pickle.loads(pickle.dumps(f)) == f
+    assert wire < 0.6 * held, (wire / n, held / n)
