@@ -134,9 +134,10 @@ def run(argv: list[str] | None = None) -> int:
 
 def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
     """`run` after argument parsing: `args` of add_arguments, `beam_args` for PipelineOptions."""
-    from pipelines.worker import LOG_LEVEL_ENV, prepare_process, quiet_logging
+    from pipelines.worker import LOG_LEVEL_ENV, fix_mmap_threshold, prepare_process, quiet_logging
 
     prepare_process()  # no GPUs, here and in the local runner's workers (they inherit it)
+    fix_mmap_threshold()
     os.environ[LOG_LEVEL_ENV] = args.log_level  # for the local workers, before their Beam import
     quiet_logging(args.log_level)
     import apache_beam as beam

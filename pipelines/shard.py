@@ -21,6 +21,8 @@ from typing import Iterable
 
 import numpy as np
 
+from kraken.format.ids import first_occurrences, id_keys, key_id
+
 __all__ = ["ShardLayout", "plan_layout", "find_duplicates"]
 
 
@@ -92,19 +94,15 @@ def find_duplicates(framings: Iterable) -> dict[tuple[int, int], tuple[str, int,
     """
     keys, where = [], []
     for framing in sorted(framings, key=lambda f: f.file.index):
-        # A trailing 0x01 keeps ids that end in NUL bytes exact ("S" arrays strip trailing NULs).
-        readable = [(r, sid.encode("utf-8") + b"\x01") for r, sid in enumerate(framing.scenario_ids()) if sid is not None]
+        readable = [(r, sid) for r, sid in enumerate(framing.scenario_ids()) if sid is not None]
         if readable:
-            keys.append(np.array([key for _, key in readable], dtype=bytes))
+            keys.append(id_keys(sid for _, sid in readable))
             where.append(np.array([(framing.file.index, r) for r, _ in readable], dtype=np.int64))
     if not keys:
         return {}
-    width = max(k.dtype.itemsize for k in keys)
-    ids = np.concatenate([k.astype(f"S{width}") for k in keys])
+    ids, first = first_occurrences(keys)
     where = np.concatenate(where)
-    _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)  # first occurrences
-    later = np.flatnonzero(first[inverse] != np.arange(len(ids)))
     return {
-        (int(where[i, 0]), int(where[i, 1])): (ids[i][:-1].decode("utf-8"), *map(int, where[first[inverse[i]]]))
-        for i in later
+        (int(where[i, 0]), int(where[i, 1])): (key_id(ids[i]), *map(int, where[first[i]]))
+        for i in np.flatnonzero(first != np.arange(len(ids)))
     }

@@ -19,7 +19,7 @@ import logging
 import os
 import sys
 
-__all__ = ["prepare_process", "LOG_LEVEL_ENV", "quiet_logging", "main"]
+__all__ = ["prepare_process", "fix_mmap_threshold", "LOG_LEVEL_ENV", "quiet_logging", "main"]
 
 # The launcher's --log-level, for the worker processes it starts (they inherit its environment).
 LOG_LEVEL_ENV = "KRAKEN_LOG_LEVEL"
@@ -31,6 +31,30 @@ def prepare_process() -> None:
     Nothing in the pipeline needs a GPU; if TensorFlow were ever imported it must not take one.
     """
     os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
+
+
+# glibc's mallopt parameter (malloc.h).
+_M_MMAP_THRESHOLD = -3
+
+
+def fix_mmap_threshold(size: int = 128 * 1024) -> None:
+    """Fixes glibc's mmap threshold of this process (the launcher's) at `size`, its initial value.
+
+    By default glibc raises the threshold to the size of each large block freed, so later large
+    blocks come from the heap and their pages stay with the process. On the local runner every
+    PCollection passes through the launcher in buffers of up to megabytes (the planner's framing
+    of every input file above all): measured on reruns into a finished 100k-scene output, the
+    launcher peaked at 201 MiB with the default and 191 MiB with the threshold fixed, against
+    189 MiB when the framing carried nothing. Not in the workers: see the module docstring. A
+    no-op where the C library is not glibc.
+    """
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    libc.mallopt(_M_MMAP_THRESHOLD, size)
 
 
 def quiet_logging(level: str) -> None:

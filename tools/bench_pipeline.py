@@ -266,6 +266,22 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
           f"--scenes-per-shard {scenes_per_shard}.")
 
 
+def plan_peak(inputs: Path, workers: int, scenes_per_shard: int, repeats: int) -> None:
+    """The launcher's peak RSS of runs that only plan and write the manifest: reruns into an
+    output whose every shard is complete. On the local runner the planner's per-record data
+    (each file's framing) passes through the launcher, and this is where its cost shows: a
+    full run's launcher peak is reached there (issue 12, session 7)."""
+    out = REPO / "data" / "bench" / f"out-{inputs.name}-plan"
+    shutil.rmtree(out, ignore_errors=True)
+    built = run_pipeline(inputs, workers, scenes_per_shard, out=out, keep=True)
+    print(f"built {built['scenes']} scenes in {built['seconds']:.1f} s, launcher peak {built['launcher_mib']:.0f} MiB",
+          flush=True)
+    for _ in range(repeats):
+        r = run_pipeline(inputs, workers, scenes_per_shard, out=out, keep=True)
+        print(f"rerun, every shard complete: {r['seconds']:.1f} s, launcher peak {r['launcher_mib']:.0f} MiB", flush=True)
+    shutil.rmtree(out, ignore_errors=True)
+
+
 def scan_cost(inputs: Path, repeats: int = 3) -> None:
     """The planner's framing scan with the scenario-id walk, against the scan alone and against
     reading every record whole to take its id (the naive way), interleaved A/B/C."""
@@ -424,12 +440,18 @@ def main(argv=None) -> int:
     scale_args.add_argument("--kill-at", type=float, default=0.5, help="SIGKILL the second run at this fraction")
     scale_args.add_argument("--inspect", action="store_true", help="time kraken inspect and a ShardStream epoch")
     scale_args.add_argument("--scan-only", action="store_true", help="only time the planner's scan of the inputs")
+    scale_args.add_argument("--plan-peak", type=int, default=0, metavar="N",
+                            help="only the launcher's peak RSS of N reruns into a finished output (planning and "
+                                 "manifest; it builds the output first)")
     args = parser.parse_args(argv)
     if args.layouts:
         bench_pipeline_layouts(args.layouts, max(args.workers), args.rounds)
         return 0
     if args.scan_only:
         scan_cost(args.scale_inputs)
+        return 0
+    if args.plan_peak:
+        plan_peak(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.plan_peak)
         return 0
     if args.clone_from or args.scale_inputs:
         inputs = args.scale_inputs or clone_inputs(args.clone_from, args.clone_files,

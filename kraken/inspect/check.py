@@ -9,6 +9,7 @@ import numpy as np
 from kraken.errors import FormatError, RecordError
 from kraken.format import CONTRACT_VERSION, decode_members
 from kraken.format.digest import sha256_file, tree_sha256_of
+from kraken.format.ids import first_occurrences, id_keys, key_id
 from kraken.format.manifest import format_of
 from kraken.format.sample import AGENT_ARRAYS, RASTER_ARRAYS
 from kraken.inspect.output import Output, iter_tar_members
@@ -61,6 +62,43 @@ def _check_sample(sample, where: str, manifest: dict, problems: list[str]) -> No
         problems.append(f"{where}: raster is {sample.raster_map.shape[-1]} px; the manifest's config says {raster}")
 
 
+class _SeenIds:
+    """The scenario ids validate has met and the shard of each, an `id_keys` array a shard (~20
+    bytes an id; a dict of them cost validate ~5 MB more at 100k scenes)."""
+
+    def __init__(self):
+        self._keys: list[np.ndarray] = []
+        self._shards: list[np.ndarray] = []
+        self._names: list[str] = []
+        self._index = None  # (sorted distinct keys, the shard of each), made by `repeats`
+
+    def add(self, name: str, ids: list[str]) -> None:
+        self._keys.append(id_keys(ids))
+        self._shards.append(np.full(len(ids), len(self._names), dtype=np.int32))
+        self._names.append(name)
+
+    def repeats(self) -> list[str]:
+        """A problem line for every occurrence of an id after its first, in reading order."""
+        keys, first = first_occurrences(self._keys)
+        shards = np.concatenate(self._shards) if self._shards else np.zeros(0, np.int32)
+        again = first != np.arange(len(keys))
+        order = np.argsort(keys[~again], kind="stable")
+        self._index = (keys[~again][order], shards[~again][order])
+        return [f"{self._names[shards[i]]}: scenario id {key_id(keys[i])} also in {self._names[shards[first[i]]]}"
+                for i in np.flatnonzero(again)]
+
+    def shard_of(self, sid) -> str | None:
+        """The shard that holds `sid` first (call `repeats` before), or None."""
+        if not isinstance(sid, str):
+            return None
+        keys, shards = self._index
+        key = id_keys([sid]).astype(keys.dtype) if len(keys) else None
+        if key is None or len(key[0]) != len(sid.encode("utf-8")) + 1:
+            return None  # longer than every id seen
+        i = int(np.searchsorted(keys, key[0]))
+        return self._names[shards[i]] if i < len(keys) and keys[i] == key[0] else None
+
+
 def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
     """Checks an output against its manifest and the contract; returns {"problems": [...], ...}."""
     m = out.manifest
@@ -68,13 +106,13 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
     if m.get("contract_version") != CONTRACT_VERSION:
         problems.append(f"manifest.json: contract_version {m.get('contract_version')!r}; this reader knows "
                         f"{CONTRACT_VERSION}")
-    seen: dict[str, str] = {}
-    scenes = 0
+    seen = _SeenIds()
+    scenes = decoded = 0
     summary_dead = []
     for shard in out.shards:
         name = shard["name"]
         _check_files(out, shard, problems)
-        summary = out.summary(name)
+        summary = out.summary(name, keep=False)
         if summary is None:
             problems.append(f"{name}.summary.json: missing or not JSON")
         else:
@@ -98,19 +136,22 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
                         problems.append(f"{where}: does not decode ({err})")
                         continue
                     _check_sample(sample, where, m, problems)
-                    if key in seen:
-                        problems.append(f"{where}: scenario id also in {seen[key]}")
-                    seen[key] = name
+                    decoded += 1
             except (FormatError, OSError) as err:  # kraken.format.tar names the file and why
                 problems.append(f"{name}.tar: not a readable tar ({type(err).__name__}: {err})")
             if len(keys) != shard["scenes"]:
                 problems.append(f"{name}.tar: {len(keys)} samples; the manifest says {shard['scenes']}")
             if summary is not None and keys != summary.get("keys", keys):
                 problems.append(f"{name}.tar: sample keys differ from its summary's")
+            seen.add(f"{name}.tar", keys)
         zarr = out.zarr_path(shard)
         if check_zarr and zarr is not None and os.path.isdir(zarr):
-            _check_zarr(zarr, name, shard, keys, m, problems, seen if tar is None else None)
+            zarr_ids = _check_zarr(zarr, name, shard, keys, m, problems)
+            if tar is None:
+                seen.add(f"{name}.zarr", zarr_ids)
+                decoded += len(zarr_ids)
         scenes += shard["scenes"]
+    problems.extend(seen.repeats())
     totals = m.get("totals", {})
     if totals.get("scenes_out") != scenes:
         problems.append(f"manifest.json: totals.scenes_out {totals.get('scenes_out')}, its shards hold {scenes}")
@@ -130,8 +171,9 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
         if e.get("kind") not in RecordError.KINDS:
             problems.append(f"dead_letter.jsonl: line {i + 1} has kind {e.get('kind')!r}, not one of {RecordError.KINDS}")
         kinds[e.get("kind")] = kinds.get(e.get("kind"), 0) + 1
-        if e.get("scenario_id") in seen and e.get("kind") != "duplicate":  # a duplicate's kept copy is in
-            problems.append(f"dead_letter.jsonl: line {i + 1}: scenario {e['scenario_id']} failed but is in {seen[e['scenario_id']]}")
+        held = seen.shard_of(e.get("scenario_id")) if e.get("kind") != "duplicate" else None  # a duplicate's kept copy is in
+        if held is not None:
+            problems.append(f"dead_letter.jsonl: line {i + 1}: scenario {e['scenario_id']} failed but is in {held}")
     if totals.get("errors") != len(dead):
         problems.append(f"dead_letter.jsonl: {len(dead)} entries; the manifest counts {totals.get('errors')} errors")
     if totals.get("errors_by_kind", {}) != dict(sorted(kinds.items())):
@@ -140,20 +182,22 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
     lost = [e for e in summary_dead if tuple(sorted((k, str(v)) for k, v in e.items())) not in dead_set]
     if lost:
         problems.append(f"dead_letter.jsonl: lacks {len(lost)} entries of the shard summaries")
-    return {"output": out.path, "shards": len(out.shards), "scenes": scenes, "scenes_decoded": len(seen),
+    return {"output": out.path, "shards": len(out.shards), "scenes": scenes, "scenes_decoded": decoded,
             "dead_letters": len(dead), "ok": not problems, "problems": problems}
 
 
-def _check_zarr(path, name, shard, keys, manifest, problems, seen) -> None:
+def _check_zarr(path, name, shard, keys, manifest, problems) -> list[str]:
+    """Checks one Zarr store; returns the scenario ids of its samples that decode."""
+    ids: list[str] = []
     try:
         from kraken.format.zarr_store import ZarrShard
 
         store = ZarrShard(path)
     except ImportError:
-        return  # no zarr in this environment: the checksums above still cover the store
+        return ids  # no zarr in this environment: the checksums above still cover the store
     except (FormatError, ValueError) as err:
         problems.append(f"{name}.zarr: {err}")
-        return
+        return ids
     if len(store) != shard["scenes"]:
         problems.append(f"{name}.zarr: {len(store)} samples; the manifest says {shard['scenes']}")
     if keys and store.scenario_ids != keys:
@@ -166,8 +210,8 @@ def _check_zarr(path, name, shard, keys, manifest, problems, seen) -> None:
             problems.append(f"{where}: does not decode ({type(err).__name__}: {err})")
             continue
         _check_sample(sample, where, manifest, problems)
-        if seen is not None:
-            seen[sample.scenario_id] = name
+        ids.append(sample.scenario_id)
+    return ids
 
 
 def _samples(out: Output) -> dict:

@@ -71,15 +71,22 @@ class Output:
     def summary_path(self, name: str) -> str:
         return os.path.join(self.shards_dir, name + SUMMARY_SUFFIX)
 
-    def summary(self, name: str) -> dict | None:
-        """The shard's summary (its commit marker), or None when it is missing or unreadable."""
-        if name not in self._summaries:
-            try:
-                with open(self.summary_path(name), encoding="utf-8") as f:
-                    self._summaries[name] = json.load(f)
-            except (OSError, ValueError):
-                self._summaries[name] = None
-        return self._summaries[name]
+    def summary(self, name: str, keep: bool = True) -> dict | None:
+        """The shard's summary (its commit marker), or None when it is missing or unreadable.
+
+        Kept for the next call unless `keep` is False: a pass over every shard (validate) reads
+        each once, and keeping them cost it ~10 MB at 100 shards of 1,000 scenes.
+        """
+        if name in self._summaries:
+            return self._summaries[name]
+        try:
+            with open(self.summary_path(name), encoding="utf-8") as f:
+                summary = json.load(f)
+        except (OSError, ValueError):
+            summary = None
+        if keep:
+            self._summaries[name] = summary
+        return summary
 
     def read_json(self, name: str, default=None):
         try:

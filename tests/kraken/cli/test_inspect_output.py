@@ -136,6 +136,23 @@ def test_validate_passes_a_good_output_and_lists_what_is_wrong(outputs, tmp_path
     assert text.returncode == 1 and "problem(s)" in text.stdout and "Traceback" not in text.stderr
 
 
+def test_validate_names_a_scenario_in_two_shards_and_a_failed_one_that_was_kept(outputs, tmp_path):
+    a, _ = outputs
+    copy = tmp_path / "copy"
+    shutil.copytree(a, copy)
+    shards = copy / "shards"
+    first = json.loads((shards / "training-000000.summary.json").read_text())["keys"]
+    shutil.copy(shards / "training-000000.tar", shards / "training-000001.tar")
+    with open(copy / "dead_letter.jsonl", "a") as f:
+        f.write(json.dumps({"kind": "bad_crc", "source": "x", "record": 0, "scenario_id": REAL_ID}) + "\n")
+    problems = "\n".join(_json("validate", copy, rc=1)["problems"])
+    for sid in first:
+        assert f"training-000001.tar: scenario id {sid} also in training-000000.tar" in problems
+    real_shard = next(p.name.split(".")[0] for p in shards.glob("*.summary.json")
+                      if REAL_ID in json.loads(p.read_text())["keys"])
+    assert f"scenario {REAL_ID} failed but is in {real_shard}.tar" in problems
+
+
 def test_diff_same_other_and_changed(outputs, tmp_path):
     a, b = outputs
     same = _json("diff", a, a)
