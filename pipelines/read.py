@@ -115,7 +115,7 @@ class FileFraming:
     def __reduce__(self):
         # Pickled (between workers and, on the local runner, through the launcher, which holds
         # several copies of each PCollection it buffers) a framing travels compressed: offsets
-        # as record lengths, then ids, zlib'd; ~11 bytes a record on WOMD-like ids, against 25.
+        # as record lengths, then ids, zlib'd: 11-14 bytes a record with 16-hex-digit ids, against 25.
         lengths = np.diff(np.frombuffer(self.offsets, dtype=np.int64), prepend=0)
         return _framing_from_wire, (self.file, self.compression, self.slots,
                                     zlib.compress(lengths.tobytes(), 1), zlib.compress(self.packed_ids, 1))
@@ -381,7 +381,8 @@ class _PlanFn(beam.CombineFn):
     per file and per shard. On the local runner every PCollection passes through the launcher,
     whose peak RSS grows with what it buffers: with the offsets in the layout output (which
     three steps read) and the framing pickled raw, 100k small records cost it ~27 MiB over an
-    empty plan; now ~12 (resumed runs of `tools/bench_pipeline.py`'s 100k inputs).
+    empty plan; now ~4, with the launcher's mmap threshold fixed (pipelines.worker). Figures:
+    docs/BENCHMARKS.md, "Bookkeeping: 100,000 small scenes, every target met".
     """
 
     def __init__(self, scenes_per_shard: int, complete: frozenset):
