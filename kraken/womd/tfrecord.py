@@ -152,6 +152,24 @@ def read_records(
             handler(RecordError("unreadable", f"cannot read: {err}", path=path))
 
 
+_READ_CHUNK = 64 << 20
+
+
+def _read_up_to(stream: BinaryIO, length: int) -> bytes:
+    """`length` bytes, or all that is left: read in chunks, so that a corrupt header whose length
+    (and its CRC) claims terabytes costs the bytes that are there, not a MemoryError."""
+    if length <= _READ_CHUNK:
+        return stream.read(length)
+    chunks, got = [], 0
+    while got < length:
+        chunk = stream.read(min(_READ_CHUNK, length - got))
+        if not chunk:
+            break
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
 def _read_stream(stream: BinaryIO, path: str, verify: bool, handler) -> Iterator[Record]:
     index = 0
     offset = 0
@@ -169,7 +187,7 @@ def _read_stream(stream: BinaryIO, path: str, verify: bool, handler) -> Iterator
                                 "corrupt, the rest of the file cannot be read", path=path, record=index,
                                 field="length"))
             return
-        data = stream.read(length)
+        data = _read_up_to(stream, length)
         footer = stream.read(_FOOTER.size)
         if len(data) < length or len(footer) < _FOOTER.size:
             handler(RecordError("truncated", f"file ends inside the record: {len(data)} of {length} "

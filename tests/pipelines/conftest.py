@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import hashlib
 import os
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -96,8 +97,10 @@ def write_bad_inputs(folder: Path) -> dict:
       bad.tfrecord        BAD_FILE_RECORDS
       truncated.tfrecord  one good record, then a record cut short (kind "truncated")
       corrupt.tfrecord.gz a gzip stream that breaks before the first record ends ("unreadable")
+      huge.tfrecord       one good record, then a header whose length (CRC right) claims 1 TiB
+                          in a file of a few bytes more ("truncated", not a MemoryError)
     """
-    from kraken.womd.tfrecord import record_frame, write_records
+    from kraken.womd.tfrecord import masked_crc, record_frame, write_records
 
     folder.mkdir(parents=True, exist_ok=True)
     base = make_scene()
@@ -140,8 +143,12 @@ def write_bad_inputs(folder: Path) -> dict:
 
     stream = gzip.compress(record_frame(good), mtime=0)
     (folder / "corrupt.tfrecord.gz").write_bytes(stream[: len(stream) // 2])
+
+    header = struct.pack("<Q", 2**40)
+    (folder / "huge.tfrecord").write_bytes(record_frame(_scene_bytes(replace(base, scenario_id="huge00000000000a")))
+                                           + header + struct.pack("<I", masked_crc(header)) + b"\x00" * 64)
     return {
-        "good_ids": sorted(["good0000000000a1", "good0000000000a2", "trunc0000000000a"]),
+        "good_ids": sorted(["good0000000000a1", "good0000000000a2", "trunc0000000000a", "huge00000000000a"]),
         "kinds": {"not_a_scenario": 1, "missing_field": 2, "non_finite": 1, "empty": 1, "bad_crc": 1,
-                  "truncated": 1, "unreadable": 1},
+                  "truncated": 2, "unreadable": 1},
     }

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import gzip
 import os
+import struct
 
 import pytest
 
 from kraken.errors import RecordError
-from kraken.womd.tfrecord import read_records, record_frame, skip, write_records
+from kraken.womd.tfrecord import masked_crc, read_records, record_frame, skip, write_records
 
 PAYLOADS = [b"first", b"", b"\x00" * 1000, bytes(range(256)) * 40]
 
@@ -77,6 +78,23 @@ def test_truncated_file_is_reported(tmp_path, cut):
     kept = list(read_records(path, handler=lambda e: seen.append(e) or True))
     assert [r.index for r in kept] == [0]
     assert [(e.kind, e.record) for e in seen] == [("truncated", 1)]
+
+
+@pytest.mark.parametrize("claimed", [2**31, 2**40, 2**64 - 1])
+@pytest.mark.parametrize("compression", [None, "GZIP"])
+def test_a_header_claiming_more_bytes_than_the_file_holds_is_truncated_not_a_memory_error(tmp_path, claimed,
+                                                                                         compression):
+    # A length whose own CRC is right (a corrupt writer, or bytes that happen to frame): the
+    # reader must not try to allocate what the header claims.
+    header = struct.pack("<Q", claimed)
+    path = tmp_path / "huge.tfrecord"
+    frames = record_frame(PAYLOADS[0]) + header + struct.pack("<I", masked_crc(header)) + b"x" * 100
+    path.write_bytes(gzip.compress(frames, mtime=0) if compression else frames)
+    seen = []
+    kept = list(read_records(path, compression=compression, handler=lambda e: seen.append(e) or True))
+    assert [r.data for r in kept] == [PAYLOADS[0]]
+    assert [(e.kind, e.record, e.field) for e in seen] == [("truncated", 1, "data")]
+    assert f"100 of {claimed} data bytes" in str(seen[0])
 
 
 def test_corrupt_gzip_and_missing_file_are_unreadable(tmp_path):
