@@ -35,9 +35,9 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.transforms import combiners
 
 import kraken
-from kraken.format.manifest import MANIFEST, MARKER, build_manifest, encode_json
+from kraken.format.manifest import MANIFEST, MARKER, build_manifest, encode_json, sorted_dead_letters
 from pipelines.stats import SceneStatsFn, error_stats
-from pipelines.write import read_text, write_text
+from pipelines.write import read_text, summary_path, write_text
 
 __all__ = [
     "OutputConflict",
@@ -140,10 +140,14 @@ class WriteManifest(beam.PTransform):
         )
 
     def _write(self, _, summaries, file_errors, layout, stats):
-        manifest, dead = build_manifest(self._identity, self._header, summaries, file_errors, layout, stats)
+        manifest = build_manifest(self._identity, self._header, summaries, file_errors, layout, stats)
         join = FileSystems.join
+        # The dead letters come from the summary files, a shard at a time: they do not travel
+        # with the summaries (an input of 20k bad records cost the launcher 50 MiB that way).
+        shard_dead = (json.loads(read_text(summary_path(self._output, manifest["split"], s["shard"])))["dead_letter"]
+                      if s["errors"] else [] for s in manifest["shards"])
         write_text(join(self._output, "dead_letter.jsonl"),
-                   "".join(json.dumps(e, sort_keys=True) + "\n" for e in dead))
+                   (json.dumps(e, sort_keys=True) + "\n" for e in sorted_dead_letters(shard_dead, file_errors)))
         write_text(join(self._output, "stats.json"), encode_json(stats))
         # Last: a manifest that exists describes a finished run.
         write_text(join(self._output, MANIFEST), encode_json(manifest))

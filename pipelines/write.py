@@ -65,15 +65,17 @@ def shards_dir(output: str) -> str:
     return FileSystems.join(output, SHARDS_DIR)
 
 
-def write_text(path: str, text: str) -> None:
-    """Writes a small text file atomically: temporary name, then rename (objects appear whole)."""
-    data = text.encode()
+def write_text(path: str, text: str | Iterable[str]) -> None:
+    """Writes a text file atomically: temporary name, then rename (objects appear whole).
+    `text` may be an iterable of pieces, written as they come (a large dead-letter file)."""
+    pieces = [text] if isinstance(text, str) else text
     if _is_local(path):
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         tmp = f"{os.path.dirname(path) or '.'}/.{os.path.basename(path)}.tmp-{uuid.uuid4().hex}"
         try:
             with open(tmp, "wb") as f:
-                f.write(data)
+                for piece in pieces:
+                    f.write(piece.encode())
             os.replace(tmp, path)
         except OSError as err:
             if os.path.exists(tmp):
@@ -81,7 +83,8 @@ def write_text(path: str, text: str) -> None:
             raise OSError(err.errno, f"cannot write {path}: {err.strerror or err}") from None
         return
     with FileSystems.create(path, mime_type="application/json", compression_type=CompressionTypes.UNCOMPRESSED) as f:
-        f.write(data)
+        for piece in pieces:
+            f.write(piece.encode())
 
 
 def read_text(path: str) -> str:

@@ -11,7 +11,8 @@ OUTPUT/
     shards/{split}-{shard:06d}.zarr/          kraken.format.zarr_store
     shards/{split}-{shard:06d}.summary.json   the shard's summary, its commit marker: scenes,
                             keys, every file (a store's chunk files one by one), statistics,
-                            dead letters (compact_summary folds the store into one entry)
+                            dead letters (compact_summary leaves out the keys and dead letters
+                            and folds the store into one entry)
 
 Every JSON file of the layout is `encode_json` (sorted keys, indent 1, a final newline);
 dead_letter.jsonl one `json.dumps(entry, sort_keys=True)` a line, in dead_letter_sort_key
@@ -21,7 +22,9 @@ training side reads it without Beam).
 
 from __future__ import annotations
 
+import heapq
 import json
+from typing import Iterable, Iterator
 
 from kraken.errors import FormatError
 from kraken.format.digest import tree_sha256
@@ -35,6 +38,7 @@ __all__ = [
     "FORMAT_SUFFIXES",
     "build_manifest",
     "compact_summary",
+    "sorted_dead_letters",
     "dead_letter_sort_key",
     "decode_manifest",
     "encode_json",
@@ -74,12 +78,20 @@ def dead_letter_sort_key(entry: dict) -> tuple:
 
 
 def compact_summary(summary: dict) -> dict:
-    """What the manifest needs of a shard summary: the same, without the scenario ids (`keys`:
-    readers take them from the summary file) and with a Zarr store's per-chunk file list (~100
-    KB of JSON for 256 scenes) folded into one entry (bytes, files, tree_sha256). The summaries
-    of every shard meet in one place to make the manifest, and pass through the launcher on the
-    local runner; compacted, their size grows with the shards, not with the scenes. Idempotent."""
-    compact = {k: v for k, v in summary.items() if k != "keys"}
+    """What the manifest needs of a shard summary: the same without the scenario ids (`keys`)
+    and the dead letters (their count and kinds instead), with a Zarr store's per-chunk file
+    list (~100 KB of JSON for 256 scenes) folded into one entry (bytes, files, tree_sha256).
+    Readers and the manifest step take the ids and dead letters from the summary file. The
+    summaries of every shard meet in one place to make the manifest, and pass through the
+    launcher on the local runner; compacted, their size grows with the shards, not with the
+    scenes or the bad records. Idempotent."""
+    compact = {k: v for k, v in summary.items() if k not in ("keys", "dead_letter")}
+    if "dead_letter" in summary:
+        kinds: dict[str, int] = {}
+        for e in summary["dead_letter"]:
+            kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
+        compact["dead_letters"] = len(summary["dead_letter"])
+        compact["dead_letter_kinds"] = dict(sorted(kinds.items()))
     zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
     if not zarr:
         return compact
@@ -94,26 +106,39 @@ def compact_summary(summary: dict) -> dict:
 
 
 def _shard_entry(summary: dict, first_record: int) -> dict:
+    compact = compact_summary(summary)
     files = [{k: f[k] for k in ("path", "bytes", "sha256", "files", "tree_sha256") if k in f}
-             for f in compact_summary(summary)["files"]]
+             for f in compact["files"]]
     return {
         "shard": summary["shard"],
         "name": summary["name"],
         "scenes": summary["scenes"],
-        "errors": len(summary["dead_letter"]),
+        "errors": compact["dead_letters"],
         "first_record": first_record,
         "files": sorted(files, key=lambda f: f["path"]),
     }
 
 
+def sorted_dead_letters(shard_dead_letters: Iterable[list[dict]], file_errors: list[dict]) -> Iterator[dict]:
+    """The run's dead letters in dead_letter_sort_key order, streaming.
+
+    Args:
+      shard_dead_letters: each shard's dead letters (its summary's, sorted), in shard order.
+        Shards are contiguous runs of the sorted input, so their concatenation is sorted.
+      file_errors: dead letters of whole input files (any order).
+    """
+    shards = (e for dead in shard_dead_letters for e in dead)
+    return heapq.merge(sorted(file_errors, key=dead_letter_sort_key), shards, key=dead_letter_sort_key)
+
+
 def build_manifest(identity: dict, header: dict, summaries: list[dict], file_errors: list[dict],
-                   layout, stats: dict) -> tuple[dict, list[dict]]:
-    """The manifest and the sorted dead letters, from everything the run produced.
+                   layout, stats: dict) -> dict:
+    """The manifest, from everything the run produced.
 
     Args:
       identity: the run's marker (its "inputs": (path, bytes) pairs).
       header: the manifest's fields before "inputs" (config, versions, split, ...).
-      summaries: every shard's summary.
+      summaries: every shard's summary (compacted or not).
       file_errors: dead letters of whole input files.
       layout: the run's shard layout (pipelines.shard.ShardLayout: num_shards,
         scenes_per_shard, files, total).
@@ -122,12 +147,11 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
     Raises:
       RuntimeError: a planned shard has no summary (a bug: every shard is written or skipped).
     """
-    by_shard = {s["shard"]: s for s in summaries}
+    by_shard = {s["shard"]: compact_summary(s) for s in summaries}
     missing = [i for i in range(layout.num_shards) if i not in by_shard]
     if missing or len(by_shard) != layout.num_shards:
         raise RuntimeError(f"shards {missing[:10]} of {layout.num_shards} have no summary")
     shards = [_shard_entry(by_shard[i], i * layout.scenes_per_shard) for i in range(layout.num_shards)]
-    dead = sorted([e for s in summaries for e in s["dead_letter"]] + list(file_errors), key=dead_letter_sort_key)
     scenes = sum(s["scenes"] for s in shards)
     bytes_by_format: dict[str, int] = {}
     for s in shards:
@@ -135,8 +159,12 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
             fmt = format_of(f["path"])
             bytes_by_format[fmt] = bytes_by_format.get(fmt, 0) + f["bytes"]
     kinds: dict[str, int] = {}
-    for e in dead:
+    for e in file_errors:
         kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
+    for s in by_shard.values():
+        for kind, n in s["dead_letter_kinds"].items():
+            kinds[kind] = kinds.get(kind, 0) + n
+    errors = len(file_errors) + sum(s["dead_letters"] for s in by_shard.values())
     inputs = [
         {"path": path, "bytes": size, "records": slots, "compression": compression}
         for (path, size), (_, compression, slots) in zip(identity["inputs"], layout.files)
@@ -150,7 +178,7 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
             "input_bytes": sum(i["bytes"] for i in inputs),
             "records_in": layout.total,
             "scenes_out": scenes,
-            "errors": len(dead),
+            "errors": errors,
             "errors_by_kind": dict(sorted(kinds.items())),
             "slow_decodes": stats.get("slow_decodes", 0),
             "duplicates": kinds.get("duplicate", 0),
@@ -165,7 +193,7 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
     }
     if stats["scenes"] != scenes:
         raise RuntimeError(f"the statistics count {stats['scenes']} scenes, the shards {scenes}")
-    return manifest, dead
+    return manifest
 
 
 def decode_manifest(text: str | bytes, where: str = MANIFEST) -> dict:

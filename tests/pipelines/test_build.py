@@ -43,12 +43,14 @@ def test_a_shard_holds_its_good_scenes_in_input_order_and_its_dead_letters(task,
     from kraken.format.zarr_store import ZarrShard
 
     (summary,) = _fn(tmp_path / "out").process(task)
-    # The summary that travels to the manifest leaves the ids out; the committed file has them.
+    # The summary that travels to the manifest leaves the ids and dead letters out (it counts
+    # them); the committed file has them.
     on_disk = json.loads((tmp_path / "out" / "shards" / "training-000000.summary.json").read_text())
-    assert summary == compact_summary(on_disk) and "keys" not in summary
+    assert summary == compact_summary(on_disk) and "keys" not in summary and "dead_letter" not in summary
     keys = on_disk["keys"]
     assert keys == ["s000000000000002", "s000000000000001"] and summary["scenes"] == 2
-    assert [(e["record"], e["kind"], e["stage"]) for e in summary["dead_letter"]] == [(1, "not_a_scenario", "decode")]
+    assert [(e["record"], e["kind"], e["stage"]) for e in on_disk["dead_letter"]] == [(1, "not_a_scenario", "decode")]
+    assert summary["dead_letters"] == 1 and summary["dead_letter_kinds"] == {"not_a_scenario": 1}
     shards = tmp_path / "out" / "shards"
     with tarfile.open(shards / "training-000000.tar") as tar:
         assert [m.name.split(".")[0] for m in tar.getmembers()][::3] == keys
@@ -86,6 +88,6 @@ def test_a_record_that_breaks_the_featurizer_unexpectedly_is_a_dead_letter_not_a
     assert summary["scenes"] == 2
     on_disk = json.loads((tmp_path / "out" / "shards" / "training-000000.summary.json").read_text())
     assert on_disk["keys"] == ["s000000000000000", "s000000000000002"]
-    (dead,) = summary["dead_letter"]
+    (dead,) = on_disk["dead_letter"]
     assert (dead["record"], dead["scenario_id"]) == (1, "oddtype000000000")
     assert dead["kind"] in ("unexpected", "out_of_range") and dead["message"]

@@ -9,8 +9,8 @@ import pytest
 
 from kraken.errors import FormatError
 from kraken.format.digest import sha256_file, tree_files, tree_sha256, tree_sha256_of
-from kraken.format.manifest import (compact_summary, decode_manifest, encode_json, format_of, shard_file, shard_name,
-                                    shard_paths)
+from kraken.format.manifest import (compact_summary, dead_letter_sort_key, decode_manifest, encode_json, format_of,
+                                    shard_file, shard_name, shard_paths, sorted_dead_letters)
 
 
 def test_shard_names():
@@ -81,3 +81,30 @@ def test_manifest_reads_back_its_shards():
 def test_a_bad_manifest_is_refused_naming_it(text, message):
     with pytest.raises(FormatError, match=message):
         decode_manifest(text, "out/manifest.json")
+
+
+def _dead(source: str, record, kind: str = "bad_crc") -> dict:
+    return {"source": source, "record": record, "kind": kind, "stage": "read", "message": f"{source} {record}"}
+
+
+def test_a_compact_summary_counts_its_dead_letters_instead_of_carrying_them():
+    def summary(n: int) -> dict:
+        dead = [_dead("/in/a", r, "duplicate" if r % 3 else "bad_crc") for r in range(n)]
+        return {"shard": 0, "name": "training-000000", "scenes": 0, "keys": [], "files": [], "stats": {},
+                "dead_letter": dead}
+
+    small, large = compact_summary(summary(3)), compact_summary(summary(3000))
+    assert "dead_letter" not in large and large["dead_letters"] == 3000
+    assert large["dead_letter_kinds"] == {"bad_crc": 1000, "duplicate": 2000}
+    assert len(json.dumps(large)) - len(json.dumps(small)) < 10
+    assert compact_summary(large) == large
+
+
+def test_dead_letters_merged_from_shards_and_files_are_in_sort_key_order():
+    shards = [[_dead("/in/a", 0), _dead("/in/a", 3)], [], [_dead("/in/a", 7), _dead("/in/c", 1)], [_dead("/in/e", 0)]]
+    files = [_dead("/in/d", None, "unreadable"), _dead("/in/b", None, "unreadable"), _dead("/in/c", None, "unreadable")]
+    merged = list(sorted_dead_letters(iter(shards), files))
+    everything = [e for dead in shards for e in dead] + files
+    assert merged == sorted(everything, key=dead_letter_sort_key)
+    assert [(e["source"], e["record"]) for e in merged][2:6] == [("/in/a", 7), ("/in/b", None), ("/in/c", None),
+                                                                  ("/in/c", 1)]
