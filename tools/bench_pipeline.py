@@ -282,6 +282,24 @@ def plan_peak(inputs: Path, workers: int, scenes_per_shard: int, repeats: int) -
     shutil.rmtree(out, ignore_errors=True)
 
 
+def bad_records(count: int, workers: int) -> None:
+    """An input of `count` bad records (TFRecord framing right, the data no protobuf), 1,000 a
+    file: every one becomes a dead letter. Prints the run's peak RSS: what the bookkeeping of
+    bad records costs the launcher and the worker that writes dead_letter.jsonl."""
+    from kraken.womd.tfrecord import write_records
+
+    inputs = REPO / "data" / "bench" / f"bad-{count}"
+    shutil.rmtree(inputs, ignore_errors=True)
+    inputs.mkdir(parents=True)
+    for f in range(-(-count // 1000)):
+        write_records(str(inputs / f"junk.tfrecord-{f:05d}"),
+                      [b"\xff\xff\xff\xff not a scenario %d" % r for r in range(f * 1000, min(count, (f + 1) * 1000))])
+    r = run_pipeline(inputs, workers, 1000)
+    shutil.rmtree(inputs, ignore_errors=True)
+    print(f"{count} bad records, {workers} workers: {r['seconds']:.1f} s, launcher peak {r['launcher_mib']:.0f} MiB, "
+          f"workers {', '.join(f'{m:.0f}' for m in r['worker_mib'])} MiB")
+
+
 def scan_cost(inputs: Path, repeats: int = 3) -> None:
     """The planner's framing scan with the scenario-id walk, against the scan alone and against
     reading every record whole to take its id (the naive way), interleaved A/B/C."""
@@ -440,6 +458,8 @@ def main(argv=None) -> int:
     scale_args.add_argument("--kill-at", type=float, default=0.5, help="SIGKILL the second run at this fraction")
     scale_args.add_argument("--inspect", action="store_true", help="time kraken inspect and a ShardStream epoch")
     scale_args.add_argument("--scan-only", action="store_true", help="only time the planner's scan of the inputs")
+    scale_args.add_argument("--bad-records", type=int, default=0, metavar="N",
+                            help="only a run on N bad records (every one a dead letter): peak RSS")
     scale_args.add_argument("--plan-peak", type=int, default=0, metavar="N",
                             help="only the launcher's peak RSS of N reruns into a finished output (planning and "
                                  "manifest; it builds the output first)")
@@ -449,6 +469,9 @@ def main(argv=None) -> int:
         return 0
     if args.scan_only:
         scan_cost(args.scale_inputs)
+        return 0
+    if args.bad_records:
+        bad_records(args.bad_records, max(args.workers))
         return 0
     if args.plan_peak:
         plan_peak(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.plan_peak)
