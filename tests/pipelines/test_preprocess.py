@@ -114,6 +114,8 @@ def test_bad_records_and_files_go_to_the_dead_letter_output(synth_inputs, tmp_pa
     assert by_kind["truncated"]["record"] == 1
     assert by_kind["unreadable"]["record"] is None and by_kind["unreadable"]["source"].endswith(".gz")
     assert dead == sorted(dead, key=lambda e: (e["source"], -1 if e["record"] is None else e["record"]))
+    # docs/FORMAT.md: records in = scenes out + the dead letters of a record (null: a whole file)
+    assert manifest["totals"]["records_in"] == manifest["totals"]["scenes_out"] + sum(e["record"] is not None for e in dead)
 
     keys = [k for s in manifest["shards"] for k in (_tar_keys(out / "shards" / f"{s['name']}.tar")
                                                   if s["scenes"] else [])]
