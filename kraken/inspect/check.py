@@ -10,7 +10,7 @@ from kraken.errors import FormatError, RecordError
 from kraken.format import CONTRACT_VERSION, decode_members
 from kraken.format.digest import sha256_file, tree_sha256_of
 from kraken.format.ids import first_occurrences, id_keys, key_id
-from kraken.format.manifest import format_of
+from kraken.format.manifest import dead_letter_sort_key, format_of
 from kraken.format.sample import AGENT_ARRAYS, RASTER_ARRAYS
 from kraken.inspect.output import Output, iter_tar_members
 
@@ -108,7 +108,7 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
                         f"{CONTRACT_VERSION}")
     seen = _SeenIds()
     scenes = decoded = 0
-    summary_dead = []
+    with_dead_letters = []  # shards whose summary lists dead letters
     for shard in out.shards:
         name = shard["name"]
         _check_files(out, shard, problems)
@@ -122,7 +122,8 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
             for f in shard["files"]:
                 if format_of(f["path"]) != "zarr" and by_path.get(f["path"], {}).get("sha256") != f.get("sha256"):
                     problems.append(f"{name}.summary.json: {f['path']} sha256 differs from the manifest's")
-            summary_dead.extend(summary.get("dead_letter", []))
+            if summary.get("dead_letter"):
+                with_dead_letters.append(name)
         tar = out.tar_path(shard)
         keys = []
         if tar is not None and os.path.isfile(tar):
@@ -162,9 +163,17 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
         problems.append("stats.json: missing")
     elif stats.get("scenes") != scenes:
         problems.append(f"stats.json: {stats.get('scenes')} scenes; the shards hold {scenes}")
-    dead = out.dead_letters()
+    # One pass over dead_letter.jsonl beside one over the summaries' dead letters: both are in
+    # dead_letter_sort_key order (the file is their merge with the whole-file errors), so every
+    # summary entry is found or missed without holding either (100k of them took 290 MiB).
+    expected = (e for name in with_dead_letters for e in sorted(
+        (out.summary(name, keep=False) or {}).get("dead_letter", []), key=dead_letter_sort_key))
+    want = next(expected, None)
     kinds: dict[str, int] = {}
-    for i, e in enumerate(dead):
+    lines = lost = 0
+    previous = None
+    for i, e in enumerate(out.iter_dead_letters()):
+        lines += 1
         if "_bad_line" in e:
             problems.append(f"dead_letter.jsonl: line {i + 1} is not JSON")
             continue
@@ -174,16 +183,28 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
         held = seen.shard_of(e.get("scenario_id")) if e.get("kind") != "duplicate" else None  # a duplicate's kept copy is in
         if held is not None:
             problems.append(f"dead_letter.jsonl: line {i + 1}: scenario {e['scenario_id']} failed but is in {held}")
-    if totals.get("errors") != len(dead):
-        problems.append(f"dead_letter.jsonl: {len(dead)} entries; the manifest counts {totals.get('errors')} errors")
+        key = dead_letter_sort_key(e)
+        if previous is not None and key < previous:
+            problems.append(f"dead_letter.jsonl: line {i + 1} is out of order (lines are sorted by source, record)")
+        previous = key
+        while want is not None and dead_letter_sort_key(want) < key:
+            lost += 1
+            want = next(expected, None)
+        if want is not None and _same_entry(want, e):
+            want = next(expected, None)
+    lost += (want is not None) + sum(1 for _ in expected)
+    if totals.get("errors") != lines:
+        problems.append(f"dead_letter.jsonl: {lines} entries; the manifest counts {totals.get('errors')} errors")
     if totals.get("errors_by_kind", {}) != dict(sorted(kinds.items())):
         problems.append(f"dead_letter.jsonl: kinds {dict(sorted(kinds.items()))}; the manifest says {totals.get('errors_by_kind')}")
-    dead_set = {tuple(sorted((k, str(v)) for k, v in e.items())) for e in dead}
-    lost = [e for e in summary_dead if tuple(sorted((k, str(v)) for k, v in e.items())) not in dead_set]
     if lost:
-        problems.append(f"dead_letter.jsonl: lacks {len(lost)} entries of the shard summaries")
+        problems.append(f"dead_letter.jsonl: lacks {lost} entries of the shard summaries")
     return {"output": out.path, "shards": len(out.shards), "scenes": scenes, "scenes_decoded": decoded,
-            "dead_letters": len(dead), "ok": not problems, "problems": problems}
+            "dead_letters": lines, "ok": not problems, "problems": problems}
+
+
+def _same_entry(a: dict, b: dict) -> bool:
+    return sorted((k, str(v)) for k, v in a.items()) == sorted((k, str(v)) for k, v in b.items())
 
 
 def _check_zarr(path, name, shard, keys, manifest, problems) -> list[str]:

@@ -97,18 +97,20 @@ class Output:
 
     def dead_letters(self) -> list[dict]:
         """dead_letter.jsonl, one dict per line ({"_bad_line": text} for a line that is not JSON)."""
+        return list(self.iter_dead_letters())
+
+    def iter_dead_letters(self) -> Iterator[dict]:
+        """`dead_letters`, one line at a time."""
         path = os.path.join(self.path, self.manifest.get("files", {}).get("dead_letter", "dead_letter.jsonl"))
         if not os.path.isfile(path):
-            return []
-        out = []
+            return
         with open(path, encoding="utf-8") as f:
             for line in f:
                 if line.strip():
                     try:
-                        out.append(json.loads(line))
+                        yield json.loads(line)
                     except ValueError:
-                        out.append({"_bad_line": line.rstrip("\n")})
-        return out
+                        yield {"_bad_line": line.rstrip("\n")}
 
     def locate(self, scenario_id: str) -> dict:
         """The manifest entry of the shard holding `scenario_id` (from the shard summaries).

@@ -80,6 +80,17 @@ def test_duplicates_and_records_of_another_split_are_dead_letters_with_one_kept_
     assert manifest["totals"]["duplicates"] == 6
     assert manifest["totals"]["errors_by_kind"] == {"duplicate": 6, "split_mismatch": 1}
     assert validate_output(Output(str(two)))["problems"] == []
+    # validate streams the dead letters against the summaries': a line dropped, lines reordered.
+    broken = tmp_path / "broken"
+    shutil.copytree(two, broken)
+    lines = (two / "dead_letter.jsonl").read_text().splitlines(keepends=True)
+    (broken / "dead_letter.jsonl").write_text("".join(lines[:2] + lines[3:]))
+    problems = validate_output(Output(str(broken)))["problems"]
+    assert "dead_letter.jsonl: lacks 1 entries of the shard summaries" in problems
+    assert f"dead_letter.jsonl: {len(lines) - 1} entries; the manifest counts {len(lines)} errors" in problems
+    (broken / "dead_letter.jsonl").write_text("".join(lines[::-1]))
+    problems = validate_output(Output(str(broken)))["problems"]
+    assert any("is out of order" in p for p in problems) and any("lacks" in p for p in problems)
 
     # The same bytes with one worker, and after a resume that rewrites a shard with duplicates.
     one = tmp_path / "one"
