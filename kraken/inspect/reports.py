@@ -209,7 +209,7 @@ def stats_report(out: Output) -> dict:
     steps = max((int(k) for h in hist_valid.values() for k in h), default=0)
     hist_valid = {t: {str(k): h.get(str(k), 0) for k in range(steps + 1)} for t, h in sorted(hist_valid.items())}
     errors: dict[str, dict[str, int]] = {}
-    for e in out.dead_letters():
+    for e in out.iter_dead_letters():
         kind = e.get("kind", "?")
         stage = e.get("stage") or "?"
         errors.setdefault(kind, {})

@@ -108,7 +108,7 @@ class Catalog:
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
         dead_by_id: dict[str, int] = {}
-        for entry in out.dead_letters():
+        for entry in out.iter_dead_letters():
             sid = entry.get("scenario_id") if isinstance(entry, dict) else None
             if isinstance(sid, str):
                 dead_by_id[sid] = dead_by_id.get(sid, 0) + 1
