@@ -95,12 +95,9 @@ class Output:
         except FileNotFoundError:
             return default
 
-    def dead_letters(self) -> list[dict]:
-        """dead_letter.jsonl, one dict per line ({"_bad_line": text} for a line that is not JSON)."""
-        return list(self.iter_dead_letters())
-
     def iter_dead_letters(self) -> Iterator[dict]:
-        """`dead_letters`, one line at a time."""
+        """dead_letter.jsonl, one dict a line, read as it goes ({"_bad_line": text} for a line that
+        is not JSON)."""
         path = os.path.join(self.path, self.manifest.get("files", {}).get("dead_letter", "dead_letter.jsonl"))
         if not os.path.isfile(path):
             return

@@ -5,6 +5,7 @@ from __future__ import annotations
 import html
 import json
 import urllib.parse
+from collections.abc import Iterable
 
 from kraken.inspect.reports import fmt_bytes
 from kraken.inspect.serve.catalog import COUNT_COLUMNS, SORT_COLUMNS
@@ -118,28 +119,34 @@ def scene_page(scenario_id: str, shard: str, labels: list[str]) -> str:
                 'loading…</div>', scripts=("scene.js",))
 
 
-def dead_letters_page(entries: list[dict], manifest_kinds: dict, limit: int = 500) -> str:
-    groups: dict[str, list[dict]] = {}
-    entries = [e if isinstance(e, dict) else {"_bad_line": json.dumps(e)} for e in entries]
+def dead_letters_page(entries: Iterable[dict], manifest_kinds: dict, limit: int = 500) -> str:
+    """The dead letters grouped by kind, the first `limit` of each shown. `entries` is read once,
+    a line at a time: an output with 100k bad records holds no more than `limit` a kind."""
+    counts: dict[str, int] = {}
+    shown: dict[str, list[dict]] = {}
     for e in entries:
+        if not isinstance(e, dict):
+            e = {"_bad_line": json.dumps(e)}
         kind = "unreadable line" if "_bad_line" in e else str(e.get("kind") or "?")
-        groups.setdefault(kind, []).append(e)
+        counts[kind] = counts.get(kind, 0) + 1
+        if counts[kind] <= limit:
+            shown.setdefault(kind, []).append(e)
     known = ("source", "record", "scenario_id", "stage", "field", "message")
-    parts = [f"<p>{len(entries)} entries in {len(groups)} kinds; the manifest counts "
+    parts = [f"<p>{sum(counts.values())} entries in {len(counts)} kinds; the manifest counts "
              f"{esc(json.dumps(manifest_kinds or {}, sort_keys=True))}</p>"]
-    if not entries:
+    if not counts:
         parts.append('<p id="none">no dead letters</p>')
-    for kind in sorted(groups):
+    for kind in sorted(counts):
         rows = []
-        for e in groups[kind][:limit]:
+        for e in shown[kind]:
             if "_bad_line" in e:
                 rows.append(f'<tr><td colspan="7"><code>{esc(e["_bad_line"][:500])}</code></td></tr>')
                 continue
             other = {k: v for k, v in e.items() if k not in known and k != "kind"}
             cells = "".join(f"<td>{esc('' if e.get(k) is None else str(e.get(k)))}</td>" for k in known)
             rows.append(f"<tr>{cells}<td>{esc(json.dumps(other, sort_keys=True)) if other else ''}</td></tr>")
-        more = f"<p>… and {len(groups[kind]) - limit} more</p>" if len(groups[kind]) > limit else ""
-        parts.append(f'<section class="kind" data-kind="{esc(kind)}"><h2>{esc(kind)} ({len(groups[kind])})</h2>'
+        more = f"<p>… and {counts[kind] - limit} more</p>" if counts[kind] > limit else ""
+        parts.append(f'<section class="kind" data-kind="{esc(kind)}"><h2>{esc(kind)} ({counts[kind]})</h2>'
                      '<table><thead><tr><th>source</th><th>record</th><th>scenario</th><th>stage</th><th>field</th>'
                      f'<th>message</th><th>other</th></tr></thead><tbody>{"".join(rows)}</tbody></table>{more}</section>')
     return page("kraken: dead letters", "<h1>dead letters</h1>" + "".join(parts))

@@ -135,7 +135,7 @@ class App:
                     raise NotFound(f"no raster channel {channel!r}; channels: {', '.join(LAYER_ORDER)}")
                 return 200, "image/png", self.scenes.layer_png(self._known(sid), channel)
             case ["dead-letters"]:
-                body = pages.dead_letters_page(self.out.dead_letters(), (self.out.manifest.get("totals") or {}).get("errors_by_kind", {}))
+                body = pages.dead_letters_page(self.out.iter_dead_letters(), (self.out.manifest.get("totals") or {}).get("errors_by_kind", {}))
                 return 200, "text/html; charset=utf-8", body.encode()
             case ["stats"]:
                 return 200, "text/html; charset=utf-8", self.stats().encode()

@@ -177,6 +177,27 @@ def test_the_dead_letter_page_groups_entries_by_kind_and_keeps_unknown_keys(serv
     assert body.decode().count('<tr data-id="') == 1  # the scene with a duplicate dead letter
 
 
+def test_the_dead_letter_page_reads_100k_entries_a_line_at_a_time():
+    import tracemalloc
+
+    from kraken.inspect.serve.pages import dead_letters_page
+
+    def entries():
+        for i in range(100_000):
+            yield {"kind": "bad_crc" if i % 4 else "truncated", "source": f"f{i // 1000}.tfrecord", "record": i,
+                   "message": "data CRC mismatch " + "x" * 100}
+
+    tracemalloc.start()
+    html = dead_letters_page(entries(), {"bad_crc": 75_000, "truncated": 25_000}, limit=50)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert "100000 entries in 2 kinds" in html
+    assert 'data-kind="bad_crc"><h2>bad_crc (75000)' in html and "… and 74950 more" in html
+    assert 'data-kind="truncated"><h2>truncated (25000)' in html and "… and 24950 more" in html
+    assert html.count("<tr><td>") == 100  # 50 rows a kind
+    assert peak < 4 << 20, f"{peak / 2**20:.1f} MiB: the page held the entries (a list of them is ~30 MiB)"
+
+
 def test_stats_page_histograms(served_output, run_app):
     output, _, _ = served_output
     app = run_app(output, count_in_background=False)
