@@ -16,6 +16,8 @@ config's data paths; --max-steps, --epochs its run length.
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 
 __all__ = ["add_parser", "run"]
 
@@ -57,4 +59,12 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config, overrides)
     out = args.out or str(Path("runs") / Path(args.config).stem)
     train(config, out, resume=args.resume, stop_at=args.stop_after)
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        # DistributedDataParallel keeps the gloo process group alive past destroy_process_group
+        # (its worker threads stay up), and in about 1 exit in 20 the interpreter's teardown then
+        # aborts the rank ("terminate called without an active exception", SIGABRT): torchrun
+        # reports a finished run as failed. Everything is written and closed by now; skip it.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
