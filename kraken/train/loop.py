@@ -24,7 +24,9 @@ DDP. Under torchrun (WORLD_SIZE > 1) the loop joins the process group (gloo on C
 cuda), wraps the model in DistributedDataParallel, and every rank streams its own shards. Ranks
 agree each step on whether all of them still have a batch, so an epoch ends on every rank at
 once (the ranks' shares may differ by a batch). Validation sums over ranks. At every checkpoint
-the ranks compare a fingerprint of their parameters and stop on a mismatch.
+the ranks compare a fingerprint of their parameters and stop on a mismatch. A script of your
+own that calls train() under torchrun should end the way `kraken train` does (kraken/cli/train.py:
+os._exit once train() returns): torch's teardown of the process group DDP keeps aborts ~1 exit in 20.
 """
 
 from __future__ import annotations
