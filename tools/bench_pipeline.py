@@ -6,6 +6,8 @@
         --scenes-per-shard 256 --small-files 4 --kill-at 0.5          # issue 12: 10k realistic
     .venv-etl/bin/python tools/bench_pipeline.py --clone-from 'data/bench/small/*' --clone-files 100 \
         --scenes-per-file 1000 --scenes-per-shard 1000 --small-files 10 --workers 2 --inspect  # 100k small
+    .venv-etl/bin/python tools/bench_pipeline.py --scale-inputs data/bench/small100k --workers 2 \
+        --scenes-per-shard 1000 --small-files 10 --dask        # the same on a dask scheduler + 2 workers
     .venv-etl/bin/python tools/bench_pipeline.py --layouts 300 --rounds 2 --workers 2  # issue 13: per byte layout
 
 Measures, on synthetic WOMD scenes (kraken synth, seed 0, realistic size ~0.9 MB/scene):
@@ -92,15 +94,20 @@ def _committed(out: Path) -> tuple[int, int | None]:
 
 
 def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | None = None, keep: bool = False,
-                 kill_at: float | None = None) -> dict:
+                 kill_at: float | None = None, dask: "DaskCluster | None" = None) -> dict:
     """One `python -m pipelines.preprocess` run; with kill_at, SIGKILLs the whole run once that
-    fraction of its shards is committed (the result then says how many)."""
+    fraction of its shards is committed (the result then says how many). With `dask`, the run
+    goes to that cluster, and the result has its scheduler's and workers' peaks too."""
     out = out or REPO / "data" / "bench" / f"out-{inputs.name}-w{workers}"
     if kill_at is None and not keep:
         shutil.rmtree(out, ignore_errors=True)
-    mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
+    if dask:
+        runner = ["--runner=DaskRunner", f"--dask_client_address={dask.address}"]
+    else:
+        mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
+        runner = ["--runner=FnApiRunner", f"--direct_num_workers={workers}", *mode]
     cmd = [sys.executable, "-m", "pipelines.preprocess", "--input", str(inputs / "*"), "--output", str(out),
-           "--scenes-per-shard", str(scenes_per_shard), "--runner=FnApiRunner", f"--direct_num_workers={workers}", *mode]
+           "--scenes-per-shard", str(scenes_per_shard), *runner]
     env = {**os.environ, "CUDA_VISIBLE_DEVICES": ""}
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
@@ -110,7 +117,7 @@ def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | 
 
     def poll():
         while proc.poll() is None:
-            for pid in _tree(proc.pid):
+            for pid in _tree(proc.pid) + (dask.pids if dask else []):
                 got = _hwm_kib(pid)
                 if got and got[0] >= peaks.get(pid, (0, ""))[0]:
                     peaks[pid] = got
@@ -139,9 +146,74 @@ def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | 
               "worker_mib": [k / 1024 for k in worker_peaks], "bytes_per_scene": manifest["totals"]["bytes_per_scene"],
               "bytes_on_disk": sum(f.stat().st_size for f in out.rglob("*") if f.is_file()),
               "skipped": int(re.search(r"(\d+) shards already complete", stdout).group(1))}
+    if dask:
+        result["scheduler_mib"] = peaks.get(dask.pids[0], (0, ""))[0] / 1024
+        result["worker_mib"] = sorted((peaks.get(pid, (0, ""))[0] / 1024 for pid in dask.pids[1:]), reverse=True)
     if not keep:
         shutil.rmtree(out, ignore_errors=True)
     return result
+
+
+class DaskCluster:
+    """A `dask scheduler` and `workers` single-threaded `dask worker` processes on this machine,
+    each its own process as on a real cluster (the README's set-up). A fresh cluster for each
+    run: VmHWM is a lifetime peak."""
+
+    def __init__(self, workers: int):
+        import socket
+
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        self.address = f"tcp://127.0.0.1:{port}"
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True, "cwd": REPO}
+        self.procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+                                        "--port", str(port), "--no-dashboard"], **quiet)]
+        self.procs += [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", self.address,
+                                         "--nthreads", "1", "--no-nanny", "--no-dashboard"], **quiet)
+                       for _ in range(workers)]
+        import distributed
+
+        with distributed.Client(self.address, timeout=60) as client:
+            client.wait_for_workers(workers, timeout=60)
+
+    @property
+    def pids(self) -> list[int]:
+        """The scheduler's, then the workers'."""
+        return [p.pid for p in self.procs]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for proc in self.procs:
+            proc.kill()
+            proc.wait()
+
+
+def dask_peaks(inputs: Path, workers: int, scenes_per_shard: int, small_files: int) -> None:
+    """The scale runs' peak RSS on a `dask scheduler` + `dask worker` cluster: the first
+    `small_files` files, then all of them, each on a fresh cluster."""
+    load_before = os.getloadavg()[0]
+    files = sorted(inputs.glob("*.tfrecord-*"))
+    subset = REPO / "data" / "bench" / f"{inputs.name}-first{small_files}"
+    shutil.rmtree(subset, ignore_errors=True)
+    subset.mkdir(parents=True)
+    for f in files[:small_files]:
+        (subset / f.name).symlink_to(f.resolve())
+    print("| run | scenes | wall s | scenes/s | launcher peak RSS MiB | scheduler peak RSS MiB | worker peak RSS MiB |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, folder in (("subset", subset), ("full", inputs)):
+        with DaskCluster(workers) as cluster:
+            r = run_pipeline(folder, workers, scenes_per_shard, out=REPO / "data" / "bench" / f"out-{inputs.name}-dask",
+                             dask=cluster)
+        print(f"| {name} | {r['scenes']} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | "
+              f"{r['launcher_mib']:.0f} | {r['scheduler_mib']:.0f} | {', '.join(f'{m:.0f}' for m in r['worker_mib'])} |",
+              flush=True)
+    shutil.rmtree(subset)
+    print(f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
+          f"{os.getloadavg()[0]:.1f} after; DaskRunner on a dask scheduler + {workers} dask worker processes "
+          f"(--nthreads 1 --no-nanny), --scenes-per-shard {scenes_per_shard}.")
 
 
 def clone_inputs(sources: str, files: int, scenes_per_file: int, seed: int) -> Path:
@@ -460,6 +532,8 @@ def main(argv=None) -> int:
     scale_args.add_argument("--scan-only", action="store_true", help="only time the planner's scan of the inputs")
     scale_args.add_argument("--bad-records", type=int, default=0, metavar="N",
                             help="only a run on N bad records (every one a dead letter): peak RSS")
+    scale_args.add_argument("--dask", action="store_true",
+                            help="only peak RSS of the subset and full runs on a dask scheduler + dask worker cluster")
     scale_args.add_argument("--plan-peak", type=int, default=0, metavar="N",
                             help="only the launcher's peak RSS of N reruns into a finished output (planning and "
                                  "manifest; it builds the output first)")
@@ -472,6 +546,9 @@ def main(argv=None) -> int:
         return 0
     if args.bad_records:
         bad_records(args.bad_records, max(args.workers))
+        return 0
+    if args.dask:
+        dask_peaks(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.small_files)
         return 0
     if args.plan_peak:
         plan_peak(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.plan_peak)
