@@ -40,6 +40,10 @@ def test_torchrun_two_gloo_ranks(shards, make_config, tmp_path):
     state = load_checkpoint(tmp_path / "out" / "checkpoint.pt")
     assert state["step"] == 4 and isinstance(state["param_fingerprint"], float)
     assert sorted({k.split("/")[0] for k in state["data"]["consumed"]}) == ["0", "1"]  # both ranks' streams
+    # The ranks end with os._exit (kraken/cli/train.py): the event files are complete all the same.
+    from tests.kraken.train.test_log import _scalars
+
+    assert [step for step, _ in _scalars(tmp_path / "out" / "tensorboard")["train/loss"]] == [1, 2, 3, 4]
 
     # Validation adds up the ranks' shares: the same agents as one process sees.
     val = [r for r in records if r["kind"] == "val"]
