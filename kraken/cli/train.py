@@ -61,9 +61,10 @@ def run(args: argparse.Namespace) -> int:
     train(config, out, resume=args.resume, stop_at=args.stop_after)
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         # DistributedDataParallel keeps the gloo process group alive past destroy_process_group
-        # (its worker threads stay up), and in about 1 exit in 20 the interpreter's teardown then
-        # aborts the rank ("terminate called without an active exception", SIGABRT): torchrun
-        # reports a finished run as failed. Everything is written and closed by now; skip it.
+        # (its worker threads stay up), and in ~6 % of exits (torch 2.13) the interpreter's
+        # teardown then aborts the rank ("terminate called without an active exception", SIGABRT):
+        # torchrun reports a finished run as failed. Everything is written and closed by now; skip
+        # the teardown. tools/ddp_exit_check.py measures it again after a torch upgrade.
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)

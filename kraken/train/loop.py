@@ -26,7 +26,7 @@ agree each step on whether all of them still have a batch, so an epoch ends on e
 once (the ranks' shares may differ by a batch). Validation sums over ranks. At every checkpoint
 the ranks compare a fingerprint of their parameters and stop on a mismatch. A script of your
 own that calls train() under torchrun should end the way `kraken train` does (kraken/cli/train.py:
-os._exit once train() returns): torch's teardown of the process group DDP keeps aborts ~1 exit in 20.
+os._exit once train() returns): torch's teardown of the process group DDP keeps aborts ~6 % of exits.
 """
 
 from __future__ import annotations
