@@ -25,8 +25,9 @@ cuda), wraps the model in DistributedDataParallel, and every rank streams its ow
 agree each step on whether all of them still have a batch, so an epoch ends on every rank at
 once (the ranks' shares may differ by a batch). Validation sums over ranks. At every checkpoint
 the ranks compare a fingerprint of their parameters and stop on a mismatch. A script of your
-own that calls train() under torchrun should end the way `kraken train` does (kraken/cli/train.py:
-os._exit once train() returns): torch's teardown of the process group DDP keeps aborts ~6 % of exits.
+own that calls train() under torchrun should end as `kraken train` does, with os._exit once
+train() returns (kraken/cli/train.py): the interpreter's teardown of the process group that DDP
+keeps alive aborts ~6 % of exits (tools/ddp_exit_check.py).
 """
 
 from __future__ import annotations
