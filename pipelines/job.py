@@ -100,7 +100,8 @@ def build_pipeline(p: beam.Pipeline, job: PreprocessJob, complete: dict[int, str
       The manifest's totals (one dict), once everything is written.
     """
     attrs = {"config_hash": job.config.config_hash(), "split": job.split}
-    plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, frozenset(complete))
+    plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, frozenset(complete),
+                                          in_launcher=type(p.runner).__name__ == "DaskRunner")
     _ = plan["layout"] | "RecordPlanForProgress" >> beam.Map(write_plan, job.output, frozenset(complete))
     written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config,
                                                                  job.input_format)

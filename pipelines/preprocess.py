@@ -82,8 +82,13 @@ def pipeline_options(beam_args: list[str], log_level: str = "critical"):
     standard = options.view_as(StandardOptions)
     if standard.runner in (None, "DirectRunner", "SwitchingDirectRunner"):
         standard.runner = _FNAPI
-    elif standard.runner == "DaskRunner":
+    elif standard.runner in ("DaskRunner", _DASK):
         standard.runner = _DASK
+        from apache_beam.runners.dask.dask_runner import DaskOptions
+
+        dask = options.view_as(DaskOptions)
+        if dask.npartitions is None and dask.partition_size is None:
+            dask.partition_size = 1  # each shard task its own Dask partition (pipelines.read.PlanShards)
     worker = options.view_as(WorkerOptions)
     if not any(a.startswith("--default_sdk_harness_log_level") for a in beam_args):
         # Workers log every bundle at INFO; progress is in the summaries, counters and summary.

@@ -430,17 +430,27 @@ class PlanShards(beam.PTransform):
       files: the sorted inputs (`match_inputs`).
       scenes_per_shard: records per shard.
       complete: shard numbers already written; they get no task.
+      in_launcher: scan and plan here, at construction, and Create the tasks (one element each).
+        For Beam's Dask runner, which repartitions nothing: its Reshuffle is a no-op and its
+        GroupByKey keeps the partition count, so tasks made inside the pipeline after the
+        global plan all sit in one Dask partition, and one worker builds every shard. Created
+        with --dask_partition_size=1 (pipelines.preprocess.pipeline_options), each task is
+        its own partition, which the scheduler spreads over the workers. Same plan, same bytes.
     """
 
-    def __init__(self, files: list[InputFile], scenes_per_shard: int, complete: frozenset = frozenset()):
+    def __init__(self, files: list[InputFile], scenes_per_shard: int, complete: frozenset = frozenset(),
+                 in_launcher: bool = False):
         super().__init__()
         if scenes_per_shard < 1:
             raise ValueError(f"scenes_per_shard should be >= 1, got {scenes_per_shard}")
         self._files = list(files)
         self._scenes_per_shard = scenes_per_shard
         self._complete = frozenset(complete)
+        self._in_launcher = in_launcher
 
     def expand(self, pbegin):
+        if self._in_launcher:
+            return self._planned_here(pbegin)
         scanned = (
             pbegin
             | "CreateFileList" >> beam.Create(self._files)
@@ -459,3 +469,14 @@ class PlanShards(beam.PTransform):
             | "DistributeShardTasks" >> beam.Reshuffle()
         )
         return {"tasks": tasks, "file_errors": file_errors, "layout": layout}
+
+    def _planned_here(self, pbegin):
+        framings, file_errors = [], []
+        for file in self._files:
+            framing, errors = scan_framing(file)
+            framings.append(framing)
+            file_errors += [dead_letter(err, "read", path=file.path) for err in errors]
+        layout, tasks = _PlanFn(self._scenes_per_shard, self._complete).extract_output(framings)
+        return {"tasks": pbegin | "CreateShardTasks" >> beam.Create(tasks),
+                "file_errors": pbegin | "CreateFileErrors" >> beam.Create(file_errors),
+                "layout": pbegin | "CreateLayout" >> beam.Create([layout])}

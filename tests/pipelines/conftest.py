@@ -20,6 +20,42 @@ NUM_FILES = 2
 SCENES_PER_SHARD = 3
 
 
+# Imported by every Python process that has this folder on PYTHONPATH (launcher and workers,
+# which inherit the environment). KRAKEN_TEST_SLOW_SHARD_S: each shard commit waits, so that a
+# test can kill mid-shard. KRAKEN_TEST_SHARD_PIDS: each commit adds a line to a file named by
+# the committing process's pid in that folder (which processes built shards).
+_SHARD_HOOKS = """
+import os, time
+if os.environ.get("KRAKEN_TEST_SLOW_SHARD_S") or os.environ.get("KRAKEN_TEST_SHARD_PIDS"):
+    import pipelines.write as write
+    _staged = write._staged_files
+    def _hooked(*args, **kwargs):
+        if os.environ.get("KRAKEN_TEST_SHARD_PIDS"):
+            with open(os.path.join(os.environ["KRAKEN_TEST_SHARD_PIDS"], str(os.getpid())), "a") as f:
+                f.write("shard\\n")
+        time.sleep(float(os.environ.get("KRAKEN_TEST_SLOW_SHARD_S") or 0))
+        return _staged(*args, **kwargs)
+    write._staged_files = _hooked
+"""
+
+
+def hooked_env(tmp_path: Path, slow_s: float | None = None, pids: Path | None = None) -> dict:
+    """os.environ with the shard hooks above on PYTHONPATH: commits slowed by `slow_s` seconds,
+    and/or recorded by process in the folder `pids`."""
+    site = tmp_path / "site"
+    site.mkdir(exist_ok=True)
+    (site / "sitecustomize.py").write_text(_SHARD_HOOKS)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")])))
+    env.pop("KRAKEN_TEST_SLOW_SHARD_S", None)
+    env.pop("KRAKEN_TEST_SHARD_PIDS", None)
+    if slow_s:
+        env["KRAKEN_TEST_SLOW_SHARD_S"] = str(slow_s)
+    if pids:
+        pids.mkdir(parents=True, exist_ok=True)
+        env["KRAKEN_TEST_SHARD_PIDS"] = str(pids)
+    return env
+
+
 def tree_digest(root: Path) -> dict[str, str]:
     """relative path -> sha256 of every file under root (hidden staging folders excluded)."""
     out = {}

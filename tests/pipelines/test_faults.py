@@ -16,34 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from tests.pipelines.conftest import SCENES_PER_SHARD, run_preprocess, tree_digest
+from tests.pipelines.conftest import SCENES_PER_SHARD, hooked_env, run_preprocess, tree_digest
 
 pytestmark = [pytest.mark.etl, pytest.mark.slow]
-
-# Imported by every Python process that has this folder on PYTHONPATH (launcher and workers,
-# which inherit the environment): each shard commit waits, so that a test can kill mid-shard.
-_SLOW_SHARDS = """
-import os, time
-if os.environ.get("KRAKEN_TEST_SLOW_SHARD_S"):
-    import pipelines.write as write
-    _staged = write._staged_files
-    def _slow(*args, **kwargs):
-        time.sleep(float(os.environ["KRAKEN_TEST_SLOW_SHARD_S"]))
-        return _staged(*args, **kwargs)
-    write._staged_files = _slow
-"""
-
-
-def _env(tmp_path: Path, slow_s: float | None = None) -> dict:
-    site = tmp_path / "site"
-    site.mkdir(exist_ok=True)
-    (site / "sitecustomize.py").write_text(_SLOW_SHARDS)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")])))
-    env.pop("KRAKEN_TEST_SLOW_SHARD_S", None)
-    if slow_s:
-        env["KRAKEN_TEST_SLOW_SHARD_S"] = str(slow_s)
-    return env
-
 
 def _command(inputs, out, *extra) -> list[str]:
     return [sys.executable, "-m", "pipelines.preprocess", "--input", str(inputs), "--output", str(out),
@@ -96,7 +71,7 @@ def _rerun_quietly(synth_inputs, out, repo_root, tmp_path, reference) -> None:
     """The plain command (not a TTY): our lines only, no Beam warnings; then the reference's bytes."""
     done = subprocess.run(_command(synth_inputs / "*", out, "--direct_num_workers=2",
                                    "--direct_running_mode=multi_processing"),
-                          cwd=repo_root, env=_env(tmp_path), capture_output=True, text=True, timeout=300)
+                          cwd=repo_root, env=hooked_env(tmp_path), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stderr == "", done.stderr
     assert all(line.startswith(("preprocess:", "  ")) for line in done.stdout.splitlines()), done.stdout
@@ -129,7 +104,7 @@ def test_a_local_worker_killed_mid_shard_stops_the_run_clearly_and_the_rerun_mat
     out = tmp_path / "out"
     log = tmp_path / "run.log"
     proc = _launch(_command(synth_inputs / "*", out, "--direct_num_workers=2", "--direct_running_mode=multi_processing"),
-                   _env(tmp_path, slow_s=1.0), log, repo_root)
+                   hooked_env(tmp_path, slow_s=1.0), log, repo_root)
     try:
         _wait(_mid_shard(out), proc, "a shard was being written")
         shells = _children(proc.pid)
@@ -154,7 +129,7 @@ def test_a_dask_worker_killed_mid_shard_gives_the_same_bytes(synth_inputs, refer
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     address = f"tcp://127.0.0.1:{port}"
-    env = _env(tmp_path, slow_s=1.0)
+    env = hooked_env(tmp_path, slow_s=1.0)
     quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True, "env": env,
              "cwd": repo_root}
     procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
@@ -219,7 +194,7 @@ def test_a_full_output_fails_naming_the_path_and_the_rerun_matches(how, synth_in
     try:
         done = subprocess.run(
             _command(synth_inputs / "*", out, "--direct_num_workers=2", "--direct_running_mode=multi_processing"),
-            cwd=repo_root, env=_env(tmp_path), capture_output=True, text=True, timeout=300,
+            cwd=repo_root, env=hooked_env(tmp_path), capture_output=True, text=True, timeout=300,
             preexec_fn=(lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))) if how == "ulimit" else None)
         assert done.returncode == 1, done.stdout + done.stderr
         (line,) = [x for x in done.stderr.splitlines() if x.startswith("preprocess: failed:")]

@@ -18,6 +18,7 @@ from tests.pipelines.conftest import (
     NUM_FILES,
     SCENES_PER_FILE,
     SCENES_PER_SHARD,
+    hooked_env,
     run_preprocess,
     tree_digest,
     write_bad_inputs,
@@ -228,16 +229,25 @@ def test_the_pipeline_imports_no_tensorflow(synth_inputs, repo_root):
     subprocess.run([sys.executable, "-c", code], cwd=repo_root, check=True)
 
 
-def test_the_dask_runner_on_a_local_cluster_writes_the_same_bytes(reference, synth_inputs, tmp_path):
+def test_the_dask_runner_on_a_local_cluster_spreads_the_shards_and_writes_the_same_bytes(
+        reference, synth_inputs, tmp_path, monkeypatch):
     distributed = pytest.importorskip("distributed", minversion="2024.4.2", reason="Beam's DaskRunner needs it")
 
+    # The workers record which of them commit each shard (and take 0.5 s a commit).
+    pids = tmp_path / "pids"
+    for key, value in hooked_env(tmp_path, slow_s=0.5, pids=pids).items():
+        monkeypatch.setenv(key, value)
     out = tmp_path / "out"
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
         with distributed.Client(cluster) as client:
+            workers = set(client.run(os.getpid).values())
             assert run_preprocess(synth_inputs / "*", out, "--runner=DaskRunner",
                                   f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
-            assert len(client.scheduler_info()["workers"]) == 2
     assert tree_digest(out) == tree_digest(reference)
+    shards = {int(p.name): len(p.read_text().split()) for p in pids.iterdir()}
+    # Every shard built on a worker, and both workers built some (Beam's Dask runner repartitions
+    # nothing: tasks made inside the pipeline would all sit in one partition, on one worker).
+    assert set(shards) == workers and sum(shards.values()) == len(json.loads((out / "manifest.json").read_text())["shards"])
 
 
 _PEAK_RSS_RUN = """

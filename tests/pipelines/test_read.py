@@ -99,11 +99,12 @@ def test_a_bad_record_in_a_gzip_file_is_reported_by_its_own_shard_only(tmp_path)
     assert found == {0: ([0], [("bad_crc", 1)]), 1: ([2, 3], [])}
 
 
-def test_plan_shards_gives_one_task_per_shard_still_to_write(files, tmp_path):
+@pytest.mark.parametrize("in_launcher", [False, True], ids=["in the pipeline", "in the launcher (Dask)"])
+def test_plan_shards_gives_one_task_per_shard_still_to_write(files, tmp_path, in_launcher):
     inputs, _ = files
     gone = InputFile(len(inputs), str(tmp_path / "gone.tfrecord"), 10)
     with TestPipeline(runner="FnApiRunner") as p:
-        out = p | PlanShards([*inputs, gone], scenes_per_shard=2, complete=frozenset({1}))
+        out = p | PlanShards([*inputs, gone], scenes_per_shard=2, complete=frozenset({1}), in_launcher=in_launcher)
         shards = out["tasks"] | beam.Map(lambda t: (t.shard, len(t.parts)))
         assert_that(shards, equal_to([(0, 1), (2, 2), (3, 1)]), label="CheckTasks")
         errors = out["file_errors"] | beam.Map(lambda e: (e["kind"], e["source"], e["record"]))
