@@ -17,7 +17,8 @@ How the read is laid out (shard assignment: pipelines/shard.py):
 4. `MakeShardTasks` cuts the files at shard boundaries into one `ShardTask` per shard (its
    `FilePart`s: file, byte offset, first record, count, and the shard's duplicates), leaving
    out the shards that are already complete (resume), and `DistributeShardTasks` spreads them
-   over the workers. A duplicate keeps its slot and becomes a dead letter in its shard.
+   over the workers. A duplicate keeps its slot and becomes a dead letter in its shard. (On
+   Beam's Dask runner steps 2-4 run in the launcher instead: see PlanShards' in_launcher.)
 5. The worker that builds a shard (pipelines/build.py) seeks to each part's offset and streams
    its records with `read_part`, one in memory at a time.
 
@@ -430,7 +431,8 @@ class PlanShards(beam.PTransform):
       files: the sorted inputs (`match_inputs`).
       scenes_per_shard: records per shard.
       complete: shard numbers already written; they get no task.
-      in_launcher: scan and plan here, at construction, and Create the tasks (one element each).
+      in_launcher: scan and plan in the launcher while the pipeline is built, and Create the
+        tasks (one element each).
         For Beam's Dask runner, which repartitions nothing: its Reshuffle is a no-op and its
         GroupByKey keeps the partition count, so tasks made inside the pipeline after the
         global plan all sit in one Dask partition, and one worker builds every shard. Created
