@@ -159,14 +159,18 @@ class DaskCluster:
     each its own process as on a real cluster (the README's set-up). A fresh cluster for each
     run: VmHWM is a lifetime peak."""
 
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, profile: bool = True):
         import socket
 
         with socket.socket() as sock:
             sock.bind(("127.0.0.1", 0))
             port = sock.getsockname()[1]
         self.address = f"tcp://127.0.0.1:{port}"
-        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True, "cwd": REPO}
+        # profile=False: the workers' statistical profiler off, as the README advises (it keeps a
+        # stack sample history of every task, growing for ~17 minutes of run).
+        env = {**os.environ, **({} if profile else {"DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"})}
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True, "cwd": REPO,
+                 "env": env}
         self.procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                                         "--port", str(port), "--no-dashboard"], **quiet)]
         self.procs += [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", self.address,
@@ -191,9 +195,9 @@ class DaskCluster:
             proc.wait()
 
 
-def dask_peaks(inputs: Path, workers: int, scenes_per_shard: int, small_files: int) -> None:
+def dask_peaks(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, profile: bool) -> None:
     """The scale runs' peak RSS on a `dask scheduler` + `dask worker` cluster: the first
-    `small_files` files, then all of them, each on a fresh cluster."""
+    `small_files` files, then all of them, each on a fresh cluster (workers profiling or not)."""
     load_before = os.getloadavg()[0]
     files = sorted(inputs.glob("*.tfrecord-*"))
     subset = REPO / "data" / "bench" / f"{inputs.name}-first{small_files}"
@@ -204,7 +208,7 @@ def dask_peaks(inputs: Path, workers: int, scenes_per_shard: int, small_files: i
     print("| run | scenes | wall s | scenes/s | launcher peak RSS MiB | scheduler peak RSS MiB | worker peak RSS MiB |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, folder in (("subset", subset), ("full", inputs)):
-        with DaskCluster(workers) as cluster:
+        with DaskCluster(workers, profile) as cluster:
             r = run_pipeline(folder, workers, scenes_per_shard, out=REPO / "data" / "bench" / f"out-{inputs.name}-dask",
                              dask=cluster)
         print(f"| {name} | {r['scenes']} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | "
@@ -213,7 +217,7 @@ def dask_peaks(inputs: Path, workers: int, scenes_per_shard: int, small_files: i
     shutil.rmtree(subset)
     print(f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
           f"{os.getloadavg()[0]:.1f} after; DaskRunner on a dask scheduler + {workers} dask worker processes "
-          f"(--nthreads 1 --no-nanny), --scenes-per-shard {scenes_per_shard}.")
+          f"(--nthreads 1 --no-nanny{'' if profile else ', profiler off'}), --scenes-per-shard {scenes_per_shard}.")
 
 
 def clone_inputs(sources: str, files: int, scenes_per_file: int, seed: int) -> Path:
@@ -534,6 +538,8 @@ def main(argv=None) -> int:
                             help="only a run on N bad records (every one a dead letter): peak RSS")
     scale_args.add_argument("--dask", action="store_true",
                             help="only peak RSS of the subset and full runs on a dask scheduler + dask worker cluster")
+    scale_args.add_argument("--dask-profile", choices=("on", "off"), default="off",
+                            help="--dask: the workers' statistical profiler (dask's default: on)")
     scale_args.add_argument("--plan-peak", type=int, default=0, metavar="N",
                             help="only the launcher's peak RSS of N reruns into a finished output (planning and "
                                  "manifest; it builds the output first)")
@@ -548,7 +554,8 @@ def main(argv=None) -> int:
         bad_records(args.bad_records, max(args.workers))
         return 0
     if args.dask:
-        dask_peaks(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.small_files)
+        dask_peaks(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.small_files,
+                   args.dask_profile == "on")
         return 0
     if args.plan_peak:
         plan_peak(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.plan_peak)
