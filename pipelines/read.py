@@ -417,10 +417,15 @@ class ScanFramingFn(beam.DoFn):
         self._unreadable = Metrics.counter(METRICS_NAMESPACE, "errors_unreadable")
 
     def process(self, file: InputFile):
-        framing, errors = scan_framing(file)
+        framing, entries = _scan_with_dead_letters(file)
         self._files.inc()
-        self._unreadable.inc(len(errors))
-        yield framing, [dead_letter(err, "read", path=file.path) for err in errors]
+        self._unreadable.inc(len(entries))
+        yield framing, entries
+
+
+def _scan_with_dead_letters(file: InputFile) -> tuple[FileFraming, list[dict]]:
+    framing, errors = scan_framing(file)
+    return framing, [dead_letter(err, "read", path=file.path) for err in errors]
 
 
 class PlanShards(beam.PTransform):
@@ -475,9 +480,9 @@ class PlanShards(beam.PTransform):
     def _planned_here(self, pbegin):
         framings, file_errors = [], []
         for file in self._files:
-            framing, errors = scan_framing(file)
+            framing, entries = _scan_with_dead_letters(file)
             framings.append(framing)
-            file_errors += [dead_letter(err, "read", path=file.path) for err in errors]
+            file_errors += entries
         layout, tasks = _PlanFn(self._scenes_per_shard, self._complete).extract_output(framings)
         return {"tasks": pbegin | "CreateShardTasks" >> beam.Create(tasks),
                 "file_errors": pbegin | "CreateFileErrors" >> beam.Create(file_errors),
