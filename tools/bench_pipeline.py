@@ -154,6 +154,16 @@ def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | 
     return result
 
 
+def _first_files(inputs: Path, count: int) -> Path:
+    """A folder of symlinks to the first `count` input files (the RSS baseline's inputs)."""
+    subset = REPO / "data" / "bench" / f"{inputs.name}-first{count}"
+    shutil.rmtree(subset, ignore_errors=True)
+    subset.mkdir(parents=True)
+    for f in sorted(inputs.glob("*.tfrecord-*"))[:count]:
+        (subset / f.name).symlink_to(f.resolve())
+    return subset
+
+
 class DaskCluster:
     """A `dask scheduler` and `workers` single-threaded `dask worker` processes on this machine,
     each its own process as on a real cluster (the README's set-up). A fresh cluster for each
@@ -199,12 +209,7 @@ def dask_peaks(inputs: Path, workers: int, scenes_per_shard: int, small_files: i
     """The scale runs' peak RSS on a `dask scheduler` + `dask worker` cluster: the first
     `small_files` files, then all of them, each on a fresh cluster (workers profiling or not)."""
     load_before = os.getloadavg()[0]
-    files = sorted(inputs.glob("*.tfrecord-*"))
-    subset = REPO / "data" / "bench" / f"{inputs.name}-first{small_files}"
-    shutil.rmtree(subset, ignore_errors=True)
-    subset.mkdir(parents=True)
-    for f in files[:small_files]:
-        (subset / f.name).symlink_to(f.resolve())
+    subset = _first_files(inputs, small_files)
     print("| run | scenes | wall s | scenes/s | launcher peak RSS MiB | scheduler peak RSS MiB | worker peak RSS MiB |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, folder in (("subset", subset), ("full", inputs)):
@@ -276,14 +281,9 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
     """Issue 12's scale runs: a subset run (RSS baseline), the full run, a run SIGKILLed at
     kill_at and its resume (bytes compared), and optionally inspect / ShardStream timings."""
     load_before = os.getloadavg()[0]
-    files = sorted(inputs.glob("*.tfrecord-*"))
     rows = []
     if small_files:
-        subset = REPO / "data" / "bench" / f"{inputs.name}-first{small_files}"
-        shutil.rmtree(subset, ignore_errors=True)
-        subset.mkdir(parents=True)
-        for f in files[:small_files]:
-            (subset / f.name).symlink_to(f.resolve())
+        subset = _first_files(inputs, small_files)
         subset_out = REPO / "data" / "bench" / f"out-{inputs.name}-first{small_files}"
         shutil.rmtree(subset_out, ignore_errors=True)
         r = run_pipeline(subset, workers, scenes_per_shard, out=subset_out, keep=True)
