@@ -250,6 +250,20 @@ def test_the_dask_runner_on_a_local_cluster_spreads_the_shards_and_writes_the_sa
     assert set(shards) == workers and sum(shards.values()) == len(json.loads((out / "manifest.json").read_text())["shards"])
 
 
+def test_bad_inputs_on_the_dask_runner_give_the_local_runners_bytes(tmp_path):
+    """The launcher-side plan (Dask) meets every kind of bad file as the in-pipeline one does."""
+    distributed = pytest.importorskip("distributed", minversion="2024.4.2", reason="Beam's DaskRunner needs it")
+
+    write_bad_inputs(tmp_path / "bad")
+    local, dask = tmp_path / "local", tmp_path / "dask"
+    assert run_preprocess(tmp_path / "bad" / "*", local) == 0
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        assert run_preprocess(tmp_path / "bad" / "*", dask, "--runner=DaskRunner",
+                              f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
+    assert tree_digest(dask) == tree_digest(local)
+    assert len(json.loads((local / "manifest.json").read_text())["totals"]["errors_by_kind"]) >= 5
+
+
 _PEAK_RSS_RUN = """
 import resource, sys
 from pipelines.preprocess import run
