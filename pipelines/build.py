@@ -3,7 +3,8 @@
 For each task the worker reads the shard's records (pipelines.read.read_part), decodes,
 featurizes and encodes each one (pipelines.featurize.featurize_record) and writes the shard
 (pipelines.write.write_shard). Bad records end in the shard's dead letters with their stage;
-so do the records the planner marked as duplicates (they are read, never decoded).
+so do the records the planner marked as duplicates (they are read, never decoded); a failing
+copy of an id whose good copy is kept elsewhere says which (`kept_copy`).
 
 Why one step per shard and not read | decode | GroupByKey(shard) | write: the only data that
 then crosses workers are the tasks (bytes) and the summaries (kilobytes), never the samples.
@@ -88,6 +89,7 @@ class BuildShardFn(beam.DoFn):
         from kraken.womd.records import resolve_format
 
         duplicates = {(d.file_index, d.record): d for d in task.duplicates}
+        failed_copies = {(c.file_index, c.record): c for c in task.failed_copies}
         for part in task.parts:
             errors: list[RecordError] = []
             file_format = resolve_format(self._input_format, part.path)
@@ -104,19 +106,20 @@ class BuildShardFn(beam.DoFn):
                     continue
                 try:
                     sample = featurize_record(rec, self._config, self._split, file_format, auto, decode_stats)
-                except RecordError as err:
+                except Exception as err:  # noqa: BLE001 - see the class docstring
+                    if not isinstance(err, RecordError):
+                        err = RecordError(
+                            "unexpected", f"{type(err).__name__}: {err} (not anticipated by the decoder or "
+                            "featurizer: please report it with this record)", path=rec.source, record=rec.record)
                     if decode_stats.get("slow_messages"):
                         self._slow.inc()
                     self._failed.inc()
                     Metrics.counter(METRICS_NAMESPACE, f"errors_{err.kind}").inc()
-                    yield decode_dead_letter(err, rec)
-                    continue
-                except Exception as err:  # noqa: BLE001 - see the class docstring
-                    self._failed.inc()
-                    Metrics.counter(METRICS_NAMESPACE, "errors_unexpected").inc()
-                    yield decode_dead_letter(RecordError(
-                        "unexpected", f"{type(err).__name__}: {err} (not anticipated by the decoder or featurizer: "
-                        "please report it with this record)", path=rec.source, record=rec.record), rec)
+                    entry = decode_dead_letter(err, rec)
+                    copy = failed_copies.get((rec.file_index, rec.record))
+                    if copy is not None:  # another copy of its id is kept (pipelines.duplicates)
+                        entry["kept_copy"] = {"source": copy.kept_path, "record": copy.kept_record}
+                    yield entry
                     continue
                 self._ok.inc()
                 if decode_stats["slow_messages"]:

@@ -12,7 +12,7 @@ from kraken.errors import RecordError
 from pipelines.read import ScenarioRecord, dead_letter
 from pipelines.stats import sample_stats
 
-__all__ = ["EncodedSample", "featurize_record", "check_split", "decode_dead_letter"]
+__all__ = ["EncodedSample", "featurize_record", "check_split", "check_scenario_id", "decode_dead_letter"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +56,7 @@ def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str 
     scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto,
                               stats=decode_stats)
     check_split(scene, split, path=rec.source, record=rec.record)
+    check_scenario_id(scene, rec)
     sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split,
                                input_format=input_format, absent_channels=absent_channels(input_format))
     members = encode_members(sample)
@@ -93,6 +94,28 @@ def check_split(scene, split: str, *, path: str | None = None, record: int | Non
                   "with --split validation)")
     raise RecordError("split_mismatch", reason, path=path, record=record, field="timestamps_seconds",
                       scenario_id=scene.scenario_id)
+
+
+def check_scenario_id(scene, rec: ScenarioRecord) -> None:
+    """Refuses a record whose decoded scenario id is not the one the planner read from it.
+
+    The planner groups the copies of an id by the id its framing scan reads (the first
+    scenario_id field of a Scenario: kraken.womd.records.peek_scenario_id), and the decoder
+    takes the last, as protobuf does; a record that holds the field twice with two values could
+    otherwise be kept under one id while the copies of the other are never compared with it.
+
+    Raises:
+      RecordError: kind "not_a_scenario", field "scenario_id".
+    """
+    from kraken.womd.records import peek_scenario_id
+
+    claimed = peek_scenario_id(rec.data)
+    if claimed == scene.scenario_id:
+        return
+    what = (f"its first scenario_id field says {claimed!r} and its last {scene.scenario_id!r}" if claimed is not None
+            else f"the decoder reads {scene.scenario_id!r} but the id cannot be read from its fields in order")
+    raise RecordError("not_a_scenario", f"the scenario id is ambiguous: {what}; a Scenario has one scenario_id",
+                      path=rec.source, record=rec.record, field="scenario_id", scenario_id=scene.scenario_id)
 
 
 def decode_dead_letter(err: RecordError, rec: ScenarioRecord) -> dict:

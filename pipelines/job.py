@@ -20,6 +20,7 @@ from kraken.errors import UserError
 from pipelines.build import BuildShards
 from pipelines.manifest import WriteManifest, code_version
 from pipelines.progress import write_plan
+from pipelines.duplicates import SettleCopies
 from pipelines.read import InputFile, PlanShards
 from pipelines.write import FORMATS, ReadShardSummaries
 
@@ -100,7 +101,8 @@ def build_pipeline(p: beam.Pipeline, job: PreprocessJob, complete: dict[int, str
       The manifest's totals (one dict), once everything is written.
     """
     attrs = {"config_hash": job.config.config_hash(), "split": job.split}
-    plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, frozenset(complete),
+    settle = SettleCopies(job.config, job.split, job.input_format)
+    plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, settle, frozenset(complete),
                                           in_launcher=type(p.runner).__name__ == "DaskRunner")
     _ = plan["layout"] | "RecordPlanForProgress" >> beam.Map(write_plan, job.output, frozenset(complete))
     written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config,

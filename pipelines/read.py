@@ -12,14 +12,17 @@ How the read is laid out (shard assignment: pipelines/shard.py):
 3. `PlanShardLayout` turns the per-file record counts into a `ShardLayout`: record r of file f
    has the global index start[f] + r, and global index g belongs to shard g // scenes_per_shard.
    That is a pure function of the input bytes, whatever the runner or worker count. From the
-   ids it finds the duplicates (pipelines.shard.find_duplicates): every occurrence of an id
-   after its first in input order, wherever it is.
-4. `MakeShardTasks` cuts the files at shard boundaries into one `ShardTask` per shard (its
-   `FilePart`s: file, byte offset, first record, count, and the shard's duplicates), leaving
-   out the shards that are already complete (resume), and `DistributeShardTasks` spreads them
-   over the workers. A duplicate keeps its slot and becomes a dead letter in its shard. (On
-   Beam's Dask runner steps 2-4 run in the launcher instead: see PlanShards' in_launcher.)
-5. The worker that builds a shard (pipelines/build.py) seeks to each part's offset and streams
+   ids it finds those claimed by more than one record (pipelines.shard.find_id_groups), wherever
+   they are.
+4. `SettleCopies` reads the copies of each such id, spread over the workers, and decides which
+   is kept: the first in input order that decodes and featurizes (pipelines.duplicates).
+5. `MakeShardTasks` cuts the files at shard boundaries into one `ShardTask` per shard (its
+   `FilePart`s: file, byte offset, first record, count), leaving out the shards that are
+   already complete (resume); each task gets its shard's verdicts on copies, and
+   `DistributeShardTasks` spreads them over the workers. A copy left out keeps its slot and
+   becomes a dead letter in its shard. (On Beam's Dask runner steps 2-5 run in the launcher
+   instead: see PlanShards' in_launcher.)
+6. The worker that builds a shard (pipelines/build.py) seeks to each part's offset and streams
    its records with `read_part`, one in memory at a time.
 
 A file that cannot be opened is reported on the file_errors output; a record with a bad CRC or
@@ -45,7 +48,7 @@ from kraken.errors import RecordError, UserError
 from kraken.womd import records
 from kraken.womd.records import record_format
 from kraken.womd.tfrecord import detect_compression, masked_crc, open_for_reading, read_records
-from pipelines.shard import ShardLayout, find_duplicates, plan_layout
+from pipelines.shard import ShardLayout, find_id_groups, plan_layout
 
 __all__ = [
     "InputFile",
@@ -53,12 +56,16 @@ __all__ = [
     "FilePart",
     "ShardTask",
     "Duplicate",
+    "FailedCopy",
+    "IdGroup",
     "ScenarioRecord",
     "match_inputs",
     "scan_framing",
     "pack_ids",
     "unpack_ids",
     "shard_tasks",
+    "id_groups",
+    "with_copies",
     "read_part",
     "dead_letter",
     "PlanShards",
@@ -161,13 +168,26 @@ class FilePart:
 
 
 @dataclasses.dataclass(frozen=True)
+class IdGroup:
+    """The records whose framing claims one scenario id, in input order, and each one's shard.
+    Which copy is kept is settled by reading them (pipelines.duplicates)."""
+
+    scenario_id: str
+    copies: tuple[FilePart, ...]  # one record each (count 1)
+    shards: tuple[int, ...]
+
+
+@dataclasses.dataclass(frozen=True)
 class Duplicate:
-    """A record whose scenario id appeared earlier in the input (the earlier copy is kept).
+    """A readable copy of a scenario id after the copy that is kept (the first, in input order,
+    that decodes and featurizes: pipelines.duplicates).
 
     Attributes:
       file_index, path, record: this copy.
       scenario_id: the id.
-      kept_path, kept_record: the first occurrence in input order, the one that is kept.
+      kept_path, kept_record: the copy that is kept.
+      identical: this copy's bytes equal the kept copy's (else it is other content under the
+        same id, e.g. another dataset version of the scenario).
     """
 
     file_index: int
@@ -176,26 +196,50 @@ class Duplicate:
     scenario_id: str
     kept_path: str
     kept_record: int
+    identical: bool
 
     def dead_letter(self) -> dict:
+        what = ("a byte-identical copy" if self.identical
+                else "a copy that differs in content (another version of the scenario?)")
         err = RecordError(
             "duplicate",
-            f"this scenario id appears earlier in the input, at {self.kept_path} record {self.kept_record}; "
-            "that copy is kept and this one left out",
+            f"this scenario id is kept from {self.kept_path} record {self.kept_record}, the first copy in input "
+            f"order that decodes and featurizes; this record, at {self.path} record {self.record}, is {what} "
+            "and is left out",
             path=self.path, record=self.record, field="scenario_id", scenario_id=self.scenario_id,
         )
-        return {**dead_letter(err, "plan"), "duplicate_of": {"source": self.kept_path, "record": self.kept_record}}
+        return {**dead_letter(err, "plan"), "identical": self.identical,
+                "kept_copy": {"source": self.kept_path, "record": self.kept_record}}
+
+
+@dataclasses.dataclass(frozen=True)
+class FailedCopy:
+    """A copy of a scenario id that fails to decode or featurize, before the copy that is kept:
+    it is dead-lettered with its own kind, and its entry names the kept copy."""
+
+    file_index: int
+    record: int
+    kept_path: str
+    kept_record: int
 
 
 @dataclasses.dataclass(frozen=True)
 class ShardTask:
     """Everything needed to build one shard: its number, the parts of the inputs it holds, in
-    input order, and which of their records are duplicates. A few hundred bytes: this, not the
-    records, is what moves between workers."""
+    input order, which of their records are duplicates, and which are failing copies of an id
+    kept elsewhere. A few hundred bytes: this, not the records, is what moves between workers."""
 
     shard: int
     parts: tuple[FilePart, ...]
     duplicates: tuple[Duplicate, ...] = ()
+    failed_copies: tuple[FailedCopy, ...] = ()
+
+
+def with_copies(task: ShardTask, verdicts: Iterable) -> ShardTask:
+    """`task` with the settled copies (pipelines.duplicates) that fall in its shard, in input order."""
+    verdicts = sorted(verdicts, key=lambda v: (v.file_index, v.record))
+    return dataclasses.replace(task, duplicates=tuple(v for v in verdicts if isinstance(v, Duplicate)),
+                               failed_copies=tuple(v for v in verdicts if isinstance(v, FailedCopy)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -306,32 +350,41 @@ def _record_id(raw, start: int, length: int) -> str | None:
     return records.peek_scenario_id_at(raw, start, length)
 
 
-def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]], complete: frozenset = frozenset(),
-                duplicates: dict | None = None) -> list[ShardTask]:
+def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]],
+                complete: frozenset = frozenset()) -> list[ShardTask]:
     """One task per shard still to write: its parts of each input file (records cut at shard
-    boundaries) and its duplicates, leaving out complete shards.
+    boundaries), leaving out complete shards.
 
     Args:
       layout: the shard layout.
       offsets: file index -> record offsets (FileFraming.offsets; empty for GZIP files).
       complete: shard numbers already written (their records are not read again).
-      duplicates: pipelines.shard.find_duplicates of the inputs.
     """
-    by_shard: dict[int, list[Duplicate]] = {}
-    for (f, record), (sid, kept_f, kept_record) in sorted((duplicates or {}).items()):
-        by_shard.setdefault(layout.shard_of(f, record), []).append(
-            Duplicate(f, layout.files[f][0], record, sid, layout.files[kept_f][0], kept_record))
     tasks = []
     for shard in range(layout.num_shards):
         if shard in complete:
             continue
-        parts = []
-        for f, first, count in layout.shard_files(shard):
-            path, compression, _ = layout.files[f]
-            offset = 0 if compression == "GZIP" else offsets[f][first]
-            parts.append(FilePart(f, path, compression, offset, first, count))
-        tasks.append(ShardTask(shard, tuple(parts), tuple(by_shard.get(shard, ()))))
+        parts = [_file_part(layout, offsets, f, first, count) for f, first, count in layout.shard_files(shard)]
+        tasks.append(ShardTask(shard, tuple(parts)))
     return tasks
+
+
+def id_groups(layout: ShardLayout, framings: Iterable[FileFraming], offsets: dict[int, tuple[int, ...]],
+              complete: frozenset = frozenset()) -> list[IdGroup]:
+    """The ids claimed by more than one record (pipelines.shard.find_id_groups), each with its
+    records as one-record parts, leaving out groups that lie wholly in complete shards."""
+    groups = []
+    for sid, copies in find_id_groups(framings):
+        shards = tuple(layout.shard_of(f, record) for f, record in copies)
+        if set(shards) <= complete:
+            continue
+        groups.append(IdGroup(sid, tuple(_file_part(layout, offsets, f, record, 1) for f, record in copies), shards))
+    return groups
+
+
+def _file_part(layout: ShardLayout, offsets: dict, f: int, first: int, count: int) -> FilePart:
+    path, compression, _ = layout.files[f]
+    return FilePart(f, path, compression, 0 if compression == "GZIP" else offsets[f][first], first, count)
 
 
 def read_part(part: FilePart, errors: list) -> Iterator[ScenarioRecord]:
@@ -376,7 +429,8 @@ def read_part(part: FilePart, errors: list) -> Iterator[ScenarioRecord]:
 
 
 class _PlanFn(beam.CombineFn):
-    """Every file's framing -> (ShardLayout, the ShardTasks of the shards still to write).
+    """Every file's framing -> (ShardLayout, the ShardTasks of the shards still to write, the
+    IdGroups of the ids claimed by more than one record).
 
     The framing (an offset and an id per record) meets here and goes no further: what leaves is
     per file and per shard. On the local runner every PCollection passes through the launcher,
@@ -403,7 +457,8 @@ class _PlanFn(beam.CombineFn):
     def extract_output(self, acc):
         layout = plan_layout(acc, self._scenes_per_shard)
         offsets = {f.file.index: f.offsets for f in acc}
-        return layout, tuple(shard_tasks(layout, offsets, self._complete, find_duplicates(acc)))
+        return (layout, tuple(shard_tasks(layout, offsets, self._complete)),
+                tuple(id_groups(layout, acc, offsets, self._complete)))
 
 
 class ScanFramingFn(beam.DoFn):
@@ -430,14 +485,18 @@ def _scan_with_dead_letters(file: InputFile) -> tuple[FileFraming, list[dict]]:
 
 class PlanShards(beam.PTransform):
     """Input files -> {"tasks": ShardTask (distributed over the workers), "file_errors": entry,
-    "layout": the ShardLayout}. Reads only the framing of the inputs, never their records.
+    "layout": the ShardLayout}. Reads only the framing of the inputs, and the records of ids that
+    more than one record claims (to settle which copy is kept).
 
     Args:
       files: the sorted inputs (`match_inputs`).
       scenes_per_shard: records per shard.
+      settle: IdGroup -> [(shard, Duplicate or FailedCopy)], the verdicts on its copies
+        (pipelines.duplicates.SettleCopies); applied to the groups on the workers, and its
+        verdicts joined to their shards' tasks.
       complete: shard numbers already written; they get no task.
-      in_launcher: scan and plan in the launcher while the pipeline is built, and Create the
-        tasks (one element each).
+      in_launcher: scan, plan and settle in the launcher while the pipeline is built, and Create
+        the tasks (one element each).
         For Beam's Dask runner, which repartitions nothing: its Reshuffle is a no-op and its
         GroupByKey keeps the partition count, so tasks made inside the pipeline after the
         global plan all sit in one Dask partition, and one worker builds every shard. Created
@@ -445,13 +504,14 @@ class PlanShards(beam.PTransform):
         its own partition, which the scheduler spreads over the workers. Same plan, same bytes.
     """
 
-    def __init__(self, files: list[InputFile], scenes_per_shard: int, complete: frozenset = frozenset(),
+    def __init__(self, files: list[InputFile], scenes_per_shard: int, settle, complete: frozenset = frozenset(),
                  in_launcher: bool = False):
         super().__init__()
         if scenes_per_shard < 1:
             raise ValueError(f"scenes_per_shard should be >= 1, got {scenes_per_shard}")
         self._files = list(files)
         self._scenes_per_shard = scenes_per_shard
+        self._settle = settle
         self._complete = frozenset(complete)
         self._in_launcher = in_launcher
 
@@ -469,10 +529,19 @@ class PlanShards(beam.PTransform):
             | "TakeFraming" >> beam.Map(lambda scan: scan[0])
             | "PlanShardLayout" >> beam.CombineGlobally(_PlanFn(self._scenes_per_shard, self._complete)).without_defaults()
         )
-        layout = plan | "TakeLayout" >> beam.Map(lambda lo_tasks: lo_tasks[0])
-        tasks = (
+        layout = plan | "TakeLayout" >> beam.Map(lambda plan: plan[0])
+        verdicts = (
             plan
-            | "MakeShardTasks" >> beam.FlatMap(lambda lo_tasks: lo_tasks[1])
+            | "TakeIdGroups" >> beam.FlatMap(lambda plan: plan[2])
+            | "DistributeIdGroups" >> beam.Reshuffle()
+            | "SettleCopies" >> beam.FlatMap(self._settle)
+        )
+        tasks = (
+            {"task": plan | "MakeShardTasks" >> beam.FlatMap(lambda plan: [(t.shard, t) for t in plan[1]]),
+             "verdicts": verdicts}
+            | "JoinVerdictsToShards" >> beam.CoGroupByKey()
+            | "AttachVerdicts" >> beam.FlatMap(
+                lambda kv: [with_copies(task, kv[1]["verdicts"]) for task in kv[1]["task"]])
             | "DistributeShardTasks" >> beam.Reshuffle()
         )
         return {"tasks": tasks, "file_errors": file_errors, "layout": layout}
@@ -483,7 +552,12 @@ class PlanShards(beam.PTransform):
             framing, entries = _scan_with_dead_letters(file)
             framings.append(framing)
             file_errors += entries
-        layout, tasks = _PlanFn(self._scenes_per_shard, self._complete).extract_output(framings)
+        layout, tasks, groups = _PlanFn(self._scenes_per_shard, self._complete).extract_output(framings)
+        verdicts: dict[int, list] = {}
+        for group in groups:
+            for shard, verdict in self._settle(group):
+                verdicts.setdefault(shard, []).append(verdict)
+        tasks = [with_copies(task, verdicts.get(task.shard, ())) for task in tasks]
         return {"tasks": pbegin | "CreateShardTasks" >> beam.Create(tasks),
                 "file_errors": pbegin | "CreateFileErrors" >> beam.Create(file_errors),
                 "layout": pbegin | "CreateLayout" >> beam.Create([layout])}

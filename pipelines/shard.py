@@ -23,7 +23,7 @@ import numpy as np
 
 from kraken.format.ids import first_occurrences, id_keys, key_id
 
-__all__ = ["ShardLayout", "plan_layout", "find_duplicates"]
+__all__ = ["ShardLayout", "plan_layout", "find_id_groups"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,15 +79,14 @@ def plan_layout(framings: Iterable, scenes_per_shard: int) -> ShardLayout:
     )
 
 
-def find_duplicates(framings: Iterable) -> dict[tuple[int, int], tuple[str, int, int]]:
-    """Every record whose scenario id occurred earlier in input order (file index, then record).
+def find_id_groups(framings: Iterable) -> list[tuple[str, tuple[tuple[int, int], ...]]]:
+    """Every scenario id that the framing read at more than one record, with those records.
 
     Returns:
-      (file index, record) of each later occurrence -> (scenario id, file index, record) of the
-      first, which is the copy kept. A pure function of the sorted input: the same records are
-      kept whatever the runner, the worker count or the shards already written. Records whose
-      id cannot be read (FileFraming.scenario_ids() None) are never duplicates; they fail when
-      decoded.
+      (scenario id, ((file index, record), ...)) per such id, its records in input order (file
+      index, then record), the groups in the order of their first record. A pure function of the
+      sorted input. Records whose id cannot be read (FileFraming.scenario_ids() None) are in no
+      group. Which copy is kept is decided later, by reading them (pipelines.duplicates).
 
     One sort of a fixed-width byte array, not a dict of every id: at 100k records the dict
     would be ~16 MB of objects in one worker, the array is ~2 MB.
@@ -99,10 +98,13 @@ def find_duplicates(framings: Iterable) -> dict[tuple[int, int], tuple[str, int,
             keys.append(id_keys(sid for _, sid in readable))
             where.append(np.array([(framing.file.index, r) for r, _ in readable], dtype=np.int64))
     if not keys:
-        return {}
+        return []
     ids, first = first_occurrences(keys)
     where = np.concatenate(where)
-    return {
-        (int(where[i, 0]), int(where[i, 1])): (key_id(ids[i]), *map(int, where[first[i]]))
-        for i in np.flatnonzero(first != np.arange(len(ids)))
-    }
+    repeated = np.isin(first, first[first != np.arange(len(ids))])
+    rows = np.flatnonzero(repeated)
+    rows = rows[np.lexsort((rows, first[rows]))]  # by first occurrence, then input order
+    groups: dict[int, list[tuple[int, int]]] = {}
+    for i in rows:
+        groups.setdefault(int(first[i]), []).append((int(where[i, 0]), int(where[i, 1])))
+    return [(key_id(ids[f]), tuple(copies)) for f, copies in groups.items()]

@@ -172,7 +172,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                     dead.append(item)
                     merge_stats(stats, error_stats(item["kind"]))
                     continue
-                if item.key in sources:  # the planner's id differed from the decoded one: still one copy
+                if item.key in sources:  # a safety net: the planner settles every id two records claim
                     entry = _duplicate_in_shard(item, sources[item.key])
                     dead.append(entry)
                     merge_stats(stats, error_stats(entry["kind"]))
@@ -246,7 +246,8 @@ def _duplicate_in_shard(item: EncodedSample, kept: tuple[str, int]) -> dict:
         "field": "scenario_id", "stage": "write",
         "message": f"{source}: record {item.record}: scenario {item.key}: field scenario_id: this scenario id "
                    f"is already in the shard, from {kept[0]} record {kept[1]}; that copy is kept [duplicate]",
-        "duplicate_of": {"source": kept[0], "record": kept[1]},
+        "identical": None,  # the encoded samples are compared, not the records' bytes
+        "kept_copy": {"source": kept[0], "record": kept[1]},
     }
 
 

@@ -1,7 +1,7 @@
 """Scenario ids by the hundred thousand: exact repeats found with one sort of a fixed-width byte
 array (~20 bytes an id), not a dict or set of every id (~150 bytes an entry).
 
-Used by the planner (pipelines.shard.find_duplicates: which input records are duplicates) and
+Used by the planner (pipelines.shard.find_id_groups: which input records claim one id) and
 by `kraken inspect validate` (is every id of an output unique).
 """
 

@@ -92,6 +92,8 @@ def compact_summary(summary: dict) -> dict:
             kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
         compact["dead_letters"] = len(summary["dead_letter"])
         compact["dead_letter_kinds"] = dict(sorted(kinds.items()))
+        compact["identical_duplicates"] = sum(e["kind"] == "duplicate" and e.get("identical") is True
+                                              for e in summary["dead_letter"])
     zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
     if not zarr:
         return compact
@@ -165,6 +167,7 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
         for kind, n in s["dead_letter_kinds"].items():
             kinds[kind] = kinds.get(kind, 0) + n
     errors = len(file_errors) + sum(s["dead_letters"] for s in by_shard.values())
+    identical = sum(s.get("identical_duplicates", 0) for s in by_shard.values())
     inputs = [
         {"path": path, "bytes": size, "records": slots, "compression": compression}
         for (path, size), (_, compression, slots) in zip(identity["inputs"], layout.files)
@@ -182,6 +185,7 @@ def build_manifest(identity: dict, header: dict, summaries: list[dict], file_err
             "errors_by_kind": dict(sorted(kinds.items())),
             "slow_decodes": stats.get("slow_decodes", 0),
             "duplicates": kinds.get("duplicate", 0),
+            "duplicates_by_content": {"identical": identical, "differing": kinds.get("duplicate", 0) - identical},
             "shards": len(shards),
             "bytes_by_format": dict(sorted(bytes_by_format.items())),
             "bytes_per_scene": {k: (v / scenes if scenes else 0.0) for k, v in sorted(bytes_by_format.items())},

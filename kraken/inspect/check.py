@@ -180,9 +180,12 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
         if e.get("kind") not in RecordError.KINDS:
             problems.append(f"dead_letter.jsonl: line {i + 1} has kind {e.get('kind')!r}, not one of {RecordError.KINDS}")
         kinds[e.get("kind")] = kinds.get(e.get("kind"), 0) + 1
-        held = seen.shard_of(e.get("scenario_id")) if e.get("kind") != "duplicate" else None  # a duplicate's kept copy is in
-        if held is not None:
+        held = seen.shard_of(e.get("scenario_id"))
+        if held is not None and "kept_copy" not in e:  # a copy left out names the copy that is in
             problems.append(f"dead_letter.jsonl: line {i + 1}: scenario {e['scenario_id']} failed but is in {held}")
+        if held is None and e.get("kind") == "duplicate":
+            problems.append(f"dead_letter.jsonl: line {i + 1}: a duplicate of scenario {e.get('scenario_id')}, "
+                            f"whose kept copy ({e.get('kept_copy')}) no shard holds")
         key = dead_letter_sort_key(e)
         if previous is not None and key < previous:
             problems.append(f"dead_letter.jsonl: line {i + 1} is out of order (lines are sorted by source, record)")

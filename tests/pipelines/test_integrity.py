@@ -72,9 +72,9 @@ def test_duplicates_and_records_of_another_split_are_dead_letters_with_one_kept_
     duplicates = [e for e in dead if e["kind"] == "duplicate"]
     assert len(duplicates) == len(records) - len(first) == 5 + 1
     for e in duplicates:
-        assert first[e["scenario_id"]] == (e["duplicate_of"]["source"], e["duplicate_of"]["record"])
+        assert first[e["scenario_id"]] == (e["kept_copy"]["source"], e["kept_copy"]["record"])
         assert (e["source"], e["record"]) != first[e["scenario_id"]] and e["scenario_id"] in kept
-        assert e["duplicate_of"]["source"] in e["message"] and e["source"] in e["message"]
+        assert e["kept_copy"]["source"] in e["message"] and e["source"] in e["message"]
     (mismatch,) = [e for e in dead if e["kind"] == "split_mismatch"]
     assert mismatch["scenario_id"] == "testshape0000000" and mismatch["source"].endswith("mixed.tfrecord")
     assert manifest["totals"]["duplicates"] == 6
@@ -136,4 +136,4 @@ def test_duplicates_among_tf_example_inputs_are_found_at_plan_time(tmp_path):
     dead = [json.loads(line) for line in (out / "dead_letter.jsonl").read_text().splitlines()]
     assert manifest["totals"]["duplicates"] == 4 and manifest["totals"]["scenes_out"] == 4
     assert {(e["kind"], e["stage"], e["source"]) for e in dead} == {("duplicate", "plan", str(tmp_path / "in" / "z-copy.tfrecord"))}
-    assert all(e["duplicate_of"]["source"] == str(original) for e in dead)
+    assert all(e["kept_copy"]["source"] == str(original) for e in dead)

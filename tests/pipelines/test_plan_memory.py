@@ -18,13 +18,15 @@ from pipelines.worker import fix_mmap_threshold
 fix_mmap_threshold()
 import apache_beam as beam
 from pipelines.preprocess import make_runner, pipeline_options
+from kraken.features import FeaturizeConfig
+from pipelines.duplicates import SettleCopies
 from pipelines.read import PlanShards, match_inputs
 
 files = match_inputs([sys.argv[1]])
 shards = -(-sum(int(line) for line in sys.argv[2:]) // 1000)
 options = pipeline_options(["--direct_running_mode=multi_processing", "--direct_num_workers=2"])
 with beam.Pipeline(runner=make_runner(options), options=options) as p:
-    plan = p | PlanShards(files, 1000, frozenset(range(shards)))
+    plan = p | PlanShards(files, 1000, SettleCopies(FeaturizeConfig(), "training"), frozenset(range(shards)))
     _ = plan["layout"] | beam.Map(lambda layout: layout.total)
 for line in open("/proc/self/status"):
     if line.startswith("VmHWM:"):

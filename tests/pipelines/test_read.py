@@ -9,6 +9,8 @@ import pytest
 from apache_beam.testing.test_pipeline import TestPipeline
 from apache_beam.testing.util import assert_that, equal_to
 
+from kraken.features import FeaturizeConfig
+from pipelines.duplicates import SettleCopies
 from pipelines.read import InputFile, PlanShards, match_inputs, read_part, scan_framing, shard_tasks
 from pipelines.shard import plan_layout
 from tests.helpers import make_scene, replace
@@ -104,7 +106,8 @@ def test_plan_shards_gives_one_task_per_shard_still_to_write(files, tmp_path, in
     inputs, _ = files
     gone = InputFile(len(inputs), str(tmp_path / "gone.tfrecord"), 10)
     with TestPipeline(runner="FnApiRunner") as p:
-        out = p | PlanShards([*inputs, gone], scenes_per_shard=2, complete=frozenset({1}), in_launcher=in_launcher)
+        out = p | PlanShards([*inputs, gone], scenes_per_shard=2, settle=SettleCopies(FeaturizeConfig(), "training"),
+                             complete=frozenset({1}), in_launcher=in_launcher)
         shards = out["tasks"] | beam.Map(lambda t: (t.shard, len(t.parts)))
         assert_that(shards, equal_to([(0, 1), (2, 2), (3, 1)]), label="CheckTasks")
         errors = out["file_errors"] | beam.Map(lambda e: (e["kind"], e["source"], e["record"]))

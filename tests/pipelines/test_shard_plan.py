@@ -1,4 +1,4 @@
-"""find_duplicates and the packed framing: exact ids of any content, first occurrence kept."""
+"""find_id_groups and the packed framing: exact ids of any content, every copy of a repeated id."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipelines.read import FileFraming, InputFile, pack_ids, unpack_ids
-from pipelines.shard import find_duplicates
+from pipelines.shard import find_id_groups
 
 pytestmark = pytest.mark.etl
 
@@ -28,28 +28,27 @@ def test_packed_ids_unpack_to_the_same_ids(ids):
     assert framing(0, ids).scenario_ids() == tuple(ids)
 
 
-def test_duplicates_keep_the_first_copy_in_input_order_whatever_the_order_given():
+def test_id_groups_hold_every_record_of_a_repeated_id_in_input_order_whatever_the_order_given():
     files = [framing(2, ["b", "a", None, "a"]), framing(0, ["a", "c", None]), framing(1, ["c", "d", "b"])]
-    expected = {
-        (1, 0): ("c", 0, 1),
-        (2, 0): ("b", 1, 2),
-        (2, 1): ("a", 0, 0),
-        (2, 3): ("a", 0, 0),
-    }
-    assert find_duplicates(files) == expected
-    assert find_duplicates(files[::-1]) == expected
+    expected = [
+        ("a", ((0, 0), (2, 1), (2, 3))),
+        ("c", ((0, 1), (1, 0))),
+        ("b", ((1, 2), (2, 0))),
+    ]
+    assert find_id_groups(files) == expected
+    assert find_id_groups(files[::-1]) == expected
 
 
 def test_ids_differing_only_in_nul_bytes_or_length_are_distinct_and_exact():
-    assert find_duplicates([framing(0, AWKWARD_IDS), framing(1, [None, None])]) == {}
-    again = find_duplicates([framing(0, AWKWARD_IDS), framing(1, AWKWARD_IDS[::-1])])
+    assert find_id_groups([framing(0, AWKWARD_IDS), framing(1, [None, None])]) == []
+    again = find_id_groups([framing(0, AWKWARD_IDS), framing(1, AWKWARD_IDS[::-1])])
     n = len(AWKWARD_IDS)
-    assert again == {(1, n - 1 - i): (sid, 0, i) for i, sid in enumerate(AWKWARD_IDS)}
+    assert again == [(sid, ((0, i), (1, n - 1 - i))) for i, sid in enumerate(AWKWARD_IDS)]
 
 
-def test_unreadable_ids_are_never_duplicates():
-    assert find_duplicates([framing(0, [None, None]), framing(1, [None])]) == {}
-    assert find_duplicates([]) == {}
+def test_unreadable_ids_are_in_no_group():
+    assert find_id_groups([framing(0, [None, None]), framing(1, [None])]) == []
+    assert find_id_groups([]) == []
 
 
 def test_a_framing_of_100k_records_takes_tens_of_bytes_a_record_once_unpickled():
