@@ -50,7 +50,7 @@ def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str 
     """
     from kraken.features import sample_from_scene
     from kraken.format import encode_members
-    from kraken.womd.records import absent_channels, scene_from_record
+    from kraken.womd.records import absent_channels, absent_map_fields, scene_from_record
 
     decode_stats = {} if decode_stats is None else decode_stats
     scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto,
@@ -58,7 +58,8 @@ def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str 
     check_split(scene, split, path=rec.source, record=rec.record)
     check_scenario_id(scene, rec)
     sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split,
-                               input_format=input_format, absent_channels=absent_channels(input_format))
+                               input_format=input_format, absent_channels=absent_channels(input_format),
+                               absent_map_fields=absent_map_fields(input_format))
     members = encode_members(sample)
     stats = sample_stats(sample, members)
     stats["slow_decodes"] = int(decode_stats["slow_messages"] > 0)

@@ -17,6 +17,8 @@ Accumulator:
                             scenes add nothing to that channel's sums (meta.absent_channels)
     input_formats           {"scenario" / "tf_example": scenes}
     slow_decodes            scenes the decoder read on its pure-Python path (0 for valid input)
+    map_features_by_kind    {MapFeatureKind name: features in the vector maps}
+    map_points              points of every vector map
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import apache_beam as beam
 import numpy as np
 
 from kraken.raster import CHANNEL_NAMES
-from kraken.scene import ObjectType
+from kraken.scene import MapFeatureKind, ObjectType
 
 __all__ = ["SceneStatsFn", "empty_stats", "merge_stats", "sample_stats", "error_stats", "finalize_stats"]
 
@@ -45,6 +47,8 @@ def empty_stats() -> dict:
         "absent_channels": {},
         "input_formats": {},
         "slow_decodes": 0,
+        "map_features_by_kind": {},
+        "map_points": 0,
     }
 
 
@@ -61,7 +65,8 @@ def merge_stats(into: dict, other: dict) -> dict:
     into["slow_decodes"] = into.get("slow_decodes", 0) + other.get("slow_decodes", 0)
     for name in ("agents_by_type", "predict_by_type", "bytes", "errors_by_kind"):
         _add_counts(into[name], other[name])
-    for name in ("absent_channels", "input_formats"):  # absent from summaries of older runs
+    into["map_points"] = into.get("map_points", 0) + other.get("map_points", 0)
+    for name in ("absent_channels", "input_formats", "map_features_by_kind"):  # absent from older summaries
         _add_counts(into.setdefault(name, {}), other.get(name, {}))
     for name in ("raster_sum", "raster_sumsq"):
         into[name] = [a + b for a, b in zip(into[name], other[name])]
@@ -89,11 +94,16 @@ def sample_stats(sample, members: dict[str, bytes]) -> dict:
     stats["scenes"] = 1
     stats["agents_by_type"] = _type_counts(sample.type)
     stats["predict_by_type"] = _type_counts(sample.type[sample.is_predict])
-    map_sum, map_sq = _channel_sums(sample.raster_map)
-    vel_sum, vel_sq = _channel_sums(sample.raster_velocity)
-    stats["raster_pixels"] = int(sample.raster_map.shape[1] * sample.raster_map.shape[2])
-    stats["raster_sum"] = map_sum + vel_sum
-    stats["raster_sumsq"] = map_sq + vel_sq
+    if sample.raster_map is not None:
+        map_sum, map_sq = _channel_sums(sample.raster_map)
+        vel_sum, vel_sq = _channel_sums(sample.raster_velocity)
+        stats["raster_pixels"] = int(sample.raster_map.shape[1] * sample.raster_map.shape[2])
+        stats["raster_sum"] = map_sum + vel_sum
+        stats["raster_sumsq"] = map_sq + vel_sq
+    if sample.roadgraph is not None:
+        kinds = np.bincount(sample.roadgraph.kind.astype(np.int64), minlength=max(MapFeatureKind) + 1)
+        stats["map_features_by_kind"] = {MapFeatureKind(k).name: int(c) for k, c in enumerate(kinds) if c}
+        stats["map_points"] = sample.roadgraph.num_points
     stats["bytes"] = {suffix: len(data) for suffix, data in members.items()}
     absent = sample.meta.get("absent_channels", [])
     for name in absent:
@@ -136,6 +146,8 @@ def finalize_stats(acc: dict) -> dict:
         "input_formats": dict(sorted(acc.get("input_formats", {}).items())),
         "absent_channel_scenes": dict(sorted(absent.items())),
         "raster_channels": channels,
+        "map_features_by_kind": dict(sorted(acc.get("map_features_by_kind", {}).items())),
+        "map_points": acc.get("map_points", 0),
     }
 
 

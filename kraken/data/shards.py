@@ -26,6 +26,7 @@ import re
 from kraken.data.errors import PICKLE_SUFFIXES, ShardError
 from kraken.errors import FormatError
 from kraken.format import CONTRACT_VERSION, MEMBER_SUFFIXES, decode_meta
+from kraken.format.members import required_members
 from kraken.format.manifest import FORMAT_SUFFIXES, MANIFEST, decode_manifest, shard_paths
 from kraken.format.tar import TruncatedTar, read_tar, split_member_name
 
@@ -140,14 +141,15 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
     """Reads a whole tar shard and checks it before any of its samples is used.
 
     Checks: the tar reads to its end; no member has a pickle suffix (PICKLE_SUFFIXES); every key
-    has the contract's members (MEMBER_SUFFIXES); each meta.json is JSON of the known contract
-    version; the sample count matches the manifest when `expected` is given (a tar cut at a
+    has the members its meta.contents calls for (kraken.format.members.required_members); each
+    meta.json is JSON of the known contract version; the sample count matches the manifest when `expected` is given (a tar cut at a
     member boundary reads as a shorter, valid tar). A shard is ~256 samples of ~30 KB, so
     holding it whole costs a few MB and lets a bad shard be refused as one unit. Members with
     other suffixes are dropped unread.
 
     Returns:
-      The samples in tar order: {"__key__", "__url__", "meta.json", "raster.ktb", "agents.ktb"}.
+      The samples in tar order: {"__key__", "__url__", "meta.json", "agents.ktb", and "raster.ktb"
+      and / or "map.ktb"}.
 
     Raises:
       ShardError: naming the shard and what is wrong with it.
@@ -181,10 +183,9 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
             stream.close()
     out = list(samples.values())
     for sample in out:
-        missing = [s for s in MEMBER_SUFFIXES if s not in sample]
-        if missing:
-            raise ShardError(url, "incomplete", f"lacks member(s) {', '.join(missing)} (a truncated or partly "
-                             "written shard)", key=sample["__key__"])
+        if "meta.json" not in sample:
+            raise ShardError(url, "incomplete", "lacks member(s) meta.json (a truncated or partly written shard)",
+                             key=sample["__key__"])
         try:
             meta = decode_meta(sample["meta.json"], f"{sample['__key__']}.meta.json")
         except FormatError as err:
@@ -193,6 +194,10 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
             raise ShardError(url, "version", f"contract version {meta.get('contract_version')!r} is not supported "
                              f"(this reader knows version {CONTRACT_VERSION}); upgrade kraken or re-run the "
                              "pipeline", key=sample["__key__"])
+        missing = [s for s in required_members(meta) if s not in sample]
+        if missing:
+            raise ShardError(url, "incomplete", f"lacks member(s) {', '.join(missing)} (a truncated or partly "
+                             "written shard)", key=sample["__key__"])
     if expected is not None and len(out) != expected:
         raise ShardError(url, "truncated" if len(out) < expected else "incomplete",
                          f"holds {len(out)} samples, the manifest says {expected}")

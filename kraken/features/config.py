@@ -19,14 +19,14 @@ from pathlib import Path
 
 from kraken.errors import UserError
 from kraken.features.agents import AgentConfig
-from kraken.features.sample import FeaturizeConfig
+from kraken.features.sample import ContentsConfig, FeaturizeConfig
 from kraken.raster import RasterConfig
 from kraken.scene import SignalState
 from kraken.tomlfile import read_toml
 
 __all__ = ["featurize_config_from_dict", "load_featurize_config"]
 
-_TABLES = {"raster": RasterConfig, "agents": AgentConfig}
+_TABLES = {"raster": RasterConfig, "agents": AgentConfig, "contents": ContentsConfig}
 
 
 def _value(where: str, default, value):

@@ -9,11 +9,33 @@ import json
 from kraken.errors import RecordError
 from kraken.features.agents import AgentConfig, agent_features_from_scene
 from kraken.format.quantize import dequantize_future, dequantize_history, quantize_future, quantize_history
-from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, Sample
-from kraken.raster import RasterConfig, raster_from_scene
+from kraken.features.vectors import vector_map_from_scene
+from kraken.format.sample import AGENT_ARRAYS, CONTENTS, CONTRACT_VERSION, Sample
+from kraken.raster import RasterConfig, frame_of, raster_from_scene
 from kraken.scene import Scene
 
-__all__ = ["FeaturizeConfig", "sample_from_scene"]
+__all__ = ["ContentsConfig", "FeaturizeConfig", "sample_from_scene"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ContentsConfig:
+    """What a sample holds besides its agents (meta.contents).
+
+    Attributes:
+      rasters: the 17 raster channels (raster.ktb).
+      vectors: the vector map (map.ktb): every map feature and the history's signal states.
+    """
+
+    rasters: bool = True
+    vectors: bool = True
+
+    def __post_init__(self):
+        if not (self.rasters or self.vectors):
+            raise ValueError("a sample should hold rasters, vectors or both: rasters and vectors are both false")
+
+    @property
+    def names(self) -> list[str]:
+        return [name for name in CONTENTS if getattr(self, name)]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,10 +45,12 @@ class FeaturizeConfig:
     Attributes:
       raster: raster geometry and channel options.
       agents: history / future lengths and gap interpolation.
+      contents: rasters, vectors or both.
     """
 
     raster: RasterConfig = RasterConfig()
     agents: AgentConfig = AgentConfig()
+    contents: ContentsConfig = ContentsConfig()
 
     def to_dict(self) -> dict:
         return {"contract_version": CONTRACT_VERSION, **dataclasses.asdict(self)}
@@ -40,6 +64,7 @@ class FeaturizeConfig:
 def sample_from_scene(
     scene: Scene, config: FeaturizeConfig = FeaturizeConfig(), *, source: str = "", record: int = -1,
     split: str = "training", input_format: str = "scenario", absent_channels: tuple[str, ...] = (),
+    absent_map_fields: tuple[str, ...] = (),
 ) -> Sample:
     """Featurizes one decoded scenario.
 
@@ -48,6 +73,9 @@ def sample_from_scene(
         written to meta.input_format.
       absent_channels: raster channels the input format cannot fill (kraken.womd.records.
         absent_channels), written to meta.absent_channels; the raster still has all 17.
+      absent_map_fields: RoadGraph attributes the input format does not hold (kraken.womd.
+        records.absent_map_fields), written to meta.absent_map_fields; they are zeros and empty
+        rows in the vector map.
 
     Raises:
       RecordError: kind "empty" for a scenario without map features, "missing_field" when the
@@ -59,8 +87,13 @@ def sample_from_scene(
     if not scene.tracks.valid[scene.sdc_track_index, scene.current_time_index]:
         raise RecordError("missing_field", "the SDC is not valid at the current step, so the scene has no centre",
                           field=f"tracks[{scene.sdc_track_index}].states[{scene.current_time_index}].valid", **where)
-    raster = raster_from_scene(scene, config.raster)
-    agents = agent_features_from_scene(scene, raster.center, config.agents)
+    center, angle = frame_of(scene, config.raster)
+    # The raster is drawn from the vector map as stored (1 cm), so that drawing it again from a
+    # sample's vectors gives it bit for bit (kraken.raster.from_vectors).
+    roadgraph, signals = vector_map_from_scene(scene, center, config.agents.history_steps, where)
+    raster = raster_from_scene(scene, config.raster, roadgraph) if config.contents.rasters else None
+    agents = agent_features_from_scene(scene, center, config.agents)
+    vectors = {"roadgraph": roadgraph, "signals": signals} if config.contents.vectors else {}
     meta = {
         "contract_version": CONTRACT_VERSION,
         "scenario_id": scene.scenario_id,
@@ -68,11 +101,13 @@ def sample_from_scene(
         "source": source,
         "record": int(record),
         "config_hash": config.config_hash(),
-        "origin": [float(v) for v in raster.center],
-        "raster_angle": float(raster.angle),
+        "origin": [float(v) for v in center],
+        "raster_angle": float(angle),
+        "contents": config.contents.names,
         **config.raster.geometry.to_meta(),
         "input_format": input_format,
         "absent_channels": sorted(absent_channels),
+        "absent_map_fields": sorted(absent_map_fields) if config.contents.vectors else [],
     }
     # The sample holds exactly what the shard will hold (kraken.format.quantize), so encoding
     # and decoding it round-trips bit for bit.
@@ -83,7 +118,7 @@ def sample_from_scene(
                                    agents.future_valid, agents.current)
     arrays = {name: getattr(agents, name) for name in AGENT_ARRAYS}
     arrays.update(history=history, future=future)
-    sample = Sample(scenario_id=scene.scenario_id, meta=meta, raster_map=raster.map, raster_velocity=raster.velocity,
-                    **arrays)
+    sample = Sample(scenario_id=scene.scenario_id, meta=meta, raster_map=raster.map if raster else None,
+                    raster_velocity=raster.velocity if raster else None, **arrays, **vectors)
     sample.validate()
     return sample

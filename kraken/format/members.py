@@ -1,6 +1,6 @@
 """A Sample as WebDataset members, and back.
 
-A sample is three tar members named `<key>.<suffix>` with key = scenario id:
+A sample is three or four tar members named `<key>.<suffix>` with key = scenario id:
     <key>.meta.json    UTF-8 JSON object, keys sorted (Sample.meta)
     <key>.raster.ktb   KTB1 bundle (kraken.format.bundle): the raster as its non-zero entries
                        (contract v3): raster_size (int32 (1,), S), then for the map (11, S, S)
@@ -13,6 +13,8 @@ A sample is three tar members named `<key>.<suffix>` with key = scenario id:
     <key>.agents.ktb   KTB1 bundle: the agent arrays, with history and future in fixed point
                        (kraken.format.quantize: history_q, future_dxy, future_heading; the
                        future arrays only when the split has a future)
+    <key>.map.ktb      KTB1 bundle: the vector map (kraken.format.vector_map), contract v5
+raster.ktb is there when meta.contents holds "rasters", map.ktb when it holds "vectors".
 `current`, `history_q`, `velocity_step` and `velocity_value` are byte-shuffled inside the
 bundles; everything is zstd level 3.
 """
@@ -29,12 +31,24 @@ from kraken.errors import FormatError
 from kraken.format.bundle import decode_bundle, encode_bundle
 from kraken.format.quantize import dequantize_future, dequantize_history, quantize_future, quantize_history
 from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, NUM_MAP_CHANNELS, NUM_VELOCITY_CHANNELS, Sample, SparseRaster
+from kraken.format.vector_map import map_from_stored, stored_map
 
-__all__ = ["MEMBER_SUFFIXES", "encode_members", "decode_members", "decode_meta", "check_key", "stored_agents",
+__all__ = ["MEMBER_SUFFIXES", "required_members", "encode_members", "decode_members", "decode_meta", "check_key", "stored_agents",
            "agents_from_stored", "stored_raster", "raster_from_stored", "sparse_from_stored", "STORED_AGENT_ARRAYS",
            "STORED_RASTER_ARRAYS", "RasterBuffers"]
 
-MEMBER_SUFFIXES = ("meta.json", "raster.ktb", "agents.ktb")
+MEMBER_SUFFIXES = ("meta.json", "raster.ktb", "agents.ktb", "map.ktb")
+# Shuffled in map.ktb: the slowly varying ids, counts and absolute positions; not the point
+# increments (small already) nor the one-byte codes.
+_MAP_UNSHUFFLED = ("point_step_cm", "kind", "type", "interpolating", "signal_state", "signal_count")
+
+
+def required_members(meta: dict) -> tuple[str, ...]:
+    """The member suffixes a sample with this meta has: meta.json and agents.ktb, raster.ktb when
+    meta.contents holds "rasters", map.ktb when it holds "vectors"."""
+    contents = meta.get("contents") if isinstance(meta.get("contents"), list) else []
+    return tuple(s for s in MEMBER_SUFFIXES if s in ("meta.json", "agents.ktb")
+                 or (s == "raster.ktb" and "rasters" in contents) or (s == "map.ktb" and "vectors" in contents))
 # Shuffling helps zstd on these two; the future increments compress as well unshuffled, and
 # unshuffling them cost more decode time than the bytes it saved.
 _SHUFFLED = ("current", "history_q")
@@ -54,10 +68,15 @@ def encode_members(sample: Sample, *, level: int = 3) -> dict[str, bytes]:
     """The sample's members, suffix -> bytes (see the module docstring)."""
     sample.validate()
     check_key(sample.scenario_id)
-    meta = json.dumps(sample.meta, sort_keys=True, separators=(",", ":")).encode()
-    raster = encode_bundle(stored_raster(sample), shuffle=_RASTER_SHUFFLED, level=level)
-    agents = encode_bundle(stored_agents(sample), shuffle=_SHUFFLED, level=level)
-    return {"meta.json": meta, "raster.ktb": raster, "agents.ktb": agents}
+    members = {"meta.json": json.dumps(sample.meta, sort_keys=True, separators=(",", ":")).encode()}
+    if sample.has_rasters:
+        members["raster.ktb"] = encode_bundle(stored_raster(sample), shuffle=_RASTER_SHUFFLED, level=level)
+    members["agents.ktb"] = encode_bundle(stored_agents(sample), shuffle=_SHUFFLED, level=level)
+    if sample.has_vectors:
+        stored = stored_map(sample.roadgraph, sample.signals)
+        members["map.ktb"] = encode_bundle(stored, shuffle=tuple(n for n in stored if n not in _MAP_UNSHUFFLED),
+                                           level=level)
+    return members
 
 
 def decode_meta(data: bytes, where: str = "meta.json") -> dict:
@@ -71,26 +90,30 @@ def decode_meta(data: bytes, where: str = "meta.json") -> dict:
 
 
 def decode_members(members: dict[str, bytes], *, where: str = "sample",
-                   buffers: RasterBuffers | None = None, sparse: bool = False) -> Sample:
+                   buffers: RasterBuffers | None = None, sparse: bool = False,
+                   contents: tuple[str, ...] | None = None) -> Sample:
     """Rebuilds and validates a Sample from its members (suffix -> bytes).
 
     Dense raster_map and raster_velocity are read-only (they may be reused buffers); copy them
     to change them.
 
     Args:
-      members: at least the MEMBER_SUFFIXES; other members are ignored, never decoded.
+      members: at least the required_members of its meta; others are ignored, never decoded.
       where: names the sample (shard and key) in errors.
       buffers: where the dense rasters come from when decoding many samples in a row (a
         stream); None makes new arrays.
       sparse: give the raster as Sample.sparse_raster (its non-zero entries, never made dense)
         instead of raster_map / raster_velocity.
+      contents: decode only these of meta.contents ("rasters", "vectors"); None: all. The
+        members of the others are not decoded, and the sample's meta.contents names only what
+        it then holds.
 
     Raises:
-      FormatError: a member is missing or breaks the contract.
+      FormatError: a member is missing or breaks the contract, or the sample holds none of
+        `contents`.
     """
-    missing = [s for s in MEMBER_SUFFIXES if s not in members]
-    if missing:
-        raise FormatError(f"{where}: missing member(s) {', '.join(missing)}")
+    if "meta.json" not in members:
+        raise FormatError(f"{where}: missing member meta.json")
     meta = decode_meta(members["meta.json"], f"{where}.meta.json")
     version = meta.get("contract_version")
     if version != CONTRACT_VERSION:
@@ -99,26 +122,45 @@ def decode_members(members: dict[str, bytes], *, where: str = "sample",
             f"{where}: contract version {version!r} is not supported (this reader knows version "
             f"{CONTRACT_VERSION}); upgrade kraken or re-run the pipeline"
         )
-    return sample_from_bundles(meta, members["raster.ktb"], members["agents.ktb"], where=where, buffers=buffers,
-                               sparse=sparse)
+    missing = [s for s in required_members(meta) if s not in members]
+    if missing:
+        raise FormatError(f"{where}: missing member(s) {', '.join(missing)}")
+    return sample_from_bundles(meta, members.get("raster.ktb"), members["agents.ktb"], members.get("map.ktb"),
+                               where=where, buffers=buffers, sparse=sparse, contents=contents)
 
 
-def sample_from_bundles(meta: dict, raster_ktb: bytes, agents_ktb: bytes, *, where: str,
-                        buffers: RasterBuffers | None = None, sparse: bool = False) -> Sample:
-    """A validated Sample from its meta and its two bundles (decode_members' second half; the
-    Zarr store keeps the same bundles)."""
+def sample_from_bundles(meta: dict, raster_ktb: bytes | None, agents_ktb: bytes, map_ktb: bytes | None = None, *,
+                        where: str, buffers: RasterBuffers | None = None, sparse: bool = False,
+                        contents: tuple[str, ...] | None = None) -> Sample:
+    """A validated Sample from its meta and its bundles (decode_members' second half; the Zarr
+    store keeps the same bundles). A bundle is None when meta.contents leaves it out, and is
+    not decoded when `contents` does (as decode_members)."""
+    if contents is not None:
+        held = meta.get("contents") if isinstance(meta.get("contents"), list) else []
+        kept = [c for c in held if c in contents]
+        if not kept:
+            raise FormatError(f"{where}: holds {held}, none of the {list(contents)} asked for")
+        meta = {**meta, "contents": kept}
+        raster_ktb = raster_ktb if "rasters" in kept else None
+        map_ktb = map_ktb if "vectors" in kept else None
     agents = agents_from_stored(decode_bundle(agents_ktb, where=f"{where}.agents.ktb"), f"{where}.agents.ktb")
-    stored = decode_bundle(raster_ktb, where=f"{where}.raster.ktb")
-    if sparse:
-        rasters = {"raster_map": None, "raster_velocity": None,
-                   "sparse_raster": sparse_from_stored(stored, f"{where}.raster.ktb")}
-    else:
-        rasters = raster_from_stored(stored, f"{where}.raster.ktb", buffers)
+    rasters: dict = {"raster_map": None, "raster_velocity": None}
+    if raster_ktb is not None:
+        stored = decode_bundle(raster_ktb, where=f"{where}.raster.ktb")
+        if sparse:
+            rasters["sparse_raster"] = sparse_from_stored(stored, f"{where}.raster.ktb")
+        else:
+            rasters = raster_from_stored(stored, f"{where}.raster.ktb", buffers)
+    vectors: dict = {}
+    if map_ktb is not None:
+        roadgraph, signals = map_from_stored(decode_bundle(map_ktb, where=f"{where}.map.ktb"), f"{where}.map.ktb")
+        vectors = {"roadgraph": roadgraph, "signals": signals}
     sample = Sample(
         scenario_id=str(meta.get("scenario_id")),
         meta=meta,
         **rasters,
         **{name: agents.get(name) for name in AGENT_ARRAYS},
+        **vectors,
     )
     sample.validate(where)
     return sample

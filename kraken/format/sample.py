@@ -1,4 +1,4 @@
-"""The per-scene training sample of shard contract v4 (docs/FORMAT.md), as a typed dataclass."""
+"""The per-scene training sample of shard contract v5 (docs/FORMAT.md), as a typed dataclass."""
 
 from __future__ import annotations
 
@@ -9,9 +9,11 @@ import numpy as np
 
 from kraken.errors import FormatError
 from kraken.geometry import to_frame, wrap_angle
+from kraken.scene.types import RoadGraph, TrafficSignals
 
 __all__ = [
     "CONTRACT_VERSION",
+    "CONTENTS",
     "NUM_MAP_CHANNELS",
     "NUM_VELOCITY_CHANNELS",
     "CURRENT_FIELDS",
@@ -26,9 +28,10 @@ __all__ = [
     "future_in_agent_frame",
 ]
 
-# v4: the raster geometry (raster_size, raster_resolution, raster_rotate_to_sdc) in every
-# sample's meta, so that a reader (the model, the inspector) need not guess it (docs/FORMAT.md).
-CONTRACT_VERSION = 4
+# v5: the vector map (map.ktb: every map feature and the history's signal states, scene
+# frame) and meta.contents, which says whether a sample holds rasters, vectors or both.
+CONTRACT_VERSION = 5
+CONTENTS = ("rasters", "vectors")
 NUM_MAP_CHANNELS = 11
 NUM_VELOCITY_CHANNELS = 6
 CURRENT_FIELDS = ("x", "y", "heading", "vx", "vy", "length", "width", "height")
@@ -36,7 +39,7 @@ HISTORY_FIELDS = ("x", "y", "heading", "vx", "vy")
 FUTURE_FIELDS = ("x", "y", "heading")
 GEOMETRY_KEYS = ("raster_size", "raster_resolution", "raster_rotate_to_sdc")
 META_KEYS = ("contract_version", "scenario_id", "split", "source", "record", "config_hash", "origin",
-             "raster_angle", *GEOMETRY_KEYS)
+             "raster_angle", "contents", *GEOMETRY_KEYS)
 
 # name -> (dtype, shape with "A" for agents, "S" raster size, "H" history, "F" future steps)
 AGENT_ARRAYS = {
@@ -205,7 +208,7 @@ class AgentArrays:
 
 @dataclasses.dataclass(frozen=True)
 class Sample(AgentArrays):
-    """One scene, ready for training: rasters, agents and masks (contract v4).
+    """One scene, ready for training: rasters, vector map, agents and masks (contract v5).
 
     Frames (see docs/FORMAT.md): the scene frame has global axes and its origin at
     meta["origin"] (the SDC at the current step); the agent frame has its origin at the agent's
@@ -232,16 +235,39 @@ class Sample(AgentArrays):
       sparse_raster: the raster as its non-zero entries, when a reader was asked for that form
         (kraken.data's default); raster_map and raster_velocity are then None. `dense()` gives
         the same sample with dense rasters.
+      roadgraph: the vector map: every map feature of the scene with its attributes
+        (kraken.scene.RoadGraph), points in the scene frame, to 1 cm (kraken.format.vector_map).
+      signals: the traffic-signal lane states of the H history steps, oldest first
+        (kraken.scene.TrafficSignals, one row per step; stop points in the scene frame).
+    The rasters are None when meta.contents lacks "rasters", roadgraph and signals when it
+    lacks "vectors".
     """
 
     scenario_id: str
     meta: dict
-    raster_map: np.ndarray
-    raster_velocity: np.ndarray
+    raster_map: np.ndarray | None
+    raster_velocity: np.ndarray | None
     sparse_raster: SparseRaster | None = None
+    roadgraph: RoadGraph | None = None
+    signals: TrafficSignals | None = None
+
+    @property
+    def contents(self) -> tuple[str, ...]:
+        """What the sample holds: "rasters", "vectors" or both (meta.contents)."""
+        return tuple(self.meta.get("contents", ()))
+
+    @property
+    def has_rasters(self) -> bool:
+        return "rasters" in self.contents
+
+    @property
+    def has_vectors(self) -> bool:
+        return "vectors" in self.contents
 
     @property
     def raster_size(self) -> int:
+        if self.sparse_raster is None and self.raster_map is None:
+            return self.geometry.size
         return self.sparse_raster.size if self.sparse_raster is not None else int(self.raster_map.shape[-1])
 
     @property
@@ -292,8 +318,15 @@ class Sample(AgentArrays):
         missing = [k for k in META_KEYS if k not in self.meta]
         if missing:
             raise FormatError(f"{where}: meta lacks {', '.join(missing)}")
+        contents = self.meta["contents"]
+        if not isinstance(contents, list) or not contents or contents != [c for c in CONTENTS if c in contents]:
+            raise FormatError(f"{where}: meta.contents should list {' and/or '.join(CONTENTS)} in that order, "
+                              f"got {contents!r}")
         sparse = self.sparse_raster
-        if sparse is not None:
+        if not self.has_rasters:
+            if sparse is not None or self.raster_map is not None or self.raster_velocity is not None:
+                raise FormatError(f"{where}: holds a raster although meta.contents is {contents}")
+        elif sparse is not None:
             if self.raster_map is not None or self.raster_velocity is not None:
                 raise FormatError(f"{where}: has both sparse_raster and dense raster_map / raster_velocity")
             if not isinstance(sparse, SparseRaster):
@@ -302,13 +335,15 @@ class Sample(AgentArrays):
             size = sparse.size
         else:
             size = self.raster_map.shape[-1] if isinstance(self.raster_map, np.ndarray) and self.raster_map.ndim == 3 else -1
+        if not self.has_rasters:
+            size = -1
         geometry = RasterGeometry.from_meta(self.meta, where)
         if size >= 0 and geometry.size != size:
             raise FormatError(f"{where}: meta.raster_size {geometry.size} should equal the rasters' size, got {size}")
         dims = {"S": size, "A": len(self.id), "H": self.history.shape[1] if self.history.ndim == 3 else -1,
                 "F": self.future.shape[1] if self.future is not None and self.future.ndim == 3 else -1}
         for name, dtype, shape in _ARRAY_SPECS:
-            if sparse is not None and name in RASTER_ARRAYS:
+            if (sparse is not None or not self.has_rasters) and name in RASTER_ARRAYS:
                 continue
             value = getattr(self, name)
             if name in FUTURE_ARRAYS and self.future is None:
@@ -319,6 +354,24 @@ class Sample(AgentArrays):
             if not isinstance(value, np.ndarray) or value.dtype != dtype or value.shape != want:
                 got = f"{value.dtype} {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
                 raise FormatError(f"{where}: {name} should be {dtype} {want}, got {got}")
+        self._validate_vectors(where, dims["H"])
+
+    def _validate_vectors(self, where: str, history_steps: int) -> None:
+        if not self.has_vectors:
+            if self.roadgraph is not None or self.signals is not None:
+                raise FormatError(f"{where}: holds a vector map although meta.contents is {self.meta['contents']}")
+            return
+        if not isinstance(self.roadgraph, RoadGraph) or not isinstance(self.signals, TrafficSignals):
+            raise FormatError(f"{where}: roadgraph and signals should be a RoadGraph and TrafficSignals, got "
+                              f"{type(self.roadgraph).__name__} and {type(self.signals).__name__}")
+        try:
+            self.roadgraph.validate()
+            self.signals.validate()
+        except ValueError as err:
+            raise FormatError(f"{where}: {err}") from None
+        if self.signals.num_steps != history_steps:
+            raise FormatError(f"{where}: signals should have one row per history step ({history_steps}), "
+                              f"got {self.signals.num_steps}")
 
 
 def future_in_agent_frame(future: np.ndarray, valid: np.ndarray, current: np.ndarray) -> np.ndarray:

@@ -1,16 +1,21 @@
 """One shard of samples as a Zarr store (v2 on-disk format), for random access by index or id.
 
-Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"), contract v4 (as v3):
-    .zattrs           {"kraken_contract_version": 4, "num_samples": N, "meta": [meta of each
-                       sample, in order], plus the writer's attrs (config hash, split, ...)}
+Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"), contract v5:
+    .zattrs           {"kraken_contract_version": 5, "num_samples": N, "meta": [meta of each
+                       sample, in order], "bundle_arrays": the bundle arrays below that the store
+                       holds, in member_offsets' column order, plus the writer's attrs (config
+                       hash, split, ...)}
     raster_ktb        uint8 (R,): every sample's raster.ktb bundle (the tar member's bytes),
                        back to back; no compressor (the bundles are zstd); chunk_bytes(R)
                        chunks: the fewest of at most MAX_CHUNK_BYTES, of equal size (zarr pads
                        the last chunk of an uncompressed array to full size: this keeps the
                        padding under one byte per chunk)
     agents_ktb        uint8 (G,): every sample's agents.ktb bundle, the same way
-    member_offsets    int64 (N + 1, 2): sample i's bundles are raster_ktb[o[i, 0]:o[i + 1, 0]]
-                       and agents_ktb[o[i, 1]:o[i + 1, 1]]
+    map_ktb           uint8 (V,): every sample's map.ktb bundle, the same way
+    member_offsets    int64 (N + 1, B): sample i's bundle of column c (bundle_arrays[c]) is
+                       <array>[o[i, c]:o[i + 1, c]]
+raster_ktb is there when the samples' meta.contents holds "rasters", map_ktb when it holds
+"vectors" (all samples of a store have the same contents).
     agent_offsets     int64 (N + 1,): sample i owns agents agent_offsets[i]:agent_offsets[i+1]
     type, is_predict, is_interest
                       int8 / bool / bool (M,): those agents' type, tracks_to_predict and
@@ -42,8 +47,8 @@ from kraken.format.sample import CONTRACT_VERSION, Sample
 __all__ = ["write_zarr_shard", "ZarrShard", "MAX_CHUNK_BYTES", "BUNDLE_ARRAYS", "INDEX_AGENT_ARRAYS", "chunk_bytes"]
 
 MAX_CHUNK_BYTES = 1 << 24
-BUNDLE_ARRAYS = ("raster_ktb", "agents_ktb")  # column 0 and 1 of member_offsets
-_SUFFIX = {"raster_ktb": "raster.ktb", "agents_ktb": "agents.ktb"}
+BUNDLE_ARRAYS = ("raster_ktb", "agents_ktb", "map_ktb")  # those a store holds: the columns of member_offsets
+_SUFFIX = {"raster_ktb": "raster.ktb", "agents_ktb": "agents.ktb", "map_ktb": "map.ktb"}
 INDEX_AGENT_ARRAYS = {"type": np.int8, "is_predict": np.bool_, "is_interest": np.bool_}
 
 
@@ -98,7 +103,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
     tmp = f"{path}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     metas: list[dict] = []
-    bundles = {name: [] for name in BUNDLE_ARRAYS}
+    bundles: dict[str, list] | None = None  # the bundle arrays of the first sample's contents
     agents, index = [0], {name: [] for name in INDEX_AGENT_ARRAYS}
     for item in samples:
         members = encode_members(item) if isinstance(item, Sample) else item
@@ -106,7 +111,12 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
         if meta.get("contract_version") != CONTRACT_VERSION:
             raise FormatError(f"{path}: sample {meta.get('scenario_id')!r} has contract version "
                               f"{meta.get('contract_version')!r}, this writer writes {CONTRACT_VERSION}")
-        for name in BUNDLE_ARRAYS:
+        if bundles is None:
+            bundles = {name: [] for name in BUNDLE_ARRAYS if _SUFFIX[name] in members}
+        if set(bundles) != {name for name in BUNDLE_ARRAYS if _SUFFIX[name] in members}:
+            raise FormatError(f"{path}: sample {meta.get('scenario_id')!r} has members {sorted(members)}, the "
+                              f"store's first sample {sorted(_SUFFIX[n] for n in bundles)}: one store, one contents")
+        for name in bundles:
             bundles[name].append(members[_SUFFIX[name]])
         arrays = item if isinstance(item, Sample) else decode_bundle(
             members["agents.ktb"], where=f"{path}: {meta.get('scenario_id')}.agents.ktb")
@@ -117,8 +127,8 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
     if not metas:
         raise FormatError(f"{path}: a shard needs at least one sample")
     group = zarr.open_group(tmp, mode="w", **({"zarr_format": 2} if _zarr_major() >= 3 else {}))
-    offsets = np.zeros((len(metas) + 1, len(BUNDLE_ARRAYS)), np.int64)
-    for column, name in enumerate(BUNDLE_ARRAYS):
+    offsets = np.zeros((len(metas) + 1, len(bundles)), np.int64)
+    for column, name in enumerate(bundles):
         np.cumsum([len(b) for b in bundles[name]], out=offsets[1:, column])
         data = np.frombuffer(b"".join(bundles[name]), np.uint8)
         _create(group, name, data, (chunk_bytes(len(data)),), compress=False)
@@ -128,7 +138,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
         data = np.concatenate(parts)
         _create(group, name, data, (max(1, len(data)),))
     group.attrs.update({**(attrs or {}), "kraken_contract_version": CONTRACT_VERSION,
-                        "num_samples": len(metas), "meta": metas})
+                        "num_samples": len(metas), "meta": metas, "bundle_arrays": list(bundles)})
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
     return len(metas)
@@ -205,18 +215,23 @@ class ZarrShard:
         self.scenario_ids = [m["scenario_id"] for m in self.meta]
         self._index = {sid: i for i, sid in enumerate(self.scenario_ids)}
         n = len(self.meta)
+        names = attrs.get("bundle_arrays")
+        if not isinstance(names, list) or "agents_ktb" not in names or not set(names) <= set(BUNDLE_ARRAYS):
+            raise FormatError(f"{self.path}: .zattrs bundle_arrays should list agents_ktb and any of {BUNDLE_ARRAYS}, "
+                              f"got {names!r}")
         try:
-            self._bundles = [_Bundles(self._group, self.path, name) for name in BUNDLE_ARRAYS]
+            self._bundles = [_Bundles(self._group, self.path, name) for name in names]
             self._members = self._group["member_offsets"][:]
             self._offsets = self._group["agent_offsets"][:]
             self._index_arrays = {name: self._group[name][:] for name in INDEX_AGENT_ARRAYS}
         except (KeyError, FileNotFoundError) as err:
             raise FormatError(f"{self.path}: lacks an array of contract v{CONTRACT_VERSION} ({err})") from None
         m = self._members
-        if (m.shape != (n + 1, len(BUNDLE_ARRAYS)) or m.dtype != np.int64 or (m[0] != 0).any()
+        if (m.shape != (n + 1, len(names)) or m.dtype != np.int64 or (m[0] != 0).any()
                 or (np.diff(m, axis=0) <= 0).any() or [b.length for b in self._bundles] != m[-1].tolist()):
-            raise FormatError(f"{self.path}: member_offsets should be int64 ({n + 1}, 2), increasing from 0 to the "
-                              f"lengths of {BUNDLE_ARRAYS}, got {m.dtype} {m.shape}")
+            raise FormatError(f"{self.path}: member_offsets should be int64 ({n + 1}, {len(names)}), increasing from "
+                              f"0 to the lengths of {tuple(names)}, got {m.dtype} {m.shape}")
+        self._column = {name: column for column, name in enumerate(names)}
         o = self._offsets
         counts = {len(a) for a in self._index_arrays.values()}
         if o.shape != (n + 1,) or o[0] != 0 or (np.diff(o) < 0).any() or counts != {int(o[-1])}:
@@ -245,8 +260,9 @@ class ZarrShard:
         if name in self._index_arrays:
             return self._index_arrays[name]
         parts = []
+        c = self._column["agents_ktb"]
         for i in range(len(self)):
-            raw = self._bundles[1].read(int(self._members[i, 1]), int(self._members[i + 1, 1]))
+            raw = self._bundles[c].read(int(self._members[i, c]), int(self._members[i + 1, c]))
             stored = decode_bundle(raw, where=f"{self.path}[{i}] {self.scenario_ids[i]}.agents.ktb")
             if name not in stored:
                 raise KeyError(f"{self.path}: no stored agent array {name!r}")
@@ -272,8 +288,10 @@ class ZarrShard:
             out[_SUFFIX[bundles.name]] = bundles.read(int(self._members[i, column]), int(self._members[i + 1, column]))
         return out
 
-    def sample(self, i: int, *, sparse: bool = False, buffers: RasterBuffers | None = None) -> Sample:
-        """Sample i, its raster dense or as Sample.sparse_raster (see kraken.format.decode_members).
+    def sample(self, i: int, *, sparse: bool = False, buffers: RasterBuffers | None = None,
+               contents: tuple[str, ...] | None = None) -> Sample:
+        """Sample i, its raster dense or as Sample.sparse_raster, only `contents` of it when given
+        (see kraken.format.decode_members: the bundles of the rest are not even read).
 
         Raises:
           IndexError: i out of range.
@@ -281,9 +299,13 @@ class ZarrShard:
         """
         i = self._check(i)
         m = self._members
-        raster, agents = (b.read(int(m[i, c]), int(m[i + 1, c])) for c, b in enumerate(self._bundles))
-        return sample_from_bundles(self.meta[i], raster, agents, where=f"{self.path}[{i}] {self.scenario_ids[i]}",
-                                   buffers=buffers, sparse=sparse)
+        wanted = {"agents_ktb": True, "raster_ktb": contents is None or "rasters" in contents,
+                  "map_ktb": contents is None or "vectors" in contents}
+        bundles = {b.name: b.read(int(m[i, c]), int(m[i + 1, c])) for c, b in enumerate(self._bundles)
+                   if wanted[b.name]}
+        return sample_from_bundles(self.meta[i], bundles.get("raster_ktb"), bundles["agents_ktb"], bundles.get("map_ktb"),
+                                   where=f"{self.path}[{i}] {self.scenario_ids[i]}", buffers=buffers, sparse=sparse,
+                                   contents=contents)
 
     def __getitem__(self, i: int) -> Sample:
         return self.sample(i)

@@ -58,7 +58,7 @@ def _check_sample(sample, where: str, manifest: dict, problems: list[str]) -> No
     if int(sample.is_sdc.sum()) != 1:
         problems.append(f"{where}: is_sdc should mark exactly one agent, marks {int(sample.is_sdc.sum())}")
     raster = (manifest.get("config") or {}).get("raster", {}).get("size")
-    if raster and sample.raster_map.shape[-1] != raster:
+    if raster and sample.raster_map is not None and sample.raster_map.shape[-1] != raster:
         problems.append(f"{where}: raster is {sample.raster_map.shape[-1]} px; the manifest's config says {raster}")
 
 

@@ -254,12 +254,17 @@ def draw_agents(out_map: np.ndarray, out_velocity: np.ndarray, tracks: Tracks, s
         out_velocity[vx_slot + 1].reshape(-1)[f] = qy[o]
 
 
-def raster_from_scene(scene: Scene, config: RasterConfig = DEFAULT_CONFIG) -> Raster:
+def raster_from_scene(scene: Scene, config: RasterConfig = DEFAULT_CONFIG,
+                      scene_frame_map: RoadGraph | None = None) -> Raster:
     """Rasterises a scene at its current step.
 
     Args:
       scene: a validated scene.
       config: size, resolution, frame and drawing parameters.
+      scene_frame_map: the map to draw instead of scene.roadgraph, in the scene frame (x, y
+        minus the raster centre): the sample's vector map (kraken.features.vectors), so that the
+        raster drawn again from the stored vectors is this one, bit for bit
+        (kraken.raster.from_vectors).
 
     Returns:
       The validated `Raster`: map uint8 (11, size, size), velocity int16 (6, size, size).
@@ -268,10 +273,11 @@ def raster_from_scene(scene: Scene, config: RasterConfig = DEFAULT_CONFIG) -> Ra
       ValueError: the SDC is missing or not valid at the current step.
     """
     center, angle = frame_of(scene, config)
-    size, now, roadgraph = config.size, scene.current_time_index, scene.roadgraph
+    size, now = config.size, scene.current_time_index
+    roadgraph, map_center = (scene.roadgraph, center) if scene_frame_map is None else (scene_frame_map, np.zeros(2))
     out_map = np.zeros((NUM_MAP_CHANNELS, size, size), np.uint8)
     out_velocity = np.zeros((NUM_VELOCITY_CHANNELS, size, size), np.int16)
-    pts = map_points(roadgraph, center, angle, config)
+    pts = map_points(roadgraph, map_center, angle, config)
     unavailable = lane_unavailable(roadgraph, scene.signals, now, config.unavailable_states)
     draw_lanes(out_map, roadgraph, pts, unavailable, config)
     draw_polygons(out_map, roadgraph, pts, config)

@@ -16,7 +16,7 @@ from kraken.scene import Scene
 from kraken.womd import wire
 
 __all__ = ["INPUT_FORMATS", "FORMATS", "record_format", "file_format", "resolve_format", "scene_from_record",
-           "peek_scenario_id", "peek_scenario_id_at", "absent_channels"]
+           "peek_scenario_id", "peek_scenario_id_at", "absent_channels", "absent_map_fields"]
 
 FORMATS = ("scenario", "tf_example")
 INPUT_FORMATS = ("auto", *FORMATS)
@@ -144,6 +144,15 @@ def peek_scenario_id_at(raw, start: int, length: int) -> str | None:
     except (wire.WireError, UnicodeDecodeError):
         return None
     return None
+
+
+def absent_map_fields(fmt: str) -> tuple[str, ...]:
+    """RoadGraph attributes a scene of this format does not hold (kraken.scene.RoadGraph)."""
+    if fmt == "tf_example":
+        from kraken.womd.tf_example import ABSENT_MAP_FIELDS
+
+        return ABSENT_MAP_FIELDS
+    return ()
 
 
 def absent_channels(fmt: str) -> tuple[str, ...]:

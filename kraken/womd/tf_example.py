@@ -54,12 +54,17 @@ __all__ = [
     "ROADGRAPH_KIND_TYPES",
     "STATE_FIELDS",
     "ABSENT_CHANNELS",
+    "ABSENT_MAP_FIELDS",
 ]
 
 INVALID = -1  # kInvalidFieldValue in scenario_conversion.h
 
 # Raster channels (kraken.raster.CHANNEL_NAMES) a tf.Example cannot fill.
 ABSENT_CHANNELS = ("lane_speed_limit",)
+# RoadGraph attributes a tf.Example does not hold (its roadgraph samples carry points, type and
+# feature id only): zeros and empty rows in the scene.
+ABSENT_MAP_FIELDS = ("entry_lanes", "exit_lanes", "interpolating", "left_boundaries", "left_neighbors",
+                     "right_boundaries", "right_neighbors", "speed_limit_mph", "stop_sign_lanes")
 
 # roadgraph_samples/type codes (scenario_conversion.cc GetMapFeatureType): the kind a code
 # range belongs to and the offset that gives the Scenario sub-type back.

@@ -53,7 +53,7 @@ def test_a_shard_holds_its_good_scenes_in_input_order_and_its_dead_letters(task,
     assert summary["dead_letters"] == 1 and summary["dead_letter_kinds"] == {"not_a_scenario": 1}
     shards = tmp_path / "out" / "shards"
     with tarfile.open(shards / "training-000000.tar") as tar:
-        assert [m.name.split(".")[0] for m in tar.getmembers()][::3] == keys
+        assert list(dict.fromkeys(m.name.split(".")[0] for m in tar.getmembers())) == keys
     store = ZarrShard(str(shards / "training-000000.zarr"))
     assert len(store) == 2 and [store[i].scenario_id for i in range(2)] == keys
 

@@ -38,7 +38,7 @@ def _write_mixed_inputs(folder: Path, synth_inputs: Path) -> list[Path]:
 
 def _tar_ids(path: Path) -> list[str]:
     with tarfile.open(path) as tar:
-        return [m.name.split(".", 1)[0] for m in tar.getmembers()][::3]
+        return list(dict.fromkeys(m.name.split(".", 1)[0] for m in tar.getmembers()))
 
 
 def test_duplicates_and_records_of_another_split_are_dead_letters_with_one_kept_copy(synth_inputs, tmp_path):

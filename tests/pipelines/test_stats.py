@@ -18,7 +18,8 @@ def _sample(seed, input_format="scenario", absent=()):
     velocity = rng.integers(-3000, 3000, (6, 8, 8)).astype(np.int16) * (rng.random((6, 8, 8)) < 0.1)
     return types.SimpleNamespace(raster_map=raster_map, raster_velocity=velocity.astype(np.int16),
                                  type=np.array([1, 1, 2, 3], np.int8), is_predict=np.array([1, 0, 1, 0], bool),
-                                 meta={"input_format": input_format, "absent_channels": list(absent)})
+                                 meta={"input_format": input_format, "absent_channels": list(absent)},
+                                 roadgraph=None)
 
 
 def test_sample_stats_match_numpy():

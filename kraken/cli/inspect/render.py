@@ -4,11 +4,15 @@ Examples:
   kraken inspect render data/shards 637f20cafde22ff8 -o scene.png
   kraken inspect render data/shards 637f20cafde22ff8 -o scene.png --predictions preds.ktb
   kraken inspect render data/shards 637f20cafde22ff8 -o v.png --channels road_area,lane_direction,vehicle_vx
+  kraken inspect render data/shards 637f20cafde22ff8 -o map.png --vectors
 
 Map channels in colour (kraken/raster/render.py), agent boxes by type with a heading tick,
 history and ground-truth future of the SDC, the tracks to predict and the objects of interest,
 predicted modes with probabilities (--predictions, a kraken.format.predictions file), a
 scale bar and a legend. North is up unless the output's rasters are rotated to the SDC.
+--vectors draws the sample's vector map over the channels: every map feature's polyline or
+polygon, stop signs, and the signal states of the current step at their stop points. A sample
+without rasters (vector maps only) is drawn over its raster drawn again from the vectors.
 """
 
 from __future__ import annotations
@@ -45,6 +49,9 @@ def add_parser(verbs) -> None:
     p.add_argument("output", metavar="OUTPUT", help="pipeline output folder")
     p.add_argument("scenario_id", metavar="SCENARIO_ID", help="the WOMD scenario id")
     p.add_argument("--predictions", metavar="FILE", help="a prediction file (.ktb) to draw the modes of")
+    p.add_argument("--vectors", action="store_true",
+                   help="draw the vector map (lanes, road lines and edges, polygons, stop signs, signals) "
+                        "over the raster")
     add_picture_args(p)
 
 
@@ -54,17 +61,21 @@ def run(args) -> int:
     channels = parse_channels(args.channels)
     out = open_output(args.output)
     sample, _, shard = out.sample(args.scenario_id)
+    if args.vectors and not sample.has_vectors:
+        raise UserError(f"--vectors needs samples with a vector map; {sample.scenario_id} holds "
+                        f"{', '.join(sample.contents)} only (meta.contents)")
     preds, note = None, None
     if args.predictions:
         from kraken.format.predictions import read_predictions
 
         preds, note = predictions_for_sample(read_predictions(args.predictions), sample)
     image = render_sample(sample, channels=channels, predictions=preds, scale=args.scale,
-                          note=note)
+                          note=note, vectors=args.vectors)
     write_png(args.out, image)
     report = {"scenario_id": sample.scenario_id, "shard": shard["name"], "out": args.out,
               "width": int(image.shape[1]), "height": int(image.shape[0]), "agents": sample.num_agents,
-              "predicted_agents": 0 if preds is None else int(len(preds[0])), "note": note}
+              "predicted_agents": 0 if preds is None else int(len(preds[0])), "note": note,
+              "vectors": bool(args.vectors)}
     if args.json:
         emit_json(report)
     else:

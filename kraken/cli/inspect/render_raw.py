@@ -43,7 +43,7 @@ def run(args) -> int:
     from kraken.features import FeaturizeConfig, sample_from_scene
     from kraken.features.config import load_featurize_config
     from kraken.inspect.draw import render_sample, write_png
-    from kraken.womd.records import absent_channels, resolve_format, scene_from_record
+    from kraken.womd.records import absent_channels, absent_map_fields, resolve_format, scene_from_record
     from kraken.womd.tfrecord import read_records
 
     channels = parse_channels(args.channels)
@@ -62,7 +62,7 @@ def run(args) -> int:
         config = dataclasses.replace(config, raster=dataclasses.replace(config.raster, rotate_to_sdc=True))
     absent = absent_channels(fmt)
     sample = sample_from_scene(scene, config, source=args.file, record=args.record, split=args.split,
-                               input_format=fmt, absent_channels=absent)
+                               input_format=fmt, absent_channels=absent, absent_map_fields=absent_map_fields(fmt))
     image = render_sample(sample, channels=channels, scale=args.scale,
                           title=f"{sample.scenario_id} #{args.record}")
     write_png(args.out, image)

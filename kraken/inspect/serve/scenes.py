@@ -1,5 +1,6 @@
-"""What the scene page shows, as JSON-ready dicts and PNG bytes: raster layers, agents,
-trajectories, predicted modes with per-agent metrics, and the raw record's 91 steps.
+"""What the scene page shows, as JSON-ready dicts and PNG bytes: raster layers, agents with
+their history and future trails, the vector map, predicted modes with per-agent metrics, and
+the raw record's 91 steps.
 
 Geometry is `kraken.inspect.draw`'s: everything is sent in raster pixels (u right, v down,
 0..S), so the browser draws vectors over the layer images without knowing the frames. Layer
@@ -19,15 +20,16 @@ import cv2
 import numpy as np
 
 from kraken.errors import FormatError, RecordError, UserError
-from kraken.inspect.draw import (AGENT_COLORS, MAP_LAYERS, MODE_COLORS, agent_box, history_in_scene, prediction_rows,
-                                 scene_to_pixel)
+from kraken.inspect.draw import (AGENT_COLORS, MAP_LAYERS, MODE_COLORS, SIGNAL_COLORS, VECTOR_COLORS, agent_box,
+                                 history_in_scene, prediction_rows, sample_raster, scene_to_pixel,
+                                 vector_map_in_pixels)
 from kraken.inspect.output import Output
 from kraken.inspect.reports import TYPE_NAMES
-from kraken.raster import CHANNEL_NAMES, Raster
+from kraken.raster import CHANNEL_NAMES
 from kraken.raster import render as render_raster
 from kraken.raster.render import COLORS
 
-__all__ = ["SceneSource", "ShardError", "LAYER_ORDER", "DEFAULT_LAYERS"]
+__all__ = ["SceneSource", "ShardError", "LAYER_ORDER", "DEFAULT_LAYERS", "vector_map_json"]
 
 # Bottom to top, as kraken.raster.render paints them.
 LAYER_ORDER = ("road_area", "crosswalk", "speed_bump", "lane", "lane_speed_limit", "lane_direction",
@@ -46,6 +48,21 @@ class ShardError(ValueError):
 
 def _round(a, nd=2):
     return np.round(np.asarray(a, np.float64), nd).tolist()
+
+
+def _hex(rgb) -> str:
+    return "#%02x%02x%02x" % tuple(rgb)
+
+
+def vector_map_json(sample, px, size: int) -> dict | None:
+    """The sample's vector map in raster pixels, the features that reach the raster: features
+    (id, kind, type, closed, points [[u, v], ...]) bottom first, and the current step's
+    signals (lane, state, color, point [u, v]); None for a sample without a vector map."""
+    if not sample.has_vectors:
+        return None
+    features, signals = vector_map_in_pixels(sample, px, size)
+    return {"features": [{**f, "points": _round(f["points"])} for f in features],
+            "signals": [{**s, "point": _round(s["point"])} for s in signals]}
 
 
 def _png(rgba: np.ndarray) -> bytes:
@@ -159,20 +176,18 @@ class SceneSource:
 
     def layer_png(self, scenario_id: str, channel: str) -> bytes:
         """One channel painted in `inspect render`'s colours on a transparent background."""
-        sample = self.sample(scenario_id)
-        raster = Raster(map=sample.raster_map, velocity=sample.raster_velocity,
-                        center=np.asarray(sample.meta["origin"], np.float64), angle=float(sample.meta["raster_angle"]))
-        rgb = render_raster(raster, [channel])
+        rgb = render_raster(sample_raster(self.sample(scenario_id)), [channel])
         alpha = np.where(rgb.any(axis=-1), 255, 0).astype(np.uint8)
         return _png(np.concatenate([rgb, alpha[..., None]], axis=-1))
 
     # -- the scene ---------------------------------------------------------------------------
 
     def scene(self, scenario_id: str) -> dict:
-        """Agents, trajectories, predictions and metrics in raster pixels, for the scene page."""
+        """Agents with their trails, the vector map, predictions and metrics in raster pixels, for
+        the scene page."""
         sample = self.sample(scenario_id)
         angle = float(sample.meta["raster_angle"])
-        size, resolution = int(sample.raster_map.shape[-1]), sample.geometry.resolution
+        size, resolution = sample.raster_size, sample.geometry.resolution
 
         def px(xy):
             return scene_to_pixel(xy, angle, resolution, size)
@@ -206,12 +221,15 @@ class SceneSource:
             "size": size,
             "resolution": resolution,
             "north_up": abs(angle) < 1e-9,
-            "layers": [{"name": n, "default": n in DEFAULT_LAYERS, "swatch": "#%02x%02x%02x" % LAYER_SWATCH.get(n, (200, 200, 200))}
+            "layers": [{"name": n, "default": n in DEFAULT_LAYERS, "swatch": _hex(LAYER_SWATCH.get(n, (200, 200, 200)))}
                        for n in LAYER_ORDER],
             "agents": agents,
+            "vector_map": vector_map_json(sample, px, size),
+            "vector_colors": {k: _hex(c) for k, c in VECTOR_COLORS.items()},
+            "signal_colors": {k: _hex(c) for k, c in SIGNAL_COLORS.items()},
             "predictions": [self._predictions(f, sample, px) for f in self.predictions],
-            "mode_colors": ["#%02x%02x%02x" % c for c in MODE_COLORS],
-            "agent_colors": {TYPE_NAMES[k]: "#%02x%02x%02x" % c for k, c in AGENT_COLORS.items()},
+            "mode_colors": [_hex(c) for c in MODE_COLORS],
+            "agent_colors": {TYPE_NAMES[k]: _hex(c) for k, c in AGENT_COLORS.items()},
             "raw": self.raw_source(sample) is not None,
         }
 
@@ -300,7 +318,7 @@ class SceneSource:
         t = scene.tracks
         origin = np.asarray(sample.meta["origin"], np.float64)
         angle = float(sample.meta["raster_angle"])
-        size, resolution = int(sample.raster_map.shape[-1]), sample.geometry.resolution
+        size, resolution = sample.raster_size, sample.geometry.resolution
         uv = scene_to_pixel(np.stack([t.x - origin[0], t.y - origin[1]], -1), angle, resolution, size)
         tracks = []
         for j in range(t.num_tracks):

@@ -81,7 +81,7 @@ def test_show_the_real_scene(outputs):
     a, _ = outputs
     r = _json("show", a, REAL_ID)
     assert r["scenario_id"] == REAL_ID and r["meta"]["contract_version"] == CONTRACT_VERSION
-    assert set(r["bytes"]) == {"meta.json", "raster.ktb", "agents.ktb"} and r["total_bytes"] == sum(r["bytes"].values())
+    assert set(r["bytes"]) == {"meta.json", "raster.ktb", "agents.ktb", "map.ktb"} and r["total_bytes"] == sum(r["bytes"].values())
     agents = r["agents"]
     assert len(agents) == r["masks"]["agents"] == 50
     assert [a["track_index"] for a in agents if "sdc" in a["flags"]] == [82]

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from kraken.features import AgentConfig, FeaturizeConfig
+from kraken.errors import UserError
+from kraken.features import AgentConfig, ContentsConfig, FeaturizeConfig
 from kraken.features.config import featurize_config_from_dict, load_featurize_config
 from kraken.raster import RasterConfig
 from kraken.scene import SignalState
@@ -33,10 +34,19 @@ def test_200px_file_gives_a_200px_rotated_raster():
 
 def test_default_file_sets_every_field_below_a_comment():
     text = (FEATURIZE_DIR / "default.toml").read_text()
-    for table, cls in (("raster", RasterConfig), ("agents", AgentConfig)):
+    for table, cls in (("raster", RasterConfig), ("agents", AgentConfig), ("contents", ContentsConfig)):
         body = text.split(f"[{table}]", 1)[1].split("\n[", 1)[0]
         for field in dataclasses.fields(cls):
             assert re.search(rf"((?:^#.*\n)+)^{field.name} = ", body, re.M), f"[{table}] {field.name}"
+
+
+def test_the_vectors_only_file_leaves_out_the_rasters_and_a_config_of_neither_is_refused(tmp_path):
+    config = load_featurize_config(FEATURIZE_DIR / "vectors-only.toml")
+    assert config.contents == ContentsConfig(rasters=False, vectors=True) and config.contents.names == ["vectors"]
+    path = tmp_path / "none.toml"
+    path.write_text("[contents]\nrasters = false\nvectors = false\n")
+    with pytest.raises(UserError, match="rasters and vectors are both false"):
+        load_featurize_config(path)
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.name)

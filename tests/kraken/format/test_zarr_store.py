@@ -138,7 +138,7 @@ def test_a_store_holds_the_tar_members_and_reads_them_in_any_chunk_layout(tmp_pa
             shutil.rmtree(other / name)
             _create(group, name, data, (chunk,), compress=compress)
         again = ZarrShard(str(other))
-        assert [b.chunk for b in again._bundles] == ([None, None] if compress else [chunk, chunk])
+        assert [b.chunk for b in again._bundles] == [None if compress else chunk] * len(BUNDLE_ARRAYS)
         for i, sample in enumerate(samples):
             assert again.members(i) == shard.members(i)
             assert_scenes_equal(again[i], sample)

@@ -1,5 +1,6 @@
-// The scene page: raster layers as stacked transparent PNGs (inspect render's colours), agents,
-// trajectories and predicted modes as SVG over them, in raster pixels (viewBox 0 0 S S).
+// The scene page: raster layers as stacked transparent PNGs (inspect render's colours), the vector
+// map, every agent's history and future trails, agents and predicted modes as SVG over them, in
+// raster pixels (viewBox 0 0 S S).
 "use strict";
 
 const SVG = "http://www.w3.org/2000/svg";
@@ -33,17 +34,45 @@ history valid ${a.history_valid}/11` + (a.future_valid !== undefined ? `, future
   return text;
 }
 
+// Crisp one-pixel lines in the features' own colours (as inspect render --vectors draws them):
+// anti-aliased, a thin line blends into the grey lane channel under it.
+function drawVectorMap(svg, scene) {
+  const g = el("svg:g", { class: "vector-map", "shape-rendering": "crispEdges" }, svg);
+  const colors = scene.vector_colors;
+  for (const f of scene.vector_map.features) {
+    const attrs = { class: f.kind, "data-id": f.id, fill: "none", stroke: colors[f.kind], "stroke-width": 0.5 };
+    if (f.kind === "stop_sign") {
+      el("svg:circle", { ...attrs, cx: f.points[0][0], cy: f.points[0][1], r: 2 }, g);
+    } else if (f.points.length > 1) {
+      el(f.closed ? "svg:polygon" : "svg:polyline", { ...attrs, points: pts(f.points) }, g);
+    }
+  }
+  for (const s of scene.vector_map.signals) {
+    el("svg:circle", { class: "signal", "data-lane": s.lane, "data-state": s.state, cx: s.point[0], cy: s.point[1], r: 1.3,
+      fill: scene.signal_colors[s.color], stroke: "#000", "stroke-width": 0.3 }, g);
+  }
+  return g;
+}
+
+// Every agent's history (its type's colour) and ground-truth future (white) from its box; the
+// SDC's, the tracks to predict's and the objects of interest's stronger than the others'.
+function drawTrails(svg, scene, colors) {
+  const g = el("svg:g", { class: "trajectories" }, svg);
+  for (const a of scene.agents) {
+    const strong = a.sdc || a.predict || a.interest;
+    const width = strong ? 0.9 : 0.5, opacity = strong ? 0.9 : 0.55;
+    if (a.future && a.future.length)
+      el("svg:polyline", { class: "future", "data-id": a.id, points: pts([a.centre, ...a.future]), fill: "none",
+        stroke: "#fff", "stroke-width": width, "stroke-opacity": opacity }, g);
+    if (a.history.length > 1)
+      el("svg:polyline", { class: "history", "data-id": a.id, points: pts(a.history), fill: "none",
+        stroke: colors[a.type] || "#aaa", "stroke-width": width, "stroke-opacity": opacity }, g);
+  }
+  return g;
+}
+
 function drawAgents(svg, scene, colors, info, metricsOf) {
   const g = el("svg:g", { class: "agents" }, svg);
-  const tracks = el("svg:g", { class: "trajectories" }, g);
-  for (const a of scene.agents) {
-    if (!(a.sdc || a.predict || a.interest)) continue;
-    if (a.future && a.future.length > 1)
-      el("svg:polyline", { class: "future", points: pts(a.future), fill: "none", stroke: "#fff", "stroke-width": 0.8 }, tracks);
-    if (a.history.length > 1)
-      el("svg:polyline", { class: "history", points: pts(a.history), fill: "none", stroke: colors[a.type] || "#aaa",
-        "stroke-width": 0.9, "stroke-opacity": 0.8 }, tracks);
-  }
   for (const a of scene.agents) {
     const node = el("svg:g", { class: "agent", "data-id": a.id, "data-type": a.type }, g);
     const stroke = a.sdc ? "#fff" : a.interest ? "#ffff78" : "#000";
@@ -152,21 +181,28 @@ async function main() {
 
   const metricsOf = (id) => scene.predictions.map((f) => [f.label, (f.agents.find((a) => a.id === id) || {}).metrics]);
   el("h3", {}, controls, "vectors");
-  const toggles = [["show-agents", "agents", "g.agents"]];
-  if (scene.predictions.length) toggles.push(["show-predictions", "predicted modes", "g.predictions"]);
+  // [checkbox id, label, what it shows, shown at first]
+  const toggles = [];
+  if (scene.vector_map) toggles.push(["show-vector-map", "vector map", "g.vector-map", false]);
+  toggles.push(["show-trails", "history and future trails", "g.trajectories", true], ["show-agents", "agents", "g.agents", true]);
+  if (scene.predictions.length) toggles.push(["show-predictions", "predicted modes", "g.predictions", true]);
   for (const p of panels) {
-    // Modes under the boxes, as inspect render draws them.
+    // Bottom to top: the map, the trails, the modes, the boxes (as inspect render draws them).
+    if (scene.vector_map) drawVectorMap(p.svg, scene);
+    drawTrails(p.svg, scene, scene.agent_colors);
     if (p.file) drawPredictions(p.svg, p.file, scene.mode_colors);
     drawAgents(p.svg, scene, scene.agent_colors, info, metricsOf);
   }
-  for (const [id, text, selector] of toggles) {
+  for (const [id, text, selector, shown] of toggles) {
     const label = el("label", {}, controls);
     const box = el("input", { type: "checkbox", id }, label);
-    box.checked = true;
+    box.checked = shown;
     label.appendChild(document.createTextNode(text));
-    box.addEventListener("change", () => {
+    const apply = () => {
       for (const p of panels) for (const g of p.svg.querySelectorAll(selector)) g.style.display = box.checked ? "" : "none";
-    });
+    };
+    box.addEventListener("change", apply);
+    apply();
   }
   el("p", {}, controls, `${scene.agents.length} agents · ${scene.north_up ? "north up" : "rotated to the SDC"} · ` +
     `${scene.resolution} m/px`);

@@ -175,3 +175,37 @@ def test_channels_time_slider_and_prediction_overlays(served_output, run_app, br
     browser.find_element(By.ID, "play").click()
     _wait(browser, lambda d: "step 40 " not in d.find_element(By.ID, "time-label").text)
     browser.find_element(By.ID, "play").click()
+
+
+def test_the_vector_map_toggle_and_every_agents_trails(served_output, run_app, browser):
+    from selenium.webdriver.common.by import By
+
+    from kraken.inspect.draw import VECTOR_COLORS
+    from kraken.inspect.output import Output
+
+    output, _, _ = served_output
+    sid = scene_ids(output)[0]
+    sample = Output(str(output)).sample(sid)[0]
+    app = run_app(output, count_in_background=False)
+    _open_scene(browser, f"{app.base}/scene/{sid}")
+
+    # Every agent's history and future, not only the SDC's and the scored agents'.
+    histories = browser.find_elements(By.CSS_SELECTOR, "g.trajectories polyline.history")
+    futures = browser.find_elements(By.CSS_SELECTOR, "g.trajectories polyline.future")
+    scored = int(sample.is_sdc.sum() + sample.is_predict.sum())
+    assert len(histories) == int((sample.history_valid.sum(1) > 1).sum()) > scored
+    assert len(futures) == int(sample.future_valid.any(1).sum())
+    with_trails = _stage_pixels(browser)
+    browser.find_element(By.ID, "show-trails").click()
+    without = _stage_pixels(browser)
+    assert (np.abs(with_trails.astype(int) - without).max(-1) > 40).sum() > 200
+    browser.find_element(By.ID, "show-trails").click()
+
+    # The vector map starts hidden; its lanes show in their colour when switched on, and go again.
+    lane = VECTOR_COLORS["lane"]
+    assert _count_colour(_stage_pixels(browser), lane, tol=40) == 0
+    browser.find_element(By.ID, "show-vector-map").click()
+    assert browser.find_elements(By.CSS_SELECTOR, "g.vector-map polyline.lane")
+    assert _count_colour(_stage_pixels(browser), lane, tol=40) > 200
+    browser.find_element(By.ID, "show-vector-map").click()
+    assert _count_colour(_stage_pixels(browser), lane, tol=40) == 0

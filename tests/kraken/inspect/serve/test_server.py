@@ -88,6 +88,35 @@ def test_scene_json_layers_and_predictions_come_from_the_shard(served_output, ru
     assert abs(track["u"][10] - 200) < 0.01 and abs(track["v"][10] - 200) < 0.01
 
 
+def test_scene_json_carries_the_vector_map_and_every_agents_trails(served_output, run_app):
+    output, _, _ = served_output
+    app = run_app(output, count_in_background=False)
+    from kraken.inspect.draw import scene_to_pixel
+    from kraken.inspect.output import Output
+    from kraken.scene import MapFeatureKind
+
+    out = Output(str(output))
+    for sid in scene_ids(output)[:2]:
+        sample = out.sample(sid)[0]
+        status, _, body = app.get(f"/api/scene/{sid}.json")
+        scene = json.loads(body)
+        assert status == 200 and set(scene["vector_colors"]) >= {"lane", "road_line", "road_edge", "crosswalk"}
+        features = scene["vector_map"]["features"]
+        lanes = [f for f in features if f["kind"] == "lane"]
+        assert 0 < len(lanes) <= int((sample.roadgraph.kind == MapFeatureKind.LANE).sum())
+        rows = {int(i): r for r, i in enumerate(sample.roadgraph.id)}
+        for f in lanes[:20]:  # the polylines are the stored ones, in raster pixels
+            xy = sample.roadgraph.points.row(rows[f["id"]])[:, :2]
+            uv = scene_to_pixel(xy, float(sample.meta["raster_angle"]), sample.geometry.resolution, sample.raster_size)
+            assert np.allclose(f["points"], uv, atol=0.005)
+        # Every agent carries its trails: the valid history (current step included) and future.
+        for i, agent in enumerate(scene["agents"]):
+            assert len(agent["history"]) == int(sample.history_valid[i].sum())
+            assert len(agent["future"]) == int(sample.future_valid[i].sum())
+    _, _, script = app.get("/static/scene.js")
+    assert b"show-vector-map" in script and b"show-trails" in script
+
+
 @pytest.mark.parametrize("path", [
     "/static/../manifest.json", "/static/%2e%2e/manifest.json", "/static/..%2fmanifest.json",
     "/static/%2fetc%2fpasswd", "/..%2f..%2fetc%2fpasswd", "/layer/%2e%2e/%2e%2e/manifest.json",

@@ -1,0 +1,152 @@
+"""The vector map of a sample (contract v5): map.ktb, and the fixed point it stores.
+
+A sample's vector map is the scene's `RoadGraph` (every map feature, with every attribute the
+Scenario proto gives it: kraken.scene.types) and its `TrafficSignals` for the H history steps,
+both in the scene frame (global axes, origin meta.origin). map.ktb stores (KTB1, zstd):
+
+    id int64 (M,), kind int8 (M,), type int8 (M,)          per map feature
+    point_count int32 (M,)                                  points of each feature
+    point_start_cm int32 (3, M0)                            x, y, z of the first point of each
+                                                            feature that has one, in POINT_UNIT
+    point_step_cm int16 or int32 (3, P - M0)                the increments from each point to the
+                                                            next within a feature (int32 only
+                                                            when one does not fit int16)
+    speed_limit_mph float64 (M,), interpolating bool (M,)
+    entry_lanes, exit_lanes, stop_sign_lanes int64 (n,)     with <name>_count int32 (M,)
+    left_neighbors, right_neighbors int64 (n, 5)            with <name>_count int32 (M,)
+    left_boundaries, right_boundaries int64 (n, 4)          with <name>_count int32 (M,)
+    signal_count int32 (H,)                                 signal entries per history step
+    signal_lane int64 (n,), signal_state int8 (n,)
+    signal_stop_cm int32 (n, 3)                             stop point, POINT_UNIT
+
+Increments along a polyline are small and repeat (points ~0.5 m apart): stored column by
+column they compress to ~1 byte a coordinate (real record: 19,636 points in 20 KB), where
+float32 positions take 6.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from kraken.errors import FormatError
+from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
+
+__all__ = ["POINT_UNIT", "MAP_RAGGED", "STORED_MAP_ARRAYS", "quantize_points", "dequantize_points", "stored_map", "map_from_stored"]
+
+POINT_UNIT = 0.01  # metres: 1 cm
+# Ragged attributes of a map feature and the shape of one item.
+MAP_RAGGED = {"entry_lanes": (), "exit_lanes": (), "stop_sign_lanes": (), "left_neighbors": (5,),
+              "right_neighbors": (5,), "left_boundaries": (4,), "right_boundaries": (4,)}
+_I16, _I32 = np.iinfo(np.int16), np.iinfo(np.int32)
+
+
+def quantize_points(points: np.ndarray) -> np.ndarray:
+    """float metres (n, 3) -> int64 POINT_UNITs (ValueError beyond int32's range: 21,474 km)."""
+    q = np.round(np.asarray(points, np.float64) / POINT_UNIT)
+    if q.size and not (np.abs(q) <= _I32.max).all():
+        raise ValueError(f"a point lies {float(np.abs(q).max()) * POINT_UNIT:.3g} m from the origin, beyond "
+                         f"{_I32.max * POINT_UNIT:.3g} m")
+    return q.astype(np.int64)
+
+
+def dequantize_points(q: np.ndarray) -> np.ndarray:
+    return q.astype(np.float64) * POINT_UNIT
+
+
+def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.ndarray]:
+    """The arrays of map.ktb (module docstring) for a scene-frame roadgraph and signals."""
+    q = quantize_points(roadgraph.points.values)
+    counts = roadgraph.points.lengths
+    starts = roadgraph.points.offsets[:-1][counts > 0]
+    step = np.diff(q, axis=0, prepend=np.zeros((1, 3), np.int64))
+    first = np.zeros(len(q), bool)
+    first[starts] = True
+    step = step[~first]
+    fits = step.size == 0 or (step.min() >= _I16.min and step.max() <= _I16.max)
+    out = {
+        "id": roadgraph.id, "kind": roadgraph.kind, "type": roadgraph.type,
+        "point_count": counts.astype(np.int32),
+        "point_start_cm": np.ascontiguousarray(q[starts].T.astype(np.int32)),
+        "point_step_cm": np.ascontiguousarray(step.T.astype(np.int16 if fits else np.int32)),
+        "speed_limit_mph": roadgraph.speed_limit_mph, "interpolating": roadgraph.interpolating,
+    }
+    for name in MAP_RAGGED:
+        ragged = getattr(roadgraph, name)
+        out[f"{name}_count"] = ragged.lengths.astype(np.int32)
+        out[name] = ragged.values
+    out["signal_count"] = signals.lane.lengths.astype(np.int32)
+    out["signal_lane"] = signals.lane.values
+    out["signal_state"] = signals.state
+    out["signal_stop_cm"] = quantize_points(signals.stop_point).astype(np.int32)
+    return out
+
+
+_STORED_DTYPES = {"id": "<i8", "kind": "|i1", "type": "|i1", "point_count": "<i4", "point_start_cm": "<i4",
+                  "speed_limit_mph": "<f8", "interpolating": "|b1", "signal_count": "<i4", "signal_lane": "<i8",
+                  "signal_state": "|i1", "signal_stop_cm": "<i4",
+                  **{name: "<i8" for name in MAP_RAGGED}, **{f"{name}_count": "<i4" for name in MAP_RAGGED}}
+STORED_MAP_ARRAYS = (*_STORED_DTYPES, "point_step_cm")
+
+
+def _offsets(counts: np.ndarray, total: int, where: str, name: str) -> np.ndarray:
+    if counts.ndim != 1 or (counts < 0).any() or int(counts.sum(dtype=np.int64)) != total:
+        raise FormatError(f"{where}: {name} should be non-negative counts summing to {total}")
+    offsets = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    return offsets
+
+
+def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals]:
+    """The scene-frame RoadGraph and TrafficSignals of map.ktb's arrays (the inverse of stored_map).
+
+    Raises:
+      FormatError: an array missing, unexpected, or of the wrong dtype or shape, naming `where`.
+    """
+    if set(stored) != set(STORED_MAP_ARRAYS):
+        raise FormatError(f"{where}: holds {sorted(stored)}, expected {sorted(STORED_MAP_ARRAYS)}")
+    for name, dtype in _STORED_DTYPES.items():
+        if stored[name].dtype.str != dtype:
+            raise FormatError(f"{where}: {name} should be {np.dtype(dtype)}, got {stored[name].dtype}")
+    step = stored["point_step_cm"]
+    if step.dtype.str not in ("<i2", "<i4") or step.ndim != 2 or step.shape[0] != 3:
+        raise FormatError(f"{where}: point_step_cm should be int16 or int32 (3, n), got {step.dtype} {step.shape}")
+    m = len(stored["id"])
+    for name in ("kind", "type", "point_count", "speed_limit_mph", "interpolating",
+                 *(f"{n}_count" for n in MAP_RAGGED)):
+        if stored[name].shape != (m,):
+            raise FormatError(f"{where}: {name} should be ({m},) like id, got {stored[name].shape}")
+    counts = stored["point_count"]
+    start = stored["point_start_cm"]
+    nonempty = int((counts > 0).sum())
+    if start.shape != (3, nonempty):
+        raise FormatError(f"{where}: point_start_cm should be (3, {nonempty}), got {start.shape}")
+    total = nonempty + step.shape[1]
+    point_offsets = _offsets(counts, total, where, "point_count")
+    increments = np.zeros((total, 3), np.int64)
+    first = point_offsets[:-1][counts > 0]
+    is_first = np.zeros(total, bool)
+    is_first[first] = True
+    increments[is_first] = start.T
+    increments[~is_first] = step.T
+    # A running sum that restarts at each feature: the sum minus its value before the feature.
+    total_sum = np.cumsum(increments, axis=0)
+    before = np.zeros((len(first), 3), np.int64)
+    before[1:] = total_sum[first[1:] - 1]
+    q = total_sum - np.repeat(before, counts[counts > 0], axis=0)
+    ragged = {}
+    for name, item in MAP_RAGGED.items():
+        values = stored[name]
+        if values.shape[1:] != item or values.ndim != 1 + len(item):
+            raise FormatError(f"{where}: {name} should be (n, {', '.join(map(str, item))}), got {values.shape}"
+                              if item else f"{where}: {name} should be (n,), got {values.shape}")
+        ragged[name] = Ragged(_offsets(stored[f"{name}_count"], len(values), where, f"{name}_count"), values)
+    roadgraph = RoadGraph(id=stored["id"], kind=stored["kind"], type=stored["type"],
+                          points=Ragged(point_offsets, dequantize_points(q)),
+                          speed_limit_mph=stored["speed_limit_mph"], interpolating=stored["interpolating"], **ragged)
+    lane, state, stop = stored["signal_lane"], stored["signal_state"], stored["signal_stop_cm"]
+    if lane.ndim != 1 or state.shape != lane.shape or stop.shape != (len(lane), 3):
+        raise FormatError(f"{where}: signal_lane {lane.shape}, signal_state {state.shape} and signal_stop_cm "
+                          f"{stop.shape} should be (n,), (n,) and (n, 3)")
+    signals = TrafficSignals(lane=Ragged(_offsets(stored["signal_count"], len(lane), where, "signal_count"), lane),
+                             state=state, stop_point=dequantize_points(stop.astype(np.int64)))
+    return roadgraph, signals
