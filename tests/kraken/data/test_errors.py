@@ -130,7 +130,7 @@ def test_unknown_members_are_ignored_and_incomplete_samples_refused(tmp_path, sa
 
     path = write_tar(tmp_path / "extra.tar", samples[:2], extra={f"{samples[0].scenario_id}.notes.txt": b"hi"})
     raw = read_tar_shard(str(path))
-    assert [sorted(r) for r in raw] == [["__key__", "__url__", "agents.ktb", "meta.json", "raster.ktb"]] * 2
+    assert [sorted(r) for r in raw] == [["__key__", "__url__", "agents.ktb", "map.ktb", "meta.json", "raster.ktb"]] * 2
     members = encode_members(samples[0])
     del members["agents.ktb"]
     path = write_tar(tmp_path / "partial.tar", None, members={samples[0].scenario_id: members})

@@ -11,7 +11,7 @@ import pytest
 
 from kraken.errors import FormatError
 from kraken.features import sample_from_scene
-from kraken.format import decode_members, encode_members
+from kraken.format import MEMBER_SUFFIXES, decode_members, encode_members
 from kraken.format.zarr_store import ZarrShard, write_zarr_shard
 from kraken.synth import generate_scene
 from tests.helpers import assert_scenes_equal, make_scene
@@ -96,7 +96,7 @@ def test_samples_written_in_the_etl_env_read_identically_here(tmp_path):
     shard = ZarrShard(str(tmp_path / "shard.zarr"))
     assert int(np.__version__.split(".")[0]) >= 2
     for i, sid in enumerate(shard.scenario_ids):
-        members = {s: (tmp_path / f"{sid}.{s}").read_bytes() for s in ("meta.json", "raster.ktb", "agents.ktb")}
+        members = {s: (tmp_path / f"{sid}.{s}").read_bytes() for s in MEMBER_SUFFIXES}
         from_wds = decode_members(members)
         assert_scenes_equal(shard[i], from_wds)
         np.testing.assert_array_equal(from_wds.future, np.load(tmp_path / f"{sid}.future.npy", allow_pickle=False))
