@@ -9,6 +9,7 @@ deterministic order; writing values at them in that order makes later entries wi
 from __future__ import annotations
 
 import math
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -135,6 +136,39 @@ def densify_polylines(uv: np.ndarray, same_next: np.ndarray, lo: float, hi: floa
     t = t0[seg_of] + span[seg_of] * (k - 0.5) / extra[seg_of]
     samples[where] = a[seg_of] + t[:, None] * (b[seg_of] - a[seg_of])
     return samples, source
+
+
+def densified_chunks(uv: np.ndarray, same_next: np.ndarray, lo: float, hi: float, max_step: float = 1.0,
+                     max_samples: int = 1 << 20) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """densify_polylines in pieces of at most ~max_samples samples, in polyline order: what it
+    would return, cut into consecutive runs of points (a piece's last point starts the next).
+
+    A map's samples are bounded by its segments' lengths, not by the raster: 60,000 points
+    zigzagging across a 400 px raster ask for 24 million samples (1.2 GB at once). Pieces keep
+    memory bounded, and a caller that writes them in order writes what one call would.
+
+    Yields:
+      (samples float64 (m, 2), source int64 (m,) indices into uv) per piece.
+    """
+    n = len(uv)
+    if n < 2:
+        yield densify_polylines(uv, same_next, lo, hi, max_step)
+        return
+    d = uv[1:] - uv[:-1]
+    # An upper bound on each segment's samples (unclipped length), and the points it starts.
+    bound = np.ones(n, np.float64)
+    bound[:-1] += np.where(same_next[:-1], np.ceil(np.minimum(np.hypot(d[:, 0], d[:, 1]), 4.0 * (hi - lo))
+                                                   / max_step), 0.0)
+    total = np.cumsum(bound)
+    start = 0
+    while start < n - 1:
+        end = int(np.searchsorted(total, total[start] - bound[start] + max_samples, side="right")) - 1
+        end = min(max(end, start + 1), n - 1)  # at least one segment: [start, end]
+        samples, source = densify_polylines(uv[start:end + 1], same_next[start:end + 1], lo, hi, max_step)
+        if start:  # its first point is the previous piece's last
+            samples, source = samples[1:], source[1:]
+        yield samples, source + start
+        start = end
 
 
 def points_to_flat(uv: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:

@@ -158,21 +158,22 @@ def draw_lanes(out_map: np.ndarray, roadgraph: RoadGraph, pts: MapPoints, unavai
     # lane mask is drawn `pad` pixels larger and cropped.
     kernel = draw.disk_kernel(config.lane_width_m / 2.0 / config.resolution)
     pad = kernel.shape[0] // 2
-    samples, source = draw.densify_polylines(uv, same_next, -1.0 - pad, size + 1.0 + pad)
-
-    flat, kept = draw.points_to_flat(samples, size)
-    src = source[kept]
-    out_map[_M["lane"]].reshape(-1)[flat] = 1
-    out_map[_M["lane_speed_limit"]].reshape(-1)[flat] = speed[feature[src]]
-    out_map[_M["lane_direction"]].reshape(-1)[flat] = direction[src]
     available = out_map[_M["lane_available"]].reshape(-1)
-    available[flat] = 1
-    available[flat[unavailable[feature[src]]]] = 0
+    red = np.zeros(size * size, bool)  # pixels an unavailable lane touches: 0 once every lane is drawn
+    padded = np.zeros((size + 2 * pad, size + 2 * pad), np.uint8)
+    for samples, source in draw.densified_chunks(uv, same_next, -1.0 - pad, size + 1.0 + pad):
+        flat, kept = draw.points_to_flat(samples, size)
+        src = source[kept]
+        out_map[_M["lane"]].reshape(-1)[flat] = 1
+        out_map[_M["lane_speed_limit"]].reshape(-1)[flat] = speed[feature[src]]
+        out_map[_M["lane_direction"]].reshape(-1)[flat] = direction[src]
+        available[flat] = 1
+        red[flat[unavailable[feature[src]]]] = True
+        if pad:
+            padded.reshape(-1)[draw.points_to_flat(samples + pad, size + 2 * pad)[0]] = 1
+    available[red] = 0
 
     if pad:
-        padded = np.zeros((size + 2 * pad, size + 2 * pad), np.uint8)
-        pflat, _ = draw.points_to_flat(samples + pad, size + 2 * pad)
-        padded.reshape(-1)[pflat] = 1
         out_map[_M["road_area"]] = cv2.dilate(padded, kernel)[pad:pad + size, pad:pad + size]
     else:
         out_map[_M["road_area"]] = out_map[_M["lane"]]
@@ -185,8 +186,8 @@ def _rows(roadgraph: RoadGraph, pts: MapPoints, kinds: tuple[int, ...]) -> list[
 
 def _draw_outline(plane: np.ndarray, rings: list[np.ndarray], size: int) -> None:
     uv, same_next = draw.closed_rings(rings)
-    samples, _ = draw.densify_polylines(uv, same_next, -1.0, size + 1.0)
-    plane.reshape(-1)[draw.points_to_flat(samples, size)[0]] = 1
+    for samples, _ in draw.densified_chunks(uv, same_next, -1.0, size + 1.0):
+        plane.reshape(-1)[draw.points_to_flat(samples, size)[0]] = 1
 
 
 def draw_polygons(out_map: np.ndarray, roadgraph: RoadGraph, pts: MapPoints, config: RasterConfig) -> None:

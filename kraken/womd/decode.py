@@ -15,6 +15,8 @@ to the pure-Python reader, which names the fault; `stats` counts those messages.
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from kraken.errors import RecordError
@@ -22,11 +24,16 @@ from kraken.scene import MapFeatureKind, ObjectType, Ragged, RoadGraph, Scene, T
 from kraken.womd import wire
 from kraken.womd.wire import FIXED64, LEN, VARINT, WireError
 
-__all__ = ["scene_from_scenario_bytes", "check_scene", "MAX_ABS_COORDINATE"]
+__all__ = ["scene_from_scenario_bytes", "check_scene", "MAX_ABS_COORDINATE", "SCENARIO_ID_PATTERN"]
 
 # Larger coordinates are not a place on Earth's surface in any metric frame; they would also
 # lose all sub-metre precision once a featurizer works in float32.
 MAX_ABS_COORDINATE = 1.0e7
+# A scenario id names its sample's tar members (`<id>.<suffix>`: a USTAR name holds at most 100
+# bytes, WebDataset splits it at the first dot, NUL ends it) and its entries in indices and
+# dead letters. WOMD's ids are 16 hex digits; these characters and this length keep any id a
+# plain name everywhere.
+SCENARIO_ID_PATTERN = re.compile(r"[0-9A-Za-z_-]{1,64}")
 
 OBJECT_STATE = (
     ("x", 2, "double"),
@@ -486,7 +493,8 @@ def _scene_from_bytes(data: bytes, path, record, slow: _Slow) -> Scene:
 
 
 def check_scene(scene: Scene) -> None:
-    """Checks what a usable scenario needs beyond shapes: indices in range, finite coordinates.
+    """Checks what a usable scenario needs beyond shapes: an id that can name files, indices in
+    range, finite states and coordinates.
 
     Raises:
       RecordError: naming the first offending field.
@@ -495,6 +503,10 @@ def check_scene(scene: Scene) -> None:
     def fail(kind, reason, field):
         raise RecordError(kind, reason, field=field, scenario_id=scene.scenario_id)
 
+    if not SCENARIO_ID_PATTERN.fullmatch(scene.scenario_id):
+        fail("missing_field" if not scene.scenario_id else "out_of_range",
+             f"scenario_id should be 1 to 64 of the characters 0-9 A-Z a-z _ - (it names the sample's files; "
+             f"a WOMD id is 16 hex digits), got {scene.scenario_id[:80]!r}", "scenario_id")
     tracks = scene.tracks
     n, steps = tracks.num_tracks, tracks.num_steps
     if not 0 <= scene.current_time_index < steps:
@@ -519,7 +531,10 @@ def check_scene(scene: Scene) -> None:
         if kind == "bool":
             continue
         values = getattr(tracks, name)
-        limit = MAX_ABS_COORDINATE if name in ("x", "y", "z") else np.inf
+        # Sizes, heading and velocity are float32: any finite one is usable, inf is not (an
+        # inf heading becomes NaN in the sample's future, an inf velocity in its current state).
+        coordinate = name in ("x", "y", "z")
+        limit = MAX_ABS_COORDINATE if coordinate else np.finfo(np.float32).max
         # One reduction per field; NaN propagates through max and fails the comparison.
         if np.abs(values).max(where=tracks.valid, initial=0.0) <= limit:
             continue
@@ -528,8 +543,9 @@ def check_scene(scene: Scene) -> None:
             t, s = (int(v[0]) for v in np.nonzero(bad))
             value = values[t, s]
             kind_ = "non_finite" if not np.isfinite(value) else "out_of_range"
-            fail(kind_, f"valid state holds {value} (coordinates must be finite and within "
-                 f"{MAX_ABS_COORDINATE:g} m)", f"tracks[{t}].states[{s}].{OBJECT_STATE_PROTO_NAMES.get(name, name)}")
+            need = f"coordinates must be finite and within {MAX_ABS_COORDINATE:g} m" if coordinate else "must be finite"
+            fail(kind_, f"valid state holds {value} ({need})",
+                 f"tracks[{t}].states[{s}].{OBJECT_STATE_PROTO_NAMES.get(name, name)}")
     points = scene.roadgraph.points
     if not np.abs(points.values).max(initial=0.0) <= MAX_ABS_COORDINATE:
         bad = ~(np.abs(points.values) <= MAX_ABS_COORDINATE)

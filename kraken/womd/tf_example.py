@@ -598,7 +598,12 @@ def _timestamps(agent_micros, signal_micros: np.ndarray, current: int) -> np.nda
     steps = np.arange(len(known))
     if len(have) == 0:
         return (steps - current) * STEP_SECONDS + current * STEP_SECONDS
-    nearest = have[np.abs(steps[:, None] - have[None, :]).argmin(axis=1)]
+    # The nearest known step (the earlier one on a tie), from its two neighbours among the
+    # sorted known steps: a steps x known matrix would take gigabytes for a record whose windows
+    # claim thousands of steps.
+    after = np.minimum(np.searchsorted(have, steps), len(have) - 1)
+    before = np.maximum(after - 1, 0)
+    nearest = np.where(np.abs(steps - have[before]) <= np.abs(have[after] - steps), have[before], have[after])
     return np.where(known >= 0, seconds, seconds[nearest] + STEP_SECONDS * (steps - nearest))
 
 

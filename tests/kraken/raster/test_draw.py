@@ -122,3 +122,45 @@ def test_polygon_fill_uses_pixel_centres():
     draw.fill_polygons(filled, rings, 1)
     assert filled.sum() == 36 and filled[2:8, 2:8].all()
     draw.fill_polygons(filled, [])  # no polygons: no call, no error
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_densified_chunks_are_one_densify_call_cut_into_pieces(seed):
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform(-150, 250, (400, 2))
+    same_next = rng.random(400) < 0.9
+    same_next[-1] = False
+    whole, whole_source = draw.densify_polylines(uv, same_next, -1.0, 101.0)
+    pieces = list(draw.densified_chunks(uv, same_next, -1.0, 101.0, max_samples=500))
+    assert len(pieces) > 5
+    assert np.array_equal(np.concatenate([p[0] for p in pieces]), whole)
+    assert np.array_equal(np.concatenate([p[1] for p in pieces]), whole_source)
+
+
+def test_a_lane_zigzagging_across_the_raster_draws_in_bounded_memory():
+    """20,000 points, each segment across the whole raster: 8 million samples; drawn in pieces
+    (at most ~1M samples at a time), not all at once (~400 MB)."""
+    import dataclasses
+    import tracemalloc
+
+    from kraken.raster import raster_from_scene
+    from kraken.scene import Ragged
+    from tests.helpers import make_scene
+
+    scene = make_scene()
+    rg = scene.roadgraph
+    lane = int(np.flatnonzero(rg.kind == 3)[0])
+    centre = scene.tracks.xy[scene.sdc_track_index, scene.current_time_index]
+    zigzag = np.zeros((20_000, 3))
+    zigzag[:, 0] = centre[0] + np.where(np.arange(20_000) % 2, 140.0, -140.0)
+    zigzag[:, 1] = centre[1] + np.linspace(-140, 140, 20_000)
+    rows = [zigzag if i == lane else rg.points.row(i) for i in range(rg.num_features)]
+    big = dataclasses.replace(scene, roadgraph=dataclasses.replace(rg, points=Ragged.from_rows(rows, np.float64, (3,))))
+    tracemalloc.start()
+    try:
+        raster = raster_from_scene(big)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert raster.map[0].mean() > 0.5  # the lane covers most of the raster
+    assert peak < 200 * 2**20, f"peak {peak / 2**20:.0f} MiB"

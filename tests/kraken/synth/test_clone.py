@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from kraken.errors import RecordError
 from kraken.synth.clone import cloned_records, rigid_transform, small_scene, with_scenario_id, write_clone_files
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.encode import scenario_bytes_from_scene
+from kraken.womd.records import peek_scenario_id
 from tests.helpers import make_scene
 
 
@@ -56,10 +59,17 @@ def test_a_small_scene_is_valid_small_and_keeps_the_sdc():
 def test_an_id_only_clone_changes_the_id_and_nothing_else():
     data = scenario_bytes_from_scene(make_scene())
     scene = scene_from_scenario_bytes(data)
-    for new in ("x", "abcdef0123456789", "a-much-longer-id-than-before-" * 5):  # the length varint grows
+    for new in ("x", "abcdef0123456789", "a-longer-id-than-before-" * 2):
         clone = scene_from_scenario_bytes(with_scenario_id(data, new))
         assert clone.scenario_id == new
         assert np.array_equal(clone.tracks.x, scene.tracks.x) and np.array_equal(
             clone.roadgraph.points.values, scene.roadgraph.points.values)
+    # An id of 128 bytes or more needs a two-byte length varint: the clone holds it whole (the
+    # decoder then refuses it, as an id longer than 64 characters cannot name a sample's files).
+    long_id = "a-much-longer-id-than-before-" * 5
+    clone = with_scenario_id(data, long_id)
+    assert peek_scenario_id(clone) == long_id and len(clone) == len(data) + len(long_id) + 1 - len(scene.scenario_id)
+    with pytest.raises(RecordError, match="scenario_id should be 1 to 64"):
+        scene_from_scenario_bytes(clone)
     ids = [scene_from_scenario_bytes(c).scenario_id for c in cloned_records([data], 5, 0, 3, ids_only=True)]
     assert len(set(ids)) == 3

@@ -338,3 +338,45 @@ def test_corrupted_bytes_give_a_record_error_or_a_scene_never_a_crash(seed):
             scene_from_scenario_bytes(bytes(mutated), path="fuzz", record=0)
         except RecordError as err:
             assert "fuzz" in str(err) and err.kind in RecordError.KINDS
+
+
+# Found by tools/fuzz_pipeline.py: inputs the decoder passed on that broke what came after it.
+
+
+@pytest.mark.parametrize("scenario_id", ["5fa0adad.2bbb820b", "a/b", "nul\x00x", "x" * 300, "new\nline", "café", " "])
+def test_a_scenario_id_that_cannot_name_a_sample_is_out_of_range(scenario_id):
+    """Once a FormatError of the sample writer (a dot), a run stopped by the tar writer ("name is
+    too long"), or a shard whose members are named "nul" (NUL ends a tar name)."""
+    err = _raises(_reencoded(make_scene(), scenario_id=scenario_id), "out_of_range", "scenario_id")
+    assert "16 hex digits" in str(err)
+
+
+def test_an_empty_scenario_id_is_a_missing_field():
+    _raises(_reencoded(make_scene(), scenario_id=""), "missing_field", "scenario_id")
+
+
+def test_scenario_ids_of_64_plain_characters_decode():
+    for scenario_id in ("0123456789abcdef", "raster-test", "A_" * 32):
+        assert scene_from_scenario_bytes(_reencoded(make_scene(), scenario_id=scenario_id)).scenario_id == scenario_id
+
+
+@pytest.mark.parametrize("name,proto_name", [("heading", "heading"), ("vx", "velocity_x"), ("vy", "velocity_y"),
+                                             ("length", "length"), ("width", "width"), ("height", "height")])
+@pytest.mark.parametrize("value", [np.inf, -np.inf])
+def test_an_infinite_size_heading_or_velocity_in_a_valid_state_is_non_finite(name, proto_name, value):
+    """Once passed on: an inf heading became NaN in the sample's future, an inf velocity or size
+    inf in its current state."""
+    scene = make_scene()
+    column = getattr(scene.tracks, name).copy()
+    column[1, scene.current_time_index] = value
+    err = _raises(_reencoded(scene, tracks=replace(scene.tracks, **{name: column})), "non_finite",
+                  f"tracks[1].states[{scene.current_time_index}].{proto_name}")
+    assert "must be finite" in str(err)
+
+
+def test_huge_but_finite_sizes_and_velocities_decode():
+    scene = make_scene()
+    big = np.float32(3e38)
+    tracks = replace(scene.tracks, vx=np.full_like(scene.tracks.vx, big), length=np.full_like(scene.tracks.length, big))
+    decoded = scene_from_scenario_bytes(_reencoded(scene, tracks=tracks))
+    assert decoded.tracks.vx.max() == big

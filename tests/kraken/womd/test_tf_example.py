@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -266,3 +268,61 @@ def test_a_files_format_comes_from_its_first_record(tmp_path, compression):
     assert resolve_format("scenario", str(tmp_path / "a")) == "scenario"
     with pytest.raises(ValueError, match="input_format"):
         resolve_format("tfexample", str(tmp_path / "a"))
+
+
+def test_a_scenario_id_that_cannot_name_a_sample_is_refused():
+    """Found by tools/fuzz_pipeline.py (as for Scenario records: kraken.womd.decode.check_scene)."""
+    for scenario_id, kind in (("a.b", "out_of_range"), ("x" * 65, "out_of_range"), ("", "missing_field")):
+        data = tf_example_bytes_from_scene(dataclasses.replace(_scene("training", 0, 0), scenario_id=scenario_id))
+        with pytest.raises(RecordError) as err:
+            scene_from_tf_example_bytes(data, path="some.tfrecord", record=2)
+        assert (err.value.kind, err.value.field, err.value.record) == (kind, "scenario_id", 2)
+
+
+def _with_long_future(features: dict, future_steps: int, agent_slots: int = 4) -> dict:
+    """The features with `future_steps` future steps (the 80 repeated) for a few agent slots and
+    one signal slot, a record of a few MB; the future's times are the signals' (the agents' are
+    unknown), every 97th unknown too."""
+    slots, lights = len(features["state/id"]), len(features["traffic_light_state/current/state"])
+    keep = sorted({int(np.flatnonzero(features["state/is_sdc"] == 1)[0]), *range(agent_slots - 1)})
+    out = dict(features)
+    for key, value in features.items():
+        parts = key.split("/")
+        if parts[0] == "state":
+            value = np.asarray(value).reshape(slots, -1)[keep]
+            if parts[1] == "future":
+                value = np.resize(value.T, (future_steps, len(keep))).T
+                if parts[2] == "timestamp_micros":
+                    value = np.full_like(value, -1)
+            out[key] = value.reshape(-1)
+        elif parts[0] == "traffic_light_state":
+            rows = {"past": 10, "current": 1, "future": 80}[parts[1]]
+            value = np.asarray(value).reshape(rows, -1)
+            value = value[:, :1] if value.shape[1] == lights else value
+            if parts[1] == "future":
+                value = np.resize(value, (future_steps, value.shape[1]))
+                if parts[2] == "timestamp_micros":
+                    value[::97] = -1
+            out[key] = value.reshape(-1)
+    return out
+
+
+def test_thousands_of_steps_with_unknown_timestamps_cost_memory_in_proportion():
+    """Found by probing tools/fuzz_pipeline.py's memory bound: the nearest known step of each
+    unknown one came from a steps x known-steps matrix, 1 GB for a 3 MB record of 8000 steps."""
+    import tracemalloc
+
+    future = 8000
+    data = example_bytes_from_features(_with_long_future(tf_example_features_from_scene(_scene("training", 0, 0)), future))
+    assert len(data) < 4e6
+    tracemalloc.start()
+    try:
+        scene = scene_from_tf_example_bytes(data)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert scene.num_steps == 11 + future
+    assert peak < 100 * 2**20, peak
+    # An unknown step is 0.1 s after the known one before it (the nearest, and earlier on a tie).
+    unknown = 11 + np.arange(97, future - 1, 97)
+    np.testing.assert_allclose(scene.timestamps[unknown], scene.timestamps[unknown - 1] + 0.1, atol=1e-9)
