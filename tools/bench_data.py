@@ -17,12 +17,22 @@ load average around each row (the machine may be shared):
                after the first batch; sparse batches are expanded in this (the trainer's) process,
                as the model's input step does on the CPU, and that time is included; dense
                batches (rasters="dense", what every batch was before contract v3) for comparison
+  views        the polyline view against the raster view, same run, epochs alternating:
+               DataLoader(ShardStream, --workers workers, batch 64) over contents=("vectors",)
+               with collate(segments=SegmentConfig()) (map.ktb decoded, segments cut in the
+               workers) and over contents=("rasters",) (sparse rasters, map.ktb skipped); the
+               loader alone, then with the trainer's step on the CPU included (Batch.polylines
+               k=768 for the agents to predict, RasterBatch.expand into reused buffers)
   bytes        tensor bytes per sample of the batches the workers hand over, raster and all
   expand       RasterBatch.expand on the CPU per batch of 64: into reused buffers (the model's
                input step) and into fresh tensors
-  zarr         ZarrScenes[i] in random order, one process, sparse and dense
+  zarr         ZarrScenes[i] in random order, one process, sparse and dense, and sparse with
+               contents=("rasters",) and ("vectors",) (only that bundle read and decoded)
+  polylines    segments_from_roadgraph per scene, and Batch.polylines (k=768, agents to
+               predict) per batch of 64 on the CPU
   gpu          with a CUDA device only: pin + host-to-device copy of a sparse and a dense batch,
-               and the expansion on the device
+               and the expansion on the device; the same for a batch of segments and
+               Batch.polylines on the device
 
 Per-core figures run in this one process; the loaders use worker processes.
 """
@@ -139,15 +149,17 @@ def timed_cpu(fn, repeat: int) -> tuple[float, float]:
     return statistics.median(walls), statistics.median(cpus)
 
 
-def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool) -> tuple:
+def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool, collate_fn=None,
+                step=None) -> tuple:
     """(median samples/s, min, max, tensor bytes per sample, CPU seconds per sample) of a
     DataLoader over ds: rates after the first batch of each epoch, CPU over whole epochs (this
-    process and the workers, their start included); sparse batches expanded here when `expand`."""
+    process and the workers, their start included); sparse batches expanded here when `expand`,
+    and step(batch) run here on each batch when given."""
     from torch.utils.data import DataLoader
 
     from kraken.data import collate
 
-    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
+    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate_fn or collate)
     rates, nbytes, items_seen, cpu, samples = [], 0, 0, [], 0
     for epoch in range(repeat):
         ds.set_epoch(epoch)
@@ -163,13 +175,72 @@ def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool) ->
             if expand and batch.raster is not None:
                 m, v = batch.rasters(reuse=True)
                 del m, v
+            if step is not None:
+                step(batch)
         rates.append(items / (time.perf_counter() - t))
         del it  # joins the workers: their CPU time is counted from here
         cpu.append((cpu_seconds() - c) / samples)
     return statistics.median(rates), min(rates), max(rates), nbytes / max(items_seen, 1), statistics.median(cpu)
 
 
-def gpu_rows(sparse, dense, repeat: int) -> list[tuple]:
+def view_rows(tars: list[str], workers: int, batch_size: int, repeat: int) -> list[tuple]:
+    """The polyline view against the raster view (module docstring, "views"): their epochs
+    alternate, so that both see the same load, and the ratio is the median of the pairs'."""
+    import functools
+
+    from kraken.data import ShardStream, collate
+    from kraken.data.polylines import SegmentConfig
+
+    views = {  # name -> (contents, collate_fn, the trainer's step on the CPU)
+        "polyline": (("vectors",), functools.partial(collate, segments=SegmentConfig()),
+                     lambda batch: batch.polylines(k=768, agents="predict")),
+        "raster": (("rasters",), collate, lambda batch: batch.rasters(reuse=True)),
+    }
+    rows = []
+    for with_step in (False, True):
+        runs = {name: [] for name in views}
+        for _ in range(repeat):
+            for name, (contents, collate_fn, step) in views.items():
+                ds = ShardStream(tars, view="scene", contents=contents, seed=0, shuffle_buffer=256)
+                rate, _, _, per, cpu = loader_rate(ds, workers, batch_size, 1, expand=False, collate_fn=collate_fn,
+                                                   step=step if with_step else None)
+                runs[name].append((rate, per, cpu))
+        ratio = statistics.median(p[0] / r[0] for p, r in zip(runs["polyline"], runs["raster"]))
+        for name, (contents, _, _) in views.items():
+            rates = [r[0] for r in runs[name]]
+            cpu = statistics.median(r[2] for r in runs[name])
+            step = {"polyline": "Batch.polylines(k=768, predict) here", "raster": "expand(reuse) here"}[name]
+            rows.append((f"{name} view: DataLoader, {workers} workers, batch {batch_size}, contents={contents}, "
+                         f"{step if with_step else 'loader only'}",
+                         f"**{statistics.median(rates):,.0f} samples/s**",
+                         f"{min(rates):,.0f}-{max(rates):,.0f} over {repeat} epochs; {runs[name][0][1] / 1e6:.3f} MB "
+                         f"a sample from the workers; {1e3 * cpu:.2f} CPU-ms a sample"
+                         + (f"; polyline / raster {ratio:.2f} (median of {repeat} alternating pairs)"
+                            if name == "polyline" else ""), load()))
+    return rows
+
+
+def polyline_rows(items: list, batch_size: int, repeat: int) -> list[tuple]:
+    """segments_from_roadgraph per scene and Batch.polylines per batch on the CPU."""
+    from kraken.data import collate
+    from kraken.data.polylines import SegmentConfig, segments_from_roadgraph
+
+    roadgraphs = [it.sample.roadgraph for it in items]
+    s, c = timed_cpu(lambda: [segments_from_roadgraph(rg) for rg in roadgraphs], repeat)
+    points = statistics.mean(rg.num_points for rg in roadgraphs)
+    segments = statistics.mean(segments_from_roadgraph(rg).num_segments for rg in roadgraphs)
+    rows = [(f"segments_from_roadgraph, one scene ({points:,.0f} points -> {segments:,.0f} segments of <= 20)",
+             f"{1e3 * s / len(items):.2f} ms", f"CPU {1e3 * c / len(items):.2f} ms", load())]
+    batch = collate(items[:batch_size], segments=SegmentConfig())
+    s, c = timed_cpu(lambda: batch.polylines(k=768, agents="predict"), repeat)
+    agents = int(batch.is_predict.sum())
+    rows.append((f"Batch.polylines(k=768, predict) on the CPU, batch of {len(batch)} ({agents} agents)",
+                 f"{1e3 * s:.1f} ms", f"CPU {1e3 * c:.1f} ms; {1e3 * s / agents:.2f} ms an agent; segments "
+                 f"{batch.segments.nbytes / len(batch) / 1e6:.3f} MB a sample", load()))
+    return rows
+
+
+def gpu_rows(sparse, dense, repeat: int, vectors=None) -> list[tuple]:
     import torch
 
     def timed_cuda(fn):
@@ -194,6 +265,15 @@ def gpu_rows(sparse, dense, repeat: int) -> list[tuple]:
                  f"{1e3 * h2d_s:.2f} ms", f"dense {1e3 * h2d_d:.2f} ms ({h2d_d / h2d_s:.1f}x)"))
     rows.append((f"GPU: RasterBatch.expand on the device, batch of {b}", f"{1e3 * exp:.2f} ms",
                  f"sparse copy + expand {1e3 * (h2d_s + exp):.2f} ms vs dense copy {1e3 * h2d_d:.2f} ms"))
+    if vectors is not None:
+        pv = vectors.pin_memory()
+        h2d_v = timed_cuda(lambda: pv.to("cuda", non_blocking=True))
+        on_gpu = pv.to("cuda")
+        pick = timed_cuda(lambda: on_gpu.polylines(k=768, agents="predict"))
+        agents = int(vectors.is_predict.sum())
+        rows.append((f"GPU: pinned batch of {len(vectors)} with segments to the device, then Batch.polylines(k=768, "
+                     f"predict) there ({agents} agents)", f"{1e3 * pick:.2f} ms",
+                     f"copy {1e3 * h2d_v:.2f} ms; copy + pick {1e3 * (h2d_v + pick):.2f} ms"))
     return rows
 
 
@@ -211,6 +291,7 @@ def main(argv=None) -> int:
     import torch
 
     from kraken.data import Item, ShardStream, ZarrScenes, collate, read_tar_shard
+    from kraken.data.polylines import SegmentConfig
     from kraken.format import decode_members
 
     torch.set_num_threads(1)
@@ -266,6 +347,8 @@ def main(argv=None) -> int:
                              f"{per / 1e6:.3f} MB a sample from the workers; {1e3 * cpu:.2f} CPU-ms a sample "
                              f"(trainer + workers): {2 / cpu:,.0f} samples/s on 2 free cores", load()))
 
+        rows += view_rows(tars, args.workers, args.batch_size, args.repeat)
+
         items = list(ShardStream(tars, view="scene", seed=0, shuffle_buffer=0))[: args.batch_size]
         sparse_batch = collate(items)
         dense_batch = collate([Item(it.sample.dense()) for it in items])
@@ -283,17 +366,22 @@ def main(argv=None) -> int:
                      f"{1e3 * reuse:.1f} ms", f"CPU {1e3 * reuse_cpu:.1f} ms, {1e3 * reuse_cpu / b:.2f} ms a sample; "
                      f"fresh tensors {1e3 * fresh:.1f} ms (CPU {1e3 * fresh_cpu:.1f} ms)", load()))
 
-        for rasters in ("sparse", "dense"):
-            zarr = ZarrScenes(stores, rasters=rasters)
+        for rasters, contents in (("sparse", None), ("dense", None), ("sparse", ("rasters",)),
+                                  ("sparse", ("vectors",))):
+            zarr = ZarrScenes(stores, rasters=rasters, contents=contents)
             order = np.random.default_rng(0).permutation(len(zarr))[: min(len(zarr), 512)]
             zarr[0]
             s, c = timed_cpu(lambda: [zarr[int(k)] for k in order], args.repeat)
-            rows.append((f"ZarrScenes[i], random order over {len(stores)} stores, 1 process, {rasters}",
+            what = rasters if contents is None else f"contents={contents}"
+            rows.append((f"ZarrScenes[i], random order over {len(stores)} stores, 1 process, {what}",
                          f"**{len(order) / s:,.0f} samples/s**", f"{1e3 * s / len(order):.2f} ms; CPU "
                          f"{1e3 * c / len(order):.2f} ms ({len(order) / c:,.0f} a CPU-second)", load()))
 
+        rows += polyline_rows(items, args.batch_size, args.repeat)
+        vector_batch = collate(items, segments=SegmentConfig())
+
         if torch.cuda.is_available():
-            rows += [(*r, load()) for r in gpu_rows(sparse_batch, dense_batch, args.repeat)]
+            rows += [(*r, load()) for r in gpu_rows(sparse_batch, dense_batch, args.repeat, vector_batch)]
         else:
             rows.append(("GPU: host-to-device and expansion on the device", "not measured",
                          "no CUDA device in this run", ""))

@@ -15,6 +15,12 @@ arrays keep their contract dtypes too. Agents are padded at the end of the A axi
 largest scene of the batch: padded slots are 0 / False, with id and track_index -1, and
 `agent_mask` False. Sample i's agent j is batch slot [i, j], so `target` and every per-agent
 index of a sample stay valid in the batch.
+
+Vector maps travel as segments (kraken.data.polylines.SegmentBatch) when collate is asked for
+them (`collate(items, segments=SegmentConfig())`, through functools.partial as collate_fn):
+each scene's map cut into segments in the worker, and `polylines()` picks and moves each
+agent's nearest ones on the batch's device. Samples read without their rasters (a dataset's
+`contents=("vectors",)`) give a batch whose raster fields are None.
 """
 
 from __future__ import annotations
@@ -25,6 +31,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from kraken.data.polylines import (AgentPolylines, SegmentBatch, SegmentConfig, collate_segments, polylines_for_agents,
+                                   segments_from_roadgraph)
 from kraken.data.raster import RasterBatch, collate_rasters, shared_empty
 from kraken.data.views import Item
 from kraken.errors import UserError
@@ -72,7 +80,10 @@ class Batch:
       errors: {(rank, worker): (shards skipped, samples skipped, messages)} as the workers of
         this batch's items last reported them (cumulative; empty without errors).
       raster: the rasters as their non-zero entries (RasterBatch) when the samples were
-        sparse, else None; `rasters()` and `dense()` expand them.
+        sparse, else None; `rasters()` and `dense()` expand them. raster, raster_map and
+        raster_velocity are all None when the samples hold no rasters.
+      segments: the scenes' map segments (SegmentBatch) when collated with segments, else
+        None; `polylines()` picks each agent's nearest ones.
     """
 
     raster_map: torch.Tensor | None
@@ -99,6 +110,7 @@ class Batch:
     geometry: RasterGeometry
     errors: dict = dataclasses.field(default_factory=dict)
     raster: RasterBatch | None = None
+    segments: SegmentBatch | None = None
 
     def __len__(self) -> int:
         return len(self.scenario_id)
@@ -114,19 +126,29 @@ class Batch:
 
     @property
     def raster_size(self) -> int:
-        """S, the rasters' side in pixels."""
-        return self.raster.size if self.raster is not None else int(self.raster_map.shape[-1])
+        """S, the rasters' side in pixels (the geometry's when the batch holds no rasters)."""
+        if self.raster is not None:
+            return self.raster.size
+        return int(self.raster_map.shape[-1]) if self.raster_map is not None else self.geometry.size
 
     @property
     def nbytes(self) -> int:
-        """Bytes of all its tensors, sparse rasters included (what a worker hands the trainer)."""
+        """Bytes of all its tensors, sparse rasters and segments included (what a worker hands the
+        trainer)."""
         own = sum(t.numel() * t.element_size() for t in self.tensors().values())
-        return own + (self.raster.nbytes if self.raster is not None else 0)
+        return (own + (self.raster.nbytes if self.raster is not None else 0)
+                + (self.segments.nbytes if self.segments is not None else 0))
 
     def rasters(self, *, reuse: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(raster_map uint8 (B, 11, S, S), raster_velocity int16 (B, 6, S, S)) on the batch's
         device: the dense fields, or the sparse raster expanded there (RasterBatch.expand;
-        `reuse` as there: for callers that drop the result before the next batch)."""
+        `reuse` as there: for callers that drop the result before the next batch).
+
+        Raises:
+          UserError: the batch holds no rasters.
+        """
+        if self.raster is None and self.raster_map is None:
+            raise UserError("the batch holds no rasters: read the samples with contents that include \"rasters\"")
         if self.raster is None:
             return self.raster_map, self.raster_velocity
         return self.raster.expand(reuse=reuse)
@@ -138,10 +160,17 @@ class Batch:
         raster_map, raster_velocity = self.raster.expand()
         return dataclasses.replace(self, raster_map=raster_map, raster_velocity=raster_velocity, raster=None)
 
-    def _map(self, fn, raster_fn) -> "Batch":
+    def polylines(self, k: int = 768, agents="predict", center_offset: tuple[float, float] = (30.0, 0.0)
+                  ) -> AgentPolylines:
+        """The k map segments nearest each chosen agent, in its frame, on the batch's device
+        (kraken.data.polylines.polylines_for_agents, which documents the arguments)."""
+        return polylines_for_agents(self, k, agents, center_offset)
+
+    def _map(self, fn, part_fn) -> "Batch":
         changes = {name: fn(value) for name, value in self.tensors().items()}
-        if self.raster is not None:
-            changes["raster"] = raster_fn(self.raster)
+        for name in ("raster", "segments"):
+            if getattr(self, name) is not None:
+                changes[name] = part_fn(getattr(self, name))
         return dataclasses.replace(self, **changes)
 
     def pin_memory(self) -> "Batch":
@@ -149,7 +178,8 @@ class Batch:
         return self._map(lambda t: t.pin_memory(), lambda r: r.pin_memory())
 
     def to(self, device, non_blocking: bool = False) -> "Batch":
-        """A copy with every tensor on `device` (dtypes unchanged; a sparse raster stays sparse)."""
+        """A copy with every tensor on `device` (dtypes unchanged; a sparse raster stays sparse,
+        segments stay segments)."""
         return self._map(lambda t: t.to(device, non_blocking=non_blocking),
                          lambda r: r.to(device, non_blocking=non_blocking))
 
@@ -169,26 +199,37 @@ def _stack(arrays: list[np.ndarray]) -> torch.Tensor:
     return out
 
 
-def collate(items: Sequence[Item]) -> Batch:
+def _raster_form(sample) -> str:
+    if sample.sparse_raster is not None:
+        return "sparse"
+    return "dense" if sample.raster_map is not None else "no"
+
+
+def collate(items: Sequence[Item], *, segments: SegmentConfig | None = None) -> Batch:
     """Stacks items into a Batch, padding agents to the largest scene (see the module docstring).
 
     Sparse samples (Sample.sparse_raster) give a batch with a sparse `raster`, dense ones one
-    with raster_map and raster_velocity.
+    with raster_map and raster_velocity, samples read without rasters one with neither.
+
+    Args:
+      items: the examples (kraken.data.views.Item).
+      segments: cut each sample's vector map into segments this way (Batch.segments); None:
+        no segments. As a DataLoader's collate_fn: functools.partial(collate, segments=...).
 
     Raises:
-      ValueError: no items, or items that disagree on raster geometry, size or form (sparse or dense),
-        history or future length, or on having a future (testing-split samples mixed with
-        others).
+      ValueError: no items, or items that disagree on raster geometry, size or form (sparse, dense
+        or none), history or future length, or on having a future (testing-split samples mixed
+        with others); segments asked of items without a vector map.
     """
     if not items:
         raise ValueError("collate needs at least one item, got 0")
     samples = [it.sample for it in items]
     first = samples[0]
-    sparse = first.sparse_raster is not None
+    form = _raster_form(first)
     for s in samples[1:]:
-        if (s.sparse_raster is not None) != sparse:
-            raise ValueError(f"items should all have sparse or all dense rasters: {s.scenario_id} has a "
-                             f"{'sparse' if not sparse else 'dense'} one, {first.scenario_id} not")
+        if _raster_form(s) != form:
+            raise ValueError(f"items should all have sparse, all dense or all no rasters: {s.scenario_id} has "
+                             f"{_raster_form(s)} rasters, {first.scenario_id} {form}")
         if s.geometry != first.geometry:
             raise UserError(f"items should share one raster geometry: {s.scenario_id} has {s.geometry}, "
                              f"{first.scenario_id} {first.geometry}")
@@ -205,12 +246,16 @@ def collate(items: Sequence[Item]) -> Batch:
     a = max(s.num_agents for s in samples)
     counts = [s.num_agents for s in samples]
     # np.stack writes straight into one new (writable) array that torch then shares.
-    if sparse:
+    if form == "sparse":
         out = {"raster_map": None, "raster_velocity": None,
                "raster": collate_rasters([s.sparse_raster for s in samples])}
-    else:
+    elif form == "dense":
         out = {"raster_map": _stack([s.raster_map for s in samples]),
                "raster_velocity": _stack([s.raster_velocity for s in samples])}
+    else:
+        out = {"raster_map": None, "raster_velocity": None}
+    if segments is not None:
+        out["segments"] = _collate_segments(samples, segments)
     mask = np.zeros((b, a), np.bool_)
     for i, n in enumerate(counts):
         mask[i, :n] = True
@@ -236,3 +281,16 @@ def collate(items: Sequence[Item]) -> Batch:
         if report is not None:
             errors[(it.stream[0], it.stream[1])] = report
     return Batch(scenario_id=[s.scenario_id for s in samples], geometry=first.geometry, errors=errors, **out)
+
+
+def _collate_segments(samples, config: SegmentConfig) -> SegmentBatch:
+    for s in samples:
+        if s.roadgraph is None:
+            raise ValueError(f"items should hold a vector map to be cut into segments: {s.scenario_id} has "
+                             f"contents {list(s.contents)}")
+    # Agent mode gives a scene's items one after another, sharing one Sample: cut it once.
+    cut = {}
+    for s in samples:
+        if id(s) not in cut:
+            cut[id(s)] = segments_from_roadgraph(s.roadgraph, config)
+    return collate_segments([cut[id(s)] for s in samples], config.points)

@@ -56,7 +56,7 @@ import torch.utils.data
 
 from kraken.data.errors import ErrorCounts, ShardError, reraise, resolve_handler
 from kraken.data.shards import Shard, expand_shards, read_tar_shard
-from kraken.data.views import Item, check_rasters, check_view, count_items, targets_of
+from kraken.data.views import Item, check_contents, check_rasters, check_view, count_items, targets_of
 from kraken.errors import FormatError, UserError
 from kraken.format import decode_members
 from kraken.format.members import RasterBuffers
@@ -100,7 +100,8 @@ def read_shards(src: Iterator[dict], expected: dict[str, int | None], handler: C
 
 
 def decode_items(src: Iterator[dict], *, view: str, skip: int, handler: Callable, errors: ErrorCounts,
-                 rank: int, worker: int, rasters: str = "sparse") -> Iterator[Item]:
+                 rank: int, worker: int, rasters: str = "sparse",
+                 contents: tuple[str, ...] | None = None) -> Iterator[Item]:
     """Raw samples -> Items, dropping the first `skip` items of the stream undecoded."""
     index = 0
     sparse = check_rasters(rasters) == "sparse"
@@ -112,7 +113,7 @@ def decode_items(src: Iterator[dict], *, view: str, skip: int, handler: Callable
                 index += n
                 continue
         try:
-            sample = decode_members(raw, where=raw["__key__"], buffers=buffers, sparse=sparse)
+            sample = decode_members(raw, where=raw["__key__"], buffers=buffers, sparse=sparse, contents=contents)
         except FormatError as err:
             exn = ShardError(raw["__url__"], "sample", str(err))
             if handler(exn):
@@ -138,6 +139,9 @@ class ShardStream(torch.utils.data.IterableDataset):
       rasters: "sparse" (Sample.sparse_raster: the batch carries the non-zero entries and
         expands them where it is used, kraken.data.raster) or "dense" (raster_map and
         raster_velocity, as a dense batch holds them).
+      contents: what of each sample to decode: ("rasters",), ("vectors",) or both; None (the
+        default): all it holds. A raster model reads ("rasters",) and a vector model
+        ("vectors",): the other member is then not decoded (kraken.format.decode_members).
       seed: base seed of the shard and sample shuffles.
       epoch: the epoch to start at (set_epoch changes it).
       shuffle_shards: shuffle the shard list each epoch (seed(seed, epoch), identical on all ranks).
@@ -152,7 +156,8 @@ class ShardStream(torch.utils.data.IterableDataset):
       ValueError: bad arguments, no shards, or the same shard listed twice.
     """
 
-    def __init__(self, shards, *, view: str = "scene", rasters: str = "sparse", seed: int = 0, epoch: int = 0, shuffle_shards: bool = True,
+    def __init__(self, shards, *, view: str = "scene", rasters: str = "sparse", contents: tuple[str, ...] | None = None,
+                 seed: int = 0, epoch: int = 0, shuffle_shards: bool = True,
                  shuffle_buffer: int = 256, handler: str | Callable = reraise, rank: int | None = None,
                  world_size: int | None = None):
         super().__init__()
@@ -163,6 +168,7 @@ class ShardStream(torch.utils.data.IterableDataset):
             raise ValueError(f"shards should be listed once each, got {dup[:3]} more than once")
         self.view = check_view(view)
         self.rasters = check_rasters(rasters)
+        self.contents = check_contents(contents)
         if shuffle_buffer < 0:
             raise ValueError(f"shuffle_buffer should be >= 0, got {shuffle_buffer}")
         self.seed, self.epoch = int(seed), int(epoch)
@@ -242,7 +248,7 @@ class ShardStream(torch.utils.data.IterableDataset):
             stages.append(wds.shuffle(self.shuffle_buffer, initial=self.shuffle_buffer, seed=seed))
         stages.append(wds.filters.pipelinefilter(decode_items)(
             view=self.view, skip=skip, handler=self.handler, errors=errors, rank=self.rank, worker=worker,
-            rasters=self.rasters))
+            rasters=self.rasters, contents=self.contents))
         return wds.DataPipeline(*stages)
 
     def __iter__(self) -> Iterator[Item]:

@@ -19,8 +19,10 @@ import numpy as np
 
 from kraken.errors import FormatError
 from kraken.format import Sample, decode_bundle
+from kraken.format.sample import CONTENTS
 
-__all__ = ["VIEWS", "RASTER_FORMS", "Item", "items_from_sample", "count_items", "check_view", "check_rasters"]
+__all__ = ["VIEWS", "RASTER_FORMS", "Item", "items_from_sample", "count_items", "check_view", "check_rasters",
+           "check_contents"]
 
 VIEWS = ("scene", "agent")
 RASTER_FORMS = ("sparse", "dense")  # how a dataset gives a sample's raster (kraken.data.raster)
@@ -56,6 +58,15 @@ def check_rasters(rasters: str) -> str:
     if rasters not in RASTER_FORMS:
         raise ValueError(f"rasters should be one of {RASTER_FORMS}, got {rasters!r}")
     return rasters
+
+
+def check_contents(contents) -> tuple[str, ...] | None:
+    """None (decode all a sample holds) or a non-empty tuple of CONTENTS names."""
+    if contents is None:
+        return None
+    if isinstance(contents, str) or not contents or any(c not in CONTENTS for c in contents):
+        raise ValueError(f"contents should be None or a non-empty tuple of {CONTENTS}, got {contents!r}")
+    return tuple(contents)
 
 
 def targets_of(is_predict: np.ndarray, view: str) -> list[int]:

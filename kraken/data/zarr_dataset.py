@@ -10,10 +10,10 @@ In agent mode, index i is the i-th (scene, tracks_to_predict agent) pair, scenes
 and agents in agent order. Stores are opened lazily in each process (DataLoader workers included).
 
 Reading goes through kraken.format.zarr_store.ZarrShard, which checks each store (version,
-meta, offsets) once, when it is opened, and then reads a sample as two ranged reads of its
-bundle arrays and decodes them as the stream decodes the tar members (contract v3): nothing is
-cached beyond the open stores' index arrays, so random access costs the same over 4 stores or
-4,000.
+meta, offsets) once, when it is opened, and then reads a sample as one ranged read of each
+bundle array that `contents` asks for and decodes them as the stream decodes the tar members:
+nothing is cached beyond the open stores' index arrays, so random access costs the same over 4
+stores or 4,000.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import numpy as np
 import torch.utils.data
 
 from kraken.data.shards import Shard, shards_from_manifest
-from kraken.data.views import Item, check_rasters, check_view, targets_of
+from kraken.data.views import Item, check_contents, check_rasters, check_view, targets_of
 from kraken.errors import FormatError
 from kraken.format.manifest import MANIFEST
 from kraken.format.zarr_store import ZarrShard
@@ -48,18 +48,21 @@ class ZarrScenes(torch.utils.data.Dataset):
       stores: a manifest.json (or its folder), one .zarr path, or a list of them.
       view: "scene" or "agent" (kraken.data.views).
       rasters: "sparse" or "dense", as for ShardStream.
+      contents: what of each sample to read and decode, as for ShardStream (None: all).
 
     Raises:
       FormatError: a store is missing, unreadable or of an unknown contract version (named).
       ValueError: a scenario id appears in two stores.
     """
 
-    def __init__(self, stores, *, view: str = "scene", rasters: str = "sparse"):
+    def __init__(self, stores, *, view: str = "scene", rasters: str = "sparse",
+                 contents: tuple[str, ...] | None = None):
         self.paths = _zarr_paths(stores)
         if not self.paths:
             raise ValueError(f"stores should name at least one Zarr shard, got {stores!r}")
         self.view = check_view(view)
         self.rasters = check_rasters(rasters)
+        self.contents = check_contents(contents)
         self._stores: dict[int, ZarrShard] = {}
         # index: (store, sample, target) per item, found from each store's meta and is_predict.
         self._items: list[tuple[int, int, int]] = []
@@ -101,7 +104,7 @@ class ZarrScenes(torch.utils.data.Dataset):
             raise IndexError(f"index {index} out of range for {len(self)} items")
         index %= len(self)
         k, i, target = self._items[index]
-        sample = self._store(k).sample(i, sparse=self.rasters == "sparse")
+        sample = self._store(k).sample(i, sparse=self.rasters == "sparse", contents=self.contents)
         if target >= 0 and not (target < sample.num_agents and sample.is_predict[target]):
             raise FormatError(f"{self.paths[k]}[{i}]: the store's is_predict index says agent {target} is to be "
                               "predicted, its agents.ktb does not")

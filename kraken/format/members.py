@@ -38,9 +38,9 @@ __all__ = ["MEMBER_SUFFIXES", "required_members", "encode_members", "decode_memb
            "STORED_RASTER_ARRAYS", "RasterBuffers"]
 
 MEMBER_SUFFIXES = ("meta.json", "raster.ktb", "agents.ktb", "map.ktb")
-# Shuffled in map.ktb: the slowly varying ids, counts and absolute positions; not the point
-# increments (small already) nor the one-byte codes.
-_MAP_UNSHUFFLED = ("point_step_cm", "kind", "type", "interpolating", "signal_state", "signal_count")
+# Shuffled in map.ktb: the arrays where it saves most (1.5 KB on the real scene); each shuffled
+# array costs a decode a copy per byte plane, and the other 20 would save 0.9 KB together.
+_MAP_SHUFFLED = ("id", "point_jump_cm", "left_neighbors", "right_neighbors", "left_boundaries", "right_boundaries")
 
 
 def required_members(meta: dict) -> tuple[str, ...]:
@@ -73,8 +73,7 @@ def encode_members(sample: Sample, *, level: int = 3) -> dict[str, bytes]:
         members["raster.ktb"] = encode_bundle(stored_raster(sample), shuffle=_RASTER_SHUFFLED, level=level)
     members["agents.ktb"] = encode_bundle(stored_agents(sample), shuffle=_SHUFFLED, level=level)
     if sample.has_vectors:
-        stored = stored_map(sample.roadgraph, sample.signals)
-        members["map.ktb"] = encode_bundle(stored, shuffle=tuple(n for n in stored if n not in _MAP_UNSHUFFLED),
+        members["map.ktb"] = encode_bundle(stored_map(sample.roadgraph, sample.signals), shuffle=_MAP_SHUFFLED,
                                            level=level)
     return members
 

@@ -6,11 +6,14 @@ both in the scene frame (global axes, origin meta.origin). map.ktb stores (KTB1,
 
     id int64 (M,), kind int8 (M,), type int8 (M,)          per map feature
     point_count int32 (M,)                                  points of each feature
-    point_start_cm int32 (3, M0)                            x, y, z of the first point of each
-                                                            feature that has one, in POINT_UNIT
-    point_step_cm int16 or int32 (3, P - M0)                the increments from each point to the
-                                                            next within a feature (int32 only
-                                                            when one does not fit int16)
+    point_step_cm int16 or int32 (3, P)                     x, y, z increments from the previous
+                                                            point of the feature, in POINT_UNIT
+                                                            (int32 only when one does not fit
+                                                            int16); 0 at a feature's first point
+    point_jump_cm int32 or int64 (3, M0)                    at the first point of each feature
+                                                            that has points: the increment from
+                                                            the previous such feature's last
+                                                            point (the origin for the first)
     speed_limit_mph float64 (M,), interpolating bool (M,)
     entry_lanes, exit_lanes, stop_sign_lanes int64 (n,)     with <name>_count int32 (M,)
     left_neighbors, right_neighbors int64 (n, 5)            with <name>_count int32 (M,)
@@ -19,9 +22,10 @@ both in the scene frame (global axes, origin meta.origin). map.ktb stores (KTB1,
     signal_lane int64 (n,), signal_state int8 (n,)
     signal_stop_cm int32 (n, 3)                             stop point, POINT_UNIT
 
-Increments along a polyline are small and repeat (points ~0.5 m apart): stored column by
-column they compress to ~1 byte a coordinate (real record: 19,636 points in 20 KB), where
-float32 positions take 6.
+So the points are one running sum, over every feature in order, of the increments with the
+jumps put in. Increments along a polyline are small and repeat (points ~0.5 m apart): stored
+column by column they compress to ~1 byte a coordinate (real record: 19,636 points in 20 KB),
+where float32 positions take 6, and one running sum decodes them (0.25 ms on the real record).
 """
 
 from __future__ import annotations
@@ -57,17 +61,15 @@ def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.nd
     """The arrays of map.ktb (module docstring) for a scene-frame roadgraph and signals."""
     q = quantize_points(roadgraph.points.values)
     counts = roadgraph.points.lengths
-    starts = roadgraph.points.offsets[:-1][counts > 0]
+    firsts = roadgraph.points.offsets[:-1][counts > 0]
     step = np.diff(q, axis=0, prepend=np.zeros((1, 3), np.int64))
-    first = np.zeros(len(q), bool)
-    first[starts] = True
-    step = step[~first]
-    fits = step.size == 0 or (step.min() >= _I16.min and step.max() <= _I16.max)
+    jump = step[firsts]
+    step[firsts] = 0
     out = {
         "id": roadgraph.id, "kind": roadgraph.kind, "type": roadgraph.type,
         "point_count": counts.astype(np.int32),
-        "point_start_cm": np.ascontiguousarray(q[starts].T.astype(np.int32)),
-        "point_step_cm": np.ascontiguousarray(step.T.astype(np.int16 if fits else np.int32)),
+        "point_step_cm": np.ascontiguousarray(step.T.astype(_smallest(step, np.int16, np.int32))),
+        "point_jump_cm": np.ascontiguousarray(jump.T.astype(_smallest(jump, np.int32, np.int64))),
         "speed_limit_mph": roadgraph.speed_limit_mph, "interpolating": roadgraph.interpolating,
     }
     for name in MAP_RAGGED:
@@ -81,11 +83,16 @@ def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.nd
     return out
 
 
-_STORED_DTYPES = {"id": "<i8", "kind": "|i1", "type": "|i1", "point_count": "<i4", "point_start_cm": "<i4",
+def _smallest(values: np.ndarray, small, large):
+    info = np.iinfo(small)
+    return small if values.size == 0 or (values.min() >= info.min and values.max() <= info.max) else large
+
+
+_STORED_DTYPES = {"id": "<i8", "kind": "|i1", "type": "|i1", "point_count": "<i4",
                   "speed_limit_mph": "<f8", "interpolating": "|b1", "signal_count": "<i4", "signal_lane": "<i8",
                   "signal_state": "|i1", "signal_stop_cm": "<i4",
                   **{name: "<i8" for name in MAP_RAGGED}, **{f"{name}_count": "<i4" for name in MAP_RAGGED}}
-STORED_MAP_ARRAYS = (*_STORED_DTYPES, "point_step_cm")
+STORED_MAP_ARRAYS = (*_STORED_DTYPES, "point_step_cm", "point_jump_cm")
 
 
 def _offsets(counts: np.ndarray, total: int, where: str, name: str) -> np.ndarray:
@@ -107,7 +114,7 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
     for name, dtype in _STORED_DTYPES.items():
         if stored[name].dtype.str != dtype:
             raise FormatError(f"{where}: {name} should be {np.dtype(dtype)}, got {stored[name].dtype}")
-    step = stored["point_step_cm"]
+    step, jump = stored["point_step_cm"], stored["point_jump_cm"]
     if step.dtype.str not in ("<i2", "<i4") or step.ndim != 2 or step.shape[0] != 3:
         raise FormatError(f"{where}: point_step_cm should be int16 or int32 (3, n), got {step.dtype} {step.shape}")
     m = len(stored["id"])
@@ -116,23 +123,14 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
         if stored[name].shape != (m,):
             raise FormatError(f"{where}: {name} should be ({m},) like id, got {stored[name].shape}")
     counts = stored["point_count"]
-    start = stored["point_start_cm"]
-    nonempty = int((counts > 0).sum())
-    if start.shape != (3, nonempty):
-        raise FormatError(f"{where}: point_start_cm should be (3, {nonempty}), got {start.shape}")
-    total = nonempty + step.shape[1]
-    point_offsets = _offsets(counts, total, where, "point_count")
-    increments = np.zeros((total, 3), np.int64)
-    first = point_offsets[:-1][counts > 0]
-    is_first = np.zeros(total, bool)
-    is_first[first] = True
-    increments[is_first] = start.T
-    increments[~is_first] = step.T
-    # A running sum that restarts at each feature: the sum minus its value before the feature.
-    total_sum = np.cumsum(increments, axis=0)
-    before = np.zeros((len(first), 3), np.int64)
-    before[1:] = total_sum[first[1:] - 1]
-    q = total_sum - np.repeat(before, counts[counts > 0], axis=0)
+    point_offsets = _offsets(counts, step.shape[1], where, "point_count")
+    firsts = point_offsets[:-1][counts > 0]
+    if jump.dtype.str not in ("<i4", "<i8") or jump.shape != (3, len(firsts)):
+        raise FormatError(f"{where}: point_jump_cm should be int32 or int64 (3, {len(firsts)}), got {jump.dtype} "
+                          f"{jump.shape}")
+    q = step.astype(np.int64)
+    q[:, firsts] = jump
+    np.cumsum(q, axis=1, out=q)
     ragged = {}
     for name, item in MAP_RAGGED.items():
         values = stored[name]
@@ -141,7 +139,7 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
                               if item else f"{where}: {name} should be (n,), got {values.shape}")
         ragged[name] = Ragged(_offsets(stored[f"{name}_count"], len(values), where, f"{name}_count"), values)
     roadgraph = RoadGraph(id=stored["id"], kind=stored["kind"], type=stored["type"],
-                          points=Ragged(point_offsets, dequantize_points(q)),
+                          points=Ragged(point_offsets, dequantize_points(np.ascontiguousarray(q.T))),
                           speed_limit_mph=stored["speed_limit_mph"], interpolating=stored["interpolating"], **ragged)
     lane, state, stop = stored["signal_lane"], stored["signal_state"], stored["signal_stop_cm"]
     if lane.ndim != 1 or state.shape != lane.shape or stop.shape != (len(lane), 3):

@@ -104,7 +104,7 @@ def test_reused_buffers_never_overwrite_a_raster_still_held(samples):
 def test_collate_refuses_mixed_forms_and_sizes(samples):
     from kraken.data import Item, collate
 
-    with pytest.raises(ValueError, match="all have sparse or all dense rasters"):
+    with pytest.raises(ValueError, match="all have sparse, all dense or all no rasters"):
         collate([Item(samples[0]), Item(_sparse(samples[1]))])
     small = make_samples(1)[0]
     other = dataclasses.replace(small, raster_map=small.raster_map[:, :32, :32].copy(),

@@ -1,0 +1,461 @@
+"""Map polylines for vector models, cut and picked the way MTR (Motion Transformer) feeds its map
+encoder: every scene's map as segments of up to N points, and per agent the K nearest segments
+in the agent's frame.
+
+    loader = DataLoader(ShardStream(shards, contents=("vectors",)), batch_size=32, num_workers=2,
+                        collate_fn=functools.partial(collate, segments=SegmentConfig()))
+    for batch in loader:
+        batch = batch.to("cuda", non_blocking=True)
+        lines = batch.polylines(k=768, agents="predict")   # AgentPolylines, on the GPU
+        x, mask = lines.features(), lines.valid             # (M, K, N, 9), (M, K, N)
+
+Segments (per scene, numpy, in the DataLoader workers: `segments_from_roadgraph`). MTR's rule
+(generate_batch_polylines_from_map in its waymo_dataset.py, with POINT_SAMPLED_INTERVAL 1,
+VECTOR_BREAK_DIST_THRESH 1.0, NUM_POINTS_EACH_POLYLINE 20): the points of all map features, in
+map order, make one sequence; it breaks wherever two consecutive points are more than 1 m apart
+in x, y, and every unbroken run is cut into pieces of 20 points from its start (the last piece
+shorter). Feature ends closer than 1 m to the next feature's start do not break: 9 of the
+1,165 segments of the real test record run from one feature into the next; each point keeps
+its own feature and type. A point's direction is MTR's get_polyline_dir: the unit vector from the
+previous point of its feature to it (0 at a feature's first point, and for a stop sign).
+
+Selection (per agent, torch, on the batch's device: `polylines_for_agents`), as MTR's
+create_map_data_for_center_objects (NUM_OF_SRC_POLYLINES 768, CENTER_OFFSET_OF_MAP (30, 0)):
+the K segments whose centres (mean x, y of their points) lie nearest the point 30 m ahead of
+the agent, nearest first, then moved into the agent's frame (origin at its current x, y, +x
+along its heading). Two differences from MTR, both deliberate: a scene with no more than K
+segments gives them nearest first too (MTR keeps map order there, the same set), padded to K
+with `mask` False; z stays the scene frame's (the map's elevation: a Sample carries no agent z,
+where MTR subtracts the agent's).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from kraken.data.raster import shared_empty
+from kraken.errors import UserError
+from kraken.scene import MapFeatureKind, RoadGraph
+
+__all__ = ["PolylineType", "SegmentConfig", "Segments", "SegmentBatch", "AgentPolylines", "polyline_types",
+           "point_directions", "segments_from_roadgraph", "collate_segments", "polylines_for_agents"]
+
+
+class PolylineType(enum.IntEnum):
+    """MTR's polyline type of a map point: `polyline_type` of its waymo_types.py
+    (https://github.com/sshaoshuai/MTR/blob/master/mtr/datasets/waymo/waymo_types.py), which
+    numbers lanes, road lines, road edges and the other kinds in one range. DRIVEWAY is ours:
+    that table predates driveways (MTR's preprocessing stops at one)."""
+
+    UNDEFINED = -1  # a lane of LaneType UNDEFINED, a road line or road edge of type UNKNOWN
+    FREEWAY = 1
+    SURFACE_STREET = 2
+    BIKE_LANE = 3
+    BROKEN_SINGLE_WHITE = 6
+    SOLID_SINGLE_WHITE = 7
+    SOLID_DOUBLE_WHITE = 8
+    BROKEN_SINGLE_YELLOW = 9
+    BROKEN_DOUBLE_YELLOW = 10
+    SOLID_SINGLE_YELLOW = 11
+    SOLID_DOUBLE_YELLOW = 12
+    PASSING_DOUBLE_YELLOW = 13
+    ROAD_EDGE_BOUNDARY = 15
+    ROAD_EDGE_MEDIAN = 16
+    STOP_SIGN = 17
+    CROSSWALK = 18
+    SPEED_BUMP = 19
+    DRIVEWAY = 20
+
+
+# (MapFeatureKind, its LaneType / RoadLineType / RoadEdgeType code) -> PolylineType; the kinds
+# without a type have code 0. Codes missing here read as UNDEFINED.
+_POLYLINE_TYPES = {
+    **{(MapFeatureKind.LANE, code): code for code in (1, 2, 3)},
+    **{(MapFeatureKind.ROAD_LINE, code): code + 5 for code in range(1, 9)},
+    (MapFeatureKind.ROAD_EDGE, 1): PolylineType.ROAD_EDGE_BOUNDARY,
+    (MapFeatureKind.ROAD_EDGE, 2): PolylineType.ROAD_EDGE_MEDIAN,
+    (MapFeatureKind.STOP_SIGN, 0): PolylineType.STOP_SIGN,
+    (MapFeatureKind.CROSSWALK, 0): PolylineType.CROSSWALK,
+    (MapFeatureKind.SPEED_BUMP, 0): PolylineType.SPEED_BUMP,
+    (MapFeatureKind.DRIVEWAY, 0): PolylineType.DRIVEWAY,
+}
+
+
+def _type_table() -> np.ndarray:
+    """_POLYLINE_TYPES as an int8 array indexed [kind, type] (both codes are below 16)."""
+    table = np.full((16, 16), PolylineType.UNDEFINED, np.int8)
+    for (kind, code), value in _POLYLINE_TYPES.items():
+        table[kind, code] = value
+    return table
+
+
+_TYPE_TABLE = _type_table()
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmentConfig:
+    """How a scene's map is cut into segments (MTR's defaults; see the module docstring).
+
+    Attributes:
+      points: N, the most points of a segment (NUM_POINTS_EACH_POLYLINE).
+      break_distance: metres; a polyline breaks between consecutive points farther apart in
+        x, y than this (VECTOR_BREAK_DIST_THRESH).
+      point_interval: keep every n-th point of the whole sequence (POINT_SAMPLED_INTERVAL).
+    """
+
+    points: int = 20
+    break_distance: float = 1.0
+    point_interval: int = 1
+
+    def __post_init__(self):
+        if isinstance(self.points, bool) or not isinstance(self.points, int) or self.points < 1:
+            raise ValueError(f"points should be an int >= 1, got {self.points!r}")
+        if not self.break_distance > 0:
+            raise ValueError(f"break_distance should be > 0 metres, got {self.break_distance!r}")
+        if isinstance(self.point_interval, bool) or not isinstance(self.point_interval, int) or self.point_interval < 1:
+            raise ValueError(f"point_interval should be an int >= 1, got {self.point_interval!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Segments:
+    """One scene's map as segments: P points in map order, cut into S consecutive segments.
+
+    Segment s is points offsets[s]:offsets[s + 1] (1 to SegmentConfig.points of them).
+
+    Attributes:
+      points: float32 (P, 3) x, y, z, scene frame.
+      direction: float32 (P, 3) unit vector from the previous point of the same feature (0 at
+        a feature's first point).
+      type: int8 (P,) PolylineType.
+      feature: int32 (P,) the point's map feature: its row in the roadgraph.
+      offsets: int64 (S + 1,) from 0 to P.
+      follows: bool (S,) segment s continues segment s - 1 along one unbroken polyline.
+    """
+
+    points: np.ndarray
+    direction: np.ndarray
+    type: np.ndarray
+    feature: np.ndarray
+    offsets: np.ndarray
+    follows: np.ndarray
+
+    @property
+    def num_segments(self) -> int:
+        return len(self.offsets) - 1
+
+    def validate(self) -> None:
+        p, s = len(self.points), len(self.follows)
+        for name, dtype, shape in (("points", np.float32, (p, 3)), ("direction", np.float32, (p, 3)),
+                                   ("type", np.int8, (p,)), ("feature", np.int32, (p,)),
+                                   ("offsets", np.int64, (s + 1,)), ("follows", np.bool_, (s,))):
+            value = getattr(self, name)
+            if value.dtype != dtype or value.shape != shape:
+                raise ValueError(f"segments.{name} should be {np.dtype(dtype)} {shape}, "
+                                 f"got {value.dtype} {value.shape}")
+        if self.offsets[0] != 0 or self.offsets[-1] != p or (s and (np.diff(self.offsets) < 1).any()):
+            raise ValueError(f"segments.offsets should increase from 0 to {p}")
+
+
+def polyline_types(roadgraph: RoadGraph) -> np.ndarray:
+    """int8 (num_features,) the PolylineType of each map feature."""
+    kind, code = roadgraph.kind.astype(np.int64), roadgraph.type.astype(np.int64)
+    known = (kind >= 0) & (kind < 16) & (code >= 0) & (code < 16)
+    return np.where(known, _TYPE_TABLE[kind.clip(0, 15), code.clip(0, 15)], np.int8(PolylineType.UNDEFINED))
+
+
+def point_directions(roadgraph: RoadGraph) -> np.ndarray:
+    """float64 (num_points, 3) MTR's get_polyline_dir of each feature, back to back: the step
+    from the feature's previous point, divided by its length (by 1e-6 when shorter: a repeated
+    point gets 0)."""
+    return _directions(np.ascontiguousarray(roadgraph.points.values.T), roadgraph).T
+
+
+def _directions(xyz: np.ndarray, roadgraph: RoadGraph) -> np.ndarray:
+    # On (3, P) coordinates: numpy's loops over the short rows of a (P, 3) array cost 5-10x
+    # more. The arithmetic is MTR's to the bit: the same differences, its norm's sums in order.
+    step = np.empty_like(xyz)
+    step[:, :1] = 0
+    np.subtract(xyz[:, 1:], xyz[:, :-1], out=step[:, 1:])
+    step[:, roadgraph.points.offsets[:-1][roadgraph.points.lengths > 0]] = 0  # each feature's first point
+    step /= np.clip(np.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2]), 1e-6, 1e9)
+    return step
+
+
+def segments_from_roadgraph(roadgraph: RoadGraph, config: SegmentConfig = SegmentConfig()) -> Segments:
+    """The scene's map cut into segments by MTR's rule (module docstring)."""
+    every = config.point_interval
+    counts = roadgraph.points.lengths
+    xyz = np.ascontiguousarray(roadgraph.points.values.T)
+    points = roadgraph.points.values[::every].astype(np.float32)
+    direction = _directions(xyz, roadgraph).T[::every].astype(np.float32)
+    type_ = np.repeat(polyline_types(roadgraph), counts)[::every]
+    feature = np.repeat(np.arange(roadgraph.num_features, dtype=np.int32), counts)[::every]
+    # In float32 as MTR measures it (its all_polylines are float32) and with its norm's sums, so
+    # that a gap of exactly the threshold, possible with 1 cm points, breaks as it does there.
+    xy = xyz[:2, ::every].astype(np.float32)
+    dx, dy = np.diff(xy[0]), np.diff(xy[1])
+    gap = np.sqrt(dx * dx + dy * dy) > config.break_distance
+    run_start = np.concatenate([[0], np.flatnonzero(gap) + 1]) if len(points) else np.zeros(0, np.int64)
+    run_length = np.diff(np.append(run_start, len(points)))
+    pieces = -(-run_length // config.points)  # per run, ceil(length / N)
+    first_piece = np.cumsum(pieces) - pieces
+    piece_in_run = np.arange(pieces.sum()) - np.repeat(first_piece, pieces)
+    starts = np.repeat(run_start, pieces) + piece_in_run * config.points
+    segments = Segments(points=points, direction=direction, type=type_, feature=feature,
+                        offsets=np.append(starts, len(points)).astype(np.int64), follows=piece_in_run > 0)
+    segments.validate()
+    return segments
+
+
+@dataclasses.dataclass
+class SegmentBatch:
+    """The segments of B scenes, back to back (what collate puts in Batch.segments).
+
+    Attributes:
+      points: float32 (P, 3) x, y, z of every point, in the scene frame of its scene.
+      direction: float32 (P, 3) as Segments.direction.
+      type: int8 (P,) PolylineType.
+      feature: int32 (P,) the point's row in its scene's roadgraph.
+      start: int64 (T,) each segment's first point (into P); its points follow it.
+      length: int64 (T,) each segment's points, 1 to points_per_segment.
+      scene: int64 (T,) the batch row of each segment.
+      previous, next: int64 (T,) the segment before / after it along the same unbroken
+        polyline (into T), -1 where it begins / ends one.
+      offsets: int64 (B + 1,) batch row i owns segments offsets[i]:offsets[i + 1]; kept on the
+        CPU by `to`, so that the selection reads the largest scene's count without waiting
+        for the device.
+      points_per_segment: N.
+    """
+
+    points: torch.Tensor
+    direction: torch.Tensor
+    type: torch.Tensor
+    feature: torch.Tensor
+    start: torch.Tensor
+    length: torch.Tensor
+    scene: torch.Tensor
+    previous: torch.Tensor
+    next: torch.Tensor
+    offsets: torch.Tensor
+    points_per_segment: int
+
+    def __len__(self) -> int:
+        return len(self.offsets) - 1
+
+    @property
+    def device(self) -> torch.device:
+        return self.points.device
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self._tensors().values())
+
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "points_per_segment"}
+
+    def _map(self, fn, offsets_too: bool = True) -> "SegmentBatch":
+        return dataclasses.replace(self, **{name: fn(t) for name, t in self._tensors().items()
+                                            if offsets_too or name != "offsets"})
+
+    def pin_memory(self) -> "SegmentBatch":
+        return self._map(lambda t: t.pin_memory())
+
+    def to(self, device, non_blocking: bool = False) -> "SegmentBatch":
+        """A copy on `device` (offsets stay on the CPU, see the attributes)."""
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking), offsets_too=False)
+
+
+def _concat(arrays: list[np.ndarray], dtype: torch.dtype, width: int | None = None) -> torch.Tensor:
+    shape = (sum(len(a) for a in arrays),) if width is None else (sum(len(a) for a in arrays), width)
+    out = shared_empty(shape, dtype)
+    if len(out):
+        np.concatenate(arrays, out=out.numpy())
+    return out
+
+
+def collate_segments(scenes: Sequence[Segments], points_per_segment: int) -> SegmentBatch:
+    """Stacks the segments of a batch's scenes (in shared memory inside a DataLoader worker)."""
+    counts = np.array([s.num_segments for s in scenes], np.int64)
+    offsets = np.zeros(len(scenes) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    point_base = np.cumsum([0] + [len(s.points) for s in scenes[:-1]])
+    start = np.concatenate([s.offsets[:-1] + base for s, base in zip(scenes, point_base)]).astype(np.int64)
+    length = np.concatenate([np.diff(s.offsets) for s in scenes]).astype(np.int64)
+    follows = np.concatenate([s.follows for s in scenes])
+    index = np.arange(offsets[-1], dtype=np.int64)
+    previous = np.where(follows, index - 1, -1)
+    nxt = np.full(len(index), -1, np.int64)
+    nxt[:-1] = np.where(follows[1:], index[1:], -1)
+    return SegmentBatch(
+        points=_concat([s.points for s in scenes], torch.float32, 3),
+        direction=_concat([s.direction for s in scenes], torch.float32, 3),
+        type=_concat([s.type for s in scenes], torch.int8),
+        feature=_concat([s.feature for s in scenes], torch.int32),
+        # In shared memory too: a tensor that is not gets copied there when the batch leaves.
+        start=_concat([start], torch.int64), length=_concat([length], torch.int64),
+        scene=_concat([np.repeat(np.arange(len(scenes), dtype=np.int64), counts)], torch.int64),
+        previous=_concat([previous], torch.int64), next=_concat([nxt], torch.int64),
+        offsets=torch.from_numpy(offsets), points_per_segment=int(points_per_segment))
+
+
+@dataclasses.dataclass
+class AgentPolylines:
+    """The K segments nearest each of M agents, in that agent's frame, nearest first.
+
+    Points past a segment's length, and every point of a padding slot (`mask` False, when the
+    scene has fewer than K segments), are 0 (feature and segment -1) with `valid` False.
+
+    Attributes:
+      agent: int64 (M, 2) (batch row, agent slot) of each agent: batch.current[agent[:, 0],
+        agent[:, 1]] is its pose.
+      points: float32 (M, K, N, 3) x, y in the agent's frame; z in the scene frame (as stored).
+      direction: float32 (M, K, N, 3) the points' directions, x, y rotated into the agent's frame.
+      type: int8 (M, K, N) PolylineType of each point.
+      feature: int32 (M, K, N) each point's row in its scene's roadgraph, -1 where not valid.
+      valid: bool (M, K, N) a real point.
+      mask: bool (M, K) a real segment.
+      center: float32 (M, K, 3) mean of the segment's valid points (agent frame as `points`).
+      segment: int64 (M, K) the segment in the batch's SegmentBatch, -1 for padding.
+      previous, next: int64 (M, K) the slot (into K) of the segment before / after this one
+        along the same polyline, -1 when there is none or it is not among this agent's K.
+    """
+
+    agent: torch.Tensor
+    points: torch.Tensor
+    direction: torch.Tensor
+    type: torch.Tensor
+    feature: torch.Tensor
+    valid: torch.Tensor
+    mask: torch.Tensor
+    center: torch.Tensor
+    segment: torch.Tensor
+    previous: torch.Tensor
+    next: torch.Tensor
+
+    def features(self) -> torch.Tensor:
+        """float32 (M, K, N, 9) MTR's map_polylines: x, y, z, direction x, y, z, type, and the
+        previous point's x, y (a segment's first point its own), 0 where not valid."""
+        previous_xy = torch.roll(self.points[..., :2], shifts=1, dims=-2)
+        previous_xy[..., 0, :] = self.points[..., 0, :2]
+        out = torch.cat([self.points, self.direction, self.type.unsqueeze(-1).float(), previous_xy], dim=-1)
+        return out * self.valid.unsqueeze(-1)
+
+
+def _agent_rows(batch, agents) -> torch.Tensor:
+    if isinstance(agents, torch.Tensor):
+        if agents.dtype != torch.bool or agents.shape != batch.agent_mask.shape:
+            raise ValueError(f"agents should be a bool tensor {tuple(batch.agent_mask.shape)} like agent_mask, got "
+                             f"{agents.dtype} {tuple(agents.shape)}")
+        chosen = agents & batch.agent_mask
+    elif agents == "predict":
+        chosen = batch.is_predict & batch.agent_mask
+    elif agents == "all":
+        chosen = batch.agent_mask
+    elif agents == "target":
+        rows = torch.nonzero(batch.target >= 0).reshape(-1)
+        return torch.stack([rows, batch.target[rows]], dim=1)
+    else:
+        raise ValueError(f"agents should be 'predict', 'all', 'target' or a bool (B, A) tensor, got {agents!r}")
+    return torch.nonzero(chosen)
+
+
+def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """values[index] for an index of any shape (index_select: on the CPU several times faster
+    than advanced indexing with a multi-dimensional index)."""
+    return values.index_select(0, index.reshape(-1)).view(*index.shape, *values.shape[1:])
+
+
+def polylines_for_agents(batch, k: int = 768, agents="predict",
+                         center_offset: tuple[float, float] = (30.0, 0.0)) -> AgentPolylines:
+    """The k segments nearest each chosen agent, in its frame, on the batch's device.
+
+    Args:
+      batch: a kraken.data.Batch collated with segments (collate(items, segments=SegmentConfig()));
+        this module does not import it (batch.py imports this one).
+      k: segments per agent (MTR's NUM_OF_SRC_POLYLINES).
+      agents: "predict" (tracks_to_predict), "all" (every real agent), "target" (each row's
+        agent-mode target), or a bool (B, A) tensor; M agents in batch order.
+      center_offset: (forward, left) metres in the agent's frame: the point whose nearest
+        segments are taken (MTR's CENTER_OFFSET_OF_MAP).
+
+    Raises:
+      UserError: the batch has no segments, or its scenes no map points.
+      ValueError: bad `k` or `agents`.
+    """
+    segments = batch.segments
+    if segments is None:
+        raise UserError("the batch has no segments: collate with segments=SegmentConfig() (functools.partial) "
+                        "samples that hold a vector map")
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"k should be an int >= 1, got {k!r}")
+    if len(segments.start) == 0:
+        raise UserError(f"the batch's {len(batch)} scenes have no map points to pick segments from")
+    device, n = segments.device, segments.points_per_segment
+    rows = _agent_rows(batch, agents).to(device)
+    row = rows[:, 0]
+    pose = batch.current[row, rows[:, 1]]
+    cos, sin = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+    ahead_x = pose[:, 0] + center_offset[0] * cos - center_offset[1] * sin
+    ahead_y = pose[:, 1] + center_offset[0] * sin + center_offset[1] * cos
+
+    # Each segment's centre, and the segments of each agent's scene as a padded (M, most) grid.
+    total = len(segments.start)
+    point_segment = torch.repeat_interleave(torch.arange(total, device=device), segments.length,
+                                            output_size=len(segments.points))
+    segment_center = torch.zeros(total, 2, device=device).index_add_(0, point_segment, segments.points[:, :2])
+    segment_center = segment_center / segments.length.unsqueeze(1)
+    most = int(torch.diff(segments.offsets).max()) if len(segments) else 0
+    first = segments.offsets[:-1].to(device, non_blocking=True)
+    grid = torch.full((len(segments), most), -1, dtype=torch.int64, device=device)
+    ids = torch.arange(total, device=device)
+    grid[segments.scene, ids - first[segments.scene]] = ids
+    candidate = grid[row]
+    gap = segment_center[candidate.clamp(min=0)] - torch.stack([ahead_x, ahead_y], dim=1).unsqueeze(1)
+    distance = torch.where(candidate >= 0, torch.linalg.vector_norm(gap, dim=-1), torch.inf)
+    # A stable sort: equal distances keep map order, whatever the device.
+    order = torch.sort(distance, dim=1, stable=True).indices[:, :k]
+    chosen = candidate.gather(1, order)
+    if chosen.shape[1] < k:
+        chosen = torch.cat([chosen, chosen.new_full((len(chosen), k - chosen.shape[1]), -1)], dim=1)
+    mask = chosen >= 0
+    segment = chosen.clamp(min=0)
+
+    step = torch.arange(n, device=device)
+    valid = mask.unsqueeze(-1) & (step < _take(segments.length, segment).unsqueeze(-1))
+    point = torch.where(valid, _take(segments.start, segment).unsqueeze(-1) + step, 0)
+    c, s = cos[:, None, None], sin[:, None, None]
+    invalid = ~valid.unsqueeze(-1)
+
+    def to_agent_frame(values: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+        """In place: x, y to R(-heading) (xy - origin), z as is; 0 where not valid."""
+        x, y = values[..., 0] - origin[:, None, None, 0], values[..., 1] - origin[:, None, None, 1]
+        values[..., 0] = c * x + s * y
+        values[..., 1] = c * y - s * x
+        return values.masked_fill_(invalid, 0)
+
+    points = to_agent_frame(_take(segments.points, point), pose[:, :2])
+    direction = to_agent_frame(_take(segments.direction, point), torch.zeros_like(pose[:, :2]))
+    center = points.sum(dim=-2) / valid.sum(dim=-1, keepdim=True).clamp(min=1)
+
+    # Neighbours: the slot of each scene-local segment among an agent's K (-1 when not there);
+    # column `most` takes the padding slots' writes.
+    local = torch.where(mask, chosen - first[row].unsqueeze(1), most)
+    slot_of = torch.full((len(chosen), most + 1), -1, dtype=torch.int64, device=device)
+    slot_of.scatter_(1, local, torch.arange(k, device=device).expand_as(local).contiguous())
+    slot_of[:, most] = -1
+
+    def slot_among_k(link: torch.Tensor) -> torch.Tensor:
+        there = mask & (link >= 0)
+        return torch.where(there, slot_of.gather(1, torch.where(there, link - first[row].unsqueeze(1), most)), -1)
+
+    return AgentPolylines(
+        agent=rows, points=points, direction=direction,
+        type=torch.where(valid, _take(segments.type, point), 0),
+        feature=torch.where(valid, _take(segments.feature, point), -1),
+        valid=valid, mask=mask, center=center, segment=chosen,
+        previous=slot_among_k(_take(segments.previous, segment)), next=slot_among_k(_take(segments.next, segment)))
