@@ -11,11 +11,16 @@
         for batch in loader:
             tracker.update(batch)
 
+For vector models, the map as MTR's polylines per agent (docs/VECTORS.md):
+`ShardStream(..., contents=("vectors",))`, `collate_fn=functools.partial(collate,
+segments=SegmentConfig())`, then `batch.polylines(k=768)` on the device.
+
 Imports torch and webdataset (train environment only); kraken.format stays framework-free.
 """
 
 from kraken.data.batch import Batch, collate
 from kraken.data.errors import ErrorCounts, ShardError, reraise, skip
+from kraken.data.polylines import AgentPolylines, PolylineType, SegmentBatch, SegmentConfig, Segments
 from kraken.data.position import PositionTracker, StreamPosition, gather_position
 from kraken.data.raster import RasterBatch
 from kraken.data.shards import Shard, expand_shards, read_tar_shard, shards_from_manifest
@@ -24,11 +29,16 @@ from kraken.data.views import VIEWS, Item, items_from_sample
 from kraken.data.zarr_dataset import ZarrScenes
 
 __all__ = [
+    "AgentPolylines",
     "Batch",
     "ErrorCounts",
     "Item",
+    "PolylineType",
     "PositionTracker",
     "RasterBatch",
+    "SegmentBatch",
+    "SegmentConfig",
+    "Segments",
     "Shard",
     "ShardError",
     "ShardStream",
