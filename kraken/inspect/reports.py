@@ -153,7 +153,31 @@ def show_report(out: Output, scenario_id: str) -> dict:
         "bytes": member_bytes,
         "total_bytes": sum(member_bytes.values()) if member_bytes else None,
         "masks": masks,
+        "vector_map": _vector_map_summary(sample),
         "agents": agents,
+    }
+
+
+def _vector_map_summary(sample) -> dict | None:
+    """Features by kind, points, lane links and signal entries of a sample's vector map (None
+    without one)."""
+    import numpy as np
+
+    from kraken.scene import MapFeatureKind
+
+    rg, signals = sample.roadgraph, sample.signals
+    if rg is None:
+        return None
+    kinds = np.bincount(rg.kind.astype(np.int64), minlength=max(MapFeatureKind) + 1)
+    return {
+        "features": rg.num_features,
+        "by_kind": {MapFeatureKind(k).name.lower(): int(n) for k, n in enumerate(kinds) if n},
+        "points": rg.num_points,
+        "lane_links": int(len(rg.entry_lanes.values) + len(rg.exit_lanes.values)),
+        "neighbors": int(len(rg.left_neighbors.values) + len(rg.right_neighbors.values)),
+        "signal_steps": signals.num_steps,
+        "signal_entries": int(len(signals.lane.values)),
+        "absent": sample.meta.get("absent_map_fields", []),
     }
 
 

@@ -6,7 +6,9 @@ Examples:
 
 The raster line gives the geometry the sample was made with (size in pixels, metres per pixel,
 field of view, global axes or rotated to the SDC's heading); --json has it in meta
-(raster_size, raster_resolution, raster_rotate_to_sdc).
+(raster_size, raster_resolution, raster_rotate_to_sdc). The vector map line counts its
+features by kind, points, lane links and signal states (`kraken inspect render --vectors`
+draws it over the raster).
 
 Agents table: track index, WOMD id, type, pose (x, y in the scene frame, m; heading, rad),
 speed (m/s), size, history steps valid (of H), future steps valid (of F), and flags: sdc,
@@ -48,6 +50,13 @@ def format_show(r: dict) -> str:
     if "future_valid" in masks:
         line += f", future valid {masks['future_valid'][0]}/{masks['future_valid'][1]}"
     lines.append(line)
+    vm = r.get("vector_map")
+    if vm:
+        kinds = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in vm["by_kind"].items())
+        lines.append(f"  vector map: {vm['features']} features ({kinds}), {vm['points']} points, "
+                     f"{vm['lane_links']} entry/exit lane links, {vm['neighbors']} neighbours, "
+                     f"{vm['signal_entries']} signal states in {vm['signal_steps']} history steps"
+                     + (f"; absent in this format: {', '.join(vm['absent'])}" if vm["absent"] else ""))
     has_future = "future_steps" in masks
     lines.append(f"  {'track':>5} {'id':>6} {'type':<10} {'x':>8} {'y':>8} {'heading':>7} {'speed':>6} "
                  f"{'l x w':>9} {'hist':>5}" + (f" {'fut':>5}" if has_future else "") + "  flags")

@@ -81,6 +81,10 @@ def test_show_the_real_scene(outputs):
     a, _ = outputs
     r = _json("show", a, REAL_ID)
     assert r["scenario_id"] == REAL_ID and r["meta"]["contract_version"] == CONTRACT_VERSION
+    vm = r["vector_map"]  # the real record's whole map, in 11 history steps of signals
+    assert (vm["features"], vm["points"], vm["signal_steps"], vm["absent"]) == (301, 19636, 11, [])
+    assert vm["by_kind"] == {"lane": 199, "road_line": 59, "road_edge": 28, "stop_sign": 8, "crosswalk": 4,
+                             "speed_bump": 3}
     assert set(r["bytes"]) == {"meta.json", "raster.ktb", "agents.ktb", "map.ktb"} and r["total_bytes"] == sum(r["bytes"].values())
     agents = r["agents"]
     assert len(agents) == r["masks"]["agents"] == 50
