@@ -224,7 +224,8 @@ def _loader(shards: str, config: TrainConfig, ddp: _Dist, device: torch.device, 
     """This rank's ShardStream over `shards` and its DataLoader (training: shuffled; validation:
     in shard order, unshuffled). The loader gets its own generator, so creating it does not
     advance the global torch RNG."""
-    ds = ShardStream(shards, view=view, seed=config.seed, shuffle_shards=shuffle,
+    # The model reads rasters and agents: the vector map (map.ktb) is left undecoded.
+    ds = ShardStream(shards, view=view, seed=config.seed, shuffle_shards=shuffle, contents=("rasters",),
                      shuffle_buffer=config.data.shuffle_buffer if shuffle else 0, rank=ddp.rank, world_size=ddp.world)
     loader = DataLoader(ds, batch_size=batch_size, num_workers=config.data.num_workers, collate_fn=collate,
                         pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed))

@@ -202,6 +202,7 @@ def predict_batches(predictor: Predictor, batches, device="cpu", split: str = "v
 def predict_shards(predictor: Predictor, data, batch_size: int = 8, num_workers: int = 0, device="cpu",
                    split: str = "validation", max_scenes: int = 0) -> tuple[Predictions, dict]:
     """predict_batches over shards (a manifest.json, a brace pattern or tar paths), in shard order."""
-    ds = ShardStream(data, view="scene", shuffle_shards=False, shuffle_buffer=0, rank=0, world_size=1)
+    ds = ShardStream(data, view="scene", shuffle_shards=False, shuffle_buffer=0, rank=0, world_size=1,
+                     contents=("rasters",))  # the model reads no vector map
     loader = DataLoader(ds, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)
     return predict_batches(predictor, loader, device, split, max_scenes)
