@@ -28,6 +28,9 @@ def add_picture_args(p) -> None:
     p.add_argument("--channels", help="comma-separated raster channels to paint under the agents "
                    "(default: road_area,crosswalk,speed_bump,lane,lane_available,stop_sign)")
     p.add_argument("--scale", type=int, default=2, help="enlarge the 400 px raster this many times (default 2)")
+    p.add_argument("--vectors", action="store_true",
+                   help="draw the vector map (lanes, road lines and edges, polygons, stop signs, signals) "
+                        "over the raster")
     add_json(p)
 
 
@@ -49,9 +52,6 @@ def add_parser(verbs) -> None:
     p.add_argument("output", metavar="OUTPUT", help="pipeline output folder")
     p.add_argument("scenario_id", metavar="SCENARIO_ID", help="the WOMD scenario id")
     p.add_argument("--predictions", metavar="FILE", help="a prediction file (.ktb) to draw the modes of")
-    p.add_argument("--vectors", action="store_true",
-                   help="draw the vector map (lanes, road lines and edges, polygons, stop signs, signals) "
-                        "over the raster")
     add_picture_args(p)
 
 

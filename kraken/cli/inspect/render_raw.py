@@ -64,11 +64,11 @@ def run(args) -> int:
     sample = sample_from_scene(scene, config, source=args.file, record=args.record, split=args.split,
                                input_format=fmt, absent_channels=absent, absent_map_fields=absent_map_fields(fmt))
     image = render_sample(sample, channels=channels, scale=args.scale,
-                          title=f"{sample.scenario_id} #{args.record}")
+                          title=f"{sample.scenario_id} #{args.record}", vectors=args.vectors)
     write_png(args.out, image)
     report = {"scenario_id": sample.scenario_id, "record": args.record, "out": args.out,
               "width": int(image.shape[1]), "height": int(image.shape[0]), "agents": sample.num_agents,
-              "input_format": fmt, "absent_channels": list(absent)}
+              "input_format": fmt, "absent_channels": list(absent), "vectors": bool(args.vectors)}
     if args.json:
         emit_json(report)
     else:

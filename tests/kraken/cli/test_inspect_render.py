@@ -57,3 +57,19 @@ def test_vectors_of_a_sample_without_a_vector_map_is_refused(render):
     sample = sample_from_scene(make_scene(), FeaturizeConfig(contents=ContentsConfig(vectors=False)))
     rc, err, _ = render(sample, "--vectors")
     assert rc == 2 and "--vectors" in err and "rasters only" in err and "Traceback" not in err
+
+
+def test_render_raw_draws_the_vector_map_of_a_raw_record_too(tmp_path, capsys):
+    from kraken.womd.encode import scenario_bytes_from_scene
+    from kraken.womd.tfrecord import write_records
+
+    path = tmp_path / "one.tfrecord"
+    write_records(str(path), [scenario_bytes_from_scene(make_scene())])
+    pixels = {}
+    for flags in ((), ("--vectors",)):
+        out = tmp_path / f"raw{len(flags)}.png"
+        assert main(["inspect", "render-raw", str(path), "-o", str(out), "--json", *flags]) == 0
+        assert json.loads(capsys.readouterr().out)["vectors"] is bool(flags)
+        image = cv2.imread(str(out))[:, :, ::-1]
+        pixels[bool(flags)] = _vector_pixels(image[:, :image.shape[0]])
+    assert pixels[False] == 0 and pixels[True] > 100
