@@ -37,7 +37,7 @@ from apache_beam.transforms import combiners
 import kraken
 from kraken.format.manifest import MANIFEST, MARKER, build_manifest, encode_json, sorted_dead_letters
 from pipelines.stats import SceneStatsFn, error_stats
-from pipelines.write import read_text, summary_path, write_text
+from pipelines.write import exists, list_objects, read_text, summary_path, write_text
 
 __all__ = [
     "OutputConflict",
@@ -75,7 +75,7 @@ def check_output(output: str, identity: dict) -> None:
       OutputConflict: naming what differs.
     """
     marker_path = FileSystems.join(output, MARKER)
-    if FileSystems.exists(marker_path):
+    if exists(marker_path):
         theirs = json.loads(read_text(marker_path))
         if theirs != identity:
             keys = sorted(set(theirs) | set(identity))
@@ -89,10 +89,16 @@ def check_output(output: str, identity: dict) -> None:
             )
         return
     ours = {".kraken-run.lock", ".kraken-plan.json"}  # pipelines.lock, pipelines.progress
-    if _is_local(output) and os.path.isdir(output) and set(os.listdir(output)) - ours:
+    if _is_local(output):
+        theirs = set(os.listdir(output)) - ours if os.path.isdir(output) else set()
+    else:  # a few names are enough to tell (a bucket root may hold millions)
+        theirs = {url[len(output) + 1:] for url in list_objects(f"{output}/", limit=len(ours) + 1)} - ours
+    if theirs:
+        what = "folder" if _is_local(output) else "prefix"
         raise OutputConflict(
-            f"--output {output} is a non-empty folder without {MARKER}: it is not the output of this "
-            "pipeline, and nothing in it will be overwritten. Choose an empty or new folder."
+            f"--output {output} is a non-empty {what} without {MARKER} (it holds {sorted(theirs)[0]}): it is not "
+            "the output of this pipeline, and nothing in it will be overwritten. Choose an empty or new "
+            f"{what}."
         )
     write_text(marker_path, encode_json(identity))
 

@@ -11,6 +11,7 @@ Examples:
       --input 'gs://waymo_open_dataset_motion_v_1_2_0/uncompressed/scenario/training/training.tfrecord-*' \\
       --output gs://MY_BUCKET/kraken/training --runner=DataflowRunner --project=MY_PROJECT \\
       --region=us-central1 --temp_location=gs://MY_BUCKET/tmp --setup_file=./setup.py
+  kraken preprocess --input 's3://kin/womd/*' --output s3://kout/run --s3_endpoint_url=http://127.0.0.1:9000
 
 --config FILE chooses the featurizer (raster size, resolution, rotation to the SDC, history and
 future length, gap limit; configs/featurize/default.toml documents every field); without it,
@@ -18,9 +19,12 @@ the defaults. Every option this parser does not know goes to Beam's PipelineOpti
 --direct_num_workers, ...). `--runner=DirectRunner` (or none) runs on the FnApiRunner, the batch
 engine DirectRunner falls back to anyway, because DirectRunner would first try to download the
 Prism runner. `--runner=DaskRunner --dask_client_address=HOST:8786` runs on a dask.distributed
-cluster (without an address, on a LocalCluster of this machine's cores). A rerun into the same
---output resumes: finished shards are skipped. A run into an --output that holds another
-configuration's results is refused.
+cluster (without an address, on a LocalCluster of this machine's cores). s3:// inputs and
+outputs take Beam's S3Options (--s3_endpoint_url for an S3-compatible server, --s3_region_name,
+...; credentials from the usual AWS variables or files), gs:// ones Beam's GCP options; see
+docs/CLOUD.md. A rerun into the same --output resumes: finished shards are skipped. A run into
+an --output that holds another configuration's results is refused, and so is a second run into
+an --output another run is writing (pipelines/lock.py).
 """
 
 from __future__ import annotations
@@ -55,8 +59,8 @@ def make_parser(prog: str = "python -m pipelines.preprocess") -> argparse.Argume
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of preprocessing (also `kraken preprocess`'s); Beam's are not among them."""
     parser.add_argument("--input", action="append", required=True,
-                        help="TFRecord file or glob, local or gs:// (repeatable)")
-    parser.add_argument("--output", required=True, help="output folder or URL")
+                        help="TFRecord file or glob, local, gs:// or s3:// (repeatable)")
+    parser.add_argument("--output", required=True, help="output folder or URL (gs://, s3://)")
     parser.add_argument("--formats", default="wds,zarr", help="comma-separated subset of wds,zarr (default: both)")
     parser.add_argument("--split", choices=("training", "validation", "testing"), default="training")
     parser.add_argument("--input-format", choices=("auto", "scenario", "tf_example"), default="auto",
@@ -146,6 +150,7 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
     os.environ[LOG_LEVEL_ENV] = args.log_level  # for the local workers, before their Beam import
     quiet_logging(args.log_level)
     import apache_beam as beam
+    from apache_beam.io.filesystems import FileSystems
 
     from kraken.features import FeaturizeConfig
     from kraken.features.config import load_featurize_config
@@ -157,6 +162,10 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
     from pipelines.write import complete_shards, read_text, remove_staging
 
     options = pipeline_options(beam_args, args.log_level)
+    # Beam's filesystems take their configuration (S3Options' endpoint and keys, GCP's project
+    # and credentials) from the options set here; Beam sets them itself only once a Pipeline is
+    # built, and the inputs are matched, the output claimed and locked before that.
+    FileSystems.set_options(options)
     output = args.output.rstrip("/") if "://" in args.output else os.path.abspath(args.output)
     try:
         config = load_featurize_config(args.config) if args.config else FeaturizeConfig()
@@ -170,15 +179,18 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
             config=config,
             input_format=args.input_format,
         )
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, OSError) as err:  # a bad option or config; inputs missing or their store unreachable
         print(f"preprocess: {err}", file=sys.stderr)
         return 2
     try:
-        with output_lock(output) as lock:
+        with output_lock(output, options) as lock:
             check_output(output, job.identity())
             if lock is None:
-                print(f"preprocess: note: {output} is not locked against a second run (object stores have "
-                      "no flock; see pipelines/lock.py)", file=sys.stderr)
+                print(f"preprocess: note: {output} is not locked against a second run (this store has no "
+                      "conditional create here; see pipelines/lock.py)", file=sys.stderr)
+            elif lock.get("took_over"):
+                print(f"preprocess: note: took over the run lock of a dead run ({lock['took_over']})",
+                      file=sys.stderr)
             remove_staging(output)
             complete = complete_shards(output, job.split)
             print(f"preprocess: {len(inputs)} input files, {sum(f.size for f in inputs)} bytes -> {output} "
@@ -237,16 +249,23 @@ def _run_failure(err: BaseException) -> str | None:
                                                          "FileNotFoundError: [Errno"))]
     if found:
         return found[-1].split(": ", 1)[1]
+    # Beam's own filesystem calls (a shard's summary looked up, an input opened) on a store
+    # that failed: the message names the path and the store's error.
+    found = [line for line in lines if line.startswith("apache_beam.io.filesystem.BeamIOError: ")]
+    if found:
+        return found[-1].split(": ", 1)[1]
     if any(marker in str(err) for marker in _WORKER_DIED):
         return f"a worker process ended in the middle of a shard (killed, or out of memory?): {str(err).splitlines()[0]}"
     return None
 
 
 def _remove(path: str) -> None:
-    from apache_beam.io.filesystems import FileSystems
+    from pipelines.write import delete_objects
 
-    if FileSystems.exists(path):
-        FileSystems.delete([path])
+    if "://" in path:
+        delete_objects([path])
+    elif os.path.exists(path):
+        os.remove(path)
 
 
 def summary_text(manifest: dict, output: str, seconds: float, skipped: int) -> str:

@@ -5,8 +5,10 @@ framing scan is done; every shard's summary is its commit marker (pipelines/writ
 poller counts summaries, so what it shows is what is on disk: shards done of total, scenes
 written, dead letters, scenes/s of this run and the ETA. On a terminal it redraws one line
 twice a second; otherwise (a log file, CI) it prints a line every `LOG_INTERVAL_S` seconds.
-Outputs on object stores are not polled (listing a bucket twice a second costs money; the
-runner's console shows the "kraken" counters there).
+An output on an object store is polled every `REMOTE_INTERVAL_S` seconds, on a terminal too:
+each poll is one listing of the summaries' prefix (pipelines.write.complete_shards) and one
+read of each new summary, a few requests a minute; a poll that fails (the store unreachable)
+is skipped. The runner's console shows the "kraken" counters as well.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ import sys
 import threading
 import time
 
-__all__ = ["PLAN_NAME", "LOG_INTERVAL_S", "plan_path", "write_plan", "Progress", "progress_line"]
+__all__ = ["PLAN_NAME", "LOG_INTERVAL_S", "REMOTE_INTERVAL_S", "plan_path", "write_plan", "Progress",
+           "progress_line"]
 
 PLAN_NAME = ".kraken-plan.json"
 LOG_INTERVAL_S = 10.0
+REMOTE_INTERVAL_S = 30.0
 _TTY_INTERVAL_S = 0.5
 
 
@@ -62,21 +66,27 @@ class Progress:
             ... run the pipeline ...
     """
 
-    def __init__(self, output: str, split: str, stream=None):
+    def __init__(self, output: str, split: str, stream=None, interval_s: float | None = None):
         self._output = output
+        self._remote = "://" in output
+        self._split = split
         self._shards = os.path.join(output, "shards")
         self._prefix = f"{split}-"
         self._stream = stream or sys.stdout
         self._tty = bool(getattr(self._stream, "isatty", lambda: False)())
         self._stop = threading.Event()
         self._thread = None
+        if interval_s is None:
+            interval_s = REMOTE_INTERVAL_S if self._remote else _TTY_INTERVAL_S if self._tty else LOG_INTERVAL_S
+        self._interval_s = interval_s
         self._seen: dict[str, tuple[int, int]] = {}  # summary name -> (scenes, dead letters)
         self._before: set[str] = set()
 
     def __enter__(self):
-        if "://" in self._output:
-            return self
-        self._before = set(self._summaries())
+        try:
+            self._before = set(self._summaries())
+        except OSError:
+            self._before = set()
         self._start = time.monotonic()
         self._thread = threading.Thread(target=self._loop, name="kraken-progress", daemon=True)
         self._thread.start()
@@ -91,24 +101,41 @@ class Progress:
                 self._stream.flush()
 
     def _summaries(self) -> list[str]:
+        """The names of the committed summaries (OSError: an object store cannot be listed)."""
+        if self._remote:
+            from pipelines.write import complete_shards
+
+            return [p.rsplit("/", 1)[-1] for p in complete_shards(self._output, self._split).values()]
         try:
             names = os.listdir(self._shards)
         except OSError:
             return []
         return [n for n in names if n.startswith(self._prefix) and n.endswith(".summary.json")]
 
-    def _poll(self) -> str:
-        for name in self._summaries():
+    def _read(self, path: str) -> dict:
+        if self._remote:
+            from pipelines.write import read_text
+
+            return json.loads(read_text(path))
+        with open(path, "rb") as f:
+            return json.loads(f.read())
+
+    def _poll(self) -> str | None:
+        """The progress line, or None when the output cannot be listed now."""
+        try:
+            names = self._summaries()
+        except OSError:
+            return None
+        for name in names:
             if name not in self._seen:
                 try:
-                    with open(os.path.join(self._shards, name), "rb") as f:
-                        summary = json.loads(f.read())
+                    summary = self._read(f"{self._output}/shards/{name}" if self._remote
+                                         else os.path.join(self._shards, name))
                 except (OSError, ValueError):
                     continue  # a summary appears whole (rename); a vanished one is not done
                 self._seen[name] = (summary["scenes"], len(summary["dead_letter"]))
         try:
-            with open(plan_path(self._output), "rb") as f:
-                plan = json.loads(f.read())
+            plan = self._read(plan_path(self._output))
         except (OSError, ValueError):
             plan = None
         scenes = sum(s for s, _ in self._seen.values())
@@ -118,9 +145,10 @@ class Progress:
                              time.monotonic() - self._start)
 
     def _loop(self) -> None:
-        interval = _TTY_INTERVAL_S if self._tty else LOG_INTERVAL_S
-        while not self._stop.wait(interval):
+        while not self._stop.wait(self._interval_s):
             line = self._poll()
+            if line is None:
+                continue
             if self._tty:
                 self._stream.write("\r\x1b[K" + line)
             else:

@@ -1,16 +1,30 @@
-"""A finished pipeline output on local disk: its manifest, shard summaries, shards and samples.
+"""A finished pipeline output, local or on an object store: its manifest, shard summaries, shards and samples.
 
 The layout and every byte rule are kraken.format's (format/manifest.py: names, manifest,
 summaries; format/tar.py: the tar and its member names; format/zarr_store.py; format/digest.py);
-this is the lazy, local view of one output that `kraken inspect` works on. Only the standard
-library at import time; numpy and zstandard when samples are decoded, zarr only for an output
-written without WebDataset tars.
+this is the lazy view of one output that `kraken inspect` works on. Only the standard library
+at import time; numpy and zstandard when samples are decoded, zarr only for an output written
+without WebDataset tars.
+
+An output at a URL (`s3://bucket/run`, `gs://...`: any fsspec scheme whose package is
+installed, s3fs for s3://) is read through a local mirror: its objects are listed once when it
+is opened, and each file is fetched into a temporary folder the first time it is asked for
+(`file_path`, `summary_path`), so that every reader works on local paths as for a local output.
+A file the listing does not hold stays missing in the mirror (the readers report it as
+missing); objects under shards/ that the manifest does not name are mirrored as empty
+placeholders, so that `ls` names them without fetching them. The mirror goes when the Output
+does. Credentials and endpoint: the store's usual configuration (for S3 the AWS_* variables,
+AWS_ENDPOINT_URL for an S3-compatible server, or ~/.aws).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import posixpath
+import shutil
+import tempfile
+import weakref
 from typing import Iterator
 
 from kraken.errors import FormatError, UserError
@@ -29,36 +43,138 @@ def iter_tar_members(path: str) -> Iterator[tuple[str, dict[str, bytes]]]:
     return tar_samples(read_tar_file(path))
 
 
+def _is_url(path: str) -> bool:
+    return "://" in path and not path.startswith("file://")
+
+
+class _Mirror:
+    """A remote output's objects, fetched on demand into a local folder (see the module docstring)."""
+
+    def __init__(self, url: str):
+        try:
+            import fsspec
+        except ImportError:
+            raise UserError(f"OUTPUT {url!r} is a URL: reading it needs fsspec and the package of its scheme "
+                            "(s3fs for s3://, gcsfs for gs://)") from None
+        try:
+            self.fs, self.root = fsspec.core.url_to_fs(url)
+            found = self.fs.find(self.root, detail=True)
+        except (ImportError, ValueError) as err:
+            raise UserError(f"OUTPUT {url!r}: cannot read this scheme ({err})") from None
+        except OSError as err:
+            raise OSError(err.errno, f"cannot list OUTPUT {url}: {err}") from None
+        self.url = url
+        root = self.root.rstrip("/")
+        # relative path -> size of every object under the output
+        self.objects = {name[len(root) + 1:]: info.get("size") for name, info in found.items()
+                        if name.startswith(root + "/") and info.get("type") != "directory"}
+        self.local = tempfile.mkdtemp(prefix="kraken-inspect-")
+        self._fetched: set[str] = set()
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self.local, True)
+
+    def has(self, rel: str) -> bool:
+        return rel in self.objects
+
+    def under(self, rel: str) -> list[str]:
+        return sorted(k for k in self.objects if k.startswith(rel.rstrip("/") + "/"))
+
+    def path(self, rel: str) -> str:
+        return os.path.join(self.local, *rel.split("/"))
+
+    def read(self, rel: str) -> bytes:
+        try:
+            return self.fs.cat_file(f"{self.root.rstrip('/')}/{rel}")
+        except OSError as err:
+            raise OSError(err.errno, f"cannot read {self.url}/{rel}: {err}") from None
+
+    def fetch(self, rel: str) -> str:
+        """The local path of a file, or of a folder whose objects are all fetched; a path that
+        does not exist when the store holds nothing there."""
+        names = [rel] if self.has(rel) else self.under(rel)
+        for name in names:
+            if name in self._fetched:
+                continue
+            local = self.path(name)
+            os.makedirs(os.path.dirname(local), exist_ok=True)
+            try:
+                self.fs.get_file(f"{self.root.rstrip('/')}/{name}", local)
+            except OSError as err:
+                raise OSError(err.errno, f"cannot fetch {self.url}/{name}: {err}") from None
+            self._fetched.add(name)
+        return self.path(rel)
+
+    def placeholders(self, folder: str, known: set[str]) -> None:
+        """Empty local stand-ins for the entries of `folder` that are not in `known`."""
+        for rel in self.objects:
+            if not rel.startswith(folder + "/"):
+                continue
+            top, _, rest = rel[len(folder) + 1:].partition("/")
+            if top in known or top.endswith(SUMMARY_SUFFIX):
+                continue
+            local = self.path(f"{folder}/{top}")
+            if rest:
+                os.makedirs(local, exist_ok=True)
+            elif not os.path.exists(local):
+                os.makedirs(os.path.dirname(local), exist_ok=True)
+                open(local, "wb").close()
+
+
 class Output:
-    """A pipeline output folder, read lazily: the manifest at once, everything else on demand.
+    """A pipeline output folder or URL, read lazily: the manifest at once, everything else on demand.
 
     Raises:
       ValueError: `path` is not a finished pipeline output (no manifest.json, or not JSON).
+      OSError: a URL's store cannot be listed or read (naming it).
     """
 
     def __init__(self, path: str):
         self.path = str(path).rstrip("/") or "/"
-        manifest = os.path.join(self.path, MANIFEST)
-        if not os.path.isfile(manifest):
-            marker = os.path.exists(os.path.join(self.path, MARKER))
+        self._mirror = _Mirror(self.path) if _is_url(self.path) else None
+        if self._mirror is not None:
+            present = self._mirror.has(MANIFEST)
+            marker = self._mirror.has(MARKER)
+        else:
+            present = os.path.isfile(os.path.join(self.path, MANIFEST))
+            marker = not present and os.path.exists(os.path.join(self.path, MARKER))
+        if not present:
             why = (f"it has {MARKER} but no {MANIFEST}: the run has not finished (resume it)"
                    if marker else f"no {MANIFEST} there")
             raise UserError(f"OUTPUT should be a finished pipeline output folder, got {self.path!r}: {why}")
-        with open(manifest, "rb") as f:
-            try:
-                self.manifest = decode_manifest(f.read(), f"OUTPUT {self.path!r}: {MANIFEST}")
-            except FormatError as err:
-                raise UserError(str(err)) from None
-        self.shards_dir = os.path.join(self.path, shards_dir(self.manifest))
+        if self._mirror is not None:
+            data = self._mirror.read(MANIFEST)
+        else:
+            with open(os.path.join(self.path, MANIFEST), "rb") as f:
+                data = f.read()
+        try:
+            self.manifest = decode_manifest(data, f"OUTPUT {self.path!r}: {MANIFEST}")
+        except FormatError as err:
+            raise UserError(str(err)) from None
+        self._shards_rel = shards_dir(self.manifest)
+        if self._mirror is not None:
+            # The local folder the readers look in; the files appear as they are asked for.
+            self.shards_dir = self._mirror.path(self._shards_rel)
+            os.makedirs(self.shards_dir, exist_ok=True)
+            known = {f["path"].split("/")[0] for s in self.shards for f in s["files"]}
+            self._mirror.placeholders(self._shards_rel, known)
+        else:
+            self.shards_dir = os.path.join(self.path, self._shards_rel)
         self._summaries: dict[str, dict | None] = {}
+
+    def _local(self, rel: str) -> str:
+        """The local path of `rel` (relative to the output), fetched first for a URL."""
+        if self._mirror is None:
+            return os.path.join(self.path, rel)
+        return self._mirror.fetch(rel)
 
     @property
     def shards(self) -> list[dict]:
         return self.manifest.get("shards", [])
 
     def file_path(self, entry: dict) -> str:
-        """The local path of a manifest shard file entry."""
-        return os.path.join(self.shards_dir, entry["path"])
+        """The local path of a manifest shard file entry (for a URL: fetched into the mirror)."""
+        if self._mirror is None:
+            return os.path.join(self.shards_dir, entry["path"])
+        return self._local(posixpath.join(self._shards_rel, entry["path"]))
 
     def tar_path(self, shard: dict) -> str | None:
         f = shard_file(shard, "wds")
@@ -69,7 +185,9 @@ class Output:
         return None if f is None else self.file_path(f)
 
     def summary_path(self, name: str) -> str:
-        return os.path.join(self.shards_dir, name + SUMMARY_SUFFIX)
+        if self._mirror is None:
+            return os.path.join(self.shards_dir, name + SUMMARY_SUFFIX)
+        return self._local(posixpath.join(self._shards_rel, name + SUMMARY_SUFFIX))
 
     def summary(self, name: str, keep: bool = True) -> dict | None:
         """The shard's summary (its commit marker), or None when it is missing or unreadable.
@@ -90,7 +208,7 @@ class Output:
 
     def read_json(self, name: str, default=None):
         try:
-            with open(os.path.join(self.path, name), encoding="utf-8") as f:
+            with open(self._local(name), encoding="utf-8") as f:
                 return json.load(f)
         except FileNotFoundError:
             return default
@@ -98,7 +216,7 @@ class Output:
     def iter_dead_letters(self) -> Iterator[dict]:
         """dead_letter.jsonl, one dict a line, read as it goes ({"_bad_line": text} for a line that
         is not JSON)."""
-        path = os.path.join(self.path, self.manifest.get("files", {}).get("dead_letter", "dead_letter.jsonl"))
+        path = self._local(self.manifest.get("files", {}).get("dead_letter", "dead_letter.jsonl"))
         if not os.path.isfile(path):
             return
         with open(path, encoding="utf-8") as f:
