@@ -35,8 +35,10 @@ __all__ = ["ZarrScenes"]
 def _zarr_paths(stores) -> list[str]:
     if isinstance(stores, (str, os.PathLike)):
         stores = str(stores)
-        if stores.endswith(".json") or os.path.isfile(os.path.join(stores, MANIFEST)):
-            return [s.url for s in shards_from_manifest(stores, "zarr")]
+        is_url = "://" in stores
+        if (stores.endswith(".json") or (is_url and not stores.rstrip("/").endswith(".zarr"))
+                or (not is_url and os.path.isfile(os.path.join(stores, MANIFEST)))):
+            return [s.url for s in shards_from_manifest(stores, "zarr")]  # a manifest, or an OUTPUT folder
         return [stores]
     return [s.url if isinstance(s, Shard) else str(s) for s in stores]
 

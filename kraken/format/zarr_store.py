@@ -145,16 +145,21 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples:
 
 
 class _Bundles:
-    """Byte ranges of one uint8 bundle array: os.pread on its chunk files when the array has
-    the writer's layout (1-d uint8, no compressor or filters), zarr's own reading otherwise."""
+    """Byte ranges of one uint8 bundle array: ranged reads of its chunk files (os.pread, or one
+    ranged GET through fsspec for a URL) when the array has the writer's layout (1-d uint8, no
+    compressor or filters), zarr's own reading otherwise."""
 
-    def __init__(self, group, root: str, name: str):
-        self.name, self.dir = name, os.path.join(root, name)
+    def __init__(self, group, root: str, name: str, fs=None):
+        self.name, self.fs = name, fs
+        self.dir = os.path.join(root, name) if fs is None else f"{root}/{name}"
         self.array = group[name]
         self.chunk = None
         try:
-            with open(os.path.join(self.dir, ".zarray"), "rb") as f:
-                spec = json.load(f)
+            if fs is None:
+                with open(os.path.join(self.dir, ".zarray"), "rb") as f:
+                    spec = json.load(f)
+            else:
+                spec = json.loads(fs.cat_file(f"{self.dir}/.zarray"))
         except (OSError, ValueError):
             spec = {}
         if (spec.get("zarr_format") == 2 and spec.get("dtype") == "|u1" and spec.get("compressor") is None
@@ -171,19 +176,24 @@ class _Bundles:
             start = max(a, k * self.chunk) - k * self.chunk
             stop = min(b, (k + 1) * self.chunk) - k * self.chunk
             try:
-                fd = os.open(os.path.join(self.dir, str(k)), os.O_RDONLY)
+                data = self._read_range(k, start, stop)
             except FileNotFoundError:  # zarr leaves out a chunk that is all fill value
                 parts.append(self.fill * (stop - start))
                 continue
-            try:
-                data = os.pread(fd, stop - start, start)
-            finally:
-                os.close(fd)
             if len(data) != stop - start:
                 raise FormatError(f"{self.dir}/{k}: chunk is {start + len(data)} bytes, shorter than its "
                                   f"{stop} the offsets need")
             parts.append(data)
         return parts[0] if len(parts) == 1 else b"".join(parts)
+
+    def _read_range(self, k: int, start: int, stop: int) -> bytes:
+        if self.fs is not None:
+            return self.fs.cat_file(f"{self.dir}/{k}", start=start, end=stop)
+        fd = os.open(os.path.join(self.dir, str(k)), os.O_RDONLY)
+        try:
+            return os.pread(fd, stop - start, start)
+        finally:
+            os.close(fd)
 
 
 class ZarrShard:
@@ -197,7 +207,12 @@ class ZarrShard:
         import zarr
 
         self.path = str(path)
-        if not os.path.isdir(self.path):
+        fs, root = None, self.path
+        if "://" in self.path:  # an object store, through fsspec (s3fs, gcsfs)
+            import fsspec
+
+            fs, root = fsspec.core.url_to_fs(self.path)
+        if not (os.path.isdir(root) if fs is None else fs.exists(f"{root}/.zgroup")):
             raise FormatError(f"{self.path}: no Zarr shard here")
         try:
             self._group = zarr.open_group(self.path, mode="r")
@@ -220,7 +235,7 @@ class ZarrShard:
             raise FormatError(f"{self.path}: .zattrs bundle_arrays should list agents_ktb and any of {BUNDLE_ARRAYS}, "
                               f"got {names!r}")
         try:
-            self._bundles = [_Bundles(self._group, self.path, name) for name in names]
+            self._bundles = [_Bundles(self._group, root, name, fs) for name in names]
             self._members = self._group["member_offsets"][:]
             self._offsets = self._group["agent_offsets"][:]
             self._index_arrays = {name: self._group[name][:] for name in INDEX_AGENT_ARRAYS}

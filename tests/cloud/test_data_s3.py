@@ -11,7 +11,6 @@ import pytest
 
 pytestmark = pytest.mark.train
 # ZarrScenes opens local stores only (kraken/format/zarr_store.py, kraken/data/zarr_dataset.py).
-pending = pytest.mark.xfail(strict=False, reason="training-side s3 reads: pending")
 
 NUM_SCENES = 6
 SCENES_PER_SHARD = 2
@@ -86,7 +85,6 @@ def test_shard_stream_reads_a_bucket_as_local_disk(outputs, endpoint):
         _same(a, b)
 
 
-@pending
 @pytest.mark.parametrize("where", ["manifest", "folder", "store"])
 def test_zarr_scenes_reads_a_bucket_as_local_disk(where, outputs, endpoint):
     from kraken.data import ZarrScenes
