@@ -167,12 +167,15 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
 
 
 def _assert_nothing_half_committed(out: Path) -> None:
-    """Every shard file with its final name belongs to a committed shard; no stray temporaries."""
+    """Every shard file with its final name belongs to a committed shard; no stray temporaries
+    but the hidden staging folders of shards that were being built when the run stopped (a
+    worker torn down with the failed run cannot clean up; the next run removes them)."""
     shards = out / "shards"
     committed = {p.name[: -len(".summary.json")] for p in shards.glob("*.summary.json")}
     for path in shards.iterdir():
         if path.name == ".staging":
-            assert list(path.iterdir()) == [], list(path.iterdir())
+            for staged in path.iterdir():
+                assert staged.is_dir() and staged.name.split("-")[0] == "training", staged
             continue
         assert not path.name.startswith("."), path
         assert path.name.split(".")[0] in committed, f"{path.name} carries its final name without a summary"
@@ -206,6 +209,7 @@ def test_a_full_output_fails_naming_the_path_and_the_rerun_matches(how, synth_in
             subprocess.run(["mount", "-o", "remount,size=64m", str(mount)], check=True)
         assert run_preprocess(synth_inputs / "*", out) == 0
         assert tree_digest(out) == tree_digest(reference)
+        assert not (out / "shards" / ".staging").exists() or not any((out / "shards" / ".staging").iterdir())
     finally:
         if how == "tmpfs":
             subprocess.run(["umount", str(mount)], check=False)
