@@ -21,6 +21,7 @@ from typing import Callable, Iterable, Iterator
 import numpy as np
 
 from kraken.womd import wire
+from kraken.womd.encode import MESSAGE_CHILDREN
 from kraken.womd.records import record_format
 from kraken.womd.tfrecord import masked_crc
 from kraken.womd.wire import FIXED32, FIXED64, LEN, VARINT, WireError
@@ -28,19 +29,10 @@ from kraken.womd.wire import FIXED32, FIXED64, LEN, VARINT, WireError
 __all__ = ["MUTATORS", "FRAMING_MUTATORS", "DONOR_MUTATORS", "HUGE_LENGTHS", "EXTREME_VARINTS", "PACKED_CLAIM", "mutate",
            "mutant_at", "mutants"]
 
-# Message type -> {field number: message type} of the LEN fields that hold a message
-# (waymo_open_dataset/protos/scenario.proto, map.proto; tensorflow/core/example/feature.proto).
+# Message type -> {field number: message type} of the LEN fields that hold a message: the
+# Scenario's (kraken.womd.encode) and tf.Example's (tensorflow/core/example/feature.proto).
 _CHILDREN = {
-    "Scenario": {2: "Track", 7: "DynamicMapState", 8: "MapFeature", 11: "RequiredPrediction"},
-    "Track": {3: "ObjectState"},
-    "DynamicMapState": {1: "TrafficSignalLaneState"},
-    "TrafficSignalLaneState": {3: "MapPoint"},
-    "MapFeature": {3: "Lane", 4: "Line", 5: "Line", 7: "StopSign", 8: "Polygon", 9: "Polygon", 10: "Polygon"},
-    "Lane": {8: "MapPoint", 11: "LaneNeighbor", 12: "LaneNeighbor", 13: "BoundarySegment", 14: "BoundarySegment"},
-    "LaneNeighbor": {6: "BoundarySegment"},
-    "Line": {2: "MapPoint"},
-    "StopSign": {2: "MapPoint"},
-    "Polygon": {1: "MapPoint"},
+    **MESSAGE_CHILDREN,
     "Example": {1: "Features"},
     "Features": {1: "FeatureEntry"},
     "FeatureEntry": {2: "Feature"},

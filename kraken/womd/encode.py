@@ -16,7 +16,7 @@ from kraken.scene import MapFeatureKind, Scene
 from kraken.womd import wire
 from kraken.womd.decode import BOUNDARY_SEGMENT, LANE_NEIGHBOR, MAP_POINT, OBJECT_STATE, POINTS_FIELD, TYPE_FIELD
 
-__all__ = ["LAYOUTS", "scenario_bytes_from_scene", "relayout_scenario"]
+__all__ = ["LAYOUTS", "MESSAGE_CHILDREN", "scenario_bytes_from_scene", "relayout_scenario"]
 
 _LEN = wire.LEN
 
@@ -155,7 +155,7 @@ LAYOUTS = ("ascending", "descending", "shuffled")
 
 # Message types by name: field number -> child message type, and the packable repeated scalar
 # fields (number -> wire type of one element). Field numbers from scenario.proto / map.proto.
-_CHILDREN = {
+MESSAGE_CHILDREN = {
     "Scenario": {2: "Track", 7: "DynamicMapState", 8: "MapFeature", 11: "RequiredPrediction"},
     "Track": {3: "ObjectState"},
     "DynamicMapState": {1: "TrafficSignalLaneState"},
@@ -219,7 +219,7 @@ def _decoy(wire_type: int, rng: np.random.Generator) -> bytes:
 
 
 def _relayout_message(buf: bytes, a: int, b: int, kind: str, layout: str, rng) -> bytes:
-    children = _CHILDREN.get(kind, {})
+    children = MESSAGE_CHILDREN.get(kind, {})
     scalars = _REPEATED_SCALARS.get(kind, {})
     repeated = _REPEATED_MESSAGES.get(kind, set())
     groups: dict[int, list[bytes]] = {}
