@@ -236,7 +236,7 @@ def polyline_rows(items: list, batch_size: int, repeat: int) -> list[tuple]:
     agents = int(batch.is_predict.sum())
     rows.append((f"Batch.polylines(k=768, predict) on the CPU, batch of {len(batch)} ({agents} agents)",
                  f"{1e3 * s:.1f} ms", f"CPU {1e3 * c:.1f} ms; {1e3 * s / agents:.2f} ms an agent; segments "
-                 f"{batch.segments.nbytes / len(batch) / 1e6:.3f} MB a sample", load()))
+                 f"{batch.map_points.nbytes / len(batch) / 1e6:.3f} MB of map points a sample", load()))
     return rows
 
 

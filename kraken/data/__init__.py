@@ -20,7 +20,7 @@ Imports torch and webdataset (train environment only); kraken.format stays frame
 
 from kraken.data.batch import Batch, collate
 from kraken.data.errors import ErrorCounts, ShardError, reraise, skip
-from kraken.data.polylines import AgentPolylines, PolylineType, SegmentBatch, SegmentConfig, Segments
+from kraken.data.polylines import AgentPolylines, MapPointBatch, PolylineType, SegmentBatch, SegmentConfig, Segments
 from kraken.data.position import PositionTracker, StreamPosition, gather_position
 from kraken.data.raster import RasterBatch
 from kraken.data.shards import Shard, expand_shards, read_tar_shard, shards_from_manifest
@@ -33,6 +33,7 @@ __all__ = [
     "Batch",
     "ErrorCounts",
     "Item",
+    "MapPointBatch",
     "PolylineType",
     "PositionTracker",
     "RasterBatch",

@@ -16,10 +16,10 @@ largest scene of the batch: padded slots are 0 / False, with id and track_index 
 `agent_mask` False. Sample i's agent j is batch slot [i, j], so `target` and every per-agent
 index of a sample stay valid in the batch.
 
-Vector maps travel as segments (kraken.data.polylines.SegmentBatch) when collate is asked for
-them (`collate(items, segments=SegmentConfig())`, through functools.partial as collate_fn):
-each scene's map cut into segments in the worker, and `polylines()` picks and moves each
-agent's nearest ones on the batch's device. Samples read without their rasters (a dataset's
+Vector maps travel as their points (kraken.data.polylines.MapPointBatch, 12 bytes a point)
+when collate is asked for segments (`collate(items, segments=SegmentConfig())`, through
+functools.partial as collate_fn): `polylines()` cuts them into segments and picks and moves
+each agent's nearest ones on the batch's device. Samples read without their rasters (a dataset's
 `contents=("vectors",)`) give a batch whose raster fields are None.
 """
 
@@ -31,8 +31,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from kraken.data.polylines import (AgentPolylines, SegmentBatch, SegmentConfig, collate_segments, polylines_for_agents,
-                                   segments_from_roadgraph)
+from kraken.data.polylines import (AgentPolylines, MapPointBatch, SegmentBatch, SegmentConfig, collate_map_points,
+                                   polylines_for_agents)
 from kraken.data.raster import RasterBatch, collate_rasters, shared_empty
 from kraken.data.views import Item
 from kraken.errors import UserError
@@ -82,8 +82,9 @@ class Batch:
       raster: the rasters as their non-zero entries (RasterBatch) when the samples were
         sparse, else None; `rasters()` and `dense()` expand them. raster, raster_map and
         raster_velocity are all None when the samples hold no rasters.
-      segments: the scenes' map segments (SegmentBatch) when collated with segments, else
-        None; `polylines()` picks each agent's nearest ones.
+      map_points: the scenes' vector maps as points (MapPointBatch) when collated with
+        segments, else None; `segments()` cuts them, `polylines()` picks each agent's nearest
+        segments.
     """
 
     raster_map: torch.Tensor | None
@@ -110,7 +111,7 @@ class Batch:
     geometry: RasterGeometry
     errors: dict = dataclasses.field(default_factory=dict)
     raster: RasterBatch | None = None
-    segments: SegmentBatch | None = None
+    map_points: MapPointBatch | None = None
 
     def __len__(self) -> int:
         return len(self.scenario_id)
@@ -133,11 +134,11 @@ class Batch:
 
     @property
     def nbytes(self) -> int:
-        """Bytes of all its tensors, sparse rasters and segments included (what a worker hands the
+        """Bytes of all its tensors, sparse rasters and map points included (what a worker hands the
         trainer)."""
         own = sum(t.numel() * t.element_size() for t in self.tensors().values())
         return (own + (self.raster.nbytes if self.raster is not None else 0)
-                + (self.segments.nbytes if self.segments is not None else 0))
+                + (self.map_points.nbytes if self.map_points is not None else 0))
 
     def rasters(self, *, reuse: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(raster_map uint8 (B, 11, S, S), raster_velocity int16 (B, 6, S, S)) on the batch's
@@ -160,6 +161,13 @@ class Batch:
         raster_map, raster_velocity = self.raster.expand()
         return dataclasses.replace(self, raster_map=raster_map, raster_velocity=raster_velocity, raster=None)
 
+    def segments(self) -> SegmentBatch:
+        """The scenes' maps cut into segments on the batch's device (kraken.data.polylines.cut_segments)."""
+        if self.map_points is None:
+            raise UserError("the batch has no segments: collate with segments=SegmentConfig() (functools.partial) "
+                            "samples that hold a vector map")
+        return self.map_points.segments()
+
     def polylines(self, k: int = 768, agents="predict", center_offset: tuple[float, float] = (30.0, 0.0)
                   ) -> AgentPolylines:
         """The k map segments nearest each chosen agent, in its frame, on the batch's device
@@ -168,7 +176,7 @@ class Batch:
 
     def _map(self, fn, part_fn) -> "Batch":
         changes = {name: fn(value) for name, value in self.tensors().items()}
-        for name in ("raster", "segments"):
+        for name in ("raster", "map_points"):
             if getattr(self, name) is not None:
                 changes[name] = part_fn(getattr(self, name))
         return dataclasses.replace(self, **changes)
@@ -179,7 +187,7 @@ class Batch:
 
     def to(self, device, non_blocking: bool = False) -> "Batch":
         """A copy with every tensor on `device` (dtypes unchanged; a sparse raster stays sparse,
-        segments stay segments)."""
+        map points stay points)."""
         return self._map(lambda t: t.to(device, non_blocking=non_blocking),
                          lambda r: r.to(device, non_blocking=non_blocking))
 
@@ -213,8 +221,9 @@ def collate(items: Sequence[Item], *, segments: SegmentConfig | None = None) -> 
 
     Args:
       items: the examples (kraken.data.views.Item).
-      segments: cut each sample's vector map into segments this way (Batch.segments); None:
-        no segments. As a DataLoader's collate_fn: functools.partial(collate, segments=...).
+      segments: carry each sample's vector map (Batch.map_points) to be cut into segments
+        this way on the batch's device (Batch.segments(), Batch.polylines()); None: no map.
+        As a DataLoader's collate_fn: functools.partial(collate, segments=...).
 
     Raises:
       ValueError: no items, or items that disagree on raster geometry, size or form (sparse, dense
@@ -255,7 +264,7 @@ def collate(items: Sequence[Item], *, segments: SegmentConfig | None = None) -> 
     else:
         out = {"raster_map": None, "raster_velocity": None}
     if segments is not None:
-        out["segments"] = _collate_segments(samples, segments)
+        out["map_points"] = _collate_map_points(samples, segments)
     mask = np.zeros((b, a), np.bool_)
     for i, n in enumerate(counts):
         mask[i, :n] = True
@@ -283,14 +292,10 @@ def collate(items: Sequence[Item], *, segments: SegmentConfig | None = None) -> 
     return Batch(scenario_id=[s.scenario_id for s in samples], geometry=first.geometry, errors=errors, **out)
 
 
-def _collate_segments(samples, config: SegmentConfig) -> SegmentBatch:
+def _collate_map_points(samples, config: SegmentConfig) -> MapPointBatch:
     for s in samples:
         if s.roadgraph is None:
             raise ValueError(f"items should hold a vector map to be cut into segments: {s.scenario_id} has "
                              f"contents {list(s.contents)}")
-    # Agent mode gives a scene's items one after another, sharing one Sample: cut it once.
-    cut = {}
-    for s in samples:
-        if id(s) not in cut:
-            cut[id(s)] = segments_from_roadgraph(s.roadgraph, config)
-    return collate_segments([cut[id(s)] for s in samples], config.points)
+    # Agent mode gives a scene's items one after another, sharing one Sample: its map goes once.
+    return collate_map_points([s.roadgraph for s in samples], config)

@@ -6,18 +6,22 @@ in the agent's frame.
                         collate_fn=functools.partial(collate, segments=SegmentConfig()))
     for batch in loader:
         batch = batch.to("cuda", non_blocking=True)
-        lines = batch.polylines(k=768, agents="predict")   # AgentPolylines, on the GPU
+        lines = batch.polylines(k=768, agents="predict")   # AgentPolylines, cut and picked on the GPU
         x, mask = lines.features(), lines.valid             # (M, K, N, 9), (M, K, N)
 
-Segments (per scene, numpy, in the DataLoader workers: `segments_from_roadgraph`). MTR's rule
-(generate_batch_polylines_from_map in its waymo_dataset.py, with POINT_SAMPLED_INTERVAL 1,
-VECTOR_BREAK_DIST_THRESH 1.0, NUM_POINTS_EACH_POLYLINE 20): the points of all map features, in
-map order, make one sequence; it breaks wherever two consecutive points are more than 1 m apart
-in x, y, and every unbroken run is cut into pieces of 20 points from its start (the last piece
-shorter). Feature ends closer than 1 m to the next feature's start do not break: 9 of the
-1,165 segments of the real test record run from one feature into the next; each point keeps
-its own feature and type. A point's direction is MTR's get_polyline_dir: the unit vector from the
-previous point of its feature to it (0 at a feature's first point, and for a stop sign).
+Segments (per map, torch, on the batch's device: `cut_segments`; `segments_from_roadgraph` is
+the same cut in numpy, one scene at a time). The DataLoader workers only stack each map's
+points as stored (1 cm integers) with each feature's point count and type (`MapPointBatch`):
+the cut, the directions and the per-point types are work the device does in microseconds and a
+worker in a millisecond. MTR's rule (generate_batch_polylines_from_map in its
+waymo_dataset.py, with POINT_SAMPLED_INTERVAL 1, VECTOR_BREAK_DIST_THRESH 1.0,
+NUM_POINTS_EACH_POLYLINE 20): the points of all map features, in map order, make one sequence;
+it breaks wherever two consecutive points are more than 1 m apart in x, y, and every unbroken
+run is cut into pieces of 20 points from its start (the last piece shorter). Feature ends
+closer than 1 m to the next feature's start do not break: 9 of the 1,165 segments of the real
+test record run from one feature into the next; each point keeps its own feature and type. A
+point's direction is MTR's get_polyline_dir: the unit vector from the previous point of its
+feature to it (0 at a feature's first point, and for a stop sign).
 
 Selection (per agent, torch, on the batch's device: `polylines_for_agents`), as MTR's
 create_map_data_for_center_objects (NUM_OF_SRC_POLYLINES 768, CENTER_OFFSET_OF_MAP (30, 0)):
@@ -40,10 +44,12 @@ import torch
 
 from kraken.data.raster import shared_empty
 from kraken.errors import UserError
+from kraken.format.vector_map import POINT_UNIT
 from kraken.scene import MapFeatureKind, RoadGraph
 
-__all__ = ["PolylineType", "SegmentConfig", "Segments", "SegmentBatch", "AgentPolylines", "polyline_types",
-           "point_directions", "segments_from_roadgraph", "collate_segments", "polylines_for_agents"]
+__all__ = ["PolylineType", "SegmentConfig", "Segments", "MapPointBatch", "SegmentBatch", "AgentPolylines",
+           "polyline_types", "point_directions", "segments_from_roadgraph", "collate_map_points", "cut_segments",
+           "polylines_for_agents"]
 
 
 class PolylineType(enum.IntEnum):
@@ -212,23 +218,115 @@ def segments_from_roadgraph(roadgraph: RoadGraph, config: SegmentConfig = Segmen
     return segments
 
 
+def _map_tensors(value, fn, keep_on_cpu: tuple[str, ...]):
+    """A copy of the dataclass `value` with fn applied to each tensor field not in keep_on_cpu."""
+    return dataclasses.replace(value, **{f.name: fn(getattr(value, f.name)) for f in dataclasses.fields(value)
+                                         if isinstance(getattr(value, f.name), torch.Tensor)
+                                         and f.name not in keep_on_cpu})
+
+
+def _tensor_bytes(value) -> int:
+    return sum(t.numel() * t.element_size() for t in vars(value).values() if isinstance(t, torch.Tensor))
+
+
 @dataclasses.dataclass
-class SegmentBatch:
-    """The segments of B scenes, back to back (what collate puts in Batch.segments).
+class MapPointBatch:
+    """The vector maps of a batch's scenes as the workers hand them over: every map point, as
+    stored (1 cm), and each feature's point count and type; `segments()` cuts them on the
+    device they are on (what collate puts in Batch.map_points).
+
+    Rows of one scene (the agent view) share one map: D distinct maps for B rows.
 
     Attributes:
-      points: float32 (P, 3) x, y, z of every point, in the scene frame of its scene.
+      points_cm: int32 (P, 3) x, y, z of every point in POINT_UNITs (1 cm), scene frame, maps
+        back to back, each map's features in map order.
+      feature_points: int64 (F,) points of each feature, maps back to back.
+      feature_type: int8 (F,) PolylineType of each feature.
+      map_features: int64 (D + 1,) map d owns features map_features[d]:map_features[d + 1]
+        (stays on the CPU).
+      map_of_row: int64 (B,) the map of each batch row.
+      config: how segments() cuts them.
+    """
+
+    points_cm: torch.Tensor
+    feature_points: torch.Tensor
+    feature_type: torch.Tensor
+    map_features: torch.Tensor
+    map_of_row: torch.Tensor
+    config: SegmentConfig
+
+    def __len__(self) -> int:
+        """D, the distinct maps."""
+        return len(self.map_features) - 1
+
+    @property
+    def device(self) -> torch.device:
+        return self.points_cm.device
+
+    @property
+    def nbytes(self) -> int:
+        return _tensor_bytes(self)
+
+    def pin_memory(self) -> "MapPointBatch":
+        return _map_tensors(self, lambda t: t.pin_memory(), ())
+
+    def to(self, device, non_blocking: bool = False) -> "MapPointBatch":
+        """A copy on `device` (map_features stays on the CPU)."""
+        return _map_tensors(self, lambda t: t.to(device, non_blocking=non_blocking), ("map_features",))
+
+    def segments(self) -> "SegmentBatch":
+        return cut_segments(self)
+
+
+def collate_map_points(roadgraphs: Sequence[RoadGraph], config: SegmentConfig) -> MapPointBatch:
+    """The maps of a batch's rows as a MapPointBatch (in shared memory inside a DataLoader
+    worker); rows holding the same RoadGraph object share one map."""
+    distinct, map_of_row = {}, []
+    for roadgraph in roadgraphs:
+        map_of_row.append(distinct.setdefault(id(roadgraph), len(distinct)))
+    maps = list({id(r): r for r in roadgraphs}.values())
+    counts = [len(r.points.values) for r in maps]
+    points_cm = shared_empty((sum(counts), 3), torch.int32)
+    out, start = points_cm.numpy(), 0
+    for roadgraph, count in zip(maps, counts):
+        # The stored integers again: a sample's points are POINT_UNIT multiples (as stored).
+        units = np.multiply(roadgraph.points.values, 1 / POINT_UNIT)
+        out[start:start + count] = np.round(units, out=units)
+        start += count
+    map_features = np.zeros(len(maps) + 1, np.int64)
+    np.cumsum([r.num_features for r in maps], out=map_features[1:])
+    return MapPointBatch(
+        points_cm=points_cm,
+        feature_points=_concat([r.points.lengths for r in maps], torch.int64),
+        feature_type=_concat([polyline_types(r) for r in maps], torch.int8),
+        map_features=torch.from_numpy(map_features), map_of_row=torch.tensor(map_of_row, dtype=torch.int64),
+        config=config)
+
+
+def _concat(arrays: list[np.ndarray], dtype: torch.dtype) -> torch.Tensor:
+    out = shared_empty((sum(len(a) for a in arrays),), dtype)
+    if len(out):
+        np.concatenate(arrays, out=out.numpy(), casting="unsafe")
+    return out
+
+
+@dataclasses.dataclass
+class SegmentBatch:
+    """The segments of a batch's D distinct maps, back to back (MapPointBatch.segments()).
+
+    Attributes:
+      points: float32 (P, 3) x, y, z of every point kept (SegmentConfig.point_interval), in the
+        scene frame of its scene.
       direction: float32 (P, 3) as Segments.direction.
       type: int8 (P,) PolylineType.
       feature: int32 (P,) the point's row in its scene's roadgraph.
       start: int64 (T,) each segment's first point (into P); its points follow it.
       length: int64 (T,) each segment's points, 1 to points_per_segment.
-      scene: int64 (T,) the batch row of each segment.
+      map: int64 (T,) the map (into D) of each segment.
       previous, next: int64 (T,) the segment before / after it along the same unbroken
         polyline (into T), -1 where it begins / ends one.
-      offsets: int64 (B + 1,) batch row i owns segments offsets[i]:offsets[i + 1]; kept on the
-        CPU by `to`, so that the selection reads the largest scene's count without waiting
-        for the device.
+      offsets: int64 (D + 1,) map d owns segments offsets[d]:offsets[d + 1].
+      map_of_row: int64 (B,) the map of each batch row.
       points_per_segment: N.
     """
 
@@ -238,10 +336,11 @@ class SegmentBatch:
     feature: torch.Tensor
     start: torch.Tensor
     length: torch.Tensor
-    scene: torch.Tensor
+    map: torch.Tensor
     previous: torch.Tensor
     next: torch.Tensor
     offsets: torch.Tensor
+    map_of_row: torch.Tensor
     points_per_segment: int
 
     def __len__(self) -> int:
@@ -253,54 +352,62 @@ class SegmentBatch:
 
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in self._tensors().values())
-
-    def _tensors(self) -> dict[str, torch.Tensor]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "points_per_segment"}
-
-    def _map(self, fn, offsets_too: bool = True) -> "SegmentBatch":
-        return dataclasses.replace(self, **{name: fn(t) for name, t in self._tensors().items()
-                                            if offsets_too or name != "offsets"})
-
-    def pin_memory(self) -> "SegmentBatch":
-        return self._map(lambda t: t.pin_memory())
-
-    def to(self, device, non_blocking: bool = False) -> "SegmentBatch":
-        """A copy on `device` (offsets stay on the CPU, see the attributes)."""
-        return self._map(lambda t: t.to(device, non_blocking=non_blocking), offsets_too=False)
+        return _tensor_bytes(self)
 
 
-def _concat(arrays: list[np.ndarray], dtype: torch.dtype, width: int | None = None) -> torch.Tensor:
-    shape = (sum(len(a) for a in arrays),) if width is None else (sum(len(a) for a in arrays), width)
-    out = shared_empty(shape, dtype)
-    if len(out):
-        np.concatenate(arrays, out=out.numpy())
-    return out
+def cut_segments(maps: MapPointBatch) -> SegmentBatch:
+    """The maps cut into segments on their device, by MTR's rule: per map, exactly what
+    segments_from_roadgraph gives (the same float64 directions and float32 break test)."""
+    config, device = maps.config, maps.device
+    counts = maps.feature_points
+    num_points = len(maps.points_cm)
+    feature_map = torch.repeat_interleave(torch.arange(len(maps), device=device),
+                                          torch.diff(maps.map_features).to(device), output_size=len(counts))
+    point_feature = torch.repeat_interleave(torch.arange(len(counts), device=device), counts, output_size=num_points)
+    point_map = feature_map[point_feature]
+    map_first_feature = maps.map_features[:-1].to(device)
+    map_first_point = torch.zeros(len(maps) + 1, dtype=torch.int64, device=device)
+    if len(counts):
+        map_first_point.index_add_(0, feature_map + 1, counts)
+    map_first_point = torch.cumsum(map_first_point, 0)[:-1]
 
+    xyz = maps.points_cm.to(torch.float64) * POINT_UNIT  # the decoded sample's values, bit for bit
+    step = torch.zeros_like(xyz)
+    step[1:] = xyz[1:] - xyz[:-1]
+    first_of_feature = torch.cumsum(counts, 0) - counts
+    step[first_of_feature[counts > 0]] = 0
+    norm = torch.sqrt(step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] + step[:, 2] * step[:, 2])
+    direction = step / norm.clamp(1e-6, 1e9).unsqueeze(1)
 
-def collate_segments(scenes: Sequence[Segments], points_per_segment: int) -> SegmentBatch:
-    """Stacks the segments of a batch's scenes (in shared memory inside a DataLoader worker)."""
-    counts = np.array([s.num_segments for s in scenes], np.int64)
-    offsets = np.zeros(len(scenes) + 1, np.int64)
-    np.cumsum(counts, out=offsets[1:])
-    point_base = np.cumsum([0] + [len(s.points) for s in scenes[:-1]])
-    start = np.concatenate([s.offsets[:-1] + base for s, base in zip(scenes, point_base)]).astype(np.int64)
-    length = np.concatenate([np.diff(s.offsets) for s in scenes]).astype(np.int64)
-    follows = np.concatenate([s.follows for s in scenes])
-    index = np.arange(offsets[-1], dtype=np.int64)
-    previous = np.where(follows, index - 1, -1)
-    nxt = np.full(len(index), -1, np.int64)
-    nxt[:-1] = np.where(follows[1:], index[1:], -1)
+    local = torch.arange(num_points, device=device) - map_first_point[point_map]
+    keep = (local % config.point_interval == 0).nonzero().reshape(-1) if config.point_interval > 1 else None
+
+    def kept(values: torch.Tensor) -> torch.Tensor:
+        return values if keep is None else values.index_select(0, keep)
+
+    points, point_map = kept(xyz).to(torch.float32), kept(point_map)
+    point_feature = kept(point_feature)
+    # The break test in float32 with MTR's norm's sums, as segments_from_roadgraph does.
+    dx, dy = points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1]
+    run_start = torch.ones(len(points), dtype=torch.bool, device=device)
+    run_start[1:] = (torch.sqrt(dx * dx + dy * dy) > config.break_distance) | (point_map[1:] != point_map[:-1])
+    index = torch.arange(len(points), device=device)
+    in_run = index - torch.cummax(torch.where(run_start, index, 0), 0).values if len(points) else index
+    start = torch.nonzero(in_run % config.points == 0).reshape(-1)
+    length = torch.diff(start, append=start.new_tensor([len(points)]))
+    follows = ~run_start[start]
+    segment_map = point_map[start]
+    offsets = torch.zeros(len(maps) + 1, dtype=torch.int64, device=device)
+    torch.cumsum(torch.bincount(segment_map, minlength=len(maps)), 0, out=offsets[1:])
+    ids = torch.arange(len(start), device=device)
+    previous = torch.where(follows, ids - 1, -1)
+    nxt = torch.full_like(ids, -1)
+    nxt[:-1] = torch.where(follows[1:], ids[1:], -1)
     return SegmentBatch(
-        points=_concat([s.points for s in scenes], torch.float32, 3),
-        direction=_concat([s.direction for s in scenes], torch.float32, 3),
-        type=_concat([s.type for s in scenes], torch.int8),
-        feature=_concat([s.feature for s in scenes], torch.int32),
-        # In shared memory too: a tensor that is not gets copied there when the batch leaves.
-        start=_concat([start], torch.int64), length=_concat([length], torch.int64),
-        scene=_concat([np.repeat(np.arange(len(scenes), dtype=np.int64), counts)], torch.int64),
-        previous=_concat([previous], torch.int64), next=_concat([nxt], torch.int64),
-        offsets=torch.from_numpy(offsets), points_per_segment=int(points_per_segment))
+        points=points, direction=kept(direction).to(torch.float32), type=maps.feature_type[point_feature],
+        feature=(point_feature - map_first_feature[point_map]).to(torch.int32), start=start, length=length,
+        map=segment_map, previous=previous, next=nxt, offsets=offsets, map_of_row=maps.map_of_row,
+        points_per_segment=config.points)
 
 
 @dataclasses.dataclass
@@ -387,34 +494,35 @@ def polylines_for_agents(batch, k: int = 768, agents="predict",
       UserError: the batch has no segments, or its scenes no map points.
       ValueError: bad `k` or `agents`.
     """
-    segments = batch.segments
-    if segments is None:
+    if batch.map_points is None:
         raise UserError("the batch has no segments: collate with segments=SegmentConfig() (functools.partial) "
                         "samples that hold a vector map")
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise ValueError(f"k should be an int >= 1, got {k!r}")
+    segments = batch.map_points.segments()
     if len(segments.start) == 0:
         raise UserError(f"the batch's {len(batch)} scenes have no map points to pick segments from")
     device, n = segments.device, segments.points_per_segment
     rows = _agent_rows(batch, agents).to(device)
     row = rows[:, 0]
+    agent_map = segments.map_of_row.to(device)[row]
     pose = batch.current[row, rows[:, 1]]
     cos, sin = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
     ahead_x = pose[:, 0] + center_offset[0] * cos - center_offset[1] * sin
     ahead_y = pose[:, 1] + center_offset[0] * sin + center_offset[1] * cos
 
-    # Each segment's centre, and the segments of each agent's scene as a padded (M, most) grid.
+    # Each segment's centre, and the segments of each agent's map as a padded (M, most) grid.
     total = len(segments.start)
     point_segment = torch.repeat_interleave(torch.arange(total, device=device), segments.length,
                                             output_size=len(segments.points))
     segment_center = torch.zeros(total, 2, device=device).index_add_(0, point_segment, segments.points[:, :2])
     segment_center = segment_center / segments.length.unsqueeze(1)
     most = int(torch.diff(segments.offsets).max()) if len(segments) else 0
-    first = segments.offsets[:-1].to(device, non_blocking=True)
+    first = segments.offsets[:-1]
     grid = torch.full((len(segments), most), -1, dtype=torch.int64, device=device)
     ids = torch.arange(total, device=device)
-    grid[segments.scene, ids - first[segments.scene]] = ids
-    candidate = grid[row]
+    grid[segments.map, ids - first[segments.map]] = ids
+    candidate = grid[agent_map]
     gap = segment_center[candidate.clamp(min=0)] - torch.stack([ahead_x, ahead_y], dim=1).unsqueeze(1)
     distance = torch.where(candidate >= 0, torch.linalg.vector_norm(gap, dim=-1), torch.inf)
     # A stable sort: equal distances keep map order, whatever the device.
@@ -444,14 +552,14 @@ def polylines_for_agents(batch, k: int = 768, agents="predict",
 
     # Neighbours: the slot of each scene-local segment among an agent's K (-1 when not there);
     # column `most` takes the padding slots' writes.
-    local = torch.where(mask, chosen - first[row].unsqueeze(1), most)
+    local = torch.where(mask, chosen - first[agent_map].unsqueeze(1), most)
     slot_of = torch.full((len(chosen), most + 1), -1, dtype=torch.int64, device=device)
     slot_of.scatter_(1, local, torch.arange(k, device=device).expand_as(local).contiguous())
     slot_of[:, most] = -1
 
     def slot_among_k(link: torch.Tensor) -> torch.Tensor:
         there = mask & (link >= 0)
-        return torch.where(there, slot_of.gather(1, torch.where(there, link - first[row].unsqueeze(1), most)), -1)
+        return torch.where(there, slot_of.gather(1, torch.where(there, link - first[agent_map].unsqueeze(1), most)), -1)
 
     return AgentPolylines(
         agent=rows, points=points, direction=direction,

@@ -161,7 +161,7 @@ def sample_from_bundles(meta: dict, raster_ktb: bytes | None, agents_ktb: bytes,
         **{name: agents.get(name) for name in AGENT_ARRAYS},
         **vectors,
     )
-    sample.validate(where)
+    sample.validate(where, map_checked=map_ktb is not None)
     return sample
 
 

@@ -301,8 +301,11 @@ class Sample(AgentArrays):
         names = [n for n in AGENT_ARRAYS if self.has_future or n not in FUTURE_ARRAYS]
         return {name: getattr(self, name) for name in names}
 
-    def validate(self, where: str | None = None) -> None:
+    def validate(self, where: str | None = None, *, map_checked: bool = False) -> None:
         """Checks the contract: meta keys and version, every array's dtype and shape.
+
+        map_checked: the roadgraph and signals were built by kraken.format.vector_map's
+        map_from_stored, which checks their arrays as it builds them; they are not checked again.
 
         Raises:
           FormatError: naming the sample and the field.
@@ -354,9 +357,9 @@ class Sample(AgentArrays):
             if not isinstance(value, np.ndarray) or value.dtype != dtype or value.shape != want:
                 got = f"{value.dtype} {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
                 raise FormatError(f"{where}: {name} should be {dtype} {want}, got {got}")
-        self._validate_vectors(where, dims["H"])
+        self._validate_vectors(where, dims["H"], map_checked)
 
-    def _validate_vectors(self, where: str, history_steps: int) -> None:
+    def _validate_vectors(self, where: str, history_steps: int, map_checked: bool) -> None:
         if not self.has_vectors:
             if self.roadgraph is not None or self.signals is not None:
                 raise FormatError(f"{where}: holds a vector map although meta.contents is {self.meta['contents']}")
@@ -364,11 +367,12 @@ class Sample(AgentArrays):
         if not isinstance(self.roadgraph, RoadGraph) or not isinstance(self.signals, TrafficSignals):
             raise FormatError(f"{where}: roadgraph and signals should be a RoadGraph and TrafficSignals, got "
                               f"{type(self.roadgraph).__name__} and {type(self.signals).__name__}")
-        try:
-            self.roadgraph.validate()
-            self.signals.validate()
-        except ValueError as err:
-            raise FormatError(f"{where}: {err}") from None
+        if not map_checked:
+            try:
+                self.roadgraph.validate()
+                self.signals.validate()
+            except ValueError as err:
+                raise FormatError(f"{where}: {err}") from None
         if self.signals.num_steps != history_steps:
             raise FormatError(f"{where}: signals should have one row per history step ({history_steps}), "
                               f"got {self.signals.num_steps}")

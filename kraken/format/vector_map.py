@@ -54,7 +54,10 @@ def quantize_points(points: np.ndarray) -> np.ndarray:
 
 
 def dequantize_points(q: np.ndarray) -> np.ndarray:
-    return q.astype(np.float64) * POINT_UNIT
+    """int POINT_UNITs (n, 3), any memory layout -> C-ordered float64 metres (n, 3)."""
+    out = np.empty(q.shape, np.float64)
+    np.multiply(q, POINT_UNIT, out=out)  # one pass, whatever q's layout (a transposed view as well)
+    return out
 
 
 def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.ndarray]:
@@ -96,10 +99,11 @@ STORED_MAP_ARRAYS = (*_STORED_DTYPES, "point_step_cm", "point_jump_cm")
 
 
 def _offsets(counts: np.ndarray, total: int, where: str, name: str) -> np.ndarray:
-    if counts.ndim != 1 or (counts < 0).any() or int(counts.sum(dtype=np.int64)) != total:
-        raise FormatError(f"{where}: {name} should be non-negative counts summing to {total}")
     offsets = np.zeros(len(counts) + 1, np.int64)
-    np.cumsum(counts, out=offsets[1:])
+    if counts.ndim == 1 and len(counts):
+        np.cumsum(counts, out=offsets[1:])
+    if counts.ndim != 1 or offsets[-1] != total or (len(counts) and counts.min() < 0):
+        raise FormatError(f"{where}: {name} should be non-negative counts summing to {total}")
     return offsets
 
 
@@ -131,15 +135,25 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
     q = step.astype(np.int64)
     q[:, firsts] = jump
     np.cumsum(q, axis=1, out=q)
-    ragged = {}
     for name, item in MAP_RAGGED.items():
         values = stored[name]
         if values.shape[1:] != item or values.ndim != 1 + len(item):
             raise FormatError(f"{where}: {name} should be (n, {', '.join(map(str, item))}), got {values.shape}"
                               if item else f"{where}: {name} should be (n,), got {values.shape}")
-        ragged[name] = Ragged(_offsets(stored[f"{name}_count"], len(values), where, f"{name}_count"), values)
+    # The ragged attributes' offsets in one running sum (one per attribute costs 10x more).
+    counts_of = np.stack([stored[f"{name}_count"] for name in MAP_RAGGED])
+    ragged_offsets = np.zeros((len(MAP_RAGGED), m + 1), np.int64)
+    np.cumsum(counts_of, axis=1, out=ragged_offsets[:, 1:])
+    totals = [len(stored[name]) for name in MAP_RAGGED]
+    if m and (counts_of.min() < 0 or (ragged_offsets[:, -1] != totals).any()):
+        for name, total in zip(MAP_RAGGED, totals):
+            _offsets(stored[f"{name}_count"], total, where, f"{name}_count")  # names the one at fault
+    elif not m and any(totals):
+        name = next(n for n, total in zip(MAP_RAGGED, totals) if total)
+        raise FormatError(f"{where}: {name}_count should be non-negative counts summing to {len(stored[name])}")
+    ragged = {name: Ragged(offsets, stored[name]) for name, offsets in zip(MAP_RAGGED, ragged_offsets)}
     roadgraph = RoadGraph(id=stored["id"], kind=stored["kind"], type=stored["type"],
-                          points=Ragged(point_offsets, dequantize_points(np.ascontiguousarray(q.T))),
+                          points=Ragged(point_offsets, dequantize_points(q.T)),
                           speed_limit_mph=stored["speed_limit_mph"], interpolating=stored["interpolating"], **ragged)
     lane, state, stop = stored["signal_lane"], stored["signal_state"], stored["signal_stop_cm"]
     if lane.ndim != 1 or state.shape != lane.shape or stop.shape != (len(lane), 3):

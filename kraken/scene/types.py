@@ -59,7 +59,7 @@ class Ragged:
                 f"{name}.offsets should run from 0 to {len(self.values)}, "
                 f"got {self.offsets[0]}..{self.offsets[-1]}"
             )
-        if np.any(np.diff(self.offsets) < 0):
+        if (self.offsets[1:] < self.offsets[:-1]).any():
             raise ValueError(f"{name}.offsets should be non-decreasing")
 
     @classmethod

@@ -221,6 +221,46 @@ def test_segment_fields_follow_the_roadgraph(synthetic_samples):
     assert segments_from_roadgraph(dataclasses.replace(rg, points=no_points)).num_segments == 0
 
 
+@pytest.mark.parametrize("points, break_distance, interval", CONFIGS + [(5, 0.3, 2)])
+def test_segments_cut_on_the_device_equal_the_numpy_cut(womd_sample, synthetic_samples, points, break_distance,
+                                                         interval):
+    """Batch.segments() (torch, over the batch's distinct maps) against segments_from_roadgraph
+    per scene, field by field and bit for bit; rows of one scene share its map, and a scene
+    whose features have no points gives no segment."""
+    from kraken.data import Item, collate
+    from kraken.data.polylines import SegmentConfig, segments_from_roadgraph
+    from kraken.scene import Ragged
+
+    last = synthetic_samples[-1]
+    no_points = dataclasses.replace(last, roadgraph=dataclasses.replace(
+        last.roadgraph, points=Ragged(np.zeros(last.roadgraph.num_features + 1, np.int64), np.zeros((0, 3)))))
+    samples = [womd_sample, *synthetic_samples, no_points]
+    rows = [samples[i] for i in (0, 1, 1, 2, 4, 3, 0, 5)]  # repeats share a map; row 6 repeats row 0
+    config = SegmentConfig(points=points, break_distance=break_distance, point_interval=interval)
+    batch = collate([Item(s) for s in rows], segments=config)
+    cut = batch.segments()
+    assert len(cut) == len(samples) and cut.map_of_row.tolist() == [0, 1, 1, 2, 3, 4, 0, 5]
+    point_base = 0
+    for d, sample in enumerate(samples[i] for i in (0, 1, 2, 4, 3, 5)):  # in order of first appearance
+        want = segments_from_roadgraph(sample.roadgraph, config)
+        a, b = int(cut.offsets[d]), int(cut.offsets[d + 1])
+        assert b - a == want.num_segments, sample.scenario_id
+        start = cut.start[a:b].numpy()
+        np.testing.assert_array_equal(start - point_base, want.offsets[:-1], err_msg=sample.scenario_id)
+        np.testing.assert_array_equal(cut.length[a:b].numpy(), np.diff(want.offsets))
+        np.testing.assert_array_equal(cut.map[a:b].numpy(), d)
+        p = slice(point_base, point_base + len(want.points))
+        for name in ("points", "direction", "type", "feature"):
+            np.testing.assert_array_equal(getattr(cut, name)[p].numpy(), getattr(want, name),
+                                          err_msg=f"{sample.scenario_id} {name}")
+        ids = np.arange(a, b)
+        np.testing.assert_array_equal(cut.previous[a:b].numpy(), np.where(want.follows, ids - 1, -1))
+        follows_next = np.append(want.follows[1:], False)
+        np.testing.assert_array_equal(cut.next[a:b].numpy(), np.where(follows_next, ids + 1, -1))
+        point_base += len(want.points)
+    assert point_base == len(cut.points)
+
+
 # --- per-agent polylines -------------------------------------------------------------------
 
 def reference_polylines(segments, current: np.ndarray, agent: int, k: int, offset=(30.0, 0.0)) -> dict:
@@ -260,8 +300,9 @@ def reference_polylines(segments, current: np.ndarray, agent: int, k: int, offse
 def _check_against_reference(batch, lines, samples, k):
     from kraken.data.polylines import segments_from_roadgraph
 
-    offsets = batch.segments.offsets.numpy()
-    n = batch.segments.points_per_segment
+    cut = batch.segments()
+    offsets, map_of_row = cut.offsets.numpy(), cut.map_of_row.numpy()
+    n = cut.points_per_segment
     for m, (row, agent) in enumerate(lines.agent.tolist()):
         segments = segments_from_roadgraph(samples[row].roadgraph)
         want = reference_polylines(segments, samples[row].current, agent, k)
@@ -275,7 +316,7 @@ def _check_against_reference(batch, lines, samples, k):
         np.testing.assert_allclose(lines.center[m].numpy(), want["center"], atol=2e-4, err_msg=where)
         np.testing.assert_array_equal(lines.type[m, :, :w].numpy(), want["type"], err_msg=where)
         np.testing.assert_array_equal(lines.feature[m, :, :w].numpy(), want["feature"], err_msg=where)
-        segment = np.where(want["mask"], want["segment_local"] + offsets[row], -1)
+        segment = np.where(want["mask"], want["segment_local"] + offsets[map_of_row[row]], -1)
         np.testing.assert_array_equal(lines.segment[m].numpy(), segment, err_msg=where)
         np.testing.assert_array_equal(lines.previous[m].numpy(), want["previous"], err_msg=where)
         np.testing.assert_array_equal(lines.next[m].numpy(), want["next"], err_msg=where)
@@ -314,7 +355,7 @@ def test_polylines_equal_mtr_create_map_data_for_center_objects(womd_sample, mtr
 
     batch = _batch([womd_sample])
     lines = batch.polylines(k=768, agents="predict")
-    assert batch.segments.offsets[-1] > 768  # MTR's top-k path: more segments than it keeps
+    assert batch.segments().offsets[-1] > 768  # MTR's top-k path: more segments than it keeps
     # MTR's center_objects: x, y, z, length, width, height, heading, vx, vy, valid. z = 0: a
     # Sample has no agent z, and ours leaves z in the scene frame.
     pose = batch.current[lines.agent[:, 0], lines.agent[:, 1]].numpy()
@@ -382,7 +423,7 @@ def test_batch_without_segments_or_rasters_says_so(synthetic_samples):
     from kraken.errors import UserError
 
     batch = collate([Item(s) for s in synthetic_samples[:2]])
-    assert batch.segments is None and batch.raster is None and batch.raster_map is None
+    assert batch.map_points is None and batch.raster is None and batch.raster_map is None
     assert batch.raster_size == synthetic_samples[0].geometry.size
     with pytest.raises(UserError, match="no segments"):
         batch.polylines()
@@ -395,11 +436,11 @@ def test_segments_travel_with_the_batch(synthetic_samples):
 
     batch = _batch(synthetic_samples[:2])
     moved = batch.to("cpu")
-    assert moved.segments.offsets.device.type == "cpu"
+    assert moved.map_points.map_features.device.type == "cpu"
     assert batch.nbytes > collate_nbytes_without_segments(synthetic_samples[:2])
     if torch.cuda.is_available():
         pinned = batch.pin_memory()
-        assert pinned.segments.points.is_pinned()
+        assert pinned.map_points.points_cm.is_pinned()
 
 
 def collate_nbytes_without_segments(samples) -> int:
@@ -470,7 +511,7 @@ def test_a_loader_over_the_vector_view(tar_paths, samples):
                         collate_fn=functools.partial(collate, segments=SegmentConfig()))
     seen = 0
     for batch in loader:
-        assert batch.raster is None and batch.segments is not None
+        assert batch.raster is None and batch.map_points is not None
         lines = batch.polylines(k=32)
         assert lines.points.shape[1:] == (32, 20, 3) and len(lines.agent) == int(batch.is_predict.sum())
         seen += len(batch)
