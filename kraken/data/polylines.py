@@ -238,7 +238,7 @@ class MapPointBatch:
     Rows of one scene (the agent view) share one map: D distinct maps for B rows.
 
     Attributes:
-      points_cm: int32 (P, 3) x, y, z of every point in POINT_UNITs (1 cm), scene frame, maps
+      points_cm: int32 (3, P) x, y, z of every point in POINT_UNITs (1 cm), scene frame, maps
         back to back, each map's features in map order.
       feature_points: int64 (F,) points of each feature, maps back to back.
       feature_type: int8 (F,) PolylineType of each feature.
@@ -286,12 +286,13 @@ def collate_map_points(roadgraphs: Sequence[RoadGraph], config: SegmentConfig) -
         map_of_row.append(distinct.setdefault(id(roadgraph), len(distinct)))
     maps = list({id(r): r for r in roadgraphs}.values())
     counts = [len(r.points.values) for r in maps]
-    points_cm = shared_empty((sum(counts), 3), torch.int32)
+    points_cm = shared_empty((3, sum(counts)), torch.int32)
     out, start = points_cm.numpy(), 0
     for roadgraph, count in zip(maps, counts):
-        # The stored integers again: a sample's points are POINT_UNIT multiples (as stored).
-        units = np.multiply(roadgraph.points.values, 1 / POINT_UNIT)
-        out[start:start + count] = np.round(units, out=units)
+        # The stored integers again: a sample's points are POINT_UNIT multiples (as stored). A
+        # decoded sample's (P, 3) points are a (3, P) array's transpose: rows read straight.
+        units = np.multiply(roadgraph.points.values.T, 1 / POINT_UNIT)
+        out[:, start:start + count] = np.round(units, out=units)
         start += count
     map_features = np.zeros(len(maps) + 1, np.int64)
     np.cumsum([r.num_features for r in maps], out=map_features[1:])
@@ -360,7 +361,7 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
     segments_from_roadgraph gives (the same float64 directions and float32 break test)."""
     config, device = maps.config, maps.device
     counts = maps.feature_points
-    num_points = len(maps.points_cm)
+    num_points = maps.points_cm.shape[1]
     feature_map = torch.repeat_interleave(torch.arange(len(maps), device=device),
                                           torch.diff(maps.map_features).to(device), output_size=len(counts))
     point_feature = torch.repeat_interleave(torch.arange(len(counts), device=device), counts, output_size=num_points)
@@ -371,13 +372,14 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
         map_first_point.index_add_(0, feature_map + 1, counts)
     map_first_point = torch.cumsum(map_first_point, 0)[:-1]
 
-    xyz = maps.points_cm.to(torch.float64) * POINT_UNIT  # the decoded sample's values, bit for bit
+    xyz = maps.points_cm.to(torch.float64) * POINT_UNIT  # (3, P): the decoded sample's values, bit for bit
     step = torch.zeros_like(xyz)
-    step[1:] = xyz[1:] - xyz[:-1]
+    step[:, 1:] = xyz[:, 1:] - xyz[:, :-1]
     first_of_feature = torch.cumsum(counts, 0) - counts
-    step[first_of_feature[counts > 0]] = 0
-    norm = torch.sqrt(step[:, 0] * step[:, 0] + step[:, 1] * step[:, 1] + step[:, 2] * step[:, 2])
-    direction = step / norm.clamp(1e-6, 1e9).unsqueeze(1)
+    step[:, first_of_feature[counts > 0]] = 0
+    norm = torch.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
+    direction = (step / norm.clamp(1e-6, 1e9)).T
+    xyz = xyz.T
 
     local = torch.arange(num_points, device=device) - map_first_point[point_map]
     keep = (local % config.point_interval == 0).nonzero().reshape(-1) if config.point_interval > 1 else None
@@ -385,7 +387,7 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
     def kept(values: torch.Tensor) -> torch.Tensor:
         return values if keep is None else values.index_select(0, keep)
 
-    points, point_map = kept(xyz).to(torch.float32), kept(point_map)
+    points, point_map = kept(xyz).to(torch.float32).contiguous(), kept(point_map)
     point_feature = kept(point_feature)
     # The break test in float32 with MTR's norm's sums, as segments_from_roadgraph does.
     dx, dy = points[1:, 0] - points[:-1, 0], points[1:, 1] - points[:-1, 1]
@@ -404,7 +406,7 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
     nxt = torch.full_like(ids, -1)
     nxt[:-1] = torch.where(follows[1:], ids[1:], -1)
     return SegmentBatch(
-        points=points, direction=kept(direction).to(torch.float32), type=maps.feature_type[point_feature],
+        points=points, direction=kept(direction).to(torch.float32).contiguous(), type=maps.feature_type[point_feature],
         feature=(point_feature - map_first_feature[point_map]).to(torch.int32), start=start, length=length,
         map=segment_map, previous=previous, next=nxt, offsets=offsets, map_of_row=maps.map_of_row,
         points_per_segment=config.points)

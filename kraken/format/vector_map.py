@@ -153,7 +153,9 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
         raise FormatError(f"{where}: {name}_count should be non-negative counts summing to {len(stored[name])}")
     ragged = {name: Ragged(offsets, stored[name]) for name, offsets in zip(MAP_RAGGED, ragged_offsets)}
     roadgraph = RoadGraph(id=stored["id"], kind=stored["kind"], type=stored["type"],
-                          points=Ragged(point_offsets, dequantize_points(q.T)),
+                          # (P, 3) as the transpose of a C-ordered (3, P): the running sum and the
+                          # scaling run along rows (a C-ordered copy would cost as much again).
+                          points=Ragged(point_offsets, np.multiply(q, POINT_UNIT).T),
                           speed_limit_mph=stored["speed_limit_mph"], interpolating=stored["interpolating"], **ragged)
     lane, state, stop = stored["signal_lane"], stored["signal_state"], stored["signal_stop_cm"]
     if lane.ndim != 1 or state.shape != lane.shape or stop.shape != (len(lane), 3):
