@@ -77,9 +77,7 @@ class BuildShardFn(beam.DoFn):
             self._skipped.inc()
             yield compact_summary(json.loads(read_text(done)))
             return
-        expected = sum(part.count for part in task.parts)
-        summary = write_shard(self._output, self._split, self._formats, self._attrs, task.shard,
-                              self._items(task), expected)
+        summary = write_shard(self._output, self._split, self._formats, self._attrs, task.shard, self._items(task))
         self._written.inc()
         self._bytes_written.inc(sum(f["bytes"] for f in summary["files"]))
         yield compact_summary(summary)

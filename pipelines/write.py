@@ -365,15 +365,14 @@ def check_formats(formats) -> tuple[str, ...]:
 
 
 def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, shard: int,
-                items: Iterable[EncodedSample | dict], expected: int) -> dict:
+                items: Iterable[EncodedSample | dict]) -> dict:
     """Writes one shard's files from its items as they come, then its summary (the commit
     marker); returns the summary.
 
     Args:
       items: the shard's EncodedSamples and dead-letter entries, in input order; consumed once,
-        each sample written to every format before the next is drawn (one in memory at a time).
-      expected: the number of records in the shard (the Zarr arrays are made that large once,
-        and cut to the samples that came).
+        each sample written to the tar before the next is drawn (the Zarr store keeps the
+        shard's arrays until its end: they are padded to its largest sample).
 
     Samples keep their input order, so the bytes depend only on the input; dead letters are
     sorted by (source, record).
@@ -411,7 +410,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                 merge_stats(stats, item.stats)
                 if tar is not None:
                     tar.write(item.key, item.members)
-                yield item.members  # the Zarr store keeps the same bundles (contract v3)
+                yield item.members  # the Zarr store writes the same samples as named arrays
 
         try:
             pending = samples()
@@ -420,7 +419,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                 from kraken.format.zarr_store import write_zarr_shard
 
                 write_zarr_shard(os.path.join(staging, name + ".zarr"), itertools.chain([first], pending),
-                                 {**attrs, "shard": name}, num_samples=expected)
+                                 {**attrs, "shard": name})
             for _ in pending:  # the tar alone, or what the store left (nothing)
                 pass
         finally:

@@ -462,7 +462,7 @@ def profile(inputs: Path, n: int) -> dict:
             for sample, members in encoded:
                 tar.write(sample.scenario_id, members)
         t1 = time.perf_counter()
-        write_zarr_shard(f"{tmp}/x.zarr", (sample for sample, _ in encoded), {}, num_samples=len(encoded))
+        write_zarr_shard(f"{tmp}/x.zarr", (sample for sample, _ in encoded), {})
         t2 = time.perf_counter()
     times["tar"], times["zarr"] = t1 - t0, t2 - t1
     return {k: 1000 * v / len(records) for k, v in times.items()}

@@ -44,7 +44,7 @@ import torch
 
 from kraken.data.raster import shared_empty
 from kraken.errors import UserError
-from kraken.format.vector_map import POINT_UNIT
+from kraken.format.vector_map import POINT_SCALE
 from kraken.scene import MapFeatureKind, RoadGraph
 
 __all__ = ["PolylineType", "SegmentConfig", "Segments", "MapPointBatch", "SegmentBatch", "AgentPolylines",
@@ -289,9 +289,9 @@ def collate_map_points(roadgraphs: Sequence[RoadGraph], config: SegmentConfig) -
     points_cm = shared_empty((3, sum(counts)), torch.int32)
     out, start = points_cm.numpy(), 0
     for roadgraph, count in zip(maps, counts):
-        # The stored integers again: a sample's points are POINT_UNIT multiples (as stored). A
+        # The stored integers again: a sample's points lie on the 1 cm grid (as stored). A
         # decoded sample's (P, 3) points are a (3, P) array's transpose: rows read straight.
-        units = np.multiply(roadgraph.points.values.T, 1 / POINT_UNIT)
+        units = np.multiply(roadgraph.points.values.T, POINT_SCALE)
         out[:, start:start + count] = np.round(units, out=units)
         start += count
     map_features = np.zeros(len(maps) + 1, np.int64)
@@ -372,7 +372,7 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
         map_first_point.index_add_(0, feature_map + 1, counts)
     map_first_point = torch.cumsum(map_first_point, 0)[:-1]
 
-    xyz = maps.points_cm.to(torch.float64) * POINT_UNIT  # (3, P): the decoded sample's values, bit for bit
+    xyz = maps.points_cm.to(torch.float64) / POINT_SCALE  # (3, P): the decoded sample's values, bit for bit
     step = torch.zeros_like(xyz)
     step[:, 1:] = xyz[:, 1:] - xyz[:, :-1]
     first_of_feature = torch.cumsum(counts, 0) - counts

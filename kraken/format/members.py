@@ -34,7 +34,7 @@ from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, NUM_MAP_CHANNEL
 from kraken.format.vector_map import map_from_stored, stored_map
 
 __all__ = ["MEMBER_SUFFIXES", "required_members", "encode_members", "decode_members", "decode_meta", "check_key", "stored_agents",
-           "agents_from_stored", "stored_raster", "raster_from_stored", "sparse_from_stored", "STORED_AGENT_ARRAYS",
+           "agents_from_stored", "stored_raster", "raster_from_stored", "sparse_from_stored", "dense_from_sparse", "STORED_AGENT_ARRAYS",
            "STORED_RASTER_ARRAYS", "RasterBuffers"]
 
 MEMBER_SUFFIXES = ("meta.json", "raster.ktb", "agents.ktb", "map.ktb")
@@ -280,7 +280,12 @@ def raster_from_stored(stored: dict, where: str, buffers: RasterBuffers | None =
     Raises:
       FormatError: arrays missing or unexpected, or entries that do not fit the raster.
     """
-    sparse = sparse_from_stored(stored, where)
+    return dense_from_sparse(sparse_from_stored(stored, where), buffers)
+
+
+def dense_from_sparse(sparse: SparseRaster, buffers: RasterBuffers | None = None) -> dict:
+    """raster_map and raster_velocity, dense and read-only, from a SparseRaster (in `buffers`
+    when given)."""
     s = sparse.size
     out = {}
     for name, index, value, channels in (("raster_map", sparse.map_index, sparse.map_value, NUM_MAP_CHANNELS),

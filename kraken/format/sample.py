@@ -30,7 +30,7 @@ __all__ = [
 
 # v5: the vector map (map.ktb: every map feature and the history's signal states, scene
 # frame) and meta.contents, which says whether a sample holds rasters, vectors or both.
-CONTRACT_VERSION = 5
+CONTRACT_VERSION = 6
 CONTENTS = ("rasters", "vectors")
 NUM_MAP_CHANNELS = 11
 NUM_VELOCITY_CHANNELS = 6

@@ -35,9 +35,10 @@ import numpy as np
 from kraken.errors import FormatError
 from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
 
-__all__ = ["POINT_UNIT", "MAP_RAGGED", "STORED_MAP_ARRAYS", "quantize_points", "dequantize_points", "stored_map", "map_from_stored"]
+__all__ = ["POINT_UNIT", "POINT_SCALE", "MAP_RAGGED", "STORED_MAP_ARRAYS", "quantize_points", "dequantize_points", "stored_map", "map_from_stored"]
 
 POINT_UNIT = 0.01  # metres: 1 cm
+POINT_SCALE = 100  # POINT_UNITs a metre: decoding divides by it (numcodecs' FixedScaleOffset does the same)
 # Ragged attributes of a map feature and the shape of one item.
 MAP_RAGGED = {"entry_lanes": (), "exit_lanes": (), "stop_sign_lanes": (), "left_neighbors": (5,),
               "right_neighbors": (5,), "left_boundaries": (4,), "right_boundaries": (4,)}
@@ -46,7 +47,7 @@ _I16, _I32 = np.iinfo(np.int16), np.iinfo(np.int32)
 
 def quantize_points(points: np.ndarray) -> np.ndarray:
     """float metres (n, 3) -> int64 POINT_UNITs (ValueError beyond int32's range: 21,474 km)."""
-    q = np.round(np.asarray(points, np.float64) / POINT_UNIT)
+    q = np.round(np.asarray(points, np.float64) * POINT_SCALE)
     if q.size and not (np.abs(q) <= _I32.max).all():
         raise ValueError(f"a point lies {float(np.abs(q).max()) * POINT_UNIT:.3g} m from the origin, beyond "
                          f"{_I32.max * POINT_UNIT:.3g} m")
@@ -56,7 +57,7 @@ def quantize_points(points: np.ndarray) -> np.ndarray:
 def dequantize_points(q: np.ndarray) -> np.ndarray:
     """int POINT_UNITs (n, 3), any memory layout -> C-ordered float64 metres (n, 3)."""
     out = np.empty(q.shape, np.float64)
-    np.multiply(q, POINT_UNIT, out=out)  # one pass, whatever q's layout (a transposed view as well)
+    np.divide(q, POINT_SCALE, out=out)  # one pass, whatever q's layout (a transposed view as well)
     return out
 
 
@@ -155,7 +156,7 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
     roadgraph = RoadGraph(id=stored["id"], kind=stored["kind"], type=stored["type"],
                           # (P, 3) as the transpose of a C-ordered (3, P): the running sum and the
                           # scaling run along rows (a C-ordered copy would cost as much again).
-                          points=Ragged(point_offsets, np.multiply(q, POINT_UNIT).T),
+                          points=Ragged(point_offsets, np.divide(q, POINT_SCALE).T),
                           speed_limit_mph=stored["speed_limit_mph"], interpolating=stored["interpolating"], **ragged)
     lane, state, stop = stored["signal_lane"], stored["signal_state"], stored["signal_stop_cm"]
     if lane.ndim != 1 or state.shape != lane.shape or stop.shape != (len(lane), 3):

@@ -1,39 +1,40 @@
-"""One shard of samples as a Zarr store (v2 on-disk format), for random access by index or id.
+"""One shard of samples as a Zarr store of named, typed arrays (zarr v2 on-disk format).
 
-Layout of a store (N samples, M agents in all; docs/FORMAT.md, "Zarr"), contract v5:
-    .zattrs           {"kraken_contract_version": 5, "num_samples": N, "meta": [meta of each
-                       sample, in order], "bundle_arrays": the bundle arrays below that the store
-                       holds, in member_offsets' column order, plus the writer's attrs (config
-                       hash, split, ...)}
-    raster_ktb        uint8 (R,): every sample's raster.ktb bundle (the tar member's bytes),
-                       back to back; no compressor (the bundles are zstd); chunk_bytes(R)
-                       chunks: the fewest of at most MAX_CHUNK_BYTES, of equal size (zarr pads
-                       the last chunk of an uncompressed array to full size: this keeps the
-                       padding under one byte per chunk)
-    agents_ktb        uint8 (G,): every sample's agents.ktb bundle, the same way
-    map_ktb           uint8 (V,): every sample's map.ktb bundle, the same way
-    member_offsets    int64 (N + 1, B): sample i's bundle of column c (bundle_arrays[c]) is
-                       <array>[o[i, c]:o[i + 1, c]]
-raster_ktb is there when the samples' meta.contents holds "rasters", map_ktb when it holds
-"vectors" (all samples of a store have the same contents).
-    agent_offsets     int64 (N + 1,): sample i owns agents agent_offsets[i]:agent_offsets[i+1]
-    type, is_predict, is_interest
-                      int8 / bool / bool (M,): those agents' type, tracks_to_predict and
-                       objects_of_interest masks (INDEX_AGENT_ARRAYS), so that an agent view or
-                       a catalogue is built without decoding a bundle
-The index arrays are zstd level 3, one chunk. A sample read from the store is therefore the
-same Sample, bit for bit, as one read from the tar. zarr 2.18 writes and reads it, zarr 3 reads
-it (and writes it with zarr_format=2).
+Any zarr reader (zarr-python 2.18 or 3, xarray.open_zarr, dask.array.from_zarr) gets every
+value of a Sample from it without Kraken: floats are floats (the fixed point of the tar's
+bundles is carried by numcodecs' FixedScaleOffset and Delta filters, which decode to the same
+bits kraken.format.quantize does), arrays are named and carry their dimension names
+(`_ARRAY_DIMENSIONS`), units and frames in their attributes. docs/FORMAT.md ("Zarr") lists
+every array; in short, for N samples:
 
-Reading one sample costs two ranged reads of the local chunk files (`ZarrShard` reads them with
-os.pread when a bundle array has the layout above, and through zarr otherwise, e.g. a store
-re-chunked or compressed by another tool) and the decode of the two bundles.
+    per sample (one chunk, read when the store is opened): scenario_id, num_agents, and the
+      entry counts of the variable-length arrays (raster_map_count, raster_velocity_count,
+      map_feature_count)
+    per sample and agent, padded to the shard's largest scene (slots past num_agents are 0):
+      track_index, id, type, is_sdc, is_predict, is_interest, difficulty, current (agent,
+      current_field), history (agent, history_field, history_step), history_valid, future
+      (agent, future_field, future_step), future_valid
+    rasters (meta.contents "rasters"), sparse: raster_map_index / raster_map_value and
+      raster_velocity_index / raster_velocity_value, the flat C-order indices into the (11, S, S)
+      / (6, S, S) rasters and the values there, padded
+    vector map ("vectors"): map_id, map_kind, map_type, map_point_count, map_speed_limit_mph,
+      map_interpolating (per feature), map_points (xyz, point), each link list (map_entry_lanes
+      ...) with its per-feature counts, signal_count (per history step), signal_lane,
+      signal_state, signal_stop_point
+
+Every per-sample array is chunked one sample to a chunk, so random access reads one chunk file
+of each array it needs. ZarrShard reads those files itself when an array has that layout
+(os.pread, or one GET through fsspec for a URL) and decodes them with the codecs the array
+names; an array that another tool re-chunked goes through zarr. Trajectories and points are
+stored field-major (x of every step, then y, ...), so that Delta runs along time: a Sample's
+history is `history[i, :a].transpose(0, 2, 1)`.
 
 Writes go to `<path>.partial` and are renamed into place, so a store that exists is complete.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -41,163 +42,302 @@ import shutil
 import numpy as np
 
 from kraken.errors import FormatError
-from kraken.format.members import RasterBuffers, decode_meta, encode_members, sample_from_bundles
-from kraken.format.sample import CONTRACT_VERSION, Sample
+from kraken.format.members import RasterBuffers, decode_members, dense_from_sparse
+from kraken.format.quantize import ANGLE_SCALE
+from kraken.format.sample import CONTRACT_VERSION, CURRENT_FIELDS, FUTURE_FIELDS, HISTORY_FIELDS, Sample, SparseRaster
+from kraken.format.vector_map import MAP_RAGGED, POINT_SCALE
+from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
 
-__all__ = ["write_zarr_shard", "ZarrShard", "MAX_CHUNK_BYTES", "BUNDLE_ARRAYS", "INDEX_AGENT_ARRAYS", "chunk_bytes"]
-
-MAX_CHUNK_BYTES = 1 << 24
-BUNDLE_ARRAYS = ("raster_ktb", "agents_ktb", "map_ktb")  # those a store holds: the columns of member_offsets
-_SUFFIX = {"raster_ktb": "raster.ktb", "agents_ktb": "agents.ktb", "map_ktb": "map.ktb"}
-INDEX_AGENT_ARRAYS = {"type": np.int8, "is_predict": np.bool_, "is_interest": np.bool_}
+__all__ = ["write_zarr_shard", "ZarrShard", "ARRAYS"]
 
 
-def chunk_bytes(length: int) -> int:
-    """The chunk size of a bundle array of `length` bytes (see the module docstring)."""
-    count = max(1, -(-length // MAX_CHUNK_BYTES))
-    return max(1, -(-length // count))
+@dataclasses.dataclass(frozen=True)
+class ArraySpec:
+    """One array of a store: its dims (the first is always "sample"), dtype, filters and
+    attributes. `part` says which stores have it: "index" and "agents" (all), "future" (splits
+    with a future), "rasters" or "vectors" (meta.contents). Arrays of dims ("sample",) are one
+    chunk, read when a store is opened; every other array one chunk a sample."""
+
+    name: str
+    dims: tuple[str, ...]
+    dtype: str
+    part: str
+    filters: tuple = ()
+    attrs: tuple = ()  # (key, value) pairs
 
 
-def _zarr_major() -> int:
-    import zarr
+def _fixed(scale: int, dtype: str, stored: str, shuffle: bool = True) -> tuple:
+    """Floats on a grid of 1/scale as integers, differenced along the last axis (and
+    byte-shuffled, which helps zstd where the differences are not mostly small)."""
+    return ({"id": "fixedscaleoffset", "offset": 0, "scale": scale, "dtype": dtype, "astype": stored},
+            {"id": "delta", "dtype": stored, "astype": stored},
+            *(({"id": "shuffle", "elementsize": np.dtype(stored).itemsize},) if shuffle else ()))
 
-    return int(zarr.__version__.split(".")[0])
+
+_SCENE = (("frame", "scene: global axes, origin meta.origin (metres)"),)
+ARRAYS = (
+    ArraySpec("scenario_id", ("sample",), "<U64", "index"),
+    ArraySpec("num_agents", ("sample",), "<i4", "index", attrs=(("description", "agent slots in use"),)),
+    ArraySpec("raster_map_count", ("sample",), "<i4", "rasters"),
+    ArraySpec("raster_velocity_count", ("sample",), "<i4", "rasters"),
+    ArraySpec("map_feature_count", ("sample",), "<i4", "vectors"),
+    ArraySpec("track_index", ("sample", "agent"), "<i4", "agents"),
+    ArraySpec("id", ("sample", "agent"), "<i4", "agents"),
+    ArraySpec("type", ("sample", "agent"), "|i1", "agents", attrs=(("description", "ObjectType"),)),
+    ArraySpec("is_sdc", ("sample", "agent"), "|b1", "agents"),
+    ArraySpec("is_predict", ("sample", "agent"), "|b1", "agents", attrs=(("description", "tracks_to_predict"),)),
+    ArraySpec("is_interest", ("sample", "agent"), "|b1", "agents", attrs=(("description", "objects_of_interest"),)),
+    ArraySpec("difficulty", ("sample", "agent"), "|i1", "agents"),
+    ArraySpec("current", ("sample", "agent", "current_field"), "<f4", "agents",
+              ({"id": "shuffle", "elementsize": 4},),
+              (*_SCENE, ("fields", list(CURRENT_FIELDS)), ("units", "m, m, rad, m/s, m/s, m, m, m"))),
+    ArraySpec("history", ("sample", "agent", "history_field", "history_step"), "<f4", "agents",
+              _fixed(ANGLE_SCALE, "<f4", "<i4"),
+              (("frame", "agent: origin at its current position, +x along its heading"),
+               ("fields", list(HISTORY_FIELDS)), ("units", "m, m, rad, m/s, m/s"),
+               ("description", "oldest step first, the current step last; 0 where not valid"))),
+    ArraySpec("history_valid", ("sample", "agent", "history_step"), "|b1", "agents"),
+    ArraySpec("future", ("sample", "agent", "future_field", "future_step"), "<f4", "future",
+              _fixed(ANGLE_SCALE, "<f4", "<i8", shuffle=False),
+              (*_SCENE, ("fields", list(FUTURE_FIELDS)), ("units", "m, m, rad"),
+               ("description", "0 where not valid"))),
+    ArraySpec("future_valid", ("sample", "agent", "future_step"), "|b1", "future"),
+    ArraySpec("raster_map_index", ("sample", "raster_map_entry"), "<i4", "rasters",
+              ({"id": "delta", "dtype": "<i4", "astype": "<i4"},),
+              (("description", "flat C-order index into the (11, S, S) raster_map, increasing; the first "
+                               "raster_map_count[i] entries are real"),)),
+    ArraySpec("raster_map_value", ("sample", "raster_map_entry"), "|u1", "rasters"),
+    ArraySpec("raster_velocity_index", ("sample", "raster_velocity_entry"), "<i4", "rasters",
+              ({"id": "delta", "dtype": "<i4", "astype": "<i4"},),
+              (("description", "flat C-order index into the (6, S, S) raster_velocity, increasing"),)),
+    ArraySpec("raster_velocity_value", ("sample", "raster_velocity_entry"), "<i2", "rasters",
+              ({"id": "shuffle", "elementsize": 2},), (("units", "0.01 m/s"),)),
+    ArraySpec("map_id", ("sample", "map_feature"), "<i8", "vectors", ({"id": "shuffle", "elementsize": 8},)),
+    ArraySpec("map_kind", ("sample", "map_feature"), "|i1", "vectors", attrs=(("description", "MapFeatureKind"),)),
+    ArraySpec("map_type", ("sample", "map_feature"), "|i1", "vectors"),
+    ArraySpec("map_point_count", ("sample", "map_feature"), "<i4", "vectors"),
+    ArraySpec("map_speed_limit_mph", ("sample", "map_feature"), "<f8", "vectors"),
+    ArraySpec("map_interpolating", ("sample", "map_feature"), "|b1", "vectors"),
+    ArraySpec("map_points", ("sample", "xyz", "map_point"), "<f8", "vectors", _fixed(POINT_SCALE, "<f8", "<i8"),
+              (*_SCENE, ("units", "m, to 1 cm"),
+               ("description", "every feature's points back to back (map_point_count each), x row, y row, z row"))),
+    *(spec for name, item in MAP_RAGGED.items() for spec in (
+        ArraySpec(f"map_{name}", ("sample", f"map_{name}_entry", *(f"map_{name}_column",) * len(item)), "<i8",
+                  "vectors", ({"id": "shuffle", "elementsize": 8},)),
+        ArraySpec(f"map_{name}_count", ("sample", "map_feature"), "<i4", "vectors"))),
+    ArraySpec("signal_count", ("sample", "history_step"), "<i4", "vectors",
+              attrs=(("description", "signal entries of each history step"),)),
+    ArraySpec("signal_lane", ("sample", "signal_entry"), "<i8", "vectors"),
+    ArraySpec("signal_state", ("sample", "signal_entry"), "|i1", "vectors"),
+    ArraySpec("signal_stop_point", ("sample", "signal_entry", "xyz"), "<f8", "vectors",
+              _fixed(POINT_SCALE, "<f8", "<i8"), _SCENE),
+)
+_SPEC = {spec.name: spec for spec in ARRAYS}
 
 
-def _create(group, name: str, data: np.ndarray, chunks: tuple, compress: bool = True):
+def _rows(sample: Sample) -> dict[str, np.ndarray]:
+    """The sample's row of every per-sample array it has (unpadded; "index" arrays as scalars)."""
+    rows: dict = {"scenario_id": np.array(sample.scenario_id), "num_agents": np.array(sample.num_agents, np.int32)}
+    for name in ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest", "difficulty", "current",
+                 "history_valid"):
+        rows[name] = getattr(sample, name)
+    rows["history"] = sample.history.transpose(0, 2, 1)
+    if sample.has_future:
+        rows["future"], rows["future_valid"] = sample.future.transpose(0, 2, 1), sample.future_valid
+    if sample.has_rasters:
+        sparse = sample.sparse_raster or SparseRaster.from_dense(sample.raster_map, sample.raster_velocity)
+        rows.update(raster_map_count=np.array(len(sparse.map_index), np.int32),
+                    raster_velocity_count=np.array(len(sparse.velocity_index), np.int32),
+                    raster_map_index=sparse.map_index, raster_map_value=sparse.map_value,
+                    raster_velocity_index=sparse.velocity_index, raster_velocity_value=sparse.velocity_value)
+    if sample.has_vectors:
+        rg, signals = sample.roadgraph, sample.signals
+        rows.update(map_feature_count=np.array(rg.num_features, np.int32), map_id=rg.id, map_kind=rg.kind,
+                    map_type=rg.type, map_point_count=rg.points.lengths.astype(np.int32),
+                    map_speed_limit_mph=rg.speed_limit_mph, map_interpolating=rg.interpolating,
+                    map_points=rg.points.values.T, signal_count=signals.lane.lengths.astype(np.int32),
+                    signal_lane=signals.lane.values, signal_state=signals.state, signal_stop_point=signals.stop_point)
+        for name in MAP_RAGGED:
+            ragged = getattr(rg, name)
+            rows[f"map_{name}"], rows[f"map_{name}_count"] = ragged.values, ragged.lengths.astype(np.int32)
+    return rows
+
+
+def _padded_shape(rows: list[np.ndarray], spec: ArraySpec) -> tuple[int, ...]:
+    """Each dim the largest of the rows' (at least 1: a chunk is never empty)."""
+    shape = np.max([r.shape for r in rows], axis=0)
+    return tuple(max(1, int(n)) for n in shape)
+
+
+def _codecs(spec: ArraySpec):
     import numcodecs
 
-    compressor = numcodecs.Zstd(level=3) if compress else None
-    if _zarr_major() >= 3:
-        array = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
-                                   compressors=compressor, fill_value=0)
-    else:
-        array = group.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressor=compressor,
-                                     fill_value=0)
-    if data.size:
-        array[...] = data
-    return array
+    return [numcodecs.get_codec(dict(f)) for f in spec.filters], numcodecs.Zstd(level=3)
 
 
-def write_zarr_shard(path: str, samples, attrs: dict | None = None, num_samples: int | None = None) -> int:
+def _encode_chunk(chunk: np.ndarray, filters, compressor) -> bytes:
+    data = np.ascontiguousarray(chunk)
+    for f in filters:
+        data = f.encode(data)
+    return bytes(compressor.encode(data))
+
+
+def _write_json(path: str, value: dict) -> None:
+    with open(path, "w") as f:
+        json.dump(value, f, sort_keys=True, indent=1)
+
+
+def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
     """Writes samples, in order, as one store at `path` (a local directory).
+
+    The store's files are those of the zarr v2 specification (.zgroup, .zattrs, .zarray,
+    .zmetadata, chunk files named i.0.0 ...), written here directly: zarr's per-array and
+    per-chunk calls cost more than the encoding.
 
     Args:
       samples: an iterable of Samples, or of their members (dicts suffix -> bytes, as
-        kraken.format.encode_members gives them: a writer that has them need not encode
-        twice); consumed once.
+        kraken.format.encode_members gives them), all with the same meta.contents; consumed once.
       attrs: extra store attributes (config hash, split, ...).
-      num_samples: accepted for callers of contract v2's writer, which preallocated; unused.
 
     Returns:
       The number of samples written.
 
     Raises:
-      FormatError: no samples, or samples whose members break the contract.
+      FormatError: no samples, samples of another contract version or of different contents,
+        or members that break the contract.
     """
-    import zarr
-
-    from kraken.format.bundle import decode_bundle
-
-    del num_samples
     tmp = f"{path}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
-    metas: list[dict] = []
-    bundles: dict[str, list] | None = None  # the bundle arrays of the first sample's contents
-    agents, index = [0], {name: [] for name in INDEX_AGENT_ARRAYS}
+    metas, rows = [], []
     for item in samples:
-        members = encode_members(item) if isinstance(item, Sample) else item
-        meta = decode_meta(members["meta.json"], f"{path}: meta.json")
-        if meta.get("contract_version") != CONTRACT_VERSION:
-            raise FormatError(f"{path}: sample {meta.get('scenario_id')!r} has contract version "
-                              f"{meta.get('contract_version')!r}, this writer writes {CONTRACT_VERSION}")
-        if bundles is None:
-            bundles = {name: [] for name in BUNDLE_ARRAYS if _SUFFIX[name] in members}
-        if set(bundles) != {name for name in BUNDLE_ARRAYS if _SUFFIX[name] in members}:
-            raise FormatError(f"{path}: sample {meta.get('scenario_id')!r} has members {sorted(members)}, the "
-                              f"store's first sample {sorted(_SUFFIX[n] for n in bundles)}: one store, one contents")
-        for name in bundles:
-            bundles[name].append(members[_SUFFIX[name]])
-        arrays = item if isinstance(item, Sample) else decode_bundle(
-            members["agents.ktb"], where=f"{path}: {meta.get('scenario_id')}.agents.ktb")
-        for name, dtype in INDEX_AGENT_ARRAYS.items():
-            index[name].append(np.asarray(arrays[name] if isinstance(arrays, dict) else getattr(arrays, name), dtype))
-        agents.append(agents[-1] + len(index["type"][-1]))
-        metas.append(meta)
+        sample = item if isinstance(item, Sample) else decode_members(item, where=path, sparse=True)
+        if sample.meta.get("contract_version") != CONTRACT_VERSION:
+            raise FormatError(f"{path}: sample {sample.scenario_id!r} has contract version "
+                              f"{sample.meta.get('contract_version')!r}, this writer writes {CONTRACT_VERSION}")
+        if metas and sample.meta["contents"] != metas[0]["contents"]:
+            raise FormatError(f"{path}: sample {sample.scenario_id!r} holds {sample.meta['contents']}, the store's "
+                              f"first sample {metas[0]['contents']}: one store, one contents")
+        metas.append(sample.meta)
+        rows.append(_rows(sample))
     if not metas:
         raise FormatError(f"{path}: a shard needs at least one sample")
-    group = zarr.open_group(tmp, mode="w", **({"zarr_format": 2} if _zarr_major() >= 3 else {}))
-    offsets = np.zeros((len(metas) + 1, len(bundles)), np.int64)
-    for column, name in enumerate(bundles):
-        np.cumsum([len(b) for b in bundles[name]], out=offsets[1:, column])
-        data = np.frombuffer(b"".join(bundles[name]), np.uint8)
-        _create(group, name, data, (chunk_bytes(len(data)),), compress=False)
-    _create(group, "member_offsets", offsets, offsets.shape)
-    _create(group, "agent_offsets", np.array(agents, np.int64), (len(agents),))
-    for name, parts in index.items():
-        data = np.concatenate(parts)
-        _create(group, name, data, (max(1, len(data)),))
-    group.attrs.update({**(attrs or {}), "kraken_contract_version": CONTRACT_VERSION,
-                        "num_samples": len(metas), "meta": metas, "bundle_arrays": list(bundles)})
+    os.makedirs(tmp)
+    metadata = {".zgroup": {"zarr_format": 2}}
+    for spec in ARRAYS:
+        if spec.name not in rows[0]:
+            continue
+        filters, compressor = _codecs(spec)
+        if spec.dims == ("sample",):
+            chunks = {"0": np.array([r[spec.name] for r in rows], spec.dtype)}
+            shape = chunk_shape = (len(rows),)
+        else:
+            row_shape = _padded_shape([r[spec.name] for r in rows], spec)
+            shape, chunk_shape, chunks = (len(rows), *row_shape), (1, *row_shape), {}
+            for i, r in enumerate(rows):
+                chunk = np.zeros(chunk_shape, spec.dtype)
+                chunk[(0, *(slice(0, n) for n in r[spec.name].shape))] = r[spec.name]
+                chunks[".".join([str(i)] + ["0"] * len(row_shape))] = chunk
+        metadata.update(_array_metadata(spec.name, spec.dims, spec.dtype, shape, chunk_shape, filters, compressor,
+                                        dict(spec.attrs)))
+        os.makedirs(os.path.join(tmp, spec.name))
+        for key, chunk in chunks.items():
+            with open(os.path.join(tmp, spec.name, key), "wb") as f:
+                f.write(_encode_chunk(chunk, filters, compressor))
+    for dim, names in (("current_field", CURRENT_FIELDS), ("history_field", HISTORY_FIELDS),
+                       ("future_field", FUTURE_FIELDS), ("xyz", ("x", "y", "z"))):
+        # The names along the field dims, as coordinate arrays (xarray shows them as coordinates).
+        if not any(dim in spec.dims for spec in ARRAYS if spec.name in rows[0]):
+            continue
+        _, compressor = _codecs(ArraySpec(dim, (dim,), "<U8", "coordinate"))
+        metadata.update(_array_metadata(dim, (dim,), "<U8", (len(names),), (len(names),), [], compressor, {}))
+        os.makedirs(os.path.join(tmp, dim))
+        with open(os.path.join(tmp, dim, "0"), "wb") as f:
+            f.write(_encode_chunk(np.array(names, "<U8"), [], compressor))
+    metadata[".zattrs"] = {**(attrs or {}), "kraken_contract_version": CONTRACT_VERSION, "num_samples": len(metas),
+                           "contents": metas[0]["contents"], "meta": metas}
+    for key, value in metadata.items():
+        _write_json(os.path.join(tmp, key), value)
+    _write_json(os.path.join(tmp, ".zmetadata"), {"metadata": metadata, "zarr_consolidated_format": 1})
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
     return len(metas)
 
 
-class _Bundles:
-    """Byte ranges of one uint8 bundle array: ranged reads of its chunk files (os.pread, or one
-    ranged GET through fsspec for a URL) when the array has the writer's layout (1-d uint8, no
-    compressor or filters), zarr's own reading otherwise."""
+def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters, compressor, attrs: dict) -> dict:
+    """The .zarray and .zattrs of one array (zarr v2 specification)."""
+    fill = "" if dtype.startswith("<U") else 0
+    return {f"{name}/.zarray": {"zarr_format": 2, "shape": list(shape), "chunks": list(chunks), "dtype": dtype,
+                                "fill_value": fill, "order": "C", "dimension_separator": ".",
+                                "filters": [f.get_config() for f in filters] or None,
+                                "compressor": compressor.get_config()},
+            f"{name}/.zattrs": {"_ARRAY_DIMENSIONS": list(dims), **attrs}}
 
-    def __init__(self, group, root: str, name: str, fs=None):
-        self.name, self.fs = name, fs
+
+class _Rows:
+    """Sample i's row of one array: its chunk file read and decoded here when the array holds
+    one sample a chunk (the writer's layout, whatever the codecs), through zarr otherwise."""
+
+    def __init__(self, group, root: str, name: str, spec: dict, fs=None):
+        import numcodecs
+
+        self.name, self.fs, self.array = name, fs, group[name]
         self.dir = os.path.join(root, name) if fs is None else f"{root}/{name}"
-        self.array = group[name]
-        self.chunk = None
+        shape, chunks = list(spec["shape"]), list(spec["chunks"])
+        self.dtype = np.dtype(spec["dtype"])
+        self.row_shape = tuple(shape[1:])
+        self.fast = (spec.get("zarr_format") == 2 and chunks[0] == 1 and chunks[1:] == shape[1:]
+                     and spec.get("order", "C") == "C")
+        self.separator = spec.get("dimension_separator") or "."
+        self.filters = [numcodecs.get_codec(f) for f in spec.get("filters") or []]
+        self.compressor = numcodecs.get_codec(spec["compressor"]) if spec.get("compressor") else None
+        self.fill = spec.get("fill_value") or 0
+
+    def __call__(self, i: int) -> np.ndarray:
+        if not self.fast:
+            return np.asarray(self.array[i])
+        from numcodecs.compat import ensure_ndarray
+
+        key = self.separator.join([str(i)] + ["0"] * len(self.row_shape))
         try:
-            if fs is None:
-                with open(os.path.join(self.dir, ".zarray"), "rb") as f:
-                    spec = json.load(f)
+            if self.fs is not None:
+                data = self.fs.cat_file(f"{self.dir}/{key}")
             else:
-                spec = json.loads(fs.cat_file(f"{self.dir}/.zarray"))
-        except (OSError, ValueError):
-            spec = {}
-        if (spec.get("zarr_format") == 2 and spec.get("dtype") == "|u1" and spec.get("compressor") is None
-                and not spec.get("filters") and len(spec.get("chunks", ())) == 1 and spec.get("order") == "C"):
-            self.chunk = int(spec["chunks"][0])
-            self.fill = bytes([int(spec.get("fill_value") or 0)])
-        self.length = int(self.array.shape[0])
+                with open(os.path.join(self.dir, key), "rb") as f:
+                    data = f.read()
+        except FileNotFoundError:  # zarr leaves out a chunk that is all fill value
+            return np.full(self.row_shape, self.fill, self.dtype)
+        if self.compressor is not None:
+            data = self.compressor.decode(data)
+        for f in reversed(self.filters):
+            data = f.decode(data)
+        row = ensure_ndarray(data).view(self.dtype)
+        if row.size != int(np.prod(self.row_shape)):
+            raise FormatError(f"{self.dir}/{key}: chunk holds {row.size} values, the array's rows "
+                              f"{int(np.prod(self.row_shape))}")
+        return row.reshape(self.row_shape)
 
-    def read(self, a: int, b: int) -> bytes:
-        if self.chunk is None:
-            return self.array[a:b].tobytes()
-        parts = []
-        for k in range(a // self.chunk, (b - 1) // self.chunk + 1):  # b > a: bundles are never empty
-            start = max(a, k * self.chunk) - k * self.chunk
-            stop = min(b, (k + 1) * self.chunk) - k * self.chunk
+
+def _array_specs(group, root: str, fs) -> dict[str, dict]:
+    """Each array's .zarray, from the consolidated metadata when there is one."""
+    try:
+        raw = fs.cat_file(f"{root}/.zmetadata") if fs is not None else open(os.path.join(root, ".zmetadata"), "rb").read()
+        meta = json.loads(raw)["metadata"]
+        return {key[:-len("/.zarray")]: value for key, value in meta.items() if key.endswith("/.zarray")}
+    except (OSError, ValueError, KeyError):
+        out = {}
+        for name in group.array_keys():
             try:
-                data = self._read_range(k, start, stop)
-            except FileNotFoundError:  # zarr leaves out a chunk that is all fill value
-                parts.append(self.fill * (stop - start))
-                continue
-            if len(data) != stop - start:
-                raise FormatError(f"{self.dir}/{k}: chunk is {start + len(data)} bytes, shorter than its "
-                                  f"{stop} the offsets need")
-            parts.append(data)
-        return parts[0] if len(parts) == 1 else b"".join(parts)
-
-    def _read_range(self, k: int, start: int, stop: int) -> bytes:
-        if self.fs is not None:
-            return self.fs.cat_file(f"{self.dir}/{k}", start=start, end=stop)
-        fd = os.open(os.path.join(self.dir, str(k)), os.O_RDONLY)
-        try:
-            return os.pread(fd, stop - start, start)
-        finally:
-            os.close(fd)
+                raw = (fs.cat_file(f"{root}/{name}/.zarray") if fs is not None
+                       else open(os.path.join(root, name, ".zarray"), "rb").read())
+                out[name] = json.loads(raw)
+            except (OSError, ValueError):
+                out[name] = {}
+        return out
 
 
 class ZarrShard:
-    """Reads samples from one store written by write_zarr_shard.
+    """Reads samples from one store written by write_zarr_shard (or re-chunked or recompressed
+    since: anything zarr reads reads the same).
 
     Raises:
       FormatError: the store is missing, of an unknown contract version, or incomplete.
@@ -225,64 +365,60 @@ class ZarrShard:
                               f"version {CONTRACT_VERSION}); re-run the pipeline")
         self.attrs = attrs
         self.meta = attrs.get("meta")
-        if not isinstance(self.meta, list) or attrs.get("num_samples") != len(self.meta):
+        if not isinstance(self.meta, list) or attrs.get("num_samples") != len(self.meta) or not self.meta:
             raise FormatError(f"{self.path}: .zattrs should hold num_samples and a list of that many metas")
         self.scenario_ids = [m["scenario_id"] for m in self.meta]
         self._index = {sid: i for i, sid in enumerate(self.scenario_ids)}
+        contents = self.meta[0].get("contents", [])
+        specs = _array_specs(self._group, root, fs)
+        parts = {"index", "agents", *contents, *(("future",) if "future_valid" in specs else ())}
+        wanted = [spec for spec in ARRAYS if spec.part in parts]
+        missing = [spec.name for spec in wanted if spec.name not in specs]
+        if missing:
+            raise FormatError(f"{self.path}: lacks the array(s) {', '.join(missing)} of contract v{CONTRACT_VERSION} "
+                              f"for contents {contents}")
         n = len(self.meta)
-        names = attrs.get("bundle_arrays")
-        if not isinstance(names, list) or "agents_ktb" not in names or not set(names) <= set(BUNDLE_ARRAYS):
-            raise FormatError(f"{self.path}: .zattrs bundle_arrays should list agents_ktb and any of {BUNDLE_ARRAYS}, "
-                              f"got {names!r}")
-        try:
-            self._bundles = [_Bundles(self._group, root, name, fs) for name in names]
-            self._members = self._group["member_offsets"][:]
-            self._offsets = self._group["agent_offsets"][:]
-            self._index_arrays = {name: self._group[name][:] for name in INDEX_AGENT_ARRAYS}
-        except (KeyError, FileNotFoundError) as err:
-            raise FormatError(f"{self.path}: lacks an array of contract v{CONTRACT_VERSION} ({err})") from None
-        m = self._members
-        if (m.shape != (n + 1, len(names)) or m.dtype != np.int64 or (m[0] != 0).any()
-                or (np.diff(m, axis=0) <= 0).any() or [b.length for b in self._bundles] != m[-1].tolist()):
-            raise FormatError(f"{self.path}: member_offsets should be int64 ({n + 1}, {len(names)}), increasing from "
-                              f"0 to the lengths of {tuple(names)}, got {m.dtype} {m.shape}")
-        self._column = {name: column for column, name in enumerate(names)}
-        o = self._offsets
-        counts = {len(a) for a in self._index_arrays.values()}
-        if o.shape != (n + 1,) or o[0] != 0 or (np.diff(o) < 0).any() or counts != {int(o[-1])}:
-            raise FormatError(f"{self.path}: agent_offsets should be ({n + 1},) from 0 to the agents of "
-                              f"{tuple(INDEX_AGENT_ARRAYS)} ({sorted(counts)}), got {o.shape} ending at {o[-1:]}")
+        self._rows = {}
+        for spec in wanted:
+            stored = specs[spec.name]
+            if list(stored.get("shape", ()))[:1] != [n] or np.dtype(stored.get("dtype", "|V1")) != np.dtype(spec.dtype):
+                raise FormatError(f"{self.path}: {spec.name} should be {np.dtype(spec.dtype)} with {n} rows, got "
+                                  f"{stored.get('dtype')} {stored.get('shape')}")
+            if spec.dims != ("sample",):
+                self._rows[spec.name] = _Rows(self._group, root, spec.name, stored, fs)
+        self._counts = {spec.name: np.asarray(self._group[spec.name][:]) for spec in wanted if spec.dims == ("sample",)}
+        if list(self._counts["scenario_id"]) != self.scenario_ids:
+            raise FormatError(f"{self.path}: scenario_id does not list the samples of .zattrs meta in order")
+        num_agents = self._counts["num_agents"]
+        width = self._rows["id"].row_shape[0]
+        if (num_agents < 0).any() or (num_agents > width).any():
+            raise FormatError(f"{self.path}: num_agents should lie in 0..{width} (the agent dim)")
+        self._offsets = np.zeros(n + 1, np.int64)
+        np.cumsum(num_agents, out=self._offsets[1:])
+        self._agent_arrays: dict[str, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.meta)
 
     @property
     def agent_offsets(self) -> np.ndarray:
-        """int64 (N + 1,): sample i owns agents agent_offsets[i]:agent_offsets[i+1]."""
+        """int64 (N + 1,): sample i owns agents agent_offsets[i]:agent_offsets[i+1] of agent_array."""
         return self._offsets
+
+    def agent_array(self, name: str) -> np.ndarray:
+        """One per-agent array (type, is_predict, ...) of every sample, back to back (see
+        agent_offsets); read once and kept."""
+        if name not in self._agent_arrays:
+            if name not in self._rows or _SPEC[name].dims[:2] != ("sample", "agent"):
+                raise KeyError(f"{self.path}: no per-agent array {name!r}")
+            num_agents = self._counts["num_agents"]
+            self._agent_arrays[name] = np.concatenate([self._rows[name](i)[:num_agents[i]] for i in range(len(self))])
+        return self._agent_arrays[name]
 
     @property
     def is_predict(self) -> np.ndarray:
         """bool (M,): every sample's is_predict, back to back (see agent_offsets)."""
-        return self._index_arrays["is_predict"]
-
-    def stored_agent_array(self, name: str) -> np.ndarray:
-        """One stored agent array (kraken.format.members.STORED_AGENT_ARRAYS) of every sample,
-        back to back (see agent_offsets): from the index arrays for INDEX_AGENT_ARRAYS, else by
-        decoding every sample's agents bundle."""
-        from kraken.format.bundle import decode_bundle
-
-        if name in self._index_arrays:
-            return self._index_arrays[name]
-        parts = []
-        c = self._column["agents_ktb"]
-        for i in range(len(self)):
-            raw = self._bundles[c].read(int(self._members[i, c]), int(self._members[i + 1, c]))
-            stored = decode_bundle(raw, where=f"{self.path}[{i}] {self.scenario_ids[i]}.agents.ktb")
-            if name not in stored:
-                raise KeyError(f"{self.path}: no stored agent array {name!r}")
-            parts.append(stored[name])
-        return np.concatenate(parts)
+        return self.agent_array("is_predict")
 
     def index_of(self, scenario_id: str) -> int:
         if scenario_id not in self._index:
@@ -295,32 +431,78 @@ class ZarrShard:
         return i % len(self)
 
     def members(self, i: int) -> dict[str, bytes]:
-        """Sample i's members as the tar holds them (meta.json from .zattrs, keys sorted)."""
-        i = self._check(i)
-        meta = json.dumps(self.meta[i], sort_keys=True, separators=(",", ":")).encode()
-        out = {"meta.json": meta}
-        for column, bundles in enumerate(self._bundles):
-            out[_SUFFIX[bundles.name]] = bundles.read(int(self._members[i, column]), int(self._members[i + 1, column]))
-        return out
+        """Sample i as the tar's members (meta.json and the bundles, encoded again)."""
+        from kraken.format.members import encode_members
+
+        return encode_members(self.sample(i, sparse=True))
 
     def sample(self, i: int, *, sparse: bool = False, buffers: RasterBuffers | None = None,
                contents: tuple[str, ...] | None = None) -> Sample:
         """Sample i, its raster dense or as Sample.sparse_raster, only `contents` of it when given
-        (see kraken.format.decode_members: the bundles of the rest are not even read).
+        (the arrays of the rest are not read).
 
         Raises:
           IndexError: i out of range.
-          FormatError: the sample's bundles break the contract (named by store and index).
+          FormatError: the sample's arrays break the contract (named by store and index).
         """
         i = self._check(i)
-        m = self._members
-        wanted = {"agents_ktb": True, "raster_ktb": contents is None or "rasters" in contents,
-                  "map_ktb": contents is None or "vectors" in contents}
-        bundles = {b.name: b.read(int(m[i, c]), int(m[i + 1, c])) for c, b in enumerate(self._bundles)
-                   if wanted[b.name]}
-        return sample_from_bundles(self.meta[i], bundles.get("raster_ktb"), bundles["agents_ktb"], bundles.get("map_ktb"),
-                                   where=f"{self.path}[{i}] {self.scenario_ids[i]}", buffers=buffers, sparse=sparse,
-                                   contents=contents)
+        where = f"{self.path}[{i}] {self.scenario_ids[i]}"
+        meta = self.meta[i]
+        held = meta.get("contents", [])
+        kept = held if contents is None else [c for c in held if c in contents]
+        if not kept:
+            raise FormatError(f"{where}: holds {held}, none of the {list(contents or ())} asked for")
+        meta = {**meta, "contents": kept}
+        row = self._rows
+        a = int(self._counts["num_agents"][i])
+        fields: dict = {name: row[name](i)[:a] for name in ("track_index", "id", "type", "is_sdc", "is_predict",
+                                                             "is_interest", "difficulty", "current", "history_valid")}
+        fields["history"] = np.ascontiguousarray(row["history"](i)[:a].transpose(0, 2, 1))
+        fields["future"] = fields["future_valid"] = None
+        if "future" in row:
+            fields["future"] = np.ascontiguousarray(row["future"](i)[:a].transpose(0, 2, 1))
+            fields["future_valid"] = row["future_valid"](i)[:a]
+        fields.update(raster_map=None, raster_velocity=None)
+        if "rasters" in kept:
+            k, v = int(self._counts["raster_map_count"][i]), int(self._counts["raster_velocity_count"][i])
+            raster = SparseRaster(int(meta["raster_size"]), row["raster_map_index"](i)[:k],
+                                  row["raster_map_value"](i)[:k], row["raster_velocity_index"](i)[:v],
+                                  row["raster_velocity_value"](i)[:v])
+            if sparse:
+                fields["sparse_raster"] = raster
+            else:
+                fields.update(dense_from_sparse(raster, buffers))
+        if "vectors" in kept:
+            fields["roadgraph"], fields["signals"] = self._vectors(i, where)
+        sample = Sample(scenario_id=self.scenario_ids[i], meta=meta, **fields)
+        sample.validate(where)
+        return sample
+
+    def _vectors(self, i: int, where: str) -> tuple[RoadGraph, TrafficSignals]:
+        row = self._rows
+        m = int(self._counts["map_feature_count"][i])
+        per_feature = {name: row[f"map_{name}"](i)[:m] for name in ("id", "kind", "type", "point_count",
+                                                                    "speed_limit_mph", "interpolating")}
+        points = _ragged(per_feature["point_count"], row["map_points"](i).T, where, "map_point_count")
+        links = {name: _ragged(row[f"map_{name}_count"](i)[:m], row[f"map_{name}"](i), where, f"map_{name}_count")
+                 for name in MAP_RAGGED}
+        roadgraph = RoadGraph(id=per_feature["id"], kind=per_feature["kind"], type=per_feature["type"], points=points,
+                              speed_limit_mph=per_feature["speed_limit_mph"],
+                              interpolating=per_feature["interpolating"], **links)
+        lane = _ragged(row["signal_count"](i), row["signal_lane"](i), where, "signal_count")
+        s = len(lane.values)
+        signals = TrafficSignals(lane=lane, state=row["signal_state"](i)[:s],
+                                 stop_point=np.ascontiguousarray(row["signal_stop_point"](i)[:s]))
+        return roadgraph, signals
 
     def __getitem__(self, i: int) -> Sample:
         return self.sample(i)
+
+
+def _ragged(counts: np.ndarray, values: np.ndarray, where: str, name: str) -> Ragged:
+    """The first sum(counts) rows of a padded values array as a Ragged of those counts."""
+    offsets = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    if (counts < 0).any() or offsets[-1] > len(values):
+        raise FormatError(f"{where}: {name} should be non-negative counts summing to at most {len(values)}")
+    return Ragged(offsets, values[:offsets[-1]])

@@ -23,7 +23,7 @@ def _sample(key, record):
 def test_a_shard_is_written_in_input_order_and_committed_by_its_summary(tmp_path):
     dead = {"source": "/x", "record": 2, "kind": "bad_crc", "message": "m", "stage": "read", "scenario_id": None,
             "field": "data"}
-    summary = write_shard(str(tmp_path), "training", ("wds",), {}, 3, [_sample("b", 0), dead, _sample("a", 1)], 3)
+    summary = write_shard(str(tmp_path), "training", ("wds",), {}, 3, [_sample("b", 0), dead, _sample("a", 1)])
     assert summary["name"] == "training-000003" and summary["scenes"] == 2 and summary["keys"] == ["b", "a"]
     assert summary["dead_letter"] == [dead] and summary["stats"]["errors_by_kind"] == {"bad_crc": 1}
     assert [f["path"] for f in summary["files"]] == ["training-000003.tar"]
@@ -39,7 +39,7 @@ def test_a_shard_is_written_in_input_order_and_committed_by_its_summary(tmp_path
 def test_a_shard_whose_records_all_failed_has_only_a_summary(tmp_path):
     dead = {"source": "/x", "record": 0, "kind": "empty", "message": "m", "stage": "decode", "scenario_id": "s",
             "field": None}
-    summary = write_shard(str(tmp_path), "training", ("wds", "zarr"), {}, 0, [dead], 1)
+    summary = write_shard(str(tmp_path), "training", ("wds", "zarr"), {}, 0, [dead])
     assert summary["scenes"] == 0 and summary["files"] == []
     assert sorted(p.name for p in (tmp_path / "shards").iterdir() if not p.name.startswith(".")) == [
         "training-000000.summary.json"]
@@ -47,4 +47,4 @@ def test_a_shard_whose_records_all_failed_has_only_a_summary(tmp_path):
 
 def test_unknown_formats_are_refused(tmp_path):
     with pytest.raises(ValueError, match="formats should be"):
-        write_shard(str(tmp_path), "training", ("parquet",), {}, 0, [], 0)
+        write_shard(str(tmp_path), "training", ("parquet",), {}, 0, [])
