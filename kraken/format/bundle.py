@@ -27,7 +27,7 @@ import zstandard
 
 from kraken.errors import FormatError
 
-__all__ = ["MAGIC", "DTYPES", "encode_bundle", "decode_bundle", "decode_bundle_meta"]
+__all__ = ["MAGIC", "DTYPES", "encode_bundle", "decode_bundle", "decode_bundle_meta", "zstd_decompress"]
 
 MAGIC = b"KTB1"
 DTYPES = ("|b1", "|i1", "|u1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f2", "<f4", "<f8")
@@ -42,6 +42,14 @@ def _decompressor() -> zstandard.ZstdDecompressor:
     if not hasattr(_local, "decompressor"):
         _local.decompressor = zstandard.ZstdDecompressor()
     return _local.decompressor
+
+
+def zstd_decompress(data) -> bytes:
+    """One zstd frame's content (a frame that does not record its size is streamed)."""
+    try:
+        return _decompressor().decompress(data)
+    except zstandard.ZstdError:
+        return _decompressor().decompressobj().decompress(bytes(data))
 
 
 def encode_bundle(

@@ -8,7 +8,8 @@ Stored instead of the float arrays of a Sample (docs/FORMAT.md, "Quantisation"):
   frame, as per-step increments from the agent's current position rounded to that grid; steps
   not valid repeat the previous position, so their increment is 0. int32 only when some
   increment does not fit int16 (a 327 m jump).
-- future_heading: int16 (A, F): the heading wrapped to [-pi, pi), in ANGLE_UNIT.
+- future_heading: int16 (A, F): the heading wrapped to [-pi, pi), in ANGLE_UNIT (so -31416 to
+  31416: the grid's nearest points to +-pi lie a little beyond it).
 Decoding divides the integers by the units per metre (radian, m/s) in float64 and rounds to
 float32: the arithmetic of numcodecs' FixedScaleOffset, so that a Zarr store holding these
 values as floats through that filter gives any zarr reader the same bits (kraken.format
@@ -74,7 +75,10 @@ def quantize_future(future: np.ndarray, valid: np.ndarray, current: np.ndarray) 
     dxy = np.diff(q, axis=1, prepend=base)
     fits = dxy.size == 0 or (dxy.min() >= _I16.min and dxy.max() <= _I16.max)
     dxy = dxy.astype(np.int16 if fits else np.int32)
-    heading = wrap_angle(future[..., 2].astype(np.float64))
+    heading = future[..., 2].astype(np.float64)
+    # Wrapped to [-pi, pi), but a heading within a unit of that range stays: pi rounds to the
+    # grid's 31416 units, a little beyond pi, and quantizing again must give it back.
+    heading = np.where(np.abs(heading) <= np.pi + ANGLE_UNIT, heading, wrap_angle(heading))
     qh = np.clip(np.round(heading * ANGLE_SCALE), _I16.min, _I16.max)
     return dxy, np.where(valid, qh, 0).astype(np.int16)
 

@@ -35,6 +35,7 @@ Writes go to `<path>.partial` and are renamed into place, so a store that exists
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -112,7 +113,7 @@ ARRAYS = (
               (("description", "flat C-order index into the (6, S, S) raster_velocity, increasing"),)),
     ArraySpec("raster_velocity_value", ("sample", "raster_velocity_entry"), "<i2", "rasters",
               ({"id": "shuffle", "elementsize": 2},), (("units", "0.01 m/s"),)),
-    ArraySpec("map_id", ("sample", "map_feature"), "<i8", "vectors", ({"id": "shuffle", "elementsize": 8},)),
+    ArraySpec("map_id", ("sample", "map_feature"), "<i8", "vectors"),
     ArraySpec("map_kind", ("sample", "map_feature"), "|i1", "vectors", attrs=(("description", "MapFeatureKind"),)),
     ArraySpec("map_type", ("sample", "map_feature"), "|i1", "vectors"),
     ArraySpec("map_point_count", ("sample", "map_feature"), "<i4", "vectors"),
@@ -123,7 +124,7 @@ ARRAYS = (
                ("description", "every feature's points back to back (map_point_count each), x row, y row, z row"))),
     *(spec for name, item in MAP_RAGGED.items() for spec in (
         ArraySpec(f"map_{name}", ("sample", f"map_{name}_entry", *(f"map_{name}_column",) * len(item)), "<i8",
-                  "vectors", ({"id": "shuffle", "elementsize": 8},)),
+                  "vectors"),
         ArraySpec(f"map_{name}_count", ("sample", "map_feature"), "<i4", "vectors"))),
     ArraySpec("signal_count", ("sample", "history_step"), "<i4", "vectors",
               attrs=(("description", "signal entries of each history step"),)),
@@ -274,65 +275,84 @@ def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters, compres
 
 
 class _Rows:
-    """Sample i's row of one array: its chunk file read and decoded here when the array holds
-    one sample a chunk (the writer's layout, whatever the codecs), through zarr otherwise."""
+    """Sample i's row of one array (the whole array for a ("sample",) one): its chunk file
+    read and decoded here when the array holds one sample a chunk (the writer's layout,
+    whatever the codecs), through zarr otherwise (`array`: a callable giving the zarr array)."""
 
-    def __init__(self, group, root: str, name: str, spec: dict, fs=None):
+    def __init__(self, root: str, name: str, spec: dict, array, fs=None):
         import numcodecs
 
-        self.name, self.fs, self.array = name, fs, group[name]
+        self.name, self.fs, self._array = name, fs, array
         self.dir = os.path.join(root, name) if fs is None else f"{root}/{name}"
         shape, chunks = list(spec["shape"]), list(spec["chunks"])
         self.dtype = np.dtype(spec["dtype"])
-        self.row_shape = tuple(shape[1:])
-        self.fast = (spec.get("zarr_format") == 2 and chunks[0] == 1 and chunks[1:] == shape[1:]
-                     and spec.get("order", "C") == "C")
-        self.separator = spec.get("dimension_separator") or "."
-        self.filters = [numcodecs.get_codec(f) for f in spec.get("filters") or []]
-        self.compressor = numcodecs.get_codec(spec["compressor"]) if spec.get("compressor") else None
+        self.whole = len(shape) == 1  # a ("sample",) array: one row for all samples
+        self.row_shape = tuple(shape) if self.whole else tuple(shape[1:])
+        self.size = int(np.prod(self.row_shape))
+        self.fast = (spec.get("zarr_format") == 2 and spec.get("order", "C") == "C"
+                     and (chunks == shape if self.whole else chunks[0] == 1 and chunks[1:] == shape[1:]))
+        separator = spec.get("dimension_separator") or "."
+        self.suffix = "" if self.whole else separator.join([""] + ["0"] * len(self.row_shape))
+        self.decoders = [_decoder(f) for f in reversed(spec.get("filters") or [])]
+        if spec.get("compressor"):
+            self.decoders.insert(0, _decoder(spec["compressor"]))
         self.fill = spec.get("fill_value") or 0
 
-    def __call__(self, i: int) -> np.ndarray:
+    def __call__(self, i: int = 0) -> np.ndarray:
         if not self.fast:
-            return np.asarray(self.array[i])
-        from numcodecs.compat import ensure_ndarray
-
-        key = self.separator.join([str(i)] + ["0"] * len(self.row_shape))
+            array = self._array()
+            return np.asarray(array[:] if self.whole else array[i])
+        key = "0" if self.whole else f"{i}{self.suffix}"
         try:
-            if self.fs is not None:
-                data = self.fs.cat_file(f"{self.dir}/{key}")
-            else:
-                with open(os.path.join(self.dir, key), "rb") as f:
-                    data = f.read()
+            data = self._read(key)
         except FileNotFoundError:  # zarr leaves out a chunk that is all fill value
             return np.full(self.row_shape, self.fill, self.dtype)
-        if self.compressor is not None:
-            data = self.compressor.decode(data)
-        for f in reversed(self.filters):
-            data = f.decode(data)
-        row = ensure_ndarray(data).view(self.dtype)
-        if row.size != int(np.prod(self.row_shape)):
-            raise FormatError(f"{self.dir}/{key}: chunk holds {row.size} values, the array's rows "
-                              f"{int(np.prod(self.row_shape))}")
+        for decode in self.decoders:
+            data = decode(data)
+        row = np.frombuffer(data, self.dtype) if isinstance(data, bytes) else data.reshape(-1).view(self.dtype)
+        if row.size != self.size:
+            raise FormatError(f"{self.dir}/{key}: chunk holds {row.size} values, the array's rows {self.size}")
         return row.reshape(self.row_shape)
 
+    def _read(self, key: str) -> bytes:
+        if self.fs is not None:
+            return self.fs.cat_file(f"{self.dir}/{key}")
+        fd = os.open(os.path.join(self.dir, key), os.O_RDONLY)
+        try:
+            return os.read(fd, os.fstat(fd).st_size)
+        finally:
+            os.close(fd)
 
-def _array_specs(group, root: str, fs) -> dict[str, dict]:
-    """Each array's .zarray, from the consolidated metadata when there is one."""
-    try:
-        raw = fs.cat_file(f"{root}/.zmetadata") if fs is not None else open(os.path.join(root, ".zmetadata"), "rb").read()
-        meta = json.loads(raw)["metadata"]
-        return {key[:-len("/.zarray")]: value for key, value in meta.items() if key.endswith("/.zarray")}
-    except (OSError, ValueError, KeyError):
-        out = {}
-        for name in group.array_keys():
-            try:
-                raw = (fs.cat_file(f"{root}/{name}/.zarray") if fs is not None
-                       else open(os.path.join(root, name, ".zarray"), "rb").read())
-                out[name] = json.loads(raw)
-            except (OSError, ValueError):
-                out[name] = {}
-        return out
+
+def _decoder(config: dict):
+    """A function bytes-or-array -> bytes-or-array that undoes one codec. The writer's codecs
+    are decoded here exactly as numcodecs decodes them (without its per-call conversions, which
+    cost more than the work on a sample's row); any other codec by numcodecs."""
+    import numcodecs
+
+    codec_id = config.get("id")
+    if codec_id == "zstd":
+        from kraken.format.bundle import zstd_decompress
+
+        return zstd_decompress
+    if codec_id == "delta":
+        stored, dtype = np.dtype(config.get("astype") or config["dtype"]), np.dtype(config["dtype"])
+
+        def undo_delta(data):
+            enc = _view(data, stored)
+            return np.cumsum(enc, out=np.empty(enc.shape, dtype))
+        return undo_delta
+    if codec_id == "fixedscaleoffset" and not config.get("offset"):
+        stored, dtype, scale = np.dtype(config["astype"]), np.dtype(config["dtype"]), config["scale"]
+
+        def undo_fixed(data):  # numcodecs: (enc / scale + offset).astype(dtype); offset 0 adds nothing
+            return (_view(data, stored) / scale).astype(dtype)
+        return undo_fixed
+    return numcodecs.get_codec(config).decode
+
+
+def _view(data, dtype: np.dtype) -> np.ndarray:
+    return np.frombuffer(data, dtype) if isinstance(data, (bytes, bytearray, memoryview)) else data.reshape(-1).view(dtype)
 
 
 class ZarrShard:
@@ -344,20 +364,18 @@ class ZarrShard:
     """
 
     def __init__(self, path: str):
-        import zarr
-
         self.path = str(path)
         fs, root = None, self.path
         if "://" in self.path:  # an object store, through fsspec (s3fs, gcsfs)
             import fsspec
 
             fs, root = fsspec.core.url_to_fs(self.path)
-        if not (os.path.isdir(root) if fs is None else fs.exists(f"{root}/.zgroup")):
+        self._root, self._fs, self._zarr_group = root, fs, None
+        if not (os.path.isfile(os.path.join(root, ".zgroup")) if fs is None else fs.exists(f"{root}/.zgroup")):
             raise FormatError(f"{self.path}: no Zarr shard here")
         try:
-            self._group = zarr.open_group(self.path, mode="r")
-            attrs = dict(self._group.attrs)
-        except Exception as err:  # zarr raises several types for a broken store
+            attrs, specs = self._metadata()
+        except (OSError, ValueError, KeyError, TypeError) as err:
             raise FormatError(f"{self.path}: not a readable Zarr store ({err})") from None
         version = attrs.get("kraken_contract_version")
         if version != CONTRACT_VERSION:
@@ -370,7 +388,6 @@ class ZarrShard:
         self.scenario_ids = [m["scenario_id"] for m in self.meta]
         self._index = {sid: i for i, sid in enumerate(self.scenario_ids)}
         contents = self.meta[0].get("contents", [])
-        specs = _array_specs(self._group, root, fs)
         parts = {"index", "agents", *contents, *(("future",) if "future_valid" in specs else ())}
         wanted = [spec for spec in ARRAYS if spec.part in parts]
         missing = [spec.name for spec in wanted if spec.name not in specs]
@@ -384,9 +401,8 @@ class ZarrShard:
             if list(stored.get("shape", ()))[:1] != [n] or np.dtype(stored.get("dtype", "|V1")) != np.dtype(spec.dtype):
                 raise FormatError(f"{self.path}: {spec.name} should be {np.dtype(spec.dtype)} with {n} rows, got "
                                   f"{stored.get('dtype')} {stored.get('shape')}")
-            if spec.dims != ("sample",):
-                self._rows[spec.name] = _Rows(self._group, root, spec.name, stored, fs)
-        self._counts = {spec.name: np.asarray(self._group[spec.name][:]) for spec in wanted if spec.dims == ("sample",)}
+            self._rows[spec.name] = _Rows(root, spec.name, stored, functools.partial(self._zarr_array, spec.name), fs)
+        self._counts = {spec.name: self._rows.pop(spec.name)() for spec in wanted if spec.dims == ("sample",)}
         if list(self._counts["scenario_id"]) != self.scenario_ids:
             raise FormatError(f"{self.path}: scenario_id does not list the samples of .zattrs meta in order")
         num_agents = self._counts["num_agents"]
@@ -396,6 +412,40 @@ class ZarrShard:
         self._offsets = np.zeros(n + 1, np.int64)
         np.cumsum(num_agents, out=self._offsets[1:])
         self._agent_arrays: dict[str, np.ndarray] = {}
+
+    def _read(self, name: str) -> bytes:
+        if self._fs is not None:
+            return self._fs.cat_file(f"{self._root}/{name}")
+        with open(os.path.join(self._root, name), "rb") as f:
+            return f.read()
+
+    def _metadata(self) -> tuple[dict, dict[str, dict]]:
+        """The store's attributes and each array's .zarray: the arrays' from the consolidated
+        metadata when there is some (a tool that changes an array must consolidate again, as
+        xarray and zarr's consolidated readers require), else from each array's file."""
+        try:
+            consolidated = json.loads(self._read(".zmetadata"))["metadata"]
+        except FileNotFoundError:
+            consolidated = None
+        attrs = json.loads(self._read(".zattrs"))  # the store's own, should a tool have changed it since
+        if consolidated is not None:
+            specs = {key[:-len("/.zarray")]: value for key, value in consolidated.items() if key.endswith("/.zarray")}
+            return attrs, specs
+        specs = {}
+        for spec in ARRAYS:
+            try:
+                specs[spec.name] = json.loads(self._read(f"{spec.name}/.zarray"))
+            except FileNotFoundError:
+                pass
+        return attrs, specs
+
+    def _zarr_array(self, name: str):
+        """The zarr array `name`, for the arrays not laid out one sample a chunk."""
+        if self._zarr_group is None:
+            import zarr
+
+            self._zarr_group = zarr.open_group(self.path, mode="r")
+        return self._zarr_group[name]
 
     def __len__(self) -> int:
         return len(self.meta)

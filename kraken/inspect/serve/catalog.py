@@ -175,7 +175,7 @@ class Catalog:
 
             store = ZarrShard(zarr_path)
             offsets = store.agent_offsets
-            arrays = [store.stored_agent_array(n) for n in ("type", "is_predict", "is_interest")]
+            arrays = [store.agent_array(n) for n in ("type", "is_predict", "is_interest")]
             return {sid: _counts(*(a[offsets[i]:offsets[i + 1]] for a in arrays))
                     for i, sid in enumerate(store.scenario_ids)}
         from kraken.format.bundle import decode_bundle

@@ -67,10 +67,10 @@ def test_encoding_is_deterministic():
     assert a == b
 
 
-@pytest.mark.parametrize("version", [2, 3, 4, 6])
+@pytest.mark.parametrize("version", [2, 3, 4, 5, 7])
 def test_unknown_contract_version_is_refused_first(version):
     # 2: dense raster_map in raster.ktb; 3: no raster geometry in the meta; 4: no vector map;
-    # 6: one from the future.
+    # 5: the future relative to the current position; 7: one from the future.
     members = encode_members(sample_from_scene(make_scene()))
     meta = json.loads(members["meta.json"])
     meta["contract_version"] = version

@@ -11,7 +11,7 @@ import pytest
 
 from kraken.errors import FormatError
 from kraken.features import sample_from_scene
-from kraken.format import MEMBER_SUFFIXES, decode_members, encode_members
+from kraken.format import MEMBER_SUFFIXES, SparseRaster, decode_members, encode_members
 from kraken.format.zarr_store import ZarrShard, write_zarr_shard
 from kraken.synth import generate_scene
 from tests.helpers import assert_scenes_equal, make_scene
@@ -103,64 +103,114 @@ def test_samples_written_in_the_etl_env_read_identically_here(tmp_path):
         np.testing.assert_array_equal(from_wds.raster_map, np.load(tmp_path / f"{sid}.raster_map.npy", allow_pickle=False))
 
 
-def test_a_store_holds_the_tar_members_and_reads_them_in_any_chunk_layout(tmp_path):
-    """The store's bundles are the tar members byte for byte; rechunked or compressed by another
-    tool, the store reads the same (ranged reads across chunks, or zarr's own reading)."""
-    import shutil
+def sample_from_plain_zarr(group, i: int) -> dict:
+    """Sample i's agent arrays, sparse raster and vector map read with zarr alone, as a user
+    would (docs/FORMAT.md, "Zarr"): rows cut to the counts, trajectories field-major."""
+    a = int(group["num_agents"][i])
+    out = {name: group[name][i, :a] for name in ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest",
+                                                  "difficulty", "current", "history_valid", "future_valid")}
+    out["history"] = group["history"][i, :a].transpose(0, 2, 1)
+    out["future"] = group["future"][i, :a].transpose(0, 2, 1)
+    k, v = int(group["raster_map_count"][i]), int(group["raster_velocity_count"][i])
+    out.update(map_index=group["raster_map_index"][i, :k], map_value=group["raster_map_value"][i, :k],
+               velocity_index=group["raster_velocity_index"][i, :v],
+               velocity_value=group["raster_velocity_value"][i, :v])
+    m = int(group["map_feature_count"][i])
+    counts = group["map_point_count"][i, :m]
+    out["points"] = group["map_points"][i][:, :counts.sum()].T
+    out["map_id"], out["map_type"] = group["map_id"][i, :m], group["map_type"][i, :m]
+    return out
 
+
+def check_plain_read(group, samples) -> None:
+    for i, sample in enumerate(samples):
+        got = sample_from_plain_zarr(group, i)
+        for name in ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest", "difficulty", "current",
+                     "history", "history_valid", "future", "future_valid"):
+            want = getattr(sample, name)
+            assert got[name].dtype == want.dtype, name
+            np.testing.assert_array_equal(got[name], want, err_msg=f"{sample.scenario_id} {name}")
+        sparse = sample.sparse_raster or SparseRaster.from_dense(sample.raster_map, sample.raster_velocity)
+        for name in ("map_index", "map_value", "velocity_index", "velocity_value"):
+            np.testing.assert_array_equal(got[name], getattr(sparse, name), err_msg=name)
+        np.testing.assert_array_equal(got["points"], sample.roadgraph.points.values)
+        np.testing.assert_array_equal(got["map_id"], sample.roadgraph.id)
+
+
+def test_plain_zarr_reads_every_value_of_the_samples(tmp_path):
     import zarr
-
-    from kraken.format.zarr_store import BUNDLE_ARRAYS, _create
 
     samples = _samples(3)
     path = tmp_path / "s.zarr"
     write_zarr_shard(str(path), samples)
-    shard = ZarrShard(str(path))
-    assert [b.chunk for b in shard._bundles] == [b.length for b in shard._bundles]  # one chunk, no padding
+    group = zarr.open_group(str(path), mode="r")
+    check_plain_read(group, samples)
+    assert group["history"].attrs["_ARRAY_DIMENSIONS"] == ["sample", "agent", "history_field", "history_step"]
+    assert list(group["history_field"][:]) == ["x", "y", "heading", "vx", "vy"]
+    assert list(group["scenario_id"][:]) == [s.scenario_id for s in samples]
+
+
+def _rewrite(group, name: str, chunks: tuple, compressor) -> None:
+    """Array `name` again with zarr's own API: other chunks, another compressor, no filters."""
+    data, attrs = np.asarray(group[name][:]), dict(group[name].attrs)
+    del group[name]
+    import zarr
+
+    if int(zarr.__version__.split(".")[0]) >= 3:
+        array = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressors=compressor,
+                                   fill_value=0)
+    else:
+        array = group.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressor=compressor,
+                                     fill_value=0)
+    array[...] = data
+    array.attrs.update(attrs)
+
+
+def test_a_store_rechunked_and_recompressed_by_zarr_reads_the_same(tmp_path):
+    import shutil
+
+    import numcodecs
+    import zarr
+
+    samples = _samples(4)
+    path = tmp_path / "s.zarr"
+    write_zarr_shard(str(path), samples)
+    other = tmp_path / "other.zarr"
+    shutil.copytree(path, other)
+    group = zarr.open_group(str(other), mode="r+")
+    for name in ("history", "future", "raster_map_index", "map_points", "map_entry_lanes", "num_agents"):
+        shape = group[name].shape
+        _rewrite(group, name, (3, *shape[1:-1], max(1, shape[-1] // 2)) if len(shape) > 1 else (2,),
+                 numcodecs.Blosc(cname="lz4", clevel=5))
+    for name in ("current", "is_predict"):
+        _rewrite(group, name, (1, *group[name].shape[1:]), numcodecs.GZip(level=1))  # one a sample: read here
+    zarr.consolidate_metadata(str(other))
+    shard, again = ZarrShard(str(path)), ZarrShard(str(other))
+    assert not again._rows["history"].fast and again._rows["current"].fast
     for i, sample in enumerate(samples):
-        assert shard.members(i) == encode_members(sample)
-        sparse = shard.sample(i, sparse=True)
-        assert sparse.raster_map is None and sparse.sparse_raster is not None
-        assert_scenes_equal(sparse.dense(), sample)
-    from kraken.format.members import stored_agents
-
-    for name in ("type", "is_predict", "is_interest", "history_q", "future_dxy"):  # index arrays, then bundles
-        np.testing.assert_array_equal(shard.stored_agent_array(name),
-                                      np.concatenate([stored_agents(s)[name] for s in samples]), err_msg=name)
-    offsets = shard.agent_offsets
-    assert offsets.tolist() == np.cumsum([0] + [s.num_agents for s in samples]).tolist()
-    for compress, chunk in ((False, 1000), (True, 777)):
-        other = tmp_path / f"other-{compress}.zarr"
-        shutil.copytree(path, other)
-        group = zarr.open_group(str(other), mode="r+")
-        for name in BUNDLE_ARRAYS:
-            data = np.asarray(group[name][:])
-            shutil.rmtree(other / name)
-            _create(group, name, data, (chunk,), compress=compress)
-        again = ZarrShard(str(other))
-        assert [b.chunk for b in again._bundles] == [None if compress else chunk] * len(BUNDLE_ARRAYS)
-        for i, sample in enumerate(samples):
-            assert again.members(i) == shard.members(i)
-            assert_scenes_equal(again[i], sample)
+        assert_scenes_equal(again[i], sample)
+        assert_scenes_equal(again.sample(i, sparse=True), shard.sample(i, sparse=True))
+    check_plain_read(zarr.open_group(str(other), mode="r"), samples)
+    np.testing.assert_array_equal(again.agent_array("type"), np.concatenate([s.type for s in samples]))
+    assert again.agent_offsets.tolist() == np.cumsum([0] + [s.num_agents for s in samples]).tolist()
 
 
-def test_damaged_bundle_chunks_are_named(tmp_path):
+def test_damaged_chunks_are_named(tmp_path):
     samples = _samples(2)
     path = tmp_path / "s.zarr"
     write_zarr_shard(str(path), samples)
-    chunk = path / "raster_ktb" / "0"
+    chunk = path / "history" / "1.0.0.0"
     data = chunk.read_bytes()
     chunk.write_bytes(data[: len(data) - 10])
     shard = ZarrShard(str(path))
-    shard[0]  # the first sample's bundle is intact
-    with pytest.raises(FormatError, match=r"raster_ktb/0: chunk is .* shorter"):
-        shard[-1]
-    chunk.write_bytes(b"\0" * len(data))
-    with pytest.raises(FormatError, match=r"s.zarr\[0\] .*raster.ktb: not a KTB1 bundle"):
+    shard[0]  # the first sample's chunk is intact
+    with pytest.raises(Exception, match="history/1.0.0.0|zstd|Zstd|frame"):
+        shard[1]
+    chunk.unlink()  # zarr reads a missing chunk as fill value: the sample reads with zeros there
+    assert not ZarrShard(str(path))[1].history.any()
+    (path / "map_points" / "0.0.0").write_bytes(b"not zstd")
+    with pytest.raises(Exception, match="map_points|zstd|Zstd|frame"):
         ZarrShard(str(path))[0]
-    chunk.unlink()  # zarr reads a missing chunk as fill value: the same error, not a crash
-    with pytest.raises(FormatError, match="not a KTB1 bundle"):
-        ZarrShard(str(path))[-1]
 
 
 def test_stores_of_contract_v2_are_refused(tmp_path):
