@@ -185,7 +185,7 @@ def _encode_chunk(chunk: np.ndarray, filters, compressor) -> bytes:
 
 def _write_json(path: str, value: dict) -> None:
     with open(path, "w") as f:
-        json.dump(value, f, sort_keys=True, indent=1)
+        json.dump(value, f, sort_keys=True, separators=(",", ":"))
 
 
 def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:

@@ -39,7 +39,7 @@ def write_output(out: Path) -> list[str]:
             for s in part:
                 tar.write(s.scenario_id, encode_members(s))
         write_zarr_shard(str(out / "shards" / f"{name}.zarr"), (encode_members(s) for s in part),
-                         {"split": "training", "shard": name}, num_samples=len(part))
+                         {"split": "training", "shard": name})
         entries.append({"shard": k // SCENES_PER_SHARD, "name": name, "scenes": len(part), "errors": 0,
                         "first_record": k, "files": [{"path": f"{name}.tar", "bytes": 0, "sha256": ""},
                                                      {"path": f"{name}.zarr", "bytes": 0, "files": 0,
