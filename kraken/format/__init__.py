@@ -6,7 +6,7 @@
 """
 
 from kraken.format.bundle import DTYPES, decode_bundle, encode_bundle
-from kraken.format.members import MEMBER_SUFFIXES, check_key, decode_members, decode_meta, encode_members
+from kraken.format.members import MEMBER_SUFFIXES, check_key, decode_members, decode_meta, encode_members, wds_decoder
 from kraken.format.sample import (
     CONTRACT_VERSION,
     CURRENT_FIELDS,
@@ -35,4 +35,5 @@ __all__ = [
     "encode_bundle",
     "encode_members",
     "future_in_agent_frame",
+    "wds_decoder",
 ]

@@ -33,7 +33,7 @@ from kraken.format.quantize import dequantize_future, dequantize_history, quanti
 from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, NUM_MAP_CHANNELS, NUM_VELOCITY_CHANNELS, Sample, SparseRaster
 from kraken.format.vector_map import map_from_stored, stored_map
 
-__all__ = ["MEMBER_SUFFIXES", "required_members", "encode_members", "decode_members", "decode_meta", "check_key", "stored_agents",
+__all__ = ["MEMBER_SUFFIXES", "required_members", "encode_members", "decode_members", "wds_decoder", "decode_meta", "check_key", "stored_agents",
            "agents_from_stored", "stored_raster", "raster_from_stored", "sparse_from_stored", "dense_from_sparse", "STORED_AGENT_ARRAYS",
            "STORED_RASTER_ARRAYS", "RasterBuffers"]
 
@@ -86,6 +86,35 @@ def decode_meta(data: bytes, where: str = "meta.json") -> dict:
     if not isinstance(meta, dict):
         raise FormatError(f"{where}: should hold a JSON object, got {type(meta).__name__}")
     return meta
+
+
+def wds_decoder(key: str, data: bytes):
+    """A webdataset decode handler for Kraken's members, giving plain numpy:
+
+        wds.WebDataset(urls).decode(kraken.format.wds_decoder)
+
+    meta.json -> its dict; agents.ktb -> the Sample's agent arrays (float history and future,
+    kraken.format.AGENT_ARRAYS); raster.ktb -> {"raster_map": uint8 (11, S, S),
+    "raster_velocity": int16 (6, S, S)}; map.ktb -> its stored arrays with the points as
+    "points" float64 (P, 3) metres and "signal_stop_point" float64 (n, 3) in place of the
+    centimetre arrays. Other keys are left to the next handler (None).
+    """
+    suffix = key.lower()
+    if suffix.endswith("meta.json"):
+        return decode_meta(data, key)
+    if not suffix.endswith(".ktb"):
+        return None
+    stored = decode_bundle(data, where=key)
+    if suffix.endswith("agents.ktb"):
+        return agents_from_stored(stored, key)
+    if suffix.endswith("raster.ktb"):
+        return raster_from_stored(stored, key)
+    if suffix.endswith("map.ktb"):
+        roadgraph, signals = map_from_stored(stored, key)
+        out = {name: value for name, value in stored.items()
+               if name not in ("point_step_cm", "point_jump_cm", "signal_stop_cm")}
+        return {**out, "points": np.ascontiguousarray(roadgraph.points.values), "signal_stop_point": signals.stop_point}
+    return stored
 
 
 def decode_members(members: dict[str, bytes], *, where: str = "sample",

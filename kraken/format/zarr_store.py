@@ -265,10 +265,10 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
 
 
 def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters, compressor, attrs: dict) -> dict:
-    """The .zarray and .zattrs of one array (zarr v2 specification)."""
-    fill = "" if dtype.startswith("<U") else 0
+    """The .zarray and .zattrs of one array (zarr v2 specification). No fill value: every chunk
+    is written, and xarray would read a fill value of 0 as "missing" (NaN)."""
     return {f"{name}/.zarray": {"zarr_format": 2, "shape": list(shape), "chunks": list(chunks), "dtype": dtype,
-                                "fill_value": fill, "order": "C", "dimension_separator": ".",
+                                "fill_value": None, "order": "C", "dimension_separator": ".",
                                 "filters": [f.get_config() for f in filters] or None,
                                 "compressor": compressor.get_config()},
             f"{name}/.zattrs": {"_ARRAY_DIMENSIONS": list(dims), **attrs}}
@@ -305,7 +305,7 @@ class _Rows:
         key = "0" if self.whole else f"{i}{self.suffix}"
         try:
             data = self._read(key)
-        except FileNotFoundError:  # zarr leaves out a chunk that is all fill value
+        except FileNotFoundError:  # zarr leaves out a chunk that is all fill value (0 when it has none)
             return np.full(self.row_shape, self.fill, self.dtype)
         for decode in self.decoders:
             data = decode(data)
