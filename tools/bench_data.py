@@ -19,15 +19,17 @@ load average around each row (the machine may be shared):
                batches (rasters="dense", what every batch was before contract v3) for comparison
   views        the polyline view against the raster view, same run, epochs alternating:
                DataLoader(ShardStream, --workers workers, batch 64) over contents=("vectors",)
-               with collate(segments=SegmentConfig()) (map.ktb decoded, segments cut in the
-               workers) and over contents=("rasters",) (sparse rasters, map.ktb skipped); the
+               with collate(segments=SegmentConfig()) (map.ktb decoded, the points shipped,
+               segments cut where the batch is) and over contents=("rasters",) (sparse rasters, map.ktb skipped); the
                loader alone, then with the trainer's step on the CPU included (Batch.polylines
                k=768 for the agents to predict, RasterBatch.expand into reused buffers)
   bytes        tensor bytes per sample of the batches the workers hand over, raster and all
   expand       RasterBatch.expand on the CPU per batch of 64: into reused buffers (the model's
                input step) and into fresh tensors
   zarr         ZarrScenes[i] in random order, one process, sparse and dense, and sparse with
-               contents=("rasters",) and ("vectors",) (only that bundle read and decoded)
+               contents=("rasters",) and ("vectors",) (only those arrays read and decoded);
+               the stores' bytes a sample against the tars'; the raster as stored (entries)
+               against dense per-sample chunks: bytes and read + decode time
   polylines    segments_from_roadgraph per scene, and Batch.polylines (k=768, agents to
                predict) per batch of 64 on the CPU
   gpu          with a CUDA device only: pin + host-to-device copy of a sparse and a dense batch,
@@ -277,6 +279,61 @@ def gpu_rows(sparse, dense, repeat: int, vectors=None) -> list[tuple]:
     return rows
 
 
+def tree_bytes(path: str) -> int:
+    return sum(os.path.getsize(os.path.join(root, f)) for root, _, files in os.walk(path) for f in files)
+
+
+def zarr_rows(tars: list[str], stores: list[str], repeat: int) -> list[tuple]:
+    """Bytes a sample of the Zarr stores against the tars; and the raster as the stores hold it
+    (entries, per-sample chunks) against dense per-sample chunks (11 + 6 channels, zstd 3):
+    bytes, and the time to read and decode sample i's raster from its chunk files."""
+    import numcodecs
+
+    from kraken.format.zarr_store import ZarrShard
+
+    n = sum(len(ZarrShard(p)) for p in stores)
+    zarr_b, tar_b = sum(tree_bytes(p) for p in stores), sum(os.path.getsize(p) for p in tars)
+    rows = [("bytes a sample: Zarr store (named arrays, metadata included) against the tar",
+             f"{zarr_b / n / 1e3:.1f} KB", f"tar {tar_b / n / 1e3:.1f} KB; Zarr / tar {zarr_b / tar_b:.2f}", "")]
+    shard = ZarrShard(stores[0])
+    codec = numcodecs.Zstd(level=3)
+    dense_chunks, entry_bytes = [], 0
+    for i in range(len(shard)):
+        sample = shard.sample(i)
+        dense_chunks.append((codec.encode(np.ascontiguousarray(sample.raster_map)),
+                             codec.encode(np.ascontiguousarray(sample.raster_velocity))))
+    for name in ("raster_map_index", "raster_map_value", "raster_velocity_index", "raster_velocity_value"):
+        entry_bytes += tree_bytes(os.path.join(stores[0], name))
+    dense_bytes = sum(len(a) + len(b) for a, b in dense_chunks)
+    rows_ = shard._rows
+    size = int(shard.meta[0]["raster_size"])
+
+    def read_entries():
+        for i in range(len(shard)):
+            for name in ("raster_map_index", "raster_map_value", "raster_velocity_index", "raster_velocity_value"):
+                rows_[name](i)
+
+    def read_dense():
+        for m, v in dense_chunks:
+            np.frombuffer(codec.decode(m), np.uint8).reshape(11, size, size)
+            np.frombuffer(codec.decode(v), np.int16).reshape(6, size, size)
+
+    def read_entries_and_expand():
+        for i in range(len(shard)):
+            shard.sample(i, sparse=True, contents=("rasters",)).sparse_raster.dense()
+
+    per = len(shard)
+    e, ec = timed_cpu(read_entries, repeat)
+    d, dc = timed_cpu(read_dense, repeat)
+    x, xc = timed_cpu(read_entries_and_expand, repeat)
+    rows.append(("Zarr raster form: entries (as stored: 4 named arrays, one chunk a sample) against dense chunks",
+                 f"{entry_bytes / per / 1e3:.1f} KB and {1e3 * e / per:.2f} ms a sample",
+                 f"dense {dense_bytes / per / 1e3:.1f} KB and {1e3 * d / per:.2f} ms (CPU {1e3 * dc / per:.2f} against "
+                 f"{1e3 * ec / per:.2f}); entries read and expanded to dense (whole sample, contents rasters) "
+                 f"{1e3 * x / per:.2f} ms", load()))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=32, help="distinct synthetic scenes")
@@ -377,6 +434,7 @@ def main(argv=None) -> int:
                          f"**{len(order) / s:,.0f} samples/s**", f"{1e3 * s / len(order):.2f} ms; CPU "
                          f"{1e3 * c / len(order):.2f} ms ({len(order) / c:,.0f} a CPU-second)", load()))
 
+        rows += zarr_rows(tars, stores, args.repeat)
         rows += polyline_rows(items, args.batch_size, args.repeat)
         vector_batch = collate(items, segments=SegmentConfig())
 
