@@ -4,16 +4,15 @@
     batch = collate([ds[0], ds[ds.index_of("637f20cafde22ff8")]])
     loader = DataLoader(ds, batch_size=64, num_workers=2, collate_fn=collate)
 
-Items are the same as ShardStream's for the same scenes (the stores hold the same fixed-point
-arrays as the tar members), so collate gives identical tensors; `Item.stream` is (-1, -1, i).
+Items are the same as ShardStream's for the same scenes (the stores hold the same values as
+the tar members, bit for bit), so collate gives identical tensors; `Item.stream` is (-1, -1, i).
 In agent mode, index i is the i-th (scene, tracks_to_predict agent) pair, scenes in store order
 and agents in agent order. Stores are opened lazily in each process (DataLoader workers included).
 
 Reading goes through kraken.format.zarr_store.ZarrShard, which checks each store (version,
-meta, offsets) once, when it is opened, and then reads a sample as one ranged read of each
-bundle array that `contents` asks for and decodes them as the stream decodes the tar members:
-nothing is cached beyond the open stores' index arrays, so random access costs the same over 4
-stores or 4,000.
+meta, arrays) once, when it is opened, and then reads a sample as one chunk file of each array
+that `contents` asks for: nothing is cached beyond the open stores' per-sample counts, so
+random access costs the same over 4 stores or 4,000.
 """
 
 from __future__ import annotations
@@ -44,7 +43,7 @@ def _zarr_paths(stores) -> list[str]:
 
 
 class ZarrScenes(torch.utils.data.Dataset):
-    """Random access by index or scenario id over one or more Zarr shards (local stores).
+    """Random access by index or scenario id over one or more Zarr shards (local or s3://, gs://).
 
     Args:
       stores: a manifest.json (or its folder), one .zarr path, or a list of them.

@@ -2,7 +2,7 @@
 one sha256 for a folder (a Zarr store), the rule the manifest's `tree_sha256` is made by.
 
     tree_sha256([(path, sha256), ...]) = sha256 of the lines "path sha256\\n", sorted by path,
-    where path is relative to the folder's parent ("training-000000.zarr/raster_ktb/0").
+    where path is relative to the folder's parent ("training-000000.zarr/history/0.0.0.0").
 """
 
 from __future__ import annotations

@@ -52,8 +52,10 @@ def test_an_output_of_rasters_or_vectors_only_holds_only_their_members(synth_inp
     stores = sorted((out / "shards").glob("*.zarr"))
     for store in stores:
         shard = ZarrShard(str(store))
-        assert "raster_ktb" in shard.attrs["bundle_arrays"] and "map_ktb" not in shard.attrs["bundle_arrays"] \
-            if contents == ("rasters",) else shard.attrs["bundle_arrays"] == ["agents_ktb", "map_ktb"]
+        arrays = {p.name for p in store.iterdir() if p.is_dir()}
+        assert shard.attrs["contents"] == list(contents)
+        assert ("raster_map_index" in arrays, "map_points" in arrays) == (contents == ("rasters",),
+                                                                         contents == ("vectors",))
         for i, sid in enumerate(shard.scenario_ids):
             assert_scenes_equal(shard[i], decode_members(only[sid], where=sid))
     manifest = json.loads((out / "manifest.json").read_text())
