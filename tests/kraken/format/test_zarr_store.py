@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 from pathlib import Path
@@ -191,6 +192,12 @@ def test_a_store_rechunked_and_recompressed_by_zarr_reads_the_same(tmp_path):
         assert_scenes_equal(again[i], sample)
         assert_scenes_equal(again.sample(i, sparse=True), shard.sample(i, sparse=True))
     check_plain_read(zarr.open_group(str(other), mode="r"), samples)
+    if importlib.util.find_spec("torch") is not None:
+        from kraken.data import ZarrScenes
+
+        scenes = ZarrScenes([str(other)], rasters="dense")
+        for i, sample in enumerate(samples):
+            assert_scenes_equal(scenes[i].sample, sample)
     np.testing.assert_array_equal(again.agent_array("type"), np.concatenate([s.type for s in samples]))
     assert again.agent_offsets.tolist() == np.cumsum([0] + [s.num_agents for s in samples]).tolist()
 
