@@ -55,7 +55,7 @@ def test_a_damaged_copy_on_s3_is_flagged_naming_the_files(s3_server, s3_run, buc
     output = f"s3://{bucket}/broken"
     copy_output(s3_server, s3_run, output)
     s3_server.client.delete_object(Bucket=bucket, Key="broken/shards/training-000001.tar")
-    s3_server.client.delete_object(Bucket=bucket, Key="broken/shards/training-000002.zarr/agents_ktb/0")
+    s3_server.client.delete_object(Bucket=bucket, Key="broken/shards/training-000002.zarr/history/0.0.0.0")
     s3_server.client.put_object(Bucket=bucket, Key="broken/shards/training-000009.tar", Body=b"stray")
     rc, ls = _inspect(capsys, "ls", output)
     assert rc == 1 and "training-000001.tar missing" in ls["shards"][1]["status"], ls
