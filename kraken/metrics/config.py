@@ -11,6 +11,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from kraken.scene.timeline import CURRENT_INDEX, FUTURE_STEPS, STEPS_PER_SECOND
+from kraken.womd import wire
 
 __all__ = [
     "SPEED_LOWER_BOUND",
@@ -274,30 +275,11 @@ def config_to_text(config: MotionMetricsConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _varint(value: int) -> bytes:
-    value &= (1 << 64) - 1  # negative int32 values are written as 10-byte two's complement
-    out = bytearray()
-    while True:
-        byte = value & 0x7F
-        value >>= 7
-        if value:
-            out.append(byte | 0x80)
-        else:
-            out.append(byte)
-            return bytes(out)
-
-
 def _read_varint(buf: bytes, pos: int) -> tuple[int, int]:
-    result = shift = 0
-    while True:
-        if pos >= len(buf):
-            raise ValueError("config bytes should be a serialized MotionMetricsConfig, got a truncated varint")
-        byte = buf[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        shift += 7
-        if not byte & 0x80:
-            return result, pos
+    try:
+        return wire.read_varint(buf, pos, len(buf))
+    except wire.WireError:
+        raise ValueError("config bytes should be a serialized MotionMetricsConfig, got a truncated varint") from None
 
 
 def _fields(buf: bytes):
@@ -346,13 +328,13 @@ def config_to_proto_bytes(config: MotionMetricsConfig) -> bytes:
     out = bytearray()
     for number in range(1, 11):
         if number in _INT_FIELDS:
-            out += _varint(number << 3) + _varint(getattr(config, _INT_FIELDS[number]))
+            out += wire.encode_varint(number << 3) + wire.encode_varint(getattr(config, _INT_FIELDS[number]))
         elif number in _FLOAT_FIELDS:
-            out += _varint((number << 3) | 5) + struct.pack("<f", getattr(config, _FLOAT_FIELDS[number]))
+            out += wire.encode_varint((number << 3) | 5) + struct.pack("<f", getattr(config, _FLOAT_FIELDS[number]))
         elif number == 9:
             for s in config.step_configurations:
-                body = (_varint(1 << 3) + _varint(s.measurement_step)
-                        + _varint((2 << 3) | 5) + struct.pack("<f", s.lateral_miss_threshold)
-                        + _varint((3 << 3) | 5) + struct.pack("<f", s.longitudinal_miss_threshold))
-                out += _varint((9 << 3) | 2) + _varint(len(body)) + body
+                body = (wire.encode_varint(1 << 3) + wire.encode_varint(s.measurement_step)
+                        + wire.encode_varint((2 << 3) | 5) + struct.pack("<f", s.lateral_miss_threshold)
+                        + wire.encode_varint((3 << 3) | 5) + struct.pack("<f", s.longitudinal_miss_threshold))
+                out += wire.encode_varint((9 << 3) | 2) + wire.encode_varint(len(body)) + body
     return bytes(out)

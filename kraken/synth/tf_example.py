@@ -278,16 +278,6 @@ def tf_example_features_from_scene(scene: Scene, *, max_roadgraph_samples: int =
     return out
 
 
-def _packed_varints(values: np.ndarray) -> bytes:
-    vb, vl = wire._varint_bytes(np.asarray(values, np.int64))
-    keep = np.arange(vb.shape[1])[None, :] < vl[:, None]
-    return vb[keep].tobytes()
-
-
-def _len_field(number: int, payload: bytes) -> bytes:
-    return bytes([(number << 3) | wire.LEN]) + wire.encode_varint(len(payload)) + payload
-
-
 def example_bytes_from_features(features: dict) -> bytes:
     """Serializes features (key -> float32 array, int64 array or list of bytes) as a tf.train.Example,
     keys in sorted order, lists packed."""
@@ -295,15 +285,15 @@ def example_bytes_from_features(features: dict) -> bytes:
     for key in sorted(features):
         value = features[key]
         if isinstance(value, list):
-            payload = _len_field(1, b"".join(_len_field(1, v) for v in value))
+            payload = wire.len_field(1, b"".join(wire.len_field(1, v) for v in value))
         elif value.dtype == np.float32:
-            payload = _len_field(2, _len_field(1, value.astype("<f4").tobytes()))
+            payload = wire.len_field(2, wire.len_field(1, value.astype("<f4").tobytes()))
         elif value.dtype == np.int64:
-            payload = _len_field(3, _len_field(1, _packed_varints(value)))
+            payload = wire.len_field(3, wire.len_field(1, wire.encode_packed_varints(value)))
         else:
             raise ValueError(f"feature {key!r} should be float32, int64 or a list of bytes, got {value.dtype}")
-        entries.append(_len_field(1, _len_field(1, key.encode("utf-8")) + _len_field(2, payload)))
-    return _len_field(1, b"".join(entries))
+        entries.append(wire.len_field(1, wire.len_field(1, key.encode("utf-8")) + wire.len_field(2, payload)))
+    return wire.len_field(1, b"".join(entries))
 
 
 def tf_example_bytes_from_scene(scene: Scene, *, max_roadgraph_samples: int = MAX_ROADGRAPH_SAMPLES) -> bytes:

@@ -21,18 +21,6 @@ __all__ = ["LAYOUTS", "MESSAGE_CHILDREN", "scenario_bytes_from_scene", "relayout
 _LEN = wire.LEN
 
 
-def _tag(number: int, wire_type: int) -> bytes:
-    return wire.encode_varint((number << 3) | wire_type)
-
-
-def _len_field(number: int, payload: bytes) -> bytes:
-    return _tag(number, _LEN) + wire.encode_varint(len(payload)) + payload
-
-
-def _varint_field(number: int, value: int) -> bytes:
-    return _tag(number, wire.VARINT) + wire.encode_varint(int(value))
-
-
 def _split(data: np.ndarray, offsets: np.ndarray) -> list[bytes]:
     blob = data.tobytes()
     return [blob[a:b] for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist())]
@@ -52,9 +40,9 @@ def _track_entries(scene: Scene) -> list[bytes]:
     steps = tracks.num_steps
     out = []
     for i in range(tracks.num_tracks):
-        head = _varint_field(1, tracks.id[i]) + _varint_field(2, tracks.object_type[i])
+        head = wire.varint_field(1, tracks.id[i]) + wire.varint_field(2, tracks.object_type[i])
         states = blob[offsets[i * steps] : offsets[(i + 1) * steps]]
-        out.append(_len_field(2, head + states))
+        out.append(wire.len_field(2, head + states))
     return out
 
 
@@ -69,10 +57,6 @@ def _message_rows(values: np.ndarray, schema) -> list[bytes]:
         return []
     cols = {name: values[:, i] for i, (name, _, _) in enumerate(schema)}
     return _split(*wire.encode_columns(cols, schema))
-
-
-def _packed(values: np.ndarray) -> bytes:
-    return b"".join(wire.encode_varint(int(v)) for v in values)
 
 
 def _map_feature_entries(scene: Scene) -> list[bytes]:
@@ -91,29 +75,29 @@ def _map_feature_entries(scene: Scene) -> list[bytes]:
         kind = MapFeatureKind(int(rg.kind[i]))
         pts = b"".join(points[rg.points.offsets[i] : rg.points.offsets[i + 1]])
         if kind == MapFeatureKind.LANE:
-            parts = [_tag(1, wire.FIXED64) + struct.pack("<d", rg.speed_limit_mph[i]), _varint_field(2, rg.type[i])]
+            parts = [wire.tag(1, wire.FIXED64) + struct.pack("<d", rg.speed_limit_mph[i]), wire.varint_field(2, rg.type[i])]
             if rg.interpolating[i]:
-                parts.append(_varint_field(3, 1))
+                parts.append(wire.varint_field(3, 1))
             parts.append(pts)
             for number, ragged in ((9, rg.entry_lanes), (10, rg.exit_lanes)):
                 row = ragged.row(i)
                 if len(row):
-                    parts.append(_len_field(number, _packed(row)))
+                    parts.append(wire.len_field(number, wire.encode_packed_varints(row)))
             for number, rows, ragged in (
                 (11, neighbors["left"], rg.left_neighbors),
                 (12, neighbors["right"], rg.right_neighbors),
                 (13, boundaries["left"], rg.left_boundaries),
                 (14, boundaries["right"], rg.right_boundaries),
             ):
-                parts.extend(_len_field(number, m) for m in rows[ragged.offsets[i] : ragged.offsets[i + 1]])
+                parts.extend(wire.len_field(number, m) for m in rows[ragged.offsets[i] : ragged.offsets[i + 1]])
             member = b"".join(parts)
         elif kind in TYPE_FIELD:
-            member = _varint_field(TYPE_FIELD[kind], rg.type[i]) + pts
+            member = wire.varint_field(TYPE_FIELD[kind], rg.type[i]) + pts
         elif kind == MapFeatureKind.STOP_SIGN:
-            member = b"".join(_varint_field(1, lane) for lane in rg.stop_sign_lanes.row(i)) + pts
+            member = b"".join(wire.varint_field(1, lane) for lane in rg.stop_sign_lanes.row(i)) + pts
         else:
             member = pts
-        out.append(_len_field(8, _varint_field(1, rg.id[i]) + _len_field(int(kind), member)))
+        out.append(wire.len_field(8, wire.varint_field(1, rg.id[i]) + wire.len_field(int(kind), member)))
     return out
 
 
@@ -124,9 +108,9 @@ def _signal_entries(scene: Scene) -> list[bytes]:
     head_cols = {"lane": signals.lane.values, "state": signals.state}
     head_schema = (("lane", 1, "int64"), ("state", 2, "enum"))
     heads = _split(*wire.encode_columns(head_cols, head_schema)) if m else []
-    lane_states = [_len_field(1, h + p) for h, p in zip(heads, points)]
+    lane_states = [wire.len_field(1, h + p) for h, p in zip(heads, points)]
     offsets = signals.lane.offsets
-    return [_len_field(7, b"".join(lane_states[offsets[s] : offsets[s + 1]])) for s in range(signals.num_steps)]
+    return [wire.len_field(7, b"".join(lane_states[offsets[s] : offsets[s + 1]])) for s in range(signals.num_steps)]
 
 
 def scenario_bytes_from_scene(scene: Scene) -> bytes:
@@ -136,16 +120,16 @@ def scenario_bytes_from_scene(scene: Scene) -> bytes:
       ValueError: the scene fails `Scene.validate()`.
     """
     scene.validate()
-    parts = [_tag(1, wire.FIXED64) + struct.pack("<d", t) for t in scene.timestamps.tolist()]
+    parts = [wire.tag(1, wire.FIXED64) + struct.pack("<d", t) for t in scene.timestamps.tolist()]
     parts += _track_entries(scene)
-    parts += [_varint_field(4, v) for v in scene.objects_of_interest]
-    parts.append(_len_field(5, scene.scenario_id.encode("utf-8")))
-    parts.append(_varint_field(6, scene.sdc_track_index))
+    parts += [wire.varint_field(4, v) for v in scene.objects_of_interest]
+    parts.append(wire.len_field(5, scene.scenario_id.encode("utf-8")))
+    parts.append(wire.varint_field(6, scene.sdc_track_index))
     parts += _signal_entries(scene)
     parts += _map_feature_entries(scene)
-    parts.append(_varint_field(10, scene.current_time_index))
+    parts.append(wire.varint_field(10, scene.current_time_index))
     for index, difficulty in zip(scene.tracks_to_predict, scene.difficulty):
-        parts.append(_len_field(11, _varint_field(1, index) + _varint_field(2, difficulty)))
+        parts.append(wire.len_field(11, wire.varint_field(1, index) + wire.varint_field(2, difficulty)))
     return b"".join(parts)
 
 
@@ -193,8 +177,8 @@ _UNKNOWN_NUMBERS = (15, 16, 300, 70000, (1 << 29) - 1)
 
 def _field_bytes(number: int, wire_type: int, value: bytes) -> bytes:
     if wire_type == _LEN:
-        return _tag(number, _LEN) + wire.encode_varint(len(value)) + value
-    return _tag(number, wire_type) + value
+        return wire.tag(number, _LEN) + wire.encode_varint(len(value)) + value
+    return wire.tag(number, wire_type) + value
 
 
 def _unknown_field(rng: np.random.Generator) -> bytes:
@@ -245,7 +229,7 @@ def _relayout_message(buf: bytes, a: int, b: int, kind: str, layout: str, rng) -
     if singular and rng.random() < _DECOY_RATE:  # one field of this message given twice
         number = singular[int(rng.integers(0, len(singular)))]
         wire_type = groups[number][0][0] & 7
-        groups[number].insert(0, _tag(number, wire_type) + _decoy(wire_type, rng))
+        groups[number].insert(0, wire.tag(number, wire_type) + _decoy(wire_type, rng))
     if rng.random() < _UNKNOWN_RATE:
         groups.setdefault(-1, []).append(_unknown_field(rng))
     # A uniformly random interleaving of the groups: each field's occurrences keep their order.
@@ -262,7 +246,7 @@ def _relayout_message(buf: bytes, a: int, b: int, kind: str, layout: str, rng) -
 def _scalar_elements(buf: bytes, number: int, wire_type: int, a: int, b: int, element_type: int) -> list[bytes]:
     """The elements of a repeated scalar field occurrence (packed or not), each as its own field."""
     if wire_type != _LEN:
-        return [_tag(number, wire_type) + buf[a:b]]
+        return [wire.tag(number, wire_type) + buf[a:b]]
     out = []
     pos = a
     while pos < b:
@@ -270,7 +254,7 @@ def _scalar_elements(buf: bytes, number: int, wire_type: int, a: int, b: int, el
             nxt = pos + 8
         else:
             _, nxt = wire.read_varint(buf, pos, b)
-        out.append(_tag(number, element_type) + buf[pos:nxt])
+        out.append(wire.tag(number, element_type) + buf[pos:nxt])
         pos = nxt
     return out
 
@@ -279,7 +263,7 @@ def _pack_some(number: int, elements: list[bytes], element_type: int, rng) -> li
     """Unpacked elements, or packed in one to three runs, some elements left unpacked between."""
     if len(elements) < 2 or rng.random() < 0.5:
         return elements
-    tag = _tag(number, element_type)
+    tag = wire.tag(number, element_type)
     values = [e[len(tag):] for e in elements]
     cuts = sorted(rng.choice(np.arange(1, len(values)), size=min(2, len(values) - 1), replace=False).tolist())
     out = []

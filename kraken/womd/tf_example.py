@@ -249,7 +249,7 @@ def _decode_ints(data: bytes, arr: np.ndarray, ints: dict) -> dict:
         # Flags, types and valid masks are runs of one-byte varints: each byte is a value.
         one_byte = [b > a and arr[a:b].max() < 0x80 for a, b in heads]
         rest = [span for span, single in zip(heads, one_byte) if not single]
-        values, counts = _varints(arr, np.array([a for a, _ in rest], np.int64), np.array([b for _, b in rest], np.int64))
+        values, counts = wire.decode_varint_stream(arr, np.array([a for a, _ in rest], np.int64), np.array([b for _, b in rest], np.int64))
         bounds = np.zeros(len(counts) + 1, np.int64)
         np.cumsum(counts, out=bounds[1:])
         decoded = []
@@ -300,54 +300,6 @@ def _minus_one_tail(data: bytes, a: int, b: int) -> int:
     while lo and b - 10 * lo > a and data[b - 10 * lo - 1] >= 0x80:
         lo -= 1
     return lo
-
-
-def _varints(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
-    """Decodes packed varint runs: (int64 values of all runs in order, count per run).
-
-    WOMD's int64 features are flags, types and ids (one or two bytes), timestamps (three or
-    four) and -1 (ten bytes: nine 0xff, then 0x01); each size class is read with a few
-    whole-array operations instead of a per-byte decode (wire.decode_varint_stream).
-    """
-    if len(starts) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    data = np.concatenate([arr[a:b] for a, b in zip(starts.tolist(), ends.tolist())])
-    bounds = np.zeros(len(starts) + 1, np.int64)
-    np.cumsum(ends - starts, out=bounds[1:])
-    if len(data) == 0:
-        return np.zeros(0, np.int64), np.zeros(len(starts), np.int64)
-    is_last = data < 0x80
-    nonempty = bounds[1:] > bounds[:-1]
-    if not is_last[bounds[1:][nonempty] - 1].all():
-        raise WireError("packed varints cut short", int(starts[0]))
-    last = np.flatnonzero(is_last)
-    first = np.empty_like(last)
-    first[0] = 0
-    first[1:] = last[:-1] + 1
-    size = last - first + 1
-    values = data[last].astype(np.int64)
-    if len(size) and size.max() > 1:
-        long_ = np.flatnonzero(size > 1)
-        ls, lf, ll = size[long_], first[long_], last[long_]
-        ten = (ls == 10) & (data[ll] == 1)
-        if ten.any():
-            # -1: the first eight bytes read as one all-ones word, and the ninth is 0xff too.
-            padded = np.concatenate([data, np.zeros(8, np.uint8)])
-            words = np.ndarray((len(data) + 1,), "<u8", padded, 0, (1,))
-            ten &= (words[np.where(ten, lf, 0)] == np.uint64(2**64 - 1)) & (data[np.minimum(lf + 8, len(data) - 1)] == 0xFF)
-        short = ls <= 9
-        acc = np.zeros(len(long_), np.int64)
-        for k in range(int(ls[short].max(initial=1))):
-            inside = short & (k < ls)
-            acc[inside] |= (data[lf[inside] + k].astype(np.int64) & 0x7F) << (7 * k)
-        acc[ten] = -1
-        other = ~short & ~ten
-        if other.any():  # other ten-byte values (large or negative): the general decoder
-            rows = long_[other]
-            acc[other], _ = wire.decode_varint_stream(data, first[rows], last[rows] + 1)
-        values[long_] = acc
-    counts = np.diff(np.searchsorted(last, bounds))
-    return values, counts
 
 
 def is_tf_example(data: bytes, size: int | None = None) -> bool:

@@ -25,6 +25,10 @@ __all__ = [
     "KINDS",
     "decode_varint_stream",
     "encode_varint",
+    "encode_packed_varints",
+    "tag",
+    "len_field",
+    "varint_field",
     "encode_columns",
     "length_prefixed",
 ]
@@ -127,36 +131,73 @@ KINDS = {
 def decode_varint_stream(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
     """Decodes packed varint fields (each span a run of varints) in one pass.
 
+    WOMD's varints are flags, types and ids (one or two bytes), timestamps (three or four) and
+    -1 (ten bytes: nine 0xff, then 0x01); each size class is read with a few whole-array
+    operations, and any other ten-byte value (large or negative) byte by byte.
+
     Returns:
       (values, counts): int64 values of all spans in order and the count per span.
 
     Raises:
-      WireError: a span does not end on a varint boundary.
+      WireError: a span does not end on a varint boundary, or a varint is longer than ten bytes.
     """
-    lengths = (ends - starts).astype(np.int64)
-    total = int(lengths.sum())
-    if total == 0:
+    starts = np.asarray(starts, np.int64)
+    ends = np.asarray(ends, np.int64)
+    if len(starts) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    data = np.concatenate([arr[a:b] for a, b in zip(starts.tolist(), ends.tolist())])
+    bounds = np.zeros(len(starts) + 1, np.int64)
+    np.cumsum(ends - starts, out=bounds[1:])
+    if len(data) == 0:
         return np.zeros(0, np.int64), np.zeros(len(starts), np.int64)
-    span_of_byte = np.repeat(np.arange(len(starts)), lengths)
-    offsets = np.zeros(len(starts) + 1, np.int64)
-    np.cumsum(lengths, out=offsets[1:])
-    index = np.arange(total) - offsets[span_of_byte] + starts[span_of_byte]
-    data = arr[index].astype(np.uint64)
     is_last = data < 0x80
-    last_pos = np.flatnonzero(is_last)
-    ends_in_span = offsets[1:] - 1
-    if not np.all(is_last[ends_in_span[lengths > 0]]):
+    nonempty = bounds[1:] > bounds[:-1]
+    if not is_last[bounds[1:][nonempty] - 1].all():
         raise WireError("packed varints cut short", int(starts[0]))
-    first_pos = np.concatenate([[0], last_pos[:-1] + 1])
-    # Byte k of its varint contributes (b & 0x7f) << 7k.
-    varint_of_byte = np.cumsum(is_last) - is_last
-    k = np.arange(total) - first_pos[varint_of_byte]
+    last = np.flatnonzero(is_last)
+    first = np.empty_like(last)
+    first[0] = 0
+    first[1:] = last[:-1] + 1
+    size = last - first + 1
+    values = data[last].astype(np.int64)
+    if size.max() > 1:
+        long_ = np.flatnonzero(size > 1)
+        ls, lf, ll = size[long_], first[long_], last[long_]
+        ten = (ls == 10) & (data[ll] == 1)
+        if ten.any():
+            # -1: the first eight bytes read as one all-ones word, and the ninth is 0xff too.
+            padded = np.concatenate([data, np.zeros(8, np.uint8)])
+            words = np.ndarray((len(data) + 1,), "<u8", padded, 0, (1,))
+            ten &= (words[np.where(ten, lf, 0)] == np.uint64(2**64 - 1)) & (data[np.minimum(lf + 8, len(data) - 1)] == 0xFF)
+        short = ls <= 9
+        acc = np.zeros(len(long_), np.int64)
+        for k in range(int(ls[short].max(initial=1))):
+            inside = short & (k < ls)
+            acc[inside] |= (data[lf[inside] + k].astype(np.int64) & 0x7F) << (7 * k)
+        acc[ten] = -1
+        other = ~short & ~ten
+        if other.any():
+            rows = long_[other]
+            acc[other] = _decode_long_varints(data, first[rows], last[rows] + 1, int(starts[0]))
+        values[long_] = acc
+    counts = np.diff(np.searchsorted(last, bounds))
+    return values, counts
+
+
+def _decode_long_varints(data: np.ndarray, first: np.ndarray, stop: np.ndarray, where: int) -> np.ndarray:
+    """int64 values of the varints data[first[i]:stop[i]], byte by byte (any length up to ten)."""
+    lengths = stop - first
+    total = int(lengths.sum())
+    offsets = np.zeros(len(first) + 1, np.int64)
+    np.cumsum(lengths, out=offsets[1:])
+    varint_of_byte = np.repeat(np.arange(len(first)), lengths)
+    k = np.arange(total) - offsets[varint_of_byte]
     if np.any(k > 9):
-        raise WireError("overlong varint", int(starts[0]))
-    contrib = (data & np.uint64(0x7F)) << (k.astype(np.uint64) * np.uint64(7))
-    values = np.add.reduceat(contrib, first_pos) if len(first_pos) else contrib[:0]
-    counts = np.bincount(span_of_byte[last_pos], minlength=len(starts))
-    return values.view(np.int64), counts
+        raise WireError("overlong varint", where)
+    # Byte k of its varint contributes (b & 0x7f) << 7k.
+    byte = data[k + first[varint_of_byte]].astype(np.uint64)
+    contrib = (byte & np.uint64(0x7F)) << (k.astype(np.uint64) * np.uint64(7))
+    return np.add.reduceat(contrib, offsets[:-1]).view(np.int64)
 
 
 def encode_varint(value: int) -> bytes:
@@ -168,6 +209,28 @@ def encode_varint(value: int) -> bytes:
         value >>= 7
     out.append(value)
     return bytes(out)
+
+
+def encode_packed_varints(values) -> bytes:
+    """The payload of a packed repeated varint field: the values' varints back to back."""
+    vb, vl = _varint_bytes(np.asarray(values, np.int64))
+    keep = np.arange(vb.shape[1])[None, :] < vl[:, None]
+    return vb[keep].tobytes()
+
+
+def tag(number: int, wire_type: int) -> bytes:
+    """A field's tag."""
+    return encode_varint((number << 3) | wire_type)
+
+
+def len_field(number: int, payload: bytes) -> bytes:
+    """A length-delimited field: tag, length, payload."""
+    return tag(number, LEN) + encode_varint(len(payload)) + payload
+
+
+def varint_field(number: int, value: int) -> bytes:
+    """A varint field: tag, value."""
+    return tag(number, VARINT) + encode_varint(int(value))
 
 
 def _varint_bytes(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
