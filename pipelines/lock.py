@@ -47,6 +47,7 @@ import threading
 import uuid
 from typing import Iterator, Protocol
 
+from kraken.paths import is_remote
 from pipelines.manifest import OutputConflict
 
 __all__ = ["LOCK_NAME", "HEARTBEAT_S", "STALE_S", "OutputLocked", "ObjectStore", "S3Store", "GcsStore",
@@ -96,7 +97,7 @@ def output_lock(output: str, options=None) -> Iterator[dict | None]:
       OutputLocked: another live run holds it, naming that run.
       OSError: OUTPUT cannot be created or written, or the store cannot be reached (naming it).
     """
-    if "://" in output:
+    if is_remote(output):
         store = object_store(output, options)
         if store is None:
             yield None

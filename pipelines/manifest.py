@@ -36,6 +36,7 @@ from apache_beam.transforms import combiners
 
 import kraken
 from kraken.format.manifest import MANIFEST, MARKER, build_manifest, encode_json, sorted_dead_letters
+from kraken.paths import is_remote
 from pipelines.stats import SceneStatsFn, error_stats
 from pipelines.write import exists, list_objects, read_text, summary_path, write_text
 
@@ -89,12 +90,12 @@ def check_output(output: str, identity: dict) -> None:
             )
         return
     ours = {".kraken-run.lock", ".kraken-plan.json"}  # pipelines.lock, pipelines.progress
-    if _is_local(output):
+    if not is_remote(output):
         theirs = set(os.listdir(output)) - ours if os.path.isdir(output) else set()
     else:  # a few names are enough to tell (a bucket root may hold millions)
         theirs = {url[len(output) + 1:] for url in list_objects(f"{output}/", limit=len(ours) + 1)} - ours
     if theirs:
-        what = "folder" if _is_local(output) else "prefix"
+        what = "folder" if not is_remote(output) else "prefix"
         raise OutputConflict(
             f"--output {output} is a non-empty {what} without {MARKER} (it holds {sorted(theirs)[0]}): it is not "
             "the output of this pipeline, and nothing in it will be overwritten. Choose an empty or new "
@@ -106,10 +107,6 @@ def check_output(output: str, identity: dict) -> None:
 def _short(value) -> str:
     text = json.dumps(value, sort_keys=True)
     return text if len(text) <= 80 else f"{text[:38]}...{text[-38:]} (sha256 {hashlib.sha256(text.encode()).hexdigest()[:12]})"
-
-
-def _is_local(path: str) -> bool:
-    return "://" not in path
 
 
 class WriteManifest(beam.PTransform):

@@ -35,6 +35,8 @@ import os
 import sys
 import time
 
+from kraken.paths import is_remote
+
 __all__ = ["main", "run", "run_parsed", "add_arguments", "make_parser", "make_runner", "pipeline_options",
            "summary_text"]
 
@@ -131,7 +133,7 @@ def make_runner(options):
 def _inspect_hint(manifest: dict, output: str) -> str:
     tars = [f["path"] for s in manifest["shards"] for f in s["files"] if f["path"].endswith(".tar")]
     hint = f"kraken inspect ls {output}"
-    return f"{hint}   (or: tar tvf {output}/shards/{tars[0]} | head)" if tars and "://" not in output else hint
+    return f"{hint}   (or: tar tvf {output}/shards/{tars[0]} | head)" if tars and not is_remote(output) else hint
 
 
 def run(argv: list[str] | None = None) -> int:
@@ -166,7 +168,7 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
     # and credentials) from the options set here; Beam sets them itself only once a Pipeline is
     # built, and the inputs are matched, the output claimed and locked before that.
     FileSystems.set_options(options)
-    output = args.output.rstrip("/") if "://" in args.output else os.path.abspath(args.output)
+    output = args.output.rstrip("/") if is_remote(args.output) else os.path.abspath(args.output)
     try:
         config = load_featurize_config(args.config) if args.config else FeaturizeConfig()
         inputs = match_inputs(args.input)
@@ -262,7 +264,7 @@ def _run_failure(err: BaseException) -> str | None:
 def _remove(path: str) -> None:
     from pipelines.write import delete_objects
 
-    if "://" in path:
+    if is_remote(path):
         delete_objects([path])
     elif os.path.exists(path):
         os.remove(path)

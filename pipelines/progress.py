@@ -19,6 +19,8 @@ import sys
 import threading
 import time
 
+from kraken.paths import is_remote
+
 __all__ = ["PLAN_NAME", "LOG_INTERVAL_S", "REMOTE_INTERVAL_S", "plan_path", "write_plan", "Progress",
            "progress_line"]
 
@@ -68,7 +70,7 @@ class Progress:
 
     def __init__(self, output: str, split: str, stream=None, interval_s: float | None = None):
         self._output = output
-        self._remote = "://" in output
+        self._remote = is_remote(output)
         self._split = split
         self._shards = os.path.join(output, "shards")
         self._prefix = f"{split}-"

@@ -45,6 +45,7 @@ from apache_beam.io.filesystems import FileSystems
 from apache_beam.metrics import Metrics
 
 from kraken.errors import RecordError, UserError
+from kraken.paths import is_remote
 from kraken.womd import records
 from kraken.womd.records import record_format
 from kraken.womd.tfrecord import detect_compression, masked_crc, open_for_reading, read_records
@@ -265,10 +266,6 @@ def dead_letter(err: RecordError, stage: str, *, path: str | None = None, record
     }
 
 
-def _is_local(path: str) -> bool:
-    return "://" not in path
-
-
 def match_inputs(patterns: Iterable[str]) -> list[InputFile]:
     """Expands file patterns (local globs or URLs) into the sorted, de-duplicated input list.
 
@@ -283,7 +280,7 @@ def match_inputs(patterns: Iterable[str]) -> list[InputFile]:
         if not result.metadata_list:
             raise UserError(f"input pattern {pattern!r} matches no file")
         for meta in result.metadata_list:
-            path = os.path.abspath(meta.path) if _is_local(meta.path) else meta.path
+            path = os.path.abspath(meta.path) if not is_remote(meta.path) else meta.path
             found[path] = meta.size_in_bytes
     return [InputFile(i, path, found[path]) for i, path in enumerate(sorted(found))]
 

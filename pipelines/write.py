@@ -50,6 +50,7 @@ from kraken.format.digest import sha256_file, tree_files
 from kraken.format.manifest import (FORMAT_SUFFIXES, SHARDS_DIR, SUMMARY_SUFFIX, compact_summary, dead_letter_sort_key,
                                     encode_json, shard_name)
 from kraken.format.tar import TarShardWriter
+from kraken.paths import is_remote
 from pipelines.featurize import EncodedSample
 from pipelines.stats import empty_stats, error_stats, merge_stats
 
@@ -73,10 +74,6 @@ __all__ = [
 
 FORMATS = tuple(FORMAT_SUFFIXES)  # ("wds", "zarr"), the canonical order
 STAGING = ".staging"
-
-
-def _is_local(path: str) -> bool:
-    return "://" not in path
 
 
 def _is_s3(path: str) -> bool:
@@ -236,7 +233,7 @@ def _copy_objects(pairs: list[tuple[str, str]]) -> None:
 
 def exists(url: str) -> bool:
     """Whether a file or object exists (an OSError naming it when the store cannot say)."""
-    if _is_local(url):
+    if not is_remote(url):
         return os.path.exists(url)
     if _is_s3(url):
         from botocore.exceptions import ClientError
@@ -265,7 +262,7 @@ def write_text(path: str, text: str | Iterable[str]) -> None:
     """Writes a text file atomically: temporary name, then rename (objects appear whole).
     `text` may be an iterable of pieces, written as they come (a large dead-letter file)."""
     pieces = [text] if isinstance(text, str) else text
-    if _is_local(path):
+    if not is_remote(path):
         os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
         tmp = f"{os.path.dirname(path) or '.'}/.{os.path.basename(path)}.tmp-{uuid.uuid4().hex}"
         try:
@@ -302,7 +299,7 @@ def write_text(path: str, text: str | Iterable[str]) -> None:
 
 def read_text(path: str) -> str:
     """A whole text file or object (an OSError naming it when it cannot be read)."""
-    if _is_local(path):
+    if not is_remote(path):
         with open(path, "rb") as f:
             return f.read().decode()
     if _is_s3(path):
@@ -386,7 +383,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
     published: list[str] = []
     dead: list[dict] = []
     stats = empty_stats()
-    if _is_local(directory):
+    if not is_remote(directory):
         staging_root = os.path.join(directory, STAGING)
         os.makedirs(staging_root, exist_ok=True)
         staging = tempfile.mkdtemp(prefix=f"{name}-", dir=staging_root)
@@ -427,7 +424,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
             if tar is not None:
                 tar.close()
         files = _staged_files(name, staging) if keys else []  # every record failed: the summary alone
-        if _is_local(directory):
+        if not is_remote(directory):
             for entry_name in sorted({f["path"].split("/")[0] for f in files}):
                 dest = os.path.join(directory, entry_name)
                 published.append(dest)  # before the move: a move that fails half way is taken back too
@@ -449,7 +446,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
         # carries its final name without the summary that commits it; the rerun writes it again.
         # (On an object store that is down, taking back fails too: the next run removes them.)
         _unpublish(published)
-        at = f" (at {err.filename or staging})" if _is_local(directory) else ""  # a URL names its object
+        at = f" (at {err.filename or staging})" if not is_remote(directory) else ""  # a URL names its object
         raise OSError(err.errno, f"cannot write shard {name} to {directory}: {err.strerror or err}{at}") from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -458,7 +455,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
 
 def _unpublish(published: list[str]) -> None:
     """Best effort: removes published shard files, stores or objects."""
-    local = [p for p in published if _is_local(p)]
+    local = [p for p in published if not is_remote(p)]
     for dest in local:
         if os.path.isdir(dest):
             shutil.rmtree(dest, ignore_errors=True)
@@ -466,7 +463,7 @@ def _unpublish(published: list[str]) -> None:
             with contextlib.suppress(OSError):
                 os.remove(dest)
     with contextlib.suppress(OSError):
-        delete_objects(p for p in published if not _is_local(p))
+        delete_objects(p for p in published if is_remote(p))
 
 
 def _source(item: EncodedSample) -> str:
@@ -519,7 +516,7 @@ def complete_shards(output: str, split: str) -> dict[int, str]:
       OSError: the object store cannot be listed (naming it).
     """
     directory = shards_dir(output)
-    if _is_local(directory):
+    if not is_remote(directory):
         pattern = FileSystems.join(directory, f"{split}-*{SUMMARY_SUFFIX}")
         try:
             paths = [m.path for m in FileSystems.match([pattern])[0].metadata_list]
@@ -560,7 +557,7 @@ def remove_staging(output: str) -> None:
       OSError: the object store cannot be listed or written (naming the object).
     """
     directory = shards_dir(output)
-    if _is_local(directory):
+    if not is_remote(directory):
         shutil.rmtree(os.path.join(directory, STAGING), ignore_errors=True)
         return
     delete_objects(uncommitted_objects(output))

@@ -29,6 +29,7 @@ from kraken.format import CONTRACT_VERSION, MEMBER_SUFFIXES, decode_meta
 from kraken.format.members import required_members
 from kraken.format.manifest import FORMAT_SUFFIXES, MANIFEST, decode_manifest, shard_paths
 from kraken.format.tar import TruncatedTar, read_tar, split_member_name
+from kraken.paths import is_remote
 
 __all__ = ["Shard", "expand_shards", "shards_from_manifest", "open_url", "read_tar_shard", "RawSample"]
 
@@ -46,10 +47,6 @@ class Shard:
 # A sample as read from a tar: {"__key__": str, "__url__": str, suffix: bytes, ...}; only the
 # contract's member suffixes are kept.
 RawSample = dict
-
-
-def _is_url(path: str) -> bool:
-    return bool(re.match(r"^[a-zA-Z][a-zA-Z0-9+.-]*:", path)) and not re.match(r"^[a-zA-Z]:[\\/]", path)
 
 
 def expand_shards(shards) -> list[Shard]:
@@ -76,7 +73,7 @@ def expand_shards(shards) -> list[Shard]:
 
 
 def _read_text(url: str) -> str:
-    if _is_url(url) and not url.startswith("file:"):
+    if is_remote(url) and not url.startswith("file:"):
         import fsspec
 
         with fsspec.open(url, "rt") as f:
@@ -98,7 +95,7 @@ def shards_from_manifest(path: str, fmt: str = "wds") -> list[Shard]:
     if fmt not in FORMAT_SUFFIXES:
         raise ValueError(f"fmt should be 'wds' or 'zarr', got {fmt!r}")
     if not path.endswith(".json"):
-        path = posixpath.join(path, MANIFEST) if _is_url(path) else os.path.join(path, MANIFEST)
+        path = posixpath.join(path, MANIFEST) if is_remote(path) else os.path.join(path, MANIFEST)
     try:
         text = _read_text(path)
     except OSError as err:
@@ -126,7 +123,7 @@ def open_url(url: str):
             import webdataset as wds
 
             return wds.gopen(url, "rb")
-        if _is_url(url) and not url.startswith("file:"):
+        if is_remote(url) and not url.startswith("file:"):
             import fsspec
 
             return fsspec.open(url, "rb").open()

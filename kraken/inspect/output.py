@@ -30,6 +30,7 @@ from typing import Iterator
 from kraken.errors import FormatError, UserError
 from kraken.format.manifest import MANIFEST, MARKER, SUMMARY_SUFFIX, decode_manifest, shard_file, shards_dir
 from kraken.format.tar import read_tar_file, tar_samples
+from kraken.paths import is_remote
 
 __all__ = ["Output", "iter_tar_members"]
 
@@ -41,10 +42,6 @@ def iter_tar_members(path: str) -> Iterator[tuple[str, dict[str, bytes]]]:
       FormatError, OSError: the file is missing or not a readable tar.
     """
     return tar_samples(read_tar_file(path))
-
-
-def _is_url(path: str) -> bool:
-    return "://" in path and not path.startswith("file://")
 
 
 class _Mirror:
@@ -129,7 +126,7 @@ class Output:
 
     def __init__(self, path: str):
         self.path = str(path).rstrip("/") or "/"
-        self._mirror = _Mirror(self.path) if _is_url(self.path) else None
+        self._mirror = _Mirror(self.path) if is_remote(self.path) and not self.path.startswith("file://") else None
         if self._mirror is not None:
             present = self._mirror.has(MANIFEST)
             marker = self._mirror.has(MARKER)

@@ -24,6 +24,7 @@ from typing import BinaryIO, Callable, Iterable, Iterator
 import google_crc32c
 
 from kraken.errors import RecordError
+from kraken.paths import is_remote
 
 __all__ = [
     "Record",
@@ -78,10 +79,6 @@ def skip(err: RecordError) -> bool:
     return True
 
 
-def _has_scheme(path: str) -> bool:
-    return "://" in str(path)
-
-
 def open_with_beam(path: str) -> BinaryIO:
     """Opens any path Beam's FileSystems serves (gs://, s3://, hdfs://, local), undecompressed."""
     from apache_beam.io.filesystem import CompressionTypes
@@ -92,7 +89,7 @@ def open_with_beam(path: str) -> BinaryIO:
 
 def open_for_reading(path: str) -> BinaryIO:
     """The default opener: Beam's FileSystems for URLs, the builtin open for local paths."""
-    return open_with_beam(path) if _has_scheme(path) else open(path, "rb")
+    return open_with_beam(path) if is_remote(path) else open(path, "rb")
 
 
 def detect_compression(path: str, head: bytes) -> str | None:
@@ -221,7 +218,7 @@ def write_records(path: str, records: Iterable[bytes], compression: str | None =
         raise ValueError(f"compression should be None or 'GZIP', got {compression!r}")
     path = str(path)
     tmp = f"{path}.tmp-{os.getpid()}"
-    if _has_scheme(path):
+    if is_remote(path):
         from apache_beam.io.filesystem import CompressionTypes
         from apache_beam.io.filesystems import FileSystems
 
@@ -239,12 +236,12 @@ def write_records(path: str, records: Iterable[bytes], compression: str | None =
             finally:
                 if compression:
                     out.close()
-        if _has_scheme(path):
+        if is_remote(path):
             FileSystems.rename([tmp], [path])
         else:
             os.replace(tmp, path)
     except BaseException:
-        if not _has_scheme(path) and os.path.exists(tmp):
+        if not is_remote(path) and os.path.exists(tmp):
             os.remove(tmp)
         raise
     return count
