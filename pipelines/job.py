@@ -24,7 +24,9 @@ from pipelines.duplicates import SettleCopies
 from pipelines.read import InputFile, PlanShards
 from pipelines.write import FORMATS, ReadShardSummaries
 
-__all__ = ["PreprocessJob", "build_pipeline"]
+__all__ = ["PreprocessJob", "build_pipeline", "PLANS"]
+
+PLANS = ("pipeline", "launcher")  # where PlanShards runs (PreprocessJob.plan)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +41,8 @@ class PreprocessJob:
       scenes_per_shard: records per shard.
       config: the kraken.features.FeaturizeConfig.
       input_format: "auto" (each file as its first record's format), "scenario" or "tf_example".
+      plan: where the shard plan is made: "pipeline" (by the workers) or "launcher" (here, while
+        the pipeline is built; what Beam's Dask runner needs, see pipelines.read.PlanShards).
     """
 
     inputs: tuple[InputFile, ...]
@@ -48,6 +52,7 @@ class PreprocessJob:
     scenes_per_shard: int
     config: object
     input_format: str = "auto"
+    plan: str = "pipeline"
 
     def __post_init__(self):
         if self.split not in ("training", "validation", "testing"):
@@ -59,6 +64,8 @@ class PreprocessJob:
             raise UserError(f"scenes_per_shard should be >= 1, got {self.scenes_per_shard}")
         if self.input_format not in ("auto", "scenario", "tf_example"):
             raise UserError(f"input_format should be auto, scenario or tf_example, got {self.input_format!r}")
+        if self.plan not in PLANS:
+            raise UserError(f"plan should be {' or '.join(PLANS)}, got {self.plan!r}")
 
     def identity(self) -> dict:
         """What must match for two runs to share an OUTPUT (the marker file's content)."""
@@ -103,7 +110,7 @@ def build_pipeline(p: beam.Pipeline, job: PreprocessJob, complete: dict[int, str
     attrs = {"config_hash": job.config.config_hash(), "split": job.split}
     settle = SettleCopies(job.config, job.split, job.input_format)
     plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, settle, frozenset(complete),
-                                          in_launcher=type(p.runner).__name__ == "DaskRunner")
+                                          in_launcher=job.plan == "launcher")
     _ = plan["layout"] | "RecordPlanForProgress" >> beam.Map(write_plan, job.output, frozenset(complete))
     written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config,
                                                                  job.input_format)

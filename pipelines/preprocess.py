@@ -38,7 +38,7 @@ import time
 from kraken.paths import is_remote
 
 __all__ = ["main", "run", "run_parsed", "add_arguments", "make_parser", "make_runner", "pipeline_options",
-           "summary_text"]
+           "default_plan", "summary_text"]
 
 DEFAULT_SCENES_PER_SHARD = 256
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
@@ -74,6 +74,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Beam's log level, in the launcher and the local workers (default critical: "
                              "only our progress, summary and failure lines; warning or debug show Beam's "
                              "start-up warnings and more)")
+    parser.add_argument("--plan", choices=("pipeline", "launcher"), default=None,
+                        help="where the shard plan (scan, layout, duplicate ids) is made: 'pipeline', by "
+                             "the workers, or 'launcher', here while the pipeline is built, one task per "
+                             "element (default: launcher on --runner=DaskRunner, whose GroupByKey would put "
+                             "every task in one partition; pipeline on every other runner)")
     parser.add_argument("--config", metavar="FILE",
                         help="featurizer config, TOML (configs/featurize/*.toml; default: the built-in "
                              "defaults, as configs/featurize/default.toml)")
@@ -100,6 +105,14 @@ def pipeline_options(beam_args: list[str], log_level: str = "critical"):
         # Workers log every bundle at INFO; progress is in the summaries, counters and summary.
         worker.default_sdk_harness_log_level = log_level.upper()
     return options
+
+
+def default_plan(options) -> str:
+    """Where the shard plan is made when --plan is not given: "launcher" on Beam's Dask runner
+    (pipelines.read.PlanShards says why), "pipeline" on any other."""
+    from apache_beam.options.pipeline_options import StandardOptions
+
+    return "launcher" if options.view_as(StandardOptions).runner == _DASK else "pipeline"
 
 
 def make_runner(options):
@@ -180,6 +193,7 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
             scenes_per_shard=args.scenes_per_shard,
             config=config,
             input_format=args.input_format,
+            plan=args.plan or default_plan(options),
         )
     except (ValueError, OSError) as err:  # a bad option or config; inputs missing or their store unreachable
         print(f"preprocess: {err}", file=sys.stderr)

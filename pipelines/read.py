@@ -20,8 +20,8 @@ How the read is laid out (shard assignment: pipelines/shard.py):
    `FilePart`s: file, byte offset, first record, count), leaving out the shards that are
    already complete (resume); each task gets its shard's verdicts on copies, and
    `DistributeShardTasks` spreads them over the workers. A copy left out keeps its slot and
-   becomes a dead letter in its shard. (On Beam's Dask runner steps 2-5 run in the launcher
-   instead: see PlanShards' in_launcher.)
+   becomes a dead letter in its shard. (With `--plan launcher`, the default on Beam's Dask
+   runner, steps 2-5 run in the launcher instead: see PlanShards' in_launcher.)
 6. The worker that builds a shard (pipelines/build.py) seeks to each part's offset and streams
    its records with `read_part`, one in memory at a time.
 

@@ -76,3 +76,14 @@ def test_multi_processing_workers_run_our_worker_module():
     assert options.get_all_options()["direct_running_mode"] == "in_memory"
     handed = runner._provision_info.provision_info.pipeline_options.fields
     assert handed["beam:option:direct_running_mode:v1"].string_value == "in_memory"
+
+
+def test_the_plan_is_made_in_the_launcher_by_default_only_on_dask():
+    from pipelines.preprocess import default_plan, make_parser
+
+    assert default_plan(pipeline_options(["--runner=DaskRunner"])) == "launcher"
+    assert default_plan(pipeline_options([])) == "pipeline"
+    assert default_plan(pipeline_options(RUNNERS["dataflow"])) == "pipeline"
+    args, _ = make_parser().parse_known_args(["--input", "a", "--output", "b", "--plan", "launcher"])
+    assert args.plan == "launcher"
+    assert "--plan" in make_parser().format_help()
