@@ -408,7 +408,7 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
                 merge_stats(stats, item.stats)
                 if tar is not None:
                     tar.write(item.key, item.members)
-                yield item.members  # the Zarr store keeps the same bundles (contract v3)
+                yield item.members  # the Zarr store is written from the same member bundles as the tar
 
         try:
             pending = samples()

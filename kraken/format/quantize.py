@@ -1,4 +1,4 @@
-"""Fixed-point storage of trajectories (contract v2 and v3): what is stored, and its error bounds.
+"""Fixed-point storage of trajectories (the sample contract since version 2): what is stored, and its error bounds.
 
 Stored instead of the float arrays of a Sample (docs/FORMAT.md, "Quantisation"):
 - history_q: int16 (A, H, 5): x, y in units of POSITION_UNIT (1 cm), heading in ANGLE_UNIT

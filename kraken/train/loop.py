@@ -52,7 +52,7 @@ from kraken.errors import UserError
 from kraken.format import RasterGeometry
 from kraken.model import training_loss
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state
-from kraken.train.config import OptimConfig, TrainConfig, config_from_dict, config_to_dict, model_config_hash
+from kraken.train.config import OptimConfig, TrainConfig, config_to_dict, model_config_hash
 from kraken.train.log import MetricsLog, progress_line
 from kraken.train.network import build_model, check_geometry, float_output, num_parameters
 from kraken.train.validation import validation_scores
@@ -484,8 +484,3 @@ class _Window:
 
     def restart(self) -> None:
         self.start = time.perf_counter()
-
-
-def config_of_checkpoint(state: dict) -> TrainConfig:
-    """The TrainConfig a checkpoint was trained with."""
-    return config_from_dict(state["config"])
