@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["UserError", "RecordError", "FormatError", "USER_ERRORS"]
+__all__ = ["UserError", "RecordError", "FormatError", "ShardError", "USER_ERRORS"]
 
 
 class RecordError(ValueError):
@@ -101,6 +101,32 @@ class FormatError(ValueError):
 
     The message names the shard or sample and the member or field.
     """
+
+
+class ShardError(FormatError):
+    """A shard that cannot be used: missing, truncated, of an unknown contract version, holding a
+    pickle member, or with samples that break the contract.
+
+    Attributes:
+      url: the shard.
+      kind: a stable code: "missing", "unreadable", "truncated", "version", "pickle",
+        "incomplete" (a sample lacks members, or fewer samples than the manifest says), "sample"
+        (one sample failed to decode).
+      key: the sample key, when one sample is at fault.
+    """
+
+    KINDS = ("missing", "unreadable", "truncated", "version", "pickle", "incomplete", "sample")
+
+    def __init__(self, url: str, kind: str, reason: str, key: str | None = None):
+        if kind not in self.KINDS:
+            raise ValueError(f"kind should be one of {self.KINDS}, got {kind!r}")
+        self.url, self.kind, self.reason, self.key = url, kind, reason, key
+        where = f"{url}: sample {key}" if key else url
+        super().__init__(f"{where}: {reason} [{kind}]")
+
+    def __reduce__(self):
+        # DataLoader workers send exceptions to the main process by pickling.
+        return (ShardError, (self.url, self.kind, self.reason, self.key))
 
 
 class UserError(ValueError):

@@ -19,7 +19,7 @@ Imports torch and webdataset (train environment only); kraken.format stays frame
 """
 
 from kraken.data.batch import Batch, collate
-from kraken.data.errors import ErrorCounts, ShardError, reraise, skip
+from kraken.data.errors import ErrorCounts, reraise, skip
 from kraken.data.polylines import AgentPolylines, MapPointBatch, PolylineType, SegmentBatch, SegmentConfig, Segments
 from kraken.data.position import PositionTracker, StreamPosition, gather_position
 from kraken.data.raster import RasterBatch
@@ -27,6 +27,7 @@ from kraken.data.shards import Shard, expand_shards, read_tar_shard, shards_from
 from kraken.data.stream import ShardStream
 from kraken.data.views import VIEWS, Item, items_from_sample
 from kraken.data.zarr_dataset import ZarrScenes
+from kraken.errors import ShardError
 
 __all__ = [
     "AgentPolylines",

@@ -1,4 +1,6 @@
-"""Shard errors and the handlers that decide what a dataset does with them (STYLE rule 13).
+"""The handlers that decide what a dataset does with a bad shard or sample: a data error
+stops the run by default, naming the shard, and is skipped only when asked, and then counted
+and logged, never dropped silently (kraken.errors.ShardError is the error).
 
 A handler follows WebDataset's convention (`webdataset.handlers`): it is called with the
 exception and either raises it (stop), or returns True (skip the shard or sample and go on).
@@ -13,9 +15,8 @@ import dataclasses
 import logging
 from typing import Callable
 
-from kraken.errors import FormatError
 
-__all__ = ["ShardError", "ErrorCounts", "reraise", "skip", "resolve_handler", "PICKLE_SUFFIXES"]
+__all__ = ["ErrorCounts", "reraise", "skip", "resolve_handler", "PICKLE_SUFFIXES"]
 
 log = logging.getLogger(__name__)
 
@@ -23,32 +24,6 @@ log = logging.getLogger(__name__)
 # A shard holding one is refused outright rather than ignored like other unknown members:
 # it was not written by the kraken pipeline, and nothing in it can be trusted.
 PICKLE_SUFFIXES = ("pyd", "pickle", "pkl", "pt", "pth")
-
-
-class ShardError(FormatError):
-    """A shard that cannot be used: missing, truncated, of an unknown contract version, holding a
-    pickle member, or with samples that break the contract.
-
-    Attributes:
-      url: the shard.
-      kind: a stable code: "missing", "unreadable", "truncated", "version", "pickle",
-        "incomplete" (a sample lacks members, or fewer samples than the manifest says), "sample"
-        (one sample failed to decode).
-      key: the sample key, when one sample is at fault.
-    """
-
-    KINDS = ("missing", "unreadable", "truncated", "version", "pickle", "incomplete", "sample")
-
-    def __init__(self, url: str, kind: str, reason: str, key: str | None = None):
-        if kind not in self.KINDS:
-            raise ValueError(f"kind should be one of {self.KINDS}, got {kind!r}")
-        self.url, self.kind, self.reason, self.key = url, kind, reason, key
-        where = f"{url}: sample {key}" if key else url
-        super().__init__(f"{where}: {reason} [{kind}]")
-
-    def __reduce__(self):
-        # DataLoader workers send exceptions to the main process by pickling.
-        return (ShardError, (self.url, self.kind, self.reason, self.key))
 
 
 def reraise(exn: Exception) -> bool:

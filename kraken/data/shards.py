@@ -23,8 +23,8 @@ import os
 import posixpath
 import re
 
-from kraken.data.errors import PICKLE_SUFFIXES, ShardError
-from kraken.errors import FormatError
+from kraken.data.errors import PICKLE_SUFFIXES
+from kraken.errors import FormatError, ShardError
 from kraken.format import CONTRACT_VERSION, MEMBER_SUFFIXES, decode_meta
 from kraken.format.members import required_members
 from kraken.format.manifest import FORMAT_SUFFIXES, MANIFEST, decode_manifest, shard_paths

@@ -38,7 +38,8 @@ samples are still read and shuffled (I/O only), and in agent mode agents.ktb is 
 a scene's items; nothing already consumed is yielded again, nothing else is dropped. A resume
 needs the same world size, workers, seed, shards, buffer and view (checked, ValueError otherwise).
 
-Errors (STYLE rule 13): `handler` decides. The default, kraken.data.errors.reraise, stops at a
+Errors: a bad shard stops the run unless the caller asks to skip it, and what is skipped is
+counted and logged, never dropped silently. `handler` decides. The default, kraken.data.errors.reraise, stops at a
 missing, truncated, unreadable shard, one of an unknown contract version or holding a pickle
 member, with a ShardError naming the shard. kraken.data.errors.skip (or "skip") skips the shard,
 or one undecodable sample, counts it and logs a warning; the counts reach the main process in
@@ -54,10 +55,10 @@ from typing import Callable, Iterator
 
 import torch.utils.data
 
-from kraken.data.errors import ErrorCounts, ShardError, reraise, resolve_handler
+from kraken.data.errors import ErrorCounts, reraise, resolve_handler
 from kraken.data.shards import Shard, expand_shards, read_tar_shard
 from kraken.data.views import Item, check_contents, check_rasters, check_view, count_items, targets_of
-from kraken.errors import FormatError, UserError
+from kraken.errors import FormatError, ShardError, UserError
 from kraken.format import decode_members
 from kraken.format.members import RasterBuffers
 

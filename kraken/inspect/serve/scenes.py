@@ -19,7 +19,7 @@ import threading
 import cv2
 import numpy as np
 
-from kraken.errors import FormatError, RecordError, UserError
+from kraken.errors import FormatError, RecordError, ShardError, UserError
 from kraken.inspect.draw import (AGENT_COLORS, MAP_LAYERS, MODE_COLORS, SIGNAL_COLORS, VECTOR_COLORS, agent_box,
                                  history_in_scene, prediction_rows, sample_raster, scene_to_pixel,
                                  vector_map_in_pixels)
@@ -29,7 +29,7 @@ from kraken.raster import CHANNEL_NAMES
 from kraken.raster import render as render_raster
 from kraken.raster.render import COLORS
 
-__all__ = ["SceneSource", "ShardError", "LAYER_ORDER", "DEFAULT_LAYERS", "vector_map_json"]
+__all__ = ["SceneSource", "LAYER_ORDER", "DEFAULT_LAYERS", "vector_map_json"]
 
 # Bottom to top, as kraken.raster.render paints them.
 LAYER_ORDER = ("road_area", "crosswalk", "speed_bump", "lane", "lane_speed_limit", "lane_direction",
@@ -40,10 +40,6 @@ DEFAULT_LAYERS = MAP_LAYERS
 LAYER_SWATCH = {**{k: v for k, v in COLORS.items()}, "lane_available": COLORS["unavailable"],
                 "lane_speed_limit": (120, 200, 60), "lane_direction": (255, 120, 0)}
 METRIC_STEPS = {"3 s": 5, "5 s": 9, "8 s": 15}  # name -> measurement step of the challenge config
-
-
-class ShardError(ValueError):
-    """A sample could not be read: names the shard, its file and why."""
 
 
 def _round(a, nd=2):
@@ -152,7 +148,7 @@ class SceneSource:
         # Zarr when there is one (random access: one raster chunk); the tar otherwise.
         path = zarr_path if zarr_path and os.path.isdir(zarr_path) else tar_path
         if path is None:
-            raise ShardError(f"shard {name}: the manifest lists neither a .tar nor a .zarr file")
+            raise ShardError(f"shard {name}", "missing", "the manifest lists neither a .tar nor a .zarr file")
         try:
             if path == zarr_path:
                 from kraken.format.zarr_store import ZarrShard
@@ -168,9 +164,9 @@ class SceneSource:
             members = self.out.members(shard, scenario_id)
             return decode_members(members, where=f"{name}/{scenario_id}")
         except FileNotFoundError:
-            raise ShardError(f"shard {name}: {os.path.basename(path)} is missing") from None
+            raise ShardError(f"shard {name}/{os.path.basename(path)}", "missing", "no such file") from None
         except (FormatError, RecordError, OSError, KeyError, ValueError) as err:
-            raise ShardError(f"shard {name}: {os.path.basename(path)} cannot be read: {err}") from None
+            raise ShardError(f"shard {name}/{os.path.basename(path)}", "unreadable", str(err), key=scenario_id) from None
 
     # -- layers ------------------------------------------------------------------------------
 

@@ -20,12 +20,12 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
 
-from kraken.errors import UserError
+from kraken.errors import ShardError, UserError
 from kraken.inspect.output import Output
 from kraken.inspect.reports import ls_report
 from kraken.inspect.serve import pages
 from kraken.inspect.serve.catalog import Catalog, TableQuery
-from kraken.inspect.serve.scenes import LAYER_ORDER, SceneSource, ShardError, load_prediction_file, raw_files
+from kraken.inspect.serve.scenes import LAYER_ORDER, SceneSource, load_prediction_file, raw_files
 
 __all__ = ["App", "NotFound", "make_server", "serve", "STATIC_TYPES"]
 
