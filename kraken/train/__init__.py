@@ -28,8 +28,8 @@ from kraken.train.predict import (
     BASELINES,
     Predictor,
     constant_velocity_predictor,
+    displacement_headings,
     load_predictor,
-    mode_headings,
     predict_batches,
     predict_shards,
 )
@@ -64,7 +64,7 @@ __all__ = [
     "Predictor",
     "constant_velocity_predictor",
     "load_predictor",
-    "mode_headings",
+    "displacement_headings",
     "predict_batches",
     "predict_shards",
 ]

@@ -38,7 +38,7 @@ from kraken.train.network import build_model, check_geometry, float_output, num_
 from kraken.train.validation import min_ade
 
 __all__ = ["Predictor", "load_predictor", "constant_velocity_predictor", "predict_batches", "predict_shards",
-           "BASELINES", "mode_headings"]
+           "BASELINES", "displacement_headings"]
 
 BASELINES = ("constant-velocity",)
 
@@ -98,12 +98,14 @@ def constant_velocity_predictor(future_steps: int = FUTURE_STEPS, power: float =
     return Predictor(module, "constant-velocity", 0, "")
 
 
-def mode_headings(modes_xy: torch.Tensor, min_step_m: float = 1e-2) -> torch.Tensor:
+def displacement_headings(modes_xy: torch.Tensor, min_step_m: float = 1e-2) -> torch.Tensor:
     """Direction of travel of each mode at each step, agent frame: (..., T, 2) -> (..., T).
 
     The heading of the step's displacement from the previous point (the agent at the origin
     before step 1); where a step moves less than min_step_m the previous heading is kept
-    (0, straight ahead, before the first real move).
+    (0, straight ahead, before the first real move). For the covariance of a mode's steps; GMP
+    orients its windows by kraken.metrics.gmp.mode_headings (per point, the agent's own heading
+    while a mode stands still).
     """
     prev = torch.cat([torch.zeros_like(modes_xy[..., :1, :]), modes_xy[..., :-1, :]], dim=-2)
     d = modes_xy - prev
@@ -125,7 +127,7 @@ def _sigma(predictor: Predictor, out, batch) -> torch.Tensor:
     elif cfg.loss.covariance.mode == "constant":
         a, b, c = constant_covariance(cfg.loss.covariance, cfg.loss.power, batch.type, out.modes_xy.dtype)
     else:
-        heading = mode_headings(out.modes_xy).reshape(b_, a_ * k, t)
+        heading = displacement_headings(out.modes_xy).reshape(b_, a_ * k, t)
         speed = torch.linalg.vector_norm(batch.current[..., 3:5], dim=-1).to(out.modes_xy.dtype)
         a, b, c = waymo_covariance(cfg.loss.covariance, cfg.loss.power, heading, speed.repeat_interleave(k, dim=1),
                                    batch.type.repeat_interleave(k, dim=1))

@@ -82,13 +82,13 @@ def test_baseline_is_constant_velocity_in_the_scene_frame(shards):
     assert summary["scored_agents"] > 0 and math.isfinite(summary["min_ade"])
 
 
-def test_mode_headings():
+def test_displacement_headings():
     import torch
 
-    from kraken.train import mode_headings
+    from kraken.train import displacement_headings
 
     xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [1.0, 1.0]])  # still, east, north, still
-    np.testing.assert_allclose(mode_headings(xy).numpy(), [0.0, 0.0, math.pi / 2, math.pi / 2], atol=1e-6)
+    np.testing.assert_allclose(displacement_headings(xy).numpy(), [0.0, 0.0, math.pi / 2, math.pi / 2], atol=1e-6)
 
 
 def test_cli_refuses_bad_input(tmp_path, capsys):
