@@ -39,8 +39,11 @@ TRAIN_PY := $(VENV_TRAIN)/bin/python
 SAMPLE       ?= data/sample
 SYNTH_FILES  ?= 4
 SYNTH_SCENES ?= 25
-# One real WOMD scenario, licensed and never committed; used only where it exists.
-WOMD_FIXTURE ?= ../shared/womd/motion_data_one_scenario.tfrecord
+# One real WOMD scenario, licensed and never committed; used only where it exists. Its path is
+# KRAKEN_WOMD_RECORD where set; the default here and in tests/conftest.py is the only place it
+# is written down (the tests get it from the variable, exported below).
+WOMD_FIXTURE ?= $(or $(KRAKEN_WOMD_RECORD),../shared/womd/motion_data_one_scenario.tfrecord)
+export KRAKEN_WOMD_RECORD := $(abspath $(WOMD_FIXTURE))
 SYNTH_GLOB   := $(SAMPLE)/training.tfrecord-*-of-$(shell printf %05d $(SYNTH_FILES))
 INPUT        ?= $(SYNTH_GLOB) $(wildcard $(WOMD_FIXTURE))
 OUTPUT       ?= data/shards

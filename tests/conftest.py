@@ -8,14 +8,23 @@ broken environment fail loudly instead of skipping quietly.
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-# One real WOMD scenario, licensed: it lives beside the repo in shared/ and is never committed.
-WOMD_FIXTURE = REPO_ROOT.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
+
+# Licensed inputs some tests check against, never committed: one real WOMD scenario (a
+# one-record Scenario TFRecord) and MTR's reference code (github.com/sshaoshuai/MTR, the folder
+# of its data_preprocess.py). Set KRAKEN_WOMD_RECORD / KRAKEN_MTR_REFERENCE to where they are;
+# the defaults (a shared/ folder beside the repository) are written here and in the Makefile's
+# WOMD_FIXTURE only, and every other test takes the paths from here. Tests skip when absent.
+WOMD_FIXTURE = Path(os.environ.get("KRAKEN_WOMD_RECORD")
+                    or REPO_ROOT.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord").absolute()
+MTR_REFERENCE = Path(os.environ.get("KRAKEN_MTR_REFERENCE")
+                     or REPO_ROOT.parent / "shared" / "reference" / "mtr").absolute()
 
 
 def _importable(name: str) -> bool:
@@ -92,14 +101,26 @@ def repo_root() -> Path:
 
 @pytest.fixture(scope="session")
 def womd_fixture_path() -> Path:
-    """Path to the one real WOMD scenario TFRecord, `../shared/womd/` from the repo root.
+    """Path to the one real WOMD scenario TFRecord (KRAKEN_WOMD_RECORD, see WOMD_FIXTURE).
 
     Skips the test when the file is absent: it is licensed and never committed, so a clone
-    without shared/ still passes. The synthetic generator is the primary test input.
+    without it still passes. The synthetic generator is the primary test input.
     """
     if not WOMD_FIXTURE.is_file():
         pytest.skip(
-            f"real WOMD fixture not found at {WOMD_FIXTURE} (licensed, never committed; "
-            "it lives in shared/ beside the repo)"
+            f"real WOMD record not found at {WOMD_FIXTURE} (licensed, never committed; "
+            "set KRAKEN_WOMD_RECORD to a one-scenario Scenario TFRecord)"
         )
     return WOMD_FIXTURE
+
+
+@pytest.fixture(scope="session")
+def mtr_reference_path() -> Path:
+    """MTR's reference code, the folder of its data_preprocess.py (KRAKEN_MTR_REFERENCE); skips
+    the test when it is absent."""
+    if not (MTR_REFERENCE / "data_preprocess.py").is_file():
+        pytest.skip(
+            f"MTR's reference preprocessing not found in {MTR_REFERENCE} (not committed; set "
+            "KRAKEN_MTR_REFERENCE to the folder of MTR's mtr/datasets/waymo/data_preprocess.py)"
+        )
+    return MTR_REFERENCE

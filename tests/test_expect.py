@@ -16,7 +16,8 @@ contract, a featurizer fix), regenerate and commit the diff:
 
     make golden          # EXPECTTEST_ACCEPT=1 in both environments, then checks them again
 
-The real record's case skips where ../shared/womd/ is absent (it is licensed, never committed).
+The real record's case skips where the record is absent (licensed, never committed; tests/conftest.py
+says where it is looked for).
 """
 
 from __future__ import annotations
@@ -39,7 +40,6 @@ from kraken.womd.tfrecord import read_records
 
 EXPECT = Path(__file__).resolve().parent / "expect"
 ACCEPT = os.environ.get("EXPECTTEST_ACCEPT") == "1"
-WOMD_FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
 CASES = ("synth-seed0", "womd-fixture")
 
 
@@ -58,9 +58,7 @@ def synth_record(tmp_path_factory) -> Path:
 @pytest.fixture(params=CASES)
 def case(request, synth_record) -> tuple[str, Path]:
     if request.param == "womd-fixture":
-        if not WOMD_FIXTURE.exists():
-            pytest.skip(f"{WOMD_FIXTURE} is absent (licensed, never committed)")
-        return request.param, WOMD_FIXTURE
+        return request.param, request.getfixturevalue("womd_fixture_path")
     return request.param, synth_record
 
 

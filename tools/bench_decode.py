@@ -1,7 +1,7 @@
 """Benchmark: Scenario bytes -> Scene, ours against the official parser and a naive loop, per byte layout.
 
 Usage (ETL environment, it needs the official protos for the baselines):
-  .venv-etl/bin/python tools/bench_decode.py ../shared/womd/motion_data_one_scenario.tfrecord
+  .venv-etl/bin/python tools/bench_decode.py "$KRAKEN_WOMD_RECORD"
   .venv-etl/bin/python tools/bench_decode.py data/sample/training.tfrecord-00000-of-00002 --records 8
 
 Each record is timed in every layout of kraken.womd.encode.relayout_scenario (ascending: as
@@ -12,11 +12,11 @@ time of --repeat rounds:
          method pays or beats
   naive  parse, then a plain per-field Python loop filling the same Scene arrays (ascending only)
   ours   kraken.womd.decode.scene_from_scenario_bytes (no protobuf runtime at all)
-and prints `ours - parse` (issue 13's budget: at most 4 ms on the real record, in any layout)
+and prints `ours - parse` (target: at most 4 ms on the real record, in any byte layout)
 and ours / ours-ascending (at most 1.3x). --against REV adds the decoder of a git revision
 (its kraken/womd/decode.py and wire.py, imported beside ours), timed in the same rounds.
 
-The whole pipeline on each layout (issue 13's other target) is `tools/bench_pipeline.py --layouts N`.
+The whole pipeline on each layout is `tools/bench_pipeline.py --layouts N`.
 """
 
 from __future__ import annotations

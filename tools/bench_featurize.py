@@ -1,7 +1,7 @@
 """Benchmark: featurize + encode + decode per scene, ours against the naive way, in one run.
 
 Usage (either environment; one core):
-  OMP_NUM_THREADS=1 python tools/bench_featurize.py ../shared/womd/motion_data_one_scenario.tfrecord
+  OMP_NUM_THREADS=1 python tools/bench_featurize.py "$KRAKEN_WOMD_RECORD"
   python -m kraken synth --out /tmp/synth --files 1 --scenes-per-file 20 --seed 0
   OMP_NUM_THREADS=1 python tools/bench_featurize.py /tmp/synth/training.tfrecord-00000-of-00001 --records 20
 

@@ -1,9 +1,10 @@
 """Benchmark: MTR's per-scene preprocessing (sshaoshuai/MTR data_preprocess.py, run unmodified
-from shared/reference/mtr) against kraken's featurize + encode with the vector map, same run.
+from --mtr, default $KRAKEN_MTR_REFERENCE) against kraken's featurize + encode with the vector
+map, same run.
 
 Usage (ETL environment: MTR imports TensorFlow and the Waymo protos):
-  .venv-etl/bin/python tools/bench_mtr.py
-  .venv-etl/bin/python tools/bench_mtr.py ../shared/womd/motion_data_one_scenario.tfrecord --repeat 20
+  .venv-etl/bin/python tools/bench_mtr.py                      # $KRAKEN_WOMD_RECORD, $KRAKEN_MTR_REFERENCE
+  .venv-etl/bin/python tools/bench_mtr.py SCENARIO.tfrecord --mtr MTR/mtr/datasets/waymo --repeat 20
 
 Single-threaded, the methods interleaved in every round, the median over --repeat rounds, per
 scene (the file's scenes in turn):
@@ -35,10 +36,6 @@ from kraken.features import ContentsConfig, FeaturizeConfig, sample_from_scene  
 from kraken.format import encode_members  # noqa: E402
 from kraken.womd.decode import scene_from_scenario_bytes  # noqa: E402
 from kraken.womd.tfrecord import read_records, write_records  # noqa: E402
-
-REPO = Path(__file__).resolve().parent.parent
-SHARED = REPO.parent / "shared"
-MTR_DIR = SHARED / "reference" / "mtr"
 
 
 def load_mtr(folder: Path):
@@ -89,11 +86,14 @@ def kraken_bytes(data: bytes, config: FeaturizeConfig) -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("record", nargs="?", default=str(SHARED / "womd" / "motion_data_one_scenario.tfrecord"),
-                        help="a Scenario TFRecord file (default: the real WOMD fixture)")
+    parser.add_argument("record", nargs="?", default=os.environ.get("KRAKEN_WOMD_RECORD"),
+                        help="a Scenario TFRecord file (default: $KRAKEN_WOMD_RECORD, the real WOMD record)")
     parser.add_argument("--repeat", type=int, default=10, help="rounds (default 10)")
-    parser.add_argument("--mtr", default=str(MTR_DIR), help="folder of MTR's data_preprocess.py")
+    parser.add_argument("--mtr", default=os.environ.get("KRAKEN_MTR_REFERENCE"),
+                        help="folder of MTR's data_preprocess.py (default: $KRAKEN_MTR_REFERENCE)")
     args = parser.parse_args()
+    if args.record is None or args.mtr is None:
+        parser.error("name the record and --mtr (or set KRAKEN_WOMD_RECORD and KRAKEN_MTR_REFERENCE)")
 
     mtr = load_mtr(Path(args.mtr))
     records = [r.data for r in read_records(args.record)]

@@ -3,12 +3,12 @@
     .venv-etl/bin/python tools/bench_pipeline.py                    # 200 and 2000 scenes, 1 and 2 workers
     .venv-etl/bin/python tools/bench_pipeline.py --sizes 200 --workers 2 --profile 20
     .venv-etl/bin/python tools/bench_pipeline.py --scale-inputs data/bench/clones10k --workers 2 \
-        --scenes-per-shard 256 --small-files 4 --kill-at 0.5          # issue 12: 10k realistic
+        --scenes-per-shard 256 --small-files 4 --kill-at 0.5          # scale: 10k realistic
     .venv-etl/bin/python tools/bench_pipeline.py --clone-from 'data/bench/small/*' --clone-files 100 \
         --scenes-per-file 1000 --scenes-per-shard 1000 --small-files 10 --workers 2 --inspect  # 100k small
     .venv-etl/bin/python tools/bench_pipeline.py --scale-inputs data/bench/small100k --workers 2 \
         --scenes-per-shard 1000 --small-files 10 --dask        # the same on a dask scheduler + 2 workers
-    .venv-etl/bin/python tools/bench_pipeline.py --layouts 300 --rounds 2 --workers 2  # issue 13: per byte layout
+    .venv-etl/bin/python tools/bench_pipeline.py --layouts 300 --rounds 2 --workers 2  # per byte layout
 
 Measures, on synthetic WOMD scenes (kraken synth, seed 0, realistic size ~0.9 MB/scene):
 - end-to-end wall time of `python -m pipelines.preprocess` (launcher start included) and the
@@ -94,7 +94,7 @@ def _committed(out: Path) -> tuple[int, int | None]:
 
 
 def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | None = None, keep: bool = False,
-                 kill_at: float | None = None, dask: "DaskCluster | None" = None) -> dict:
+                 kill_at: float | None = None, dask: DaskCluster | None = None) -> dict:
     """One `python -m pipelines.preprocess` run; with kill_at, SIGKILLs the whole run once that
     fraction of its shards is committed (the result then says how many). With `dask`, the run
     goes to that cluster, and the result has its scheduler's and workers' peaks too."""
@@ -278,7 +278,7 @@ print(n, time.perf_counter() - start)
 
 
 def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, kill_at: float, inspect: bool) -> None:
-    """Issue 12's scale runs: a subset run (RSS baseline), the full run, a run SIGKILLed at
+    """The scale runs: a subset run (RSS baseline), the full run, a run SIGKILLed at
     kill_at and its resume (bytes compared), and optionally inspect / ShardStream timings."""
     load_before = os.getloadavg()[0]
     rows = []
@@ -346,7 +346,7 @@ def plan_peak(inputs: Path, workers: int, scenes_per_shard: int, repeats: int) -
     """The launcher's peak RSS of runs that only plan and write the manifest: reruns into an
     output whose every shard is complete. On the local runner the planner's per-record data
     (each file's framing) passes through the launcher, and this is where its cost shows: a
-    full run's launcher peak is reached there (issue 12, session 7)."""
+    full run's launcher peak is reached there."""
     out = REPO / "data" / "bench" / f"out-{inputs.name}-plan"
     shutil.rmtree(out, ignore_errors=True)
     built = run_pipeline(inputs, workers, scenes_per_shard, out=out, keep=True)
@@ -420,11 +420,11 @@ def profile(inputs: Path, n: int) -> dict:
 
     from kraken.features import FeaturizeConfig, sample_from_scene
     from kraken.format import encode_members
+    from kraken.format.tar import TarShardWriter
     from kraken.format.zarr_store import write_zarr_shard
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.tfrecord import read_records
     from pipelines.stats import sample_stats
-    from kraken.format.tar import TarShardWriter
 
     config = FeaturizeConfig()
     times = dict.fromkeys(("read", "decode", "featurize", "encode", "stats", "tar", "zarr"), 0.0)
@@ -522,10 +522,10 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes-per-shard", type=int, default=128)
     parser.add_argument("--profile", type=int, default=50, help="scenes to profile in-process (0: skip)")
     parser.add_argument("--layouts", type=int, default=0, metavar="N",
-                        help="only the layout comparison (issue 13): N synthetic scenes in each byte layout, "
+                        help="only the layout comparison: N synthetic scenes in each byte layout, "
                              "interleaved --rounds times, scenes/s and CPU ms a scene")
     parser.add_argument("--rounds", type=int, default=2, help="runs per layout (--layouts)")
-    scale_args = parser.add_argument_group("scale runs (issue 12)")
+    scale_args = parser.add_argument_group("scale runs")
     scale_args.add_argument("--scale-inputs", type=Path, help="run the scale benchmark on this folder's files")
     scale_args.add_argument("--clone-from", help="make the scale inputs: clones of these files' scenarios")
     scale_args.add_argument("--clone-files", type=int, default=40)

@@ -1,7 +1,7 @@
 """Benchmark: Scene -> Raster, ours against a naive per-segment cv2 loop, in the same run.
 
 Usage (either environment; one core):
-  OMP_NUM_THREADS=1 python tools/bench_raster.py ../shared/womd/motion_data_one_scenario.tfrecord
+  OMP_NUM_THREADS=1 python tools/bench_raster.py "$KRAKEN_WOMD_RECORD"
   python -m kraken synth --out /tmp/synth --files 1 --scenes-per-file 20 --seed 0
   OMP_NUM_THREADS=1 python tools/bench_raster.py /tmp/synth/training.tfrecord-00000-of-00001 --records 20
 
@@ -9,7 +9,7 @@ For each scene (decoded beforehand, not timed) it times, median over --repeat ru
   naive  the straightforward way: a Python loop over map features with one cv2.line call per
          lane segment and channel (its own colour), cv2.polylines / fillPoly / circle per
          feature, one cv2.fillConvexPoly per agent and channel
-  lane1  the issue's reference: only the lane channel, one cv2.line call per lane segment
+  lane1  the reference loop: only the lane channel, one cv2.line call per lane segment
   ours   kraken.raster.raster_from_scene (vectorised point scatter, one OpenCV call per kind)
 and where our time goes, stage by stage. It prints per-scene figures, then medians over the
 scenes and the naive/ours ratio. Both run with cv2.setNumThreads(1).
@@ -34,7 +34,7 @@ from kraken.womd.tfrecord import read_records
 
 
 def lanes_naive_one_line(scene, config: RasterConfig) -> np.ndarray:
-    """The issue's reference loop: one cv2.line call per lane segment (the lane channel only)."""
+    """The reference loop: one cv2.line call per lane segment (the lane channel only)."""
     center, angle = frame_of(scene, config)
     rg = scene.roadgraph
     image = np.zeros((config.size, config.size), np.uint8)

@@ -2,7 +2,7 @@
 of a scene read from tf.Example against the same scene read from its Scenario.
 
 Usage (ETL environment: the baselines need TensorFlow's Example proto):
-  .venv-etl/bin/python tools/bench_tf_example.py ../shared/womd/motion_data_one_scenario.tfrecord
+  .venv-etl/bin/python tools/bench_tf_example.py "$KRAKEN_WOMD_RECORD"
   .venv-etl/bin/python tools/bench_tf_example.py data/synth/training.tfrecord-00000-of-00002 --records 4
 
 Each Scenario record is converted to its tf.Example (kraken.synth.tf_example, Waymo's rules),
@@ -13,7 +13,7 @@ median over --repeat rounds:
   ours   kraken.womd.tf_example.scene_from_tf_example_bytes (no protobuf runtime)
   featurize+encode  kraken.features.sample_from_scene + kraken.format.encode_members of the
          scene read from the Scenario and of the one read from the tf.Example
-It prints `ours - parse` (the issue's budget: at most 3 ms), naive/ours, and the
+It prints `ours - parse` (target: at most 3 ms), naive/ours, and the
 tf.Example/Scenario featurize+encode ratio (target: at most 1.20), each twice: from wall time
 and from this thread's CPU time (time.thread_time), which a loaded machine inflates far less
 (a preempted call keeps counting wall time, not CPU time).

@@ -2,14 +2,14 @@
 and vectors (the default), and vectors only, same run; and per scene in one process on the
 real WOMD record.
 
-    .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3
+    .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3 --record "$KRAKEN_WOMD_RECORD"
     .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3 --before /tmp/before  # + an older checkout
 
 Pipeline: `python -m pipelines.preprocess` with 2 workers over synthetic scenes (kraken synth,
 seed 0), the three configs interleaved round by round so that a change in load falls on each
 alike; wall time, CPU time of the launcher and its workers, scenes/s, bytes per scene (tar, Zarr).
-In process: decode, featurize and encode of the real record (../shared/womd), ms and bytes per
-member, median of --repeat runs.
+In process: decode, featurize and encode of the real record (--record, default
+$KRAKEN_WOMD_RECORD; left out without one), ms and bytes per member, median of --repeat runs.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-REAL_RECORD = REPO.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
 CONTENTS = {"rasters only": (True, False), "rasters and vectors": (True, True), "vectors only": (False, True)}
 
 
@@ -47,13 +46,13 @@ def timed_run(repo: Path, inputs: Path, out: Path, config: Path | None, workers:
             "scenes": totals["scenes_out"], "bytes": totals["bytes_per_scene"]}
 
 
-def in_process(repeat: int) -> list[str]:
+def in_process(record_path: Path, repeat: int) -> list[str]:
     from kraken.features import ContentsConfig, FeaturizeConfig, sample_from_scene
     from kraken.format import encode_members
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.tfrecord import read_records
 
-    (record,) = list(read_records(str(REAL_RECORD)))
+    (record,) = list(read_records(str(record_path)))
     rows = []
     for name, (rasters, vectors) in CONTENTS.items():
         config = FeaturizeConfig(contents=ContentsConfig(rasters=rasters, vectors=vectors))
@@ -77,6 +76,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--repeat", type=int, default=20, help="in-process runs on the real record")
+    parser.add_argument("--record", type=Path, default=os.environ.get("KRAKEN_WOMD_RECORD"),
+                        help="the real WOMD record for the in-process runs (default: $KRAKEN_WOMD_RECORD)")
     parser.add_argument("--before", type=Path, help="a checkout of older code, run with its default config")
     args = parser.parse_args()
 
@@ -112,12 +113,12 @@ def main() -> None:
               f"{statistics.median(rate):.1f} ({min(rate):.1f}-{max(rate):.1f}) | "
               f"{statistics.median(cpu):.1f} ({min(cpu):.1f}-{max(cpu):.1f}) | "
               f"{b.get('wds', 0) / 1024:.1f} | {b.get('zarr', 0) / 1024:.1f} |")
-    if REAL_RECORD.exists():
-        print(f"\nIn process, the real record ({REAL_RECORD.name}): decode + featurize + encode, "
+    if args.record is not None and args.record.exists():
+        print(f"\nIn process, the real record ({args.record.name}): decode + featurize + encode, "
               f"{args.repeat} runs (median, min-max)\n")
         print("| contents | ms / scene | KiB / scene | KiB per member |")
         print("| --- | ---: | ---: | --- |")
-        print("\n".join(in_process(args.repeat)))
+        print("\n".join(in_process(args.record, args.repeat)))
 
 
 if __name__ == "__main__":

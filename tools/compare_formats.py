@@ -1,7 +1,7 @@
 """Measure: the same scenes read from Scenario and from tf.Example, raster channel by channel.
 
 Usage (either environment):
-  .venv-etl/bin/python tools/compare_formats.py ../shared/womd/motion_data_one_scenario.tfrecord
+  .venv-etl/bin/python tools/compare_formats.py "$KRAKEN_WOMD_RECORD"
   .venv-etl/bin/python tools/compare_formats.py --synth 20 --seed 0
 
 Each Scenario record (or synthetic scene) is converted to its tf.Example by Waymo's rules

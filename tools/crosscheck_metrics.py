@@ -2,7 +2,7 @@
 
 Usage (ETL environment; it needs the official op):
   .venv-etl/bin/python tools/crosscheck_metrics.py --synthetic 64
-  .venv-etl/bin/python tools/crosscheck_metrics.py --tfrecord ../shared/womd/motion_data_one_scenario.tfrecord
+  .venv-etl/bin/python tools/crosscheck_metrics.py --tfrecord "$KRAKEN_WOMD_RECORD"
   .venv-etl/bin/python tools/crosscheck_metrics.py --inputs preds.npz --batch-size 0
 
 Inputs, one of:
@@ -14,7 +14,8 @@ Inputs, one of:
                   in one call
 Both implementations score the same batches (--batch-size scenes each); the script prints the
 largest absolute difference per output over all batches and cells, and our pooled table, and
-exits 1 when a difference exceeds --tolerance (1e-6, the issue's bar).
+exits 1 when a difference exceeds --tolerance (default 1e-6,
+the largest difference accepted).
 """
 
 from __future__ import annotations
@@ -28,7 +29,13 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 import numpy as np
 
-from kraken.metrics import CHALLENGE_CONFIG, MotionMetrics, MotionMetricsAccumulator, config_to_proto_bytes, motion_metrics
+from kraken.metrics import (
+    CHALLENGE_CONFIG,
+    MotionMetrics,
+    MotionMetricsAccumulator,
+    config_to_proto_bytes,
+    motion_metrics,
+)
 from kraken.metrics.synthetic import constant_velocity_predictions, perturbed_predictions, stack_batch
 
 OP_ARGS = ("prediction_trajectory", "prediction_score", "ground_truth_trajectory", "ground_truth_is_valid",

@@ -66,7 +66,6 @@ from pathlib import Path
 import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
-WOMD_FIXTURE = REPO.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
 SPLIT = "training"
 
 
@@ -668,8 +667,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--records", type=int, default=2000, help="stage 1 mutants (default 2000; 0 and --no-probes skip stage 1)")
     parser.add_argument("--synth-seeds", default="0,1,2", help="synthetic source seeds, comma-separated (default 0,1,2)")
     parser.add_argument("--scenes-per-seed", type=int, default=2, help="synthetic source scenes per seed (default 2)")
-    parser.add_argument("--womd", type=Path, default=WOMD_FIXTURE, help="a real WOMD TFRecord, its first record a "
-                        f"source where it exists (default {WOMD_FIXTURE})")
+    parser.add_argument("--womd", type=Path, default=os.environ.get("KRAKEN_WOMD_RECORD"),
+                        help="a real WOMD TFRecord, its first record a source where it exists (default: "
+                             "$KRAKEN_WOMD_RECORD)")
     parser.add_argument("--no-probes", dest="probes", action="store_false",
                         help="leave out the probe records (probe_records) of stage 1")
     parser.add_argument("--workers", type=int, default=2, help="stage 1 worker processes (default 2)")

@@ -1,7 +1,7 @@
 """Render one scenario's raster to a PNG, to look at: from a raw record or from a shard's sample.
 
 Usage (either environment):
-  python tools/render_raster.py ../shared/womd/motion_data_one_scenario.tfrecord -o /tmp/raster_real.png
+  python tools/render_raster.py "$KRAKEN_WOMD_RECORD" -o /tmp/raster_real.png
   python tools/render_raster.py data/synth/training.tfrecord-00000-of-00002 --record 3 --rotate -o out.png
   python tools/render_raster.py FILE --channels road_area,lane_direction,vehicle --scale 2 -o out.png
   python tools/render_raster.py data/shards/training-000000.tar --record 2 -o sample.png   # a stored sample

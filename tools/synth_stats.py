@@ -1,7 +1,7 @@
 """Per-file statistics of WOMD scenario TFRecords, side by side, to compare synthetic and real data.
 
 Usage:
-  python tools/synth_stats.py ../shared/womd/motion_data_one_scenario.tfrecord \
+  python tools/synth_stats.py "$KRAKEN_WOMD_RECORD" \
       data/synth/training.tfrecord-00000-of-00002 [--markdown | --json]
 
 Each column aggregates every record of one file: per-scene counts are shown as the median over

@@ -1,14 +1,18 @@
 """Waymo motion and interaction prediction metrics in NumPy, a drop-in for `py_metrics_ops.motion_metrics`.
 
-Written from ../shared/WOMD_METRICS.md (sections 3-7 and 11); the ETL tests cross-check every
-output cell against the official op.
+Written from the metrics' definitions in the Waymo Open Motion Dataset paper (Ettinger et al.,
+"Large Scale Interactive Motion Forecasting for Autonomous Driving: The Waymo Open Motion
+Dataset", ICCV 2021) and the official code (github.com/waymo-research/waymo-open-dataset:
+waymo_open_dataset/metrics/motion_metrics_utils.cc and ops/motion_metrics_ops.cc); docs/METRICS.md
+says how each is computed here. The ETL tests cross-check every output cell against the
+official op.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 

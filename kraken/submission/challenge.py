@@ -1,7 +1,8 @@
 """MotionChallengeSubmission protos: build from prediction files, pack as tar.gz, read back, validate.
 
-Per ../shared/WOMD_METRICS.md section 9: each trajectory holds exactly 16 points, the scene
-steps 15, 20, ..., 90 (0.5 s ... 8 s at 2 Hz), in the global frame; object ids are track ids;
+As the challenge submission proto asks (github.com/waymo-research/waymo-open-dataset:
+waymo_open_dataset/protos/motion_submission.proto; docs/METRICS.md): each trajectory holds
+exactly 16 points, the scene steps 15, 20, ..., 90 (0.5 s ... 8 s at 2 Hz), in the global frame; object ids are track ids;
 at most 6 trajectories per object (motion) or joint modes per scenario (interaction, exactly
 2 agents each, the objects_of_interest pair); confidences are not normalised per scene. Every
 metadata field the proto marks required is set (num_model_parameters from the prediction

@@ -167,7 +167,7 @@ _REPEATED_MESSAGES = {
     "Polygon": {1},
 }
 # Shares of the shuffled layout's messages given a decoy or an unknown field: sprinkled, not in
-# every message (docs/BENCHMARKS.md, issue 13, measures the cost when many leaf messages have them).
+# every message (docs/BENCHMARKS.md measures the cost when many leaf messages have them).
 _DECOY_RATE = 0.01
 _UNKNOWN_RATE = 0.01
 # Field numbers no WOMD message defines, for the unknown fields of the shuffled layout: one-,

@@ -1,8 +1,8 @@
 """`kraken inspect VERB`: look inside WOMD records, pipeline outputs, shards and predictions.
 
 Examples:
-  kraken inspect raw ../shared/womd/motion_data_one_scenario.tfrecord
-  kraken inspect render-raw ../shared/womd/motion_data_one_scenario.tfrecord --record 0 -o raw.png
+  kraken inspect raw scenario.tfrecord
+  kraken inspect render-raw scenario.tfrecord --record 0 -o raw.png
   kraken inspect ls data/shards
   kraken inspect show data/shards 637f20cafde22ff8
   kraken inspect stats data/shards --json

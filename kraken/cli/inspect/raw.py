@@ -2,7 +2,7 @@
 
 Examples:
   kraken inspect raw data/sample/training.tfrecord-00000-of-00002
-  kraken inspect raw ../shared/womd/motion_data_one_scenario.tfrecord --json
+  kraken inspect raw scenario.tfrecord --json
   kraken inspect raw uncompressed/tf_example/validation/validation_tfexample.tfrecord-00000-of-00150
 
 Each file is read as the format of its first record (--input-format auto) unless told.
@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import sys
-
 from typing import TYPE_CHECKING
 
 from kraken.errors import RecordError

@@ -1,7 +1,7 @@
 """`kraken inspect render-raw FILE --record N -o FILE.png`: one raw WOMD record as a picture.
 
 Examples:
-  kraken inspect render-raw ../shared/womd/motion_data_one_scenario.tfrecord -o raw.png
+  kraken inspect render-raw scenario.tfrecord -o raw.png
   kraken inspect render-raw data/synth/training.tfrecord-00000-of-00002 --record 3 --rotate -o r.png
   kraken inspect render-raw data/synth/training.tfrecord-00000-of-00002 --config configs/featurize/200px.toml -o r.png
   kraken inspect render-raw data/synth-tfex/training.tfrecord-00000-of-00002 -o tfex.png

@@ -1,5 +1,5 @@
 """The stored vector map against MTR's preprocessing (sshaoshuai/MTR data_preprocess.py, run
-unmodified from shared/reference/mtr as an oracle): its polylines rebuilt from our sample."""
+unmodified, from KRAKEN_MTR_REFERENCE (tests/conftest.py), as an oracle): its polylines rebuilt from our sample."""
 
 from __future__ import annotations
 
@@ -10,12 +10,9 @@ import pytest
 
 from kraken.format.vector_map import POINT_UNIT
 from kraken.scene import LaneType, MapFeatureKind, RoadEdgeType, RoadGraph, RoadLineType, SignalState
-from tests.conftest import REPO_ROOT
 from tests.kraken.features.test_vector_map import CASES, ROUNDING_M, parse_proto, scenario_bytes, stored_sample
 
 pytestmark = pytest.mark.etl
-
-MTR_DIR = REPO_ROOT.parent / "shared" / "reference" / "mtr"
 
 # MTR's polyline type (waymo_types.polyline_type) of each (kind, type) of a map feature. Its
 # "unknown" sub-types are -1; it has no type for driveways and refuses a map that has one.
@@ -75,14 +72,12 @@ def mtr_polylines_from_roadgraph(roadgraph: RoadGraph, origin) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def mtr():
+def mtr(mtr_reference_path):
     """MTR's data_preprocess module, unmodified (its folder on sys.path while it imports, for
     its `from waymo_types import ...`)."""
-    path = MTR_DIR / "data_preprocess.py"
-    if not path.is_file():
-        pytest.skip(f"MTR's reference preprocessing not found at {path} (it lives in shared/ beside the repo)")
+    path = mtr_reference_path / "data_preprocess.py"
     with pytest.MonkeyPatch.context() as patch:
-        patch.syspath_prepend(str(MTR_DIR))
+        patch.syspath_prepend(str(mtr_reference_path))
         spec = importlib.util.spec_from_file_location("mtr_data_preprocess", path)
         module = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(module)
@@ -107,7 +102,7 @@ def test_the_type_table_is_mtrs(mtr):
     want = {(kind, code): mtr.polyline_type[name] for kind, table in names.items()
             for code, name in table.items()}
     want.update({(kind, 0): mtr.polyline_type[name] for kind, name in single.items()})
-    assert MTR_POLYLINE_TYPE == want
+    assert want == MTR_POLYLINE_TYPE
 
 
 @pytest.mark.parametrize("case", CASES)

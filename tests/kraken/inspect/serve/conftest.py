@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import WOMD_FIXTURE
+
 REPO_ROOT = Path(__file__).resolve().parents[4]
 ETL_PYTHON = REPO_ROOT / ".venv-etl" / "bin" / "python"
-WOMD_FIXTURE = REPO_ROOT.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
 
 
 def scene_ids(output: Path) -> list[str]:
@@ -77,7 +78,7 @@ def write_prediction_file(path: Path, output: Path, name: str, exact: bool) -> N
 @pytest.fixture(scope="session")
 def served_output(tmp_path_factory):
     """(output folder, raw glob list, [model.ktb, baseline.ktb]): 9 synthetic scenes (seed 3),
-    and the real WOMD scenario where shared/ has it, 4 scenes a shard, written by the real
+    and the real WOMD scenario where it is found (tests/conftest.py), 4 scenes a shard, written by the real
     pipeline in .venv-etl."""
     if not ETL_PYTHON.exists():
         pytest.fail(f"{ETL_PYTHON} is absent: pipeline outputs are built by the ETL environment (`make setup`)")
