@@ -1,7 +1,8 @@
 # Kraken toolkit: user-facing targets.
 #
 #   make preprocess   generate a small synthetic WOMD sample and run the main job on it (`kraken preprocess`)
-#   make test         run the test suites, each in its own environment
+#   make test         run the lint and type gate, then the test suites, each in its own environment
+#   make lint         ruff check, ruff format --check and mypy (settings in pyproject.toml)
 #   make golden       regenerate the golden outputs in tests/expect/ (after a meant change of output), then check them
 #   make setup        build (or refresh) both environments (and install Chromium for the browser tests); a no-op when they are current
 #   make lock         re-resolve requirements/*.in into the exact pins in requirements/*.txt
@@ -62,7 +63,7 @@ FEATURIZE ?= configs/featurize/default.toml
 # top-level package (say pipelines/) is only importable after an editable reinstall.
 PROJECT_FILES := pyproject.toml $(wildcard */__init__.py)
 
-.PHONY: help setup setup-etl setup-train setup-browser test test-etl test-train golden preprocess lock lock-etl lock-train clean distclean
+.PHONY: help setup setup-etl setup-train setup-browser lint test test-etl test-train golden preprocess lock lock-etl lock-train clean distclean
 
 help:
 	@sed -n 's/^#   make /  make /p' $(firstword $(MAKEFILE_LIST))
@@ -110,7 +111,17 @@ $(eval $(call venv_rules,$(VENV_TRAIN),requirements/train.txt))
 # `make test` fails if either fails. pytest's exit 5 ("no tests collected") is not a failure.
 PYTEST_OK := rc=$$?; if [ $$rc -eq 5 ]; then echo "pytest: no tests collected"; exit 0; fi; exit $$rc
 
-test: setup
+# The lint and type gate, in the train environment (ruff and mypy are pinned in
+# requirements/train.txt). All three run; it fails if any does.
+LINT_PATHS := kraken pipelines tools tests
+lint: setup-train
+	@rc=0; \
+	echo '== ruff check $(LINT_PATHS)'; $(VENV_TRAIN)/bin/ruff check $(LINT_PATHS) || rc=1; \
+	echo '== ruff format --check $(LINT_PATHS)'; $(VENV_TRAIN)/bin/ruff format --check $(LINT_PATHS) || rc=1; \
+	echo '== mypy (files: pyproject.toml [tool.mypy])'; $(TRAIN_PY) -m mypy || rc=1; \
+	exit $$rc
+
+test: setup lint
 	@rc=0; \
 	$(MAKE) --no-print-directory test-etl || rc=1; \
 	$(MAKE) --no-print-directory test-train || rc=1; \
