@@ -75,7 +75,7 @@ class RecordError(ValueError):
         prefix = ": ".join(where)
         return f"{prefix}: {self.reason} [{self.kind}]" if prefix else f"{self.reason} [{self.kind}]"
 
-    def located(self, *, path: str | None = None, record: int | None = None) -> "RecordError":
+    def located(self, *, path: str | None = None, record: int | None = None) -> RecordError:
         """Returns a copy that also names the file and record (used where they become known)."""
         return RecordError(
             self.kind,

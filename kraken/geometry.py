@@ -20,13 +20,12 @@ pass a scalar (the synthetic map, the raster frame) rely on math's results.
 from __future__ import annotations
 
 import math
-from typing import Union
 
 import numpy as np
 
 __all__ = ["wrap_angle", "cos_sin", "rotate", "to_frame", "from_frame"]
 
-Angle = Union[float, np.ndarray]
+Angle = float | np.ndarray
 
 
 def wrap_angle(angle: Angle) -> Angle:

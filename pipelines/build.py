@@ -19,7 +19,7 @@ shard, so a run needs a few shards per worker (2,000 scenes at 256 a shard: 8 sh
 from __future__ import annotations
 
 import json
-from typing import Iterator
+from collections.abc import Iterator
 
 import apache_beam as beam
 from apache_beam.io.filesystems import FileSystems

@@ -18,9 +18,9 @@ import apache_beam as beam
 
 from kraken.errors import UserError
 from pipelines.build import BuildShards
+from pipelines.duplicates import SettleCopies
 from pipelines.manifest import WriteManifest, code_version
 from pipelines.progress import write_plan
-from pipelines.duplicates import SettleCopies
 from pipelines.read import InputFile, PlanShards
 from pipelines.write import FORMATS, ReadShardSummaries
 

@@ -45,7 +45,8 @@ import os
 import socket
 import threading
 import uuid
-from typing import Iterator, Protocol
+from collections.abc import Iterator
+from typing import Protocol
 
 from kraken.paths import is_remote
 from pipelines.manifest import OutputConflict
@@ -77,7 +78,7 @@ def _holder(fd: int) -> str:
 
 
 def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
 @contextlib.contextmanager
@@ -372,7 +373,7 @@ def _age_s(stamp: str | None) -> float | None:
         then = datetime.datetime.fromisoformat(stamp)
     except (TypeError, ValueError):
         return None
-    return (datetime.datetime.now(datetime.timezone.utc) - then).total_seconds()
+    return (datetime.datetime.now(datetime.UTC) - then).total_seconds()
 
 
 class ObjectLock:

@@ -169,11 +169,11 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
 
     from kraken.features import FeaturizeConfig
     from kraken.features.config import load_featurize_config
+    from pipelines.job import PreprocessJob
     from pipelines.lock import output_lock
     from pipelines.manifest import OutputConflict, check_output
     from pipelines.progress import Progress, plan_path
     from pipelines.read import match_inputs
-    from pipelines.job import PreprocessJob
     from pipelines.write import complete_shards, read_text, remove_staging
 
     options = pipeline_options(beam_args, args.log_level)

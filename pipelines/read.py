@@ -37,7 +37,7 @@ import dataclasses
 import os
 import struct
 import zlib
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 import apache_beam as beam
 import numpy as np

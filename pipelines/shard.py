@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 

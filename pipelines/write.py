@@ -40,15 +40,22 @@ import shutil
 import tempfile
 import threading
 import uuid
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 import apache_beam as beam
 from apache_beam.io.filesystem import BeamIOError, CompressionTypes
 from apache_beam.io.filesystems import FileSystems
 
 from kraken.format.digest import sha256_file, tree_files
-from kraken.format.manifest import (FORMAT_SUFFIXES, SHARDS_DIR, SUMMARY_SUFFIX, compact_summary, dead_letter_sort_key,
-                                    encode_json, shard_name)
+from kraken.format.manifest import (
+    FORMAT_SUFFIXES,
+    SHARDS_DIR,
+    SUMMARY_SUFFIX,
+    compact_summary,
+    dead_letter_sort_key,
+    encode_json,
+    shard_name,
+)
 from kraken.format.tar import TarShardWriter
 from kraken.paths import is_remote
 from pipelines.featurize import EncodedSample

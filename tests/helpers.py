@@ -42,7 +42,10 @@ def make_scene(num_steps: int = 91, origin=(1000.0, -2000.0)) -> Scene:
     valid[1, 30:33] = False  # a gap
     valid[2, :5] = False  # enters late
     z = np.full((n, num_steps), -184.5)
-    f32 = lambda a: np.asarray(a, np.float32)
+
+    def f32(a):
+        return np.asarray(a, np.float32)
+
     tracks = Tracks(
         id=np.array([7, 11, 13], np.int32),
         object_type=np.array([ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST], np.int8),
@@ -61,7 +64,10 @@ def make_scene(num_steps: int = 91, origin=(1000.0, -2000.0)) -> Scene:
     lane_b = np.stack([ox + 20 + np.arange(0, 10, 0.5), np.full(20, oy), np.full(20, -184.7)], -1)
     line = lane_a + [0, 1.8, 0]
     edge = lane_a + [0, -5.0, 0]
-    square = lambda cx, cy, s: np.array([[cx, cy, -184], [cx + s, cy, -184], [cx + s, cy + s, -184], [cx, cy + s, -184]], float)
+
+    def square(cx, cy, s):
+        return np.array([[cx, cy, -184], [cx + s, cy, -184], [cx + s, cy + s, -184], [cx, cy + s, -184]], float)
+
     features = [
         # (id, kind, type, points, speed, entry, exit, stop lanes)
         (100, MapFeatureKind.LANE, LaneType.SURFACE_STREET, lane_a, 25.0, [], [101], []),

@@ -25,6 +25,7 @@ from kraken.cli.scoring_files import load_ground_truth
 from kraken.train.ablation import run_one, variant_config
 from kraken.train.sweep import FIELD, TYPES, pick, write_config
 
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True)

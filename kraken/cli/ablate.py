@@ -46,7 +46,7 @@ def run(args) -> int:
     if args.list:
         for name, changes in VARIANTS.items():
             print(f"{name:<22} {json.dumps(changes)}")
-        for name, (trained, gmp) in EVAL_VARIANTS.items():
+        for name, (trained, _gmp) in EVAL_VARIANTS.items():
             print(f"{name:<22} scores {trained}'s checkpoints with GMP (default GmpConfig)")
         return 0
     missing = [n for n in ("config", "train", "validation", "truth") if not getattr(args, n)]

@@ -39,7 +39,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from kraken.cli.scoring_files import load_ground_truth, load_gmp_config, load_joint_config
+    from kraken.cli.scoring_files import load_gmp_config, load_ground_truth, load_joint_config
     from kraken.format.predictions import read_predictions
     from kraken.metrics.eval import accumulate_predictions, format_buckets, format_table, metrics_summary
     from kraken.metrics.gmp import GmpConfig

@@ -51,13 +51,21 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    from kraken.cli.scoring_files import load_ground_truth, load_gmp_config, load_joint_config
+    from kraken.cli.scoring_files import load_gmp_config, load_ground_truth, load_joint_config
     from kraken.format.predictions import read_predictions
     from kraken.metrics.eval import apply_gmp
     from kraken.metrics.gmp import GmpConfig
     from kraken.metrics.joint import JointConfig, joint_predictions
-    from kraken.submission import (SubmissionMetadata, build_submission, expected_objects, format_num_parameters,
-                                   read_submission, select_rows, validate_submission, write_submission)
+    from kraken.submission import (
+        SubmissionMetadata,
+        build_submission,
+        expected_objects,
+        format_num_parameters,
+        read_submission,
+        select_rows,
+        validate_submission,
+        write_submission,
+    )
     from kraken.submission.challenge import submission_protos
 
     submission_protos()  # fail early, before any work, outside the ETL environment

@@ -13,8 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Callable
-
+from collections.abc import Callable
 
 __all__ = ["ErrorCounts", "reraise", "skip", "resolve_handler", "PICKLE_SUFFIXES"]
 

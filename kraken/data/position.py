@@ -60,7 +60,7 @@ class StreamPosition:
                 "consumed": {f"{r}/{w}": n for (r, w), n in sorted(self.consumed.items())}}
 
     @classmethod
-    def from_dict(cls, data: dict) -> "StreamPosition":
+    def from_dict(cls, data: dict) -> StreamPosition:
         if data.get("version") != POSITION_VERSION:
             raise ValueError(f"position version should be {POSITION_VERSION}, got {data.get('version')!r}")
         consumed = {}
@@ -70,7 +70,7 @@ class StreamPosition:
         return cls(int(data["epoch"]), consumed, dict(data["fingerprint"]))
 
     @staticmethod
-    def merge(positions) -> "StreamPosition":
+    def merge(positions) -> StreamPosition:
         """One position from several ranks' (same epoch and settings).
 
         Raises:

@@ -25,7 +25,7 @@ import collections
 import dataclasses
 import sys
 import threading
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -106,14 +106,14 @@ class RasterBatch:
     def _tensors(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "size"}
 
-    def _map(self, fn, offsets_too: bool = True) -> "RasterBatch":
+    def _map(self, fn, offsets_too: bool = True) -> RasterBatch:
         return dataclasses.replace(self, **{name: fn(t) for name, t in self._tensors().items()
                                             if offsets_too or not name.endswith("_offsets")})
 
-    def pin_memory(self) -> "RasterBatch":
+    def pin_memory(self) -> RasterBatch:
         return self._map(lambda t: t.pin_memory())
 
-    def to(self, device, non_blocking: bool = False) -> "RasterBatch":
+    def to(self, device, non_blocking: bool = False) -> RasterBatch:
         """A copy with the entries on `device` (the offsets stay on the CPU, see the attributes)."""
         return self._map(lambda t: t.to(device, non_blocking=non_blocking), offsets_too=False)
 
@@ -147,7 +147,7 @@ class RasterBatch:
     def _expand_numpy(self, reuse: bool) -> tuple[torch.Tensor, torch.Tensor]:
         b, s = len(self), self.size
         out = []
-        for name, dtype, channels in _ARRAYS:
+        for name, _dtype, channels in _ARRAYS:
             index = getattr(self, f"{name}_index").numpy()
             value = getattr(self, f"{name}_value").numpy()
             offsets = getattr(self, f"{name}_offsets").numpy()

@@ -26,8 +26,8 @@ import re
 from kraken.data.errors import PICKLE_SUFFIXES
 from kraken.errors import FormatError, ShardError
 from kraken.format import CONTRACT_VERSION, MEMBER_SUFFIXES, decode_meta
-from kraken.format.members import required_members
 from kraken.format.manifest import FORMAT_SUFFIXES, MANIFEST, decode_manifest, shard_paths
+from kraken.format.members import required_members
 from kraken.format.tar import TruncatedTar, read_tar, split_member_name
 from kraken.paths import is_remote
 

@@ -51,7 +51,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-from typing import Callable, Iterator
+from collections.abc import Callable, Iterator
 
 import torch.utils.data
 

@@ -8,8 +8,8 @@ import json
 
 from kraken.errors import RecordError
 from kraken.features.agents import AgentConfig, agent_features_from_scene
-from kraken.format.quantize import dequantize_future, dequantize_history, quantize_future, quantize_history
 from kraken.features.vectors import vector_map_from_scene
+from kraken.format.quantize import dequantize_future, dequantize_history, quantize_future, quantize_history
 from kraken.format.sample import AGENT_ARRAYS, CONTENTS, CONTRACT_VERSION, Sample
 from kraken.raster import RasterConfig, frame_of, raster_from_scene
 from kraken.scene import Scene

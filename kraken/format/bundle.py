@@ -67,11 +67,11 @@ def encode_bundle(
             data = np.ascontiguousarray(data.view(np.uint8).reshape(-1, dtype.itemsize).T)
         header.append({"name": name, "dtype": dtype.str, "shape": list(array.shape), "shuffle": do_shuffle})
         parts.append(data.reshape(-1).view(np.uint8))
-    head = {"arrays": header} if meta is None else {"arrays": header, "meta": meta}
-    head = json.dumps(head, sort_keys=True, separators=(",", ":")).encode()
+    head = json.dumps({"arrays": header} if meta is None else {"arrays": header, "meta": meta},
+                      sort_keys=True, separators=(",", ":")).encode()
     # Streaming the arrays' own buffers into one frame avoids copying megabytes of raster.
     stream = zstandard.ZstdCompressor(level=level).compressobj(size=sum(p.nbytes for p in parts))
-    body = [stream.compress(memoryview(p)) for p in parts if p.nbytes]
+    body = [stream.compress(p.data) for p in parts if p.nbytes]
     body.append(stream.flush())
     return b"".join([MAGIC, _HEADER_LEN.pack(len(head)), head, *body])
 

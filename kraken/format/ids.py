@@ -7,7 +7,7 @@ by `kraken inspect validate` (is every id of an output unique).
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 

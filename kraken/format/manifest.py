@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import heapq
 import json
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 from kraken.errors import FormatError
 from kraken.format.digest import tree_sha256

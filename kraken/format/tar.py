@@ -22,7 +22,7 @@ from __future__ import annotations
 import io
 import re
 import tarfile
-from typing import Iterable, Iterator
+from collections.abc import Iterable, Iterator
 
 from kraken.errors import FormatError
 
@@ -119,7 +119,9 @@ def _tarfile_members(data: bytes) -> list[tuple[str, bytes]]:
     with tarfile.open(fileobj=io.BytesIO(data), mode="r|*") as stream:
         for info in stream:
             if info.isreg() and not _SKIP.match(info.name):
-                out.append((info.name, stream.extractfile(info).read()))
+                member = stream.extractfile(info)
+                assert member is not None  # a file object for every regular member
+                out.append((info.name, member.read()))
     return out
 
 
@@ -154,10 +156,11 @@ def read_tar_file(path: str) -> list[tuple[str, bytes]]:
 def tar_samples(members: Iterable[tuple[str, bytes]]) -> Iterator[tuple[str, dict[str, bytes]]]:
     """(key, {suffix: bytes}) of each sample, consecutive members of one key grouped (how the
     writer puts them); members whose name has no suffix are left out."""
-    key, group = None, {}
+    key: str | None = None
+    group: dict[str, bytes] = {}
     for name, data in members:
         k, suffix = split_member_name(name)
-        if k is None:
+        if k is None or suffix is None:
             continue
         if k != key and key is not None:
             yield key, group

@@ -25,7 +25,7 @@ import posixpath
 import shutil
 import tempfile
 import weakref
-from typing import Iterator
+from collections.abc import Iterator
 
 from kraken.errors import FormatError, UserError
 from kraken.format.manifest import MANIFEST, MARKER, SUMMARY_SUFFIX, decode_manifest, shard_file, shards_dir
@@ -237,9 +237,9 @@ class Output:
         # No summary lists it: look in the tars themselves (a summary may be missing).
         for shard in self.shards:
             tar = self.tar_path(shard)
-            if self.summary(shard["name"]) is None and tar and os.path.isfile(tar):
-                if any(k == scenario_id for k, _ in iter_tar_members(tar)):
-                    return shard
+            if (self.summary(shard["name"]) is None and tar and os.path.isfile(tar)
+                    and any(k == scenario_id for k, _ in iter_tar_members(tar))):
+                return shard
         total = sum(s.get("scenes", 0) for s in self.shards)
         raise UserError(f"SCENARIO_ID should be a scene of {self.path} ({total} scenes in "
                          f"{len(self.shards)} shards), got {scenario_id!r}: no shard holds it")

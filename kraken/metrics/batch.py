@@ -58,7 +58,7 @@ class MotionMetricsBatch:
     def from_arguments(cls, config: MotionMetricsConfig, prediction_trajectory, prediction_score,
                        ground_truth_trajectory, ground_truth_is_valid, prediction_ground_truth_indices,
                        prediction_ground_truth_indices_mask, object_type, object_id=None,
-                       scenario_id=None) -> "MotionMetricsBatch":
+                       scenario_id=None) -> MotionMetricsBatch:
         """The op's arguments (any array-likes) converted to the batch's dtypes, then validated.
 
         object_id defaults to tile(range(A)), scenario_id to one scenario per entry.

@@ -6,9 +6,8 @@ import dataclasses
 import json
 import re
 import struct
-from typing import Any, Mapping
-
-import numpy as np
+from collections.abc import Mapping
+from typing import Any
 
 from kraken.scene.timeline import CURRENT_INDEX, FUTURE_STEPS, STEPS_PER_SECOND
 from kraken.womd import wire

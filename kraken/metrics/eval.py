@@ -8,7 +8,7 @@ kraken.cli.scoring_files loads it from files).
 
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -99,7 +99,7 @@ def marginal_batches(predictions, ground_truth: dict[str, GroundTruth], trajecto
             object_id=np.full((B, A), -1, np.int64),
             scenario_id=np.array([g[0] for g in chunk]),
         )
-        for b, (sid, gt, rows) in enumerate(chunk):
+        for b, (_, gt, rows) in enumerate(chunk):
             origin = predictions.origin[predictions.scenario_index[rows[0]]] if len(rows) else 0.0
             a = len(gt.object_id)
             out.ground_truth_trajectory[b, :a], out.ground_truth_is_valid[b, :a] = op_ground_truth(gt, origin)

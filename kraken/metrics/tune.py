@@ -22,7 +22,7 @@ from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_
 from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
 from kraken.scene.codes import ObjectType
 
-__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict", 
+__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict",
            "candidates", "tune_gmp"]
 
 DEFAULT_THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)

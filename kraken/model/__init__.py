@@ -29,8 +29,15 @@ from kraken.model.kraken import (
     modes_to_global,
     modes_to_scene,
 )
-from kraken.model.loss import (LossResult, first_hits, hit_score_loss, kraken_nll, log_normalizer, step_log_density,
-                               training_loss)
+from kraken.model.loss import (
+    LossResult,
+    first_hits,
+    hit_score_loss,
+    kraken_nll,
+    log_normalizer,
+    step_log_density,
+    training_loss,
+)
 
 __all__ = [
     "AGENT_SETS",

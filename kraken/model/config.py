@@ -353,7 +353,7 @@ class ModelConfig:
         """Channels of the patch fed to the Inception-ResNet encoder."""
         return self.unet_out_channels + (2 if self.position_channels else 0)
 
-    def replace(self, **changes) -> "ModelConfig":
+    def replace(self, **changes) -> ModelConfig:
         """A copy with `changes` applied (and checked again)."""
         return dataclasses.replace(self, **changes)
 

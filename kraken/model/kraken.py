@@ -12,8 +12,8 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from torch import nn
 import torch.nn.functional as F
+from torch import nn
 
 from kraken.model.blocks import InceptionResNet, UNet, mlp
 from kraken.model.config import PAPER, SMALL, TINY, ModelConfig

@@ -9,7 +9,7 @@ deterministic order; writing values at them in that order makes later entries wi
 from __future__ import annotations
 
 import math
-from typing import Iterator
+from collections.abc import Iterator
 
 import cv2
 import numpy as np

@@ -22,7 +22,7 @@ from kraken.raster.channels import (
     encode_velocity,
 )
 from kraken.raster.config import DEFAULT_CONFIG, RasterConfig, frame_of, xy_to_uv
-from kraken.scene import LaneType, MapFeatureKind, ObjectType, RoadGraph, Scene, TrafficSignals, Tracks
+from kraken.scene import LaneType, MapFeatureKind, ObjectType, RoadGraph, Scene, Tracks, TrafficSignals
 
 __all__ = [
     "Raster",

@@ -19,7 +19,7 @@ Layers are painted in a fixed order, later ones on top:
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import cv2
 import numpy as np

@@ -63,7 +63,7 @@ class Ragged:
             raise ValueError(f"{name}.offsets should be non-decreasing")
 
     @classmethod
-    def from_rows(cls, rows, dtype, item_shape: tuple = ()) -> "Ragged":
+    def from_rows(cls, rows, dtype, item_shape: tuple = ()) -> Ragged:
         """Builds a Ragged from a sequence of array-likes (a convenience for tests and synth)."""
         lengths = [len(r) for r in rows]
         offsets = np.zeros(len(rows) + 1, np.int64)

@@ -315,7 +315,7 @@ def route_poses(net: RoadNetwork, route_index: np.ndarray, s: np.ndarray, latera
     return xy, heading, present
 
 
-def parked_vehicles(net: RoadNetwork, num_steps: int, rng: np.random.Generator, occupancy: float) -> "Agents":
+def parked_vehicles(net: RoadNetwork, num_steps: int, rng: np.random.Generator, occupancy: float) -> Agents:
     """Vehicles standing in parking strips (a few facing the other way)."""
     spots = net.parking_spots
     spots = spots[rng.random(len(spots)) < occupancy]
@@ -347,7 +347,7 @@ def _linear_walkers(start: np.ndarray, direction: np.ndarray, speed: np.ndarray,
     return xy, heading
 
 
-def pedestrians(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Generator) -> "Agents":
+def pedestrians(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Generator) -> Agents:
     """Pedestrians crossing at crosswalks, walking along sidewalks or standing."""
     on_crossing = rng.random(count) < (0.35 if len(net.crossings) else 0.0)
     segments = np.where(
@@ -385,7 +385,7 @@ def pedestrians(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Gen
     )
 
 
-def cyclists(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Generator) -> "Agents":
+def cyclists(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Generator) -> Agents:
     """Cyclists riding bike routes at 3-6 m/s, or the right edge of a straight lane without them."""
     bike_routes = [k for k, r in enumerate(net.routes) if r.bike]
     road_routes = [k for k, r in enumerate(net.routes) if not r.bike and r.turn == STRAIGHT]

@@ -14,7 +14,7 @@ import dataclasses
 import hashlib
 import multiprocessing
 import os
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 

@@ -164,9 +164,8 @@ def _polyline_samples(pts: np.ndarray, budget: int) -> np.ndarray:
         c = 0.5 * (-p0 + p2)
         t = alpha[~linear]
         out[~linear] = p1 + t * (c + t * (b + t * a))
-    if len(out) < budget:
-        if len(out) == 0 or np.sum((pts[-1] - out[-1]) ** 2) > 0.01 ** 2:
-            out = np.concatenate([out, pts[-1:]])
+    if len(out) < budget and (len(out) == 0 or np.sum((pts[-1] - out[-1]) ** 2) > 0.01 ** 2):
+        out = np.concatenate([out, pts[-1:]])
     return out
 
 

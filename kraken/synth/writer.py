@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import os
-from typing import Iterator
+from collections.abc import Iterator
 
 from kraken.errors import UserError
 from kraken.synth.scenario import SPLITS, generate_scene, scene_seed

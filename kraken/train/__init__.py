@@ -23,7 +23,6 @@ from kraken.train.config import (
 from kraken.train.log import MetricsLog, progress_line
 from kraken.train.loop import BEST_NAME, CHECKPOINT_NAME, METRICS_NAME, train
 from kraken.train.network import PooledUNet, build_model, float_output, num_parameters
-from kraken.train.validation import min_ade, validation_scores
 from kraken.train.predict import (
     BASELINES,
     Predictor,
@@ -33,6 +32,7 @@ from kraken.train.predict import (
     predict_batches,
     predict_shards,
 )
+from kraken.train.validation import min_ade, validation_scores
 
 __all__ = [
     "CHECKPOINT_VERSION",

@@ -9,8 +9,8 @@ import math
 from pathlib import Path
 
 from kraken.errors import UserError
-from kraken.tomlfile import read_toml
 from kraken.model import PRESETS, CovarianceConfig, LossConfig, ModelConfig
+from kraken.tomlfile import read_toml
 
 __all__ = [
     "DataConfig",

@@ -249,9 +249,9 @@ class _RoadGraphBuilder:
         self.speed = np.zeros(n, np.float64)
         self.interpolating = np.zeros(n, bool)
         # Per kind group: feature rows, and the payload spans of their MapPoints / list elements.
-        self.points = []
-        self.lists = {name: [] for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes")}
-        self.messages = {name: [] for name in LANE_MESSAGES.values()}
+        self.points: list = []
+        self.lists: dict[str, list] = {name: [] for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes")}
+        self.messages: dict[str, list] = {name: [] for name in LANE_MESSAGES.values()}
 
     def decode(self) -> RoadGraph:
         from kraken.womd.bulk import as_kind
@@ -368,10 +368,9 @@ class _RoadGraphBuilder:
         cols = _decode_many(self.buf, self.arr, np.concatenate(starts), np.concatenate(ends), schema, self.slow)
         values = np.stack([cols[f].astype(np.int64) for f, _, _ in schema], axis=-1).reshape(-1, len(schema))
         split = len(rows[0])
-        return tuple(
-            Ragged(_offsets(r, np.ones(len(r), np.int64), self.n), part)
-            for r, part in zip(rows, (values[:split], values[split:]))
-        )
+        left, right = (Ragged(_offsets(r, np.ones(len(r), np.int64), self.n), part)
+                       for r, part in zip(rows, (values[:split], values[split:])))
+        return left, right
 
 
 def _offsets(rows: np.ndarray, counts: np.ndarray, n: int) -> np.ndarray:

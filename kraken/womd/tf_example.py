@@ -35,6 +35,8 @@ What the format lacks, and how the scene shows it:
 
 from __future__ import annotations
 
+from typing import NoReturn
+
 import numpy as np
 
 from kraken.errors import RecordError
@@ -96,7 +98,7 @@ _FLOAT_TAG = (1 << 3) | FIXED32
 _INT64_TAG = (1 << 3) | VARINT
 
 
-def _fail(kind: str, reason: str, field: str | None = None):
+def _fail(kind: str, reason: str, field: str | None = None) -> NoReturn:
     raise RecordError(kind, reason, field=field)
 
 
@@ -113,16 +115,16 @@ def _entries(data: bytes) -> dict:
                 continue
             if w2 != LEN:
                 raise WireError(f"Features.feature has wire type {w2}", ea)
-            key, value = None, None
+            raw_key, value = None, None
             for n3, w3, va, vb in wire.fields(data, ea, eb):
                 if n3 == 1 and w3 == LEN:
-                    key = data[va:vb]
+                    raw_key = data[va:vb]
                 elif n3 == 2 and w3 == LEN:
                     value = (va, vb)
-            if key is None:
+            if raw_key is None:
                 raise WireError("feature map entry without a key", ea)
             try:
-                key = key.decode("utf-8")
+                key = raw_key.decode("utf-8")
             except UnicodeDecodeError:
                 raise WireError("feature key is not UTF-8", ea) from None
             kind, span = 0, (0, 0)
@@ -206,7 +208,7 @@ def _parse(data: bytes, later: frozenset = frozenset()) -> dict:
     data = bytes(data)
     entries = _entries(data)
     arr = np.frombuffer(data, np.uint8)
-    out = {}
+    out: dict[str, np.ndarray | list[bytes] | _Later] = {}
     ints = {}
     for key, (kind, a, b) in entries.items():
         if kind == _FLOAT:

@@ -19,7 +19,8 @@ import dataclasses
 import gzip
 import os
 import struct
-from typing import BinaryIO, Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from typing import BinaryIO
 
 import google_crc32c
 
@@ -140,7 +141,7 @@ def read_records(
         return
     with raw:
         try:
-            stream = raw
+            stream: BinaryIO | gzip.GzipFile = raw
             if _resolve_compression(path, raw, compression) == "GZIP":
                 stream = gzip.GzipFile(fileobj=raw, mode="rb")
             yield from _read_stream(stream, path, verify, handler)
@@ -152,7 +153,7 @@ def read_records(
 _READ_CHUNK = 64 << 20
 
 
-def _read_up_to(stream: BinaryIO, length: int) -> bytes:
+def _read_up_to(stream: BinaryIO | gzip.GzipFile, length: int) -> bytes:
     """`length` bytes, or all that is left: read in chunks, so that a corrupt header whose length
     (and its CRC) claims terabytes costs the bytes that are there, not a MemoryError."""
     if length <= _READ_CHUNK:
@@ -167,7 +168,7 @@ def _read_up_to(stream: BinaryIO, length: int) -> bytes:
     return b"".join(chunks)
 
 
-def _read_stream(stream: BinaryIO, path: str, verify: bool, handler) -> Iterator[Record]:
+def _read_stream(stream: BinaryIO | gzip.GzipFile, path: str, verify: bool, handler) -> Iterator[Record]:
     index = 0
     offset = 0
     while True:

@@ -279,7 +279,7 @@ def encode_columns(columns, schema, present=None) -> tuple[np.ndarray, np.ndarra
             length = 1 + lsize + lens
         else:
             values = np.asarray(columns[name])[mask]
-            if wire_type == FIXED64 or wire_type == FIXED32:
+            if wire_type in (FIXED64, FIXED32):
                 raw = values.astype(np.dtype(dtype).newbyteorder("<")).view(np.uint8).reshape(len(values), -1)
                 body = np.concatenate([np.full((len(values), 1), tag, np.uint8), raw], axis=1)
                 length = np.full(len(values), body.shape[1], np.int64)

@@ -18,9 +18,8 @@ import socket
 import sys
 import threading
 
-from werkzeug.serving import ThreadedWSGIServer
-
 from moto.moto_server.werkzeug_app import DomainDispatcherApplication, create_backend_app
+from werkzeug.serving import ThreadedWSGIServer
 
 
 class _TrackingServer(ThreadedWSGIServer):

@@ -34,7 +34,7 @@ def _lock_body(**fields) -> bytes:
 
 
 def _stamp(seconds_ago: float) -> str:
-    then = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(seconds=seconds_ago)
+    then = datetime.datetime.now(datetime.UTC) - datetime.timedelta(seconds=seconds_ago)
     return then.isoformat(timespec="seconds")
 
 

@@ -12,8 +12,15 @@ from pathlib import Path
 
 import pytest
 
-from tests.cloud.conftest import (INPUT_BUCKET, INPUT_PREFIX, copy_output, local_digest, preprocess_argv,
-                                  preprocess_command, uncommitted)
+from tests.cloud.conftest import (
+    INPUT_BUCKET,
+    INPUT_PREFIX,
+    copy_output,
+    local_digest,
+    preprocess_argv,
+    preprocess_command,
+    uncommitted,
+)
 
 pytestmark = [pytest.mark.etl, pytest.mark.slow]
 

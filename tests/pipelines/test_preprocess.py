@@ -238,11 +238,11 @@ def test_the_dask_runner_on_a_local_cluster_spreads_the_shards_and_writes_the_sa
     for key, value in hooked_env(tmp_path, slow_s=0.5, pids=pids).items():
         monkeypatch.setenv(key, value)
     out = tmp_path / "out"
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        with distributed.Client(cluster) as client:
-            workers = set(client.run(os.getpid).values())
-            assert run_preprocess(synth_inputs / "*", out, "--runner=DaskRunner",
-                                  f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
+    with (distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+          distributed.Client(cluster) as client):
+        workers = set(client.run(os.getpid).values())
+        assert run_preprocess(synth_inputs / "*", out, "--runner=DaskRunner",
+                              f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
     assert tree_digest(out) == tree_digest(reference)
     shards = {int(p.name): len(p.read_text().split()) for p in pids.iterdir()}
     # Every shard built on a worker, and both workers built some (Beam's Dask runner repartitions

@@ -5,9 +5,9 @@ from __future__ import annotations
 import apache_beam as beam
 import pytest
 
+from pipelines.job import PreprocessJob, build_pipeline
 from pipelines.preprocess import make_runner, pipeline_options
 from pipelines.read import InputFile
-from pipelines.job import PreprocessJob, build_pipeline
 
 pytestmark = pytest.mark.etl
 

@@ -55,7 +55,7 @@ class TableQuery:
     per_page: int = 50
 
     @classmethod
-    def from_params(cls, params: dict[str, str]) -> "TableQuery":
+    def from_params(cls, params: dict[str, str]) -> TableQuery:
         """From the query string; bad values fall back to the defaults (a typo gives a page, not an error)."""
 
         def integer(name, default, lo=0, hi=10**9):

@@ -20,9 +20,19 @@ import cv2
 import numpy as np
 
 from kraken.errors import FormatError, RecordError, ShardError, UserError
-from kraken.inspect.draw import (AGENT_COLORS, MAP_LAYERS, MODE_COLORS, SIGNAL_COLORS, VECTOR_COLORS, agent_box,
-                                 history_in_scene, prediction_rows, sample_raster, scene_to_pixel,
-                                 vector_map_in_pixels)
+from kraken.inspect.draw import (
+    AGENT_COLORS,
+    MAP_LAYERS,
+    MODE_COLORS,
+    SIGNAL_COLORS,
+    VECTOR_COLORS,
+    agent_box,
+    history_in_scene,
+    prediction_rows,
+    sample_raster,
+    scene_to_pixel,
+    vector_map_in_pixels,
+)
 from kraken.inspect.output import Output
 from kraken.inspect.reports import TYPE_NAMES
 from kraken.raster import CHANNEL_NAMES
@@ -47,7 +57,8 @@ def _round(a, nd=2):
 
 
 def _hex(rgb) -> str:
-    return "#%02x%02x%02x" % tuple(rgb)
+    r, g, b = rgb
+    return f"#{r:02x}{g:02x}{b:02x}"
 
 
 def vector_map_json(sample, px, size: int) -> dict | None:

@@ -97,7 +97,10 @@ def test_two_ranks_two_workers(ddp_results, samples, view):
         everything = Counter((s.scenario_id, -1) for s in samples)
     else:
         everything = Counter((s.scenario_id, int(i)) for s in samples for i in s.is_predict.nonzero()[0])
-    as_keys = lambda rows: [tuple(r) for r in rows]
+
+    def as_keys(rows):
+        return [tuple(r) for r in rows]
+
     for name in ("e0", "e1"):
         assert all(r[name] for r in ranks), f"a rank got nothing in {name}"
         # One epoch: every item exactly once across the ranks, and no item on both.

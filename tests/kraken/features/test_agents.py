@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from kraken.features import AgentConfig, agent_features_from_scene, interpolate_gaps, sample_from_scene
-from kraken.geometry import wrap_angle
 from kraken.format.quantize import ANGLE_UNIT, POSITION_UNIT
+from kraken.geometry import wrap_angle
 from tests.helpers import make_scene, replace
 
 HALF_CM = POSITION_UNIT / 2 + 1e-6

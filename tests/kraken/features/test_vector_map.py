@@ -42,8 +42,9 @@ def scenario_bytes(case: str, request) -> bytes:
     return next(scenario_records(int(case.removeprefix("seed")), "training", 0, 1))
 
 
-def stored_sample(data: bytes, fmt: str, config: FeaturizeConfig = FeaturizeConfig()):
+def stored_sample(data: bytes, fmt: str, config: FeaturizeConfig | None = None):
     """The sample as its shard holds it: featurized as the pipeline does, encoded and decoded."""
+    config = FeaturizeConfig() if config is None else config
     sample = sample_from_scene(scene_from_record(data, fmt), config, input_format=fmt,
                                absent_map_fields=absent_map_fields(fmt))
     return decode_members(encode_members(sample))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from kraken.format.ids import first_occurrences, id_keys, key_id
 from kraken.inspect.check import _SeenIds
 

@@ -9,8 +9,17 @@ import pytest
 
 from kraken.errors import FormatError
 from kraken.format.digest import sha256_file, tree_files, tree_sha256, tree_sha256_of
-from kraken.format.manifest import (compact_summary, dead_letter_sort_key, decode_manifest, encode_json, format_of,
-                                    shard_file, shard_name, shard_paths, sorted_dead_letters)
+from kraken.format.manifest import (
+    compact_summary,
+    dead_letter_sort_key,
+    decode_manifest,
+    encode_json,
+    format_of,
+    shard_file,
+    shard_name,
+    shard_paths,
+    sorted_dead_letters,
+)
 
 
 def test_shard_names():

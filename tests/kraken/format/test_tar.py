@@ -10,8 +10,15 @@ import tarfile
 import pytest
 
 from kraken.errors import FormatError
-from kraken.format.tar import (TarShardWriter, TruncatedTar, _plain_members, read_tar, read_tar_file,
-                               split_member_name, tar_samples)
+from kraken.format.tar import (
+    TarShardWriter,
+    TruncatedTar,
+    _plain_members,
+    read_tar,
+    read_tar_file,
+    split_member_name,
+    tar_samples,
+)
 
 SAMPLES = {"637f20cafde22ff8": {"agents.ktb": b"a" * 700, "meta.json": b"{}", "raster.ktb": b"r" * 1025},
            "05daf866e38a9957": {"agents.ktb": b"", "meta.json": b"{\"x\":1}", "raster.ktb": b"q" * 513}}
@@ -39,9 +46,8 @@ def test_tar_headers_are_fixed_and_bytes_reproducible(tmp_path):
 
 
 def test_tar_writer_refuses_samples_without_key(tmp_path):
-    with TarShardWriter(str(tmp_path / "a.tar")) as tar:
-        with pytest.raises(ValueError, match="non-empty key"):
-            tar.write("", {"meta.json": b"{}"})
+    with TarShardWriter(str(tmp_path / "a.tar")) as tar, pytest.raises(ValueError, match="non-empty key"):
+        tar.write("", {"meta.json": b"{}"})
 
 
 def _rewrite(data: bytes, fmt: int, **kwargs) -> bytes:

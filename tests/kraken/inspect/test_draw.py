@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 
 from kraken.features import ContentsConfig, FeaturizeConfig, sample_from_scene
-from kraken.inspect.draw import (SIGNAL_COLORS, VECTOR_COLORS, VECTOR_ORDER, render_sample, scene_to_pixel,
-                                 signal_color, vector_map_in_pixels)
+from kraken.inspect.draw import (
+    SIGNAL_COLORS,
+    VECTOR_COLORS,
+    VECTOR_ORDER,
+    render_sample,
+    scene_to_pixel,
+    signal_color,
+    vector_map_in_pixels,
+)
 from kraken.raster import RasterConfig
 from kraken.scene import MapFeatureKind, SignalState
 from kraken.synth import generate_scene

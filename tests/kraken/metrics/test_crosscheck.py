@@ -12,7 +12,7 @@ import os
 import numpy as np
 import pytest
 
-from kraken.metrics import MotionMetricsConfig, MeasurementStep, CHALLENGE_CONFIG, config_to_text, motion_metrics
+from kraken.metrics import CHALLENGE_CONFIG, MeasurementStep, MotionMetricsConfig, config_to_text, motion_metrics
 from kraken.metrics.synthetic import perturbed_predictions, random_batch, stack_batch
 
 TOL = 1e-6

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 from kraken.cli import main
+from kraken.cli.scoring_files import load_ground_truth
 from kraken.format.predictions import read_predictions, write_predictions
 from kraken.metrics import motion_metrics
-from kraken.cli.scoring_files import load_ground_truth
 from kraken.metrics.eval import apply_gmp, marginal_batches, metrics_summary, score_predictions
-from kraken.metrics.ground_truth import ground_truth_from_scene
-from kraken.metrics.synthetic import synthetic_predictions
 from kraken.metrics.gmp import GmpConfig
+from kraken.metrics.ground_truth import ground_truth_from_scene
 from kraken.metrics.joint import JointConfig
+from kraken.metrics.synthetic import synthetic_predictions
 from kraken.synth import generate_scene
 
 SCENES = (0, 1, 2, 3, 4, 5)

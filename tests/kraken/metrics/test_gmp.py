@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from kraken.metrics.boxes import trajectory_headings
-from kraken.metrics.gmp import (Criterion, Elimination, GmpConfig, GmpTypeConfig, coincidence_matrix,
-                              greedy_mode_processing, mode_headings)
+from kraken.metrics.gmp import (
+    Criterion,
+    Elimination,
+    GmpConfig,
+    GmpTypeConfig,
+    coincidence_matrix,
+    greedy_mode_processing,
+    mode_headings,
+)
 
 
 def straight(end_y: float, end_x: float = 80.0) -> np.ndarray:

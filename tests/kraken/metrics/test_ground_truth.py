@@ -7,8 +7,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from kraken.metrics.ground_truth import (CURRENT_STEP, NUM_TRACK_STEPS, GroundTruth, current_speed,
-                                         ground_truth_from_sample, ground_truth_from_scene, op_ground_truth)
+from kraken.metrics.ground_truth import (
+    CURRENT_STEP,
+    NUM_TRACK_STEPS,
+    GroundTruth,
+    current_speed,
+    ground_truth_from_sample,
+    ground_truth_from_scene,
+    op_ground_truth,
+)
 from kraken.synth import generate_scene
 
 

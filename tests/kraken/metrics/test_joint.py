@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 
 from kraken.metrics.gmp import GmpTypeConfig
-from kraken.metrics.joint import CollisionCriterion, JointConfig, collisions, joint_config_from_dict, \
-    joint_config_to_dict, joint_modes
+from kraken.metrics.joint import (
+    CollisionCriterion,
+    JointConfig,
+    collisions,
+    joint_config_from_dict,
+    joint_config_to_dict,
+    joint_modes,
+)
 
 T = 80
 t = (np.arange(T) + 1) * 0.1

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
 
 from kraken.cli import main
+from kraken.cli.scoring_files import load_gmp_config
 from kraken.format.predictions import write_predictions
+from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
 from kraken.metrics.ground_truth import ground_truth_from_scene
 from kraken.metrics.synthetic import synthetic_predictions
-from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
-from kraken.cli.scoring_files import load_gmp_config
 from kraken.metrics.tune import candidates, gmp_config_from_dict, gmp_config_to_dict, tune_gmp
 from kraken.synth import generate_scene
 

@@ -14,22 +14,22 @@ from kraken.format import RasterGeometry
 class FakeBatch:
     """The kraken.data collate's Batch fields (same names, dtypes and shapes)."""
 
-    raster_map: "torch.Tensor"
-    raster_velocity: "torch.Tensor"
-    agent_mask: "torch.Tensor"
-    type: "torch.Tensor"
-    current: "torch.Tensor"
-    history: "torch.Tensor"
-    history_valid: "torch.Tensor"
-    future: "torch.Tensor"
-    future_local: "torch.Tensor"
-    future_valid: "torch.Tensor"
-    is_predict: "torch.Tensor"
-    is_sdc: "torch.Tensor"
-    is_interest: "torch.Tensor"
-    difficulty: "torch.Tensor"
-    origin: "torch.Tensor"
-    target: "torch.Tensor"
+    raster_map: torch.Tensor
+    raster_velocity: torch.Tensor
+    agent_mask: torch.Tensor
+    type: torch.Tensor
+    current: torch.Tensor
+    history: torch.Tensor
+    history_valid: torch.Tensor
+    future: torch.Tensor
+    future_local: torch.Tensor
+    future_valid: torch.Tensor
+    is_predict: torch.Tensor
+    is_sdc: torch.Tensor
+    is_interest: torch.Tensor
+    difficulty: torch.Tensor
+    origin: torch.Tensor
+    target: torch.Tensor
     geometry: RasterGeometry
 
 

@@ -69,7 +69,10 @@ def build_scene(features=(), agents=(), signals=None, sdc_heading=0.0, sdc_size=
     """
     rows = [agent(ObjectType.VEHICLE, 0.0, 0.0, sdc_heading, *sdc_size)] + list(agents)
     n = len(rows)
-    col = lambda key, dtype: np.repeat(np.array([r[key] for r in rows], dtype)[:, None], STEPS, 1)
+
+    def col(key, dtype):
+        return np.repeat(np.array([r[key] for r in rows], dtype)[:, None], STEPS, 1)
+
     valid = np.ones((n, STEPS), bool)
     valid[:, NOW] = [r["valid"] for r in rows]
     tracks = Tracks(
@@ -80,7 +83,10 @@ def build_scene(features=(), agents=(), signals=None, sdc_heading=0.0, sdc_size=
     )
     f = len(features)
     pts = [np.column_stack([np.asarray(r["xy"], float).reshape(-1, 2) + SDC, np.zeros(len(r["xy"]))]) for r in features]
-    empty = lambda width=None: Ragged.from_rows([[]] * f, np.int64, () if width is None else (width,))
+
+    def empty(width=None):
+        return Ragged.from_rows([[]] * f, np.int64, () if width is None else (width,))
+
     roadgraph = RoadGraph(
         id=np.array([r["id"] for r in features], np.int64), kind=np.array([r["kind"] for r in features], np.int8),
         type=np.array([r["type"] for r in features], np.int8), points=Ragged.from_rows(pts, np.float64, (3,)),

@@ -7,7 +7,7 @@ def test_inspect_type_names_are_the_object_types():
     # kraken.inspect.reports spells them out so that `kraken inspect ls` starts without numpy.
     from kraken.inspect.reports import TYPE_NAMES
 
-    assert TYPE_NAMES == {int(t): t.name.lower() for t in ObjectType}
+    assert {int(t): t.name.lower() for t in ObjectType} == TYPE_NAMES
 
 
 def test_per_type_tables_key_by_the_enum():

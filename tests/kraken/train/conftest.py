@@ -58,7 +58,7 @@ def write_toml(config, path: Path) -> Path:
     from kraken.train import config_to_dict
 
     if config.model != TINY:
-        raise ValueError(f"write_toml writes the TINY preset only, got another model config")
+        raise ValueError("write_toml writes the TINY preset only, got another model config")
     data = config_to_dict(config)
     lines = [f"{key} = {json.dumps(value)}" for key, value in data.items() if not isinstance(value, dict)]
     for table in ("data", "optim"):

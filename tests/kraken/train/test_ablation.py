@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 
 import pytest
@@ -14,7 +13,6 @@ pytestmark = pytest.mark.train
 def truth():
     from kraken.metrics.ground_truth import ground_truth_from_scene
     from kraken.synth import generate_scene
-
     from tests.kraken.train.conftest import VAL_SCENES
 
     # The validation shards' scenes (make_samples(VAL_SCENES, "validation", seed=47)).
@@ -24,7 +22,6 @@ def truth():
 
 def test_ablation_trains_scores_and_resumes(shards, truth, make_config, tmp_path):
     from kraken.train.ablation import deep_merge, markdown_table, plot_validation, run_ablation
-
     from tests.kraken.train.conftest import write_toml
 
     base = write_toml(make_config(validate_every=1), tmp_path / "base.toml")
@@ -33,7 +30,7 @@ def test_ablation_trains_scores_and_resumes(shards, truth, make_config, tmp_path
             {"max_steps": 2})
     results = run_ablation(*args, say=lambda *a: None)
     assert sorted(results) == ["baseline", "gmp", "no_mode_transformer"]
-    for name, by_seed in results.items():
+    for by_seed in results.values():
         assert sorted(by_seed) == [0, 1]
         for result in by_seed.values():
             assert 0 <= result["average"]["mean_average_precision"] <= 1 and result["average"]["min_ade"] > 0

@@ -18,7 +18,6 @@ REPO_ROOT = Path(__file__).resolve().parents[3]
 
 def test_torchrun_two_gloo_ranks(shards, make_config, tmp_path):
     from kraken.train import load_checkpoint, train
-
     from tests.kraken.train.conftest import write_toml
 
     config = make_config(max_steps=4, validate_every=2, epochs=2)

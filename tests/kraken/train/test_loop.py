@@ -119,7 +119,6 @@ def test_kill_and_resume(make_config, tmp_path):
     from pathlib import Path
 
     from kraken.train import train
-
     from tests.kraken.train.conftest import write_toml
 
     config = make_config(max_steps=10, checkpoint_every=1, data={"validation": ""})

@@ -13,7 +13,6 @@ def test_build_model_shapes_and_backprop(pool):
 
     from kraken.model import TINY, kraken_nll
     from kraken.train import build_model, num_parameters
-
     from tests.kraken.model.conftest import make_batch
 
     config = TINY
@@ -32,7 +31,6 @@ def test_build_model_shapes_and_backprop(pool):
 def test_pooling_needs_a_divisible_raster():
     from kraken.model import TINY
     from kraken.train import build_model
-
     from tests.kraken.model.conftest import make_batch
 
     with pytest.raises(ValueError, match="divisible by data.raster_pool \\(3\\), got \\(64, 64\\)"):

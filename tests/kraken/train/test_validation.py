@@ -14,7 +14,6 @@ def test_min_ade_is_the_best_mode_mean_distance():
 
     from kraken.model import KrakenOutput
     from kraken.train import min_ade
-
     from tests.kraken.model.conftest import make_batch
 
     batch = make_batch(64, steps=80)

@@ -13,7 +13,7 @@ SCHEMA = (("a", 1, "double"), ("b", 2, "float"), ("c", 3, "int64"), ("d", 4, "in
 def _python_decode(buf: bytes, a: int, b: int) -> dict:
     out = {name: 0 for name, _, _ in SCHEMA}
     by_number = {number: (name, kind) for name, number, kind in SCHEMA}
-    for number, wt, va, vb in wire.fields(buf, a, b):
+    for number, _, va, vb in wire.fields(buf, a, b):
         name, kind = by_number[number]
         if kind == "double":
             out[name] = np.frombuffer(buf[va:vb], "<f8")[0]

@@ -201,7 +201,7 @@ def test_features_equal_tensorflows_parse_with_the_official_spec(samples, womd_f
     for data in records:
         ours = parse_example(data)
         theirs = tf.io.parse_single_example(data, spec)
-        for key, feature in spec.items():
+        for key in spec:
             want = theirs[key].numpy()
             np.testing.assert_array_equal(ours[key].reshape(want.shape), want, err_msg=key)
         # Every other feature too, read with TensorFlow's own proto classes.
