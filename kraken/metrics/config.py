@@ -30,7 +30,7 @@ __all__ = [
 
 
 # The challenge's speed scaling of the miss thresholds (motion_metrics.proto's defaults;
-# WOMD_METRICS.md 4.3): SPEED_SCALE_LOWER at and below SPEED_LOWER_BOUND m/s of initial speed,
+# docs/METRICS.md): SPEED_SCALE_LOWER at and below SPEED_LOWER_BOUND m/s of initial speed,
 # SPEED_SCALE_UPPER at and above SPEED_UPPER_BOUND, linear between. The model's "waymo"
 # covariance (kraken.model.config.CovarianceConfig) defaults to the same.
 SPEED_LOWER_BOUND = 1.4

@@ -88,7 +88,7 @@ class CovarianceConfig:
       min_threshold: "waymo" mode: floor (m) on lat(t), where the line goes to or below 0
         (t <= 0.5 s) and the distribution would collapse.
       speed_lower, speed_upper, scale_lower, scale_upper: the metric's speed scaling from the
-        initial speed (WOMD_METRICS.md section 4.3): scale_lower below speed_lower m/s,
+        initial speed (docs/METRICS.md): scale_lower below speed_lower m/s,
         scale_upper above speed_upper, linear between.
       constant_std: "constant" mode: per-type isotropic standard deviation (m), time- and
         speed-independent (the paper's "Constant Cov", also tuned per type).

@@ -94,7 +94,7 @@ def type_slot(object_type: torch.Tensor) -> torch.Tensor:
 
 
 def speed_scale(speed: torch.Tensor, config: CovarianceConfig) -> torch.Tensor:
-    """The metric's threshold scale from the initial speed (WOMD_METRICS.md 4.3)."""
+    """The metric's threshold scale from the initial speed (docs/METRICS.md)."""
     frac = ((speed - config.speed_lower) / (config.speed_upper - config.speed_lower)).clamp(0, 1)
     return config.scale_lower + (config.scale_upper - config.scale_lower) * frac
 

@@ -115,7 +115,7 @@ def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG,
                every_step: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """Which mode is each agent's first hit at each measurement step, by the challenge's miss rule.
 
-    The rule is the metric's (WOMD_METRICS.md 4.3): the error at the measurement time, rotated
+    The rule is the metric's (docs/METRICS.md): the error at the measurement time, rotated
     into the ground-truth heading there, inside the lateral and longitudinal thresholds scaled by
     the initial speed. "First" is by mode index, so near-duplicate modes that all hit give one
     target, as the metric counts one true positive per agent.

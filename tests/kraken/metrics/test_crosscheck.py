@@ -1,7 +1,8 @@
 """kraken.metrics.motion_metrics against the spec's test vectors and, in the ETL env, the official op.
 
-The vectors are those of WOMD_METRICS.md section 10 (the official repo's unit tests and the
-extra op-produced ones), on the tiny config. Tests marked `etl` run both implementations on
+The vectors are those of the official repo's unit tests (github.com/waymo-research/
+waymo-open-dataset, waymo_open_dataset/metrics/ops/motion_metrics_ops_test.py) and extra
+ones the op produced, on the tiny config. Tests marked `etl` run both implementations on
 the same inputs and require every output cell to agree within 1e-6.
 """
 
@@ -91,7 +92,7 @@ def _scaled(case: str, speed: float):
     return joint_inputs([(ID1_FUTURE, id2)], [0.5], gt=gt)
 
 
-# (name, config, inputs, expected {output: value}); values from WOMD_METRICS.md section 10.
+# (name, config, inputs, expected {output: value}); values from the official op's tests (module docstring).
 SPEC_CASES = [
     ("NoMisses", TINY, joint_inputs([(ID1_FUTURE, ID2_FUTURE)], [0.5]),
      dict(min_ade=0, min_fde=0, miss_rate=0, mean_average_precision=1, overlap_rate=0)),

@@ -30,7 +30,7 @@ def _turning_batch(batch_factory, seed=0):
 
 
 def _numpy_first_hits(modes_scene, batch):
-    """The rule of WOMD_METRICS.md 4.3, in the scene frame, with numpy: the reference."""
+    """The metric's miss rule (docs/METRICS.md), in the scene frame, with numpy: the reference."""
     gt = batch.future.double().numpy()
     v0 = np.hypot(batch.current[..., 3].double().numpy(), batch.current[..., 4].double().numpy())
     c = CHALLENGE_CONFIG
