@@ -82,6 +82,7 @@ def mode_headings(traj: np.ndarray, agent_heading=None, still_step_m: float = ST
     consecutive points is shorter than still_step_m, its direction is the last moving
     segment's before it, or the agent's current heading when none has moved yet (a mode that
     stands still keeps the pose the agent has, instead of atan2(0, 0) = 0, the scene's x axis).
+    (kraken.train.displacement_headings is the per-step heading the model's covariance uses.)
 
     Args:
       traj: float (..., K, P, 2) modes.
