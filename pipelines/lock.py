@@ -45,8 +45,10 @@ import os
 import socket
 import threading
 import uuid
-from typing import Iterator, Protocol
+from collections.abc import Iterator
+from typing import Protocol
 
+from kraken.paths import is_remote
 from pipelines.manifest import OutputConflict
 
 __all__ = ["LOCK_NAME", "HEARTBEAT_S", "STALE_S", "OutputLocked", "ObjectStore", "S3Store", "GcsStore",
@@ -76,7 +78,7 @@ def _holder(fd: int) -> str:
 
 
 def _now() -> str:
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
 
 
 @contextlib.contextmanager
@@ -96,7 +98,7 @@ def output_lock(output: str, options=None) -> Iterator[dict | None]:
       OutputLocked: another live run holds it, naming that run.
       OSError: OUTPUT cannot be created or written, or the store cannot be reached (naming it).
     """
-    if "://" in output:
+    if is_remote(output):
         store = object_store(output, options)
         if store is None:
             yield None
@@ -371,7 +373,7 @@ def _age_s(stamp: str | None) -> float | None:
         then = datetime.datetime.fromisoformat(stamp)
     except (TypeError, ValueError):
         return None
-    return (datetime.datetime.now(datetime.timezone.utc) - then).total_seconds()
+    return (datetime.datetime.now(datetime.UTC) - then).total_seconds()
 
 
 class ObjectLock:

@@ -35,8 +35,10 @@ import os
 import sys
 import time
 
+from kraken.paths import is_remote
+
 __all__ = ["main", "run", "run_parsed", "add_arguments", "make_parser", "make_runner", "pipeline_options",
-           "summary_text"]
+           "default_plan", "summary_text"]
 
 DEFAULT_SCENES_PER_SHARD = 256
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
@@ -72,6 +74,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Beam's log level, in the launcher and the local workers (default critical: "
                              "only our progress, summary and failure lines; warning or debug show Beam's "
                              "start-up warnings and more)")
+    parser.add_argument("--plan", choices=("pipeline", "launcher"), default=None,
+                        help="where the shard plan (scan, layout, duplicate ids) is made: 'pipeline', by "
+                             "the workers, or 'launcher', here while the pipeline is built, one task per "
+                             "element (default: launcher on --runner=DaskRunner, whose GroupByKey would put "
+                             "every task in one partition; pipeline on every other runner)")
     parser.add_argument("--config", metavar="FILE",
                         help="featurizer config, TOML (configs/featurize/*.toml; default: the built-in "
                              "defaults, as configs/featurize/default.toml)")
@@ -98,6 +105,14 @@ def pipeline_options(beam_args: list[str], log_level: str = "critical"):
         # Workers log every bundle at INFO; progress is in the summaries, counters and summary.
         worker.default_sdk_harness_log_level = log_level.upper()
     return options
+
+
+def default_plan(options) -> str:
+    """Where the shard plan is made when --plan is not given: "launcher" on Beam's Dask runner
+    (pipelines.read.PlanShards says why), "pipeline" on any other."""
+    from apache_beam.options.pipeline_options import StandardOptions
+
+    return "launcher" if options.view_as(StandardOptions).runner == _DASK else "pipeline"
 
 
 def make_runner(options):
@@ -131,7 +146,7 @@ def make_runner(options):
 def _inspect_hint(manifest: dict, output: str) -> str:
     tars = [f["path"] for s in manifest["shards"] for f in s["files"] if f["path"].endswith(".tar")]
     hint = f"kraken inspect ls {output}"
-    return f"{hint}   (or: tar tvf {output}/shards/{tars[0]} | head)" if tars and "://" not in output else hint
+    return f"{hint}   (or: tar tvf {output}/shards/{tars[0]} | head)" if tars and not is_remote(output) else hint
 
 
 def run(argv: list[str] | None = None) -> int:
@@ -154,11 +169,11 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
 
     from kraken.features import FeaturizeConfig
     from kraken.features.config import load_featurize_config
+    from pipelines.job import PreprocessJob
     from pipelines.lock import output_lock
     from pipelines.manifest import OutputConflict, check_output
     from pipelines.progress import Progress, plan_path
     from pipelines.read import match_inputs
-    from pipelines.job import PreprocessJob
     from pipelines.write import complete_shards, read_text, remove_staging
 
     options = pipeline_options(beam_args, args.log_level)
@@ -166,7 +181,7 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
     # and credentials) from the options set here; Beam sets them itself only once a Pipeline is
     # built, and the inputs are matched, the output claimed and locked before that.
     FileSystems.set_options(options)
-    output = args.output.rstrip("/") if "://" in args.output else os.path.abspath(args.output)
+    output = args.output.rstrip("/") if is_remote(args.output) else os.path.abspath(args.output)
     try:
         config = load_featurize_config(args.config) if args.config else FeaturizeConfig()
         inputs = match_inputs(args.input)
@@ -178,6 +193,7 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
             scenes_per_shard=args.scenes_per_shard,
             config=config,
             input_format=args.input_format,
+            plan=args.plan or default_plan(options),
         )
     except (ValueError, OSError) as err:  # a bad option or config; inputs missing or their store unreachable
         print(f"preprocess: {err}", file=sys.stderr)
@@ -262,7 +278,7 @@ def _run_failure(err: BaseException) -> str | None:
 def _remove(path: str) -> None:
     from pipelines.write import delete_objects
 
-    if "://" in path:
+    if is_remote(path):
         delete_objects([path])
     elif os.path.exists(path):
         os.remove(path)

@@ -23,16 +23,16 @@ from kraken.train.config import (
 from kraken.train.log import MetricsLog, progress_line
 from kraken.train.loop import BEST_NAME, CHECKPOINT_NAME, METRICS_NAME, train
 from kraken.train.network import PooledUNet, build_model, float_output, num_parameters
-from kraken.train.validation import min_ade, validation_scores
 from kraken.train.predict import (
     BASELINES,
     Predictor,
     constant_velocity_predictor,
+    displacement_headings,
     load_predictor,
-    mode_headings,
     predict_batches,
     predict_shards,
 )
+from kraken.train.validation import min_ade, validation_scores
 
 __all__ = [
     "CHECKPOINT_VERSION",
@@ -64,7 +64,7 @@ __all__ = [
     "Predictor",
     "constant_velocity_predictor",
     "load_predictor",
-    "mode_headings",
+    "displacement_headings",
     "predict_batches",
     "predict_shards",
 ]

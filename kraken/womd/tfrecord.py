@@ -19,11 +19,13 @@ import dataclasses
 import gzip
 import os
 import struct
-from typing import BinaryIO, Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from typing import BinaryIO
 
 import google_crc32c
 
 from kraken.errors import RecordError
+from kraken.paths import is_remote
 
 __all__ = [
     "Record",
@@ -78,10 +80,6 @@ def skip(err: RecordError) -> bool:
     return True
 
 
-def _has_scheme(path: str) -> bool:
-    return "://" in str(path)
-
-
 def open_with_beam(path: str) -> BinaryIO:
     """Opens any path Beam's FileSystems serves (gs://, s3://, hdfs://, local), undecompressed."""
     from apache_beam.io.filesystem import CompressionTypes
@@ -92,7 +90,7 @@ def open_with_beam(path: str) -> BinaryIO:
 
 def open_for_reading(path: str) -> BinaryIO:
     """The default opener: Beam's FileSystems for URLs, the builtin open for local paths."""
-    return open_with_beam(path) if _has_scheme(path) else open(path, "rb")
+    return open_with_beam(path) if is_remote(path) else open(path, "rb")
 
 
 def detect_compression(path: str, head: bytes) -> str | None:
@@ -143,7 +141,7 @@ def read_records(
         return
     with raw:
         try:
-            stream = raw
+            stream: BinaryIO | gzip.GzipFile = raw
             if _resolve_compression(path, raw, compression) == "GZIP":
                 stream = gzip.GzipFile(fileobj=raw, mode="rb")
             yield from _read_stream(stream, path, verify, handler)
@@ -155,7 +153,7 @@ def read_records(
 _READ_CHUNK = 64 << 20
 
 
-def _read_up_to(stream: BinaryIO, length: int) -> bytes:
+def _read_up_to(stream: BinaryIO | gzip.GzipFile, length: int) -> bytes:
     """`length` bytes, or all that is left: read in chunks, so that a corrupt header whose length
     (and its CRC) claims terabytes costs the bytes that are there, not a MemoryError."""
     if length <= _READ_CHUNK:
@@ -170,7 +168,7 @@ def _read_up_to(stream: BinaryIO, length: int) -> bytes:
     return b"".join(chunks)
 
 
-def _read_stream(stream: BinaryIO, path: str, verify: bool, handler) -> Iterator[Record]:
+def _read_stream(stream: BinaryIO | gzip.GzipFile, path: str, verify: bool, handler) -> Iterator[Record]:
     index = 0
     offset = 0
     while True:
@@ -221,7 +219,7 @@ def write_records(path: str, records: Iterable[bytes], compression: str | None =
         raise ValueError(f"compression should be None or 'GZIP', got {compression!r}")
     path = str(path)
     tmp = f"{path}.tmp-{os.getpid()}"
-    if _has_scheme(path):
+    if is_remote(path):
         from apache_beam.io.filesystem import CompressionTypes
         from apache_beam.io.filesystems import FileSystems
 
@@ -239,12 +237,12 @@ def write_records(path: str, records: Iterable[bytes], compression: str | None =
             finally:
                 if compression:
                     out.close()
-        if _has_scheme(path):
+        if is_remote(path):
             FileSystems.rename([tmp], [path])
         else:
             os.replace(tmp, path)
     except BaseException:
-        if not _has_scheme(path) and os.path.exists(tmp):
+        if not is_remote(path) and os.path.exists(tmp):
             os.remove(tmp)
         raise
     return count

@@ -19,17 +19,27 @@ import threading
 import cv2
 import numpy as np
 
-from kraken.errors import FormatError, RecordError, UserError
-from kraken.inspect.draw import (AGENT_COLORS, MAP_LAYERS, MODE_COLORS, SIGNAL_COLORS, VECTOR_COLORS, agent_box,
-                                 history_in_scene, prediction_rows, sample_raster, scene_to_pixel,
-                                 vector_map_in_pixels)
+from kraken.errors import FormatError, RecordError, ShardError, UserError
+from kraken.inspect.draw import (
+    AGENT_COLORS,
+    MAP_LAYERS,
+    MODE_COLORS,
+    SIGNAL_COLORS,
+    VECTOR_COLORS,
+    agent_box,
+    history_in_scene,
+    prediction_rows,
+    sample_raster,
+    scene_to_pixel,
+    vector_map_in_pixels,
+)
 from kraken.inspect.output import Output
 from kraken.inspect.reports import TYPE_NAMES
 from kraken.raster import CHANNEL_NAMES
 from kraken.raster import render as render_raster
 from kraken.raster.render import COLORS
 
-__all__ = ["SceneSource", "ShardError", "LAYER_ORDER", "DEFAULT_LAYERS", "vector_map_json"]
+__all__ = ["SceneSource", "LAYER_ORDER", "DEFAULT_LAYERS", "vector_map_json"]
 
 # Bottom to top, as kraken.raster.render paints them.
 LAYER_ORDER = ("road_area", "crosswalk", "speed_bump", "lane", "lane_speed_limit", "lane_direction",
@@ -42,16 +52,13 @@ LAYER_SWATCH = {**{k: v for k, v in COLORS.items()}, "lane_available": COLORS["u
 METRIC_STEPS = {"3 s": 5, "5 s": 9, "8 s": 15}  # name -> measurement step of the challenge config
 
 
-class ShardError(ValueError):
-    """A sample could not be read: names the shard, its file and why."""
-
-
 def _round(a, nd=2):
     return np.round(np.asarray(a, np.float64), nd).tolist()
 
 
 def _hex(rgb) -> str:
-    return "#%02x%02x%02x" % tuple(rgb)
+    r, g, b = rgb
+    return f"#{r:02x}{g:02x}{b:02x}"
 
 
 def vector_map_json(sample, px, size: int) -> dict | None:
@@ -152,7 +159,7 @@ class SceneSource:
         # Zarr when there is one (random access: one raster chunk); the tar otherwise.
         path = zarr_path if zarr_path and os.path.isdir(zarr_path) else tar_path
         if path is None:
-            raise ShardError(f"shard {name}: the manifest lists neither a .tar nor a .zarr file")
+            raise ShardError(f"shard {name}", "missing", "the manifest lists neither a .tar nor a .zarr file")
         try:
             if path == zarr_path:
                 from kraken.format.zarr_store import ZarrShard
@@ -168,9 +175,9 @@ class SceneSource:
             members = self.out.members(shard, scenario_id)
             return decode_members(members, where=f"{name}/{scenario_id}")
         except FileNotFoundError:
-            raise ShardError(f"shard {name}: {os.path.basename(path)} is missing") from None
+            raise ShardError(f"shard {name}/{os.path.basename(path)}", "missing", "no such file") from None
         except (FormatError, RecordError, OSError, KeyError, ValueError) as err:
-            raise ShardError(f"shard {name}: {os.path.basename(path)} cannot be read: {err}") from None
+            raise ShardError(f"shard {name}/{os.path.basename(path)}", "unreadable", str(err), key=scenario_id) from None
 
     # -- layers ------------------------------------------------------------------------------
 
