@@ -20,7 +20,8 @@ from kraken.errors import USER_ERRORS
 
 __all__ = ["main"]
 
-SUBCOMMANDS = ("synth", "preprocess", "inspect", "train", "predict", "eval", "tune_gmp", "submit", "plot", "ablate")
+SUBCOMMANDS = ("synth", "preprocess", "inspect", "render_raster", "train", "predict", "eval", "tune_gmp", "submit", "plot",
+               "ablate", "sweep_sigma", "diagnose_modes")
 
 
 def build_parser() -> argparse.ArgumentParser:

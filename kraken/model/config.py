@@ -80,7 +80,7 @@ class CovarianceConfig:
         optimum is the same model. We scale the standard deviation because it is then in
         units of the hit window (sigma = 1: one standard deviation is the miss threshold),
         which makes a value readable and a sweep grid even. Tune it per type on validation
-        mAP (`tools/sweep_sigma.py`, the paper's sigma figure); the defaults are starting points.
+        mAP (`kraken sweep-sigma`, the paper's sigma figure); the defaults are starting points.
       lateral_slope, lateral_intercept: "waymo" mode: the lateral miss threshold as a line in
         time (s), lat(t) = slope * t + intercept. The challenge's windows (1.0, 1.8, 3.0 m at
         3, 5, 8 s) lie exactly on 0.4 t - 0.2.

@@ -1,4 +1,4 @@
-"""A covariance-scale sweep's pure parts: the per-type pick and the tuned config text (tools/sweep_sigma.py runs it)."""
+"""A covariance-scale sweep's pure parts: the per-type pick and the tuned config text (`kraken sweep-sigma` runs it)."""
 
 from __future__ import annotations
 

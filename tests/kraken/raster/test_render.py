@@ -1,4 +1,4 @@
-"""render() (kraken/raster/render.py) and the two raster tools (tools/render_raster.py, tools/bench_raster.py)."""
+"""render() (kraken/raster/render.py) `kraken render-raster` and tools/bench_raster.py."""
 
 import dataclasses
 import subprocess
@@ -94,9 +94,9 @@ def _record_file(tmp_path):
     return path
 
 
-def test_render_tool_writes_a_png(tmp_path, repo_root):
+def test_render_raster_command_writes_a_png(tmp_path, repo_root):
     out = tmp_path / "out.png"
-    cmd = [sys.executable, str(repo_root / "tools" / "render_raster.py"), str(_record_file(tmp_path)),
+    cmd = [sys.executable, "-m", "kraken", "render-raster", str(_record_file(tmp_path)),
            "-o", str(out), "--rotate", "--scale", "2", "--channels", "road_area,lane_direction,vehicle"]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=repo_root)
     assert done.returncode == 0, done.stderr

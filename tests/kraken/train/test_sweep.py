@@ -1,4 +1,4 @@
-"""kraken/train/sweep.py (tools/sweep_sigma.py's pure parts): the per-type pick and the config it writes."""
+"""kraken/train/sweep.py (`kraken sweep-sigma`'s pure parts): the per-type pick and the config it writes."""
 
 from __future__ import annotations
 

@@ -1,6 +1,7 @@
-"""Why do mode probabilities rank the way they do? Calibration per type and horizon of prediction files.
+"""`kraken diagnose-modes`: why mode probabilities rank the way they do, as calibration per type and horizon.
 
-    .venv-train/bin/python tools/diagnose_modes.py --data 'data/val-raw/*.tfrecord*' model.ktb cv.ktb [--json out.json]
+Examples:
+  kraken diagnose-modes --data 'data/val-raw/*.tfrecord*' model.ktb cv.ktb [--json out.json]
 
 Per file: for each type and 3/5/8 s, the hit rate of the most probable mode and its mean
 probability, the reliability of that probability in bins, 1 - miss rate, the AUC of the top
@@ -15,17 +16,23 @@ from __future__ import annotations
 import argparse
 import json
 
-from kraken.cli.scoring_files import load_ground_truth
-from kraken.format.predictions import read_predictions
-from kraken.metrics.calibration import format_calibration, mode_calibration
+__all__ = ["add_parser", "run"]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("predictions", nargs="+", help="prediction files (kraken predict)")
-    ap.add_argument("--data", required=True, help="ground truth: TFRecords or shards, as for kraken eval")
-    ap.add_argument("--json", help="write the reports here")
-    args = ap.parse_args()
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("diagnose-modes", help="calibration of prediction files' mode probabilities",
+                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("predictions", nargs="+", metavar="FILE.ktb", help="prediction files (kraken predict)")
+    parser.add_argument("--data", required=True, help="ground truth: TFRecords or shards, as for kraken eval")
+    parser.add_argument("--json", metavar="OUT.json", help="write the reports here")
+    parser.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from kraken.cli.scoring_files import load_ground_truth
+    from kraken.format.predictions import read_predictions
+    from kraken.metrics.calibration import format_calibration, mode_calibration
+
     reports = {}
     gt = None
     for path in args.predictions:
@@ -43,7 +50,4 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(reports, f, indent=1)
-
-
-if __name__ == "__main__":
-    main()
+    return 0
