@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU readiness (issue 14): the paper-size Kraken for a few hundred steps with bf16 autocast and
+# GPU readiness: the paper-size Kraken for a few hundred steps with bf16 autocast and
 # with fp16 + GradScaler on one GPU, then DDP over nccl through torchrun on every visible GPU;
 # pinned batches, non-blocking copies. Prints one JSON line per run: samples/s and peak GPU memory.
 #

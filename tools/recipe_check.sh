@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Does configs/cpu-small.toml beat constant velocity? (issue 14) The acceptance procedure end to end:
+# Does configs/cpu-small.toml beat constant velocity? The acceptance procedure end to end:
 # kraken synth 1,000 training scenes (10 files x 100) and 100 validation scenes with other seeds,
 # make preprocess each, kraken train, kraken predict of best.pt and of the constant-velocity
 # baseline, kraken eval of both against the validation TFRecords, then a comparison of the

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# CPU demo of training (issues 6, 14): synthetic scenes -> pipeline shards -> kraken train
+# CPU demo of training: synthetic scenes -> pipeline shards -> kraken train
 # (configs/cpu-small.toml) -> kraken predict for the model and the constant-velocity baseline on
 # held-out synthetic scenes -> plain minADE (mean over the 80 future steps, best of 6 modes,
 # pooled over agents, printed by kraken predict) and the Waymo metrics (`kraken eval` against the
