@@ -1,4 +1,4 @@
-"""render() (kraken/raster/render.py) `kraken render-raster` and tools/bench_raster.py."""
+"""render() (kraken/raster/render.py), `kraken render-raster` and tools/bench_raster.py."""
 
 import dataclasses
 import subprocess
