@@ -43,7 +43,7 @@ SYNTH_SCENES ?= 25
 # One real WOMD scenario, licensed and never committed; used only where it exists. Its path is
 # KRAKEN_WOMD_RECORD where set; the default here and in tests/conftest.py is the only place it
 # is written down (the tests get it from the variable, exported below).
-WOMD_FIXTURE ?= $(or $(KRAKEN_WOMD_RECORD),../shared/womd/motion_data_one_scenario.tfrecord)
+WOMD_FIXTURE ?= $(or $(KRAKEN_WOMD_RECORD),$(dir $(CURDIR))shared/womd/motion_data_one_scenario.tfrecord)
 export KRAKEN_WOMD_RECORD := $(abspath $(WOMD_FIXTURE))
 SYNTH_GLOB   := $(SAMPLE)/training.tfrecord-*-of-$(shell printf %05d $(SYNTH_FILES))
 INPUT        ?= $(SYNTH_GLOB) $(wildcard $(WOMD_FIXTURE))

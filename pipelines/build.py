@@ -45,8 +45,9 @@ class BuildShardFn(beam.DoFn):
     keep it from being silent. Errors writing the shard are not caught (pipelines/write.py).
     """
 
-    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config,
-                 input_format: str = "auto"):
+    def __init__(
+        self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config, input_format: str = "auto"
+    ):
         self._output = output
         self._input_format = input_format
         self._split = split
@@ -107,8 +108,12 @@ class BuildShardFn(beam.DoFn):
                 except Exception as err:  # noqa: BLE001 - see the class docstring
                     if not isinstance(err, RecordError):
                         err = RecordError(
-                            "unexpected", f"{type(err).__name__}: {err} (not anticipated by the decoder or "
-                            "featurizer: please report it with this record)", path=rec.source, record=rec.record)
+                            "unexpected",
+                            f"{type(err).__name__}: {err} (not anticipated by the decoder or "
+                            "featurizer: please report it with this record)",
+                            path=rec.source,
+                            record=rec.record,
+                        )
                     if decode_stats.get("slow_messages"):
                         self._slow.inc()
                     self._failed.inc()
@@ -132,8 +137,9 @@ class BuildShardFn(beam.DoFn):
 class BuildShards(beam.PTransform):
     """ShardTask -> one summary dict per shard (written now or found complete)."""
 
-    def __init__(self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config,
-                 input_format: str = "auto"):
+    def __init__(
+        self, output: str, split: str, formats: tuple[str, ...], attrs: dict, config, input_format: str = "auto"
+    ):
         super().__init__()
         self._fn = BuildShardFn(output, split, formats, attrs, config, input_format)
 

@@ -55,8 +55,20 @@ def settle_copies(group: IdGroup, config, split: str, input_format: str = "auto"
         (rec,) = records
         digest = hashlib.sha256(rec.data).digest()
         if kept is not None:
-            verdicts.append((shard, Duplicate(part.file_index, part.path, part.first, group.scenario_id,
-                                              kept[0].path, kept[0].first, digest == kept[1])))
+            verdicts.append(
+                (
+                    shard,
+                    Duplicate(
+                        part.file_index,
+                        part.path,
+                        part.first,
+                        group.scenario_id,
+                        kept[0].path,
+                        kept[0].first,
+                        digest == kept[1],
+                    ),
+                )
+            )
             continue
         file_format = resolve_format(input_format, part.path)
         key = (digest, file_format)
@@ -72,8 +84,9 @@ def settle_copies(group: IdGroup, config, split: str, input_format: str = "auto"
             failed.append((part, shard))
     if kept is None:
         return []
-    return [(shard, FailedCopy(part.file_index, part.first, kept[0].path, kept[0].first))
-            for part, shard in failed] + verdicts
+    return [
+        (shard, FailedCopy(part.file_index, part.first, kept[0].path, kept[0].first)) for part, shard in failed
+    ] + verdicts
 
 
 class SettleCopies:

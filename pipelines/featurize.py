@@ -35,8 +35,14 @@ class EncodedSample:
     sample: object
 
 
-def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str = "scenario",
-                     auto: bool = False, decode_stats: dict | None = None) -> EncodedSample:
+def featurize_record(
+    rec: ScenarioRecord,
+    config,
+    split: str,
+    input_format: str = "scenario",
+    auto: bool = False,
+    decode_stats: dict | None = None,
+) -> EncodedSample:
     """Decodes, featurizes and encodes one record.
 
     Args:
@@ -53,13 +59,19 @@ def featurize_record(rec: ScenarioRecord, config, split: str, input_format: str 
     from kraken.womd.records import absent_channels, absent_map_fields, scene_from_record
 
     decode_stats = {} if decode_stats is None else decode_stats
-    scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto,
-                              stats=decode_stats)
+    scene = scene_from_record(rec.data, input_format, path=rec.source, record=rec.record, auto=auto, stats=decode_stats)
     check_split(scene, split, path=rec.source, record=rec.record)
     check_scenario_id(scene, rec)
-    sample = sample_from_scene(scene, config, source=rec.source, record=rec.record, split=split,
-                               input_format=input_format, absent_channels=absent_channels(input_format),
-                               absent_map_fields=absent_map_fields(input_format))
+    sample = sample_from_scene(
+        scene,
+        config,
+        source=rec.source,
+        record=rec.record,
+        split=split,
+        input_format=input_format,
+        absent_channels=absent_channels(input_format),
+        absent_map_fields=absent_map_fields(input_format),
+    )
     members = encode_members(sample)
     stats = sample_stats(sample, members)
     stats["slow_decodes"] = int(decode_stats["slow_messages"] > 0)
@@ -87,14 +99,19 @@ def check_split(scene, split: str, *, path: str | None = None, record: int | Non
     if (future > 0) == wants_future:
         return
     if wants_future:
-        reason = (f"{steps} steps with the current step at index {current}: no future steps, the shape of a "
-                  f"testing record; a {split} sample needs the future as its target")
+        reason = (
+            f"{steps} steps with the current step at index {current}: no future steps, the shape of a "
+            f"testing record; a {split} sample needs the future as its target"
+        )
     else:
-        reason = (f"{steps} steps with the current step at index {current}: {future} future steps, the shape of "
-                  "a training or validation record; a testing sample has none (give testing files, or run "
-                  "with --split validation)")
-    raise RecordError("split_mismatch", reason, path=path, record=record, field="timestamps_seconds",
-                      scenario_id=scene.scenario_id)
+        reason = (
+            f"{steps} steps with the current step at index {current}: {future} future steps, the shape of "
+            "a training or validation record; a testing sample has none (give testing files, or run "
+            "with --split validation)"
+        )
+    raise RecordError(
+        "split_mismatch", reason, path=path, record=record, field="timestamps_seconds", scenario_id=scene.scenario_id
+    )
 
 
 def check_scenario_id(scene, rec: ScenarioRecord) -> None:
@@ -113,10 +130,19 @@ def check_scenario_id(scene, rec: ScenarioRecord) -> None:
     claimed = peek_scenario_id(rec.data)
     if claimed == scene.scenario_id:
         return
-    what = (f"its first scenario_id field says {claimed!r} and its last {scene.scenario_id!r}" if claimed is not None
-            else f"the decoder reads {scene.scenario_id!r} but the id cannot be read from its fields in order")
-    raise RecordError("not_a_scenario", f"the scenario id is ambiguous: {what}; a Scenario has one scenario_id",
-                      path=rec.source, record=rec.record, field="scenario_id", scenario_id=scene.scenario_id)
+    what = (
+        f"its first scenario_id field says {claimed!r} and its last {scene.scenario_id!r}"
+        if claimed is not None
+        else f"the decoder reads {scene.scenario_id!r} but the id cannot be read from its fields in order"
+    )
+    raise RecordError(
+        "not_a_scenario",
+        f"the scenario id is ambiguous: {what}; a Scenario has one scenario_id",
+        path=rec.source,
+        record=rec.record,
+        field="scenario_id",
+        scenario_id=scene.scenario_id,
+    )
 
 
 def decode_dead_letter(err: RecordError, rec: ScenarioRecord) -> dict:

@@ -59,7 +59,9 @@ class PreprocessJob:
             raise UserError(f"split should be training, validation or testing, got {self.split!r}")
         bad = [f for f in self.formats if f not in FORMATS]
         if bad or not self.formats:
-            raise UserError(f"formats should be a non-empty subset of {','.join(FORMATS)}, got {','.join(self.formats)}")
+            raise UserError(
+                f"formats should be a non-empty subset of {','.join(FORMATS)}, got {','.join(self.formats)}"
+            )
         if self.scenes_per_shard < 1:
             raise UserError(f"scenes_per_shard should be >= 1, got {self.scenes_per_shard}")
         if self.input_format not in ("auto", "scenario", "tf_example"):
@@ -109,11 +111,13 @@ def build_pipeline(p: beam.Pipeline, job: PreprocessJob, complete: dict[int, str
     """
     attrs = {"config_hash": job.config.config_hash(), "split": job.split}
     settle = SettleCopies(job.config, job.split, job.input_format)
-    plan = p | "PlanShards" >> PlanShards(list(job.inputs), job.scenes_per_shard, settle, frozenset(complete),
-                                          in_launcher=job.plan == "launcher")
+    plan = p | "PlanShards" >> PlanShards(
+        list(job.inputs), job.scenes_per_shard, settle, frozenset(complete), in_launcher=job.plan == "launcher"
+    )
     _ = plan["layout"] | "RecordPlanForProgress" >> beam.Map(write_plan, job.output, frozenset(complete))
-    written = plan["tasks"] | "BuildShards" >> BuildShards(job.output, job.split, job.formats, attrs, job.config,
-                                                                 job.input_format)
+    written = plan["tasks"] | "BuildShards" >> BuildShards(
+        job.output, job.split, job.formats, attrs, job.config, job.input_format
+    )
     earlier = p | "ReadCompleteShardSummaries" >> ReadShardSummaries(list(complete.values()))
     summaries = (written, earlier) | "GatherShardSummaries" >> beam.Flatten()
     return {"summaries": summaries, "file_errors": plan["file_errors"], "layout": plan["layout"]} | (

@@ -51,8 +51,18 @@ from typing import Protocol
 from kraken.paths import is_remote
 from pipelines.manifest import OutputConflict
 
-__all__ = ["LOCK_NAME", "HEARTBEAT_S", "STALE_S", "OutputLocked", "ObjectStore", "S3Store", "GcsStore",
-           "ObjectLock", "object_store", "output_lock"]
+__all__ = [
+    "LOCK_NAME",
+    "HEARTBEAT_S",
+    "STALE_S",
+    "OutputLocked",
+    "ObjectStore",
+    "S3Store",
+    "GcsStore",
+    "ObjectLock",
+    "object_store",
+    "output_lock",
+]
 
 LOCK_NAME = ".kraken-run.lock"
 # The holder rewrites its heartbeat this often; a lock whose heartbeat is older than STALE_S is
@@ -127,8 +137,10 @@ def output_lock(output: str, options=None) -> Iterator[dict | None]:
         except BlockingIOError:
             holder = _holder(fd)
             os.close(fd)
-            raise OutputLocked(f"--output {output} is being written by another run: {holder} (lock {path}). "
-                               "Wait for it to finish, or write to another --output.") from None
+            raise OutputLocked(
+                f"--output {output} is being written by another run: {holder} (lock {path}). "
+                "Wait for it to finish, or write to another --output."
+            ) from None
         try:
             if os.stat(path).st_ino == os.fstat(fd).st_ino:
                 break
@@ -181,7 +193,7 @@ class S3Store:
 
     @staticmethod
     def _where(url: str) -> tuple[str, str]:
-        bucket, _, key = url[len("s3://"):].partition("/")
+        bucket, _, key = url[len("s3://") :].partition("/")
         return bucket, key
 
     def _call(self, what: str, url: str, call, **kwargs):
@@ -204,8 +216,16 @@ class S3Store:
 
     def create(self, url: str, body: bytes) -> str | None:
         bucket, key = self._where(url)
-        done = self._call("create", url, self._client.put_object, Bucket=bucket, Key=key, Body=body,
-                          IfNoneMatch="*", ContentType="application/json")
+        done = self._call(
+            "create",
+            url,
+            self._client.put_object,
+            Bucket=bucket,
+            Key=key,
+            Body=body,
+            IfNoneMatch="*",
+            ContentType="application/json",
+        )
         return None if done is None else done["ETag"]
 
     def read(self, url: str) -> tuple[bytes, str] | None:
@@ -228,8 +248,16 @@ class S3Store:
     def replace(self, url: str, body: bytes, token: str) -> str | None:
         bucket, key = self._where(url)
         try:
-            done = self._call("write", url, self._client.put_object, Bucket=bucket, Key=key, Body=body,
-                              IfMatch=token, ContentType="application/json")
+            done = self._call(
+                "write",
+                url,
+                self._client.put_object,
+                Bucket=bucket,
+                Key=key,
+                Body=body,
+                IfMatch=token,
+                ContentType="application/json",
+            )
         except OSError as err:
             if err.errno == errno.ENOENT:  # removed: not the object of `token` any more
                 return None
@@ -239,8 +267,9 @@ class S3Store:
     def delete(self, url: str, token: str) -> bool:
         bucket, key = self._where(url)
         try:
-            return self._call("delete", url, self._client.delete_object, Bucket=bucket, Key=key,
-                              IfMatch=token) is not None
+            return (
+                self._call("delete", url, self._client.delete_object, Bucket=bucket, Key=key, IfMatch=token) is not None
+            )
         except OSError as err:
             if err.errno == errno.ENOENT:
                 return False
@@ -257,13 +286,16 @@ class GcsStore:
             try:
                 from google.cloud import storage
             except ImportError:
-                raise OSError(2, "the run lock on gs:// needs google-cloud-storage (pip install "
-                                 "'apache-beam[gcp]', which Beam's gs:// filesystem needs too)") from None
+                raise OSError(
+                    2,
+                    "the run lock on gs:// needs google-cloud-storage (pip install "
+                    "'apache-beam[gcp]', which Beam's gs:// filesystem needs too)",
+                ) from None
             client = storage.Client()
         self._client = client
 
     def _blob(self, url: str):
-        bucket, _, key = url[len("gs://"):].partition("/")
+        bucket, _, key = url[len("gs://") :].partition("/")
         return self._client.bucket(bucket).blob(key)
 
     @staticmethod
@@ -284,15 +316,16 @@ class GcsStore:
 
     def create(self, url: str, body: bytes) -> str | None:
         blob = self._blob(url)
-        if not self._conditional("create", url, blob.upload_from_string, data=body,
-                                 content_type="application/json", if_generation_match=0):
+        if not self._conditional(
+            "create", url, blob.upload_from_string, data=body, content_type="application/json", if_generation_match=0
+        ):
             return None
         return str(blob.generation)
 
     def read(self, url: str) -> tuple[bytes, str] | None:
         from google.api_core import exceptions
 
-        bucket, _, key = url[len("gs://"):].partition("/")
+        bucket, _, key = url[len("gs://") :].partition("/")
         try:
             blob = self._client.bucket(bucket).get_blob(key)
             if blob is None:
@@ -309,8 +342,14 @@ class GcsStore:
 
         blob = self._blob(url)
         try:
-            if not self._conditional("write", url, blob.upload_from_string, data=body,
-                                     content_type="application/json", if_generation_match=int(token)):
+            if not self._conditional(
+                "write",
+                url,
+                blob.upload_from_string,
+                data=body,
+                content_type="application/json",
+                if_generation_match=int(token),
+            ):
                 return None
         except exceptions.NotFound:
             return None
@@ -379,9 +418,9 @@ def _age_s(stamp: str | None) -> float | None:
 class ObjectLock:
     """The run lock as one object on an object store (see the module docstring).
 
-        lock = ObjectLock(store, "s3://bucket/out/.kraken-run.lock")
-        info = lock.acquire()      # or OutputLocked naming the holder
-        try: ... finally: lock.release()
+    lock = ObjectLock(store, "s3://bucket/out/.kraken-run.lock")
+    info = lock.acquire()      # or OutputLocked naming the holder
+    try: ... finally: lock.release()
     """
 
     def __init__(self, store: ObjectStore, url: str, heartbeat_s: float | None = None, stale_s: float | None = None):
@@ -404,8 +443,12 @@ class ObjectLock:
 
     def _dead(self, holder: dict) -> str | None:
         """Why the holder is dead (its process is gone, or its heartbeat is stale), or None."""
-        same_machine = (holder.get("boot_id") and holder.get("boot_id") == _boot_id()
-                        and holder.get("pid_ns") == _pid_namespace() and holder.get("process_start") is not None)
+        same_machine = (
+            holder.get("boot_id")
+            and holder.get("boot_id") == _boot_id()
+            and holder.get("pid_ns") == _pid_namespace()
+            and holder.get("process_start") is not None
+        )
         if same_machine and isinstance(holder.get("pid"), int):
             if _process_start(holder["pid"]) != holder.get("process_start"):
                 return f"its process (pid {holder['pid']} on this machine) has ended"
@@ -454,18 +497,22 @@ class ObjectLock:
                         f"{holder.get('host')}, started {holder.get('started')}, heartbeat "
                         f"{'?' if age is None else f'{age:.0f} s'} ago (lock {self.url}). Wait for it to finish, "
                         f"or write to another --output; a lock whose heartbeat is older than {self.stale_s:.0f} s "
-                        "is taken over.")
+                        "is taken over."
+                    )
                 token = self.store.replace(self.url, self._body(), read_token)
                 if token is None:
                     continue  # another run took it over first, or it was removed: look again
-                self._info["took_over"] = (f"pid {holder.get('pid')} on host {holder.get('host')}, started "
-                                           f"{holder.get('started')}: {why}")
+                self._info["took_over"] = (
+                    f"pid {holder.get('pid')} on host {holder.get('host')}, started {holder.get('started')}: {why}"
+                )
             self._token = token
             self._thread = threading.Thread(target=self._beat, name="kraken-lock-heartbeat", daemon=True)
             self._thread.start()
             return {k: v for k, v in self._info.items() if k != "beat"}
-        raise OutputLocked(f"--output {output}: the run lock {self.url} kept changing hands ({_ATTEMPTS} tries); "
-                           "another run is starting there. Wait for it, or write to another --output.")
+        raise OutputLocked(
+            f"--output {output}: the run lock {self.url} kept changing hands ({_ATTEMPTS} tries); "
+            "another run is starting there. Wait for it, or write to another --output."
+        )
 
     def _beat(self) -> None:
         while not self._stop.wait(self.heartbeat_s):
@@ -474,8 +521,10 @@ class ObjectLock:
             except OSError:
                 continue  # the store is unreachable for now: the next beat tries again
             if token is None:
-                self._lost = (f"the run lock {self.url} was taken over by another run (this run's heartbeat "
-                              f"was missed for over {self.stale_s:.0f} s)")
+                self._lost = (
+                    f"the run lock {self.url} was taken over by another run (this run's heartbeat "
+                    f"was missed for over {self.stale_s:.0f} s)"
+                )
                 return
             self._token = token
 

@@ -60,7 +60,10 @@ def code_version() -> dict:
     try:
         described = subprocess.run(
             ["git", "-C", root, "describe", "--always", "--dirty", "--tags"],
-            capture_output=True, text=True, timeout=10, check=True,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
         ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         described = ""
@@ -81,9 +84,7 @@ def check_output(output: str, identity: dict) -> None:
         if theirs != identity:
             keys = sorted(set(theirs) | set(identity))
             diffs = [k for k in keys if theirs.get(k) != identity.get(k)]
-            detail = "; ".join(
-                f"{k}: {_short(theirs.get(k))} there, {_short(identity.get(k))} here" for k in diffs
-            )
+            detail = "; ".join(f"{k}: {_short(theirs.get(k))} there, {_short(identity.get(k))} here" for k in diffs)
             raise OutputConflict(
                 f"--output {output} holds the results of a different configuration ({detail}). "
                 "Write to another --output, or delete that one to start over."
@@ -93,7 +94,7 @@ def check_output(output: str, identity: dict) -> None:
     if not is_remote(output):
         theirs = set(os.listdir(output)) - ours if os.path.isdir(output) else set()
     else:  # a few names are enough to tell (a bucket root may hold millions)
-        theirs = {url[len(output) + 1:] for url in list_objects(f"{output}/", limit=len(ours) + 1)} - ours
+        theirs = {url[len(output) + 1 :] for url in list_objects(f"{output}/", limit=len(ours) + 1)} - ours
     if theirs:
         what = "folder" if not is_remote(output) else "prefix"
         raise OutputConflict(
@@ -106,7 +107,11 @@ def check_output(output: str, identity: dict) -> None:
 
 def _short(value) -> str:
     text = json.dumps(value, sort_keys=True)
-    return text if len(text) <= 80 else f"{text[:38]}...{text[-38:]} (sha256 {hashlib.sha256(text.encode()).hexdigest()[:12]})"
+    return (
+        text
+        if len(text) <= 80
+        else f"{text[:38]}...{text[-38:]} (sha256 {hashlib.sha256(text.encode()).hexdigest()[:12]})"
+    )
 
 
 class WriteManifest(beam.PTransform):
@@ -133,7 +138,8 @@ class WriteManifest(beam.PTransform):
         return (
             summaries.pipeline
             | "StartManifest" >> beam.Create([None])
-            | "WriteManifestFiles" >> beam.Map(
+            | "WriteManifestFiles"
+            >> beam.Map(
                 self._write,
                 beam.pvalue.AsSingleton(all_summaries),
                 beam.pvalue.AsSingleton(all_errors),
@@ -147,10 +153,16 @@ class WriteManifest(beam.PTransform):
         join = FileSystems.join
         # The dead letters come from the summary files, a shard at a time: they do not travel
         # with the summaries (an input of 20k bad records cost the launcher 50 MiB that way).
-        shard_dead = (json.loads(read_text(summary_path(self._output, manifest["split"], s["shard"])))["dead_letter"]
-                      if s["errors"] else [] for s in manifest["shards"])
-        write_text(join(self._output, "dead_letter.jsonl"),
-                   (json.dumps(e, sort_keys=True) + "\n" for e in sorted_dead_letters(shard_dead, file_errors)))
+        shard_dead = (
+            json.loads(read_text(summary_path(self._output, manifest["split"], s["shard"])))["dead_letter"]
+            if s["errors"]
+            else []
+            for s in manifest["shards"]
+        )
+        write_text(
+            join(self._output, "dead_letter.jsonl"),
+            (json.dumps(e, sort_keys=True) + "\n" for e in sorted_dead_letters(shard_dead, file_errors)),
+        )
         write_text(join(self._output, "stats.json"), encode_json(stats))
         # Last: a manifest that exists describes a finished run.
         write_text(join(self._output, MANIFEST), encode_json(manifest))

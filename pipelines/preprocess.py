@@ -37,8 +37,17 @@ import time
 
 from kraken.paths import is_remote
 
-__all__ = ["main", "run", "run_parsed", "add_arguments", "make_parser", "make_runner", "pipeline_options",
-           "default_plan", "summary_text"]
+__all__ = [
+    "main",
+    "run",
+    "run_parsed",
+    "add_arguments",
+    "make_parser",
+    "make_runner",
+    "pipeline_options",
+    "default_plan",
+    "summary_text",
+]
 
 DEFAULT_SCENES_PER_SHARD = 256
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
@@ -60,28 +69,48 @@ def make_parser(prog: str = "python -m pipelines.preprocess") -> argparse.Argume
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of preprocessing (also `kraken preprocess`'s); Beam's are not among them."""
-    parser.add_argument("--input", action="append", required=True,
-                        help="TFRecord file or glob, local, gs:// or s3:// (repeatable)")
+    parser.add_argument(
+        "--input", action="append", required=True, help="TFRecord file or glob, local, gs:// or s3:// (repeatable)"
+    )
     parser.add_argument("--output", required=True, help="output folder or URL (gs://, s3://)")
     parser.add_argument("--formats", default="wds,zarr", help="comma-separated subset of wds,zarr (default: both)")
     parser.add_argument("--split", choices=("training", "validation", "testing"), default="training")
-    parser.add_argument("--input-format", choices=("auto", "scenario", "tf_example"), default="auto",
-                        help="WOMD record format: scenario/ or tf_example/ files (default auto: each file "
-                             "as its first record's format)")
-    parser.add_argument("--scenes-per-shard", type=int, default=DEFAULT_SCENES_PER_SHARD,
-                        help=f"records per shard (default {DEFAULT_SCENES_PER_SHARD})")
-    parser.add_argument("--log-level", choices=LOG_LEVELS, default="critical",
-                        help="Beam's log level, in the launcher and the local workers (default critical: "
-                             "only our progress, summary and failure lines; warning or debug show Beam's "
-                             "start-up warnings and more)")
-    parser.add_argument("--plan", choices=("pipeline", "launcher"), default=None,
-                        help="where the shard plan (scan, layout, duplicate ids) is made: 'pipeline', by "
-                             "the workers, or 'launcher', here while the pipeline is built, one task per "
-                             "element (default: launcher on --runner=DaskRunner, whose GroupByKey would put "
-                             "every task in one partition; pipeline on every other runner)")
-    parser.add_argument("--config", metavar="FILE",
-                        help="featurizer config, TOML (configs/featurize/*.toml; default: the built-in "
-                             "defaults, as configs/featurize/default.toml)")
+    parser.add_argument(
+        "--input-format",
+        choices=("auto", "scenario", "tf_example"),
+        default="auto",
+        help="WOMD record format: scenario/ or tf_example/ files (default auto: each file "
+        "as its first record's format)",
+    )
+    parser.add_argument(
+        "--scenes-per-shard",
+        type=int,
+        default=DEFAULT_SCENES_PER_SHARD,
+        help=f"records per shard (default {DEFAULT_SCENES_PER_SHARD})",
+    )
+    parser.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        default="critical",
+        help="Beam's log level, in the launcher and the local workers (default critical: "
+        "only our progress, summary and failure lines; warning or debug show Beam's "
+        "start-up warnings and more)",
+    )
+    parser.add_argument(
+        "--plan",
+        choices=("pipeline", "launcher"),
+        default=None,
+        help="where the shard plan (scan, layout, duplicate ids) is made: 'pipeline', by "
+        "the workers, or 'launcher', here while the pipeline is built, one task per "
+        "element (default: launcher on --runner=DaskRunner, whose GroupByKey would put "
+        "every task in one partition; pipeline on every other runner)",
+    )
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        help="featurizer config, TOML (configs/featurize/*.toml; default: the built-in "
+        "defaults, as configs/featurize/default.toml)",
+    )
 
 
 def pipeline_options(beam_args: list[str], log_level: str = "critical"):
@@ -136,8 +165,7 @@ def make_runner(options):
     direct = options.view_as(DirectOptions)
     if direct.direct_running_mode == "multi_processing":
         direct.direct_running_mode = "in_memory"
-        environment = environments.SubprocessSDKEnvironment.from_command_string(
-            f"{sys.executable} -m pipelines.worker")
+        environment = environments.SubprocessSDKEnvironment.from_command_string(f"{sys.executable} -m pipelines.worker")
     encoded = JobServiceHandle.encode_pipeline_options(options.get_all_options())
     info = fn_runner.ExtendedProvisionInfo(beam_provision_api_pb2.ProvisionInfo(pipeline_options=encoded))
     return fn_runner.FnApiRunner(default_environment=environment, provision_info=info)
@@ -202,20 +230,28 @@ def run_parsed(args: argparse.Namespace, beam_args: list[str]) -> int:
         with output_lock(output, options) as lock:
             check_output(output, job.identity())
             if lock is None:
-                print(f"preprocess: note: {output} is not locked against a second run (this store has no "
-                      "conditional create here; see pipelines/lock.py)", file=sys.stderr)
+                print(
+                    f"preprocess: note: {output} is not locked against a second run (this store has no "
+                    "conditional create here; see pipelines/lock.py)",
+                    file=sys.stderr,
+                )
             elif lock.get("took_over"):
-                print(f"preprocess: note: took over the run lock of a dead run ({lock['took_over']})",
-                      file=sys.stderr)
+                print(f"preprocess: note: took over the run lock of a dead run ({lock['took_over']})", file=sys.stderr)
             remove_staging(output)
             complete = complete_shards(output, job.split)
-            print(f"preprocess: {len(inputs)} input files, {sum(f.size for f in inputs)} bytes -> {output} "
-                  f"(config {job.config.config_hash()}, {len(complete)} shards already complete)", flush=True)
+            print(
+                f"preprocess: {len(inputs)} input files, {sum(f.size for f in inputs)} bytes -> {output} "
+                f"(config {job.config.config_hash()}, {len(complete)} shards already complete)",
+                flush=True,
+            )
             start = time.perf_counter()
             failure = _run_pipeline(beam, make_runner(options), options, job, complete, Progress)
             if failure is not None:
-                print(f"preprocess: failed: {failure}\n  the shards committed so far are kept (each has its "
-                      "summary); fix the cause and rerun the same command to resume", file=sys.stderr)
+                print(
+                    f"preprocess: failed: {failure}\n  the shards committed so far are kept (each has its "
+                    "summary); fix the cause and rerun the same command to resume",
+                    file=sys.stderr,
+                )
                 return 1
             seconds = time.perf_counter() - start
             remove_staging(output)
@@ -261,8 +297,11 @@ def _run_failure(err: BaseException) -> str | None:
     if isinstance(err, OSError):
         return str(err)
     lines = [line.strip() for line in str(err).splitlines()]
-    found = [line for line in lines if line.startswith(("OSError: [Errno", "PermissionError: [Errno",
-                                                         "FileNotFoundError: [Errno"))]
+    found = [
+        line
+        for line in lines
+        if line.startswith(("OSError: [Errno", "PermissionError: [Errno", "FileNotFoundError: [Errno"))
+    ]
     if found:
         return found[-1].split(": ", 1)[1]
     # Beam's own filesystem calls (a shard's summary looked up, an input opened) on a store
@@ -271,7 +310,9 @@ def _run_failure(err: BaseException) -> str | None:
     if found:
         return found[-1].split(": ", 1)[1]
     if any(marker in str(err) for marker in _WORKER_DIED):
-        return f"a worker process ended in the middle of a shard (killed, or out of memory?): {str(err).splitlines()[0]}"
+        return (
+            f"a worker process ended in the middle of a shard (killed, or out of memory?): {str(err).splitlines()[0]}"
+        )
     return None
 
 

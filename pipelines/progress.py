@@ -21,8 +21,7 @@ import time
 
 from kraken.paths import is_remote
 
-__all__ = ["PLAN_NAME", "LOG_INTERVAL_S", "REMOTE_INTERVAL_S", "plan_path", "write_plan", "Progress",
-           "progress_line"]
+__all__ = ["PLAN_NAME", "LOG_INTERVAL_S", "REMOTE_INTERVAL_S", "plan_path", "write_plan", "Progress", "progress_line"]
 
 PLAN_NAME = ".kraken-plan.json"
 LOG_INTERVAL_S = 10.0
@@ -44,11 +43,16 @@ def write_plan(layout, output: str, complete: frozenset) -> None:
 
 def _eta(seconds: float) -> str:
     seconds = int(round(seconds))
-    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}" if seconds >= 3600 else f"{seconds // 60}:{seconds % 60:02d}"
+    return (
+        f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+        if seconds >= 3600
+        else f"{seconds // 60}:{seconds % 60:02d}"
+    )
 
 
-def progress_line(plan: dict | None, shards: int, records: int, scenes: int, errors: int, new_records: int,
-                  elapsed: float) -> str:
+def progress_line(
+    plan: dict | None, shards: int, records: int, scenes: int, errors: int, new_records: int, elapsed: float
+) -> str:
     """One progress line; `new_records` are the records this run committed in `elapsed` s."""
     rate = new_records / elapsed if elapsed > 0 else 0.0
     if plan is None and not shards:
@@ -57,15 +61,17 @@ def progress_line(plan: dict | None, shards: int, records: int, scenes: int, err
         return f"preprocess: shards {shards}/?, scenes {scenes} ({errors} dead letters), {rate:.1f} scenes/s"
     left = plan["records"] - records
     eta = _eta(left / rate) if rate > 0 else "-"
-    return (f"preprocess: shards {shards}/{plan['shards']}, scenes {scenes} ({errors} dead letters), "
-            f"{rate:.1f} scenes/s, ETA {eta}")
+    return (
+        f"preprocess: shards {shards}/{plan['shards']}, scenes {scenes} ({errors} dead letters), "
+        f"{rate:.1f} scenes/s, ETA {eta}"
+    )
 
 
 class Progress:
     """Polls OUTPUT's summaries in a daemon thread while the run goes on.
 
-        with Progress(output, split):
-            ... run the pipeline ...
+    with Progress(output, split):
+        ... run the pipeline ...
     """
 
     def __init__(self, output: str, split: str, stream=None, interval_s: float | None = None):
@@ -131,8 +137,9 @@ class Progress:
         for name in names:
             if name not in self._seen:
                 try:
-                    summary = self._read(f"{self._output}/shards/{name}" if self._remote
-                                         else os.path.join(self._shards, name))
+                    summary = self._read(
+                        f"{self._output}/shards/{name}" if self._remote else os.path.join(self._shards, name)
+                    )
                 except (OSError, ValueError):
                     continue  # a summary appears whole (rename); a vanished one is not done
                 self._seen[name] = (summary["scenes"], len(summary["dead_letter"]))
@@ -143,8 +150,9 @@ class Progress:
         scenes = sum(s for s, _ in self._seen.values())
         errors = sum(e for _, e in self._seen.values())
         new = sum(s + e for n, (s, e) in self._seen.items() if n not in self._before)
-        return progress_line(plan, len(self._seen), scenes + errors, scenes, errors, new,
-                             time.monotonic() - self._start)
+        return progress_line(
+            plan, len(self._seen), scenes + errors, scenes, errors, new, time.monotonic() - self._start
+        )
 
     def _loop(self) -> None:
         while not self._stop.wait(self._interval_s):

@@ -126,8 +126,13 @@ class FileFraming:
         # several copies of each PCollection it buffers) a framing travels compressed: offsets
         # as record lengths, then ids, zlib'd: 11-14 bytes a record with 16-hex-digit ids, against 25.
         lengths = np.diff(np.frombuffer(self.offsets, dtype=np.int64), prepend=0)
-        return _framing_from_wire, (self.file, self.compression, self.slots,
-                                    zlib.compress(lengths.tobytes(), 1), zlib.compress(self.packed_ids, 1))
+        return _framing_from_wire, (
+            self.file,
+            self.compression,
+            self.slots,
+            zlib.compress(lengths.tobytes(), 1),
+            zlib.compress(self.packed_ids, 1),
+        )
 
 
 def _framing_from_wire(file: InputFile, compression: str | None, slots: int, lengths: bytes, ids: bytes) -> FileFraming:
@@ -200,17 +205,26 @@ class Duplicate:
     identical: bool
 
     def dead_letter(self) -> dict:
-        what = ("a byte-identical copy" if self.identical
-                else "a copy that differs in content (another version of the scenario?)")
+        what = (
+            "a byte-identical copy"
+            if self.identical
+            else "a copy that differs in content (another version of the scenario?)"
+        )
         err = RecordError(
             "duplicate",
             f"this scenario id is kept from {self.kept_path} record {self.kept_record}, the first copy in input "
             f"order that decodes and featurizes; this record, at {self.path} record {self.record}, is {what} "
             "and is left out",
-            path=self.path, record=self.record, field="scenario_id", scenario_id=self.scenario_id,
+            path=self.path,
+            record=self.record,
+            field="scenario_id",
+            scenario_id=self.scenario_id,
         )
-        return {**dead_letter(err, "plan"), "identical": self.identical,
-                "kept_copy": {"source": self.kept_path, "record": self.kept_record}}
+        return {
+            **dead_letter(err, "plan"),
+            "identical": self.identical,
+            "kept_copy": {"source": self.kept_path, "record": self.kept_record},
+        }
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,8 +253,11 @@ class ShardTask:
 def with_copies(task: ShardTask, verdicts: Iterable) -> ShardTask:
     """`task` with the settled copies (pipelines.duplicates) that fall in its shard, in input order."""
     verdicts = sorted(verdicts, key=lambda v: (v.file_index, v.record))
-    return dataclasses.replace(task, duplicates=tuple(v for v in verdicts if isinstance(v, Duplicate)),
-                               failed_copies=tuple(v for v in verdicts if isinstance(v, FailedCopy)))
+    return dataclasses.replace(
+        task,
+        duplicates=tuple(v for v in verdicts if isinstance(v, Duplicate)),
+        failed_copies=tuple(v for v in verdicts if isinstance(v, FailedCopy)),
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -307,10 +324,14 @@ def scan_framing(file: InputFile) -> tuple[FileFraming, list[RecordError]]:
             # No offsets into a gzip stream: count the slots by reading it through.
             errors: list[RecordError] = []
             ids: list[str | None] = []
-            for rec in read_records(file.path, compression="GZIP", verify=False, handler=errors.append, opener=open_for_reading):
+            for rec in read_records(
+                file.path, compression="GZIP", verify=False, handler=errors.append, opener=open_for_reading
+            ):
                 ids.append(records.peek_scenario_id(rec.data))
             ids.extend(None for e in errors if e.record is not None)
-            return FileFraming(file, "GZIP", len(ids), packed_ids=pack_ids(ids)), [e for e in errors if e.record is None]
+            return FileFraming(file, "GZIP", len(ids), packed_ids=pack_ids(ids)), [
+                e for e in errors if e.record is None
+            ]
         raw.seek(0)
         offsets = array.array("q")
         ids: list[str | None] = []
@@ -347,8 +368,9 @@ def _record_id(raw, start: int, length: int) -> str | None:
     return records.peek_scenario_id_at(raw, start, length)
 
 
-def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]],
-                complete: frozenset = frozenset()) -> list[ShardTask]:
+def shard_tasks(
+    layout: ShardLayout, offsets: dict[int, tuple[int, ...]], complete: frozenset = frozenset()
+) -> list[ShardTask]:
     """One task per shard still to write: its parts of each input file (records cut at shard
     boundaries), leaving out complete shards.
 
@@ -366,8 +388,12 @@ def shard_tasks(layout: ShardLayout, offsets: dict[int, tuple[int, ...]],
     return tasks
 
 
-def id_groups(layout: ShardLayout, framings: Iterable[FileFraming], offsets: dict[int, tuple[int, ...]],
-              complete: frozenset = frozenset()) -> list[IdGroup]:
+def id_groups(
+    layout: ShardLayout,
+    framings: Iterable[FileFraming],
+    offsets: dict[int, tuple[int, ...]],
+    complete: frozenset = frozenset(),
+) -> list[IdGroup]:
     """The ids claimed by more than one record (pipelines.shard.find_id_groups), each with its
     records as one-record parts, leaving out groups that lie wholly in complete shards."""
     groups = []
@@ -454,8 +480,11 @@ class _PlanFn(beam.CombineFn):
     def extract_output(self, acc):
         layout = plan_layout(acc, self._scenes_per_shard)
         offsets = {f.file.index: f.offsets for f in acc}
-        return (layout, tuple(shard_tasks(layout, offsets, self._complete)),
-                tuple(id_groups(layout, acc, offsets, self._complete)))
+        return (
+            layout,
+            tuple(shard_tasks(layout, offsets, self._complete)),
+            tuple(id_groups(layout, acc, offsets, self._complete)),
+        )
 
 
 class ScanFramingFn(beam.DoFn):
@@ -501,8 +530,14 @@ class PlanShards(beam.PTransform):
         its own partition, which the scheduler spreads over the workers. Same plan, same bytes.
     """
 
-    def __init__(self, files: list[InputFile], scenes_per_shard: int, settle, complete: frozenset = frozenset(),
-                 in_launcher: bool = False):
+    def __init__(
+        self,
+        files: list[InputFile],
+        scenes_per_shard: int,
+        settle,
+        complete: frozenset = frozenset(),
+        in_launcher: bool = False,
+    ):
         super().__init__()
         if scenes_per_shard < 1:
             raise ValueError(f"scenes_per_shard should be >= 1, got {scenes_per_shard}")
@@ -516,15 +551,14 @@ class PlanShards(beam.PTransform):
         if self._in_launcher:
             return self._planned_here(pbegin)
         scanned = (
-            pbegin
-            | "CreateFileList" >> beam.Create(self._files)
-            | "ScanRecordFraming" >> beam.ParDo(ScanFramingFn())
+            pbegin | "CreateFileList" >> beam.Create(self._files) | "ScanRecordFraming" >> beam.ParDo(ScanFramingFn())
         )
         file_errors = scanned | "TakeFileErrors" >> beam.FlatMap(lambda scan: scan[1])
         plan = (
             scanned
             | "TakeFraming" >> beam.Map(lambda scan: scan[0])
-            | "PlanShardLayout" >> beam.CombineGlobally(_PlanFn(self._scenes_per_shard, self._complete)).without_defaults()
+            | "PlanShardLayout"
+            >> beam.CombineGlobally(_PlanFn(self._scenes_per_shard, self._complete)).without_defaults()
         )
         layout = plan | "TakeLayout" >> beam.Map(lambda plan: plan[0])
         verdicts = (
@@ -534,11 +568,13 @@ class PlanShards(beam.PTransform):
             | "SettleCopies" >> beam.FlatMap(self._settle)
         )
         tasks = (
-            {"task": plan | "MakeShardTasks" >> beam.FlatMap(lambda plan: [(t.shard, t) for t in plan[1]]),
-             "verdicts": verdicts}
+            {
+                "task": plan | "MakeShardTasks" >> beam.FlatMap(lambda plan: [(t.shard, t) for t in plan[1]]),
+                "verdicts": verdicts,
+            }
             | "JoinVerdictsToShards" >> beam.CoGroupByKey()
-            | "AttachVerdicts" >> beam.FlatMap(
-                lambda kv: [with_copies(task, kv[1]["verdicts"]) for task in kv[1]["task"]])
+            | "AttachVerdicts"
+            >> beam.FlatMap(lambda kv: [with_copies(task, kv[1]["verdicts"]) for task in kv[1]["task"]])
             | "DistributeShardTasks" >> beam.Reshuffle()
         )
         return {"tasks": tasks, "file_errors": file_errors, "layout": layout}
@@ -555,6 +591,8 @@ class PlanShards(beam.PTransform):
             for shard, verdict in self._settle(group):
                 verdicts.setdefault(shard, []).append(verdict)
         tasks = [with_copies(task, verdicts.get(task.shard, ())) for task in tasks]
-        return {"tasks": pbegin | "CreateShardTasks" >> beam.Create(tasks),
-                "file_errors": pbegin | "CreateFileErrors" >> beam.Create(file_errors),
-                "layout": pbegin | "CreateLayout" >> beam.Create([layout])}
+        return {
+            "tasks": pbegin | "CreateShardTasks" >> beam.Create(tasks),
+            "file_errors": pbegin | "CreateFileErrors" >> beam.Create(file_errors),
+            "layout": pbegin | "CreateLayout" >> beam.Create([layout]),
+        }

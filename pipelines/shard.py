@@ -63,7 +63,6 @@ class ShardLayout:
         return parts
 
 
-
 def plan_layout(framings: Iterable, scenes_per_shard: int) -> ShardLayout:
     """The shard layout from the framing of every input file (any order in, index order used)."""
     ordered = sorted(framings, key=lambda f: f.file.index)

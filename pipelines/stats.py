@@ -131,8 +131,13 @@ def finalize_stats(acc: dict) -> dict:
         n = acc["raster_pixels"] - absent.get(name, 0) * per_scene_pixels
         mean = total / n if n else 0.0
         var = max(sq / n - mean * mean, 0.0) if n else 0.0
-        channels[name] = {"mean": mean, "std": math.sqrt(var), "sum": total, "sumsq": sq,
-                          "absent_scenes": absent.get(name, 0)}
+        channels[name] = {
+            "mean": mean,
+            "std": math.sqrt(var),
+            "sum": total,
+            "sumsq": sq,
+            "absent_scenes": absent.get(name, 0),
+        }
     per_scene = {k: v / acc["scenes"] for k, v in sorted(acc["bytes"].items())} if acc["scenes"] else {}
     return {
         "scenes": acc["scenes"],

@@ -88,14 +88,22 @@ def _is_s3(path: str) -> bool:
 
 
 def _split_s3(url: str) -> tuple[str, str]:
-    bucket, _, key = url[len("s3://"):].partition("/")
+    bucket, _, key = url[len("s3://") :].partition("/")
     return bucket, key
 
 
 _S3_LOCK = threading.Lock()
 _S3_CLIENTS: dict = {}
-_S3_FIELDS = ("s3_access_key_id", "s3_secret_access_key", "s3_session_token", "s3_endpoint_url",
-              "s3_region_name", "s3_api_version", "s3_verify", "s3_disable_ssl")
+_S3_FIELDS = (
+    "s3_access_key_id",
+    "s3_secret_access_key",
+    "s3_session_token",
+    "s3_endpoint_url",
+    "s3_region_name",
+    "s3_api_version",
+    "s3_verify",
+    "s3_disable_ssl",
+)
 
 
 def s3_client():
@@ -174,9 +182,16 @@ def list_objects(prefix: str, limit: int | None = None, shallow: bool = False) -
     if _is_s3(prefix):
         bucket, key = _split_s3(prefix)
         out = {}
-        pages = s3_client().get_paginator("list_objects_v2").paginate(
-            Bucket=bucket, Prefix=key, **({"Delimiter": "/"} if shallow else {}),
-            PaginationConfig={"MaxItems": limit} if limit else {})
+        pages = (
+            s3_client()
+            .get_paginator("list_objects_v2")
+            .paginate(
+                Bucket=bucket,
+                Prefix=key,
+                **({"Delimiter": "/"} if shallow else {}),
+                PaginationConfig={"MaxItems": limit} if limit else {},
+            )
+        )
         for page in _s3_call("list", prefix, list, pages):
             for obj in page.get("Contents", ()):
                 out[f"s3://{bucket}/{obj['Key']}"] = obj["Size"]
@@ -184,12 +199,14 @@ def list_objects(prefix: str, limit: int | None = None, shallow: bool = False) -
     try:
         found = FileSystems.match([prefix + "**"], limits=[limit] if limit else None)[0].metadata_list
     except BeamIOError as err:
-        if any(isinstance(e, FileNotFoundError) or "nonexistent" in str(e) or "404" in str(e)
-               for e in (err.exception_details or {}).values()):
+        if any(
+            isinstance(e, FileNotFoundError) or "nonexistent" in str(e) or "404" in str(e)
+            for e in (err.exception_details or {}).values()
+        ):
             return {}
         raise _store_error(err, "list", prefix) from None
     folder = prefix.rsplit("/", 1)[0] + "/"
-    return {m.path: m.size_in_bytes for m in found if not shallow or "/" not in m.path[len(folder):]}
+    return {m.path: m.size_in_bytes for m in found if not shallow or "/" not in m.path[len(folder) :]}
 
 
 def delete_objects(urls: Iterable[str]) -> None:
@@ -204,15 +221,19 @@ def delete_objects(urls: Iterable[str]) -> None:
             by_bucket.setdefault(bucket, []).append(key)
         for bucket, keys in by_bucket.items():
             for i in range(0, len(keys), 1000):  # the most one request takes
-                batch = [{"Key": k} for k in keys[i:i + 1000]]
+                batch = [{"Key": k} for k in keys[i : i + 1000]]
                 where = f"s3://{bucket}/{keys[i]}"
-                done = _s3_call("delete", where, s3_client().delete_objects, Bucket=bucket,
-                                Delete={"Objects": batch, "Quiet": True})
+                done = _s3_call(
+                    "delete", where, s3_client().delete_objects, Bucket=bucket, Delete={"Objects": batch, "Quiet": True}
+                )
                 failed = done.get("Errors") or []
                 if failed:
                     first = failed[0]
-                    raise OSError(errno.EIO, f"cannot delete s3://{bucket}/{first.get('Key')}: "
-                                  f"{first.get('Code')} {first.get('Message')}", f"s3://{bucket}/{first.get('Key')}")
+                    raise OSError(
+                        errno.EIO,
+                        f"cannot delete s3://{bucket}/{first.get('Key')}: {first.get('Code')} {first.get('Message')}",
+                        f"s3://{bucket}/{first.get('Key')}",
+                    )
         return
     try:
         FileSystems.delete(urls)
@@ -285,19 +306,35 @@ def write_text(path: str, text: str | Iterable[str]) -> None:
     if _is_s3(path):
         bucket, key = _split_s3(path)
         if isinstance(text, str):
-            _s3_call("write", path, s3_client().put_object, Bucket=bucket, Key=key, Body=text.encode(),
-                     ContentType="application/json")
+            _s3_call(
+                "write",
+                path,
+                s3_client().put_object,
+                Bucket=bucket,
+                Key=key,
+                Body=text.encode(),
+                ContentType="application/json",
+            )
             return
         # A large dead-letter file: spooled to disk past 8 MiB, then one managed upload.
         with tempfile.SpooledTemporaryFile(max_size=8 << 20) as buf:
             for piece in pieces:
                 buf.write(piece.encode())
             buf.seek(0)
-            _s3_call("write", path, s3_client().upload_fileobj, buf, bucket, key,
-                     ExtraArgs={"ContentType": "application/json"})
+            _s3_call(
+                "write",
+                path,
+                s3_client().upload_fileobj,
+                buf,
+                bucket,
+                key,
+                ExtraArgs={"ContentType": "application/json"},
+            )
         return
     try:
-        with FileSystems.create(path, mime_type="application/json", compression_type=CompressionTypes.UNCOMPRESSED) as f:
+        with FileSystems.create(
+            path, mime_type="application/json", compression_type=CompressionTypes.UNCOMPRESSED
+        ) as f:
             for piece in pieces:
                 f.write(piece.encode())
     except Exception as err:  # noqa: BLE001 - every filesystem's own errors, named and re-raised as OSError
@@ -322,7 +359,9 @@ def read_text(path: str) -> str:
 
 def _tree_entries(root: str) -> list[dict]:
     """Every file under a local folder: path (relative to the shards dir), bytes, sha256; sorted."""
-    return [{"path": rel, "bytes": os.path.getsize(full), "sha256": sha256_file(full)} for rel, full in tree_files(root)]
+    return [
+        {"path": rel, "bytes": os.path.getsize(full), "sha256": sha256_file(full)} for rel, full in tree_files(root)
+    ]
 
 
 def _publish(staged: str, dest: str) -> None:
@@ -368,8 +407,9 @@ def check_formats(formats) -> tuple[str, ...]:
     return tuple(f for f in FORMATS if f in formats)
 
 
-def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, shard: int,
-                items: Iterable[EncodedSample | dict]) -> dict:
+def write_shard(
+    output: str, split: str, formats: tuple[str, ...], attrs: dict, shard: int, items: Iterable[EncodedSample | dict]
+) -> dict:
     """Writes one shard's files from its items as they come, then its summary (the commit
     marker); returns the summary.
 
@@ -422,8 +462,9 @@ def write_shard(output: str, split: str, formats: tuple[str, ...], attrs: dict, 
             if first is not None:  # a store needs at least one sample
                 from kraken.format.zarr_store import write_zarr_shard
 
-                write_zarr_shard(os.path.join(staging, name + ".zarr"), itertools.chain([first], pending),
-                                 {**attrs, "shard": name})
+                write_zarr_shard(
+                    os.path.join(staging, name + ".zarr"), itertools.chain([first], pending), {**attrs, "shard": name}
+                )
             for _ in pending:  # the tar alone, or what the store left (nothing)
                 pass
         finally:
@@ -480,10 +521,14 @@ def _source(item: EncodedSample) -> str:
 def _duplicate_in_shard(item: EncodedSample, kept: tuple[str, int]) -> dict:
     source = _source(item)
     return {
-        "source": source, "record": item.record, "scenario_id": item.key, "kind": "duplicate",
-        "field": "scenario_id", "stage": "write",
+        "source": source,
+        "record": item.record,
+        "scenario_id": item.key,
+        "kind": "duplicate",
+        "field": "scenario_id",
+        "stage": "write",
         "message": f"{source}: record {item.record}: scenario {item.key}: field scenario_id: this scenario id "
-                   f"is already in the shard, from {kept[0]} record {kept[1]}; that copy is kept [duplicate]",
+        f"is already in the shard, from {kept[0]} record {kept[1]}; that copy is kept [duplicate]",
         "identical": None,  # the encoded samples are compared, not the records' bytes
         "kept_copy": {"source": kept[0], "record": kept[1]},
     }
@@ -534,7 +579,7 @@ def complete_shards(output: str, split: str) -> dict[int, str]:
     prefix = f"{split}-"
     for path in paths:
         base = path.rstrip("/").rsplit("/", 1)[-1]
-        number = base[len(prefix): -len(SUMMARY_SUFFIX)]
+        number = base[len(prefix) : -len(SUMMARY_SUFFIX)]
         if number.isdigit() and len(number) == 6:
             out[int(number)] = path
     return out
@@ -545,7 +590,7 @@ def uncommitted_objects(output: str) -> list[str]:
     under the staging prefix, and every final-named object of a shard without a summary."""
     directory = shards_dir(output)
     found = list_objects(f"{directory}/")
-    names = {url[len(directory) + 1:] for url in found}
+    names = {url[len(directory) + 1 :] for url in found}
     committed = {n[: -len(SUMMARY_SUFFIX)] for n in names if n.endswith(SUMMARY_SUFFIX) and "/" not in n}
     out = []
     for rel in sorted(names):

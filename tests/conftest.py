@@ -21,10 +21,12 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 # of its data_preprocess.py). Set KRAKEN_WOMD_RECORD / KRAKEN_MTR_REFERENCE to where they are;
 # the defaults (a shared/ folder beside the repository) are written here and in the Makefile's
 # WOMD_FIXTURE only, and every other test takes the paths from here. Tests skip when absent.
-WOMD_FIXTURE = Path(os.environ.get("KRAKEN_WOMD_RECORD")
-                    or REPO_ROOT.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord").absolute()
-MTR_REFERENCE = Path(os.environ.get("KRAKEN_MTR_REFERENCE")
-                     or REPO_ROOT.parent / "shared" / "reference" / "mtr").absolute()
+WOMD_FIXTURE = Path(
+    os.environ.get("KRAKEN_WOMD_RECORD") or REPO_ROOT.parent / "shared" / "womd" / "motion_data_one_scenario.tfrecord"
+).absolute()
+MTR_REFERENCE = Path(
+    os.environ.get("KRAKEN_MTR_REFERENCE") or REPO_ROOT.parent / "shared" / "reference" / "mtr"
+).absolute()
 
 
 def _importable(name: str) -> bool:

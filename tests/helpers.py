@@ -133,7 +133,9 @@ def assert_scenes_equal(a, b, path="scene") -> None:
         for f in dataclasses.fields(a):
             assert_scenes_equal(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")
     elif isinstance(a, np.ndarray):
-        assert isinstance(b, np.ndarray) and a.dtype == b.dtype, f"{path}: dtype {a.dtype} vs {getattr(b, 'dtype', type(b))}"
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype, (
+            f"{path}: dtype {a.dtype} vs {getattr(b, 'dtype', type(b))}"
+        )
         assert a.shape == b.shape, f"{path}: shape {a.shape} vs {b.shape}"
         assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), f"{path} differs"
     else:
@@ -153,8 +155,18 @@ def assert_scene_matches_proto(scene: Scene, proto) -> None:
     t = scene.tracks
     assert t.id.tolist() == [tr.id for tr in proto.tracks]
     assert t.object_type.tolist() == [tr.object_type for tr in proto.tracks]
-    names = {"x": "center_x", "y": "center_y", "z": "center_z", "length": "length", "width": "width",
-             "height": "height", "heading": "heading", "vx": "velocity_x", "vy": "velocity_y", "valid": "valid"}
+    names = {
+        "x": "center_x",
+        "y": "center_y",
+        "z": "center_z",
+        "length": "length",
+        "width": "width",
+        "height": "height",
+        "heading": "heading",
+        "vx": "velocity_x",
+        "vy": "velocity_y",
+        "valid": "valid",
+    }
     for ours, theirs in names.items():
         dtype = getattr(t, ours).dtype
         expected = np.array([[getattr(s, theirs) for s in tr.states] for tr in proto.tracks], dtype)
@@ -182,15 +194,25 @@ def assert_scene_matches_proto(scene: Scene, proto) -> None:
             assert rg.entry_lanes.row(i).tolist() == list(member.entry_lanes), where
             assert rg.exit_lanes.row(i).tolist() == list(member.exit_lanes), where
             for side in ("left", "right"):
-                neighbors = [[n.feature_id, n.self_start_index, n.self_end_index, n.neighbor_start_index,
-                              n.neighbor_end_index] for n in getattr(member, f"{side}_neighbors")]
+                neighbors = [
+                    [n.feature_id, n.self_start_index, n.self_end_index, n.neighbor_start_index, n.neighbor_end_index]
+                    for n in getattr(member, f"{side}_neighbors")
+                ]
                 assert getattr(rg, f"{side}_neighbors").row(i).tolist() == neighbors, f"{where} {side}_neighbors"
-                bounds = [[b.lane_start_index, b.lane_end_index, b.boundary_feature_id, b.boundary_type]
-                          for b in getattr(member, f"{side}_boundaries")]
+                bounds = [
+                    [b.lane_start_index, b.lane_end_index, b.boundary_feature_id, b.boundary_type]
+                    for b in getattr(member, f"{side}_boundaries")
+                ]
                 assert getattr(rg, f"{side}_boundaries").row(i).tolist() == bounds, f"{where} {side}_boundaries"
         else:
-            for name in ("entry_lanes", "exit_lanes", "left_neighbors", "right_neighbors",
-                         "left_boundaries", "right_boundaries"):
+            for name in (
+                "entry_lanes",
+                "exit_lanes",
+                "left_neighbors",
+                "right_neighbors",
+                "left_boundaries",
+                "right_boundaries",
+            ):
                 assert len(getattr(rg, name).row(i)) == 0, f"{where} {name}"
         if which == "stop_sign":
             assert rg.stop_sign_lanes.row(i).tolist() == list(member.lane), where

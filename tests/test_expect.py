@@ -68,8 +68,15 @@ def featurize(path: Path):
     fmt = resolve_format("auto", str(path))
     record = next(iter(read_records(str(path))))
     scene = scene_from_record(record.data, fmt, path=path.name, record=0, auto=True)
-    return sample_from_scene(scene, FeaturizeConfig(), source=path.name, record=0, split="training",
-                             input_format=fmt, absent_channels=absent_channels(fmt))
+    return sample_from_scene(
+        scene,
+        FeaturizeConfig(),
+        source=path.name,
+        record=0,
+        split="training",
+        input_format=fmt,
+        absent_channels=absent_channels(fmt),
+    )
 
 
 def _flat(obj, prefix: str = "") -> dict:
@@ -115,12 +122,14 @@ def _rounded(obj):
 
 
 def _members_report(members: dict[str, bytes]) -> dict:
-    report = {"members": {k: {"bytes": len(v), "sha256": _sha256(v)} for k, v in sorted(members.items())},
-              "arrays": {}}
+    report = {"members": {k: {"bytes": len(v), "sha256": _sha256(v)} for k, v in sorted(members.items())}, "arrays": {}}
     for suffix in ("agents.ktb", "raster.ktb"):
         for name, array in decode_bundle(members[suffix], where=suffix).items():
-            report["arrays"][f"{suffix}:{name}"] = {"dtype": array.dtype.str, "shape": list(array.shape),
-                                                    "sha256": _sha256(np.ascontiguousarray(array).tobytes())}
+            report["arrays"][f"{suffix}:{name}"] = {
+                "dtype": array.dtype.str,
+                "shape": list(array.shape),
+                "sha256": _sha256(np.ascontiguousarray(array).tobytes()),
+            }
     return report
 
 
@@ -155,8 +164,13 @@ def test_zarr_shard_and_the_pipeline_match_expect(case, tmp_path):
     name, path = case
     sample = featurize(path)
     record = next(iter(read_records(str(path))))
-    encoded = featurize_record(ScenarioRecord(source=path.name, file_index=0, record=0, data=record.data),
-                               FeaturizeConfig(), "training", resolve_format("auto", str(path)), auto=True)
+    encoded = featurize_record(
+        ScenarioRecord(source=path.name, file_index=0, record=0, data=record.data),
+        FeaturizeConfig(),
+        "training",
+        resolve_format("auto", str(path)),
+        auto=True,
+    )
     assert encoded.members == encode_members(sample)  # what is checked above is what the pipeline writes
     store = tmp_path / "training-000000.zarr"
     write_zarr_shard(str(store), [encoded.members], {"split": "training"})

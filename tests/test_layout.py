@@ -48,7 +48,7 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
         stack.append(node)
         for nxt in sorted(graph[node]):
             if state.get(nxt) == 1:
-                return stack[stack.index(nxt):] + [nxt]
+                return stack[stack.index(nxt) :] + [nxt]
             if nxt not in state and (found := visit(nxt)):
                 return found
         stack.pop()
@@ -80,8 +80,7 @@ def test_tools_import_only_the_package_and_the_package_imports_no_tool_or_pipeli
         text = path.read_text()
         assert "sys.path" not in text or path.name == "bench_decode.py", f"{path.name} patches sys.path"
         siblings = {m.split(".")[0] for m, _ in _imports(path)} & tools
-        assert not siblings, \
-            f"{path.name} imports the tools {sorted(siblings)}: what tools share belongs in kraken/"
+        assert not siblings, f"{path.name} imports the tools {sorted(siblings)}: what tools share belongs in kraken/"
     # `kraken preprocess` runs the Beam pipeline: that subcommand alone reaches into pipelines/.
     entry = REPO / "kraken" / "cli" / "preprocess.py"
     for path in sorted((REPO / "kraken").rglob("*.py")):

@@ -19,8 +19,20 @@ from kraken.format.tar import read_tar_file, tar_samples
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 READING = REPO_ROOT / "docs" / "READING.md"
-AGENT_FIELDS = ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest", "difficulty", "current",
-                "history", "history_valid", "future", "future_valid")
+AGENT_FIELDS = (
+    "track_index",
+    "id",
+    "type",
+    "is_sdc",
+    "is_predict",
+    "is_interest",
+    "difficulty",
+    "current",
+    "history",
+    "history_valid",
+    "future",
+    "future_valid",
+)
 
 
 def _has(module: str) -> bool:
@@ -39,14 +51,20 @@ def output(tmp_path_factory, womd_fixture_path) -> Path:
         "inputs, out, real = sys.argv[1:4]\n"
         "write_files(inputs, num_files=2, scenes_per_file=5, seed=4, workers=1)\n"
         "sys.exit(run(['--input', inputs + '/*', '--input', real, '--output', out, '--scenes-per-shard', '4',"
-        " '--direct_num_workers=1']))\n")
+        " '--direct_num_workers=1']))\n"
+    )
     python = sys.executable if _has("apache_beam") else str(REPO_ROOT / ".venv-etl" / "bin" / "python")
     if not Path(python).exists():
         pytest.skip(f"{python} is absent: `make setup` builds the ETL environment that runs the pipeline")
     (root / "synth").mkdir()
-    done = subprocess.run([python, "-c", script, str(root / "synth"), str(root / "out"), str(womd_fixture_path)],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=600,
-                          env={"PATH": "/usr/bin:/bin", "CUDA_VISIBLE_DEVICES": "", "PYTHONPATH": str(REPO_ROOT)})
+    done = subprocess.run(
+        [python, "-c", script, str(root / "synth"), str(root / "out"), str(womd_fixture_path)],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={"PATH": "/usr/bin:/bin", "CUDA_VISIBLE_DEVICES": "", "PYTHONPATH": str(REPO_ROOT)},
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return root / "out"
 
@@ -79,24 +97,28 @@ def _raster_and_map(get, i: int, sample, where: str) -> None:
     """The sparse raster's entries and the map's points, through get(name) -> array."""
     k, v = int(get("raster_map_count")[i]), int(get("raster_velocity_count")[i])
     raster = sample.sparse_raster
-    for name, count, want in (("raster_map_index", k, raster.map_index), ("raster_map_value", k, raster.map_value),
-                              ("raster_velocity_index", v, raster.velocity_index),
-                              ("raster_velocity_value", v, raster.velocity_value)):
+    for name, count, want in (
+        ("raster_map_index", k, raster.map_index),
+        ("raster_map_value", k, raster.map_value),
+        ("raster_velocity_index", v, raster.velocity_index),
+        ("raster_velocity_value", v, raster.velocity_value),
+    ):
         np.testing.assert_array_equal(np.asarray(get(name)[i])[:count], want, err_msg=f"{where} {name}")
     m = int(get("map_feature_count")[i])
     rg = sample.roadgraph
     counts = np.asarray(get("map_point_count")[i])[:m]
     np.testing.assert_array_equal(counts, rg.points.lengths)
-    np.testing.assert_array_equal(np.asarray(get("map_points")[i])[:, :counts.sum()].T, rg.points.values,
-                                  err_msg=f"{where} map_points")
+    np.testing.assert_array_equal(
+        np.asarray(get("map_points")[i])[:, : counts.sum()].T, rg.points.values, err_msg=f"{where} map_points"
+    )
     for name in ("id", "kind", "type", "speed_limit_mph", "interpolating"):
         np.testing.assert_array_equal(np.asarray(get(f"map_{name}")[i])[:m], getattr(rg, name), err_msg=name)
     for name in ("entry_lanes", "left_neighbors", "right_boundaries"):
         ragged = getattr(rg, name)
         np.testing.assert_array_equal(np.asarray(get(f"map_{name}_count")[i])[:m], ragged.lengths)
-        np.testing.assert_array_equal(np.asarray(get(f"map_{name}")[i])[:len(ragged.values)], ragged.values)
+        np.testing.assert_array_equal(np.asarray(get(f"map_{name}")[i])[: len(ragged.values)], ragged.values)
     stop = sample.signals.stop_point
-    np.testing.assert_array_equal(np.asarray(get("signal_stop_point")[i])[:len(stop)], stop)
+    np.testing.assert_array_equal(np.asarray(get("signal_stop_point")[i])[: len(stop)], stop)
 
 
 def test_plain_zarr_gives_every_sample(output, samples):
@@ -133,8 +155,9 @@ def test_xarray_gives_every_sample(output, samples):
             sample = samples[str(row.scenario_id.values)]
             a = int(row.num_agents)
             got = {name: row[name].isel(agent=slice(0, a)).values for name in AGENT_FIELDS}
-            got["history"] = row.history.isel(agent=slice(0, a)).transpose("agent", "history_step",
-                                                                           "history_field").values
+            got["history"] = (
+                row.history.isel(agent=slice(0, a)).transpose("agent", "history_step", "history_field").values
+            )
             got["future"] = row.future.isel(agent=slice(0, a)).transpose("agent", "future_step", "future_field").values
             _assert_agents(got, sample, f"{path.name}[{i}]")
             _raster_and_map(lambda name: ds[name].values, i, sample, f"{path.name}[{i}]")
@@ -157,8 +180,12 @@ def test_dask_array_gives_every_sample(output, samples):
             got["history"] = got["history"].transpose(0, 2, 1)
             got["future"] = got["future"].transpose(0, 2, 1)
             _assert_agents(got, samples[str(sid)], f"{path.name}[{i}]")
-            _raster_and_map(lambda name: da.from_zarr(str(path), component=name).compute(), i, samples[str(sid)],
-                            f"{path.name}[{i}]")
+            _raster_and_map(
+                lambda name: da.from_zarr(str(path), component=name).compute(),
+                i,
+                samples[str(sid)],
+                f"{path.name}[{i}]",
+            )
             seen += 1
     assert seen == len(samples)
 
@@ -198,8 +225,10 @@ def test_the_reading_examples_run_and_read_the_samples(name, output, samples):
     code = _examples()[name]
     assert 'output = "data/shards"' in code
     scope: dict = {}
-    exec(compile(code.replace('output = "data/shards"', f"output = {str(output)!r}"), f"READING.md:{name}", "exec"),
-         scope)
+    exec(
+        compile(code.replace('output = "data/shards"', f"output = {str(output)!r}"), f"READING.md:{name}", "exec"),
+        scope,
+    )
     sample = samples[scope["scenario_id"]]
     for field in ("history", "future"):
         if field in scope:

@@ -35,8 +35,12 @@ def _free_port() -> int:
 
 def _start_server() -> tuple[subprocess.Popen, str]:
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     endpoint = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while True:
@@ -70,16 +74,31 @@ def write_shards(out: Path, scenes: int, per_shard: int) -> int:
         path = out / "shards" / f"{name}.tar"
         with TarShardWriter(str(path)) as tar:
             for i in range(k, k + count):
-                sample = sample_from_scene(generate_scene(11, "training", 0, i), config, source="synth", record=i,
-                                           split="training")
+                sample = sample_from_scene(
+                    generate_scene(11, "training", 0, i), config, source="synth", record=i, split="training"
+                )
                 tar.write(sample.scenario_id, encode_members(sample))
         total += path.stat().st_size
-        entries.append({"shard": k // per_shard, "name": name, "scenes": count, "errors": 0, "first_record": k,
-                        "files": [{"path": f"{name}.tar", "bytes": path.stat().st_size, "sha256": ""}]})
-    (out / "manifest.json").write_text(json.dumps({
-        "kraken_manifest_version": 1, "contract_version": CONTRACT_VERSION,
-        "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
-        "shards": entries}))
+        entries.append(
+            {
+                "shard": k // per_shard,
+                "name": name,
+                "scenes": count,
+                "errors": 0,
+                "first_record": k,
+                "files": [{"path": f"{name}.tar", "bytes": path.stat().st_size, "sha256": ""}],
+            }
+        )
+    (out / "manifest.json").write_text(
+        json.dumps(
+            {
+                "kraken_manifest_version": 1,
+                "contract_version": CONTRACT_VERSION,
+                "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
+                "shards": entries,
+            }
+        )
+    )
     return total
 
 
@@ -113,8 +132,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--workers", type=int, default=0)
     args = parser.parse_args(argv)
-    for name, value in {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
-                        "AWS_DEFAULT_REGION": "us-east-1"}.items():
+    for name, value in {
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+    }.items():
         os.environ.setdefault(name, value)
     proc, endpoint = _start_server()
     try:
@@ -130,9 +152,11 @@ def main(argv: list[str] | None = None) -> None:
                     assert n == args.scenes, (where, n)
                     rates[where].append(n / seconds)
         local_rate, s3_rate = statistics.median(rates["local"]), statistics.median(rates["s3"])
-        print(f"bench_cloud: {args.scenes} scenes in {-(-args.scenes // args.per_shard)} tars "
-              f"({size / args.scenes / 1024:.0f} KiB a scene), {args.workers} DataLoader workers, "
-              f"median of {args.repeats} passes")
+        print(
+            f"bench_cloud: {args.scenes} scenes in {-(-args.scenes // args.per_shard)} tars "
+            f"({size / args.scenes / 1024:.0f} KiB a scene), {args.workers} DataLoader workers, "
+            f"median of {args.repeats} passes"
+        )
         print(f"  local disk   {local_rate:8.1f} samples/s   (passes: {', '.join(f'{r:.1f}' for r in rates['local'])})")
         print(f"  s3 (moto)    {s3_rate:8.1f} samples/s   (passes: {', '.join(f'{r:.1f}' for r in rates['s3'])})")
         print(f"  s3 / local   {s3_rate / local_rate:8.2f}")

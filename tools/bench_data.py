@@ -62,8 +62,9 @@ def build(out: str, scenes: int, copies: int, per_shard: int, seed: int) -> tupl
     from kraken.format.zarr_store import write_zarr_shard
     from kraken.synth import generate_scene
 
-    samples = [sample_from_scene(generate_scene(seed, "training", 0, i), source="bench", record=i)
-               for i in range(scenes)]
+    samples = [
+        sample_from_scene(generate_scene(seed, "training", 0, i), source="bench", record=i) for i in range(scenes)
+    ]
     total = scenes * copies
 
     def copy(j):  # scene j % scenes under its own scenario id
@@ -97,7 +98,7 @@ def floor(tars: list[str]) -> int:
                 data = tar.extractfile(member).read()
                 if member.name.endswith(".ktb"):
                     (head,) = struct.unpack_from("<I", data, 4)
-                    dctx.decompress(memoryview(data)[8 + head:])
+                    dctx.decompress(memoryview(data)[8 + head :])
                 elif member.name.endswith(".meta.json"):
                     n += 1
     return n
@@ -125,12 +126,15 @@ def timed_pairs(first, second, repeat: int) -> tuple[float, float, float]:
         t = time.perf_counter()
         second()
         pairs.append((a, time.perf_counter() - t))
-    return (statistics.median(p[0] for p in pairs), statistics.median(p[1] for p in pairs),
-            statistics.median(p[0] / p[1] for p in pairs))
+    return (
+        statistics.median(p[0] for p in pairs),
+        statistics.median(p[1] for p in pairs),
+        statistics.median(p[0] / p[1] for p in pairs),
+    )
 
 
 def load() -> str:
-    return "%.1f" % os.getloadavg()[0]
+    return f"{os.getloadavg()[0]:.1f}"
 
 
 def cpu_seconds() -> float:
@@ -151,8 +155,7 @@ def timed_cpu(fn, repeat: int) -> tuple[float, float]:
     return statistics.median(walls), statistics.median(cpus)
 
 
-def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool, collate_fn=None,
-                step=None) -> tuple:
+def loader_rate(ds, workers: int, batch_size: int, repeat: int, expand: bool, collate_fn=None, step=None) -> tuple:
     """(median samples/s, min, max, tensor bytes per sample, CPU seconds per sample) of a
     DataLoader over ds: rates after the first batch of each epoch, CPU over whole epochs (this
     process and the workers, their start included); sparse batches expanded here when `expand`,
@@ -194,8 +197,11 @@ def view_rows(tars: list[str], workers: int, batch_size: int, repeat: int) -> li
     from kraken.data.polylines import SegmentConfig
 
     views = {  # name -> (contents, collate_fn, the trainer's step on the CPU)
-        "polyline": (("vectors",), functools.partial(collate, segments=SegmentConfig()),
-                     lambda batch: batch.polylines(k=768, agents="predict")),
+        "polyline": (
+            ("vectors",),
+            functools.partial(collate, segments=SegmentConfig()),
+            lambda batch: batch.polylines(k=768, agents="predict"),
+        ),
         "raster": (("rasters",), collate, lambda batch: batch.rasters(reuse=True)),
     }
     rows = []
@@ -204,21 +210,30 @@ def view_rows(tars: list[str], workers: int, batch_size: int, repeat: int) -> li
         for _ in range(repeat):
             for name, (contents, collate_fn, step) in views.items():
                 ds = ShardStream(tars, view="scene", contents=contents, seed=0, shuffle_buffer=256)
-                rate, _, _, per, cpu = loader_rate(ds, workers, batch_size, 1, expand=False, collate_fn=collate_fn,
-                                                   step=step if with_step else None)
+                rate, _, _, per, cpu = loader_rate(
+                    ds, workers, batch_size, 1, expand=False, collate_fn=collate_fn, step=step if with_step else None
+                )
                 runs[name].append((rate, per, cpu))
         ratio = statistics.median(p[0] / r[0] for p, r in zip(runs["polyline"], runs["raster"]))
         for name, (contents, _, _) in views.items():
             rates = [r[0] for r in runs[name]]
             cpu = statistics.median(r[2] for r in runs[name])
             step = {"polyline": "Batch.polylines(k=768, predict) here", "raster": "expand(reuse) here"}[name]
-            rows.append((f"{name} view: DataLoader, {workers} workers, batch {batch_size}, contents={contents}, "
-                         f"{step if with_step else 'loader only'}",
-                         f"**{statistics.median(rates):,.0f} samples/s**",
-                         f"{min(rates):,.0f}-{max(rates):,.0f} over {repeat} epochs; {runs[name][0][1] / 1e6:.3f} MB "
-                         f"a sample from the workers; {1e3 * cpu:.2f} CPU-ms a sample"
-                         + (f"; polyline / raster {ratio:.2f} (median of {repeat} alternating pairs)"
-                            if name == "polyline" else ""), load()))
+            rows.append(
+                (
+                    f"{name} view: DataLoader, {workers} workers, batch {batch_size}, contents={contents}, "
+                    f"{step if with_step else 'loader only'}",
+                    f"**{statistics.median(rates):,.0f} samples/s**",
+                    f"{min(rates):,.0f}-{max(rates):,.0f} over {repeat} epochs; {runs[name][0][1] / 1e6:.3f} MB "
+                    f"a sample from the workers; {1e3 * cpu:.2f} CPU-ms a sample"
+                    + (
+                        f"; polyline / raster {ratio:.2f} (median of {repeat} alternating pairs)"
+                        if name == "polyline"
+                        else ""
+                    ),
+                    load(),
+                )
+            )
     return rows
 
 
@@ -231,14 +246,26 @@ def polyline_rows(items: list, batch_size: int, repeat: int) -> list[tuple]:
     s, c = timed_cpu(lambda: [segments_from_roadgraph(rg) for rg in roadgraphs], repeat)
     points = statistics.mean(rg.num_points for rg in roadgraphs)
     segments = statistics.mean(segments_from_roadgraph(rg).num_segments for rg in roadgraphs)
-    rows = [(f"segments_from_roadgraph, one scene ({points:,.0f} points -> {segments:,.0f} segments of <= 20)",
-             f"{1e3 * s / len(items):.2f} ms", f"CPU {1e3 * c / len(items):.2f} ms", load())]
+    rows = [
+        (
+            f"segments_from_roadgraph, one scene ({points:,.0f} points -> {segments:,.0f} segments of <= 20)",
+            f"{1e3 * s / len(items):.2f} ms",
+            f"CPU {1e3 * c / len(items):.2f} ms",
+            load(),
+        )
+    ]
     batch = collate(items[:batch_size], segments=SegmentConfig())
     s, c = timed_cpu(lambda: batch.polylines(k=768, agents="predict"), repeat)
     agents = int(batch.is_predict.sum())
-    rows.append((f"Batch.polylines(k=768, predict) on the CPU, batch of {len(batch)} ({agents} agents)",
-                 f"{1e3 * s:.1f} ms", f"CPU {1e3 * c:.1f} ms; {1e3 * s / agents:.2f} ms an agent; segments "
-                 f"{batch.map_points.nbytes / len(batch) / 1e6:.3f} MB of map points a sample", load()))
+    rows.append(
+        (
+            f"Batch.polylines(k=768, predict) on the CPU, batch of {len(batch)} ({agents} agents)",
+            f"{1e3 * s:.1f} ms",
+            f"CPU {1e3 * c:.1f} ms; {1e3 * s / agents:.2f} ms an agent; segments "
+            f"{batch.map_points.nbytes / len(batch) / 1e6:.3f} MB of map points a sample",
+            load(),
+        )
+    )
     return rows
 
 
@@ -263,19 +290,34 @@ def gpu_rows(sparse, dense, repeat: int, vectors=None) -> list[tuple]:
     on_gpu = ps.to("cuda")
     exp = timed_cuda(lambda: on_gpu.rasters())
     b = len(sparse)
-    rows.append((f"GPU ({torch.cuda.get_device_name()}): pinned batch of {b} to the device, sparse",
-                 f"{1e3 * h2d_s:.2f} ms", f"dense {1e3 * h2d_d:.2f} ms ({h2d_d / h2d_s:.1f}x)"))
-    rows.append((f"GPU: RasterBatch.expand on the device, batch of {b}", f"{1e3 * exp:.2f} ms",
-                 f"sparse copy + expand {1e3 * (h2d_s + exp):.2f} ms vs dense copy {1e3 * h2d_d:.2f} ms"))
+    rows.append(
+        (
+            f"GPU ({torch.cuda.get_device_name()}): pinned batch of {b} to the device, sparse",
+            f"{1e3 * h2d_s:.2f} ms",
+            f"dense {1e3 * h2d_d:.2f} ms ({h2d_d / h2d_s:.1f}x)",
+        )
+    )
+    rows.append(
+        (
+            f"GPU: RasterBatch.expand on the device, batch of {b}",
+            f"{1e3 * exp:.2f} ms",
+            f"sparse copy + expand {1e3 * (h2d_s + exp):.2f} ms vs dense copy {1e3 * h2d_d:.2f} ms",
+        )
+    )
     if vectors is not None:
         pv = vectors.pin_memory()
         h2d_v = timed_cuda(lambda: pv.to("cuda", non_blocking=True))
         on_gpu = pv.to("cuda")
         pick = timed_cuda(lambda: on_gpu.polylines(k=768, agents="predict"))
         agents = int(vectors.is_predict.sum())
-        rows.append((f"GPU: pinned batch of {len(vectors)} with segments to the device, then Batch.polylines(k=768, "
-                     f"predict) there ({agents} agents)", f"{1e3 * pick:.2f} ms",
-                     f"copy {1e3 * h2d_v:.2f} ms; copy + pick {1e3 * (h2d_v + pick):.2f} ms"))
+        rows.append(
+            (
+                f"GPU: pinned batch of {len(vectors)} with segments to the device, then Batch.polylines(k=768, "
+                f"predict) there ({agents} agents)",
+                f"{1e3 * pick:.2f} ms",
+                f"copy {1e3 * h2d_v:.2f} ms; copy + pick {1e3 * (h2d_v + pick):.2f} ms",
+            )
+        )
     return rows
 
 
@@ -293,15 +335,25 @@ def zarr_rows(tars: list[str], stores: list[str], repeat: int) -> list[tuple]:
 
     n = sum(len(ZarrShard(p)) for p in stores)
     zarr_b, tar_b = sum(tree_bytes(p) for p in stores), sum(os.path.getsize(p) for p in tars)
-    rows = [("bytes a sample: Zarr store (named arrays, metadata included) against the tar",
-             f"{zarr_b / n / 1e3:.1f} KB", f"tar {tar_b / n / 1e3:.1f} KB; Zarr / tar {zarr_b / tar_b:.2f}", "")]
+    rows = [
+        (
+            "bytes a sample: Zarr store (named arrays, metadata included) against the tar",
+            f"{zarr_b / n / 1e3:.1f} KB",
+            f"tar {tar_b / n / 1e3:.1f} KB; Zarr / tar {zarr_b / tar_b:.2f}",
+            "",
+        )
+    ]
     shard = ZarrShard(stores[0])
     codec = numcodecs.Zstd(level=3)
     dense_chunks, entry_bytes = [], 0
     for i in range(len(shard)):
         sample = shard.sample(i)
-        dense_chunks.append((codec.encode(np.ascontiguousarray(sample.raster_map)),
-                             codec.encode(np.ascontiguousarray(sample.raster_velocity))))
+        dense_chunks.append(
+            (
+                codec.encode(np.ascontiguousarray(sample.raster_map)),
+                codec.encode(np.ascontiguousarray(sample.raster_velocity)),
+            )
+        )
     for name in ("raster_map_index", "raster_map_value", "raster_velocity_index", "raster_velocity_value"):
         entry_bytes += tree_bytes(os.path.join(stores[0], name))
     dense_bytes = sum(len(a) + len(b) for a, b in dense_chunks)
@@ -326,11 +378,16 @@ def zarr_rows(tars: list[str], stores: list[str], repeat: int) -> list[tuple]:
     e, ec = timed_cpu(read_entries, repeat)
     d, dc = timed_cpu(read_dense, repeat)
     x, xc = timed_cpu(read_entries_and_expand, repeat)
-    rows.append(("Zarr raster form: entries (as stored: 4 named arrays, one chunk a sample) against dense chunks",
-                 f"{entry_bytes / per / 1e3:.1f} KB and {1e3 * e / per:.2f} ms a sample",
-                 f"dense {dense_bytes / per / 1e3:.1f} KB and {1e3 * d / per:.2f} ms (CPU {1e3 * dc / per:.2f} against "
-                 f"{1e3 * ec / per:.2f}); entries read and expanded to dense (whole sample, contents rasters) "
-                 f"{1e3 * x / per:.2f} ms", load()))
+    rows.append(
+        (
+            "Zarr raster form: entries (as stored: 4 named arrays, one chunk a sample) against dense chunks",
+            f"{entry_bytes / per / 1e3:.1f} KB and {1e3 * e / per:.2f} ms a sample",
+            f"dense {dense_bytes / per / 1e3:.1f} KB and {1e3 * d / per:.2f} ms (CPU {1e3 * dc / per:.2f} against "
+            f"{1e3 * ec / per:.2f}); entries read and expanded to dense (whole sample, contents rasters) "
+            f"{1e3 * x / per:.2f} ms",
+            load(),
+        )
+    )
     return rows
 
 
@@ -356,8 +413,10 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         tars, stores, total = build(out, args.scenes, args.copies, args.per_shard, args.seed)
         mb = sum(os.path.getsize(p) for p in tars) / 1e6
-        print(f"built {total} samples ({args.scenes} distinct, 400 px) in {len(tars)} shards, {mb:.1f} MB of tar, "
-              f"in {time.perf_counter() - t:.0f} s; {os.cpu_count()} CPUs, load average {load()}")
+        print(
+            f"built {total} samples ({args.scenes} distinct, 400 px) in {len(tars)} shards, {mb:.1f} MB of tar, "
+            f"in {time.perf_counter() - t:.0f} s; {os.cpu_count()} CPUs, load average {load()}"
+        )
         rows = []
 
         assert floor(tars) == total
@@ -366,43 +425,79 @@ def main(argv=None) -> int:
             def run():
                 n = sum(1 for _ in ShardStream(tars, view="scene", rasters=rasters, seed=0, shuffle_buffer=256))
                 assert n == total
+
             return run
 
         floor_s, stream_s, ratio = timed_pairs(lambda: floor(tars), stream("sparse"), args.repeat)
-        rows.append(("floor: tar read + zstd decompress of every member", f"{total / floor_s:,.0f} samples/s",
-                     f"{1e3 * floor_s / total:.2f} ms", load()))
+        rows.append(
+            (
+                "floor: tar read + zstd decompress of every member",
+                f"{total / floor_s:,.0f} samples/s",
+                f"{1e3 * floor_s / total:.2f} ms",
+                load(),
+            )
+        )
 
         raw = [r for p in tars[:2] for r in read_tar_shard(p)]
         for sparse in (True, False):
+
             def decode_all():
                 for r in raw:
                     decode_members(r, sparse=sparse)  # not kept: a list of decoded rasters would time page faults
 
             s, c = timed_cpu(decode_all, args.repeat)
-            rows.append((f"decode_members, {'sparse' if sparse else 'dense'} rasters (members in memory)",
-                         f"{len(raw) / s:,.0f} samples/s", f"{1e3 * s / len(raw):.2f} ms; CPU {1e3 * c / len(raw):.2f} ms "
-                         f"({len(raw) / c:,.0f} a CPU-second)", load()))
-        rows.append(("ShardStream, scene mode, 1 process, sparse rasters (read + shuffle + decode)",
-                     f"{total / stream_s:,.0f} samples/s",
-                     f"{1e3 * stream_s / total:.2f} ms; {ratio:.0%} of the floor (median of {args.repeat} "
-                     "back-to-back pairs)", load()))
+            rows.append(
+                (
+                    f"decode_members, {'sparse' if sparse else 'dense'} rasters (members in memory)",
+                    f"{len(raw) / s:,.0f} samples/s",
+                    f"{1e3 * s / len(raw):.2f} ms; CPU {1e3 * c / len(raw):.2f} ms ({len(raw) / c:,.0f} a CPU-second)",
+                    load(),
+                )
+            )
+        rows.append(
+            (
+                "ShardStream, scene mode, 1 process, sparse rasters (read + shuffle + decode)",
+                f"{total / stream_s:,.0f} samples/s",
+                f"{1e3 * stream_s / total:.2f} ms; {ratio:.0%} of the floor (median of {args.repeat} "
+                "back-to-back pairs)",
+                load(),
+            )
+        )
         s, c = timed_cpu(stream("sparse"), args.repeat)
-        rows.append(("ShardStream, scene mode, 1 process, sparse rasters: CPU time", f"{total / c:,.0f} a CPU-second",
-                     f"wall {total / s:,.0f} samples/s in this run", load()))
+        rows.append(
+            (
+                "ShardStream, scene mode, 1 process, sparse rasters: CPU time",
+                f"{total / c:,.0f} a CPU-second",
+                f"wall {total / s:,.0f} samples/s in this run",
+                load(),
+            )
+        )
         s, c = timed_cpu(stream("dense"), args.repeat)
-        rows.append(("ShardStream, scene mode, 1 process, dense rasters", f"{total / s:,.0f} samples/s",
-                     f"{1e3 * s / total:.2f} ms; {total / c:,.0f} a CPU-second", load()))
+        rows.append(
+            (
+                "ShardStream, scene mode, 1 process, dense rasters",
+                f"{total / s:,.0f} samples/s",
+                f"{1e3 * s / total:.2f} ms; {total / c:,.0f} a CPU-second",
+                load(),
+            )
+        )
 
         for workers in (1, args.workers):
             for rasters in ("sparse", "dense"):
                 ds = ShardStream(tars, view="scene", rasters=rasters, seed=0, shuffle_buffer=256)
                 rate, lo, hi, per, cpu = loader_rate(ds, workers, args.batch_size, args.repeat, expand=True)
                 what = "expanded here, included" if rasters == "sparse" else "dense batches (before v3: all)"
-                rows.append((f"DataLoader, {workers} worker{'s' * (workers > 1)}, batch {args.batch_size}, collate, "
-                             f"{rasters} ({what})", f"**{rate:,.0f} samples/s**",
-                             f"{rate / args.batch_size:.1f} batches/s; {lo:,.0f}-{hi:,.0f} over {args.repeat} epochs; "
-                             f"{per / 1e6:.3f} MB a sample from the workers; {1e3 * cpu:.2f} CPU-ms a sample "
-                             f"(trainer + workers): {2 / cpu:,.0f} samples/s on 2 free cores", load()))
+                rows.append(
+                    (
+                        f"DataLoader, {workers} worker{'s' * (workers > 1)}, batch {args.batch_size}, collate, "
+                        f"{rasters} ({what})",
+                        f"**{rate:,.0f} samples/s**",
+                        f"{rate / args.batch_size:.1f} batches/s; {lo:,.0f}-{hi:,.0f} over {args.repeat} epochs; "
+                        f"{per / 1e6:.3f} MB a sample from the workers; {1e3 * cpu:.2f} CPU-ms a sample "
+                        f"(trainer + workers): {2 / cpu:,.0f} samples/s on 2 free cores",
+                        load(),
+                    )
+                )
 
         rows += view_rows(tars, args.workers, args.batch_size, args.repeat)
 
@@ -412,27 +507,54 @@ def main(argv=None) -> int:
         b = len(items)
         raster_bytes = sparse_batch.raster.nbytes / b
         dense_raster = (dense_batch.raster_map.nbytes + dense_batch.raster_velocity.nbytes) / b
-        rows.append(("bytes a sample, worker -> trainer: raster", f"{raster_bytes / 1e6:.3f} MB sparse",
-                     f"dense {dense_raster / 1e6:.3f} MB ({dense_raster / raster_bytes:.0f}x)", ""))
-        rows.append(("bytes a sample, worker -> trainer: whole batch (agents padded to the batch's largest scene)",
-                     f"{sparse_batch.nbytes / b / 1e6:.3f} MB sparse", f"dense {dense_batch.nbytes / b / 1e6:.3f} MB",
-                     ""))
+        rows.append(
+            (
+                "bytes a sample, worker -> trainer: raster",
+                f"{raster_bytes / 1e6:.3f} MB sparse",
+                f"dense {dense_raster / 1e6:.3f} MB ({dense_raster / raster_bytes:.0f}x)",
+                "",
+            )
+        )
+        rows.append(
+            (
+                "bytes a sample, worker -> trainer: whole batch (agents padded to the batch's largest scene)",
+                f"{sparse_batch.nbytes / b / 1e6:.3f} MB sparse",
+                f"dense {dense_batch.nbytes / b / 1e6:.3f} MB",
+                "",
+            )
+        )
         reuse, reuse_cpu = timed_cpu(lambda: sparse_batch.rasters(reuse=True), args.repeat * 5)
         fresh, fresh_cpu = timed_cpu(lambda: sparse_batch.rasters(), args.repeat * 3)
-        rows.append((f"RasterBatch.expand on the CPU, batch of {b}, into reused buffers (the model's input step)",
-                     f"{1e3 * reuse:.1f} ms", f"CPU {1e3 * reuse_cpu:.1f} ms, {1e3 * reuse_cpu / b:.2f} ms a sample; "
-                     f"fresh tensors {1e3 * fresh:.1f} ms (CPU {1e3 * fresh_cpu:.1f} ms)", load()))
+        rows.append(
+            (
+                f"RasterBatch.expand on the CPU, batch of {b}, into reused buffers (the model's input step)",
+                f"{1e3 * reuse:.1f} ms",
+                f"CPU {1e3 * reuse_cpu:.1f} ms, {1e3 * reuse_cpu / b:.2f} ms a sample; "
+                f"fresh tensors {1e3 * fresh:.1f} ms (CPU {1e3 * fresh_cpu:.1f} ms)",
+                load(),
+            )
+        )
 
-        for rasters, contents in (("sparse", None), ("dense", None), ("sparse", ("rasters",)),
-                                  ("sparse", ("vectors",))):
+        for rasters, contents in (
+            ("sparse", None),
+            ("dense", None),
+            ("sparse", ("rasters",)),
+            ("sparse", ("vectors",)),
+        ):
             zarr = ZarrScenes(stores, rasters=rasters, contents=contents)
             order = np.random.default_rng(0).permutation(len(zarr))[: min(len(zarr), 512)]
             zarr[0]
             s, c = timed_cpu(lambda: [zarr[int(k)] for k in order], args.repeat)
             what = rasters if contents is None else f"contents={contents}"
-            rows.append((f"ZarrScenes[i], random order over {len(stores)} stores, 1 process, {what}",
-                         f"**{len(order) / s:,.0f} samples/s**", f"{1e3 * s / len(order):.2f} ms; CPU "
-                         f"{1e3 * c / len(order):.2f} ms ({len(order) / c:,.0f} a CPU-second)", load()))
+            rows.append(
+                (
+                    f"ZarrScenes[i], random order over {len(stores)} stores, 1 process, {what}",
+                    f"**{len(order) / s:,.0f} samples/s**",
+                    f"{1e3 * s / len(order):.2f} ms; CPU "
+                    f"{1e3 * c / len(order):.2f} ms ({len(order) / c:,.0f} a CPU-second)",
+                    load(),
+                )
+            )
 
         rows += zarr_rows(tars, stores, args.repeat)
         rows += polyline_rows(items, args.batch_size, args.repeat)
@@ -441,8 +563,9 @@ def main(argv=None) -> int:
         if torch.cuda.is_available():
             rows += [(*r, load()) for r in gpu_rows(sparse_batch, dense_batch, args.repeat, vector_batch)]
         else:
-            rows.append(("GPU: host-to-device and expansion on the device", "not measured",
-                         "no CUDA device in this run", ""))
+            rows.append(
+                ("GPU: host-to-device and expansion on the device", "not measured", "no CUDA device in this run", "")
+            )
 
     print()
     print("| measure | rate | per sample / note | load |")

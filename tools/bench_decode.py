@@ -50,8 +50,18 @@ def scene_from_proto_naive(p) -> Scene:
             cols["vy"][i, j] = s.velocity_y
             valid[i, j] = s.valid
     ids, kinds, types, speed, interp, points = [], [], [], [], [], []
-    lists = {k: [] for k in ("entry_lanes", "exit_lanes", "stop_sign_lanes", "left_neighbors",
-                             "right_neighbors", "left_boundaries", "right_boundaries")}
+    lists = {
+        k: []
+        for k in (
+            "entry_lanes",
+            "exit_lanes",
+            "stop_sign_lanes",
+            "left_neighbors",
+            "right_neighbors",
+            "left_boundaries",
+            "right_boundaries",
+        )
+    }
     for f in p.map_features:
         which = f.WhichOneof("feature_data")
         m = getattr(f, which)
@@ -68,15 +78,28 @@ def scene_from_proto_naive(p) -> Scene:
         lists["stop_sign_lanes"].append(list(m.lane) if which == "stop_sign" else [])
         for side in ("left", "right"):
             lists[f"{side}_neighbors"].append(
-                [(q.feature_id, q.self_start_index, q.self_end_index, q.neighbor_start_index, q.neighbor_end_index)
-                 for q in getattr(m, f"{side}_neighbors")] if lane else [])
+                [
+                    (q.feature_id, q.self_start_index, q.self_end_index, q.neighbor_start_index, q.neighbor_end_index)
+                    for q in getattr(m, f"{side}_neighbors")
+                ]
+                if lane
+                else []
+            )
             lists[f"{side}_boundaries"].append(
-                [(q.lane_start_index, q.lane_end_index, q.boundary_feature_id, q.boundary_type)
-                 for q in getattr(m, f"{side}_boundaries")] if lane else [])
+                [
+                    (q.lane_start_index, q.lane_end_index, q.boundary_feature_id, q.boundary_type)
+                    for q in getattr(m, f"{side}_boundaries")
+                ]
+                if lane
+                else []
+            )
     widths = {"left_neighbors": (5,), "right_neighbors": (5,), "left_boundaries": (4,), "right_boundaries": (4,)}
     roadgraph = RoadGraph(
-        id=np.array(ids, np.int64), kind=np.array(kinds, np.int8), type=np.array(types, np.int8),
-        points=Ragged.from_rows(points, np.float64, (3,)), speed_limit_mph=np.array(speed, np.float64),
+        id=np.array(ids, np.int64),
+        kind=np.array(kinds, np.int8),
+        type=np.array(types, np.int8),
+        points=Ragged.from_rows(points, np.float64, (3,)),
+        speed_limit_mph=np.array(speed, np.float64),
         interpolating=np.array(interp, bool),
         **{k: Ragged.from_rows(v, np.int64, widths.get(k, ())) for k, v in lists.items()},
     )
@@ -90,11 +113,18 @@ def scene_from_proto_naive(p) -> Scene:
         timestamps=np.array(p.timestamps_seconds, np.float64),
         current_time_index=p.current_time_index,
         sdc_track_index=p.sdc_track_index,
-        tracks=Tracks(id=np.array([t.id for t in tracks], np.int32),
-                      object_type=np.array([t.object_type for t in tracks], np.int8), valid=valid, **cols),
+        tracks=Tracks(
+            id=np.array([t.id for t in tracks], np.int32),
+            object_type=np.array([t.object_type for t in tracks], np.int8),
+            valid=valid,
+            **cols,
+        ),
         roadgraph=roadgraph,
-        signals=TrafficSignals(lane=Ragged.from_rows(lanes, np.int64), state=np.array(states, np.int8),
-                               stop_point=np.array(stops, np.float64).reshape(-1, 3)),
+        signals=TrafficSignals(
+            lane=Ragged.from_rows(lanes, np.int64),
+            state=np.array(states, np.int8),
+            stop_point=np.array(stops, np.float64).reshape(-1, 3),
+        ),
         tracks_to_predict=np.array([r.track_index for r in p.tracks_to_predict], np.int32),
         difficulty=np.array([r.difficulty for r in p.tracks_to_predict], np.int8),
         objects_of_interest=np.array(list(p.objects_of_interest), np.int32),
@@ -132,13 +162,16 @@ def decoder_at(rev: str):
     folder = Path(tempfile.mkdtemp(prefix="kraken-decoder-"))
 
     def source(name: str) -> str:
-        return subprocess.run(["git", "show", f"{rev}:kraken/womd/{name}.py"], cwd=root, check=True,
-                              capture_output=True, text=True).stdout
+        return subprocess.run(
+            ["git", "show", f"{rev}:kraken/womd/{name}.py"], cwd=root, check=True, capture_output=True, text=True
+        ).stdout
 
     (folder / f"wire_{tag}.py").write_text(source("wire"))
     (folder / f"decode_{tag}.py").write_text(
-        source("decode").replace("from kraken.womd import wire\n", f"import wire_{tag} as wire\n")
-        .replace("from kraken.womd.wire import", f"from wire_{tag} import"))
+        source("decode")
+        .replace("from kraken.womd import wire\n", f"import wire_{tag} as wire\n")
+        .replace("from kraken.womd.wire import", f"from wire_{tag} import")
+    )
     sys.path.insert(0, str(folder))
     return importlib.import_module(f"decode_{tag}").scene_from_scenario_bytes
 
@@ -149,8 +182,11 @@ def bench_records(files, records: int, repeat: int, against=()) -> None:
     from kraken.womd.encode import LAYOUTS, relayout_scenario
 
     others = {rev: decoder_at(rev) for rev in against}
-    print(f"{'record':<36} {'layout':<11} {'bytes':>9} {'parse ms':>9} {'naive ms':>9} {'ours ms':>8} "
-          f"{'ours-parse':>10} {'ours/asc':>8} {'slow':>5}" + "".join(f" {rev[:10] + ' ms':>13} {'ours/it':>7}" for rev in others))
+    print(
+        f"{'record':<36} {'layout':<11} {'bytes':>9} {'parse ms':>9} {'naive ms':>9} {'ours ms':>8} "
+        f"{'ours-parse':>10} {'ours/asc':>8} {'slow':>5}"
+        + "".join(f" {rev[:10] + ' ms':>13} {'ours/it':>7}" for rev in others)
+    )
     for path in files:
         for record in read_records(path):
             if record.index >= records:
@@ -169,18 +205,26 @@ def bench_records(files, records: int, repeat: int, against=()) -> None:
                     fns[(rev, layout)] = lambda data=data, decode=decode: decode(data)
             ms = interleaved_ms(fns, repeat)
             ascending = layouts["ascending"]
-            naive = interleaved_ms({"naive": lambda: scene_from_proto_naive(scenario_pb2.Scenario.FromString(ascending))},
-                                   max(5, repeat // 5))["naive"]
+            naive = interleaved_ms(
+                {"naive": lambda: scene_from_proto_naive(scenario_pb2.Scenario.FromString(ascending))},
+                max(5, repeat // 5),
+            )["naive"]
             name = f"{path.rsplit('/', 1)[-1]}#{record.index}"
             for layout, data in layouts.items():
                 stats = {}
                 scene_from_scenario_bytes(data, stats=stats)
                 parse, ours = ms[("parse", layout)], ms[("ours", layout)]
                 naive_text = f"{naive:>9.2f}" if layout == "ascending" else f"{'':>9}"
-                print(f"{name:<36} {layout:<11} {len(data):>9} {parse:>9.2f} {naive_text} {ours:>8.2f} "
-                      f"{ours - parse:>10.2f} {ours / ms[('ours', 'ascending')]:>8.2f} {stats['slow_messages']:>5}"
-                      + "".join(f" {ms[(rev, layout)]:>13.2f} {ours / ms[(rev, layout)]:>7.2f}" if (rev, layout) in ms
-                                else f" {'refused':>13} {'':>7}" for rev in others))
+                print(
+                    f"{name:<36} {layout:<11} {len(data):>9} {parse:>9.2f} {naive_text} {ours:>8.2f} "
+                    f"{ours - parse:>10.2f} {ours / ms[('ours', 'ascending')]:>8.2f} {stats['slow_messages']:>5}"
+                    + "".join(
+                        f" {ms[(rev, layout)]:>13.2f} {ours / ms[(rev, layout)]:>7.2f}"
+                        if (rev, layout) in ms
+                        else f" {'refused':>13} {'':>7}"
+                        for rev in others
+                    )
+                )
 
 
 def main(argv=None) -> int:
@@ -188,8 +232,13 @@ def main(argv=None) -> int:
     parser.add_argument("files", nargs="+")
     parser.add_argument("--records", type=int, default=1, help="records per file to time")
     parser.add_argument("--repeat", type=int, default=50)
-    parser.add_argument("--against", action="append", default=[], metavar="REV",
-                        help="also time the decoder of this git revision, interleaved (repeatable)")
+    parser.add_argument(
+        "--against",
+        action="append",
+        default=[],
+        metavar="REV",
+        help="also time the decoder of this git revision, interleaved (repeatable)",
+    )
     args = parser.parse_args(argv)
     bench_records(args.files, args.records, args.repeat, args.against)
     return 0

@@ -31,9 +31,25 @@ REPO = Path(__file__).resolve().parent.parent
 def make_inputs(root: Path, scenes: int, files: int) -> tuple[Path, Path]:
     """root/once: the scenes once; root/twice: the same files and a byte-identical copy of each."""
     once, twice = root / "once", root / "twice"
-    subprocess.run([sys.executable, "-m", "kraken", "synth", "--out", str(once), "--files", str(files),
-                    "--scenes-per-file", str(scenes // files), "--seed", "0"], check=True, cwd=REPO,
-                   stdout=subprocess.DEVNULL)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "kraken",
+            "synth",
+            "--out",
+            str(once),
+            "--files",
+            str(files),
+            "--scenes-per-file",
+            str(scenes // files),
+            "--seed",
+            "0",
+        ],
+        check=True,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+    )
     twice.mkdir()
     for path in sorted(once.iterdir()):
         shutil.copyfile(path, twice / path.name)
@@ -47,9 +63,24 @@ def timed_run(repo: Path, inputs: Path, out: Path, workers: int) -> tuple[float,
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
-    subprocess.run([sys.executable, "-m", "pipelines.preprocess", "--input", str(inputs / "*"), "--output", str(out),
-                    f"--direct_num_workers={workers}", *mode], check=True, cwd=repo, stdout=subprocess.DEVNULL,
-                   stderr=subprocess.DEVNULL, env={**os.environ, "CUDA_VISIBLE_DEVICES": ""})
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pipelines.preprocess",
+            "--input",
+            str(inputs / "*"),
+            "--output",
+            str(out),
+            f"--direct_num_workers={workers}",
+            *mode,
+        ],
+        check=True,
+        cwd=repo,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
+    )
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -74,17 +105,21 @@ def main() -> None:
             for name, repo, inputs in runs:
                 times[name].append(timed_run(repo, inputs, Path(tmp) / "out", args.workers))
 
-    print(f"{args.scenes} synthetic scenes (seed 0) in {args.files} files, {args.workers} workers, "
-          f"{args.rounds} rounds (median, min-max)\n")
+    print(
+        f"{args.scenes} synthetic scenes (seed 0) in {args.files} files, {args.workers} workers, "
+        f"{args.rounds} rounds (median, min-max)\n"
+    )
     print("| run | records | wall s | CPU s | CPU ms / record |")
     print("| --- | ---: | ---: | ---: | ---: |")
     for name, _, inputs in runs:
         records = args.scenes * (2 if inputs == twice else 1)
         wall = [w for w, _ in times[name]]
         cpu = [c for _, c in times[name]]
-        print(f"| {name} | {records} | {statistics.median(wall):.1f} ({min(wall):.1f}-{max(wall):.1f}) | "
-              f"{statistics.median(cpu):.1f} ({min(cpu):.1f}-{max(cpu):.1f}) | "
-              f"{1000 * statistics.median(cpu) / records:.1f} |")
+        print(
+            f"| {name} | {records} | {statistics.median(wall):.1f} ({min(wall):.1f}-{max(wall):.1f}) | "
+            f"{statistics.median(cpu):.1f} ({min(cpu):.1f}-{max(cpu):.1f}) | "
+            f"{1000 * statistics.median(cpu) / records:.1f} |"
+        )
 
 
 if __name__ == "__main__":

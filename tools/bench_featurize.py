@@ -48,7 +48,13 @@ def agents_naive(scene, origin, history=HISTORY_STEPS, future=FUTURE_STEPS):
             if t >= 0 and tr.valid[i, t]:
                 dx, dy = tr.x[i, t] - x0, tr.y[i, t] - y0
                 vx, vy = float(tr.vx[i, t]), float(tr.vy[i, t])
-                hist[k] = (cs * dx + sn * dy, -sn * dx + cs * dy, tr.heading[i, t] - h0, cs * vx + sn * vy, -sn * vx + cs * vy)
+                hist[k] = (
+                    cs * dx + sn * dy,
+                    -sn * dx + cs * dy,
+                    tr.heading[i, t] - h0,
+                    cs * vx + sn * vy,
+                    -sn * vx + cs * vy,
+                )
         fut = np.zeros((future, 3), np.float32)
         fut_local = np.zeros((future, 3), np.float32)
         for k, t in enumerate(range(c + 1, min(c + 1 + future, scene.num_steps))):
@@ -66,9 +72,14 @@ def featurize_naive(scene):
     origin = (scene.tracks.x[scene.sdc_track_index, c], scene.tracks.y[scene.sdc_track_index, c])
     agents = agents_naive(scene, origin)
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, raster_map=raster_map, raster_velocity=raster_velocity,
-                        history=np.stack([a[0] for a in agents]), future=np.stack([a[1] for a in agents]),
-                        future_local=np.stack([a[2] for a in agents]))
+    np.savez_compressed(
+        buffer,
+        raster_map=raster_map,
+        raster_velocity=raster_velocity,
+        history=np.stack([a[0] for a in agents]),
+        future=np.stack([a[1] for a in agents]),
+        future_local=np.stack([a[2] for a in agents]),
+    )
     return buffer.getvalue()
 
 
@@ -98,24 +109,38 @@ def main(argv=None) -> int:
             blob = featurize_naive(scene)
             naive_repeat = max(3, args.repeat // 5)
             row = {
-                "raster": (median_ms(lambda: raster_from_scene(scene, config.raster), args.repeat),
-                           median_ms(lambda: raster_naive(scene, config.raster), naive_repeat)),
-                "agents": (median_ms(lambda: agent_features_from_scene(scene, raster.center), args.repeat),
-                           median_ms(lambda: agents_naive(scene, raster.center), naive_repeat)),
-                "featurize": (median_ms(lambda: encode_members(sample_from_scene(scene, config)), args.repeat),
-                              median_ms(lambda: featurize_naive(scene), naive_repeat)),
-                "decode": (median_ms(lambda: decode_members(members), args.repeat * 5),
-                           median_ms(lambda: decode_naive(blob), args.repeat)),
+                "raster": (
+                    median_ms(lambda: raster_from_scene(scene, config.raster), args.repeat),
+                    median_ms(lambda: raster_naive(scene, config.raster), naive_repeat),
+                ),
+                "agents": (
+                    median_ms(lambda: agent_features_from_scene(scene, raster.center), args.repeat),
+                    median_ms(lambda: agents_naive(scene, raster.center), naive_repeat),
+                ),
+                "featurize": (
+                    median_ms(lambda: encode_members(sample_from_scene(scene, config)), args.repeat),
+                    median_ms(lambda: featurize_naive(scene), naive_repeat),
+                ),
+                "decode": (
+                    median_ms(lambda: decode_members(members), args.repeat * 5),
+                    median_ms(lambda: decode_naive(blob), args.repeat),
+                ),
                 "bytes": (sum(len(v) for v in members.values()) / 1e3, len(blob) / 1e3),
             }
             rows.append(row)
             name = f"{path.rsplit('/', 1)[-1][-22:]}#{record.index}"
-            print(f"{name:<28} " + " ".join(f"{row[c][0]:>12.2f} {row[c][1]:>8.2f}" for c in cols)
-                  + f" {row['bytes'][0]:>6.1f} {row['bytes'][1]:>9.1f}")
+            print(
+                f"{name:<28} "
+                + " ".join(f"{row[c][0]:>12.2f} {row[c][1]:>8.2f}" for c in cols)
+                + f" {row['bytes'][0]:>6.1f} {row['bytes'][1]:>9.1f}"
+            )
     if len(rows) > 1:
         med = {c: tuple(statistics.median(r[c][k] for r in rows) for k in (0, 1)) for c in (*cols, "bytes")}
-        print(f"{'median':<28} " + " ".join(f"{med[c][0]:>12.2f} {med[c][1]:>8.2f}" for c in cols)
-              + f" {med['bytes'][0]:>6.1f} {med['bytes'][1]:>9.1f}")
+        print(
+            f"{'median':<28} "
+            + " ".join(f"{med[c][0]:>12.2f} {med[c][1]:>8.2f}" for c in cols)
+            + f" {med['bytes'][0]:>6.1f} {med['bytes'][1]:>9.1f}"
+        )
         print("naive/ours: " + ", ".join(f"{c} {med[c][1] / med[c][0]:.1f}x" for c in (*cols, "bytes")))
     return 0
 

@@ -33,15 +33,24 @@ def subset(pred: Predictions, scenarios: set[int]) -> Predictions:
     import dataclasses
 
     keep = np.isin(pred.scenario_index, sorted(scenarios))
-    return dataclasses.replace(pred, **{k: getattr(pred, k)[keep] for k in (
-        "scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")})
+    return dataclasses.replace(
+        pred,
+        **{
+            k: getattr(pred, k)[keep]
+            for k in ("scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")
+        },
+    )
 
 
 def scores(pred, gt, gmp=None) -> dict:
     s = metrics_summary(score_predictions(pred, gt, gmp=gmp))
-    return {"mAP": s["average"]["mean_average_precision"], "soft_mAP": s["average"]["soft_mean_average_precision"],
-            "miss_rate": s["average"]["miss_rate"], "min_ade": s["average"]["min_ade"],
-            "by_type_mAP": {t: v["mean_average_precision"] for t, v in s["by_type"].items()}}
+    return {
+        "mAP": s["average"]["mean_average_precision"],
+        "soft_mAP": s["average"]["soft_mean_average_precision"],
+        "miss_rate": s["average"]["miss_rate"],
+        "min_ade": s["average"]["min_ade"],
+        "by_type_mAP": {t: v["mean_average_precision"] for t, v in s["by_type"].items()},
+    }
 
 
 def main() -> int:
@@ -60,25 +69,38 @@ def main() -> int:
     config, report = tune_gmp(tune_part, gt)
     t2 = time.time()
     out = {
-        "scenes": args.scenes, "agents": int(pred.num_agents), "seed": args.seed,
-        "held_out": {"raw": scores(test_part, gt), "gmp_tuned": scores(test_part, gt, config),
-                     "gmp_default": scores(test_part, gt, GmpConfig())},
+        "scenes": args.scenes,
+        "agents": int(pred.num_agents),
+        "seed": args.seed,
+        "held_out": {
+            "raw": scores(test_part, gt),
+            "gmp_tuned": scores(test_part, gt, config),
+            "gmp_default": scores(test_part, gt, GmpConfig()),
+        },
         "all": {"raw": scores(pred, gt), "gmp_default": scores(pred, gt, GmpConfig())},
         "tuned_config": gmp_config_to_dict(config),
         "seconds": {"scenes": round(t1 - t0, 1), "tune": round(t2 - t1, 1), "total": round(time.time() - t0, 1)},
     }
     h = out["held_out"]
-    print(f"{args.scenes} scenes, {pred.num_agents} agents; GMP tuned on scenes 0..{half - 1}, scored on "
-          f"{half}..{args.scenes - 1}")
-    print(f"held-out mAP raw {h['raw']['mAP']:.4f} -> tuned GMP {h['gmp_tuned']['mAP']:.4f} "
-          f"({h['gmp_tuned']['mAP'] - h['raw']['mAP']:+.4f}); soft mAP {h['raw']['soft_mAP']:.4f} -> "
-          f"{h['gmp_tuned']['soft_mAP']:.4f}; miss rate {h['raw']['miss_rate']:.4f} -> "
-          f"{h['gmp_tuned']['miss_rate']:.4f}")
+    print(
+        f"{args.scenes} scenes, {pred.num_agents} agents; GMP tuned on scenes 0..{half - 1}, scored on "
+        f"{half}..{args.scenes - 1}"
+    )
+    print(
+        f"held-out mAP raw {h['raw']['mAP']:.4f} -> tuned GMP {h['gmp_tuned']['mAP']:.4f} "
+        f"({h['gmp_tuned']['mAP'] - h['raw']['mAP']:+.4f}); soft mAP {h['raw']['soft_mAP']:.4f} -> "
+        f"{h['gmp_tuned']['soft_mAP']:.4f}; miss rate {h['raw']['miss_rate']:.4f} -> "
+        f"{h['gmp_tuned']['miss_rate']:.4f}"
+    )
     a = out["all"]
-    print(f"all scenes mAP raw {a['raw']['mAP']:.4f} -> default GMP {a['gmp_default']['mAP']:.4f} "
-          f"({a['gmp_default']['mAP'] - a['raw']['mAP']:+.4f})")
-    print(f"held-out mAP with default GMP {h['gmp_default']['mAP']:.4f} "
-          f"({h['gmp_default']['mAP'] - h['raw']['mAP']:+.4f})")
+    print(
+        f"all scenes mAP raw {a['raw']['mAP']:.4f} -> default GMP {a['gmp_default']['mAP']:.4f} "
+        f"({a['gmp_default']['mAP'] - a['raw']['mAP']:+.4f})"
+    )
+    print(
+        f"held-out mAP with default GMP {h['gmp_default']['mAP']:.4f} "
+        f"({h['gmp_default']['mAP'] - h['raw']['mAP']:+.4f})"
+    )
     print("tuned:", json.dumps(out["tuned_config"]))
     print(f"time: {out['seconds']}")
     if args.json:

@@ -78,8 +78,10 @@ def main(argv=None) -> int:
 
         rows.append(("py_metrics_ops.motion_metrics (official)", passes(official, args.repeat)))
 
-    print(f"{args.scenes} synthetic validation scenes, {objects} predicted objects, K = {args.modes}, "
-          f"batches of {args.batch_size} (mean padded A = {agents:.0f}), median of {args.repeat}\n")
+    print(
+        f"{args.scenes} synthetic validation scenes, {objects} predicted objects, K = {args.modes}, "
+        f"batches of {args.batch_size} (mean padded A = {agents:.0f}), median of {args.repeat}\n"
+    )
     print("| implementation | seconds | scenes/s | 44k validation scenes |")
     print("|---|---|---|---|")
     for name, seconds in rows:

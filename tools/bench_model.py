@@ -28,27 +28,37 @@ def synthetic_batch(size: int, batch: int, agents: int, predict: int, device: st
     raster_map = (torch.rand(batch, 11, size, size, generator=g) < 0.05).to(torch.uint8)
     raster_velocity = torch.randint(-1000, 1000, (batch, 6, size, size), generator=g, dtype=torch.int16)
     extent = size * 0.75 / 2 * 0.8
-    current = torch.cat([(torch.rand(batch, agents, 2, generator=g) * 2 - 1) * extent,
-                         torch.rand(batch, agents, 1, generator=g) * 6 - 3,
-                         torch.randn(batch, agents, 2, generator=g) * 5,
-                         torch.rand(batch, agents, 3, generator=g) * 4 + 1], dim=-1)
+    current = torch.cat(
+        [
+            (torch.rand(batch, agents, 2, generator=g) * 2 - 1) * extent,
+            torch.rand(batch, agents, 1, generator=g) * 6 - 3,
+            torch.randn(batch, agents, 2, generator=g) * 5,
+            torch.rand(batch, agents, 3, generator=g) * 4 + 1,
+        ],
+        dim=-1,
+    )
     slots = torch.arange(agents)[None].expand(batch, agents)
     fields = dict(
-        raster_map=raster_map, raster_velocity=raster_velocity,
+        raster_map=raster_map,
+        raster_velocity=raster_velocity,
         agent_mask=torch.ones(batch, agents, dtype=torch.bool),
-        type=torch.randint(1, 5, (batch, agents), generator=g), current=current,
+        type=torch.randint(1, 5, (batch, agents), generator=g),
+        current=current,
         history=torch.randn(batch, agents, HISTORY_STEPS, 5, generator=g),
         history_valid=torch.ones(batch, agents, HISTORY_STEPS, dtype=torch.bool),
         future=torch.randn(batch, agents, FUTURE_STEPS, 3, generator=g) * 20,
         future_local=torch.randn(batch, agents, FUTURE_STEPS, 3, generator=g) * 20,
         future_valid=torch.ones(batch, agents, FUTURE_STEPS, dtype=torch.bool),
-        is_predict=slots < predict, is_sdc=slots == 0, is_interest=slots < 2,
+        is_predict=slots < predict,
+        is_sdc=slots == 0,
+        is_interest=slots < 2,
         difficulty=torch.zeros(batch, agents, dtype=torch.int8),
         origin=torch.zeros(batch, 2, dtype=torch.float64),
         target=torch.full((batch,), -1, dtype=torch.int64),
     )
-    return types.SimpleNamespace(geometry=RasterGeometry(size, 0.75, False),
-                                 **{k: v.to(device) for k, v in fields.items()})
+    return types.SimpleNamespace(
+        geometry=RasterGeometry(size, 0.75, False), **{k: v.to(device) for k, v in fields.items()}
+    )
 
 
 def _sync(device: str) -> None:
@@ -90,8 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [n for n in names if n not in PRESETS]
     if unknown:
         parser.error(f"--configs should name presets of {sorted(PRESETS)}, got {unknown}")
-    print(f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, "
-          f"{args.agents} agents/scene ({args.predict} decoded), {args.iters} timed steps\n")
+    print(
+        f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} threads, batch {args.batch}, "
+        f"{args.agents} agents/scene ({args.predict} decoded), {args.iters} timed steps\n"
+    )
     print("| model | raster | parameters | fwd+bwd samples/s | s/sample |")
     print("| --- | --- | ---: | ---: | ---: |")
     rows = [(name, PRESETS[name]) for name in names]

@@ -74,9 +74,13 @@ def mtr_scene_bytes(mtr, data: bytes) -> bytes:
     from waymo_open_dataset.protos import scenario_pb2
 
     scenario = scenario_pb2.Scenario.FromString(data)
-    return pickle.dumps({"track_infos": mtr.decode_tracks_from_proto(scenario.tracks),
-                         "dynamic_map_infos": mtr.decode_dynamic_map_states_from_proto(scenario.dynamic_map_states),
-                         "map_infos": mtr.decode_map_features_from_proto(scenario.map_features)})
+    return pickle.dumps(
+        {
+            "track_infos": mtr.decode_tracks_from_proto(scenario.tracks),
+            "dynamic_map_infos": mtr.decode_dynamic_map_states_from_proto(scenario.dynamic_map_states),
+            "map_infos": mtr.decode_map_features_from_proto(scenario.map_features),
+        }
+    )
 
 
 def kraken_bytes(data: bytes, config: FeaturizeConfig) -> int:
@@ -86,11 +90,18 @@ def kraken_bytes(data: bytes, config: FeaturizeConfig) -> int:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("record", nargs="?", default=os.environ.get("KRAKEN_WOMD_RECORD"),
-                        help="a Scenario TFRecord file (default: $KRAKEN_WOMD_RECORD, the real WOMD record)")
+    parser.add_argument(
+        "record",
+        nargs="?",
+        default=os.environ.get("KRAKEN_WOMD_RECORD"),
+        help="a Scenario TFRecord file (default: $KRAKEN_WOMD_RECORD, the real WOMD record)",
+    )
     parser.add_argument("--repeat", type=int, default=10, help="rounds (default 10)")
-    parser.add_argument("--mtr", default=os.environ.get("KRAKEN_MTR_REFERENCE"),
-                        help="folder of MTR's data_preprocess.py (default: $KRAKEN_MTR_REFERENCE)")
+    parser.add_argument(
+        "--mtr",
+        default=os.environ.get("KRAKEN_MTR_REFERENCE"),
+        help="folder of MTR's data_preprocess.py (default: $KRAKEN_MTR_REFERENCE)",
+    )
     args = parser.parse_args()
     if args.record is None or args.mtr is None:
         parser.error("name the record and --mtr (or set KRAKEN_WOMD_RECORD and KRAKEN_MTR_REFERENCE)")
@@ -116,8 +127,9 @@ def run(mtr, records: list[bytes], work: Path, args) -> None:
         "MTR file (reader, decode, pickle written)": mtr_file,
         "MTR scene (decode, pickle.dumps)": lambda i: mtr_scene_bytes(mtr, records[i]),
         "kraken rasters + vectors": lambda i: kraken_bytes(records[i], FeaturizeConfig()),
-        "kraken vectors only": lambda i: kraken_bytes(records[i], FeaturizeConfig(
-            contents=ContentsConfig(rasters=False))),
+        "kraken vectors only": lambda i: kraken_bytes(
+            records[i], FeaturizeConfig(contents=ContentsConfig(rasters=False))
+        ),
     }
     times = {name: [] for name in methods}
     for i in range(len(records)):  # warm-up: imports, TensorFlow's first dataset
@@ -134,8 +146,9 @@ def run(mtr, records: list[bytes], work: Path, args) -> None:
         "MTR file (reader, decode, pickle written)": mtr_pickle,
         "MTR scene (decode, pickle.dumps)": statistics.mean(len(mtr_scene_bytes(mtr, d)) for d in records),
         "kraken rasters + vectors": statistics.mean(kraken_bytes(d, FeaturizeConfig()) for d in records),
-        "kraken vectors only": statistics.mean(kraken_bytes(d, FeaturizeConfig(contents=ContentsConfig(rasters=False)))
-                                               for d in records),
+        "kraken vectors only": statistics.mean(
+            kraken_bytes(d, FeaturizeConfig(contents=ContentsConfig(rasters=False))) for d in records
+        ),
     }
     print(f"{len(records)} scene(s) of {args.record}, {args.repeat} rounds, median per scene\n")
     print("| method | ms per scene | bytes per scene |")

@@ -49,8 +49,24 @@ def synth_inputs(scenes: int, files: int) -> Path:
     out = REPO / "data" / "bench" / f"in-{scenes}"
     if len(list(out.glob("*.tfrecord-*"))) != files:
         shutil.rmtree(out, ignore_errors=True)
-        subprocess.run([sys.executable, "-m", "kraken", "synth", "--out", str(out), "--files", str(files),
-                        "--scenes-per-file", str(scenes // files), "--seed", "0"], check=True, cwd=REPO)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "kraken",
+                "synth",
+                "--out",
+                str(out),
+                "--files",
+                str(files),
+                "--scenes-per-file",
+                str(scenes // files),
+                "--seed",
+                "0",
+            ],
+            check=True,
+            cwd=REPO,
+        )
     return out
 
 
@@ -93,8 +109,15 @@ def _committed(out: Path) -> tuple[int, int | None]:
     return done, planned
 
 
-def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | None = None, keep: bool = False,
-                 kill_at: float | None = None, dask: DaskCluster | None = None) -> dict:
+def run_pipeline(
+    inputs: Path,
+    workers: int,
+    scenes_per_shard: int,
+    out: Path | None = None,
+    keep: bool = False,
+    kill_at: float | None = None,
+    dask: DaskCluster | None = None,
+) -> dict:
     """One `python -m pipelines.preprocess` run; with kill_at, SIGKILLs the whole run once that
     fraction of its shards is committed (the result then says how many). With `dask`, the run
     goes to that cluster, and the result has its scheduler's and workers' peaks too."""
@@ -106,12 +129,23 @@ def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | 
     else:
         mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
         runner = ["--runner=FnApiRunner", f"--direct_num_workers={workers}", *mode]
-    cmd = [sys.executable, "-m", "pipelines.preprocess", "--input", str(inputs / "*"), "--output", str(out),
-           "--scenes-per-shard", str(scenes_per_shard), *runner]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipelines.preprocess",
+        "--input",
+        str(inputs / "*"),
+        "--output",
+        str(out),
+        "--scenes-per-shard",
+        str(scenes_per_shard),
+        *runner,
+    ]
     env = {**os.environ, "CUDA_VISIBLE_DEVICES": ""}
     start = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True
+    )
     peaks: dict[int, tuple[int, str]] = {}
     killed: list[int] = []
 
@@ -139,13 +173,23 @@ def run_pipeline(inputs: Path, workers: int, scenes_per_shard: int, out: Path | 
         raise SystemExit(f"pipeline failed ({proc.returncode}):\n{stdout}")
     manifest = json.loads((out / "manifest.json").read_text())
     launcher = peaks.get(proc.pid, (0, ""))[0]
-    worker_peaks = sorted((kib for pid, (kib, cmd) in peaks.items()
-                           if ("sdk_worker_main" in cmd or "pipelines.worker" in cmd) and not cmd.startswith("/bin/sh")),
-                          reverse=True)
-    result = {"seconds": seconds, "scenes": manifest["totals"]["scenes_out"], "launcher_mib": launcher / 1024,
-              "worker_mib": [k / 1024 for k in worker_peaks], "bytes_per_scene": manifest["totals"]["bytes_per_scene"],
-              "bytes_on_disk": sum(f.stat().st_size for f in out.rglob("*") if f.is_file()),
-              "skipped": int(re.search(r"(\d+) shards already complete", stdout).group(1))}
+    worker_peaks = sorted(
+        (
+            kib
+            for pid, (kib, cmd) in peaks.items()
+            if ("sdk_worker_main" in cmd or "pipelines.worker" in cmd) and not cmd.startswith("/bin/sh")
+        ),
+        reverse=True,
+    )
+    result = {
+        "seconds": seconds,
+        "scenes": manifest["totals"]["scenes_out"],
+        "launcher_mib": launcher / 1024,
+        "worker_mib": [k / 1024 for k in worker_peaks],
+        "bytes_per_scene": manifest["totals"]["bytes_per_scene"],
+        "bytes_on_disk": sum(f.stat().st_size for f in out.rglob("*") if f.is_file()),
+        "skipped": int(re.search(r"(\d+) shards already complete", stdout).group(1)),
+    }
     if dask:
         result["scheduler_mib"] = peaks.get(dask.pids[0], (0, ""))[0] / 1024
         result["worker_mib"] = sorted((peaks.get(pid, (0, ""))[0] / 1024 for pid in dask.pids[1:]), reverse=True)
@@ -179,13 +223,44 @@ class DaskCluster:
         # profile=False: the workers' statistical profiler off, as the README advises (it keeps a
         # stack sample history of every task, growing for ~17 minutes of run).
         env = {**os.environ, **({} if profile else {"DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"})}
-        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True, "cwd": REPO,
-                 "env": env}
-        self.procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                                        "--port", str(port), "--no-dashboard"], **quiet)]
-        self.procs += [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", self.address,
-                                         "--nthreads", "1", "--no-nanny", "--no-dashboard"], **quiet)
-                       for _ in range(workers)]
+        quiet = {
+            "stdout": subprocess.DEVNULL,
+            "stderr": subprocess.DEVNULL,
+            "start_new_session": True,
+            "cwd": REPO,
+            "env": env,
+        }
+        self.procs = [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "distributed.cli.dask_scheduler",
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    str(port),
+                    "--no-dashboard",
+                ],
+                **quiet,
+            )
+        ]
+        self.procs += [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "distributed.cli.dask_worker",
+                    self.address,
+                    "--nthreads",
+                    "1",
+                    "--no-nanny",
+                    "--no-dashboard",
+                ],
+                **quiet,
+            )
+            for _ in range(workers)
+        ]
         import distributed
 
         with distributed.Client(self.address, timeout=60) as client:
@@ -214,15 +289,20 @@ def dask_peaks(inputs: Path, workers: int, scenes_per_shard: int, small_files: i
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, folder in (("subset", subset), ("full", inputs)):
         with DaskCluster(workers, profile) as cluster:
-            r = run_pipeline(folder, workers, scenes_per_shard, out=REPO / "data" / "bench" / f"out-{inputs.name}-dask",
-                             dask=cluster)
-        print(f"| {name} | {r['scenes']} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | "
-              f"{r['launcher_mib']:.0f} | {r['scheduler_mib']:.0f} | {', '.join(f'{m:.0f}' for m in r['worker_mib'])} |",
-              flush=True)
+            r = run_pipeline(
+                folder, workers, scenes_per_shard, out=REPO / "data" / "bench" / f"out-{inputs.name}-dask", dask=cluster
+            )
+        print(
+            f"| {name} | {r['scenes']} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | "
+            f"{r['launcher_mib']:.0f} | {r['scheduler_mib']:.0f} | {', '.join(f'{m:.0f}' for m in r['worker_mib'])} |",
+            flush=True,
+        )
     shutil.rmtree(subset)
-    print(f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
-          f"{os.getloadavg()[0]:.1f} after; DaskRunner on a dask scheduler + {workers} dask worker processes "
-          f"(--nthreads 1 --no-nanny{'' if profile else ', profiler off'}), --scenes-per-shard {scenes_per_shard}.")
+    print(
+        f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
+        f"{os.getloadavg()[0]:.1f} after; DaskRunner on a dask scheduler + {workers} dask worker processes "
+        f"(--nthreads 1 --no-nanny{'' if profile else ', profiler off'}), --scenes-per-shard {scenes_per_shard}."
+    )
 
 
 def clone_inputs(sources: str, files: int, scenes_per_file: int, seed: int) -> Path:
@@ -230,9 +310,26 @@ def clone_inputs(sources: str, files: int, scenes_per_file: int, seed: int) -> P
     out = REPO / "data" / "bench" / f"clones-{files}x{scenes_per_file}-s{seed}"
     if len(list(out.glob("*.tfrecord-*"))) != files:
         shutil.rmtree(out, ignore_errors=True)
-        subprocess.run([sys.executable, "-m", "kraken", "synth", "--clone-from", sources, "--out", str(out),
-                        "--files", str(files), "--scenes-per-file", str(scenes_per_file), "--seed", str(seed)],
-                       check=True, cwd=REPO)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "kraken",
+                "synth",
+                "--clone-from",
+                sources,
+                "--out",
+                str(out),
+                "--files",
+                str(files),
+                "--scenes-per-file",
+                str(scenes_per_file),
+                "--seed",
+                str(seed),
+            ],
+            check=True,
+            cwd=REPO,
+        )
     return out
 
 
@@ -260,8 +357,9 @@ def _timed_with_peak(cmd: list[str]) -> tuple[float, str, float]:
     """Wall seconds, stdout and peak RSS (MiB, GNU time's %M) of one command."""
     with tempfile.NamedTemporaryFile("r") as peak:
         start = time.perf_counter()
-        done = subprocess.run(["/usr/bin/time", "-q", "-f", "%M", "-o", peak.name, *cmd], cwd=REPO,
-                              capture_output=True, text=True)
+        done = subprocess.run(
+            ["/usr/bin/time", "-q", "-f", "%M", "-o", peak.name, *cmd], cwd=REPO, capture_output=True, text=True
+        )
         seconds = time.perf_counter() - start
         if done.returncode:
             raise SystemExit(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stdout}{done.stderr}")
@@ -296,8 +394,11 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
     print("| run | scenes | wall s | scenes/s | launcher peak RSS MiB | worker peak RSS MiB | bytes on disk |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for name, r in rows:
-        print(f"| {name} | {r['scenes']} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | {r['launcher_mib']:.0f} | "
-              f"{', '.join(f'{m:.0f}' for m in r['worker_mib'])} | {r['bytes_on_disk'] / 1e6:.1f} MB |", flush=True)
+        print(
+            f"| {name} | {r['scenes']} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | {r['launcher_mib']:.0f} | "
+            f"{', '.join(f'{m:.0f}' for m in r['worker_mib'])} | {r['bytes_on_disk'] / 1e6:.1f} MB |",
+            flush=True,
+        )
     manifest_kb = (full_out / "manifest.json").stat().st_size / 1024
     stats_kb = (full_out / "stats.json").stat().st_size / 1024
     print(f"\nmanifest.json {manifest_kb:.0f} KiB, stats.json {stats_kb:.0f} KiB", flush=True)
@@ -308,23 +409,31 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
     again = run_pipeline(inputs, workers, scenes_per_shard, out=resumed_out, keep=True)
     mine, theirs = _digest(resumed_out), _digest(full_out)
     differ = sorted(p for p in set(mine) | set(theirs) if mine.get(p) != theirs.get(p))
-    print(f"\nSIGKILL after {k['seconds']:.1f} s with {k['killed_after_shards']} of {k['planned']} shards committed; "
-          f"the rerun skipped {again['skipped']} shards, took {again['seconds']:.1f} s, and its output is "
-          f"{'byte-identical to' if not differ else 'DIFFERENT from'} the uninterrupted run's ({len(mine)} files"
-          f"{'; differing: ' + ', '.join(differ[:5]) if differ else ''}; commit nothing between the runs: the "
-          "manifest records `git describe`)", flush=True)
+    print(
+        f"\nSIGKILL after {k['seconds']:.1f} s with {k['killed_after_shards']} of {k['planned']} shards committed; "
+        f"the rerun skipped {again['skipped']} shards, took {again['seconds']:.1f} s, and its output is "
+        f"{'byte-identical to' if not differ else 'DIFFERENT from'} the uninterrupted run's ({len(mine)} files"
+        f"{'; differing: ' + ', '.join(differ[:5]) if differ else ''}; commit nothing between the runs: the "
+        "manifest records `git describe`)",
+        flush=True,
+    )
     shutil.rmtree(resumed_out, ignore_errors=True)
 
     if inspect:
         manifest = json.loads((full_out / "manifest.json").read_text())
-        sid = json.loads((full_out / "shards" / f"{manifest['shards'][-1]['name']}.summary.json").read_text())["keys"][-1]
+        sid = json.loads((full_out / "shards" / f"{manifest['shards'][-1]['name']}.summary.json").read_text())["keys"][
+            -1
+        ]
         kraken = [sys.executable, "-m", "kraken", "inspect"]
         t_ls, _ = _timed([*kraken, "ls", str(full_out)])
         t_show, _ = _timed([*kraken, "show", str(full_out), sid])
         t_val, text, val_mib = _timed_with_peak([*kraken, "validate", str(full_out)])
-        print(f"\nkraken inspect: ls {t_ls:.2f} s, show (last scene) {t_show:.2f} s, validate {t_val:.1f} s "
-              f"({manifest['totals']['scenes_out'] / t_val:.0f} scenes/s, peak RSS {val_mib:.0f} MiB); validate says: "
-              f"{text.strip().splitlines()[-1] if text.strip() else '-'}", flush=True)
+        print(
+            f"\nkraken inspect: ls {t_ls:.2f} s, show (last scene) {t_show:.2f} s, validate {t_val:.1f} s "
+            f"({manifest['totals']['scenes_out'] / t_val:.0f} scenes/s, peak RSS {val_mib:.0f} MiB); validate says: "
+            f"{text.strip().splitlines()[-1] if text.strip() else '-'}",
+            flush=True,
+        )
         if small_files:  # validate streams: its memory should not grow with the output
             t_sub, _, sub_mib = _timed_with_peak([*kraken, "validate", str(subset_out)])
             print(f"validate of the subset output: {t_sub:.1f} s, peak RSS {sub_mib:.0f} MiB", flush=True)
@@ -332,14 +441,19 @@ def scale(inputs: Path, workers: int, scenes_per_shard: int, small_files: int, k
         if train_py.exists():
             t, out = _timed([str(train_py), "-c", _EPOCH, str(full_out / "manifest.json")])
             n, inner = out.split()
-            print(f"ShardStream epoch: {n} scenes in {float(inner):.1f} s ({int(n) / float(inner):.0f} scenes/s; "
-                  f"{t:.1f} s with start-up)", flush=True)
+            print(
+                f"ShardStream epoch: {n} scenes in {float(inner):.1f} s ({int(n) / float(inner):.0f} scenes/s; "
+                f"{t:.1f} s with start-up)",
+                flush=True,
+            )
     shutil.rmtree(full_out, ignore_errors=True)
     if small_files:
         shutil.rmtree(subset_out, ignore_errors=True)
-    print(f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
-          f"{os.getloadavg()[0]:.1f} after (shared with other users' jobs); runner FnApiRunner, {workers} workers, "
-          f"--scenes-per-shard {scenes_per_shard}.")
+    print(
+        f"\nMachine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
+        f"{os.getloadavg()[0]:.1f} after (shared with other users' jobs); runner FnApiRunner, {workers} workers, "
+        f"--scenes-per-shard {scenes_per_shard}."
+    )
 
 
 def plan_peak(inputs: Path, workers: int, scenes_per_shard: int, repeats: int) -> None:
@@ -350,11 +464,15 @@ def plan_peak(inputs: Path, workers: int, scenes_per_shard: int, repeats: int) -
     out = REPO / "data" / "bench" / f"out-{inputs.name}-plan"
     shutil.rmtree(out, ignore_errors=True)
     built = run_pipeline(inputs, workers, scenes_per_shard, out=out, keep=True)
-    print(f"built {built['scenes']} scenes in {built['seconds']:.1f} s, launcher peak {built['launcher_mib']:.0f} MiB",
-          flush=True)
+    print(
+        f"built {built['scenes']} scenes in {built['seconds']:.1f} s, launcher peak {built['launcher_mib']:.0f} MiB",
+        flush=True,
+    )
     for _ in range(repeats):
         r = run_pipeline(inputs, workers, scenes_per_shard, out=out, keep=True)
-        print(f"rerun, every shard complete: {r['seconds']:.1f} s, launcher peak {r['launcher_mib']:.0f} MiB", flush=True)
+        print(
+            f"rerun, every shard complete: {r['seconds']:.1f} s, launcher peak {r['launcher_mib']:.0f} MiB", flush=True
+        )
     shutil.rmtree(out, ignore_errors=True)
 
 
@@ -368,12 +486,16 @@ def bad_records(count: int, workers: int) -> None:
     shutil.rmtree(inputs, ignore_errors=True)
     inputs.mkdir(parents=True)
     for f in range(-(-count // 1000)):
-        write_records(str(inputs / f"junk.tfrecord-{f:05d}"),
-                      [b"\xff\xff\xff\xff not a scenario %d" % r for r in range(f * 1000, min(count, (f + 1) * 1000))])
+        write_records(
+            str(inputs / f"junk.tfrecord-{f:05d}"),
+            [b"\xff\xff\xff\xff not a scenario %d" % r for r in range(f * 1000, min(count, (f + 1) * 1000))],
+        )
     r = run_pipeline(inputs, workers, 1000)
     shutil.rmtree(inputs, ignore_errors=True)
-    print(f"{count} bad records, {workers} workers: {r['seconds']:.1f} s, launcher peak {r['launcher_mib']:.0f} MiB, "
-          f"workers {', '.join(f'{m:.0f}' for m in r['worker_mib'])} MiB")
+    print(
+        f"{count} bad records, {workers} workers: {r['seconds']:.1f} s, launcher peak {r['launcher_mib']:.0f} MiB, "
+        f"workers {', '.join(f'{m:.0f}' for m in r['worker_mib'])} MiB"
+    )
 
 
 def scan_cost(inputs: Path, repeats: int = 3) -> None:
@@ -406,8 +528,10 @@ def scan_cost(inputs: Path, repeats: int = 3) -> None:
             n = fn()
             times[name].append(time.perf_counter() - start)
     base = min(times["framing + id walk (the planner)"])
-    print(f"\nPlanner scan of {n} records in {len(files)} files ({sum(f.size for f in files) / 1e9:.2f} GB, page cache "
-          f"warm), best of {repeats}, interleaved\n")
+    print(
+        f"\nPlanner scan of {n} records in {len(files)} files ({sum(f.size for f in files) / 1e9:.2f} GB, page cache "
+        f"warm), best of {repeats}, interleaved\n"
+    )
     print("| scan | seconds | records/s | ratio to the planner |")
     print("| --- | --- | --- | --- |")
     for name, ts in times.items():
@@ -477,9 +601,26 @@ def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
     for layout in LAYOUTS:
         out = REPO / "data" / "bench" / f"layout-{layout}-{scenes}"
         if len(list(out.glob("*.tfrecord-*"))) != files:
-            subprocess.run([sys.executable, "-m", "kraken", "synth", "--out", str(out), "--files", str(files),
-                            "--scenes-per-file", str(scenes // files), "--seed", "0", "--layout", layout],
-                           check=True, cwd=REPO)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "kraken",
+                    "synth",
+                    "--out",
+                    str(out),
+                    "--files",
+                    str(files),
+                    "--scenes-per-file",
+                    str(scenes // files),
+                    "--seed",
+                    "0",
+                    "--layout",
+                    layout,
+                ],
+                check=True,
+                cwd=REPO,
+            )
         inputs[layout] = out
     load_before = os.getloadavg()[0]
     rates = {layout: [] for layout in LAYOUTS}
@@ -491,18 +632,24 @@ def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
             rates[layout].append(r["scenes"] / r["seconds"])
             cpu[layout].append((_children_cpu() - before) / r["scenes"] * 1e3)
             print(f"  {layout}: {r['scenes']} scenes in {r['seconds']:.1f} s", file=sys.stderr, flush=True)
-    print(f"\nPipeline end to end, {scenes} synthetic scenes per layout, {workers} workers, FnApiRunner, "
-          f"layouts interleaved {rounds}x; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n")
-    print("| layout | input bytes | scenes/s (each run) | best | best / ascending best "
-          "| CPU ms a scene (each run) | ascending best / best (CPU) |")
+    print(
+        f"\nPipeline end to end, {scenes} synthetic scenes per layout, {workers} workers, FnApiRunner, "
+        f"layouts interleaved {rounds}x; load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after\n"
+    )
+    print(
+        "| layout | input bytes | scenes/s (each run) | best | best / ascending best "
+        "| CPU ms a scene (each run) | ascending best / best (CPU) |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- |")
     best_asc, cpu_asc = max(rates["ascending"]), min(cpu["ascending"])
     for layout in LAYOUTS:
         size = sum(f.stat().st_size for f in inputs[layout].glob("*.tfrecord-*"))
         runs = ", ".join(f"{r:.1f}" for r in rates[layout])
         cpus = ", ".join(f"{c:.0f}" for c in cpu[layout])
-        print(f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} "
-              f"| {cpus} | {cpu_asc / min(cpu[layout]):.3f} |")
+        print(
+            f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} "
+            f"| {cpus} | {cpu_asc / min(cpu[layout]):.3f} |"
+        )
 
 
 def _children_cpu() -> float:
@@ -521,9 +668,14 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes-per-file", type=int, default=100, help="input file size (WOMD: ~490)")
     parser.add_argument("--scenes-per-shard", type=int, default=128)
     parser.add_argument("--profile", type=int, default=50, help="scenes to profile in-process (0: skip)")
-    parser.add_argument("--layouts", type=int, default=0, metavar="N",
-                        help="only the layout comparison: N synthetic scenes in each byte layout, "
-                             "interleaved --rounds times, scenes/s and CPU ms a scene")
+    parser.add_argument(
+        "--layouts",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only the layout comparison: N synthetic scenes in each byte layout, "
+        "interleaved --rounds times, scenes/s and CPU ms a scene",
+    )
     parser.add_argument("--rounds", type=int, default=2, help="runs per layout (--layouts)")
     scale_args = parser.add_argument_group("scale runs")
     scale_args.add_argument("--scale-inputs", type=Path, help="run the scale benchmark on this folder's files")
@@ -534,15 +686,32 @@ def main(argv=None) -> int:
     scale_args.add_argument("--kill-at", type=float, default=0.5, help="SIGKILL the second run at this fraction")
     scale_args.add_argument("--inspect", action="store_true", help="time kraken inspect and a ShardStream epoch")
     scale_args.add_argument("--scan-only", action="store_true", help="only time the planner's scan of the inputs")
-    scale_args.add_argument("--bad-records", type=int, default=0, metavar="N",
-                            help="only a run on N bad records (every one a dead letter): peak RSS")
-    scale_args.add_argument("--dask", action="store_true",
-                            help="only peak RSS of the subset and full runs on a dask scheduler + dask worker cluster")
-    scale_args.add_argument("--dask-profile", choices=("on", "off"), default="off",
-                            help="--dask: the workers' statistical profiler (dask's default: on)")
-    scale_args.add_argument("--plan-peak", type=int, default=0, metavar="N",
-                            help="only the launcher's peak RSS of N reruns into a finished output (planning and "
-                                 "manifest; it builds the output first)")
+    scale_args.add_argument(
+        "--bad-records",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only a run on N bad records (every one a dead letter): peak RSS",
+    )
+    scale_args.add_argument(
+        "--dask",
+        action="store_true",
+        help="only peak RSS of the subset and full runs on a dask scheduler + dask worker cluster",
+    )
+    scale_args.add_argument(
+        "--dask-profile",
+        choices=("on", "off"),
+        default="off",
+        help="--dask: the workers' statistical profiler (dask's default: on)",
+    )
+    scale_args.add_argument(
+        "--plan-peak",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only the launcher's peak RSS of N reruns into a finished output (planning and "
+        "manifest; it builds the output first)",
+    )
     args = parser.parse_args(argv)
     if args.layouts:
         bench_pipeline_layouts(args.layouts, max(args.workers), args.rounds)
@@ -554,15 +723,17 @@ def main(argv=None) -> int:
         bad_records(args.bad_records, max(args.workers))
         return 0
     if args.dask:
-        dask_peaks(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.small_files,
-                   args.dask_profile == "on")
+        dask_peaks(
+            args.scale_inputs, max(args.workers), args.scenes_per_shard, args.small_files, args.dask_profile == "on"
+        )
         return 0
     if args.plan_peak:
         plan_peak(args.scale_inputs, max(args.workers), args.scenes_per_shard, args.plan_peak)
         return 0
     if args.clone_from or args.scale_inputs:
-        inputs = args.scale_inputs or clone_inputs(args.clone_from, args.clone_files,
-                                                   args.scenes_per_file, args.clone_seed)
+        inputs = args.scale_inputs or clone_inputs(
+            args.clone_from, args.clone_files, args.scenes_per_file, args.clone_seed
+        )
         scale(inputs, max(args.workers), args.scenes_per_shard, args.small_files, args.kill_at, args.inspect)
         return 0
 
@@ -575,14 +746,20 @@ def main(argv=None) -> int:
             results[(size, workers)] = r
             workers_rss = ", ".join(f"{m:.0f}" for m in r["worker_mib"]) or "(in the launcher)"
             bps = ", ".join(f"{k} {v / 1024:.1f} KiB" for k, v in r["bytes_per_scene"].items())
-            rows.append(f"| {size} | {workers} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | "
-                        f"{r['launcher_mib']:.0f} | {workers_rss} | {bps} |")
+            rows.append(
+                f"| {size} | {workers} | {r['seconds']:.1f} | {r['scenes'] / r['seconds']:.1f} | "
+                f"{r['launcher_mib']:.0f} | {workers_rss} | {bps} |"
+            )
             print(rows[-1], file=sys.stderr, flush=True)
 
-    print(f"Machine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
-          f"{os.getloadavg()[0]:.1f} after the runs (other users' load shares the cores); inputs: synthetic WOMD, {args.scenes_per_file} scenes per file; "
-          f"--scenes-per-shard {args.scenes_per_shard}; runner FnApiRunner.\n")
-    print("| scenes | workers | wall s | scenes/s (end to end) | launcher peak RSS MiB | worker peak RSS MiB | bytes/scene |")
+    print(
+        f"Machine: {os.cpu_count()} cores, 1-minute load average {load_before:.1f} before and "
+        f"{os.getloadavg()[0]:.1f} after the runs (other users' load shares the cores); inputs: synthetic WOMD, {args.scenes_per_file} scenes per file; "
+        f"--scenes-per-shard {args.scenes_per_shard}; runner FnApiRunner.\n"
+    )
+    print(
+        "| scenes | workers | wall s | scenes/s (end to end) | launcher peak RSS MiB | worker peak RSS MiB | bytes/scene |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- |")
     print("\n".join(rows))
     marginal = {}
@@ -610,17 +787,20 @@ def main(argv=None) -> int:
         cpu_s = w / marginal[w]  # vCPU-seconds per scene, measured
         total = sum(WOMD_SCENES.values())
         vcpu_h = total * cpu_s / 3600
-        print(f"\nFull WOMD ({total:,} scenes) on Dataflow, n2-standard-{MACHINE_VCPU} workers, from "
-              f"{cpu_s * 1000:.1f} vCPU-ms per scene measured here ({w} workers), GCS reads not included\n")
+        print(
+            f"\nFull WOMD ({total:,} scenes) on Dataflow, n2-standard-{MACHINE_VCPU} workers, from "
+            f"{cpu_s * 1000:.1f} vCPU-ms per scene measured here ({w} workers), GCS reads not included\n"
+        )
         print("| workers | wall hours | vCPU hours | cost USD (vCPU + memory + disk) |")
         print("| --- | --- | --- | --- |")
         for n in (10, 50, 100, 250):
             hours = vcpu_h / (n * MACHINE_VCPU)
-            cost = (vcpu_h * PRICE_VCPU_H + hours * n * MACHINE_GB * PRICE_GB_H
-                    + hours * n * DISK_GB * PRICE_PD_GB_H)
+            cost = vcpu_h * PRICE_VCPU_H + hours * n * MACHINE_GB * PRICE_GB_H + hours * n * DISK_GB * PRICE_PD_GB_H
             print(f"| {n} | {hours:.2f} | {vcpu_h:.1f} | {cost:.2f} |")
-        print(f"\nNo shuffle of samples: only the shard tasks (a few hundred bytes each) cross workers. Prices: "
-              f"vCPU ${PRICE_VCPU_H}/h, memory ${PRICE_GB_H}/GB-h, PD ${PRICE_PD_GB_H}/GB-h (list, us-central1).")
+        print(
+            f"\nNo shuffle of samples: only the shard tasks (a few hundred bytes each) cross workers. Prices: "
+            f"vCPU ${PRICE_VCPU_H}/h, memory ${PRICE_GB_H}/GB-h, PD ${PRICE_PD_GB_H}/GB-h (list, us-central1)."
+        )
     return 0
 
 

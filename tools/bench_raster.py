@@ -80,10 +80,14 @@ def main(argv: list[str] | None = None) -> int:
             if len(scenes) == args.records:
                 break
             scenes.append(scene_from_scenario_bytes(record.data, path=path, record=index))
-    print(f"{len(scenes)} scenes, repeat {args.repeat}, numpy {np.__version__}, cv2 {cv2.__version__}, "
-          f"rotate_to_sdc={args.rotate}")
-    print(f"{'scenario':18s} {'points':>7s} {'agents':>6s} {'naive ms':>9s} {'lane1 ms':>9s} {'ours ms':>8s} "
-          f"{'naive/ours':>10s} {'lane1/ours':>10s}")
+    print(
+        f"{len(scenes)} scenes, repeat {args.repeat}, numpy {np.__version__}, cv2 {cv2.__version__}, "
+        f"rotate_to_sdc={args.rotate}"
+    )
+    print(
+        f"{'scenario':18s} {'points':>7s} {'agents':>6s} {'naive ms':>9s} {'lane1 ms':>9s} {'ours ms':>8s} "
+        f"{'naive/ours':>10s} {'lane1/ours':>10s}"
+    )
     naive_ms, lane1_ms, ours_ms, stage_ms = [], [], [], {}
     for scene in scenes:
         raster_naive(scene, config)  # warm up
@@ -97,11 +101,15 @@ def main(argv: list[str] | None = None) -> int:
         lane1_ms.append(one)
         ours_ms.append(o)
         agents = int(scene.tracks.valid[:, scene.current_time_index].sum())
-        print(f"{scene.scenario_id:18s} {scene.roadgraph.num_points:7d} {agents:6d} {n:9.2f} {one:9.2f} {o:8.2f} "
-              f"{n / o:10.1f} {one / o:10.1f}")
+        print(
+            f"{scene.scenario_id:18s} {scene.roadgraph.num_points:7d} {agents:6d} {n:9.2f} {one:9.2f} {o:8.2f} "
+            f"{n / o:10.1f} {one / o:10.1f}"
+        )
     n, one, o = statistics.median(naive_ms), statistics.median(lane1_ms), statistics.median(ours_ms)
-    print(f"median over scenes: naive {n:.2f} ms, lane1 {one:.2f} ms, ours {o:.2f} ms (max {max(ours_ms):.2f}); "
-          f"naive/ours {n / o:.1f}x, lane1/ours {one / o:.1f}x")
+    print(
+        f"median over scenes: naive {n:.2f} ms, lane1 {one:.2f} ms, ours {o:.2f} ms (max {max(ours_ms):.2f}); "
+        f"naive/ours {n / o:.1f}x, lane1/ours {one / o:.1f}x"
+    )
     print("ours by stage (median ms): " + ", ".join(f"{k} {statistics.median(v):.2f}" for k, v in stage_ms.items()))
     return 0
 

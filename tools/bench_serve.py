@@ -55,9 +55,11 @@ def scene_page(output: str, n: int) -> None:
     rows.sort()
     ours_med = sorted(r[0] for r in rows)[len(rows) // 2]
     naive_med = sorted(r[1] for r in rows)[len(rows) // 2]
-    print(f"scene page, {len(ids)} scenes: ours (JSON + {len(DEFAULT_LAYERS)} layers, cold sample) median "
-          f"{ours_med:.1f} ms (max {max(r[0] for r in rows):.1f}); naive inspect-render PNG median {naive_med:.1f} ms; "
-          f"ours / naive {ours_med / naive_med:.2f}")
+    print(
+        f"scene page, {len(ids)} scenes: ours (JSON + {len(DEFAULT_LAYERS)} layers, cold sample) median "
+        f"{ours_med:.1f} ms (max {max(r[0] for r in rows):.1f}); naive inspect-render PNG median {naive_med:.1f} ms; "
+        f"ours / naive {ours_med / naive_med:.2f}"
+    )
 
 
 def big_index(output: str, shards: int, keys: int) -> None:
@@ -76,12 +78,19 @@ def big_index(output: str, shards: int, keys: int) -> None:
         entry = copy.deepcopy(real)
         entry.update(name=name, shard=n, scenes=keys)
         for f in entry["files"]:
-            ext = f["path"][f["path"].index("."):]
+            ext = f["path"][f["path"].index(".") :]
             os.symlink(src.file_path(f), os.path.join(root, "shards", name + ext))
             f["path"] = name + ext
         manifest["shards"].append(entry)
-        summary = {"name": name, "shard": n, "scenes": keys, "keys": [f"{n:08x}{i:08x}" for i in range(keys)],
-                   "files": [], "stats": {}, "dead_letter": []}
+        summary = {
+            "name": name,
+            "shard": n,
+            "scenes": keys,
+            "keys": [f"{n:08x}{i:08x}" for i in range(keys)],
+            "files": [],
+            "stats": {},
+            "dead_letter": [],
+        }
         with open(os.path.join(root, "shards", name + ".summary.json"), "w") as f:
             json.dump(summary, f, indent=1)
     manifest["totals"]["scenes_out"] = shards * keys
@@ -107,14 +116,18 @@ def big_index(output: str, shards: int, keys: int) -> None:
     # The naive table: every sample's agents decoded (what counting needs), per scene on OUTPUT.
     members = [(k, m) for _, k, m in src.iter_members()]
     per_scene = median_ms(lambda: [decode_bundle(m["agents.ktb"]) for _, m in members], 5) / len(members)
-    print(f"  naive: decode every agents member, {per_scene:.2f} ms a scene -> {per_scene * total / 1e3:.0f} s "
-          f"for {total:,} scenes (tar reads not included)")
+    print(
+        f"  naive: decode every agents member, {per_scene:.2f} ms a scene -> {per_scene * total / 1e3:.0f} s "
+        f"for {total:,} scenes (tar reads not included)"
+    )
     # The background count, Zarr path, per shard on OUTPUT.
     real_app = App(output, count_in_background=False)
     count = median_ms(lambda: (real_app.catalog._counted.clear(), real_app.catalog.count_all()), 3)
     per = count / len(real_app.out.shards)
-    print(f"  background count: {per:.1f} ms a shard of {real['scenes']} -> about {per * shards / 1e3:.0f} s "
-          f"for {shards} shards (pages answer meanwhile)")
+    print(
+        f"  background count: {per:.1f} ms a shard of {real['scenes']} -> about {per * shards / 1e3:.0f} s "
+        f"for {shards} shards (pages answer meanwhile)"
+    )
 
 
 def main(argv=None) -> int:

@@ -67,10 +67,12 @@ def interleaved_ms(methods: dict, repeat: int, clock=time.perf_counter) -> dict:
 
 
 def line(label: str, decode: dict, featurize: dict) -> str:
-    return (f"  {label:4s} parse {decode['parse']:.2f} ms  naive {decode['naive']:.2f} ms  ours {decode['ours']:.2f} ms  "
-            f"ours-parse {decode['ours'] - decode['parse']:+.2f} ms  naive/ours {decode['naive'] / decode['ours']:.2f}x  |  "
-            f"featurize+encode scenario {featurize['scenario']:.1f} ms  tf_example {featurize['tf_example']:.1f} ms  "
-            f"ratio {featurize['tf_example'] / featurize['scenario']:.3f}")
+    return (
+        f"  {label:4s} parse {decode['parse']:.2f} ms  naive {decode['naive']:.2f} ms  ours {decode['ours']:.2f} ms  "
+        f"ours-parse {decode['ours'] - decode['parse']:+.2f} ms  naive/ours {decode['naive'] / decode['ours']:.2f}x  |  "
+        f"featurize+encode scenario {featurize['scenario']:.1f} ms  tf_example {featurize['tf_example']:.1f} ms  "
+        f"ratio {featurize['tf_example'] / featurize['scenario']:.3f}"
+    )
 
 
 def main() -> None:
@@ -96,8 +98,11 @@ def main() -> None:
         }
         featurizers = {
             "scenario": lambda: encode_members(sample_from_scene(scene, config)),
-            "tf_example": lambda: encode_members(sample_from_scene(from_example, config, input_format="tf_example",
-                                                                   absent_channels=tf_example.ABSENT_CHANNELS)),
+            "tf_example": lambda: encode_members(
+                sample_from_scene(
+                    from_example, config, input_format="tf_example", absent_channels=tf_example.ABSENT_CHANNELS
+                )
+            ),
         }
         print(f"{scene.scenario_id} {len(data) / 1e6:.2f} MB tf.Example", flush=True)
         for label, clock in (("wall", time.perf_counter), ("cpu", time.thread_time)):
@@ -110,8 +115,10 @@ def main() -> None:
         if len(mine) > 1:
             over = [d["ours"] - d["parse"] for d, _ in mine]
             ratio = [f["tf_example"] / f["scenario"] for _, f in mine]
-            print(f"{label}: median over {len(mine)} records: ours-parse {np.median(over):+.2f} ms (max "
-                  f"{max(over):+.2f}), featurize+encode ratio {np.median(ratio):.3f} (max {max(ratio):.3f})")
+            print(
+                f"{label}: median over {len(mine)} records: ours-parse {np.median(over):+.2f} ms (max "
+                f"{max(over):+.2f}), featurize+encode ratio {np.median(ratio):.3f} (max {max(ratio):.3f})"
+            )
 
 
 if __name__ == "__main__":

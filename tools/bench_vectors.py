@@ -33,17 +33,37 @@ CONTENTS = {"rasters only": (True, False), "rasters and vectors": (True, True), 
 def timed_run(repo: Path, inputs: Path, out: Path, config: Path | None, workers: int) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
-    cmd = [sys.executable, "-m", "pipelines.preprocess", "--input", str(inputs / "*"), "--output", str(out),
-           f"--direct_num_workers={workers}", *mode, *(["--config", str(config)] if config else [])]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipelines.preprocess",
+        "--input",
+        str(inputs / "*"),
+        "--output",
+        str(out),
+        f"--direct_num_workers={workers}",
+        *mode,
+        *(["--config", str(config)] if config else []),
+    ]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
-    subprocess.run(cmd, check=True, cwd=repo, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                   env={**os.environ, "CUDA_VISIBLE_DEVICES": ""})
+    subprocess.run(
+        cmd,
+        check=True,
+        cwd=repo,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
+    )
     wall = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     totals = json.loads((out / "manifest.json").read_text())["totals"]
-    return {"wall": wall, "cpu": after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime,
-            "scenes": totals["scenes_out"], "bytes": totals["bytes_per_scene"]}
+    return {
+        "wall": wall,
+        "cpu": after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime,
+        "scenes": totals["scenes_out"],
+        "bytes": totals["bytes_per_scene"],
+    }
 
 
 def in_process(record_path: Path, repeat: int) -> list[str]:
@@ -64,8 +84,10 @@ def in_process(record_path: Path, repeat: int) -> list[str]:
             members = encode_members(sample)
             times.append(time.perf_counter() - t0)
         sizes = ", ".join(f"{k} {len(v) / 1024:.1f}" for k, v in members.items())
-        rows.append(f"| {name} | {1000 * statistics.median(times):.1f} ({1000 * min(times):.1f}-"
-                    f"{1000 * max(times):.1f}) | {sum(map(len, members.values())) / 1024:.1f} | {sizes} |")
+        rows.append(
+            f"| {name} | {1000 * statistics.median(times):.1f} ({1000 * min(times):.1f}-"
+            f"{1000 * max(times):.1f}) | {sum(map(len, members.values())) / 1024:.1f} | {sizes} |"
+        )
     return rows
 
 
@@ -76,17 +98,37 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--repeat", type=int, default=20, help="in-process runs on the real record")
-    parser.add_argument("--record", type=Path, default=os.environ.get("KRAKEN_WOMD_RECORD"),
-                        help="the real WOMD record for the in-process runs (default: $KRAKEN_WOMD_RECORD)")
+    parser.add_argument(
+        "--record",
+        type=Path,
+        default=os.environ.get("KRAKEN_WOMD_RECORD"),
+        help="the real WOMD record for the in-process runs (default: $KRAKEN_WOMD_RECORD)",
+    )
     parser.add_argument("--before", type=Path, help="a checkout of older code, run with its default config")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="kraken-bench-vectors-") as tmp:
         tmp = Path(tmp)
         inputs = tmp / "in"
-        subprocess.run([sys.executable, "-m", "kraken", "synth", "--out", str(inputs), "--files", str(args.files),
-                        "--scenes-per-file", str(args.scenes // args.files), "--seed", "0"], check=True, cwd=REPO,
-                       stdout=subprocess.DEVNULL)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "kraken",
+                "synth",
+                "--out",
+                str(inputs),
+                "--files",
+                str(args.files),
+                "--scenes-per-file",
+                str(args.scenes // args.files),
+                "--seed",
+                "0",
+            ],
+            check=True,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+        )
         runs = []
         for name, (rasters, vectors) in CONTENTS.items():
             config = tmp / f"{name.replace(' ', '-')}.toml"
@@ -99,8 +141,10 @@ def main() -> None:
             for name, repo, config in runs:
                 results[name].append(timed_run(repo, inputs, tmp / "out", config, args.workers))
 
-    print(f"Pipeline: {args.scenes} synthetic scenes (seed 0), {args.workers} workers, {args.rounds} rounds "
-          f"interleaved (median, min-max); {os.cpu_count()} cores\n")
+    print(
+        f"Pipeline: {args.scenes} synthetic scenes (seed 0), {args.workers} workers, {args.rounds} rounds "
+        f"interleaved (median, min-max); {os.cpu_count()} cores\n"
+    )
     print("| contents | wall s | scenes/s | CPU ms / scene | tar KiB / scene | zarr KiB / scene |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
     for name, _, _ in runs:
@@ -109,13 +153,17 @@ def main() -> None:
         rate = [x["scenes"] / x["wall"] for x in r]
         cpu = [1000 * x["cpu"] / x["scenes"] for x in r]
         b = r[0]["bytes"]
-        print(f"| {name} | {statistics.median(wall):.1f} ({min(wall):.1f}-{max(wall):.1f}) | "
-              f"{statistics.median(rate):.1f} ({min(rate):.1f}-{max(rate):.1f}) | "
-              f"{statistics.median(cpu):.1f} ({min(cpu):.1f}-{max(cpu):.1f}) | "
-              f"{b.get('wds', 0) / 1024:.1f} | {b.get('zarr', 0) / 1024:.1f} |")
+        print(
+            f"| {name} | {statistics.median(wall):.1f} ({min(wall):.1f}-{max(wall):.1f}) | "
+            f"{statistics.median(rate):.1f} ({min(rate):.1f}-{max(rate):.1f}) | "
+            f"{statistics.median(cpu):.1f} ({min(cpu):.1f}-{max(cpu):.1f}) | "
+            f"{b.get('wds', 0) / 1024:.1f} | {b.get('zarr', 0) / 1024:.1f} |"
+        )
     if args.record is not None and args.record.exists():
-        print(f"\nIn process, the real record ({args.record.name}): decode + featurize + encode, "
-              f"{args.repeat} runs (median, min-max)\n")
+        print(
+            f"\nIn process, the real record ({args.record.name}): decode + featurize + encode, "
+            f"{args.repeat} runs (median, min-max)\n"
+        )
         print("| contents | ms / scene | KiB / scene | KiB per member |")
         print("| --- | ---: | ---: | --- |")
         print("\n".join(in_process(args.record, args.repeat)))

@@ -62,8 +62,12 @@ def main() -> None:
     agent_counts = []
     for scene in scenes(args):
         a = sample_from_scene(scene, config)
-        b = sample_from_scene(scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene)), config,
-                              input_format="tf_example", absent_channels=ABSENT_CHANNELS)
+        b = sample_from_scene(
+            scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene)),
+            config,
+            input_format="tf_example",
+            absent_channels=ABSENT_CHANNELS,
+        )
         ra = np.concatenate([a.raster_map.astype(np.int32), a.raster_velocity.astype(np.int32)])
         rb = np.concatenate([b.raster_map.astype(np.int32), b.raster_velocity.astype(np.int32)])
         equal += (ra == rb).reshape(len(ra), -1).sum(axis=1)
@@ -84,8 +88,9 @@ def main() -> None:
                 agent_diff[f] = max(agent_diff[f], float(d.max(initial=0.0)))
     kept = sum(b for _, b in agent_counts)
     print(f"{n} scenes; agents in samples: Scenario {sum(a for a, _ in agent_counts)}, tf.Example {kept}")
-    print("largest |Scenario - tf.Example| per agent array: "
-          + ", ".join(f"{f} {v:.3g}" for f, v in agent_diff.items()))
+    print(
+        "largest |Scenario - tf.Example| per agent array: " + ", ".join(f"{f} {v:.3g}" for f, v in agent_diff.items())
+    )
     print(f"{'channel':18s} {'equal':>9s} {'iou':>7s} {'nz_sc':>8s} {'nz_tf':>8s}")
     for i, name in enumerate(CHANNEL_NAMES):
         iou = both[i] / either[i] if either[i] else 1.0

@@ -38,9 +38,17 @@ from kraken.metrics import (
 )
 from kraken.metrics.synthetic import constant_velocity_predictions, perturbed_predictions, stack_batch
 
-OP_ARGS = ("prediction_trajectory", "prediction_score", "ground_truth_trajectory", "ground_truth_is_valid",
-           "prediction_ground_truth_indices", "prediction_ground_truth_indices_mask", "object_type",
-           "object_id", "scenario_id")
+OP_ARGS = (
+    "prediction_trajectory",
+    "prediction_score",
+    "ground_truth_trajectory",
+    "ground_truth_is_valid",
+    "prediction_ground_truth_indices",
+    "prediction_ground_truth_indices_mask",
+    "object_type",
+    "object_id",
+    "scenario_id",
+)
 
 
 def synthetic_batches(count: int, batch_size: int, seed: int, num_modes: int, noise: float):
@@ -120,7 +128,9 @@ def main(argv=None) -> int:
     for i, name in enumerate(result.names):
         print(f"| {name} | " + " | ".join(f"{getattr(result, k)[i]:.4f}" for k in result.ALL_OUTPUTS) + " |")
     failed = max(worst.values()) > args.tolerance
-    print(f"\n{'FAIL' if failed else 'OK'}: largest difference {max(worst.values()):.3g} (tolerance {args.tolerance:g})")
+    print(
+        f"\n{'FAIL' if failed else 'OK'}: largest difference {max(worst.values()):.3g} (tolerance {args.tolerance:g})"
+    )
     return 1 if failed else 0
 
 

@@ -46,14 +46,30 @@ def main(argv=None) -> int:
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         for i in range(args.runs):
             for arm in ARMS:
-                done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                                       "--nproc_per_node", "2", script.name, arm],
-                                      capture_output=True, text=True, env=env, timeout=120)
+                done = subprocess.run(
+                    [
+                        sys.executable,
+                        "-m",
+                        "torch.distributed.run",
+                        "--standalone",
+                        "--nproc_per_node",
+                        "2",
+                        script.name,
+                        arm,
+                    ],
+                    capture_output=True,
+                    text=True,
+                    env=env,
+                    timeout=120,
+                )
                 if done.returncode:
                     failed[arm] += 1
                     why = "terminate called" in done.stderr and "SIGABRT" in done.stderr
-                    print(f"launch {i + 1} {arm}: exit {done.returncode}"
-                          f"{' (a rank aborted at exit: terminate called, SIGABRT)' if why else ''}", flush=True)
+                    print(
+                        f"launch {i + 1} {arm}: exit {done.returncode}"
+                        f"{' (a rank aborted at exit: terminate called, SIGABRT)' if why else ''}",
+                        flush=True,
+                    )
     import torch
 
     print(f"torch {torch.__version__}, {args.runs} launches of each arm:")

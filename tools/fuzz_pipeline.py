@@ -105,11 +105,15 @@ def _long_future_example(scene, future_steps: int) -> bytes:
         parts = key.split("/")
         if parts[0] == "state":
             value = np.asarray(value).reshape(slots, -1)[keep]
-            features[key] = (np.resize(value.T, (future_steps, len(keep))).T if parts[1] == "future" else value).reshape(-1)
+            features[key] = (
+                np.resize(value.T, (future_steps, len(keep))).T if parts[1] == "future" else value
+            ).reshape(-1)
         elif parts[0] == "traffic_light_state":
             value = np.asarray(value).reshape({"past": 10, "current": 1, "future": 80}[parts[1]], -1)
             value = value[:, :1] if value.shape[1] == lights else value
-            features[key] = (np.resize(value, (future_steps, value.shape[1])) if parts[1] == "future" else value).reshape(-1)
+            features[key] = (
+                np.resize(value, (future_steps, value.shape[1])) if parts[1] == "future" else value
+            ).reshape(-1)
     return example_bytes_from_features(features)
 
 
@@ -120,14 +124,21 @@ def _long_scenario(scene, steps: int) -> bytes:
 
     keep = np.unique(np.append(scene.tracks_to_predict, scene.sdc_track_index))
     tracks = scene.tracks
-    columns = {name: np.resize(value[keep], (len(keep), steps)) if np.ndim(value) == 2 else value[keep]
-               for name, value in vars(tracks).items()}
+    columns = {
+        name: np.resize(value[keep], (len(keep), steps)) if np.ndim(value) == 2 else value[keep]
+        for name, value in vars(tracks).items()
+    }
     row = {int(old): new for new, old in enumerate(keep)}
-    return scenario_bytes_from_scene(dataclasses.replace(
-        scene, timestamps=np.arange(steps) * 0.1, tracks=dataclasses.replace(tracks, **columns),
-        sdc_track_index=row[scene.sdc_track_index],
-        tracks_to_predict=np.array([row[int(t)] for t in scene.tracks_to_predict], np.int32),
-        objects_of_interest=scene.objects_of_interest[np.isin(scene.objects_of_interest, tracks.id[keep])]))
+    return scenario_bytes_from_scene(
+        dataclasses.replace(
+            scene,
+            timestamps=np.arange(steps) * 0.1,
+            tracks=dataclasses.replace(tracks, **columns),
+            sdc_track_index=row[scene.sdc_track_index],
+            tracks_to_predict=np.array([row[int(t)] for t in scene.tracks_to_predict], np.int32),
+            objects_of_interest=scene.objects_of_interest[np.isin(scene.objects_of_interest, tracks.id[keep])],
+        )
+    )
 
 
 def _zigzag_map(scene, points: int) -> bytes:
@@ -188,8 +199,10 @@ def _non_finite(sample) -> str | None:
             bad &= valid[..., None]
         if bad.any():
             return name
-    vectors = {"roadgraph.points": getattr(getattr(sample, "roadgraph", None), "points", None),
-               "signals.stop_point": getattr(getattr(sample, "signals", None), "stop_point", None)}
+    vectors = {
+        "roadgraph.points": getattr(getattr(sample, "roadgraph", None), "points", None),
+        "signals.stop_point": getattr(getattr(sample, "signals", None), "stop_point", None),
+    }
     for name, values in vectors.items():  # the vector map, in samples that hold one
         values = getattr(values, "values", values)
         if values is not None and not np.all(np.isfinite(values)):
@@ -264,8 +277,9 @@ def featurize_checked(rec, fmt: str, time_s: float, tar_path: str, memory_bytes:
     return outcome, finding, cpu, peak
 
 
-def try_job(job: tuple, records, formats, labels, probes, seed: int, time_s: float, memory_mib: int,
-            tar_path: str) -> dict:
+def try_job(
+    job: tuple, records, formats, labels, probes, seed: int, time_s: float, memory_mib: int, tar_path: str
+) -> dict:
     """One stage 1 job: ("mutant", i), mutant i of the sources; ("probe", k), probe record k."""
     from kraken.synth.mutate import mutant_at
     from kraken.womd.records import record_format
@@ -280,8 +294,16 @@ def try_job(job: tuple, records, formats, labels, probes, seed: int, time_s: flo
         fmt, trace = record_format(data), memory_mib * 2**20
     rec = ScenarioRecord(f"fuzz/{label}", 0, index, data)
     outcome, finding, cpu, peak = featurize_checked(rec, fmt, time_s, tar_path, trace)
-    return {"job": what, "index": index, "mutator": name, "source": label, "outcome": outcome, "finding": finding,
-            "cpu_s": cpu, "peak_mib": None if peak is None else round(peak / 2**20)}
+    return {
+        "job": what,
+        "index": index,
+        "mutator": name,
+        "source": label,
+        "outcome": outcome,
+        "finding": finding,
+        "cpu_s": cpu,
+        "peak_mib": None if peak is None else round(peak / 2**20),
+    }
 
 
 def _vm_size() -> int:
@@ -309,8 +331,11 @@ def _serve(conn, records, formats, labels, probes, seed, time_s, memory_mib) -> 
     conn.send("ready")
     with tempfile.TemporaryDirectory(prefix="kraken-fuzz-tar-") as tmp:
         while (job := conn.recv()) is not None:
-            conn.send(try_job(job, records, formats, labels, probes, seed, time_s, memory_mib,
-                              os.path.join(tmp, "sample.tar")))
+            conn.send(
+                try_job(
+                    job, records, formats, labels, probes, seed, time_s, memory_mib, os.path.join(tmp, "sample.tar")
+                )
+            )
 
 
 class _Worker:
@@ -348,8 +373,16 @@ class _Worker:
             self.process.kill()
 
 
-def run_stage1(sources: list[tuple[str, bytes]], probes: list[tuple[str, bytes]], seed: int, count: int,
-               workers: int, time_s: float, hang_s: float, memory_mib: int) -> list[dict]:
+def run_stage1(
+    sources: list[tuple[str, bytes]],
+    probes: list[tuple[str, bytes]],
+    seed: int,
+    count: int,
+    workers: int,
+    time_s: float,
+    hang_s: float,
+    memory_mib: int,
+) -> list[dict]:
     """The result of every probe, then of every mutant, in index order."""
     from kraken.womd.records import record_format
 
@@ -374,8 +407,16 @@ def run_stage1(sources: list[tuple[str, bytes]], probes: list[tuple[str, bytes]]
                     results.append(conn.recv())
                 except (EOFError, OSError):
                     worker.process.join()
-                    results.append(_lost(sources, probes, seed, worker.job, "crash",
-                                         f"the worker died (exit code {worker.process.exitcode})"))
+                    results.append(
+                        _lost(
+                            sources,
+                            probes,
+                            seed,
+                            worker.job,
+                            "crash",
+                            f"the worker died (exit code {worker.process.exitcode})",
+                        )
+                    )
                     worker.replace()
                 worker.job = None
                 if pending:
@@ -405,8 +446,16 @@ def _lost(sources, probes, seed: int, job: tuple, what: str, message: str) -> di
         label = sources[source][0]
     else:
         name, label = "probe", probes[index][0]
-    return {"job": kind, "index": index, "mutator": name, "source": label, "outcome": what, "cpu_s": None,
-            "peak_mib": None, "finding": {"class": what, "type": "", "where": "", "message": message}}
+    return {
+        "job": kind,
+        "index": index,
+        "mutator": name,
+        "source": label,
+        "outcome": what,
+        "cpu_s": None,
+        "peak_mib": None,
+        "finding": {"class": what, "type": "", "where": "", "message": message},
+    }
 
 
 def summarize_stage1(results: list[dict]) -> dict:
@@ -422,16 +471,27 @@ def summarize_stage1(results: list[dict]) -> dict:
         f = r["finding"]
         if f is not None:
             signature = (f["class"], f["type"], f["where"])
-            group = groups.setdefault(signature, {"class": f["class"], "type": f["type"], "where": f["where"],
-                                                  "count": 0, "mutators": collections.Counter(), "examples": []})
+            group = groups.setdefault(
+                signature,
+                {
+                    "class": f["class"],
+                    "type": f["type"],
+                    "where": f["where"],
+                    "count": 0,
+                    "mutators": collections.Counter(),
+                    "examples": [],
+                },
+            )
             group["count"] += 1
             group["mutators"][r["mutator"]] += 1
             if len(group["examples"]) < 5:
-                group["examples"].append({"index": r["index"], "mutator": r["mutator"], "source": r["source"],
-                                          "message": f["message"]})
+                group["examples"].append(
+                    {"index": r["index"], "mutator": r["mutator"], "source": r["source"], "message": f["message"]}
+                )
     timed = sorted((r for r in mutants if r["cpu_s"] is not None), key=lambda r: -r["cpu_s"])
-    probes = [{k: r[k] for k in ("source", "outcome", "cpu_s", "peak_mib", "finding")}
-              for r in results if r["job"] == "probe"]
+    probes = [
+        {k: r[k] for k in ("source", "outcome", "cpu_s", "peak_mib", "finding")} for r in results if r["job"] == "probe"
+    ]
     return {
         "records": len(mutants),
         "probes": probes,
@@ -439,8 +499,10 @@ def summarize_stage1(results: list[dict]) -> dict:
         "by_outcome": dict(sorted(by_outcome.items())),
         "max_cpu_s": timed[0]["cpu_s"] if timed else 0.0,
         "slowest": [{k: r[k] for k in ("index", "mutator", "source", "outcome", "cpu_s")} for r in timed[:5]],
-        "findings": [{**g, "mutators": dict(sorted(g["mutators"].items()))}
-                     for _, g in sorted(groups.items(), key=lambda item: -item[1]["count"])],
+        "findings": [
+            {**g, "mutators": dict(sorted(g["mutators"].items()))}
+            for _, g in sorted(groups.items(), key=lambda item: -item[1]["count"])
+        ],
     }
 
 
@@ -472,7 +534,9 @@ def write_pipeline_inputs(folder: Path, seed: int, run: int, mutants: int, womd:
     # from the other runs'.
     valid = {
         "a-valid-0.tfrecord": [scenario_bytes_from_scene(generate_scene(seed, SPLIT, 100 + run, i)) for i in range(4)],
-        "a-valid-1.tfrecord": [tf_example_bytes_from_scene(generate_scene(seed, SPLIT, 200 + run, i)) for i in range(3)],
+        "a-valid-1.tfrecord": [
+            tf_example_bytes_from_scene(generate_scene(seed, SPLIT, 200 + run, i)) for i in range(3)
+        ],
     }
     if real is not None:
         valid["a-valid-2.tfrecord"] = [scenario_bytes_from_scene(real)]
@@ -518,14 +582,31 @@ def write_pipeline_inputs(folder: Path, seed: int, run: int, mutants: int, womd:
 
 def run_preprocess(inputs: list[str], output: Path, timeout_s: float) -> tuple[int, str, float]:
     """`python -m pipelines.preprocess` over `inputs` with 2 workers: (rc, output tail, seconds)."""
-    argv = [sys.executable, "-m", "pipelines.preprocess", "--output", str(output), "--scenes-per-shard", "4",
-            "--formats", "wds", "--direct_num_workers=2", "--direct_running_mode=multi_processing"]
+    argv = [
+        sys.executable,
+        "-m",
+        "pipelines.preprocess",
+        "--output",
+        str(output),
+        "--scenes-per-shard",
+        "4",
+        "--formats",
+        "wds",
+        "--direct_num_workers=2",
+        "--direct_running_mode=multi_processing",
+    ]
     for pattern in inputs:
         argv += ["--input", pattern]
     start = time.monotonic()
     try:
-        done = subprocess.run(argv, cwd=REPO, env=dict(os.environ, CUDA_VISIBLE_DEVICES=""), capture_output=True,
-                              text=True, timeout=timeout_s)
+        done = subprocess.run(
+            argv,
+            cwd=REPO,
+            env=dict(os.environ, CUDA_VISIBLE_DEVICES=""),
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+        )
         rc, text = done.returncode, done.stdout + done.stderr
     except subprocess.TimeoutExpired as err:
         rc, text = -1, f"timed out after {timeout_s:g} s\n{err.stdout or ''}{err.stderr or ''}"
@@ -536,7 +617,9 @@ def shard_samples(output: Path) -> list[tuple[str, dict[str, bytes]]]:
     """(key, {member suffix: bytes}) of every sample in the output's tar shards, in shard order."""
     from kraken.format.tar import read_tar_file, tar_samples
 
-    return [sample for path in sorted((output / "shards").glob("*.tar")) for sample in tar_samples(read_tar_file(str(path)))]
+    return [
+        sample for path in sorted((output / "shards").glob("*.tar")) for sample in tar_samples(read_tar_file(str(path)))
+    ]
 
 
 def _slots(folder: Path) -> tuple[set, set]:
@@ -547,7 +630,9 @@ def _slots(folder: Path) -> tuple[set, set]:
     yielded, reported = set(), set()
     for path in sorted(folder.iterdir()):
         errors = []
-        yielded.update((str(path), rec.index) for rec in read_records(str(path), handler=lambda e: errors.append(e) or True))
+        yielded.update(
+            (str(path), rec.index) for rec in read_records(str(path), handler=lambda e: errors.append(e) or True)
+        )
         reported.update((str(path), err.record) for err in errors if err.record is not None)
     return yielded, reported
 
@@ -561,8 +646,14 @@ def check_pipeline(work: Path, seed: int, run: int, mutants: int, womd: Path | N
     findings = []
     rc_ref, log_ref, s_ref = run_preprocess([str(folder / "a-valid-*")], work / "ref", timeout_s)
     rc, log, s_fuzz = run_preprocess([str(folder / "*")], work / "fuzz", timeout_s)
-    report = {"run": run, "files": len(list(folder.iterdir())), "mutants": mutants, "anchors": len(plan["anchors"]),
-              "mutators": plan["mutators"], "seconds": {"reference": round(s_ref, 1), "fuzz": round(s_fuzz, 1)}}
+    report = {
+        "run": run,
+        "files": len(list(folder.iterdir())),
+        "mutants": mutants,
+        "anchors": len(plan["anchors"]),
+        "mutators": plan["mutators"],
+        "seconds": {"reference": round(s_ref, 1), "fuzz": round(s_fuzz, 1)},
+    }
     if rc_ref != 0 or rc != 0:
         findings.append({"class": "pipeline_failed", "message": f"rc {rc_ref} / {rc}: {log_ref[-600:]} {log[-1200:]}"})
         return {**report, "findings": findings}
@@ -571,19 +662,34 @@ def check_pipeline(work: Path, seed: int, run: int, mutants: int, womd: Path | N
     dead = [json.loads(line) for line in (out / "dead_letter.jsonl").read_text().splitlines()]
     totals = manifest["totals"]
     per_record = [e for e in dead if e["record"] is not None]
-    report.update(records_in=totals["records_in"], scenes_out=totals["scenes_out"], dead_letters=len(dead),
-                  dead_by_kind=dict(sorted(collections.Counter(e["kind"] for e in dead).items())))
+    report.update(
+        records_in=totals["records_in"],
+        scenes_out=totals["scenes_out"],
+        dead_letters=len(dead),
+        dead_by_kind=dict(sorted(collections.Counter(e["kind"] for e in dead).items())),
+    )
     if totals["records_in"] != totals["scenes_out"] + len(per_record):
-        findings.append({"class": "accounting", "message": f"records_in {totals['records_in']} != scenes_out "
-                         f"{totals['scenes_out']} + {len(per_record)} dead letters of a record"})
+        findings.append(
+            {
+                "class": "accounting",
+                "message": f"records_in {totals['records_in']} != scenes_out "
+                f"{totals['scenes_out']} + {len(per_record)} dead letters of a record",
+            }
+        )
     for e in dead:
         if e["kind"] not in RecordError.KINDS or e["kind"] == "unexpected":
-            findings.append({"class": "unexpected_dead_letter", "message": f"{e['source']} record {e['record']}: "
-                             f"{e['message'][:400]}"})
+            findings.append(
+                {
+                    "class": "unexpected_dead_letter",
+                    "message": f"{e['source']} record {e['record']}: {e['message'][:400]}",
+                }
+            )
     listed = shard_samples(out)
     samples = dict(listed)
     if len(samples) != len(listed):
-        findings.append({"class": "accounting", "message": f"{len(listed) - len(samples)} keys in more than one sample"})
+        findings.append(
+            {"class": "accounting", "message": f"{len(listed) - len(samples)} keys in more than one sample"}
+        )
     seen = collections.Counter()
     where = {}
     for key, members in samples.items():
@@ -595,19 +701,34 @@ def check_pipeline(work: Path, seed: int, run: int, mutants: int, womd: Path | N
     expected = yielded | reported
     twice = sorted(slot for slot, n in seen.items() if n > 1)
     if set(seen) != expected or twice:
-        findings.append({"class": "accounting", "message": f"slots missing {sorted(expected - set(seen))[:5]}, "
-                         f"not in the input {sorted(set(seen) - expected)[:5]}, counted twice {twice[:5]}"})
+        findings.append(
+            {
+                "class": "accounting",
+                "message": f"slots missing {sorted(expected - set(seen))[:5]}, "
+                f"not in the input {sorted(set(seen) - expected)[:5]}, counted twice {twice[:5]}",
+            }
+        )
     # An anchor is a valid record with an id of its own: a sample wherever the framing lets it through.
     for sid, slot in plan["anchors"].items():
         if slot in yielded and where.get(sid) != slot:
             entry = next((e for e in per_record if (e["source"], e["record"]) == slot), None)
-            findings.append({"class": "anchor_lost", "message": f"{slot[0]} record {slot[1]} ({sid}): "
-                             + (entry["message"][:300] if entry else f"sample at {where.get(sid)}")})
+            findings.append(
+                {
+                    "class": "anchor_lost",
+                    "message": f"{slot[0]} record {slot[1]} ({sid}): "
+                    + (entry["message"][:300] if entry else f"sample at {where.get(sid)}"),
+                }
+            )
     reference = dict(shard_samples(work / "ref"))
     for key, members in sorted(reference.items()):
         if samples.get(key) != members:
-            findings.append({"class": "valid_sample_differs", "message": f"sample {key}: "
-                             f"{'missing' if key not in samples else 'member bytes differ'} in the run with mutants"})
+            findings.append(
+                {
+                    "class": "valid_sample_differs",
+                    "message": f"sample {key}: "
+                    f"{'missing' if key not in samples else 'member bytes differ'} in the run with mutants",
+                }
+            )
     report.update(valid_samples=len(reference), samples=len(samples), findings=findings)
     return report
 
@@ -618,32 +739,44 @@ def check_pipeline(work: Path, seed: int, run: int, mutants: int, womd: Path | N
 def print_report(report: dict) -> None:
     s1 = report.get("stage1")
     if s1:
-        print(f"stage 1: {s1['records']} mutants of {s1['sources']} sources, seed {report['seed']}, "
-              f"{s1['seconds']:.0f} s ({s1['workers']} workers), max CPU per record {s1['max_cpu_s']:.2f} s")
+        print(
+            f"stage 1: {s1['records']} mutants of {s1['sources']} sources, seed {report['seed']}, "
+            f"{s1['seconds']:.0f} s ({s1['workers']} workers), max CPU per record {s1['max_cpu_s']:.2f} s"
+        )
         outcomes = sorted(s1["by_outcome"])
         width = max(len(m) for m in s1["by_mutator"])
         print("  " + " " * width + "".join(f"{o[:14]:>15}" for o in outcomes))
         for mutator, counts in s1["by_mutator"].items():
             print(f"  {mutator:<{width}}" + "".join(f"{counts.get(o, 0):>15}" for o in outcomes))
         print(f"  {'all':<{width}}" + "".join(f"{s1['by_outcome'][o]:>15}" for o in outcomes))
-        slowest = ", ".join(f"{r['index']} ({r['mutator']} of {r['source']}, {r['outcome']}) {r['cpu_s']:.2f} s"
-                            for r in s1["slowest"][:3])
+        slowest = ", ".join(
+            f"{r['index']} ({r['mutator']} of {r['source']}, {r['outcome']}) {r['cpu_s']:.2f} s"
+            for r in s1["slowest"][:3]
+        )
         print(f"  slowest: {slowest}")
         print(f"  findings: {sum(f['count'] for f in s1['findings'])} in {len(s1['findings'])} groups")
         for f in s1["findings"]:
             example = f["examples"][0]
-            print(f"    {f['count']:>6} {f['class']} {f['type']} at {f['where']} (mutators {f['mutators']}); "
-                  f"e.g. index {example['index']} ({example['mutator']} of {example['source']}): {example['message'][:200]}")
+            print(
+                f"    {f['count']:>6} {f['class']} {f['type']} at {f['where']} (mutators {f['mutators']}); "
+                f"e.g. index {example['index']} ({example['mutator']} of {example['source']}): {example['message'][:200]}"
+            )
         for p in s1["probes"]:
             cpu = "-" if p["cpu_s"] is None else f"{p['cpu_s']:.2f} s"
-            found = "" if p["finding"] is None else f"; FINDING {p['finding']['class']}: {p['finding']['message'][:200]}"
+            found = (
+                "" if p["finding"] is None else f"; FINDING {p['finding']['class']}: {p['finding']['message'][:200]}"
+            )
             print(f"  probe {p['source']}: {p['outcome']}, {cpu} CPU, traced peak {p['peak_mib']} MiB{found}")
     for run in report.get("stage2", []):
-        print(f"stage 2 run {run['run']}: {run['files']} files, {run['mutants']} content mutants, {run['anchors']} anchors; "
-              f"{run['seconds']['reference']:.0f} s + {run['seconds']['fuzz']:.0f} s")
+        print(
+            f"stage 2 run {run['run']}: {run['files']} files, {run['mutants']} content mutants, {run['anchors']} anchors; "
+            f"{run['seconds']['reference']:.0f} s + {run['seconds']['fuzz']:.0f} s"
+        )
         if "records_in" in run:
-            print(f"  records in {run['records_in']}, scenes out {run['scenes_out']}, dead letters {run['dead_letters']} "
-                  f"{run['dead_by_kind']}; valid samples compared: {run['valid_samples']}")
+            print(
+                f"  records in {run['records_in']}, scenes out {run['scenes_out']}, dead letters {run['dead_letters']} "
+                f"{run['dead_by_kind']}; valid samples compared: {run['valid_samples']}"
+            )
         print(f"  findings: {len(run['findings'])}")
         for f in run["findings"]:
             print(f"    {f['class']}: {f['message'][:400]}")
@@ -661,27 +794,45 @@ def _save_findings(folder: Path, sources, seed: int, summary: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=__doc__.split("\n", 2)[2],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        epilog=__doc__.split("\n", 2)[2],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--seed", type=int, default=0, help="campaign seed (default 0)")
-    parser.add_argument("--records", type=int, default=2000, help="stage 1 mutants (default 2000; 0 and --no-probes skip stage 1)")
-    parser.add_argument("--synth-seeds", default="0,1,2", help="synthetic source seeds, comma-separated (default 0,1,2)")
+    parser.add_argument(
+        "--records", type=int, default=2000, help="stage 1 mutants (default 2000; 0 and --no-probes skip stage 1)"
+    )
+    parser.add_argument(
+        "--synth-seeds", default="0,1,2", help="synthetic source seeds, comma-separated (default 0,1,2)"
+    )
     parser.add_argument("--scenes-per-seed", type=int, default=2, help="synthetic source scenes per seed (default 2)")
-    parser.add_argument("--womd", type=Path, default=os.environ.get("KRAKEN_WOMD_RECORD"),
-                        help="a real WOMD TFRecord, its first record a source where it exists (default: "
-                             "$KRAKEN_WOMD_RECORD)")
-    parser.add_argument("--no-probes", dest="probes", action="store_false",
-                        help="leave out the probe records (probe_records) of stage 1")
+    parser.add_argument(
+        "--womd",
+        type=Path,
+        default=os.environ.get("KRAKEN_WOMD_RECORD"),
+        help="a real WOMD TFRecord, its first record a source where it exists (default: $KRAKEN_WOMD_RECORD)",
+    )
+    parser.add_argument(
+        "--no-probes",
+        dest="probes",
+        action="store_false",
+        help="leave out the probe records (probe_records) of stage 1",
+    )
     parser.add_argument("--workers", type=int, default=2, help="stage 1 worker processes (default 2)")
     # The costliest valid record found, a 2.4 MB Scenario whose 60,000-point lane zigzags across
     # the raster, takes ~2.3 s: the lane drawing is linear in the length of lane inside the raster.
     parser.add_argument("--time-s", type=float, default=5.0, help="CPU seconds a record may take (default 5)")
-    parser.add_argument("--hang-s", type=float, default=30.0, help="wall seconds before a worker is killed (default 30)")
+    parser.add_argument(
+        "--hang-s", type=float, default=30.0, help="wall seconds before a worker is killed (default 30)"
+    )
     parser.add_argument("--memory-mib", type=int, default=1024, help="address space a record may add (default 1024)")
     parser.add_argument("--pipeline-runs", type=int, default=1, help="stage 2 pipeline runs (default 1; 0 skips)")
     parser.add_argument("--pipeline-mutants", type=int, default=48, help="content mutants per stage 2 run (default 48)")
     parser.add_argument("--pipeline-timeout-s", type=float, default=900.0, help="limit per pipeline run (default 900)")
-    parser.add_argument("--work", type=Path, help="folder for the stage 2 inputs and outputs (default: a temporary one)")
+    parser.add_argument(
+        "--work", type=Path, help="folder for the stage 2 inputs and outputs (default: a temporary one)"
+    )
     parser.add_argument("--save-findings", type=Path, metavar="DIR", help="write the first mutant of each finding here")
     parser.add_argument("--out", type=Path, help="write the report here, as JSON")
     args = parser.parse_args(argv)
@@ -692,11 +843,16 @@ def main(argv: list[str] | None = None) -> int:
         sources = source_records(args.womd, seeds, args.scenes_per_seed)
         start = time.monotonic()
         probes = probe_records() if args.probes else []
-        results = run_stage1(sources, probes, args.seed, args.records, args.workers, args.time_s, args.hang_s,
-                             args.memory_mib)
+        results = run_stage1(
+            sources, probes, args.seed, args.records, args.workers, args.time_s, args.hang_s, args.memory_mib
+        )
         summary = summarize_stage1(results)
-        report["stage1"] = {**summary, "sources": len(sources), "workers": args.workers,
-                            "seconds": time.monotonic() - start}
+        report["stage1"] = {
+            **summary,
+            "sources": len(sources),
+            "workers": args.workers,
+            "seconds": time.monotonic() - start,
+        }
         if args.save_findings and summary["findings"]:
             _save_findings(args.save_findings, sources, args.seed, summary)
     if args.pipeline_runs:
@@ -704,14 +860,20 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory(prefix="kraken-fuzz-") as tmp:
             work = args.work or Path(tmp)
             for run in range(args.pipeline_runs):
-                report["stage2"].append(check_pipeline(work / f"run{run}", args.seed, run, args.pipeline_mutants,
-                                                       args.womd, args.pipeline_timeout_s))
+                report["stage2"].append(
+                    check_pipeline(
+                        work / f"run{run}", args.seed, run, args.pipeline_mutants, args.womd, args.pipeline_timeout_s
+                    )
+                )
     print_report(report)
     if args.out:
         args.out.write_text(json.dumps(report, indent=1, sort_keys=True) + "\n")
     stage1 = report.get("stage1", {})
-    found = (sum(len(r["findings"]) for r in report.get("stage2", [])) + len(stage1.get("findings", []))
-             + sum(p["finding"] is not None for p in stage1.get("probes", [])))
+    found = (
+        sum(len(r["findings"]) for r in report.get("stage2", []))
+        + len(stage1.get("findings", []))
+        + sum(p["finding"] is not None for p in stage1.get("probes", []))
+    )
     return 1 if found else 0
 
 

@@ -30,10 +30,11 @@ def make_batches(scenes: int, batch_size: int, seed: int, pin: bool = True):
     config = FeaturizeConfig()
     items = []
     for i in range(scenes):
-        sample = sample_from_scene(generate_scene(seed, "training", 0, i), config, source="synth", record=i,
-                                   split="training")
+        sample = sample_from_scene(
+            generate_scene(seed, "training", 0, i), config, source="synth", record=i, split="training"
+        )
         items += items_from_sample(sample, "scene")
-    batches = [collate(items[k:k + batch_size]) for k in range(0, len(items) - batch_size + 1, batch_size)]
+    batches = [collate(items[k : k + batch_size]) for k in range(0, len(items) - batch_size + 1, batch_size)]
     return [b.pin_memory() for b in batches] if pin else batches
 
 
@@ -76,10 +77,16 @@ def run(precision: str, batches, steps: int, device, ddp: bool, preset: str) -> 
     value = float(loss)
     if value != value or abs(value) == float("inf"):
         raise SystemExit(f"gpu_check: {precision} loss is not finite ({value})")
-    return {"precision": precision, "preset": preset, "ddp": ddp, "steps": steps,
-            "samples_per_s": round(samples / seconds, 2),
-            "peak_gpu_memory_gib": round(torch.cuda.max_memory_allocated(device) / 2 ** 30, 3),
-            "last_loss": round(value, 3), "gpu": torch.cuda.get_device_name(device)}
+    return {
+        "precision": precision,
+        "preset": preset,
+        "ddp": ddp,
+        "steps": steps,
+        "samples_per_s": round(samples / seconds, 2),
+        "peak_gpu_memory_gib": round(torch.cuda.max_memory_allocated(device) / 2**30, 3),
+        "last_loss": round(value, 3),
+        "gpu": torch.cuda.get_device_name(device),
+    }
 
 
 def main() -> None:

@@ -35,15 +35,24 @@ def main(argv=None) -> int:
     threading.Thread(target=server.serve_forever, daemon=True).start()
     options = webdriver.ChromeOptions()
     options.binary_location = "/usr/bin/chromium"
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--window-size=1620,1000", "--hide-scrollbars",
-                "--force-device-scale-factor=1"):
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--window-size=1620,1000",
+        "--hide-scrollbars",
+        "--force-device-scale-factor=1",
+    ):
         options.add_argument(arg)
     driver = webdriver.Chrome(options=options, service=Service("/usr/bin/chromedriver"))
     try:
         driver.get(f"http://127.0.0.1:{server.server_address[1]}/scene/{args.scenario_id}")
-        WebDriverWait(driver, 30).until(lambda d: d.execute_script(
-            "return document.getElementById('app').dataset.ready === '1' && "
-            "[...document.querySelectorAll('img.layer')].every(i => i.style.display === 'none' || i.complete)"))
+        WebDriverWait(driver, 30).until(
+            lambda d: d.execute_script(
+                "return document.getElementById('app').dataset.ready === '1' && "
+                "[...document.querySelectorAll('img.layer')].every(i => i.style.display === 'none' || i.complete)"
+            )
+        )
         shot = cv2.imdecode(np.frombuffer(driver.get_screenshot_as_png(), np.uint8), cv2.IMREAD_COLOR)
     finally:
         driver.quit()

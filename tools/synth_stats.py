@@ -78,7 +78,9 @@ def scene_stats(scene: Scene, record_bytes: int) -> dict:
     out["_vehicle_length"] = tracks.length[vehicles, now]
     out["_vehicle_width"] = tracks.width[vehicles, now]
     rows = scene.signals.lane.num_rows
-    states = scene.signals.state[scene.signals.lane.offsets[now] : scene.signals.lane.offsets[now + 1]] if rows > now else []
+    states = (
+        scene.signals.state[scene.signals.lane.offsets[now] : scene.signals.lane.offsets[now + 1]] if rows > now else []
+    )
     out["_signal_states"] = np.asarray(states, int)
     changes = 0
     if rows > 1 and len(scene.signals.state):
@@ -113,7 +115,10 @@ def _dist(values: np.ndarray, fmt: str = "{:.2f}") -> str:
 
 def file_stats(path: str) -> dict:
     """Aggregate statistics of every scene in one TFRecord file, as printable strings."""
-    scenes = [scene_stats(scene_from_scenario_bytes(r.data, path=path, record=r.index), len(r.data)) for r in read_records(path)]
+    scenes = [
+        scene_stats(scene_from_scenario_bytes(r.data, path=path, record=r.index), len(r.data))
+        for r in read_records(path)
+    ]
     if not scenes:
         return {"scenes": "0"}
     table: dict = {"scenes": str(len(scenes))}
@@ -128,10 +133,14 @@ def file_stats(path: str) -> dict:
     table["gap_length_1_pct"] = f"{100.0 * np.mean(gaps == 1):.0f}" if len(gaps) else "-"
     table["gap_length_max"] = f"{gaps.max():.0f}" if len(gaps) else "-"
     spacing = pooled("_lane_spacing")
-    table["lane_spacing_median_p95_m"] = f"{np.median(spacing):.3f} / {np.percentile(spacing, 95):.3f}" if len(spacing) else "-"
+    table["lane_spacing_median_p95_m"] = (
+        f"{np.median(spacing):.3f} / {np.percentile(spacing, 95):.3f}" if len(spacing) else "-"
+    )
     for name in TYPES:
         table[f"speed_{name}_median_max"] = _dist(pooled(f"_speed_{name}"))
-    table["vehicle_box_median_m"] = f"{np.median(pooled('_vehicle_length')):.2f} x {np.median(pooled('_vehicle_width')):.2f}"
+    table["vehicle_box_median_m"] = (
+        f"{np.median(pooled('_vehicle_length')):.2f} x {np.median(pooled('_vehicle_width')):.2f}"
+    )
     states = pooled("_signal_states").astype(int)
     hist = {SignalState(c).name: int((states == c).sum()) for c in np.unique(states)}
     table["signal_states_current"] = ", ".join(f"{k} {v}" for k, v in hist.items()) or "none"

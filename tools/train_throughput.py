@@ -31,15 +31,29 @@ def main(argv=None) -> int:
         data = {"batch_size": args.batch_size, "num_workers": 0, "validation": ""}
         if args.train:
             data["train"] = args.train
-        config = load_config(path, {"data": data, "max_steps": args.steps, "log_every": 1, "device": args.device,
-                                    "validate_every": 0, "checkpoint_every": 0})
+        config = load_config(
+            path,
+            {
+                "data": data,
+                "max_steps": args.steps,
+                "log_every": 1,
+                "device": args.device,
+                "validate_every": 0,
+                "checkpoint_every": 0,
+            },
+        )
         with tempfile.TemporaryDirectory() as out:
             summary = train(config, out, stream=io.StringIO())
             records = [json.loads(line) for line in open(f"{out}/metrics.jsonl") if '"train"' in line]
         rates = [r["samples_per_s"] for r in records[1:]] or [records[0]["samples_per_s"]]
-        result = {"config": path, "device": args.device, "batch_size": args.batch_size,
-                  "num_parameters": summary["num_parameters"], "samples_per_s": round(sum(rates) / len(rates), 3),
-                  "steps_timed": len(rates)}
+        result = {
+            "config": path,
+            "device": args.device,
+            "batch_size": args.batch_size,
+            "num_parameters": summary["num_parameters"],
+            "samples_per_s": round(sum(rates) / len(rates), 3),
+            "steps_timed": len(rates),
+        }
         print(json.dumps(result), flush=True)
     return 0
 

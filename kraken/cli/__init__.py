@@ -20,8 +20,21 @@ from kraken.errors import USER_ERRORS
 
 __all__ = ["main"]
 
-SUBCOMMANDS = ("synth", "preprocess", "inspect", "render_raster", "train", "predict", "eval", "tune_gmp", "submit", "plot",
-               "ablate", "sweep_sigma", "diagnose_modes")
+SUBCOMMANDS = (
+    "synth",
+    "preprocess",
+    "inspect",
+    "render_raster",
+    "train",
+    "predict",
+    "eval",
+    "tune_gmp",
+    "submit",
+    "plot",
+    "ablate",
+    "sweep_sigma",
+    "diagnose_modes",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

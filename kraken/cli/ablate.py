@@ -24,8 +24,9 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("ablate", help="train and score named variants of a config over seeds",
-                                   description=__doc__.splitlines()[0])
+    parser = subparsers.add_parser(
+        "ablate", help="train and score named variants of a config over seeds", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--config", help="the base TOML config")
     parser.add_argument("--train", help="training shards (manifest.json)")
     parser.add_argument("--validation", help="validation shards (manifest.json)")
@@ -58,12 +59,17 @@ def run(args) -> int:
     if args.max_steps is not None:
         run_length["max_steps"] = args.max_steps
     truth = load_ground_truth(args.truth)
-    results = run_ablation(args.config, args.variants, args.seeds, args.train, args.validation, truth, args.out,
-                           run_length)
+    results = run_ablation(
+        args.config, args.variants, args.seeds, args.train, args.validation, truth, args.out, run_length
+    )
     out = Path(args.out)
     groups = ["average"] + sorted({g for r in results.values() for s in r.values() for g in s if g != "average"})
-    text = [f"# Ablation of {args.config}", "",
-            f"Seeds {args.seeds}; metrics of best.pt on {args.validation} (kraken eval, mean ± std over seeds).", ""]
+    text = [
+        f"# Ablation of {args.config}",
+        "",
+        f"Seeds {args.seeds}; metrics of best.pt on {args.validation} (kraken eval, mean ± std over seeds).",
+        "",
+    ]
     for group in groups:
         text += [f"## {group}", "", markdown_table(results, group), ""]
     (out / "ablation.md").write_text("\n".join(text))

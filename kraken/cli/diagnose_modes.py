@@ -20,8 +20,12 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("diagnose-modes", help="calibration of prediction files' mode probabilities",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = subparsers.add_parser(
+        "diagnose-modes",
+        help="calibration of prediction files' mode probabilities",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("predictions", nargs="+", metavar="FILE.ktb", help="prediction files (kraken predict)")
     parser.add_argument("--data", required=True, help="ground truth: TFRecords or shards, as for kraken eval")
     parser.add_argument("--json", metavar="OUT.json", help="write the reports here")
@@ -44,8 +48,10 @@ def run(args) -> int:
         print(format_calibration(reports[path]))
         for name, cell in reports[path]["cells"].items():
             if name.endswith("_8"):
-                rows = ", ".join(f"{c} {n} ({cell['class_top_hit'][c]:.2f}/{cell['class_any_hit'][c]:.2f})"
-                                 for c, n in cell["classes"].items())
+                rows = ", ".join(
+                    f"{c} {n} ({cell['class_top_hit'][c]:.2f}/{cell['class_any_hit'][c]:.2f})"
+                    for c, n in cell["classes"].items()
+                )
                 print(f"  {name[:-2]} at 8 s, trajectory class agents (top hit / any hit): {rows}")
     if args.json:
         with open(args.json, "w") as f:

@@ -21,20 +21,41 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("eval", help="Waymo metrics of a prediction file", description=__doc__.splitlines()[0])
+    parser = subparsers.add_parser(
+        "eval", help="Waymo metrics of a prediction file", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--predictions", required=True, metavar="FILE.ktb", help="prediction file (kraken predict)")
-    parser.add_argument("--data", required=True, nargs="+", metavar="GT",
-                        help="ground truth: TFRecord files/globs, *.zarr shards, or folders of them")
+    parser.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        metavar="GT",
+        help="ground truth: TFRecord files/globs, *.zarr shards, or folders of them",
+    )
     parser.add_argument("--json", metavar="OUT.json", help="write the metrics as JSON")
-    parser.add_argument("--gmp", metavar="GMP.json", help="apply Greedy Mode Processing with this config first "
-                        "(kraken tune-gmp writes one); 'default' for the built-in settings")
-    parser.add_argument("--joint", action="store_true", help="score pairwise joint predictions of the "
-                        "objects_of_interest pairs (interaction metrics) built from the marginal ones")
+    parser.add_argument(
+        "--gmp",
+        metavar="GMP.json",
+        help="apply Greedy Mode Processing with this config first "
+        "(kraken tune-gmp writes one); 'default' for the built-in settings",
+    )
+    parser.add_argument(
+        "--joint",
+        action="store_true",
+        help="score pairwise joint predictions of the "
+        "objects_of_interest pairs (interaction metrics) built from the marginal ones",
+    )
     parser.add_argument("--joint-config", metavar="JOINT.json", help="JointConfig as JSON (implies --joint)")
-    parser.add_argument("--buckets", action="store_true",
-                        help="also print (and with --json write) each trajectory bucket's AP and hit share")
-    parser.add_argument("--all-agents", action="store_true",
-                        help="score every predicted agent with ground truth, not only tracks_to_predict")
+    parser.add_argument(
+        "--buckets",
+        action="store_true",
+        help="also print (and with --json write) each trajectory bucket's AP and hit share",
+    )
+    parser.add_argument(
+        "--all-agents",
+        action="store_true",
+        help="score every predicted agent with ground truth, not only tracks_to_predict",
+    )
     parser.set_defaults(run=run)
 
 
@@ -60,7 +81,9 @@ def run(args) -> int:
         summary["buckets"] = acc.bucket_report()
     approx = sum(not g.exact for g in ground_truth.values())
     summary["run"] = {
-        "predictions": args.predictions, "data": args.data, "scenarios": len(ground_truth),
+        "predictions": args.predictions,
+        "data": args.data,
+        "scenarios": len(ground_truth),
         "mode": "joint" if joint else "marginal",
         "gmp": gmp_config_to_dict(gmp) if gmp else None,
         "joint": joint_config_to_dict(joint) if joint else None,
@@ -71,8 +94,10 @@ def run(args) -> int:
         print()
         print(format_buckets(summary["buckets"]))
     if approx:
-        print(f"note: {approx} scenarios scored against shard ground truth (approximate future velocities)",
-              file=sys.stderr)
+        print(
+            f"note: {approx} scenarios scored against shard ground truth (approximate future velocities)",
+            file=sys.stderr,
+        )
     if args.json:
         _write_json(args.json, summary)
     return 0

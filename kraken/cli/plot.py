@@ -18,8 +18,9 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("plot", help="PNG of training runs' loss and validation curves",
-                                   description=__doc__.splitlines()[0])
+    parser = subparsers.add_parser(
+        "plot", help="PNG of training runs' loss and validation curves", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("runs", nargs="+", metavar="RUN", help="training folders (or their metrics.jsonl)")
     parser.add_argument("--out", metavar="PNG", help="output file (default: RUN/curves.png of the first run)")
     parser.add_argument("--labels", nargs="+", metavar="NAME", help="one legend label per run (default: folder names)")

@@ -53,11 +53,16 @@ def run(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise UserError(f"--batch-size should be >= 1, got {args.batch_size}")
     start = time.perf_counter()
-    predictor = (load_predictor(args.checkpoint, args.device) if args.checkpoint
-                 else constant_velocity_predictor())
-    predictions, summary = predict_shards(predictor, args.data, batch_size=args.batch_size,
-                                          num_workers=args.num_workers, device=args.device, split=args.split,
-                                          max_scenes=args.max_scenes)
+    predictor = load_predictor(args.checkpoint, args.device) if args.checkpoint else constant_velocity_predictor()
+    predictions, summary = predict_shards(
+        predictor,
+        args.data,
+        batch_size=args.batch_size,
+        num_workers=args.num_workers,
+        device=args.device,
+        split=args.split,
+        max_scenes=args.max_scenes,
+    )
     write_predictions(args.out, predictions)
     summary = {"model": predictor.name, **summary, "seconds": round(time.perf_counter() - start, 2), "out": args.out}
     print("predict: " + json.dumps(summary))

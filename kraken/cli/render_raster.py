@@ -20,8 +20,12 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("render-raster", help="one scenario's bare raster as a PNG",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = subparsers.add_parser(
+        "render-raster",
+        help="one scenario's bare raster as a PNG",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("file", help="WOMD scenario TFRecord file (plain or GZIP), or a shard (.tar / .zarr)")
     parser.add_argument("--record", type=int, default=0, help="record (or sample) index in the file (default 0)")
     parser.add_argument("--key", help="scenario id of the sample to render (shards only)")
@@ -42,8 +46,12 @@ def run(args) -> int:
     channels = args.channels.split(",") if args.channels else None
     if args.file.endswith((".tar", ".zarr", ".zarr/")):
         sample = _sample_from_shard(args.file, args.record, args.key)
-        raster = Raster(map=sample.raster_map, velocity=sample.raster_velocity,
-                        center=np.array(sample.meta["origin"]), angle=sample.meta["raster_angle"])
+        raster = Raster(
+            map=sample.raster_map,
+            velocity=sample.raster_velocity,
+            center=np.array(sample.meta["origin"]),
+            angle=sample.meta["raster_angle"],
+        )
         return _write(render(raster, channels), args, f"{sample.scenario_id} (sample of {args.file})")
 
     for index, record in enumerate(read_records(args.file)):

@@ -41,8 +41,10 @@ def data_paths(spec: str | Iterable[str]) -> list[str]:
             if os.path.basename(manifest) == MANIFEST and os.path.isfile(manifest):
                 with open(manifest, "rb") as f:
                     listed = decode_manifest(f.read(), manifest)
-                out += [os.path.join(os.path.dirname(manifest), rel)
-                        for rel, _ in shard_paths(listed, "zarr") or shard_paths(listed, "wds")]
+                out += [
+                    os.path.join(os.path.dirname(manifest), rel)
+                    for rel, _ in shard_paths(listed, "zarr") or shard_paths(listed, "wds")
+                ]
                 continue
             if m.rstrip("/").endswith(".zarr") or not os.path.isdir(m):
                 if not os.path.exists(m):
@@ -84,8 +86,14 @@ def _iter_ground_truth(path: str) -> Iterator[tuple[str, Callable[[], GroundTrut
         fmt = resolve_format("auto", path)  # Scenario or tf.Example, as the file's first record
         for record in read_records(path):
             sid = peek_scenario_id(record.data)
-            yield sid, (lambda data=record.data, i=record.index: ground_truth_from_scene(
-                scene_from_record(data, fmt, path=path, record=i, auto=True)))
+            yield (
+                sid,
+                (
+                    lambda data=record.data, i=record.index: ground_truth_from_scene(
+                        scene_from_record(data, fmt, path=path, record=i, auto=True)
+                    )
+                ),
+            )
 
 
 def load_ground_truth(data, scenario_ids: Iterable[str] | None = None) -> dict[str, GroundTruth]:

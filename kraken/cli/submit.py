@@ -21,11 +21,17 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("submit", help="write a Waymo challenge submission (tar.gz)",
-                                   description=__doc__.splitlines()[0])
+    parser = subparsers.add_parser(
+        "submit", help="write a Waymo challenge submission (tar.gz)", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--predictions", required=True, metavar="FILE.ktb", help="prediction file (kraken predict)")
-    parser.add_argument("--data", required=True, nargs="+", metavar="DATA",
-                        help="the scenarios: TFRecord files/globs, *.zarr shards, or folders of them")
+    parser.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        metavar="DATA",
+        help="the scenarios: TFRecord files/globs, *.zarr shards, or folders of them",
+    )
     parser.add_argument("--kind", required=True, choices=("motion", "interaction"), help="which challenge")
     parser.add_argument("--out", required=True, metavar="FILE.tar.gz")
     parser.add_argument("--account-name", required=True, help="the registered email")
@@ -38,14 +44,23 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--uses-camera-data", action="store_true")
     parser.add_argument("--uses-public-model-pretraining", action="store_true")
     parser.add_argument("--public-model-names", nargs="*", default=[])
-    parser.add_argument("--num-model-parameters", metavar="N",
-                        help="override meta.model.num_parameters of the prediction file (e.g. 23.4M)")
-    parser.add_argument("--gmp", metavar="GMP.json", help="apply Greedy Mode Processing first (motion), "
-                        "'default' for the built-in settings")
+    parser.add_argument(
+        "--num-model-parameters",
+        metavar="N",
+        help="override meta.model.num_parameters of the prediction file (e.g. 23.4M)",
+    )
+    parser.add_argument(
+        "--gmp",
+        metavar="GMP.json",
+        help="apply Greedy Mode Processing first (motion), 'default' for the built-in settings",
+    )
     parser.add_argument("--joint-config", metavar="JOINT.json", help="JointConfig as JSON (interaction)")
     parser.add_argument("--select", action="store_true", help="drop predicted agents the challenge does not ask for")
-    parser.add_argument("--allow-missing-scenarios", action="store_true",
-                        help="accept scenarios of --data without predictions (not a valid full submission)")
+    parser.add_argument(
+        "--allow-missing-scenarios",
+        action="store_true",
+        help="accept scenarios of --data without predictions (not a valid full submission)",
+    )
     parser.add_argument("--scenarios-per-shard", type=int, default=2000, metavar="N")
     parser.set_defaults(run=run)
 
@@ -77,15 +92,23 @@ def run(args) -> int:
             raise UserError(f"{args.predictions}: meta.model.num_parameters is missing; pass --num-model-parameters")
         num = format_num_parameters(int(n))
     metadata = SubmissionMetadata(
-        account_name=args.account_name, unique_method_name=args.method_name, authors=tuple(args.authors),
-        affiliation=args.affiliation, num_model_parameters=num, description=args.description,
-        method_link=args.method_link, uses_lidar_data=args.uses_lidar_data, uses_camera_data=args.uses_camera_data,
+        account_name=args.account_name,
+        unique_method_name=args.method_name,
+        authors=tuple(args.authors),
+        affiliation=args.affiliation,
+        num_model_parameters=num,
+        description=args.description,
+        method_link=args.method_link,
+        uses_lidar_data=args.uses_lidar_data,
+        uses_camera_data=args.uses_camera_data,
         uses_public_model_pretraining=args.uses_public_model_pretraining,
-        public_model_names=tuple(args.public_model_names))
+        public_model_names=tuple(args.public_model_names),
+    )
     ground_truth = load_ground_truth(args.data)
     expected = expected_objects(ground_truth, args.kind)
-    rows = select_rows(predictions, expected, args.kind, select=args.select,
-                       allow_missing_scenarios=args.allow_missing_scenarios)
+    rows = select_rows(
+        predictions, expected, args.kind, select=args.select, allow_missing_scenarios=args.allow_missing_scenarios
+    )
     if args.kind == "motion":
         traj = prob = None
         if args.gmp:
@@ -97,10 +120,13 @@ def run(args) -> int:
         jp = joint_predictions(predictions, ground_truth, joint, require_pair=True)
         shards = build_submission(jp, "interaction", metadata, args.scenarios_per_shard)
     names = write_submission(args.out, shards)
-    summary = validate_submission(read_submission(args.out), args.kind, expected,
-                                  allow_missing_scenarios=args.allow_missing_scenarios)
-    print(f"wrote {args.out}: {len(names)} shards, {summary['scenarios']} scenarios, {summary['objects']} "
-          f"{'objects' if args.kind == 'motion' else 'pairs'}, {summary['trajectories']} "
-          f"{'trajectories' if args.kind == 'motion' else 'joint modes'}, num_model_parameters "
-          f"{summary['num_model_parameters']}; validated with the official protos")
+    summary = validate_submission(
+        read_submission(args.out), args.kind, expected, allow_missing_scenarios=args.allow_missing_scenarios
+    )
+    print(
+        f"wrote {args.out}: {len(names)} shards, {summary['scenarios']} scenarios, {summary['objects']} "
+        f"{'objects' if args.kind == 'motion' else 'pairs'}, {summary['trajectories']} "
+        f"{'trajectories' if args.kind == 'motion' else 'joint modes'}, num_model_parameters "
+        f"{summary['num_model_parameters']}; validated with the official protos"
+    )
     return 0

@@ -32,8 +32,12 @@ MODES = ("constant", "waymo")
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("sweep-sigma", help="tune the covariance scale per object type by validation mAP",
-                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = subparsers.add_parser(
+        "sweep-sigma",
+        help="tune the covariance scale per object type by validation mAP",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--config", required=True, help="base training config (TOML)")
     parser.add_argument("--mode", choices=MODES, required=True, help="covariance mode to sweep")
     parser.add_argument("--values", nargs="+", type=float, required=True, help="values to try (> 0)")
@@ -73,16 +77,25 @@ def run(args) -> int:
                 if t in result:
                     per_type.setdefault(t, []).append(result[t]["mean_average_precision"])
         scores[value] = {t: sum(v) / len(v) for t, v in per_type.items()}
-        print(f"sweep {args.mode} {FIELD[args.mode]} = {value:g}: "
-              + ", ".join(f"{t} mAP {s:.4f}" for t, s in scores[value].items()))
+        print(
+            f"sweep {args.mode} {FIELD[args.mode]} = {value:g}: "
+            + ", ".join(f"{t} mAP {s:.4f}" for t, s in scores[value].items())
+        )
     best = pick(scores)
     default = getattr(variant_config(base, {}, 0, args.train, args.validation).model.loss.covariance, FIELD[args.mode])
     tuned = tuple(best[t] if best[t] is not None else default[i] for i, t in enumerate(TYPES))
-    note = (f"Tuned by kraken sweep-sigma: {FIELD[args.mode]} per type (vehicle, pedestrian, cyclist) by validation "
-            f"mAP over {sorted(args.values)}, seeds {args.seeds}.")
+    note = (
+        f"Tuned by kraken sweep-sigma: {FIELD[args.mode]} per type (vehicle, pedestrian, cyclist) by validation "
+        f"mAP over {sorted(args.values)}, seeds {args.seeds}."
+    )
     Path(args.write).write_text(write_config(base_text, args.mode, tuned, note))
-    (out / "sweep.json").write_text(json.dumps({"mode": args.mode, "scores": {str(k): v for k, v in scores.items()},
-                                                "tuned": dict(zip(TYPES, tuned))}, indent=1) + "\n")
+    (out / "sweep.json").write_text(
+        json.dumps(
+            {"mode": args.mode, "scores": {str(k): v for k, v in scores.items()}, "tuned": dict(zip(TYPES, tuned))},
+            indent=1,
+        )
+        + "\n"
+    )
     _plot(scores, out / "sweep.png", args.mode)
     print(f"tuned {FIELD[args.mode]} = {tuned} -> {args.write}; {out / 'sweep.png'}")
     return 0

@@ -47,16 +47,31 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--split", choices=("training", "validation", "testing"), default="training")
     parser.add_argument("--workers", type=int, default=None, help="processes (default: min(files, cpu count))")
     parser.add_argument("--compression", choices=("none", "gzip"), default="none")
-    parser.add_argument("--format", choices=("scenario", "tf_example"), default="scenario",
-                        help="record format (default scenario)")
-    parser.add_argument("--layout", choices=("ascending", "descending", "shuffled"), default="ascending",
-                        help="byte layout of the records (the values are the same in each)")
-    parser.add_argument("--clone-from", metavar="GLOB", default=None,
-                        help="clone the scenarios of these TFRecord files instead of synthesising (uncompressed out)")
-    parser.add_argument("--small", action="store_true",
-                        help="with --clone-from: clone a small cut of each (SDC + 1 track, 8 short map features; ~15 KB)")
-    parser.add_argument("--ids-only", action="store_true",
-                        help="with --clone-from: change only the scenario id (no transform; microseconds a clone)")
+    parser.add_argument(
+        "--format", choices=("scenario", "tf_example"), default="scenario", help="record format (default scenario)"
+    )
+    parser.add_argument(
+        "--layout",
+        choices=("ascending", "descending", "shuffled"),
+        default="ascending",
+        help="byte layout of the records (the values are the same in each)",
+    )
+    parser.add_argument(
+        "--clone-from",
+        metavar="GLOB",
+        default=None,
+        help="clone the scenarios of these TFRecord files instead of synthesising (uncompressed out)",
+    )
+    parser.add_argument(
+        "--small",
+        action="store_true",
+        help="with --clone-from: clone a small cut of each (SDC + 1 track, 8 short map features; ~15 KB)",
+    )
+    parser.add_argument(
+        "--ids-only",
+        action="store_true",
+        help="with --clone-from: change only the scenario id (no transform; microseconds a clone)",
+    )
     parser.set_defaults(run=run)
     return parser
 
@@ -97,11 +112,21 @@ def _clone(args: argparse.Namespace, start: float) -> int:
     if not sources:
         print(f"synth: --clone-from {args.clone_from!r} holds no records", file=sys.stderr)
         return 2
-    results = write_clone_files(args.out, sources, num_files=args.files, scenes_per_file=args.scenes_per_file,
-                                seed=args.seed, split=args.split, workers=args.workers, small=args.small,
-                                ids_only=args.ids_only)
+    results = write_clone_files(
+        args.out,
+        sources,
+        num_files=args.files,
+        scenes_per_file=args.scenes_per_file,
+        seed=args.seed,
+        split=args.split,
+        workers=args.workers,
+        small=args.small,
+        ids_only=args.ids_only,
+    )
     seconds = time.perf_counter() - start
     scenes = sum(r[1] for r in results)
-    print(f"synth: {len(results)} files, {scenes} clones of {len(sources)} scenarios, {sum(r[2] for r in results)} "
-          f"bytes, {seconds:.1f} s, {1000.0 * seconds / scenes:.1f} ms/scene -> {args.out}")
+    print(
+        f"synth: {len(results)} files, {scenes} clones of {len(sources)} scenarios, {sum(r[2] for r in results)} "
+        f"bytes, {seconds:.1f} s, {1000.0 * seconds / scenes:.1f} ms/scene -> {args.out}"
+    )
     return 0

@@ -34,12 +34,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--out", default=None, help="output folder (default: runs/<config name>)")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--train", default=None, help="override data.train (manifest.json, brace pattern or tar)")
-    parser.add_argument("--validation", default=None, help="override data.validation (\"\" disables validation)")
+    parser.add_argument("--validation", default=None, help='override data.validation ("" disables validation)')
     parser.add_argument("--max-steps", type=int, default=None, help="override max_steps")
     parser.add_argument("--epochs", type=int, default=None, help="override epochs")
     parser.add_argument("--device", choices=("auto", "cpu", "cuda"), default=None, help="override device")
-    parser.add_argument("--stop-after", type=int, default=None, metavar="STEP",
-                        help="stop with a checkpoint at this step, as if killed there (for resume checks)")
+    parser.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        metavar="STEP",
+        help="stop with a checkpoint at this step, as if killed there (for resume checks)",
+    )
     parser.set_defaults(run=run)
     return parser
 

@@ -17,18 +17,35 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("tune-gmp", help="tune Greedy Mode Processing on a validation prediction file",
-                                   description=__doc__.splitlines()[0])
+    parser = subparsers.add_parser(
+        "tune-gmp",
+        help="tune Greedy Mode Processing on a validation prediction file",
+        description=__doc__.splitlines()[0],
+    )
     parser.add_argument("--predictions", required=True, metavar="FILE.ktb", help="validation prediction file")
-    parser.add_argument("--data", required=True, nargs="+", metavar="GT",
-                        help="ground truth: TFRecord files/globs, *.zarr shards, or folders of them")
+    parser.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        metavar="GT",
+        help="ground truth: TFRecord files/globs, *.zarr shards, or folders of them",
+    )
     parser.add_argument("--out", default="gmp.json", metavar="GMP.json", help="where to write the config (gmp.json)")
     parser.add_argument("--metric", choices=("map", "soft_map"), default="map", help="what to maximise (mAP)")
-    parser.add_argument("--thresholds", nargs="+", type=float, metavar="T",
-                        help="thresholds to try, in hit-window units (default 0.25 ... 2)")
+    parser.add_argument(
+        "--thresholds",
+        nargs="+",
+        type=float,
+        metavar="T",
+        help="thresholds to try, in hit-window units (default 0.25 ... 2)",
+    )
     parser.add_argument("--criteria", nargs="+", choices=("final", "all_steps"), help="criteria to try (all)")
-    parser.add_argument("--eliminations", nargs="+", choices=("keep_most_probable", "average", "weighted_average"),
-                        help="elimination options to try (all)")
+    parser.add_argument(
+        "--eliminations",
+        nargs="+",
+        choices=("keep_most_probable", "average", "weighted_average"),
+        help="elimination options to try (all)",
+    )
     parser.set_defaults(run=run)
 
 
@@ -43,14 +60,22 @@ def run(args) -> int:
     metric = {"map": "mean_average_precision", "soft_map": "soft_mean_average_precision"}[args.metric]
 
     def progress(i, n, cand, scores):
-        print(f"\r[{i + 1}/{n}] {cand.criterion.value} {cand.threshold:g} {cand.elimination.value}    ",
-              end="", file=sys.stderr, flush=True)
+        print(
+            f"\r[{i + 1}/{n}] {cand.criterion.value} {cand.threshold:g} {cand.elimination.value}    ",
+            end="",
+            file=sys.stderr,
+            flush=True,
+        )
 
     config, report = tune_gmp(
-        predictions, ground_truth, thresholds=tuple(args.thresholds or DEFAULT_THRESHOLDS),
+        predictions,
+        ground_truth,
+        thresholds=tuple(args.thresholds or DEFAULT_THRESHOLDS),
         criteria=tuple(Criterion(c) for c in (args.criteria or [c.value for c in Criterion])),
         eliminations=tuple(Elimination(e) for e in (args.eliminations or [e.value for e in Elimination])),
-        metric=metric, progress=progress)
+        metric=metric,
+        progress=progress,
+    )
     print(file=sys.stderr)
     chosen = gmp_config_to_dict(config)
     for name in ("vehicle", "pedestrian", "cyclist"):

@@ -26,13 +26,19 @@ each agent's nearest ones on the batch's device. Samples read without their rast
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 
-from kraken.data.polylines import (AgentPolylines, MapPointBatch, SegmentBatch, SegmentConfig, collate_map_points,
-                                   polylines_for_agents)
+from kraken.data.polylines import (
+    AgentPolylines,
+    MapPointBatch,
+    SegmentBatch,
+    SegmentConfig,
+    collate_map_points,
+    polylines_for_agents,
+)
 from kraken.data.raster import RasterBatch, collate_rasters, shared_empty
 from kraken.data.views import Item
 from kraken.errors import UserError
@@ -44,8 +50,9 @@ __all__ = ["Batch", "collate"]
 # name -> (numpy dtype, pad value): the samples' agent arrays (kraken.format.sample.AGENT_ARRAYS)
 # and the derived future_local; trailing shapes come from the samples.
 _PAD = {"track_index": -1, "id": -1}  # every other field pads with 0 / False
-_AGENT_FIELDS = {name: (dtype, _PAD.get(name, 0)) for name, (dtype, _) in AGENT_ARRAYS.items()
-                 if name not in FUTURE_ARRAYS}
+_AGENT_FIELDS = {
+    name: (dtype, _PAD.get(name, 0)) for name, (dtype, _) in AGENT_ARRAYS.items() if name not in FUTURE_ARRAYS
+}
 _FUTURE_FIELDS = {**{name: (AGENT_ARRAYS[name][0], 0) for name in FUTURE_ARRAYS}, "future_local": (np.float32, 0)}
 
 
@@ -122,8 +129,11 @@ class Batch:
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """The tensor fields by name (None fields left out)."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if isinstance(getattr(self, f.name), torch.Tensor)}
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+        }
 
     @property
     def raster_size(self) -> int:
@@ -137,8 +147,11 @@ class Batch:
         """Bytes of all its tensors, sparse rasters and map points included (what a worker hands the
         trainer)."""
         own = sum(t.numel() * t.element_size() for t in self.tensors().values())
-        return (own + (self.raster.nbytes if self.raster is not None else 0)
-                + (self.map_points.nbytes if self.map_points is not None else 0))
+        return (
+            own
+            + (self.raster.nbytes if self.raster is not None else 0)
+            + (self.map_points.nbytes if self.map_points is not None else 0)
+        )
 
     def rasters(self, *, reuse: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """(raster_map uint8 (B, 11, S, S), raster_velocity int16 (B, 6, S, S)) on the batch's
@@ -149,12 +162,12 @@ class Batch:
           UserError: the batch holds no rasters.
         """
         if self.raster is None and self.raster_map is None:
-            raise UserError("the batch holds no rasters: read the samples with contents that include \"rasters\"")
+            raise UserError('the batch holds no rasters: read the samples with contents that include "rasters"')
         if self.raster is None:
             return self.raster_map, self.raster_velocity
         return self.raster.expand(reuse=reuse)
 
-    def dense(self) -> "Batch":
+    def dense(self) -> Batch:
         """This batch with dense raster_map and raster_velocity (itself when they are already)."""
         if self.raster is None:
             return self
@@ -164,32 +177,36 @@ class Batch:
     def segments(self) -> SegmentBatch:
         """The scenes' maps cut into segments on the batch's device (kraken.data.polylines.cut_segments)."""
         if self.map_points is None:
-            raise UserError("the batch has no segments: collate with segments=SegmentConfig() (functools.partial) "
-                            "samples that hold a vector map")
+            raise UserError(
+                "the batch has no segments: collate with segments=SegmentConfig() (functools.partial) "
+                "samples that hold a vector map"
+            )
         return self.map_points.segments()
 
-    def polylines(self, k: int = 768, agents="predict", center_offset: tuple[float, float] = (30.0, 0.0)
-                  ) -> AgentPolylines:
+    def polylines(
+        self, k: int = 768, agents="predict", center_offset: tuple[float, float] = (30.0, 0.0)
+    ) -> AgentPolylines:
         """The k map segments nearest each chosen agent, in its frame, on the batch's device
         (kraken.data.polylines.polylines_for_agents, which documents the arguments)."""
         return polylines_for_agents(self, k, agents, center_offset)
 
-    def _map(self, fn, part_fn) -> "Batch":
+    def _map(self, fn, part_fn) -> Batch:
         changes = {name: fn(value) for name, value in self.tensors().items()}
         for name in ("raster", "map_points"):
             if getattr(self, name) is not None:
                 changes[name] = part_fn(getattr(self, name))
         return dataclasses.replace(self, **changes)
 
-    def pin_memory(self) -> "Batch":
+    def pin_memory(self) -> Batch:
         """A copy in page-locked memory; DataLoader(pin_memory=True) calls this."""
         return self._map(lambda t: t.pin_memory(), lambda r: r.pin_memory())
 
-    def to(self, device, non_blocking: bool = False) -> "Batch":
+    def to(self, device, non_blocking: bool = False) -> Batch:
         """A copy with every tensor on `device` (dtypes unchanged; a sparse raster stays sparse,
         map points stay points)."""
-        return self._map(lambda t: t.to(device, non_blocking=non_blocking),
-                         lambda r: r.to(device, non_blocking=non_blocking))
+        return self._map(
+            lambda t: t.to(device, non_blocking=non_blocking), lambda r: r.to(device, non_blocking=non_blocking)
+        )
 
 
 def _tensor(array: np.ndarray) -> torch.Tensor:
@@ -237,30 +254,43 @@ def collate(items: Sequence[Item], *, segments: SegmentConfig | None = None) -> 
     form = _raster_form(first)
     for s in samples[1:]:
         if _raster_form(s) != form:
-            raise ValueError(f"items should all have sparse, all dense or all no rasters: {s.scenario_id} has "
-                             f"{_raster_form(s)} rasters, {first.scenario_id} {form}")
+            raise ValueError(
+                f"items should all have sparse, all dense or all no rasters: {s.scenario_id} has "
+                f"{_raster_form(s)} rasters, {first.scenario_id} {form}"
+            )
         if s.geometry != first.geometry:
-            raise UserError(f"items should share one raster geometry: {s.scenario_id} has {s.geometry}, "
-                             f"{first.scenario_id} {first.geometry}")
-        if (s.raster_size != first.raster_size or s.history.shape[1:] != first.history.shape[1:]
-                or s.has_future != first.has_future
-                or (s.has_future and s.future.shape[1:] != first.future.shape[1:])):
+            raise UserError(
+                f"items should share one raster geometry: {s.scenario_id} has {s.geometry}, "
+                f"{first.scenario_id} {first.geometry}"
+            )
+        if (
+            s.raster_size != first.raster_size
+            or s.history.shape[1:] != first.history.shape[1:]
+            or s.has_future != first.has_future
+            or (s.has_future and s.future.shape[1:] != first.future.shape[1:])
+        ):
             raise UserError(
                 f"items should agree on raster size, history and future: {s.scenario_id} has raster "
                 f"{s.raster_size}, history {s.history.shape[1:]}, future "
                 f"{None if s.future is None else s.future.shape[1:]}; {first.scenario_id} has "
                 f"{first.raster_size}, {first.history.shape[1:]}, "
-                f"{None if first.future is None else first.future.shape[1:]}")
+                f"{None if first.future is None else first.future.shape[1:]}"
+            )
     b = len(samples)
     a = max(s.num_agents for s in samples)
     counts = [s.num_agents for s in samples]
     # np.stack writes straight into one new (writable) array that torch then shares.
     if form == "sparse":
-        out = {"raster_map": None, "raster_velocity": None,
-               "raster": collate_rasters([s.sparse_raster for s in samples])}
+        out = {
+            "raster_map": None,
+            "raster_velocity": None,
+            "raster": collate_rasters([s.sparse_raster for s in samples]),
+        }
     elif form == "dense":
-        out = {"raster_map": _stack([s.raster_map for s in samples]),
-               "raster_velocity": _stack([s.raster_velocity for s in samples])}
+        out = {
+            "raster_map": _stack([s.raster_map for s in samples]),
+            "raster_velocity": _stack([s.raster_velocity for s in samples]),
+        }
     else:
         out = {"raster_map": None, "raster_velocity": None}
     if segments is not None:
@@ -295,7 +325,9 @@ def collate(items: Sequence[Item], *, segments: SegmentConfig | None = None) -> 
 def _collate_map_points(samples, config: SegmentConfig) -> MapPointBatch:
     for s in samples:
         if s.roadgraph is None:
-            raise ValueError(f"items should hold a vector map to be cut into segments: {s.scenario_id} has "
-                             f"contents {list(s.contents)}")
+            raise ValueError(
+                f"items should hold a vector map to be cut into segments: {s.scenario_id} has "
+                f"contents {list(s.contents)}"
+            )
     # Agent mode gives a scene's items one after another, sharing one Sample: its map goes once.
     return collate_map_points([s.roadgraph for s in samples], config)

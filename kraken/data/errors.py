@@ -36,7 +36,7 @@ def skip(exn: Exception) -> bool:
 
 
 def resolve_handler(handler: str | Callable[[Exception], bool]) -> Callable[[Exception], bool]:
-    """"raise" -> reraise, "skip" -> skip, or a callable in webdataset's handler convention."""
+    """ "raise" -> reraise, "skip" -> skip, or a callable in webdataset's handler convention."""
     if handler == "raise":
         return reraise
     if handler == "skip":

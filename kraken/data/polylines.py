@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -47,9 +47,20 @@ from kraken.errors import UserError
 from kraken.format.vector_map import POINT_SCALE
 from kraken.scene import MapFeatureKind, RoadGraph
 
-__all__ = ["PolylineType", "SegmentConfig", "Segments", "MapPointBatch", "SegmentBatch", "AgentPolylines",
-           "polyline_types", "point_directions", "segments_from_roadgraph", "collate_map_points", "cut_segments",
-           "polylines_for_agents"]
+__all__ = [
+    "PolylineType",
+    "SegmentConfig",
+    "Segments",
+    "MapPointBatch",
+    "SegmentBatch",
+    "AgentPolylines",
+    "polyline_types",
+    "point_directions",
+    "segments_from_roadgraph",
+    "collate_map_points",
+    "cut_segments",
+    "polylines_for_agents",
+]
 
 
 class PolylineType(enum.IntEnum):
@@ -156,13 +167,19 @@ class Segments:
 
     def validate(self) -> None:
         p, s = len(self.points), len(self.follows)
-        for name, dtype, shape in (("points", np.float32, (p, 3)), ("direction", np.float32, (p, 3)),
-                                   ("type", np.int8, (p,)), ("feature", np.int32, (p,)),
-                                   ("offsets", np.int64, (s + 1,)), ("follows", np.bool_, (s,))):
+        for name, dtype, shape in (
+            ("points", np.float32, (p, 3)),
+            ("direction", np.float32, (p, 3)),
+            ("type", np.int8, (p,)),
+            ("feature", np.int32, (p,)),
+            ("offsets", np.int64, (s + 1,)),
+            ("follows", np.bool_, (s,)),
+        ):
             value = getattr(self, name)
             if value.dtype != dtype or value.shape != shape:
-                raise ValueError(f"segments.{name} should be {np.dtype(dtype)} {shape}, "
-                                 f"got {value.dtype} {value.shape}")
+                raise ValueError(
+                    f"segments.{name} should be {np.dtype(dtype)} {shape}, got {value.dtype} {value.shape}"
+                )
         if self.offsets[0] != 0 or self.offsets[-1] != p or (s and (np.diff(self.offsets) < 1).any()):
             raise ValueError(f"segments.offsets should increase from 0 to {p}")
 
@@ -212,17 +229,28 @@ def segments_from_roadgraph(roadgraph: RoadGraph, config: SegmentConfig = Segmen
     first_piece = np.cumsum(pieces) - pieces
     piece_in_run = np.arange(pieces.sum()) - np.repeat(first_piece, pieces)
     starts = np.repeat(run_start, pieces) + piece_in_run * config.points
-    segments = Segments(points=points, direction=direction, type=type_, feature=feature,
-                        offsets=np.append(starts, len(points)).astype(np.int64), follows=piece_in_run > 0)
+    segments = Segments(
+        points=points,
+        direction=direction,
+        type=type_,
+        feature=feature,
+        offsets=np.append(starts, len(points)).astype(np.int64),
+        follows=piece_in_run > 0,
+    )
     segments.validate()
     return segments
 
 
 def _map_tensors(value, fn, keep_on_cpu: tuple[str, ...]):
     """A copy of the dataclass `value` with fn applied to each tensor field not in keep_on_cpu."""
-    return dataclasses.replace(value, **{f.name: fn(getattr(value, f.name)) for f in dataclasses.fields(value)
-                                         if isinstance(getattr(value, f.name), torch.Tensor)
-                                         and f.name not in keep_on_cpu})
+    return dataclasses.replace(
+        value,
+        **{
+            f.name: fn(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if isinstance(getattr(value, f.name), torch.Tensor) and f.name not in keep_on_cpu
+        },
+    )
 
 
 def _tensor_bytes(value) -> int:
@@ -267,14 +295,14 @@ class MapPointBatch:
     def nbytes(self) -> int:
         return _tensor_bytes(self)
 
-    def pin_memory(self) -> "MapPointBatch":
+    def pin_memory(self) -> MapPointBatch:
         return _map_tensors(self, lambda t: t.pin_memory(), ())
 
-    def to(self, device, non_blocking: bool = False) -> "MapPointBatch":
+    def to(self, device, non_blocking: bool = False) -> MapPointBatch:
         """A copy on `device` (map_features stays on the CPU)."""
         return _map_tensors(self, lambda t: t.to(device, non_blocking=non_blocking), ("map_features",))
 
-    def segments(self) -> "SegmentBatch":
+    def segments(self) -> SegmentBatch:
         return cut_segments(self)
 
 
@@ -292,7 +320,7 @@ def collate_map_points(roadgraphs: Sequence[RoadGraph], config: SegmentConfig) -
         # The stored integers again: a sample's points lie on the 1 cm grid (as stored). A
         # decoded sample's (P, 3) points are a (3, P) array's transpose: rows read straight.
         units = np.multiply(roadgraph.points.values.T, POINT_SCALE)
-        out[:, start:start + count] = np.round(units, out=units)
+        out[:, start : start + count] = np.round(units, out=units)
         start += count
     map_features = np.zeros(len(maps) + 1, np.int64)
     np.cumsum([r.num_features for r in maps], out=map_features[1:])
@@ -300,8 +328,10 @@ def collate_map_points(roadgraphs: Sequence[RoadGraph], config: SegmentConfig) -
         points_cm=points_cm,
         feature_points=_concat([r.points.lengths for r in maps], torch.int64),
         feature_type=_concat([polyline_types(r) for r in maps], torch.int8),
-        map_features=torch.from_numpy(map_features), map_of_row=torch.tensor(map_of_row, dtype=torch.int64),
-        config=config)
+        map_features=torch.from_numpy(map_features),
+        map_of_row=torch.tensor(map_of_row, dtype=torch.int64),
+        config=config,
+    )
 
 
 def _concat(arrays: list[np.ndarray], dtype: torch.dtype) -> torch.Tensor:
@@ -362,8 +392,9 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
     config, device = maps.config, maps.device
     counts = maps.feature_points
     num_points = maps.points_cm.shape[1]
-    feature_map = torch.repeat_interleave(torch.arange(len(maps), device=device),
-                                          torch.diff(maps.map_features).to(device), output_size=len(counts))
+    feature_map = torch.repeat_interleave(
+        torch.arange(len(maps), device=device), torch.diff(maps.map_features).to(device), output_size=len(counts)
+    )
     point_feature = torch.repeat_interleave(torch.arange(len(counts), device=device), counts, output_size=num_points)
     point_map = feature_map[point_feature]
     map_first_feature = maps.map_features[:-1].to(device)
@@ -406,10 +437,19 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
     nxt = torch.full_like(ids, -1)
     nxt[:-1] = torch.where(follows[1:], ids[1:], -1)
     return SegmentBatch(
-        points=points, direction=kept(direction).to(torch.float32).contiguous(), type=maps.feature_type[point_feature],
-        feature=(point_feature - map_first_feature[point_map]).to(torch.int32), start=start, length=length,
-        map=segment_map, previous=previous, next=nxt, offsets=offsets, map_of_row=maps.map_of_row,
-        points_per_segment=config.points)
+        points=points,
+        direction=kept(direction).to(torch.float32).contiguous(),
+        type=maps.feature_type[point_feature],
+        feature=(point_feature - map_first_feature[point_map]).to(torch.int32),
+        start=start,
+        length=length,
+        map=segment_map,
+        previous=previous,
+        next=nxt,
+        offsets=offsets,
+        map_of_row=maps.map_of_row,
+        points_per_segment=config.points,
+    )
 
 
 @dataclasses.dataclass
@@ -458,8 +498,10 @@ class AgentPolylines:
 def _agent_rows(batch, agents) -> torch.Tensor:
     if isinstance(agents, torch.Tensor):
         if agents.dtype != torch.bool or agents.shape != batch.agent_mask.shape:
-            raise ValueError(f"agents should be a bool tensor {tuple(batch.agent_mask.shape)} like agent_mask, got "
-                             f"{agents.dtype} {tuple(agents.shape)}")
+            raise ValueError(
+                f"agents should be a bool tensor {tuple(batch.agent_mask.shape)} like agent_mask, got "
+                f"{agents.dtype} {tuple(agents.shape)}"
+            )
         chosen = agents & batch.agent_mask
     elif agents == "predict":
         chosen = batch.is_predict & batch.agent_mask
@@ -479,8 +521,9 @@ def _take(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return values.index_select(0, index.reshape(-1)).view(*index.shape, *values.shape[1:])
 
 
-def polylines_for_agents(batch, k: int = 768, agents="predict",
-                         center_offset: tuple[float, float] = (30.0, 0.0)) -> AgentPolylines:
+def polylines_for_agents(
+    batch, k: int = 768, agents="predict", center_offset: tuple[float, float] = (30.0, 0.0)
+) -> AgentPolylines:
     """The k segments nearest each chosen agent, in its frame, on the batch's device.
 
     Args:
@@ -497,8 +540,10 @@ def polylines_for_agents(batch, k: int = 768, agents="predict",
       ValueError: bad `k` or `agents`.
     """
     if batch.map_points is None:
-        raise UserError("the batch has no segments: collate with segments=SegmentConfig() (functools.partial) "
-                        "samples that hold a vector map")
+        raise UserError(
+            "the batch has no segments: collate with segments=SegmentConfig() (functools.partial) "
+            "samples that hold a vector map"
+        )
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise ValueError(f"k should be an int >= 1, got {k!r}")
     segments = batch.map_points.segments()
@@ -515,8 +560,9 @@ def polylines_for_agents(batch, k: int = 768, agents="predict",
 
     # Each segment's centre, and the segments of each agent's map as a padded (M, most) grid.
     total = len(segments.start)
-    point_segment = torch.repeat_interleave(torch.arange(total, device=device), segments.length,
-                                            output_size=len(segments.points))
+    point_segment = torch.repeat_interleave(
+        torch.arange(total, device=device), segments.length, output_size=len(segments.points)
+    )
     segment_center = torch.zeros(total, 2, device=device).index_add_(0, point_segment, segments.points[:, :2])
     segment_center = segment_center / segments.length.unsqueeze(1)
     most = int(torch.diff(segments.offsets).max()) if len(segments) else 0
@@ -564,8 +610,15 @@ def polylines_for_agents(batch, k: int = 768, agents="predict",
         return torch.where(there, slot_of.gather(1, torch.where(there, link - first[agent_map].unsqueeze(1), most)), -1)
 
     return AgentPolylines(
-        agent=rows, points=points, direction=direction,
+        agent=rows,
+        points=points,
+        direction=direction,
         type=torch.where(valid, _take(segments.type, point), 0),
         feature=torch.where(valid, _take(segments.feature, point), -1),
-        valid=valid, mask=mask, center=center, segment=chosen,
-        previous=slot_among_k(_take(segments.previous, segment)), next=slot_among_k(_take(segments.next, segment)))
+        valid=valid,
+        mask=mask,
+        center=center,
+        segment=chosen,
+        previous=slot_among_k(_take(segments.previous, segment)),
+        next=slot_among_k(_take(segments.next, segment)),
+    )

@@ -26,9 +26,9 @@ POSITION_VERSION = 1
 @dataclasses.dataclass(frozen=True)
 class StreamPosition:
     """Attributes:
-      epoch: the epoch the counts belong to.
-      consumed: {(rank, worker): items consumed} for every stream of the ranks it covers.
-      fingerprint: the settings the counts are valid for (ShardStream.fingerprint).
+    epoch: the epoch the counts belong to.
+    consumed: {(rank, worker): items consumed} for every stream of the ranks it covers.
+    fingerprint: the settings the counts are valid for (ShardStream.fingerprint).
     """
 
     epoch: int
@@ -46,8 +46,10 @@ class StreamPosition:
             loaded on another rank: gather_position first).
         """
         if rank not in self.ranks():
-            raise ValueError(f"position covers ranks {sorted(self.ranks())}, not rank {rank}: save the position "
-                             "of every rank (gather_position) and resume each rank from it")
+            raise ValueError(
+                f"position covers ranks {sorted(self.ranks())}, not rank {rank}: save the position "
+                "of every rank (gather_position) and resume each rank from it"
+            )
         return {w: n for (r, w), n in self.consumed.items() if r == rank}
 
     @property
@@ -56,8 +58,12 @@ class StreamPosition:
 
     def to_dict(self) -> dict:
         """JSON-ready form."""
-        return {"version": POSITION_VERSION, "epoch": self.epoch, "fingerprint": dict(self.fingerprint),
-                "consumed": {f"{r}/{w}": n for (r, w), n in sorted(self.consumed.items())}}
+        return {
+            "version": POSITION_VERSION,
+            "epoch": self.epoch,
+            "fingerprint": dict(self.fingerprint),
+            "consumed": {f"{r}/{w}": n for (r, w), n in sorted(self.consumed.items())},
+        }
 
     @classmethod
     def from_dict(cls, data: dict) -> StreamPosition:
@@ -81,8 +87,10 @@ class StreamPosition:
         consumed = {}
         for p in positions:
             if p.epoch != first.epoch or p.fingerprint != first.fingerprint:
-                raise ValueError(f"positions to merge should share epoch and settings, got epoch {p.epoch} "
-                                 f"{p.fingerprint} and epoch {first.epoch} {first.fingerprint}")
+                raise ValueError(
+                    f"positions to merge should share epoch and settings, got epoch {p.epoch} "
+                    f"{p.fingerprint} and epoch {first.epoch} {first.fingerprint}"
+                )
             for key, n in p.consumed.items():
                 consumed[key] = max(n, consumed.get(key, 0))
         return StreamPosition(first.epoch, consumed, first.fingerprint)
@@ -111,8 +119,10 @@ class PositionTracker:
         for rank, worker, index in batch.stream.tolist():
             key = (rank, worker)
             if key not in self.consumed:
-                raise ValueError(f"batch holds an item of stream {key}, the tracker follows rank {self.rank} with "
-                                 f"{len(self.consumed)} workers")
+                raise ValueError(
+                    f"batch holds an item of stream {key}, the tracker follows rank {self.rank} with "
+                    f"{len(self.consumed)} workers"
+                )
             self.consumed[key] = max(self.consumed[key], index + 1)
         self._errors.update(batch.errors)
 
@@ -124,8 +134,11 @@ class PositionTracker:
         """{"shards": n, "samples": n, "messages": [...]}: what this rank's workers skipped so far
         (as far as the batches received tell; a worker reports with its next item)."""
         reports = self._errors.values()
-        return {"shards": sum(r[0] for r in reports), "samples": sum(r[1] for r in reports),
-                "messages": [m for r in reports for m in r[2]]}
+        return {
+            "shards": sum(r[0] for r in reports),
+            "samples": sum(r[1] for r in reports),
+            "messages": [m for r in reports for m in r[2]],
+        }
 
 
 def gather_position(position: StreamPosition) -> StreamPosition:

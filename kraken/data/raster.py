@@ -107,8 +107,9 @@ class RasterBatch:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "size"}
 
     def _map(self, fn, offsets_too: bool = True) -> RasterBatch:
-        return dataclasses.replace(self, **{name: fn(t) for name, t in self._tensors().items()
-                                            if offsets_too or not name.endswith("_offsets")})
+        return dataclasses.replace(
+            self, **{name: fn(t) for name, t in self._tensors().items() if offsets_too or not name.endswith("_offsets")}
+        )
 
     def pin_memory(self) -> RasterBatch:
         return self._map(lambda t: t.pin_memory())
@@ -138,8 +139,9 @@ class RasterBatch:
             dense = torch.zeros(b * plane, dtype=dtype, device=device)
             counts = torch.diff(getattr(self, f"{name}_offsets")).to(device, non_blocking=True)
             # Each entry's sample, as the start of its plane: output_size spares a device sync.
-            base = torch.repeat_interleave(torch.arange(b, device=device, dtype=torch.int64) * plane, counts,
-                                           output_size=len(index))
+            base = torch.repeat_interleave(
+                torch.arange(b, device=device, dtype=torch.int64) * plane, counts, output_size=len(index)
+            )
             dense[base + index] = value
             out.append(dense.view(b, channels, s, s))
         return out[0], out[1]
@@ -185,7 +187,7 @@ class _DenseBuffers:
                 if _references(entry) == _UNSHARED:
                     array, (index, offsets) = entry
                     for i in range(shape[0]):  # clear what the last batch set
-                        array[i][index[offsets[i]:offsets[i + 1]]] = 0
+                        array[i][index[offsets[i] : offsets[i + 1]]] = 0
                     entry[1] = filled_with
                     return array
             array = np.zeros(shape, dtype)

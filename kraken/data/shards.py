@@ -107,8 +107,9 @@ def shards_from_manifest(path: str, fmt: str = "wds") -> list[Shard]:
     base = path.rsplit("/", 1)[0] if "/" in path else "."
     out = [Shard(f"{base}/{rel}", scenes) for rel, scenes in shard_paths(manifest, fmt)]
     if not out:
-        raise FormatError(f"{path}: the manifest lists no {FORMAT_SUFFIXES[fmt]} shards (formats written: see its "
-                         "config)")
+        raise FormatError(
+            f"{path}: the manifest lists no {FORMAT_SUFFIXES[fmt]} shards (formats written: see its config)"
+        )
     return out
 
 
@@ -160,9 +161,14 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
                 continue
             last = suffix.rsplit(".", 1)[-1].lower()
             if last in PICKLE_SUFFIXES:
-                raise ShardError(url, "pickle", f"member {name} is a pickle ({last}); kraken never "
-                                 "unpickles shard data, and a shard holding one was not written by the kraken "
-                                 "pipeline: refusing the whole shard", key=key)
+                raise ShardError(
+                    url,
+                    "pickle",
+                    f"member {name} is a pickle ({last}); kraken never "
+                    "unpickles shard data, and a shard holding one was not written by the kraken "
+                    "pipeline: refusing the whole shard",
+                    key=key,
+                )
             sample = samples.setdefault(key, {"__key__": key, "__url__": url})
             if suffix in sample:
                 raise ShardError(url, "unreadable", f"member {name} appears twice", key=key)
@@ -181,23 +187,39 @@ def read_tar_shard(url: str, expected: int | None = None) -> list[RawSample]:
     out = list(samples.values())
     for sample in out:
         if "meta.json" not in sample:
-            raise ShardError(url, "incomplete", "lacks member(s) meta.json (a truncated or partly written shard)",
-                             key=sample["__key__"])
+            raise ShardError(
+                url,
+                "incomplete",
+                "lacks member(s) meta.json (a truncated or partly written shard)",
+                key=sample["__key__"],
+            )
         try:
             meta = decode_meta(sample["meta.json"], f"{sample['__key__']}.meta.json")
         except FormatError as err:
             raise ShardError(url, "unreadable", str(err), key=sample["__key__"]) from None
         if meta.get("contract_version") != CONTRACT_VERSION:
-            raise ShardError(url, "version", f"contract version {meta.get('contract_version')!r} is not supported "
-                             f"(this reader knows version {CONTRACT_VERSION}); upgrade kraken or re-run the "
-                             "pipeline", key=sample["__key__"])
+            raise ShardError(
+                url,
+                "version",
+                f"contract version {meta.get('contract_version')!r} is not supported "
+                f"(this reader knows version {CONTRACT_VERSION}); upgrade kraken or re-run the "
+                "pipeline",
+                key=sample["__key__"],
+            )
         missing = [s for s in required_members(meta) if s not in sample]
         if missing:
-            raise ShardError(url, "incomplete", f"lacks member(s) {', '.join(missing)} (a truncated or partly "
-                             "written shard)", key=sample["__key__"])
+            raise ShardError(
+                url,
+                "incomplete",
+                f"lacks member(s) {', '.join(missing)} (a truncated or partly written shard)",
+                key=sample["__key__"],
+            )
     if expected is not None and len(out) != expected:
-        raise ShardError(url, "truncated" if len(out) < expected else "incomplete",
-                         f"holds {len(out)} samples, the manifest says {expected}")
+        raise ShardError(
+            url,
+            "truncated" if len(out) < expected else "incomplete",
+            f"holds {len(out)} samples, the manifest says {expected}",
+        )
     if not out:
         raise ShardError(url, "unreadable", "holds no samples")
     return out

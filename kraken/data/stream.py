@@ -100,9 +100,18 @@ def read_shards(src: Iterator[dict], expected: dict[str, int | None], handler: C
         yield from samples
 
 
-def decode_items(src: Iterator[dict], *, view: str, skip: int, handler: Callable, errors: ErrorCounts,
-                 rank: int, worker: int, rasters: str = "sparse",
-                 contents: tuple[str, ...] | None = None) -> Iterator[Item]:
+def decode_items(
+    src: Iterator[dict],
+    *,
+    view: str,
+    skip: int,
+    handler: Callable,
+    errors: ErrorCounts,
+    rank: int,
+    worker: int,
+    rasters: str = "sparse",
+    contents: tuple[str, ...] | None = None,
+) -> Iterator[Item]:
     """Raw samples -> Items, dropping the first `skip` items of the stream undecoded."""
     index = 0
     sparse = check_rasters(rasters) == "sparse"
@@ -157,10 +166,21 @@ class ShardStream(torch.utils.data.IterableDataset):
       ValueError: bad arguments, no shards, or the same shard listed twice.
     """
 
-    def __init__(self, shards, *, view: str = "scene", rasters: str = "sparse", contents: tuple[str, ...] | None = None,
-                 seed: int = 0, epoch: int = 0, shuffle_shards: bool = True,
-                 shuffle_buffer: int = 256, handler: str | Callable = reraise, rank: int | None = None,
-                 world_size: int | None = None):
+    def __init__(
+        self,
+        shards,
+        *,
+        view: str = "scene",
+        rasters: str = "sparse",
+        contents: tuple[str, ...] | None = None,
+        seed: int = 0,
+        epoch: int = 0,
+        shuffle_shards: bool = True,
+        shuffle_buffer: int = 256,
+        handler: str | Callable = reraise,
+        rank: int | None = None,
+        world_size: int | None = None,
+    ):
         super().__init__()
         self.shards: list[Shard] = expand_shards(shards)
         urls = [s.url for s in self.shards]
@@ -199,8 +219,12 @@ class ShardStream(torch.utils.data.IterableDataset):
         """What a position is valid for: a resume must match all of it."""
         names = [s.url.rsplit("/", 1)[-1] for s in self.shards]
         return {
-            "seed": self.seed, "world_size": self.world_size, "num_workers": max(1, int(num_workers)),
-            "view": self.view, "shuffle_buffer": self.shuffle_buffer, "shuffle_shards": self.shuffle_shards,
+            "seed": self.seed,
+            "world_size": self.world_size,
+            "num_workers": max(1, int(num_workers)),
+            "view": self.view,
+            "shuffle_buffer": self.shuffle_buffer,
+            "shuffle_shards": self.shuffle_shards,
             "shards": hashlib.sha256("\n".join(names).encode()).hexdigest()[:16],
         }
 
@@ -212,23 +236,33 @@ class ShardStream(torch.utils.data.IterableDataset):
           UserError (a ValueError): the position was saved with other settings, or does not cover this rank.
         """
         mine = self.fingerprint(position.fingerprint.get("num_workers", 1))
-        diffs = [f"{k}: {position.fingerprint.get(k)!r} saved, {v!r} here" for k, v in mine.items()
-                 if position.fingerprint.get(k) != v]
+        diffs = [
+            f"{k}: {position.fingerprint.get(k)!r} saved, {v!r} here"
+            for k, v in mine.items()
+            if position.fingerprint.get(k) != v
+        ]
         if diffs:
-            raise UserError(f"position was saved with other data settings ({'; '.join(diffs)}); "
-                             "resume needs the same shards, seed, view, buffer, world size and workers")
+            raise UserError(
+                f"position was saved with other data settings ({'; '.join(diffs)}); "
+                "resume needs the same shards, seed, view, buffer, world size and workers"
+            )
         consumed = position.for_rank(self.rank)
         self.epoch = position.epoch
-        self._resume = {"epoch": position.epoch, "consumed": consumed,
-                        "num_workers": position.fingerprint["num_workers"]}
+        self._resume = {
+            "epoch": position.epoch,
+            "consumed": consumed,
+            "num_workers": position.fingerprint["num_workers"],
+        }
 
     def skip_counts(self, num_workers: int) -> dict[int, int]:
         """Items to skip per worker in the current epoch (empty when not resuming it)."""
         if self._resume is None or self._resume["epoch"] != self.epoch:
             return {}
         if self._resume["num_workers"] != max(1, num_workers):
-            raise UserError(f"position was saved with {self._resume['num_workers']} DataLoader workers per rank, "
-                             f"this loader has {max(1, num_workers)}: resume with the same num_workers")
+            raise UserError(
+                f"position was saved with {self._resume['num_workers']} DataLoader workers per rank, "
+                f"this loader has {max(1, num_workers)}: resume with the same num_workers"
+            )
         return self._resume["consumed"]
 
     def pipeline(self, worker: int, num_workers: int):
@@ -238,8 +272,10 @@ class ShardStream(torch.utils.data.IterableDataset):
         skip = self.skip_counts(num_workers).get(worker, 0)
         errors = ErrorCounts()
         stages = [
-            wds.SimpleShardList([s.url for s in self.shards],
-                                seed=derive_seed(self.seed, self.epoch, "shards") if self.shuffle_shards else None),
+            wds.SimpleShardList(
+                [s.url for s in self.shards],
+                seed=derive_seed(self.seed, self.epoch, "shards") if self.shuffle_shards else None,
+            ),
             wds.filters.pipelinefilter(split_by_node)(self.rank, self.world_size),
             wds.split_by_worker,
             wds.filters.pipelinefilter(read_shards)({s.url: s.scenes for s in self.shards}, self.handler, errors),
@@ -247,9 +283,18 @@ class ShardStream(torch.utils.data.IterableDataset):
         if self.shuffle_buffer > 1:
             seed = derive_seed(self.seed, self.epoch, self.rank, worker, "samples")
             stages.append(wds.shuffle(self.shuffle_buffer, initial=self.shuffle_buffer, seed=seed))
-        stages.append(wds.filters.pipelinefilter(decode_items)(
-            view=self.view, skip=skip, handler=self.handler, errors=errors, rank=self.rank, worker=worker,
-            rasters=self.rasters, contents=self.contents))
+        stages.append(
+            wds.filters.pipelinefilter(decode_items)(
+                view=self.view,
+                skip=skip,
+                handler=self.handler,
+                errors=errors,
+                rank=self.rank,
+                worker=worker,
+                rasters=self.rasters,
+                contents=self.contents,
+            )
+        )
         return wds.DataPipeline(*stages)
 
     def __iter__(self) -> Iterator[Item]:

@@ -21,8 +21,16 @@ from kraken.errors import FormatError
 from kraken.format import Sample, decode_bundle
 from kraken.format.sample import CONTENTS
 
-__all__ = ["VIEWS", "RASTER_FORMS", "Item", "items_from_sample", "count_items", "check_view", "check_rasters",
-           "check_contents"]
+__all__ = [
+    "VIEWS",
+    "RASTER_FORMS",
+    "Item",
+    "items_from_sample",
+    "count_items",
+    "check_view",
+    "check_rasters",
+    "check_contents",
+]
 
 VIEWS = ("scene", "agent")
 RASTER_FORMS = ("sparse", "dense")  # how a dataset gives a sample's raster (kraken.data.raster)

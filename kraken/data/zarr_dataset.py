@@ -27,6 +27,7 @@ from kraken.data.views import Item, check_contents, check_rasters, check_view, t
 from kraken.errors import FormatError
 from kraken.format.manifest import MANIFEST
 from kraken.format.zarr_store import ZarrShard
+from kraken.paths import is_remote
 
 __all__ = ["ZarrScenes"]
 
@@ -34,9 +35,12 @@ __all__ = ["ZarrScenes"]
 def _zarr_paths(stores) -> list[str]:
     if isinstance(stores, (str, os.PathLike)):
         stores = str(stores)
-        is_url = "://" in stores
-        if (stores.endswith(".json") or (is_url and not stores.rstrip("/").endswith(".zarr"))
-                or (not is_url and os.path.isfile(os.path.join(stores, MANIFEST)))):
+        is_url = is_remote(stores)
+        if (
+            stores.endswith(".json")
+            or (is_url and not stores.rstrip("/").endswith(".zarr"))
+            or (not is_url and os.path.isfile(os.path.join(stores, MANIFEST)))
+        ):
             return [s.url for s in shards_from_manifest(stores, "zarr")]  # a manifest, or an OUTPUT folder
         return [stores]
     return [s.url if isinstance(s, Shard) else str(s) for s in stores]
@@ -56,8 +60,9 @@ class ZarrScenes(torch.utils.data.Dataset):
       ValueError: a scenario id appears in two stores.
     """
 
-    def __init__(self, stores, *, view: str = "scene", rasters: str = "sparse",
-                 contents: tuple[str, ...] | None = None):
+    def __init__(
+        self, stores, *, view: str = "scene", rasters: str = "sparse", contents: tuple[str, ...] | None = None
+    ):
         self.paths = _zarr_paths(stores)
         if not self.paths:
             raise ValueError(f"stores should name at least one Zarr shard, got {stores!r}")
@@ -84,7 +89,7 @@ class ZarrScenes(torch.utils.data.Dataset):
     @staticmethod
     def _predict_rows(shard: ZarrShard) -> list[np.ndarray]:
         offsets, is_predict = shard.agent_offsets, shard.is_predict
-        return [is_predict[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
+        return [is_predict[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
 
     def __len__(self) -> int:
         return len(self._items)
@@ -107,8 +112,10 @@ class ZarrScenes(torch.utils.data.Dataset):
         k, i, target = self._items[index]
         sample = self._store(k).sample(i, sparse=self.rasters == "sparse", contents=self.contents)
         if target >= 0 and not (target < sample.num_agents and sample.is_predict[target]):
-            raise FormatError(f"{self.paths[k]}[{i}]: the store's is_predict index says agent {target} is to be "
-                              "predicted, its agents.ktb does not")
+            raise FormatError(
+                f"{self.paths[k]}[{i}]: the store's is_predict index says agent {target} is to be "
+                "predicted, its agents.ktb does not"
+            )
         return Item(sample, target, (-1, -1, index))
 
     def indices_of(self, scenario_id: str) -> list[int]:
@@ -134,8 +141,10 @@ class ZarrScenes(torch.utils.data.Dataset):
         for j in indices:
             if self._items[j][2] == target:
                 return j
-        raise KeyError(f"scenario {scenario_id!r} has no tracks_to_predict agent at index {target!r}; "
-                       f"its targets are {[self._items[j][2] for j in indices]}")
+        raise KeyError(
+            f"scenario {scenario_id!r} has no tracks_to_predict agent at index {target!r}; "
+            f"its targets are {[self._items[j][2] for j in indices]}"
+        )
 
     @property
     def scenario_ids(self) -> list[str]:

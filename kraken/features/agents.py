@@ -30,10 +30,10 @@ __all__ = [
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Attributes:
-      history_steps: past steps kept, the current one included (11 = 1.1 s at 10 Hz).
-      future_steps: steps after the current one kept as targets (80 = 8 s).
-      max_gap: interior gaps of up to this many missing steps in the history are filled by
-        linear interpolation; longer gaps stay invalid.
+    history_steps: past steps kept, the current one included (11 = 1.1 s at 10 Hz).
+    future_steps: steps after the current one kept as targets (80 = 8 s).
+    max_gap: interior gaps of up to this many missing steps in the history are filled by
+      linear interpolation; longer gaps stay invalid.
     """
 
     history_steps: int = HISTORY_STEPS
@@ -159,8 +159,17 @@ def agent_features_from_scene(scene: Scene, origin: np.ndarray, config: AgentCon
     history = np.where(hist_valid[..., None], history, 0.0).astype(np.float32)
 
     current = np.stack(
-        [x[:, c], y[:, c], wrap_angle(cur_heading), tr.vx[rows, c], tr.vy[rows, c],
-         tr.length[rows, c], tr.width[rows, c], tr.height[rows, c]], axis=-1
+        [
+            x[:, c],
+            y[:, c],
+            wrap_angle(cur_heading),
+            tr.vx[rows, c],
+            tr.vy[rows, c],
+            tr.length[rows, c],
+            tr.width[rows, c],
+            tr.height[rows, c],
+        ],
+        axis=-1,
     ).astype(np.float32)
 
     future = future_valid = None

@@ -77,8 +77,10 @@ def featurize_config_from_dict(data: dict, where: str = "featurize config") -> F
         defaults = {f.name: getattr(cls(), f.name) for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - set(defaults))
         if unknown:
-            raise ValueError(f"{where}: unknown field(s) {', '.join(f'{table}.{k}' for k in unknown)}; "
-                             f"known: {', '.join(f'{table}.{k}' for k in defaults)}")
+            raise ValueError(
+                f"{where}: unknown field(s) {', '.join(f'{table}.{k}' for k in unknown)}; "
+                f"known: {', '.join(f'{table}.{k}' for k in defaults)}"
+            )
         fields = {k: _value(f"{where}: {table}.{k}", defaults[k], v) for k, v in values.items()}
         try:
             parts[table] = cls(**fields)

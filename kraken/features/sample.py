@@ -62,8 +62,14 @@ class FeaturizeConfig:
 
 
 def sample_from_scene(
-    scene: Scene, config: FeaturizeConfig = FeaturizeConfig(), *, source: str = "", record: int = -1,
-    split: str = "training", input_format: str = "scenario", absent_channels: tuple[str, ...] = (),
+    scene: Scene,
+    config: FeaturizeConfig = FeaturizeConfig(),
+    *,
+    source: str = "",
+    record: int = -1,
+    split: str = "training",
+    input_format: str = "scenario",
+    absent_channels: tuple[str, ...] = (),
     absent_map_fields: tuple[str, ...] = (),
 ) -> Sample:
     """Featurizes one decoded scenario.
@@ -85,8 +91,12 @@ def sample_from_scene(
     if scene.roadgraph.num_features == 0:
         raise RecordError("empty", "the scenario has no map features", field="map_features", **where)
     if not scene.tracks.valid[scene.sdc_track_index, scene.current_time_index]:
-        raise RecordError("missing_field", "the SDC is not valid at the current step, so the scene has no centre",
-                          field=f"tracks[{scene.sdc_track_index}].states[{scene.current_time_index}].valid", **where)
+        raise RecordError(
+            "missing_field",
+            "the SDC is not valid at the current step, so the scene has no centre",
+            field=f"tracks[{scene.sdc_track_index}].states[{scene.current_time_index}].valid",
+            **where,
+        )
     center, angle = frame_of(scene, config.raster)
     # The raster is drawn from the vector map as stored (1 cm), so that drawing it again from a
     # sample's vectors gives it bit for bit (kraken.raster.from_vectors).
@@ -114,11 +124,18 @@ def sample_from_scene(
     history = dequantize_history(quantize_history(agents.history, agents.history_valid))
     future = None
     if agents.future is not None:
-        future = dequantize_future(*quantize_future(agents.future, agents.future_valid, agents.current),
-                                   agents.future_valid, agents.current)
+        future = dequantize_future(
+            *quantize_future(agents.future, agents.future_valid, agents.current), agents.future_valid, agents.current
+        )
     arrays = {name: getattr(agents, name) for name in AGENT_ARRAYS}
     arrays.update(history=history, future=future)
-    sample = Sample(scenario_id=scene.scenario_id, meta=meta, raster_map=raster.map if raster else None,
-                    raster_velocity=raster.velocity if raster else None, **arrays, **vectors)
+    sample = Sample(
+        scenario_id=scene.scenario_id,
+        meta=meta,
+        raster_map=raster.map if raster else None,
+        raster_velocity=raster.velocity if raster else None,
+        **arrays,
+        **vectors,
+    )
     sample.validate()
     return sample

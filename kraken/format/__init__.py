@@ -1,8 +1,8 @@
 """The shard contract (docs/FORMAT.md): numpy, stdlib and zstandard only, no framework imports.
 
-    from kraken.format import encode_members, decode_members
-    members = encode_members(sample)          # {"meta.json": ..., "raster.ktb": ..., "agents.ktb": ...}
-    assert decode_members(members).scenario_id == sample.scenario_id
+from kraken.format import encode_members, decode_members
+members = encode_members(sample)          # {"meta.json": ..., "raster.ktb": ..., "agents.ktb": ...}
+assert decode_members(members).scenario_id == sample.scenario_id
 """
 
 from kraken.format.bundle import DTYPES, decode_bundle, encode_bundle

@@ -75,8 +75,9 @@ def encode_bundle(
             data = np.ascontiguousarray(data.view(np.uint8).reshape(-1, dtype.itemsize).T)
         header.append({"name": name, "dtype": dtype.str, "shape": list(array.shape), "shuffle": do_shuffle})
         parts.append(data.reshape(-1).view(np.uint8))
-    head = json.dumps({"arrays": header} if meta is None else {"arrays": header, "meta": meta},
-                      sort_keys=True, separators=(",", ":")).encode()
+    head = json.dumps(
+        {"arrays": header} if meta is None else {"arrays": header, "meta": meta}, sort_keys=True, separators=(",", ":")
+    ).encode()
     # Streaming the arrays' own buffers into one frame avoids copying megabytes of raster.
     stream = zstandard.ZstdCompressor(level=level).compressobj(size=sum(p.nbytes for p in parts))
     body = [stream.compress(p.data) for p in parts if p.nbytes]
@@ -122,8 +123,9 @@ def decode_bundle(data: bytes, *, where: str = "bundle") -> dict[str, np.ndarray
             shape = tuple(map(int, entry["shape"]))
             if shape and min(shape) < 0:
                 raise FormatError(f"{where}: array {entry['name']!r} has a negative shape {shape}")
-            specs.append((str(entry["name"]), dtype, shape, math.prod(shape) * dtype.itemsize,
-                          bool(entry.get("shuffle", False))))
+            specs.append(
+                (str(entry["name"]), dtype, shape, math.prod(shape) * dtype.itemsize, bool(entry.get("shuffle", False)))
+            )
     except FormatError:
         raise
     except (ValueError, KeyError, TypeError, struct.error) as err:

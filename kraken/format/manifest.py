@@ -73,8 +73,13 @@ def encode_json(obj) -> str:
 
 def dead_letter_sort_key(entry: dict) -> tuple:
     record = entry.get("record")
-    return (entry.get("source") or "", -1 if record is None else record, entry.get("stage") or "",
-            entry.get("kind") or "", entry.get("message") or "")
+    return (
+        entry.get("source") or "",
+        -1 if record is None else record,
+        entry.get("stage") or "",
+        entry.get("kind") or "",
+        entry.get("message") or "",
+    )
 
 
 def compact_summary(summary: dict) -> dict:
@@ -92,25 +97,27 @@ def compact_summary(summary: dict) -> dict:
             kinds[e["kind"]] = kinds.get(e["kind"], 0) + 1
         compact["dead_letters"] = len(summary["dead_letter"])
         compact["dead_letter_kinds"] = dict(sorted(kinds.items()))
-        compact["identical_duplicates"] = sum(e["kind"] == "duplicate" and e.get("identical") is True
-                                              for e in summary["dead_letter"])
+        compact["identical_duplicates"] = sum(
+            e["kind"] == "duplicate" and e.get("identical") is True for e in summary["dead_letter"]
+        )
     zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
     if not zarr:
         return compact
     files = [f for f in summary["files"] if ".zarr/" not in f["path"]]
-    files.append({
-        "path": zarr[0]["path"].split("/")[0],
-        "bytes": sum(f["bytes"] for f in zarr),
-        "files": len(zarr),
-        "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
-    })
+    files.append(
+        {
+            "path": zarr[0]["path"].split("/")[0],
+            "bytes": sum(f["bytes"] for f in zarr),
+            "files": len(zarr),
+            "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
+        }
+    )
     return {**compact, "files": files}
 
 
 def _shard_entry(summary: dict, first_record: int) -> dict:
     compact = compact_summary(summary)
-    files = [{k: f[k] for k in ("path", "bytes", "sha256", "files", "tree_sha256") if k in f}
-             for f in compact["files"]]
+    files = [{k: f[k] for k in ("path", "bytes", "sha256", "files", "tree_sha256") if k in f} for f in compact["files"]]
     return {
         "shard": summary["shard"],
         "name": summary["name"],
@@ -133,8 +140,9 @@ def sorted_dead_letters(shard_dead_letters: Iterable[list[dict]], file_errors: l
     return heapq.merge(sorted(file_errors, key=dead_letter_sort_key), shards, key=dead_letter_sort_key)
 
 
-def build_manifest(identity: dict, header: dict, summaries: list[dict], file_errors: list[dict],
-                   layout, stats: dict) -> dict:
+def build_manifest(
+    identity: dict, header: dict, summaries: list[dict], file_errors: list[dict], layout, stats: dict
+) -> dict:
     """The manifest, from everything the run produced.
 
     Args:

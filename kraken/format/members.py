@@ -24,18 +24,41 @@ from __future__ import annotations
 import collections
 import json
 import sys
+from typing import Any
 
 import numpy as np
 
 from kraken.errors import FormatError
 from kraken.format.bundle import decode_bundle, encode_bundle
 from kraken.format.quantize import dequantize_future, dequantize_history, quantize_future, quantize_history
-from kraken.format.sample import AGENT_ARRAYS, CONTRACT_VERSION, NUM_MAP_CHANNELS, NUM_VELOCITY_CHANNELS, Sample, SparseRaster
+from kraken.format.sample import (
+    AGENT_ARRAYS,
+    CONTRACT_VERSION,
+    NUM_MAP_CHANNELS,
+    NUM_VELOCITY_CHANNELS,
+    Sample,
+    SparseRaster,
+)
 from kraken.format.vector_map import map_from_stored, stored_map
 
-__all__ = ["MEMBER_SUFFIXES", "required_members", "encode_members", "decode_members", "wds_decoder", "decode_meta", "check_key", "stored_agents",
-           "agents_from_stored", "stored_raster", "raster_from_stored", "sparse_from_stored", "dense_from_sparse", "STORED_AGENT_ARRAYS",
-           "STORED_RASTER_ARRAYS", "RasterBuffers"]
+__all__ = [
+    "MEMBER_SUFFIXES",
+    "required_members",
+    "encode_members",
+    "decode_members",
+    "wds_decoder",
+    "decode_meta",
+    "check_key",
+    "stored_agents",
+    "agents_from_stored",
+    "stored_raster",
+    "raster_from_stored",
+    "sparse_from_stored",
+    "dense_from_sparse",
+    "STORED_AGENT_ARRAYS",
+    "STORED_RASTER_ARRAYS",
+    "RasterBuffers",
+]
 
 MEMBER_SUFFIXES = ("meta.json", "raster.ktb", "agents.ktb", "map.ktb")
 # Shuffled in map.ktb: the arrays where it saves most (1.5 KB on the real scene); each shuffled
@@ -46,15 +69,35 @@ _MAP_SHUFFLED = ("id", "point_jump_cm", "left_neighbors", "right_neighbors", "le
 def required_members(meta: dict) -> tuple[str, ...]:
     """The member suffixes a sample with this meta has: meta.json and agents.ktb, raster.ktb when
     meta.contents holds "rasters", map.ktb when it holds "vectors"."""
-    contents = meta.get("contents") if isinstance(meta.get("contents"), list) else []
-    return tuple(s for s in MEMBER_SUFFIXES if s in ("meta.json", "agents.ktb")
-                 or (s == "raster.ktb" and "rasters" in contents) or (s == "map.ktb" and "vectors" in contents))
+    contents: list = meta["contents"] if isinstance(meta.get("contents"), list) else []
+    return tuple(
+        s
+        for s in MEMBER_SUFFIXES
+        if s in ("meta.json", "agents.ktb")
+        or (s == "raster.ktb" and "rasters" in contents)
+        or (s == "map.ktb" and "vectors" in contents)
+    )
+
+
 # Shuffling helps zstd on these two; the future increments compress as well unshuffled, and
 # unshuffling them cost more decode time than the bytes it saved.
 _SHUFFLED = ("current", "history_q")
 # What agents.ktb stores in place of the Sample's float history and future.
-STORED_AGENT_ARRAYS = ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest", "difficulty",
-                       "current", "history_q", "history_valid", "future_dxy", "future_heading", "future_valid")
+STORED_AGENT_ARRAYS = (
+    "track_index",
+    "id",
+    "type",
+    "is_sdc",
+    "is_predict",
+    "is_interest",
+    "difficulty",
+    "current",
+    "history_q",
+    "history_valid",
+    "future_dxy",
+    "future_heading",
+    "future_valid",
+)
 
 
 def check_key(key: str) -> str:
@@ -72,9 +115,10 @@ def encode_members(sample: Sample, *, level: int = 3) -> dict[str, bytes]:
     if sample.has_rasters:
         members["raster.ktb"] = encode_bundle(stored_raster(sample), shuffle=_RASTER_SHUFFLED, level=level)
     members["agents.ktb"] = encode_bundle(stored_agents(sample), shuffle=_SHUFFLED, level=level)
-    if sample.has_vectors:
-        members["map.ktb"] = encode_bundle(stored_map(sample.roadgraph, sample.signals), shuffle=_MAP_SHUFFLED,
-                                           level=level)
+    if sample.roadgraph is not None and sample.signals is not None:  # validated: exactly when it has vectors
+        members["map.ktb"] = encode_bundle(
+            stored_map(sample.roadgraph, sample.signals), shuffle=_MAP_SHUFFLED, level=level
+        )
     return members
 
 
@@ -111,15 +155,23 @@ def wds_decoder(key: str, data: bytes):
         return raster_from_stored(stored, key)
     if suffix.endswith("map.ktb"):
         roadgraph, signals = map_from_stored(stored, key)
-        out = {name: value for name, value in stored.items()
-               if name not in ("point_step_cm", "point_jump_cm", "signal_stop_cm")}
+        out = {
+            name: value
+            for name, value in stored.items()
+            if name not in ("point_step_cm", "point_jump_cm", "signal_stop_cm")
+        }
         return {**out, "points": np.ascontiguousarray(roadgraph.points.values), "signal_stop_point": signals.stop_point}
     return stored
 
 
-def decode_members(members: dict[str, bytes], *, where: str = "sample",
-                   buffers: RasterBuffers | None = None, sparse: bool = False,
-                   contents: tuple[str, ...] | None = None) -> Sample:
+def decode_members(
+    members: dict[str, bytes],
+    *,
+    where: str = "sample",
+    buffers: RasterBuffers | None = None,
+    sparse: bool = False,
+    contents: tuple[str, ...] | None = None,
+) -> Sample:
     """Rebuilds and validates a Sample from its members (suffix -> bytes).
 
     Dense raster_map and raster_velocity are read-only (they may be reused buffers); copy them
@@ -153,18 +205,34 @@ def decode_members(members: dict[str, bytes], *, where: str = "sample",
     missing = [s for s in required_members(meta) if s not in members]
     if missing:
         raise FormatError(f"{where}: missing member(s) {', '.join(missing)}")
-    return sample_from_bundles(meta, members.get("raster.ktb"), members["agents.ktb"], members.get("map.ktb"),
-                               where=where, buffers=buffers, sparse=sparse, contents=contents)
+    return sample_from_bundles(
+        meta,
+        members.get("raster.ktb"),
+        members["agents.ktb"],
+        members.get("map.ktb"),
+        where=where,
+        buffers=buffers,
+        sparse=sparse,
+        contents=contents,
+    )
 
 
-def sample_from_bundles(meta: dict, raster_ktb: bytes | None, agents_ktb: bytes, map_ktb: bytes | None = None, *,
-                        where: str, buffers: RasterBuffers | None = None, sparse: bool = False,
-                        contents: tuple[str, ...] | None = None) -> Sample:
+def sample_from_bundles(
+    meta: dict,
+    raster_ktb: bytes | None,
+    agents_ktb: bytes,
+    map_ktb: bytes | None = None,
+    *,
+    where: str,
+    buffers: RasterBuffers | None = None,
+    sparse: bool = False,
+    contents: tuple[str, ...] | None = None,
+) -> Sample:
     """A validated Sample from its meta and its bundles (decode_members' second half; the Zarr
     store keeps the same bundles). A bundle is None when meta.contents leaves it out, and is
     not decoded when `contents` does (as decode_members)."""
     if contents is not None:
-        held = meta.get("contents") if isinstance(meta.get("contents"), list) else []
+        held: list = meta["contents"] if isinstance(meta.get("contents"), list) else []
         kept = [c for c in held if c in contents]
         if not kept:
             raise FormatError(f"{where}: holds {held}, none of the {list(contents)} asked for")
@@ -183,11 +251,12 @@ def sample_from_bundles(meta: dict, raster_ktb: bytes | None, agents_ktb: bytes,
     if map_ktb is not None:
         roadgraph, signals = map_from_stored(decode_bundle(map_ktb, where=f"{where}.map.ktb"), f"{where}.map.ktb")
         vectors = {"roadgraph": roadgraph, "signals": signals}
+    agent_fields: dict[str, Any] = {name: agents.get(name) for name in AGENT_ARRAYS}
     sample = Sample(
         scenario_id=str(meta.get("scenario_id")),
         meta=meta,
         **rasters,
-        **{name: agents.get(name) for name in AGENT_ARRAYS},
+        **agent_fields,
         **vectors,
     )
     sample.validate(where, map_checked=map_ktb is not None)
@@ -267,13 +336,23 @@ def stored_raster(sample: Sample) -> dict:
     """The raster arrays as raster.ktb stores them (non-zero entries, see the module docstring)."""
     sparse = sample.sparse_raster
     if sparse is None:
+        assert sample.raster_map is not None and sample.raster_velocity is not None  # validated: it has rasters
         flat_map, flat_velocity = sample.raster_map.reshape(-1), sample.raster_velocity.reshape(-1)
         map_index, velocity_index = flat_nonzero(flat_map), flat_nonzero(flat_velocity)
-        sparse = SparseRaster(int(sample.raster_map.shape[-1]), map_index, flat_map[map_index], velocity_index,
-                              flat_velocity[velocity_index])
-    return {"raster_size": np.array([sparse.size], np.int32),
-            "map_step": _steps(sparse.map_index), "map_value": sparse.map_value,
-            "velocity_step": _steps(sparse.velocity_index), "velocity_value": sparse.velocity_value}
+        sparse = SparseRaster(
+            int(sample.raster_map.shape[-1]),
+            map_index,
+            flat_map[map_index],
+            velocity_index,
+            flat_velocity[velocity_index],
+        )
+    return {
+        "raster_size": np.array([sparse.size], np.int32),
+        "map_step": _steps(sparse.map_index),
+        "map_value": sparse.map_value,
+        "velocity_step": _steps(sparse.velocity_index),
+        "velocity_value": sparse.velocity_value,
+    }
 
 
 def sparse_from_stored(stored: dict, where: str) -> SparseRaster:
@@ -292,12 +371,15 @@ def sparse_from_stored(stored: dict, where: str) -> SparseRaster:
     for name, dtype, channels in (("map", np.uint8, NUM_MAP_CHANNELS), ("velocity", np.int16, NUM_VELOCITY_CHANNELS)):
         step, value = stored[f"{name}_step"], stored[f"{name}_value"]
         if step.dtype != np.int32 or value.dtype != dtype or step.shape != value.shape or step.ndim != 1:
-            raise FormatError(f"{where}: {name}_step / {name}_value should be int32 / {np.dtype(dtype)} (n,), got "
-                              f"{step.dtype} {step.shape} / {value.dtype} {value.shape}")
+            raise FormatError(
+                f"{where}: {name}_step / {name}_value should be int32 / {np.dtype(dtype)} (n,), got "
+                f"{step.dtype} {step.shape} / {value.dtype} {value.shape}"
+            )
         limit = channels * s * s
         # Positive steps summing below the limit: the int32 running sum cannot overflow.
-        if len(step) and (step[0] < 0 or (len(step) > 1 and step[1:].min() <= 0)
-                          or int(step.sum(dtype=np.int64)) >= limit):
+        if len(step) and (
+            step[0] < 0 or (len(step) > 1 and step[1:].min() <= 0) or int(step.sum(dtype=np.int64)) >= limit
+        ):
             raise FormatError(f"{where}: {name}_step should give increasing indices within [0, {limit})")
         out[f"{name}_index"], out[f"{name}_value"] = np.cumsum(step, dtype=np.int32), value
     return SparseRaster(s, **out)
@@ -317,9 +399,10 @@ def dense_from_sparse(sparse: SparseRaster, buffers: RasterBuffers | None = None
     when given)."""
     s = sparse.size
     out = {}
-    for name, index, value, channels in (("raster_map", sparse.map_index, sparse.map_value, NUM_MAP_CHANNELS),
-                                         ("raster_velocity", sparse.velocity_index, sparse.velocity_value,
-                                          NUM_VELOCITY_CHANNELS)):
+    for name, index, value, channels in (
+        ("raster_map", sparse.map_index, sparse.map_value, NUM_MAP_CHANNELS),
+        ("raster_velocity", sparse.velocity_index, sparse.velocity_value, NUM_VELOCITY_CHANNELS),
+    ):
         size = channels * s * s
         # A new array is calloc'd: only the pages holding entries are touched.
         flat = np.zeros(size, value.dtype) if buffers is None else buffers.zeros(size, index, value.dtype)
@@ -333,7 +416,7 @@ def stored_agents(sample: Sample) -> dict:
     """The agent arrays as shards store them (STORED_AGENT_ARRAYS, fixed point)."""
     arrays = sample.agent_arrays()
     arrays["history_q"] = quantize_history(arrays.pop("history"), sample.history_valid)
-    if sample.has_future:
+    if sample.future_valid is not None:
         future = arrays.pop("future")
         arrays["future_dxy"], arrays["future_heading"] = quantize_future(future, sample.future_valid, sample.current)
     return {name: arrays[name] for name in STORED_AGENT_ARRAYS if name in arrays}
@@ -359,14 +442,18 @@ def agents_from_stored(stored: dict, where: str) -> dict:
     a = len(agents["id"])
     valid = agents["history_valid"]
     if valid.ndim != 2 or agents["history_q"].shape != (a, valid.shape[1], 5):
-        raise FormatError(f"{where}: history_q should be ({a}, H, 5) to match history_valid {valid.shape}, "
-                          f"got {agents['history_q'].shape}")
+        raise FormatError(
+            f"{where}: history_q should be ({a}, H, 5) to match history_valid {valid.shape}, "
+            f"got {agents['history_q'].shape}"
+        )
     agents["history"] = dequantize_history(agents.pop("history_q"))
     if has_future:
         f = agents["future_valid"].shape
         if agents["future_dxy"].shape != (*f, 2) or agents["future_heading"].shape != f or len(f) != 2:
-            raise FormatError(f"{where}: future_dxy {agents['future_dxy'].shape} / future_heading "
-                              f"{agents['future_heading'].shape} do not match future_valid {f}")
+            raise FormatError(
+                f"{where}: future_dxy {agents['future_dxy'].shape} / future_heading "
+                f"{agents['future_heading'].shape} do not match future_valid {f}"
+            )
         if agents["current"].shape != (a, 8):
             raise FormatError(f"{where}: current should be ({a}, 8), got {agents['current'].shape}")
         agents["future"] = dequantize_future(

@@ -88,8 +88,10 @@ class Predictions:
                 got = f"{value.dtype} {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
                 raise FormatError(f"{where}: {name} should be {np.dtype(dtype)} {want}, got {got}")
         if p and (self.scenario_index.min() < 0 or self.scenario_index.max() >= s):
-            raise FormatError(f"{where}: scenario_index should be in [0, {s}), got {self.scenario_index.min()}.."
-                              f"{self.scenario_index.max()}")
+            raise FormatError(
+                f"{where}: scenario_index should be in [0, {s}), got {self.scenario_index.min()}.."
+                f"{self.scenario_index.max()}"
+            )
         if not np.all(np.isfinite(self.trajectory)) or not np.all(np.isfinite(self.probability)):
             raise FormatError(f"{where}: trajectory or probability holds NaN or inf")
         if p and self.probability.min() < 0:
@@ -133,8 +135,10 @@ def read_predictions(path: str) -> Predictions:
         data = f.read()
     meta = decode_bundle_meta(data, where=str(path))
     if meta.get("format") != PREDICTIONS_FORMAT or meta.get("version") not in _READABLE_VERSIONS:
-        raise FormatError(f"{path}: not a {PREDICTIONS_FORMAT} file of version {' or '.join(map(str, _READABLE_VERSIONS))} "
-                          f"(format {meta.get('format')!r}, version {meta.get('version')!r})")
+        raise FormatError(
+            f"{path}: not a {PREDICTIONS_FORMAT} file of version {' or '.join(map(str, _READABLE_VERSIONS))} "
+            f"(format {meta.get('format')!r}, version {meta.get('version')!r})"
+        )
     arrays = decode_bundle(data, where=str(path))
     missing = sorted(set(_ARRAYS) - set(arrays))
     if missing:

@@ -38,8 +38,18 @@ CURRENT_FIELDS = ("x", "y", "heading", "vx", "vy", "length", "width", "height")
 HISTORY_FIELDS = ("x", "y", "heading", "vx", "vy")
 FUTURE_FIELDS = ("x", "y", "heading")
 GEOMETRY_KEYS = ("raster_size", "raster_resolution", "raster_rotate_to_sdc")
-META_KEYS = ("contract_version", "scenario_id", "split", "source", "record", "config_hash", "origin",
-             "raster_angle", "contents", *GEOMETRY_KEYS)
+META_KEYS = (
+    "contract_version",
+    "scenario_id",
+    "split",
+    "source",
+    "record",
+    "config_hash",
+    "origin",
+    "raster_angle",
+    "contents",
+    *GEOMETRY_KEYS,
+)
 
 # name -> (dtype, shape with "A" for agents, "S" raster size, "H" history, "F" future steps)
 AGENT_ARRAYS = {
@@ -63,8 +73,9 @@ RASTER_ARRAYS = {
 }
 
 # (name, dtype, shape) of every array, as validate checks them
-_ARRAY_SPECS = tuple((name, np.dtype(dtype), shape)
-                     for name, (dtype, shape) in {**RASTER_ARRAYS, **AGENT_ARRAYS}.items())
+_ARRAY_SPECS = tuple(
+    (name, np.dtype(dtype), shape) for name, (dtype, shape) in {**RASTER_ARRAYS, **AGENT_ARRAYS}.items()
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +97,7 @@ class RasterGeometry:
     rotate_to_sdc: bool
 
     @classmethod
-    def from_meta(cls, meta: dict, where: str = "meta") -> "RasterGeometry":
+    def from_meta(cls, meta: dict, where: str = "meta") -> RasterGeometry:
         """The geometry of a sample's meta.
 
         Raises:
@@ -98,8 +109,12 @@ class RasterGeometry:
         size, resolution, rotate = (meta[k] for k in GEOMETRY_KEYS)
         if isinstance(size, bool) or not isinstance(size, int) or size <= 0:
             raise FormatError(f"{where}: raster_size should be an int > 0, got {size!r}")
-        if (isinstance(resolution, bool) or not isinstance(resolution, (int, float)) or not math.isfinite(resolution)
-                or resolution <= 0):
+        if (
+            isinstance(resolution, bool)
+            or not isinstance(resolution, (int, float))
+            or not math.isfinite(resolution)
+            or resolution <= 0
+        ):
             raise FormatError(f"{where}: raster_resolution should be a finite number > 0 (m/px), got {resolution!r}")
         if not isinstance(rotate, bool):
             raise FormatError(f"{where}: raster_rotate_to_sdc should be true or false, got {rotate!r}")
@@ -107,8 +122,11 @@ class RasterGeometry:
 
     def to_meta(self) -> dict:
         """{raster_size, raster_resolution, raster_rotate_to_sdc}: plain JSON types."""
-        return {"raster_size": int(self.size), "raster_resolution": float(self.resolution),
-                "raster_rotate_to_sdc": bool(self.rotate_to_sdc)}
+        return {
+            "raster_size": int(self.size),
+            "raster_resolution": float(self.resolution),
+            "raster_rotate_to_sdc": bool(self.rotate_to_sdc),
+        }
 
     @property
     def extent_m(self) -> float:
@@ -146,7 +164,7 @@ class SparseRaster:
         return sum(getattr(self, f).nbytes for f in ("map_index", "map_value", "velocity_index", "velocity_value"))
 
     @classmethod
-    def from_dense(cls, raster_map: np.ndarray, raster_velocity: np.ndarray) -> "SparseRaster":
+    def from_dense(cls, raster_map: np.ndarray, raster_velocity: np.ndarray) -> SparseRaster:
         m, v = raster_map.reshape(-1), raster_velocity.reshape(-1)
         mi, vi = np.flatnonzero(m != 0), np.flatnonzero(v != 0)
         return cls(int(raster_map.shape[-1]), mi.astype(np.int32), m[mi], vi.astype(np.int32), v[vi])
@@ -155,9 +173,10 @@ class SparseRaster:
         """(raster_map uint8 (11, S, S), raster_velocity int16 (6, S, S)), new arrays."""
         s = self.size
         out = []
-        for index, value, dtype, channels in ((self.map_index, self.map_value, np.uint8, NUM_MAP_CHANNELS),
-                                              (self.velocity_index, self.velocity_value, np.int16,
-                                               NUM_VELOCITY_CHANNELS)):
+        for index, value, dtype, channels in (
+            (self.map_index, self.map_value, np.uint8, NUM_MAP_CHANNELS),
+            (self.velocity_index, self.velocity_value, np.int16, NUM_VELOCITY_CHANNELS),
+        ):
             flat = np.zeros(channels * s * s, dtype)  # calloc'd: only the touched pages are written
             flat[index] = value
             out.append(flat.reshape(channels, s, s))
@@ -171,13 +190,24 @@ class SparseRaster:
         """
         if not isinstance(self.size, int) or self.size <= 0:
             raise FormatError(f"{where}: raster size should be a positive int, got {self.size!r}")
-        for name, dtype, channels in (("map", np.uint8, NUM_MAP_CHANNELS), ("velocity", np.int16, NUM_VELOCITY_CHANNELS)):
+        for name, dtype, channels in (
+            ("map", np.uint8, NUM_MAP_CHANNELS),
+            ("velocity", np.int16, NUM_VELOCITY_CHANNELS),
+        ):
             index, value = getattr(self, f"{name}_index"), getattr(self, f"{name}_value")
-            if (not isinstance(index, np.ndarray) or not isinstance(value, np.ndarray) or index.dtype != np.int32
-                    or value.dtype != dtype or index.ndim != 1 or index.shape != value.shape):
-                raise FormatError(f"{where}: {name}_index / {name}_value should be int32 / {np.dtype(dtype)} (n,), got "
-                                  f"{getattr(index, 'dtype', type(index).__name__)} {getattr(index, 'shape', '')} / "
-                                  f"{getattr(value, 'dtype', type(value).__name__)} {getattr(value, 'shape', '')}")
+            if (
+                not isinstance(index, np.ndarray)
+                or not isinstance(value, np.ndarray)
+                or index.dtype != np.int32
+                or value.dtype != dtype
+                or index.ndim != 1
+                or index.shape != value.shape
+            ):
+                raise FormatError(
+                    f"{where}: {name}_index / {name}_value should be int32 / {np.dtype(dtype)} (n,), got "
+                    f"{getattr(index, 'dtype', type(index).__name__)} {getattr(index, 'shape', '')} / "
+                    f"{getattr(value, 'dtype', type(value).__name__)} {getattr(value, 'shape', '')}"
+                )
             size = channels * self.size * self.size
             if len(index) and (index[0] < 0 or index[-1] >= size or bool((index[1:] <= index[:-1]).any())):
                 raise FormatError(f"{where}: {name}_index should be increasing indices within [0, {size})")
@@ -268,14 +298,17 @@ class Sample(AgentArrays):
     def raster_size(self) -> int:
         if self.sparse_raster is None and self.raster_map is None:
             return self.geometry.size
-        return self.sparse_raster.size if self.sparse_raster is not None else int(self.raster_map.shape[-1])
+        if self.sparse_raster is not None:
+            return self.sparse_raster.size
+        assert self.raster_map is not None
+        return int(self.raster_map.shape[-1])
 
     @property
     def geometry(self) -> RasterGeometry:
         """The raster geometry of meta (validate checks it against the rasters' size)."""
         return RasterGeometry.from_meta(self.meta, f"sample {self.scenario_id}")
 
-    def dense(self) -> "Sample":
+    def dense(self) -> Sample:
         """This sample with dense raster_map and raster_velocity (itself when they are already)."""
         if self.sparse_raster is None:
             return self
@@ -293,7 +326,7 @@ class Sample(AgentArrays):
     @property
     def future_local(self) -> np.ndarray | None:
         """float32 (A, F, 3) the future in each agent's frame (derived, not stored)."""
-        if self.future is None:
+        if self.future is None or self.future_valid is None:
             return None
         return future_in_agent_frame(self.future, self.future_valid, self.current)
 
@@ -323,8 +356,9 @@ class Sample(AgentArrays):
             raise FormatError(f"{where}: meta lacks {', '.join(missing)}")
         contents = self.meta["contents"]
         if not isinstance(contents, list) or not contents or contents != [c for c in CONTENTS if c in contents]:
-            raise FormatError(f"{where}: meta.contents should list {' and/or '.join(CONTENTS)} in that order, "
-                              f"got {contents!r}")
+            raise FormatError(
+                f"{where}: meta.contents should list {' and/or '.join(CONTENTS)} in that order, got {contents!r}"
+            )
         sparse = self.sparse_raster
         if not self.has_rasters:
             if sparse is not None or self.raster_map is not None or self.raster_velocity is not None:
@@ -337,14 +371,22 @@ class Sample(AgentArrays):
             sparse.validate(where)
             size = sparse.size
         else:
-            size = self.raster_map.shape[-1] if isinstance(self.raster_map, np.ndarray) and self.raster_map.ndim == 3 else -1
+            size = (
+                self.raster_map.shape[-1]
+                if isinstance(self.raster_map, np.ndarray) and self.raster_map.ndim == 3
+                else -1
+            )
         if not self.has_rasters:
             size = -1
         geometry = RasterGeometry.from_meta(self.meta, where)
         if size >= 0 and geometry.size != size:
             raise FormatError(f"{where}: meta.raster_size {geometry.size} should equal the rasters' size, got {size}")
-        dims = {"S": size, "A": len(self.id), "H": self.history.shape[1] if self.history.ndim == 3 else -1,
-                "F": self.future.shape[1] if self.future is not None and self.future.ndim == 3 else -1}
+        dims: dict[str | int, int] = {
+            "S": size,
+            "A": len(self.id),
+            "H": self.history.shape[1] if self.history.ndim == 3 else -1,
+            "F": self.future.shape[1] if self.future is not None and self.future.ndim == 3 else -1,
+        }
         for name, dtype, shape in _ARRAY_SPECS:
             if (sparse is not None or not self.has_rasters) and name in RASTER_ARRAYS:
                 continue
@@ -365,8 +407,10 @@ class Sample(AgentArrays):
                 raise FormatError(f"{where}: holds a vector map although meta.contents is {self.meta['contents']}")
             return
         if not isinstance(self.roadgraph, RoadGraph) or not isinstance(self.signals, TrafficSignals):
-            raise FormatError(f"{where}: roadgraph and signals should be a RoadGraph and TrafficSignals, got "
-                              f"{type(self.roadgraph).__name__} and {type(self.signals).__name__}")
+            raise FormatError(
+                f"{where}: roadgraph and signals should be a RoadGraph and TrafficSignals, got "
+                f"{type(self.roadgraph).__name__} and {type(self.signals).__name__}"
+            )
         if not map_checked:
             try:
                 self.roadgraph.validate()
@@ -374,14 +418,15 @@ class Sample(AgentArrays):
             except ValueError as err:
                 raise FormatError(f"{where}: {err}") from None
         if self.signals.num_steps != history_steps:
-            raise FormatError(f"{where}: signals should have one row per history step ({history_steps}), "
-                              f"got {self.signals.num_steps}")
+            raise FormatError(
+                f"{where}: signals should have one row per history step ({history_steps}), got {self.signals.num_steps}"
+            )
 
 
 def future_in_agent_frame(future: np.ndarray, valid: np.ndarray, current: np.ndarray) -> np.ndarray:
     """Scene-frame futures (A, F, 3) -> each agent's frame, from its current pose (A, 8)."""
     h = current[:, 2].astype(np.float64)
-    xy = to_frame(future[..., :2], current[:, None, :2], h[:, None])
-    heading = wrap_angle(future[..., 2] - h[:, None])
+    xy = np.asarray(to_frame(future[..., :2], current[:, None, :2], h[:, None]))
+    heading = np.asarray(wrap_angle(future[..., 2] - h[:, None]))
     out = np.concatenate([xy, heading[..., None]], axis=-1).astype(np.float32)
     return np.where(valid[..., None], out, np.float32(0))

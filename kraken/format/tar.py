@@ -50,8 +50,8 @@ def split_member_name(name: str) -> tuple[str | None, str | None]:
 class TarShardWriter:
     """Writes one shard with the fixed headers above; refuses samples without a key.
 
-        with TarShardWriter(path) as tar:
-            tar.write(key, {"meta.json": b"...", "raster.ktb": b"..."})
+    with TarShardWriter(path) as tar:
+        tar.write(key, {"meta.json": b"...", "raster.ktb": b"..."})
     """
 
     def __init__(self, path: str):
@@ -96,8 +96,14 @@ def _plain_members(data: bytes) -> list[tuple[str, bytes]] | None:
             if header == _ZERO_BLOCK:  # end of archive
                 break
             checksum = sum(header) - sum(header[148:156]) + 8 * ord(" ")
-            if (len(header) < _BLOCK or header[257:265] != b"ustar\x0000" or header[156:157] not in (b"0", b"\0")
-                    or header[345] or header[124] & 0x80 or int(header[148:156].strip(b" \0"), 8) != checksum):
+            if (
+                len(header) < _BLOCK
+                or header[257:265] != b"ustar\x0000"
+                or header[156:157] not in (b"0", b"\0")
+                or header[345]
+                or header[124] & 0x80
+                or int(header[148:156].strip(b" \0"), 8) != checksum
+            ):
                 return None
             name = header[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
             size = int(header[124:136].strip(b" \0") or b"0", 8)

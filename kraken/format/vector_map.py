@@ -35,13 +35,29 @@ import numpy as np
 from kraken.errors import FormatError
 from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
 
-__all__ = ["POINT_UNIT", "POINT_SCALE", "MAP_RAGGED", "STORED_MAP_ARRAYS", "quantize_points", "dequantize_points", "stored_map", "map_from_stored"]
+__all__ = [
+    "POINT_UNIT",
+    "POINT_SCALE",
+    "MAP_RAGGED",
+    "STORED_MAP_ARRAYS",
+    "quantize_points",
+    "dequantize_points",
+    "stored_map",
+    "map_from_stored",
+]
 
 POINT_UNIT = 0.01  # metres: 1 cm
 POINT_SCALE = 100  # POINT_UNITs a metre: decoding divides by it (numcodecs' FixedScaleOffset does the same)
 # Ragged attributes of a map feature and the shape of one item.
-MAP_RAGGED = {"entry_lanes": (), "exit_lanes": (), "stop_sign_lanes": (), "left_neighbors": (5,),
-              "right_neighbors": (5,), "left_boundaries": (4,), "right_boundaries": (4,)}
+MAP_RAGGED = {
+    "entry_lanes": (),
+    "exit_lanes": (),
+    "stop_sign_lanes": (),
+    "left_neighbors": (5,),
+    "right_neighbors": (5,),
+    "left_boundaries": (4,),
+    "right_boundaries": (4,),
+}
 _I16, _I32 = np.iinfo(np.int16), np.iinfo(np.int32)
 
 
@@ -49,8 +65,10 @@ def quantize_points(points: np.ndarray) -> np.ndarray:
     """float metres (n, 3) -> int64 POINT_UNITs (ValueError beyond int32's range: 21,474 km)."""
     q = np.round(np.asarray(points, np.float64) * POINT_SCALE)
     if q.size and not (np.abs(q) <= _I32.max).all():
-        raise ValueError(f"a point lies {float(np.abs(q).max()) * POINT_UNIT:.3g} m from the origin, beyond "
-                         f"{_I32.max * POINT_UNIT:.3g} m")
+        raise ValueError(
+            f"a point lies {float(np.abs(q).max()) * POINT_UNIT:.3g} m from the origin, beyond "
+            f"{_I32.max * POINT_UNIT:.3g} m"
+        )
     return q.astype(np.int64)
 
 
@@ -70,11 +88,14 @@ def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.nd
     jump = step[firsts]
     step[firsts] = 0
     out = {
-        "id": roadgraph.id, "kind": roadgraph.kind, "type": roadgraph.type,
+        "id": roadgraph.id,
+        "kind": roadgraph.kind,
+        "type": roadgraph.type,
         "point_count": counts.astype(np.int32),
         "point_step_cm": np.ascontiguousarray(step.T.astype(_smallest(step, np.int16, np.int32))),
         "point_jump_cm": np.ascontiguousarray(jump.T.astype(_smallest(jump, np.int32, np.int64))),
-        "speed_limit_mph": roadgraph.speed_limit_mph, "interpolating": roadgraph.interpolating,
+        "speed_limit_mph": roadgraph.speed_limit_mph,
+        "interpolating": roadgraph.interpolating,
     }
     for name in MAP_RAGGED:
         ragged = getattr(roadgraph, name)
@@ -92,10 +113,20 @@ def _smallest(values: np.ndarray, small, large):
     return small if values.size == 0 or (values.min() >= info.min and values.max() <= info.max) else large
 
 
-_STORED_DTYPES = {"id": "<i8", "kind": "|i1", "type": "|i1", "point_count": "<i4",
-                  "speed_limit_mph": "<f8", "interpolating": "|b1", "signal_count": "<i4", "signal_lane": "<i8",
-                  "signal_state": "|i1", "signal_stop_cm": "<i4",
-                  **{name: "<i8" for name in MAP_RAGGED}, **{f"{name}_count": "<i4" for name in MAP_RAGGED}}
+_STORED_DTYPES = {
+    "id": "<i8",
+    "kind": "|i1",
+    "type": "|i1",
+    "point_count": "<i4",
+    "speed_limit_mph": "<f8",
+    "interpolating": "|b1",
+    "signal_count": "<i4",
+    "signal_lane": "<i8",
+    "signal_state": "|i1",
+    "signal_stop_cm": "<i4",
+    **{name: "<i8" for name in MAP_RAGGED},
+    **{f"{name}_count": "<i4" for name in MAP_RAGGED},
+}
 STORED_MAP_ARRAYS = (*_STORED_DTYPES, "point_step_cm", "point_jump_cm")
 
 
@@ -123,24 +154,34 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
     if step.dtype.str not in ("<i2", "<i4") or step.ndim != 2 or step.shape[0] != 3:
         raise FormatError(f"{where}: point_step_cm should be int16 or int32 (3, n), got {step.dtype} {step.shape}")
     m = len(stored["id"])
-    for name in ("kind", "type", "point_count", "speed_limit_mph", "interpolating",
-                 *(f"{n}_count" for n in MAP_RAGGED)):
+    for name in (
+        "kind",
+        "type",
+        "point_count",
+        "speed_limit_mph",
+        "interpolating",
+        *(f"{n}_count" for n in MAP_RAGGED),
+    ):
         if stored[name].shape != (m,):
             raise FormatError(f"{where}: {name} should be ({m},) like id, got {stored[name].shape}")
     counts = stored["point_count"]
     point_offsets = _offsets(counts, step.shape[1], where, "point_count")
     firsts = point_offsets[:-1][counts > 0]
     if jump.dtype.str not in ("<i4", "<i8") or jump.shape != (3, len(firsts)):
-        raise FormatError(f"{where}: point_jump_cm should be int32 or int64 (3, {len(firsts)}), got {jump.dtype} "
-                          f"{jump.shape}")
+        raise FormatError(
+            f"{where}: point_jump_cm should be int32 or int64 (3, {len(firsts)}), got {jump.dtype} {jump.shape}"
+        )
     q = step.astype(np.int64)
     q[:, firsts] = jump
     np.cumsum(q, axis=1, out=q)
     for name, item in MAP_RAGGED.items():
         values = stored[name]
         if values.shape[1:] != item or values.ndim != 1 + len(item):
-            raise FormatError(f"{where}: {name} should be (n, {', '.join(map(str, item))}), got {values.shape}"
-                              if item else f"{where}: {name} should be (n,), got {values.shape}")
+            raise FormatError(
+                f"{where}: {name} should be (n, {', '.join(map(str, item))}), got {values.shape}"
+                if item
+                else f"{where}: {name} should be (n,), got {values.shape}"
+            )
     # The ragged attributes' offsets in one running sum (one per attribute costs 10x more).
     counts_of = np.stack([stored[f"{name}_count"] for name in MAP_RAGGED])
     ragged_offsets = np.zeros((len(MAP_RAGGED), m + 1), np.int64)
@@ -153,15 +194,26 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
         name = next(n for n, total in zip(MAP_RAGGED, totals) if total)
         raise FormatError(f"{where}: {name}_count should be non-negative counts summing to {len(stored[name])}")
     ragged = {name: Ragged(offsets, stored[name]) for name, offsets in zip(MAP_RAGGED, ragged_offsets)}
-    roadgraph = RoadGraph(id=stored["id"], kind=stored["kind"], type=stored["type"],
-                          # (P, 3) as the transpose of a C-ordered (3, P): the running sum and the
-                          # scaling run along rows (a C-ordered copy would cost as much again).
-                          points=Ragged(point_offsets, np.divide(q, POINT_SCALE).T),
-                          speed_limit_mph=stored["speed_limit_mph"], interpolating=stored["interpolating"], **ragged)
+    roadgraph = RoadGraph(
+        id=stored["id"],
+        kind=stored["kind"],
+        type=stored["type"],
+        # (P, 3) as the transpose of a C-ordered (3, P): the running sum and the
+        # scaling run along rows (a C-ordered copy would cost as much again).
+        points=Ragged(point_offsets, np.divide(q, POINT_SCALE).T),
+        speed_limit_mph=stored["speed_limit_mph"],
+        interpolating=stored["interpolating"],
+        **ragged,
+    )
     lane, state, stop = stored["signal_lane"], stored["signal_state"], stored["signal_stop_cm"]
     if lane.ndim != 1 or state.shape != lane.shape or stop.shape != (len(lane), 3):
-        raise FormatError(f"{where}: signal_lane {lane.shape}, signal_state {state.shape} and signal_stop_cm "
-                          f"{stop.shape} should be (n,), (n,) and (n, 3)")
-    signals = TrafficSignals(lane=Ragged(_offsets(stored["signal_count"], len(lane), where, "signal_count"), lane),
-                             state=state, stop_point=dequantize_points(stop.astype(np.int64)))
+        raise FormatError(
+            f"{where}: signal_lane {lane.shape}, signal_state {state.shape} and signal_stop_cm "
+            f"{stop.shape} should be (n,), (n,) and (n, 3)"
+        )
+    signals = TrafficSignals(
+        lane=Ragged(_offsets(stored["signal_count"], len(lane), where, "signal_count"), lane),
+        state=state,
+        stop_point=dequantize_points(stop.astype(np.int64)),
+    )
     return roadgraph, signals

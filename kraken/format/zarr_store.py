@@ -39,6 +39,7 @@ import functools
 import json
 import os
 import shutil
+from typing import Any
 
 import numpy as np
 
@@ -47,6 +48,7 @@ from kraken.format.members import RasterBuffers, decode_members, dense_from_spar
 from kraken.format.quantize import ANGLE_SCALE
 from kraken.format.sample import CONTRACT_VERSION, CURRENT_FIELDS, FUTURE_FIELDS, HISTORY_FIELDS, Sample, SparseRaster
 from kraken.format.vector_map import MAP_RAGGED, POINT_SCALE
+from kraken.paths import is_remote
 from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
 
 __all__ = ["write_zarr_shard", "ZarrShard", "ARRAYS"]
@@ -70,9 +72,11 @@ class ArraySpec:
 def _fixed(scale: int, dtype: str, stored: str, shuffle: bool = True) -> tuple:
     """Floats on a grid of 1/scale as integers, differenced along the last axis (and
     byte-shuffled, which helps zstd where the differences are not mostly small)."""
-    return ({"id": "fixedscaleoffset", "offset": 0, "scale": scale, "dtype": dtype, "astype": stored},
-            {"id": "delta", "dtype": stored, "astype": stored},
-            *(({"id": "shuffle", "elementsize": np.dtype(stored).itemsize},) if shuffle else ()))
+    return (
+        {"id": "fixedscaleoffset", "offset": 0, "scale": scale, "dtype": dtype, "astype": stored},
+        {"id": "delta", "dtype": stored, "astype": stored},
+        *(({"id": "shuffle", "elementsize": np.dtype(stored).itemsize},) if shuffle else ()),
+    )
 
 
 _SCENE = (("frame", "scene: global axes, origin meta.origin (metres)"),)
@@ -89,49 +93,113 @@ ARRAYS = (
     ArraySpec("is_predict", ("sample", "agent"), "|b1", "agents", attrs=(("description", "tracks_to_predict"),)),
     ArraySpec("is_interest", ("sample", "agent"), "|b1", "agents", attrs=(("description", "objects_of_interest"),)),
     ArraySpec("difficulty", ("sample", "agent"), "|i1", "agents"),
-    ArraySpec("current", ("sample", "agent", "current_field"), "<f4", "agents",
-              ({"id": "shuffle", "elementsize": 4},),
-              (*_SCENE, ("fields", list(CURRENT_FIELDS)), ("units", "m, m, rad, m/s, m/s, m, m, m"))),
-    ArraySpec("history", ("sample", "agent", "history_field", "history_step"), "<f4", "agents",
-              _fixed(ANGLE_SCALE, "<f4", "<i4"),
-              (("frame", "agent: origin at its current position, +x along its heading"),
-               ("fields", list(HISTORY_FIELDS)), ("units", "m, m, rad, m/s, m/s"),
-               ("description", "oldest step first, the current step last; 0 where not valid"))),
+    ArraySpec(
+        "current",
+        ("sample", "agent", "current_field"),
+        "<f4",
+        "agents",
+        ({"id": "shuffle", "elementsize": 4},),
+        (*_SCENE, ("fields", list(CURRENT_FIELDS)), ("units", "m, m, rad, m/s, m/s, m, m, m")),
+    ),
+    ArraySpec(
+        "history",
+        ("sample", "agent", "history_field", "history_step"),
+        "<f4",
+        "agents",
+        _fixed(ANGLE_SCALE, "<f4", "<i4"),
+        (
+            ("frame", "agent: origin at its current position, +x along its heading"),
+            ("fields", list(HISTORY_FIELDS)),
+            ("units", "m, m, rad, m/s, m/s"),
+            ("description", "oldest step first, the current step last; 0 where not valid"),
+        ),
+    ),
     ArraySpec("history_valid", ("sample", "agent", "history_step"), "|b1", "agents"),
-    ArraySpec("future", ("sample", "agent", "future_field", "future_step"), "<f4", "future",
-              _fixed(ANGLE_SCALE, "<f4", "<i8", shuffle=False),
-              (*_SCENE, ("fields", list(FUTURE_FIELDS)), ("units", "m, m, rad"),
-               ("description", "0 where not valid"))),
+    ArraySpec(
+        "future",
+        ("sample", "agent", "future_field", "future_step"),
+        "<f4",
+        "future",
+        _fixed(ANGLE_SCALE, "<f4", "<i8", shuffle=False),
+        (*_SCENE, ("fields", list(FUTURE_FIELDS)), ("units", "m, m, rad"), ("description", "0 where not valid")),
+    ),
     ArraySpec("future_valid", ("sample", "agent", "future_step"), "|b1", "future"),
-    ArraySpec("raster_map_index", ("sample", "raster_map_entry"), "<i4", "rasters",
-              ({"id": "delta", "dtype": "<i4", "astype": "<i4"},),
-              (("description", "flat C-order index into the (11, S, S) raster_map, increasing; the first "
-                               "raster_map_count[i] entries are real"),)),
+    ArraySpec(
+        "raster_map_index",
+        ("sample", "raster_map_entry"),
+        "<i4",
+        "rasters",
+        ({"id": "delta", "dtype": "<i4", "astype": "<i4"},),
+        (
+            (
+                "description",
+                "flat C-order index into the (11, S, S) raster_map, increasing; the first "
+                "raster_map_count[i] entries are real",
+            ),
+        ),
+    ),
     ArraySpec("raster_map_value", ("sample", "raster_map_entry"), "|u1", "rasters"),
-    ArraySpec("raster_velocity_index", ("sample", "raster_velocity_entry"), "<i4", "rasters",
-              ({"id": "delta", "dtype": "<i4", "astype": "<i4"},),
-              (("description", "flat C-order index into the (6, S, S) raster_velocity, increasing"),)),
-    ArraySpec("raster_velocity_value", ("sample", "raster_velocity_entry"), "<i2", "rasters",
-              ({"id": "shuffle", "elementsize": 2},), (("units", "0.01 m/s"),)),
+    ArraySpec(
+        "raster_velocity_index",
+        ("sample", "raster_velocity_entry"),
+        "<i4",
+        "rasters",
+        ({"id": "delta", "dtype": "<i4", "astype": "<i4"},),
+        (("description", "flat C-order index into the (6, S, S) raster_velocity, increasing"),),
+    ),
+    ArraySpec(
+        "raster_velocity_value",
+        ("sample", "raster_velocity_entry"),
+        "<i2",
+        "rasters",
+        ({"id": "shuffle", "elementsize": 2},),
+        (("units", "0.01 m/s"),),
+    ),
     ArraySpec("map_id", ("sample", "map_feature"), "<i8", "vectors"),
     ArraySpec("map_kind", ("sample", "map_feature"), "|i1", "vectors", attrs=(("description", "MapFeatureKind"),)),
     ArraySpec("map_type", ("sample", "map_feature"), "|i1", "vectors"),
     ArraySpec("map_point_count", ("sample", "map_feature"), "<i4", "vectors"),
     ArraySpec("map_speed_limit_mph", ("sample", "map_feature"), "<f8", "vectors"),
     ArraySpec("map_interpolating", ("sample", "map_feature"), "|b1", "vectors"),
-    ArraySpec("map_points", ("sample", "xyz", "map_point"), "<f8", "vectors", _fixed(POINT_SCALE, "<f8", "<i8"),
-              (*_SCENE, ("units", "m, to 1 cm"),
-               ("description", "every feature's points back to back (map_point_count each), x row, y row, z row"))),
-    *(spec for name, item in MAP_RAGGED.items() for spec in (
-        ArraySpec(f"map_{name}", ("sample", f"map_{name}_entry", *(f"map_{name}_column",) * len(item)), "<i8",
-                  "vectors"),
-        ArraySpec(f"map_{name}_count", ("sample", "map_feature"), "<i4", "vectors"))),
-    ArraySpec("signal_count", ("sample", "history_step"), "<i4", "vectors",
-              attrs=(("description", "signal entries of each history step"),)),
+    ArraySpec(
+        "map_points",
+        ("sample", "xyz", "map_point"),
+        "<f8",
+        "vectors",
+        _fixed(POINT_SCALE, "<f8", "<i8"),
+        (
+            *_SCENE,
+            ("units", "m, to 1 cm"),
+            ("description", "every feature's points back to back (map_point_count each), x row, y row, z row"),
+        ),
+    ),
+    *(
+        spec
+        for name, item in MAP_RAGGED.items()
+        for spec in (
+            ArraySpec(
+                f"map_{name}", ("sample", f"map_{name}_entry", *(f"map_{name}_column",) * len(item)), "<i8", "vectors"
+            ),
+            ArraySpec(f"map_{name}_count", ("sample", "map_feature"), "<i4", "vectors"),
+        )
+    ),
+    ArraySpec(
+        "signal_count",
+        ("sample", "history_step"),
+        "<i4",
+        "vectors",
+        attrs=(("description", "signal entries of each history step"),),
+    ),
     ArraySpec("signal_lane", ("sample", "signal_entry"), "<i8", "vectors"),
     ArraySpec("signal_state", ("sample", "signal_entry"), "|i1", "vectors"),
-    ArraySpec("signal_stop_point", ("sample", "signal_entry", "xyz"), "<f8", "vectors",
-              _fixed(POINT_SCALE, "<f8", "<i8"), _SCENE),
+    ArraySpec(
+        "signal_stop_point",
+        ("sample", "signal_entry", "xyz"),
+        "<f8",
+        "vectors",
+        _fixed(POINT_SCALE, "<f8", "<i8"),
+        _SCENE,
+    ),
 )
 _SPEC = {spec.name: spec for spec in ARRAYS}
 
@@ -139,25 +207,51 @@ _SPEC = {spec.name: spec for spec in ARRAYS}
 def _rows(sample: Sample) -> dict[str, np.ndarray]:
     """The sample's row of every per-sample array it has (unpadded; "index" arrays as scalars)."""
     rows: dict = {"scenario_id": np.array(sample.scenario_id), "num_agents": np.array(sample.num_agents, np.int32)}
-    for name in ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest", "difficulty", "current",
-                 "history_valid"):
+    for name in (
+        "track_index",
+        "id",
+        "type",
+        "is_sdc",
+        "is_predict",
+        "is_interest",
+        "difficulty",
+        "current",
+        "history_valid",
+    ):
         rows[name] = getattr(sample, name)
     rows["history"] = sample.history.transpose(0, 2, 1)
-    if sample.has_future:
+    if sample.future is not None:
         rows["future"], rows["future_valid"] = sample.future.transpose(0, 2, 1), sample.future_valid
     if sample.has_rasters:
-        sparse = sample.sparse_raster or SparseRaster.from_dense(sample.raster_map, sample.raster_velocity)
-        rows.update(raster_map_count=np.array(len(sparse.map_index), np.int32),
-                    raster_velocity_count=np.array(len(sparse.velocity_index), np.int32),
-                    raster_map_index=sparse.map_index, raster_map_value=sparse.map_value,
-                    raster_velocity_index=sparse.velocity_index, raster_velocity_value=sparse.velocity_value)
+        sparse = sample.sparse_raster
+        if sparse is None:
+            assert sample.raster_map is not None and sample.raster_velocity is not None  # validated: it has rasters
+            sparse = SparseRaster.from_dense(sample.raster_map, sample.raster_velocity)
+        rows.update(
+            raster_map_count=np.array(len(sparse.map_index), np.int32),
+            raster_velocity_count=np.array(len(sparse.velocity_index), np.int32),
+            raster_map_index=sparse.map_index,
+            raster_map_value=sparse.map_value,
+            raster_velocity_index=sparse.velocity_index,
+            raster_velocity_value=sparse.velocity_value,
+        )
     if sample.has_vectors:
         rg, signals = sample.roadgraph, sample.signals
-        rows.update(map_feature_count=np.array(rg.num_features, np.int32), map_id=rg.id, map_kind=rg.kind,
-                    map_type=rg.type, map_point_count=rg.points.lengths.astype(np.int32),
-                    map_speed_limit_mph=rg.speed_limit_mph, map_interpolating=rg.interpolating,
-                    map_points=rg.points.values.T, signal_count=signals.lane.lengths.astype(np.int32),
-                    signal_lane=signals.lane.values, signal_state=signals.state, signal_stop_point=signals.stop_point)
+        assert rg is not None and signals is not None  # validated: it has vectors
+        rows.update(
+            map_feature_count=np.array(rg.num_features, np.int32),
+            map_id=rg.id,
+            map_kind=rg.kind,
+            map_type=rg.type,
+            map_point_count=rg.points.lengths.astype(np.int32),
+            map_speed_limit_mph=rg.speed_limit_mph,
+            map_interpolating=rg.interpolating,
+            map_points=rg.points.values.T,
+            signal_count=signals.lane.lengths.astype(np.int32),
+            signal_lane=signals.lane.values,
+            signal_state=signals.state,
+            signal_stop_point=signals.stop_point,
+        )
         for name in MAP_RAGGED:
             ragged = getattr(rg, name)
             rows[f"map_{name}"], rows[f"map_{name}_count"] = ragged.values, ragged.lengths.astype(np.int32)
@@ -209,43 +303,55 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
     """
     tmp = f"{path}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
-    metas, rows = [], []
+    metas: list[dict] = []
+    rows: list[dict[str, np.ndarray]] = []
     for item in samples:
         sample = item if isinstance(item, Sample) else decode_members(item, where=path, sparse=True)
         if sample.meta.get("contract_version") != CONTRACT_VERSION:
-            raise FormatError(f"{path}: sample {sample.scenario_id!r} has contract version "
-                              f"{sample.meta.get('contract_version')!r}, this writer writes {CONTRACT_VERSION}")
+            raise FormatError(
+                f"{path}: sample {sample.scenario_id!r} has contract version "
+                f"{sample.meta.get('contract_version')!r}, this writer writes {CONTRACT_VERSION}"
+            )
         if metas and sample.meta["contents"] != metas[0]["contents"]:
-            raise FormatError(f"{path}: sample {sample.scenario_id!r} holds {sample.meta['contents']}, the store's "
-                              f"first sample {metas[0]['contents']}: one store, one contents")
+            raise FormatError(
+                f"{path}: sample {sample.scenario_id!r} holds {sample.meta['contents']}, the store's "
+                f"first sample {metas[0]['contents']}: one store, one contents"
+            )
         metas.append(sample.meta)
         rows.append(_rows(sample))
     if not metas:
         raise FormatError(f"{path}: a shard needs at least one sample")
     os.makedirs(tmp)
-    metadata = {".zgroup": {"zarr_format": 2}}
+    metadata: dict[str, Any] = {".zgroup": {"zarr_format": 2}}
     for spec in ARRAYS:
         if spec.name not in rows[0]:
             continue
         filters, compressor = _codecs(spec)
         if spec.dims == ("sample",):
             chunks = {"0": np.array([r[spec.name] for r in rows], spec.dtype)}
-            shape = chunk_shape = (len(rows),)
+            shape: tuple[int, ...] = (len(rows),)
+            chunk_shape: tuple[int, ...] = shape
         else:
             row_shape = _padded_shape([r[spec.name] for r in rows], spec)
             shape, chunk_shape, chunks = (len(rows), *row_shape), (1, *row_shape), {}
             for i, r in enumerate(rows):
                 chunk = np.zeros(chunk_shape, spec.dtype)
-                chunk[(0, *(slice(0, n) for n in r[spec.name].shape))] = r[spec.name]
+                filled: tuple = (0, *(slice(0, n) for n in r[spec.name].shape))
+                chunk[filled] = r[spec.name]
                 chunks[".".join([str(i)] + ["0"] * len(row_shape))] = chunk
-        metadata.update(_array_metadata(spec.name, spec.dims, spec.dtype, shape, chunk_shape, filters, compressor,
-                                        dict(spec.attrs)))
+        metadata.update(
+            _array_metadata(spec.name, spec.dims, spec.dtype, shape, chunk_shape, filters, compressor, dict(spec.attrs))
+        )
         os.makedirs(os.path.join(tmp, spec.name))
         for key, chunk in chunks.items():
             with open(os.path.join(tmp, spec.name, key), "wb") as f:
                 f.write(_encode_chunk(chunk, filters, compressor))
-    for dim, names in (("current_field", CURRENT_FIELDS), ("history_field", HISTORY_FIELDS),
-                       ("future_field", FUTURE_FIELDS), ("xyz", ("x", "y", "z"))):
+    for dim, names in (
+        ("current_field", CURRENT_FIELDS),
+        ("history_field", HISTORY_FIELDS),
+        ("future_field", FUTURE_FIELDS),
+        ("xyz", ("x", "y", "z")),
+    ):
         # The names along the field dims, as coordinate arrays (xarray shows them as coordinates).
         if not any(dim in spec.dims for spec in ARRAYS if spec.name in rows[0]):
             continue
@@ -254,8 +360,13 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
         os.makedirs(os.path.join(tmp, dim))
         with open(os.path.join(tmp, dim, "0"), "wb") as f:
             f.write(_encode_chunk(np.array(names, "<U8"), [], compressor))
-    metadata[".zattrs"] = {**(attrs or {}), "kraken_contract_version": CONTRACT_VERSION, "num_samples": len(metas),
-                           "contents": metas[0]["contents"], "meta": metas}
+    metadata[".zattrs"] = {
+        **(attrs or {}),
+        "kraken_contract_version": CONTRACT_VERSION,
+        "num_samples": len(metas),
+        "contents": metas[0]["contents"],
+        "meta": metas,
+    }
     for key, value in metadata.items():
         _write_json(os.path.join(tmp, key), value)
     _write_json(os.path.join(tmp, ".zmetadata"), {"metadata": metadata, "zarr_consolidated_format": 1})
@@ -267,11 +378,20 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
 def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters, compressor, attrs: dict) -> dict:
     """The .zarray and .zattrs of one array (zarr v2 specification). No fill value: every chunk
     is written, and xarray would read a fill value of 0 as "missing" (NaN)."""
-    return {f"{name}/.zarray": {"zarr_format": 2, "shape": list(shape), "chunks": list(chunks), "dtype": dtype,
-                                "fill_value": None, "order": "C", "dimension_separator": ".",
-                                "filters": [f.get_config() for f in filters] or None,
-                                "compressor": compressor.get_config()},
-            f"{name}/.zattrs": {"_ARRAY_DIMENSIONS": list(dims), **attrs}}
+    return {
+        f"{name}/.zarray": {
+            "zarr_format": 2,
+            "shape": list(shape),
+            "chunks": list(chunks),
+            "dtype": dtype,
+            "fill_value": None,
+            "order": "C",
+            "dimension_separator": ".",
+            "filters": [f.get_config() for f in filters] or None,
+            "compressor": compressor.get_config(),
+        },
+        f"{name}/.zattrs": {"_ARRAY_DIMENSIONS": list(dims), **attrs},
+    }
 
 
 class _Rows:
@@ -280,7 +400,6 @@ class _Rows:
     whatever the codecs), through zarr otherwise (`array`: a callable giving the zarr array)."""
 
     def __init__(self, root: str, name: str, spec: dict, array, fs=None):
-        import numcodecs
 
         self.name, self.fs, self._array = name, fs, array
         self.dir = os.path.join(root, name) if fs is None else f"{root}/{name}"
@@ -289,8 +408,11 @@ class _Rows:
         self.whole = len(shape) == 1  # a ("sample",) array: one row for all samples
         self.row_shape = tuple(shape) if self.whole else tuple(shape[1:])
         self.size = int(np.prod(self.row_shape))
-        self.fast = (spec.get("zarr_format") == 2 and spec.get("order", "C") == "C"
-                     and (chunks == shape if self.whole else chunks[0] == 1 and chunks[1:] == shape[1:]))
+        self.fast = (
+            spec.get("zarr_format") == 2
+            and spec.get("order", "C") == "C"
+            and (chunks == shape if self.whole else chunks[0] == 1 and chunks[1:] == shape[1:])
+        )
         separator = spec.get("dimension_separator") or "."
         self.suffix = "" if self.whole else separator.join([""] + ["0"] * len(self.row_shape))
         self.decoders = [_decoder(f) for f in reversed(spec.get("filters") or [])]
@@ -341,18 +463,22 @@ def _decoder(config: dict):
         def undo_delta(data):
             enc = _view(data, stored)
             return np.cumsum(enc, out=np.empty(enc.shape, dtype))
+
         return undo_delta
     if codec_id == "fixedscaleoffset" and not config.get("offset"):
         stored, dtype, scale = np.dtype(config["astype"]), np.dtype(config["dtype"]), config["scale"]
 
         def undo_fixed(data):  # numcodecs: (enc / scale + offset).astype(dtype); offset 0 adds nothing
             return (_view(data, stored) / scale).astype(dtype)
+
         return undo_fixed
     return numcodecs.get_codec(config).decode
 
 
 def _view(data, dtype: np.dtype) -> np.ndarray:
-    return np.frombuffer(data, dtype) if isinstance(data, (bytes, bytearray, memoryview)) else data.reshape(-1).view(dtype)
+    return (
+        np.frombuffer(data, dtype) if isinstance(data, (bytes, bytearray, memoryview)) else data.reshape(-1).view(dtype)
+    )
 
 
 class ZarrShard:
@@ -366,11 +492,12 @@ class ZarrShard:
     def __init__(self, path: str):
         self.path = str(path)
         fs, root = None, self.path
-        if "://" in self.path:  # an object store, through fsspec (s3fs, gcsfs)
+        if is_remote(self.path):  # an object store, through fsspec (s3fs, gcsfs)
             import fsspec
 
             fs, root = fsspec.core.url_to_fs(self.path)
-        self._root, self._fs, self._zarr_group = root, fs, None
+        self._root, self._fs = root, fs
+        self._zarr_group: Any = None
         if not (os.path.isfile(os.path.join(root, ".zgroup")) if fs is None else fs.exists(f"{root}/.zgroup")):
             raise FormatError(f"{self.path}: no Zarr shard here")
         try:
@@ -379,12 +506,15 @@ class ZarrShard:
             raise FormatError(f"{self.path}: not a readable Zarr store ({err})") from None
         version = attrs.get("kraken_contract_version")
         if version != CONTRACT_VERSION:
-            raise FormatError(f"{self.path}: contract version {version!r} is not supported (this reader knows "
-                              f"version {CONTRACT_VERSION}); re-run the pipeline")
+            raise FormatError(
+                f"{self.path}: contract version {version!r} is not supported (this reader knows "
+                f"version {CONTRACT_VERSION}); re-run the pipeline"
+            )
         self.attrs = attrs
-        self.meta = attrs.get("meta")
-        if not isinstance(self.meta, list) or attrs.get("num_samples") != len(self.meta) or not self.meta:
+        meta = attrs.get("meta")
+        if not isinstance(meta, list) or attrs.get("num_samples") != len(meta) or not meta:
             raise FormatError(f"{self.path}: .zattrs should hold num_samples and a list of that many metas")
+        self.meta: list[dict] = meta
         self.scenario_ids = [m["scenario_id"] for m in self.meta]
         self._index = {sid: i for i, sid in enumerate(self.scenario_ids)}
         contents = self.meta[0].get("contents", [])
@@ -392,15 +522,19 @@ class ZarrShard:
         wanted = [spec for spec in ARRAYS if spec.part in parts]
         missing = [spec.name for spec in wanted if spec.name not in specs]
         if missing:
-            raise FormatError(f"{self.path}: lacks the array(s) {', '.join(missing)} of contract v{CONTRACT_VERSION} "
-                              f"for contents {contents}")
+            raise FormatError(
+                f"{self.path}: lacks the array(s) {', '.join(missing)} of contract v{CONTRACT_VERSION} "
+                f"for contents {contents}"
+            )
         n = len(self.meta)
         self._rows = {}
         for spec in wanted:
             stored = specs[spec.name]
             if list(stored.get("shape", ()))[:1] != [n] or np.dtype(stored.get("dtype", "|V1")) != np.dtype(spec.dtype):
-                raise FormatError(f"{self.path}: {spec.name} should be {np.dtype(spec.dtype)} with {n} rows, got "
-                                  f"{stored.get('dtype')} {stored.get('shape')}")
+                raise FormatError(
+                    f"{self.path}: {spec.name} should be {np.dtype(spec.dtype)} with {n} rows, got "
+                    f"{stored.get('dtype')} {stored.get('shape')}"
+                )
             self._rows[spec.name] = _Rows(root, spec.name, stored, functools.partial(self._zarr_array, spec.name), fs)
         self._counts = {spec.name: self._rows.pop(spec.name)() for spec in wanted if spec.dims == ("sample",)}
         if list(self._counts["scenario_id"]) != self.scenario_ids:
@@ -429,7 +563,7 @@ class ZarrShard:
             consolidated = None
         attrs = json.loads(self._read(".zattrs"))  # the store's own, should a tool have changed it since
         if consolidated is not None:
-            specs = {key[:-len("/.zarray")]: value for key, value in consolidated.items() if key.endswith("/.zarray")}
+            specs = {key[: -len("/.zarray")]: value for key, value in consolidated.items() if key.endswith("/.zarray")}
             return attrs, specs
         specs = {}
         for spec in ARRAYS:
@@ -462,7 +596,7 @@ class ZarrShard:
             if name not in self._rows or _SPEC[name].dims[:2] != ("sample", "agent"):
                 raise KeyError(f"{self.path}: no per-agent array {name!r}")
             num_agents = self._counts["num_agents"]
-            self._agent_arrays[name] = np.concatenate([self._rows[name](i)[:num_agents[i]] for i in range(len(self))])
+            self._agent_arrays[name] = np.concatenate([self._rows[name](i)[: num_agents[i]] for i in range(len(self))])
         return self._agent_arrays[name]
 
     @property
@@ -486,8 +620,14 @@ class ZarrShard:
 
         return encode_members(self.sample(i, sparse=True))
 
-    def sample(self, i: int, *, sparse: bool = False, buffers: RasterBuffers | None = None,
-               contents: tuple[str, ...] | None = None) -> Sample:
+    def sample(
+        self,
+        i: int,
+        *,
+        sparse: bool = False,
+        buffers: RasterBuffers | None = None,
+        contents: tuple[str, ...] | None = None,
+    ) -> Sample:
         """Sample i, its raster dense or as Sample.sparse_raster, only `contents` of it when given
         (the arrays of the rest are not read).
 
@@ -505,8 +645,20 @@ class ZarrShard:
         meta = {**meta, "contents": kept}
         row = self._rows
         a = int(self._counts["num_agents"][i])
-        fields: dict = {name: row[name](i)[:a] for name in ("track_index", "id", "type", "is_sdc", "is_predict",
-                                                             "is_interest", "difficulty", "current", "history_valid")}
+        fields: dict = {
+            name: row[name](i)[:a]
+            for name in (
+                "track_index",
+                "id",
+                "type",
+                "is_sdc",
+                "is_predict",
+                "is_interest",
+                "difficulty",
+                "current",
+                "history_valid",
+            )
+        }
         fields["history"] = np.ascontiguousarray(row["history"](i)[:a].transpose(0, 2, 1))
         fields["future"] = fields["future_valid"] = None
         if "future" in row:
@@ -515,9 +667,13 @@ class ZarrShard:
         fields.update(raster_map=None, raster_velocity=None)
         if "rasters" in kept:
             k, v = int(self._counts["raster_map_count"][i]), int(self._counts["raster_velocity_count"][i])
-            raster = SparseRaster(int(meta["raster_size"]), row["raster_map_index"](i)[:k],
-                                  row["raster_map_value"](i)[:k], row["raster_velocity_index"](i)[:v],
-                                  row["raster_velocity_value"](i)[:v])
+            raster = SparseRaster(
+                int(meta["raster_size"]),
+                row["raster_map_index"](i)[:k],
+                row["raster_map_value"](i)[:k],
+                row["raster_velocity_index"](i)[:v],
+                row["raster_velocity_value"](i)[:v],
+            )
             if sparse:
                 fields["sparse_raster"] = raster
             else:
@@ -531,18 +687,31 @@ class ZarrShard:
     def _vectors(self, i: int, where: str) -> tuple[RoadGraph, TrafficSignals]:
         row = self._rows
         m = int(self._counts["map_feature_count"][i])
-        per_feature = {name: row[f"map_{name}"](i)[:m] for name in ("id", "kind", "type", "point_count",
-                                                                    "speed_limit_mph", "interpolating")}
+        per_feature = {
+            name: row[f"map_{name}"](i)[:m]
+            for name in ("id", "kind", "type", "point_count", "speed_limit_mph", "interpolating")
+        }
         points = _ragged(per_feature["point_count"], row["map_points"](i).T, where, "map_point_count")
-        links = {name: _ragged(row[f"map_{name}_count"](i)[:m], row[f"map_{name}"](i), where, f"map_{name}_count")
-                 for name in MAP_RAGGED}
-        roadgraph = RoadGraph(id=per_feature["id"], kind=per_feature["kind"], type=per_feature["type"], points=points,
-                              speed_limit_mph=per_feature["speed_limit_mph"],
-                              interpolating=per_feature["interpolating"], **links)
+        links = {
+            name: _ragged(row[f"map_{name}_count"](i)[:m], row[f"map_{name}"](i), where, f"map_{name}_count")
+            for name in MAP_RAGGED
+        }
+        roadgraph = RoadGraph(
+            id=per_feature["id"],
+            kind=per_feature["kind"],
+            type=per_feature["type"],
+            points=points,
+            speed_limit_mph=per_feature["speed_limit_mph"],
+            interpolating=per_feature["interpolating"],
+            **links,
+        )
         lane = _ragged(row["signal_count"](i), row["signal_lane"](i), where, "signal_count")
         s = len(lane.values)
-        signals = TrafficSignals(lane=lane, state=row["signal_state"](i)[:s],
-                                 stop_point=np.ascontiguousarray(row["signal_stop_point"](i)[:s]))
+        signals = TrafficSignals(
+            lane=lane,
+            state=row["signal_state"](i)[:s],
+            stop_point=np.ascontiguousarray(row["signal_stop_point"](i)[:s]),
+        )
         return roadgraph, signals
 
     def __getitem__(self, i: int) -> Sample:
@@ -555,4 +724,4 @@ def _ragged(counts: np.ndarray, values: np.ndarray, where: str, name: str) -> Ra
     np.cumsum(counts, out=offsets[1:])
     if (counts < 0).any() or offsets[-1] > len(values):
         raise FormatError(f"{where}: {name} should be non-negative counts summing to at most {len(values)}")
-    return Ragged(offsets, values[:offsets[-1]])
+    return Ragged(offsets, values[: offsets[-1]])

@@ -29,10 +29,14 @@ def _check_files(out: Output, shard: dict, problems: list[str]) -> None:
                 continue
             digest, files, size = tree_sha256_of(path)
             if (files, size) != (f.get("files"), f["bytes"]):
-                problems.append(f"{f['path']}: {files} files, {size} bytes; the manifest says {f.get('files')}, {f['bytes']}")
+                problems.append(
+                    f"{f['path']}: {files} files, {size} bytes; the manifest says {f.get('files')}, {f['bytes']}"
+                )
             if digest != f.get("tree_sha256"):
-                problems.append(f"{f['path']}: tree sha256 {digest[:16]}... differs from the manifest's "
-                                f"{str(f.get('tree_sha256'))[:16]}...")
+                problems.append(
+                    f"{f['path']}: tree sha256 {digest[:16]}... differs from the manifest's "
+                    f"{str(f.get('tree_sha256'))[:16]}..."
+                )
         else:
             if not os.path.isfile(path):
                 problems.append(f"{f['path']}: missing")
@@ -41,14 +45,17 @@ def _check_files(out: Output, shard: dict, problems: list[str]) -> None:
                 problems.append(f"{f['path']}: {os.path.getsize(path)} bytes; the manifest says {f['bytes']}")
             digest = sha256_file(path)
             if digest != f.get("sha256"):
-                problems.append(f"{f['path']}: sha256 {digest[:16]}... differs from the manifest's {str(f.get('sha256'))[:16]}...")
+                problems.append(
+                    f"{f['path']}: sha256 {digest[:16]}... differs from the manifest's {str(f.get('sha256'))[:16]}..."
+                )
 
 
 def _check_sample(sample, where: str, manifest: dict, problems: list[str]) -> None:
     meta = sample.meta
     if meta.get("config_hash") != manifest.get("config_hash"):
-        problems.append(f"{where}: meta.config_hash {meta.get('config_hash')!r}, the manifest's is "
-                        f"{manifest.get('config_hash')!r}")
+        problems.append(
+            f"{where}: meta.config_hash {meta.get('config_hash')!r}, the manifest's is {manifest.get('config_hash')!r}"
+        )
     if meta.get("split") != manifest.get("split"):
         problems.append(f"{where}: meta.split {meta.get('split')!r}, the manifest's is {manifest.get('split')!r}")
     for name in FLOAT_FIELDS:
@@ -84,8 +91,10 @@ class _SeenIds:
         again = first != np.arange(len(keys))
         order = np.argsort(keys[~again], kind="stable")
         self._index = (keys[~again][order], shards[~again][order])
-        return [f"{self._names[shards[i]]}: scenario id {key_id(keys[i])} also in {self._names[shards[first[i]]]}"
-                for i in np.flatnonzero(again)]
+        return [
+            f"{self._names[shards[i]]}: scenario id {key_id(keys[i])} also in {self._names[shards[first[i]]]}"
+            for i in np.flatnonzero(again)
+        ]
 
     def shard_of(self, sid) -> str | None:
         """The shard that holds `sid` first (call `repeats` before), or None."""
@@ -104,8 +113,9 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
     m = out.manifest
     problems: list[str] = []
     if m.get("contract_version") != CONTRACT_VERSION:
-        problems.append(f"manifest.json: contract_version {m.get('contract_version')!r}; this reader knows "
-                        f"{CONTRACT_VERSION}")
+        problems.append(
+            f"manifest.json: contract_version {m.get('contract_version')!r}; this reader knows {CONTRACT_VERSION}"
+        )
     seen = _SeenIds()
     scenes = decoded = 0
     with_dead_letters = []  # shards whose summary lists dead letters
@@ -117,7 +127,9 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
             problems.append(f"{name}.summary.json: missing or not JSON")
         else:
             if summary.get("scenes") != shard["scenes"]:
-                problems.append(f"{name}.summary.json: {summary.get('scenes')} scenes; the manifest says {shard['scenes']}")
+                problems.append(
+                    f"{name}.summary.json: {summary.get('scenes')} scenes; the manifest says {shard['scenes']}"
+                )
             by_path = {f["path"]: f for f in summary.get("files", [])}
             for f in shard["files"]:
                 if format_of(f["path"]) != "zarr" and by_path.get(f["path"], {}).get("sha256") != f.get("sha256"):
@@ -166,8 +178,11 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
     # One pass over dead_letter.jsonl beside one over the summaries' dead letters: both are in
     # dead_letter_sort_key order (the file is their merge with the whole-file errors), so every
     # summary entry is found or missed without holding either (100k of them took 290 MiB).
-    expected = (e for name in with_dead_letters for e in sorted(
-        (out.summary(name, keep=False) or {}).get("dead_letter", []), key=dead_letter_sort_key))
+    expected = (
+        e
+        for name in with_dead_letters
+        for e in sorted((out.summary(name, keep=False) or {}).get("dead_letter", []), key=dead_letter_sort_key)
+    )
     want = next(expected, None)
     kinds: dict[str, int] = {}
     lines = lost = 0
@@ -178,14 +193,18 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
             problems.append(f"dead_letter.jsonl: line {i + 1} is not JSON")
             continue
         if e.get("kind") not in RecordError.KINDS:
-            problems.append(f"dead_letter.jsonl: line {i + 1} has kind {e.get('kind')!r}, not one of {RecordError.KINDS}")
+            problems.append(
+                f"dead_letter.jsonl: line {i + 1} has kind {e.get('kind')!r}, not one of {RecordError.KINDS}"
+            )
         kinds[e.get("kind")] = kinds.get(e.get("kind"), 0) + 1
         held = seen.shard_of(e.get("scenario_id"))
         if held is not None and "kept_copy" not in e:  # a copy left out names the copy that is in
             problems.append(f"dead_letter.jsonl: line {i + 1}: scenario {e['scenario_id']} failed but is in {held}")
         if held is None and e.get("kind") == "duplicate":
-            problems.append(f"dead_letter.jsonl: line {i + 1}: a duplicate of scenario {e.get('scenario_id')}, "
-                            f"whose kept copy ({e.get('kept_copy')}) no shard holds")
+            problems.append(
+                f"dead_letter.jsonl: line {i + 1}: a duplicate of scenario {e.get('scenario_id')}, "
+                f"whose kept copy ({e.get('kept_copy')}) no shard holds"
+            )
         key = dead_letter_sort_key(e)
         if previous is not None and key < previous:
             problems.append(f"dead_letter.jsonl: line {i + 1} is out of order (lines are sorted by source, record)")
@@ -199,11 +218,20 @@ def validate_output(out: Output, *, check_zarr: bool = True) -> dict:
     if totals.get("errors") != lines:
         problems.append(f"dead_letter.jsonl: {lines} entries; the manifest counts {totals.get('errors')} errors")
     if totals.get("errors_by_kind", {}) != dict(sorted(kinds.items())):
-        problems.append(f"dead_letter.jsonl: kinds {dict(sorted(kinds.items()))}; the manifest says {totals.get('errors_by_kind')}")
+        problems.append(
+            f"dead_letter.jsonl: kinds {dict(sorted(kinds.items()))}; the manifest says {totals.get('errors_by_kind')}"
+        )
     if lost:
         problems.append(f"dead_letter.jsonl: lacks {lost} entries of the shard summaries")
-    return {"output": out.path, "shards": len(out.shards), "scenes": scenes, "scenes_decoded": decoded,
-            "dead_letters": lines, "ok": not problems, "problems": problems}
+    return {
+        "output": out.path,
+        "shards": len(out.shards),
+        "scenes": scenes,
+        "scenes_decoded": decoded,
+        "dead_letters": lines,
+        "ok": not problems,
+        "problems": problems,
+    }
 
 
 def _same_entry(a: dict, b: dict) -> bool:
@@ -276,17 +304,28 @@ def diff_outputs(a: Output, b: Output, *, limit: int = 0) -> dict:
             x = decode_members(ma, where=f"A {sa[sid][0]}/{sid}")
             y = decode_members(mb, where=f"B {sb[sid][0]}/{sid}")
         except (FormatError, ValueError) as err:
-            differ.append({"scenario_id": sid, "shard_a": sa[sid][0], "shard_b": sb[sid][0],
-                           "fields": [{"field": "decode", "what": f"does not decode: {err}"}]})
+            differ.append(
+                {
+                    "scenario_id": sid,
+                    "shard_a": sa[sid][0],
+                    "shard_b": sb[sid][0],
+                    "fields": [{"field": "decode", "what": f"does not decode: {err}"}],
+                }
+            )
             continue
         fields = []
         for key in sorted(set(x.meta) | set(y.meta)):
             if x.meta.get(key) != y.meta.get(key):
                 fields.append({"field": f"meta.{key}", "what": f"{x.meta.get(key)!r} vs {y.meta.get(key)!r}"})
         if x.num_agents != y.num_agents or not np.array_equal(x.id, y.id):
-            fields.append({"field": "agents", "what": f"{x.num_agents} vs {y.num_agents} agents",
-                           "only_a": sorted(set(x.id.tolist()) - set(y.id.tolist()))[:20],
-                           "only_b": sorted(set(y.id.tolist()) - set(x.id.tolist()))[:20]})
+            fields.append(
+                {
+                    "field": "agents",
+                    "what": f"{x.num_agents} vs {y.num_agents} agents",
+                    "only_a": sorted(set(x.id.tolist()) - set(y.id.tolist()))[:20],
+                    "only_b": sorted(set(y.id.tolist()) - set(x.id.tolist()))[:20],
+                }
+            )
             names = ("raster_map", "raster_velocity")
         else:
             names = _ARRAYS
@@ -303,6 +342,16 @@ def diff_outputs(a: Output, b: Output, *, limit: int = 0) -> dict:
     for key in ("config_hash", "contract_version", "split", "formats", "scenes_per_shard"):
         if a.manifest.get(key) != b.manifest.get(key):
             config[key] = [a.manifest.get(key), b.manifest.get(key)]
-    return {"a": a.path, "b": b.path, "scenes_a": len(sa), "scenes_b": len(sb), "only_in_a": only_a,
-            "only_in_b": only_b, "common": len(common), "identical": identical, "differ": differ,
-            "manifest_differs": config, "same": not (only_a or only_b or differ)}
+    return {
+        "a": a.path,
+        "b": b.path,
+        "scenes_a": len(sa),
+        "scenes_b": len(sb),
+        "only_in_a": only_a,
+        "only_in_b": only_b,
+        "common": len(common),
+        "identical": identical,
+        "differ": differ,
+        "manifest_differs": config,
+        "same": not (only_a or only_b or differ),
+    }

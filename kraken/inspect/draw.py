@@ -29,21 +29,48 @@ from kraken.raster.from_vectors import raster_from_sample_vectors
 from kraken.raster.render import COLORS
 from kraken.scene.codes import MapFeatureKind, ObjectType, SignalState
 
-__all__ = ["render_sample", "sample_raster", "vector_map_in_pixels", "signal_color", "predictions_for_sample",
-           "prediction_rows", "agent_box", "history_in_scene", "write_png", "scene_to_pixel", "MAP_LAYERS",
-           "AGENT_COLORS", "LEGEND_WIDTH", "MODE_COLORS", "VECTOR_COLORS", "VECTOR_ORDER", "SIGNAL_COLORS"]
+__all__ = [
+    "render_sample",
+    "sample_raster",
+    "vector_map_in_pixels",
+    "signal_color",
+    "predictions_for_sample",
+    "prediction_rows",
+    "agent_box",
+    "history_in_scene",
+    "write_png",
+    "scene_to_pixel",
+    "MAP_LAYERS",
+    "AGENT_COLORS",
+    "LEGEND_WIDTH",
+    "MODE_COLORS",
+    "VECTOR_COLORS",
+    "VECTOR_ORDER",
+    "SIGNAL_COLORS",
+]
 
 MAP_LAYERS = ("road_area", "crosswalk", "speed_bump", "lane", "lane_available", "stop_sign")
-AGENT_COLORS = {ObjectType.VEHICLE: COLORS["vehicle"], ObjectType.PEDESTRIAN: COLORS["pedestrian"], ObjectType.CYCLIST: COLORS["cyclist"], ObjectType.OTHER: (170, 170, 170)}
+AGENT_COLORS = {
+    ObjectType.VEHICLE: COLORS["vehicle"],
+    ObjectType.PEDESTRIAN: COLORS["pedestrian"],
+    ObjectType.CYCLIST: COLORS["cyclist"],
+    ObjectType.OTHER: (170, 170, 170),
+}
 FUTURE_COLOR = (255, 255, 255)
 SDC_COLOR = (255, 255, 255)
 # Predicted modes by rank of probability (most likely first).
 MODE_COLORS = ((255, 60, 60), (255, 160, 40), (240, 230, 60), (120, 230, 120), (80, 200, 255), (200, 120, 255))
 # The vector map, by MapFeatureKind name, bottom first: colours none of the raster layers use,
 # so the polylines stay apart from the channels under them.
-VECTOR_COLORS = {"driveway": (120, 200, 255), "crosswalk": (255, 235, 150), "speed_bump": (225, 175, 255),
-                 "road_edge": (255, 120, 70), "road_line": (255, 255, 140), "lane": (0, 255, 170),
-                 "stop_sign": (255, 90, 200)}
+VECTOR_COLORS = {
+    "driveway": (120, 200, 255),
+    "crosswalk": (255, 235, 150),
+    "speed_bump": (225, 175, 255),
+    "road_edge": (255, 120, 70),
+    "road_line": (255, 255, 140),
+    "lane": (0, 255, 170),
+    "stop_sign": (255, 90, 200),
+}
 VECTOR_ORDER = tuple(VECTOR_COLORS)
 _POLYGON_KINDS = ("driveway", "crosswalk", "speed_bump")
 # Signal states by what they tell a driver (ARROW_ and FLASHING_ states with their plain one).
@@ -98,8 +125,12 @@ def sample_raster(sample) -> Raster:
     if not sample.has_rasters:
         return raster_from_sample_vectors(sample)
     sample = sample.dense()
-    return Raster(map=sample.raster_map, velocity=sample.raster_velocity,
-                  center=np.asarray(sample.meta["origin"], np.float64), angle=float(sample.meta["raster_angle"]))
+    return Raster(
+        map=sample.raster_map,
+        velocity=sample.raster_velocity,
+        center=np.asarray(sample.meta["origin"], np.float64),
+        angle=float(sample.meta["raster_angle"]),
+    )
 
 
 def signal_color(state: int) -> str:
@@ -129,8 +160,9 @@ def vector_map_in_pixels(sample, px, size: float) -> tuple[list[dict], list[dict
     """
     roadgraph, signals = sample.roadgraph, sample.signals
     if roadgraph is None or signals is None:
-        raise ValueError(f"sample {sample.scenario_id} should hold a vector map to draw, got meta.contents "
-                         f"{list(sample.contents)}")
+        raise ValueError(
+            f"sample {sample.scenario_id} should hold a vector map to draw, got meta.contents {list(sample.contents)}"
+        )
 
     def reaches_image(points) -> bool:
         return len(points) > 0 and bool((points.max(0) >= 0).all() and (points.min(0) <= size).all())
@@ -140,15 +172,24 @@ def vector_map_in_pixels(sample, px, size: float) -> tuple[list[dict], list[dict
     features = []
     for kind in VECTOR_ORDER:
         for i in np.flatnonzero(roadgraph.kind == MapFeatureKind[kind.upper()]):
-            points = uv[offsets[i]:offsets[i + 1]]
+            points = uv[offsets[i] : offsets[i + 1]]
             if reaches_image(points):
-                features.append({"id": int(roadgraph.id[i]), "kind": kind, "type": int(roadgraph.type[i]),
-                                 "closed": kind in _POLYGON_KINDS, "points": points})
+                features.append(
+                    {
+                        "id": int(roadgraph.id[i]),
+                        "kind": kind,
+                        "type": int(roadgraph.type[i]),
+                        "closed": kind in _POLYGON_KINDS,
+                        "points": points,
+                    }
+                )
     now = slice(signals.lane.offsets[-2], signals.lane.offsets[-1]) if signals.num_steps else slice(0, 0)
     stops = px(signals.stop_point[now, :2])
-    current = [{"lane": int(lane), "state": int(state), "color": signal_color(int(state)), "point": point}
-               for lane, state, point in zip(signals.lane.values[now], signals.state[now], stops)
-               if reaches_image(point[None])]
+    current = [
+        {"lane": int(lane), "state": int(state), "color": signal_color(int(state)), "point": point}
+        for lane, state, point in zip(signals.lane.values[now], signals.state[now], stops)
+        if reaches_image(point[None])
+    ]
     return features, current
 
 
@@ -159,8 +200,9 @@ def _draw_vector_map(image, features: list[dict], signals: list[dict], scale: in
         mine = [f for f in features if f["kind"] == kind]
         if kind == "stop_sign":
             for f in mine:
-                cv2.circle(image, _cv_point(f["points"][0]), (2 + scale) << _SHIFT, VECTOR_COLORS[kind], 1,
-                           cv2.LINE_8, _SHIFT)
+                cv2.circle(
+                    image, _cv_point(f["points"][0]), (2 + scale) << _SHIFT, VECTOR_COLORS[kind], 1, cv2.LINE_8, _SHIFT
+                )
             continue
         lines = [_cv(f["points"]) for f in mine if len(f["points"]) >= 2]
         if lines:
@@ -225,8 +267,14 @@ def _legend(panel, title_lines, map_layers, predictions_note, has_modes, vectors
         for key, color in SIGNAL_COLORS.items():
             swatch(color, f"signal {key} (now)", "dot")
     y += 6
-    names = {"road_area": "road area", "crosswalk": "crosswalk", "speed_bump": "speed bump", "lane": "lane",
-             "lane_available": "lane stopped (red light)", "stop_sign": "stop sign"}
+    names = {
+        "road_area": "road area",
+        "crosswalk": "crosswalk",
+        "speed_bump": "speed bump",
+        "lane": "lane",
+        "lane_available": "lane stopped (red light)",
+        "stop_sign": "stop sign",
+    }
     colors = {**COLORS, "lane_available": COLORS["unavailable"]}
     for layer in map_layers:
         if layer in names:
@@ -236,8 +284,16 @@ def _legend(panel, title_lines, map_layers, predictions_note, has_modes, vectors
             y += 16
 
 
-def render_sample(sample, *, channels=None, predictions=None, scale: int = 2,
-                  title: str | None = None, note: str | None = None, vectors: bool = False) -> np.ndarray:
+def render_sample(
+    sample,
+    *,
+    channels=None,
+    predictions=None,
+    scale: int = 2,
+    title: str | None = None,
+    note: str | None = None,
+    vectors: bool = False,
+) -> np.ndarray:
     """Draws one sample.
 
     Args:
@@ -286,7 +342,9 @@ def render_sample(sample, *, channels=None, predictions=None, scale: int = 2,
                 real_rank = len(order) - 1 - rank
                 pts = px(trajectory[p, k])
                 _polyline(image, pts, MODE_COLORS[real_rank % len(MODE_COLORS)], line)
-                cv2.circle(image, tuple(int(v) for v in pts[-1]), line + 1, MODE_COLORS[real_rank % len(MODE_COLORS)], -1)
+                cv2.circle(
+                    image, tuple(int(v) for v in pts[-1]), line + 1, MODE_COLORS[real_rank % len(MODE_COLORS)], -1
+                )
                 if real_rank < 3:
                     mode_labels.append((pts[-1], f"{probability[p, k]:.2f}", MODE_COLORS[real_rank % len(MODE_COLORS)]))
     for i in range(sample.num_agents):
@@ -299,7 +357,11 @@ def render_sample(sample, *, channels=None, predictions=None, scale: int = 2,
         else:
             # Outline first, then the fill: the outline shows as a halo and never hides the box's
             # colour, even for boxes a few pixels wide.
-            edge = SDC_COLOR if sample.is_sdc[i] else (_lighter(color, 0.6) if i in interesting else tuple(c // 2 for c in color))
+            edge = (
+                SDC_COLOR
+                if sample.is_sdc[i]
+                else (_lighter(color, 0.6) if i in interesting else tuple(c // 2 for c in color))
+            )
             cv2.polylines(image, [_cv(corners)], True, edge, 3 if i in interesting else 2, cv2.LINE_AA, _SHIFT)
             cv2.fillConvexPoly(image, _cv(corners), color, cv2.LINE_AA, _SHIFT)
             front = (corners[0] + corners[1]) / 2
@@ -308,16 +370,27 @@ def render_sample(sample, *, channels=None, predictions=None, scale: int = 2,
             cv2.line(image, tuple(_cv(start)), tuple(_cv(front)), (255, 255, 255), 1, cv2.LINE_AA, _SHIFT)
         if sample.is_predict[i]:
             # Which agents the benchmark scores, with their difficulty.
-            cv2.putText(image, f"P{int(sample.difficulty[i])}", (int(centre[0]) + 6, int(centre[1]) + 14), _FONT,
-                        0.4, (255, 255, 120), 1, cv2.LINE_AA)
+            cv2.putText(
+                image,
+                f"P{int(sample.difficulty[i])}",
+                (int(centre[0]) + 6, int(centre[1]) + 14),
+                _FONT,
+                0.4,
+                (255, 255, 120),
+                1,
+                cv2.LINE_AA,
+            )
     for (u, v), text, color in mode_labels:
         cv2.putText(image, text, (int(u) + 4, int(v) - 4), _FONT, 0.38, color, 1, cv2.LINE_AA)
     _scale_bar(image, size * scale, resolution, scale)
     panel = np.full((image.shape[0], LEGEND_WIDTH, 3), 24, np.uint8)
     meta = sample.meta
-    lines = [title or sample.scenario_id, f"{meta.get('split', '')}  {sample.num_agents} agents",
-             f"{int(sample.is_predict.sum())} to predict, {int(sample.is_interest.sum())} of interest",
-             "north up" if abs(angle) < 1e-9 else f"rotated {math.degrees(angle):.1f} deg (SDC to the right)"]
+    lines = [
+        title or sample.scenario_id,
+        f"{meta.get('split', '')}  {sample.num_agents} agents",
+        f"{int(sample.is_predict.sum())} to predict, {int(sample.is_interest.sum())} of interest",
+        "north up" if abs(angle) < 1e-9 else f"rotated {math.degrees(angle):.1f} deg (SDC to the right)",
+    ]
     _legend(panel, lines, layers, note, predictions is not None and len(predictions[0]) > 0, vectors)
     return np.concatenate([image, panel], axis=1)
 

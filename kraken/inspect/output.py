@@ -51,8 +51,10 @@ class _Mirror:
         try:
             import fsspec
         except ImportError:
-            raise UserError(f"OUTPUT {url!r} is a URL: reading it needs fsspec and the package of its scheme "
-                            "(s3fs for s3://, gcsfs for gs://)") from None
+            raise UserError(
+                f"OUTPUT {url!r} is a URL: reading it needs fsspec and the package of its scheme "
+                "(s3fs for s3://, gcsfs for gs://)"
+            ) from None
         try:
             self.fs, self.root = fsspec.core.url_to_fs(url)
             found = self.fs.find(self.root, detail=True)
@@ -63,8 +65,11 @@ class _Mirror:
         self.url = url
         root = self.root.rstrip("/")
         # relative path -> size of every object under the output
-        self.objects = {name[len(root) + 1:]: info.get("size") for name, info in found.items()
-                        if name.startswith(root + "/") and info.get("type") != "directory"}
+        self.objects = {
+            name[len(root) + 1 :]: info.get("size")
+            for name, info in found.items()
+            if name.startswith(root + "/") and info.get("type") != "directory"
+        }
         self.local = tempfile.mkdtemp(prefix="kraken-inspect-")
         self._fetched: set[str] = set()
         self._cleanup = weakref.finalize(self, shutil.rmtree, self.local, True)
@@ -105,7 +110,7 @@ class _Mirror:
         for rel in self.objects:
             if not rel.startswith(folder + "/"):
                 continue
-            top, _, rest = rel[len(folder) + 1:].partition("/")
+            top, _, rest = rel[len(folder) + 1 :].partition("/")
             if top in known or top.endswith(SUMMARY_SUFFIX):
                 continue
             local = self.path(f"{folder}/{top}")
@@ -134,8 +139,11 @@ class Output:
             present = os.path.isfile(os.path.join(self.path, MANIFEST))
             marker = not present and os.path.exists(os.path.join(self.path, MARKER))
         if not present:
-            why = (f"it has {MARKER} but no {MANIFEST}: the run has not finished (resume it)"
-                   if marker else f"no {MANIFEST} there")
+            why = (
+                f"it has {MARKER} but no {MANIFEST}: the run has not finished (resume it)"
+                if marker
+                else f"no {MANIFEST} there"
+            )
             raise UserError(f"OUTPUT should be a finished pipeline output folder, got {self.path!r}: {why}")
         if self._mirror is not None:
             data = self._mirror.read(MANIFEST)
@@ -237,12 +245,18 @@ class Output:
         # No summary lists it: look in the tars themselves (a summary may be missing).
         for shard in self.shards:
             tar = self.tar_path(shard)
-            if (self.summary(shard["name"]) is None and tar and os.path.isfile(tar)
-                    and any(k == scenario_id for k, _ in iter_tar_members(tar))):
+            if (
+                self.summary(shard["name"]) is None
+                and tar
+                and os.path.isfile(tar)
+                and any(k == scenario_id for k, _ in iter_tar_members(tar))
+            ):
                 return shard
         total = sum(s.get("scenes", 0) for s in self.shards)
-        raise UserError(f"SCENARIO_ID should be a scene of {self.path} ({total} scenes in "
-                         f"{len(self.shards)} shards), got {scenario_id!r}: no shard holds it")
+        raise UserError(
+            f"SCENARIO_ID should be a scene of {self.path} ({total} scenes in "
+            f"{len(self.shards)} shards), got {scenario_id!r}: no shard holds it"
+        )
 
     def members(self, shard: dict, scenario_id: str) -> dict[str, bytes] | None:
         """The sample's WebDataset members, or None when the shard has no tar."""

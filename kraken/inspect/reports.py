@@ -43,8 +43,10 @@ def _shard_status(out: Output, shard: dict) -> tuple[dict, list[str]]:
             files, size = tree_size(path)
             sizes[fmt] = size
             if files != f.get("files") or size != f["bytes"]:
-                problems.append(f"{f['path']} has {files} files, {size} bytes; the manifest says "
-                                f"{f.get('files')} files, {f['bytes']} bytes")
+                problems.append(
+                    f"{f['path']} has {files} files, {size} bytes; the manifest says "
+                    f"{f.get('files')} files, {f['bytes']} bytes"
+                )
         else:
             if not os.path.isfile(path):
                 problems.append(f"{f['path']} missing")
@@ -66,8 +68,15 @@ def ls_report(out: Output) -> dict:
     shards, problems = [], []
     for shard in out.shards:
         sizes, shard_problems = _shard_status(out, shard)
-        shards.append({"name": shard["name"], "scenes": shard["scenes"], "errors": shard.get("errors", 0),
-                       "bytes": sizes, "status": "ok" if not shard_problems else "; ".join(shard_problems)})
+        shards.append(
+            {
+                "name": shard["name"],
+                "scenes": shard["scenes"],
+                "errors": shard.get("errors", 0),
+                "bytes": sizes,
+                "status": "ok" if not shard_problems else "; ".join(shard_problems),
+            }
+        )
         problems.extend(shard_problems)
     known = {f["path"] for s in out.shards for f in s["files"]}
     extra = []
@@ -124,9 +133,12 @@ def show_report(out: Output, scenario_id: str) -> dict:
             "track_index": int(sample.track_index[i]),
             "id": int(sample.id[i]),
             "type": TYPE_NAMES.get(int(sample.type[i]), str(int(sample.type[i]))),
-            "x": round(x, 3), "y": round(y, 3), "heading": round(heading, 4),
+            "x": round(x, 3),
+            "y": round(y, 3),
+            "heading": round(heading, 4),
             "speed": round(math.hypot(vx, vy), 3),
-            "length": round(length, 2), "width": round(width, 2),
+            "length": round(length, 2),
+            "width": round(width, 2),
             "history_valid": int(sample.history_valid[i].sum()),
             "flags": _flags(sample, i),
         }
@@ -209,8 +221,9 @@ def stats_report(out: Output) -> dict:
     for shard, key, members in out.iter_members():
         if "agents.ktb" not in members:
             continue
-        agents = agents_from_stored(decode_bundle(members["agents.ktb"], where=f"{shard['name']}/{key}.agents.ktb"),
-                                    f"{shard['name']}/{key}")
+        agents = agents_from_stored(
+            decode_bundle(members["agents.ktb"], where=f"{shard['name']}/{key}.agents.ktb"), f"{shard['name']}/{key}"
+        )
         scenes += 1
         types = agents["type"]
         spd = np.hypot(agents["current"][:, 3], agents["current"][:, 4])

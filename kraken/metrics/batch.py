@@ -55,16 +55,25 @@ class MotionMetricsBatch:
     scenario_id: np.ndarray
 
     @classmethod
-    def from_arguments(cls, config: MotionMetricsConfig, prediction_trajectory, prediction_score,
-                       ground_truth_trajectory, ground_truth_is_valid, prediction_ground_truth_indices,
-                       prediction_ground_truth_indices_mask, object_type, object_id=None,
-                       scenario_id=None) -> MotionMetricsBatch:
+    def from_arguments(
+        cls,
+        config: MotionMetricsConfig,
+        prediction_trajectory,
+        prediction_score,
+        ground_truth_trajectory,
+        ground_truth_is_valid,
+        prediction_ground_truth_indices,
+        prediction_ground_truth_indices_mask,
+        object_type,
+        object_id=None,
+        scenario_id=None,
+    ) -> MotionMetricsBatch:
         """The op's arguments (any array-likes) converted to the batch's dtypes, then validated.
 
         object_id defaults to tile(range(A)), scenario_id to one scenario per entry.
         """
         gt = np.asarray(ground_truth_trajectory)
-        B, A = (gt.shape[:2] if gt.ndim == 4 else (len(gt), 0))
+        B, A = gt.shape[:2] if gt.ndim == 4 else (len(gt), 0)
         if object_id is None:
             object_id = np.tile(np.arange(A, dtype=np.int64), (B, 1))
         if scenario_id is None:
@@ -75,10 +84,12 @@ class MotionMetricsBatch:
             prediction_score=_array(prediction_score, "prediction_score", np.float32, 3),
             ground_truth_trajectory=_array(gt, "ground_truth_trajectory", np.float32, 4),
             ground_truth_is_valid=_array(ground_truth_is_valid, "ground_truth_is_valid", bool, 3),
-            prediction_ground_truth_indices=_array(prediction_ground_truth_indices, "prediction_ground_truth_indices",
-                                                   np.int64, 3),
-            prediction_ground_truth_indices_mask=_array(prediction_ground_truth_indices_mask,
-                                                        "prediction_ground_truth_indices_mask", bool, 3),
+            prediction_ground_truth_indices=_array(
+                prediction_ground_truth_indices, "prediction_ground_truth_indices", np.int64, 3
+            ),
+            prediction_ground_truth_indices_mask=_array(
+                prediction_ground_truth_indices_mask, "prediction_ground_truth_indices_mask", bool, 3
+            ),
             object_type=_array(object_type, "object_type", np.int64, 2),
             object_id=_array(object_id, "object_id", np.int64, 2),
             scenario_id=sid.astype(str) if sid.dtype.kind == "S" else sid,

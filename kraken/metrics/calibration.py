@@ -33,8 +33,15 @@ _TYPES = {t: t.name.lower() for t in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN,
 _C = CURRENT_INDEX
 
 
-def hits(points: np.ndarray, gt_xy: np.ndarray, gt_heading: np.ndarray, speed: np.ndarray, lateral: float,
-         longitudinal: float, cfg: MotionMetricsConfig = CHALLENGE_CONFIG) -> np.ndarray:
+def hits(
+    points: np.ndarray,
+    gt_xy: np.ndarray,
+    gt_heading: np.ndarray,
+    speed: np.ndarray,
+    lateral: float,
+    longitudinal: float,
+    cfg: MotionMetricsConfig = CHALLENGE_CONFIG,
+) -> np.ndarray:
     """Whether each mode's point is a Waymo hit.
 
     Args:
@@ -95,8 +102,16 @@ def _agent_arrays(predictions, ground_truth):
         full[..., :2] -= origin
         cur.append(full)
     cat = np.concatenate
-    return (cat(traj).astype(np.float64), cat(prob).astype(np.float64), cat(types), cat(gt_xy), cat(gt_h),
-            cat(gt_valid), cat(speed), cat(cur))
+    return (
+        cat(traj).astype(np.float64),
+        cat(prob).astype(np.float64),
+        cat(types),
+        cat(gt_xy),
+        cat(gt_h),
+        cat(gt_valid),
+        cat(speed),
+        cat(cur),
+    )
 
 
 def mode_calibration(predictions, ground_truth: dict, config: MotionMetricsConfig = CHALLENGE_CONFIG) -> dict:
@@ -131,8 +146,9 @@ def mode_calibration(predictions, ground_truth: dict, config: MotionMetricsConfi
     for t in _TYPES:
         rows = np.flatnonzero(types == t)
         if len(rows):
-            c = coincidence_matrix(points[rows], speed[rows], GmpTypeConfig(Criterion.FINAL, 1.0), config,
-                                   agent_heading=cur[rows, 4])
+            c = coincidence_matrix(
+                points[rows], speed[rows], GmpTypeConfig(Criterion.FINAL, 1.0), config, agent_heading=cur[rows, 4]
+            )
             dup[rows] = c[np.arange(len(rows)), top[rows]].sum(-1) - 1
     cells = {}
     ratio = config.track_steps_per_second // config.prediction_steps_per_second
@@ -142,14 +158,22 @@ def mode_calibration(predictions, ground_truth: dict, config: MotionMetricsConfi
         g = _C + 1 + k
         valid = gt_valid[:, g]
         pt = traj[:, :, k]
-        hit = hits(pt, gt_xy[:, g], gt_h[:, g], speed, step.lateral_miss_threshold,
-                   step.longitudinal_miss_threshold, config)
+        hit = hits(
+            pt, gt_xy[:, g], gt_h[:, g], speed, step.lateral_miss_threshold, step.longitudinal_miss_threshold, config
+        )
         dist = np.hypot(*(pt - gt_xy[:, g][:, None]).transpose(2, 0, 1))
         best = np.argmin(dist, axis=1)
         # The agent's constant-velocity point, scene frame.
         cv = gt_xy[:, _C] + cur[:, 5:7] * (k + 1) / config.track_steps_per_second
-        cv_hit = hits(cv[:, None], gt_xy[:, g], gt_h[:, g], speed, step.lateral_miss_threshold,
-                      step.longitudinal_miss_threshold, config)[:, 0]
+        cv_hit = hits(
+            cv[:, None],
+            gt_xy[:, g],
+            gt_h[:, g],
+            speed,
+            step.lateral_miss_threshold,
+            step.longitudinal_miss_threshold,
+            config,
+        )[:, 0]
         for t, name in _TYPES.items():
             m = valid & (types == t)
             if not m.any():
@@ -182,12 +206,16 @@ def mode_calibration(predictions, ground_truth: dict, config: MotionMetricsConfi
 
 def format_calibration(report: dict) -> str:
     """One line per type and step."""
-    head = (f"{'cell':<14}{'agents':>7}{'top_hit':>9}{'top_p':>7}{'any_hit':>9}{'AUC':>6}{'best=top':>9}"
-            f"{'entropy':>8}{'dups':>6}{'cv_hit':>8}  reliability (top-p bin: agents/top_hit)")
+    head = (
+        f"{'cell':<14}{'agents':>7}{'top_hit':>9}{'top_p':>7}{'any_hit':>9}{'AUC':>6}{'best=top':>9}"
+        f"{'entropy':>8}{'dups':>6}{'cv_hit':>8}  reliability (top-p bin: agents/top_hit)"
+    )
     lines = [head]
     for name, c in report["cells"].items():
         rel = " ".join(f"{lo:.1f}:{n}/{h:.2f}" if n else f"{lo:.1f}:0" for lo, n, h in c["reliability"])
-        lines.append(f"{name:<14}{c['agents']:>7}{c['top_hit']:>9.3f}{c['top_prob']:>7.3f}{c['any_hit']:>9.3f}"
-                     f"{c['top_auc']:>6.2f}{c['best_is_top']:>9.3f}{c['entropy']:>8.3f}{c['duplicates']:>6.2f}"
-                     f"{c['cv_hit']:>8.3f}  {rel}")
+        lines.append(
+            f"{name:<14}{c['agents']:>7}{c['top_hit']:>9.3f}{c['top_prob']:>7.3f}{c['any_hit']:>9.3f}"
+            f"{c['top_auc']:>6.2f}{c['best_is_top']:>9.3f}{c['entropy']:>8.3f}{c['duplicates']:>6.2f}"
+            f"{c['cv_hit']:>8.3f}  {rel}"
+        )
     return "\n".join(lines)

@@ -95,8 +95,13 @@ class MotionMetricsConfig:
     max_predictions: int = 6
 
     def __post_init__(self) -> None:
-        for name in ("track_steps_per_second", "prediction_steps_per_second", "track_history_samples",
-                     "track_future_samples", "max_predictions"):
+        for name in (
+            "track_steps_per_second",
+            "prediction_steps_per_second",
+            "track_history_samples",
+            "track_future_samples",
+            "max_predictions",
+        ):
             object.__setattr__(self, name, int(getattr(self, name)))
         for name in ("speed_lower_bound", "speed_upper_bound", "speed_scale_lower", "speed_scale_upper"):
             object.__setattr__(self, name, _f32(getattr(self, name)))
@@ -108,7 +113,9 @@ class MotionMetricsConfig:
         if pred <= 0 or track <= 0:
             raise ValueError(f"steps per second should be positive, got track {track}, prediction {pred}")
         if pred > track:
-            raise ValueError(f"prediction_steps_per_second should not exceed track_steps_per_second ({track}), got {pred}")
+            raise ValueError(
+                f"prediction_steps_per_second should not exceed track_steps_per_second ({track}), got {pred}"
+            )
         if track % pred:
             raise ValueError(
                 f"track_steps_per_second should be a multiple of prediction_steps_per_second ({pred}), got {track}"
@@ -183,8 +190,13 @@ CHALLENGE_CONFIG = MotionMetricsConfig(
     )
 )
 
-_INT_FIELDS = {1: "track_steps_per_second", 2: "prediction_steps_per_second", 3: "track_history_samples",
-               4: "track_future_samples", 10: "max_predictions"}
+_INT_FIELDS = {
+    1: "track_steps_per_second",
+    2: "prediction_steps_per_second",
+    3: "track_history_samples",
+    4: "track_future_samples",
+    10: "max_predictions",
+}
 _FLOAT_FIELDS = {5: "speed_lower_bound", 6: "speed_upper_bound", 7: "speed_scale_lower", 8: "speed_scale_upper"}
 _STEP_FIELDS = {1: "measurement_step", 2: "lateral_miss_threshold", 3: "longitudinal_miss_threshold"}
 _SCALAR_NAMES = set(_INT_FIELDS.values()) | set(_FLOAT_FIELDS.values())
@@ -208,9 +220,16 @@ def config_from_dict(data: Mapping[str, Any]) -> MotionMetricsConfig:
                 step = {snake(k): v for k, v in entry.items()}
                 unknown = set(step) - set(_STEP_FIELDS.values())
                 if unknown:
-                    raise ValueError(f"step_configurations entry should have keys {sorted(_STEP_FIELDS.values())}, got {sorted(unknown)}")
-                steps.append(MeasurementStep(step.get("measurement_step", 0), step.get("lateral_miss_threshold", 0.0),
-                                             step.get("longitudinal_miss_threshold", 0.0)))
+                    raise ValueError(
+                        f"step_configurations entry should have keys {sorted(_STEP_FIELDS.values())}, got {sorted(unknown)}"
+                    )
+                steps.append(
+                    MeasurementStep(
+                        step.get("measurement_step", 0),
+                        step.get("lateral_miss_threshold", 0.0),
+                        step.get("longitudinal_miss_threshold", 0.0),
+                    )
+                )
             kwargs[name] = tuple(steps)
         elif name in _SCALAR_NAMES:
             kwargs[name] = value
@@ -224,7 +243,9 @@ def config_from_json(text: str) -> MotionMetricsConfig:
     return config_from_dict(json.loads(text))
 
 
-_TOKEN = re.compile(r"\s*(?:#[^\n]*\n?|([A-Za-z_][A-Za-z0-9_]*)\s*:?\s*(\{)|([A-Za-z_][A-Za-z0-9_]*)\s*:\s*([^\s{}]+)|(\}))")
+_TOKEN = re.compile(
+    r"\s*(?:#[^\n]*\n?|([A-Za-z_][A-Za-z0-9_]*)\s*:?\s*(\{)|([A-Za-z_][A-Za-z0-9_]*)\s*:\s*([^\s{}]+)|(\}))"
+)
 
 
 def config_from_text(text: str) -> MotionMetricsConfig:
@@ -241,7 +262,9 @@ def config_from_text(text: str) -> MotionMetricsConfig:
     while pos < len(text):
         m = _TOKEN.match(text, pos)
         if not m or m.end() == pos:
-            raise ValueError(f"config text should be MotionMetricsConfig text format, cannot parse at {text[pos:pos + 40]!r}")
+            raise ValueError(
+                f"config text should be MotionMetricsConfig text format, cannot parse at {text[pos : pos + 40]!r}"
+            )
         pos = m.end()
         open_name, _, name, value, close = m.groups()
         if open_name:
@@ -254,7 +277,9 @@ def config_from_text(text: str) -> MotionMetricsConfig:
             steps.append(current)
             current = None
         elif name:
-            (top if current is None else current)[name] = float(value) if "." in value or "e" in value.lower() else int(value)
+            (top if current is None else current)[name] = (
+                float(value) if "." in value or "e" in value.lower() else int(value)
+            )
     if current is not None:
         raise ValueError("config text has an unclosed step_configurations block")
     if steps:
@@ -316,8 +341,13 @@ def config_from_proto_bytes(data: bytes) -> MotionMetricsConfig:
             kwargs[_FLOAT_FIELDS[number]] = value
         elif number == 9:
             step = {_STEP_FIELDS[n]: v for n, v in _fields(value) if n in _STEP_FIELDS}
-            steps.append(MeasurementStep(step.get("measurement_step", 0), step.get("lateral_miss_threshold", 0.0),
-                                         step.get("longitudinal_miss_threshold", 0.0)))
+            steps.append(
+                MeasurementStep(
+                    step.get("measurement_step", 0),
+                    step.get("lateral_miss_threshold", 0.0),
+                    step.get("longitudinal_miss_threshold", 0.0),
+                )
+            )
     kwargs["step_configurations"] = tuple(steps)
     return MotionMetricsConfig(**kwargs)
 
@@ -332,8 +362,13 @@ def config_to_proto_bytes(config: MotionMetricsConfig) -> bytes:
             out += wire.encode_varint((number << 3) | 5) + struct.pack("<f", getattr(config, _FLOAT_FIELDS[number]))
         elif number == 9:
             for s in config.step_configurations:
-                body = (wire.encode_varint(1 << 3) + wire.encode_varint(s.measurement_step)
-                        + wire.encode_varint((2 << 3) | 5) + struct.pack("<f", s.lateral_miss_threshold)
-                        + wire.encode_varint((3 << 3) | 5) + struct.pack("<f", s.longitudinal_miss_threshold))
+                body = (
+                    wire.encode_varint(1 << 3)
+                    + wire.encode_varint(s.measurement_step)
+                    + wire.encode_varint((2 << 3) | 5)
+                    + struct.pack("<f", s.lateral_miss_threshold)
+                    + wire.encode_varint((3 << 3) | 5)
+                    + struct.pack("<f", s.longitudinal_miss_threshold)
+                )
                 out += wire.encode_varint((9 << 3) | 2) + wire.encode_varint(len(body)) + body
     return bytes(out)

@@ -20,8 +20,15 @@ from kraken.metrics.ground_truth import NUM_TRACK_STEPS, GroundTruth, current_sp
 from kraken.metrics.joint import JointConfig, joint_batches, joint_predictions
 from kraken.metrics.motion import MotionMetrics, MotionMetricsAccumulator
 
-__all__ = ["apply_gmp", "marginal_batches", "score_predictions", "accumulate_predictions", "metrics_summary",
-           "format_table", "format_buckets"]
+__all__ = [
+    "apply_gmp",
+    "marginal_batches",
+    "score_predictions",
+    "accumulate_predictions",
+    "metrics_summary",
+    "format_table",
+    "format_buckets",
+]
 
 
 def apply_gmp(predictions, ground_truth: dict[str, GroundTruth], config: GmpConfig):
@@ -38,17 +45,29 @@ def apply_gmp(predictions, ground_truth: dict[str, GroundTruth], config: GmpConf
         rows = np.flatnonzero(predictions.scenario_index == s)
         if len(rows) and sid in ground_truth:
             speed[rows] = current_speed(ground_truth[sid], predictions.object_id[rows])
-    traj, prob, alive = greedy_mode_processing(predictions.trajectory, predictions.probability, speed,
-                                               predictions.object_type, config, heading=predictions.heading)
+    traj, prob, alive = greedy_mode_processing(
+        predictions.trajectory,
+        predictions.probability,
+        speed,
+        predictions.object_type,
+        config,
+        heading=predictions.heading,
+    )
     best = np.argmax(np.where(alive, prob, -1.0), axis=1)
     fill = traj[np.arange(len(best)), best]
     traj = np.where(alive[:, :, None, None], traj, fill[:, None])
     return traj.astype(np.float32), prob.astype(np.float32), alive
 
 
-def marginal_batches(predictions, ground_truth: dict[str, GroundTruth], trajectory=None, probability=None,
-                     all_agents: bool = False, batch_scenarios: int = 64,
-                     config: MotionMetricsConfig = CHALLENGE_CONFIG) -> Iterator[MotionMetricsBatch]:
+def marginal_batches(
+    predictions,
+    ground_truth: dict[str, GroundTruth],
+    trajectory=None,
+    probability=None,
+    all_agents: bool = False,
+    batch_scenarios: int = 64,
+    config: MotionMetricsConfig = CHALLENGE_CONFIG,
+) -> Iterator[MotionMetricsBatch]:
     """The op's arguments, batch by batch, for marginal scoring of a prediction file.
 
     Args:
@@ -76,8 +95,10 @@ def marginal_batches(predictions, ground_truth: dict[str, GroundTruth], trajecto
         if not all_agents:
             missing = sorted(set(gt.tracks_to_predict.tolist()) - set(ids.tolist()))
             if missing:
-                raise UserError(f"scenario {sid}: tracks_to_predict {missing} have no predictions "
-                                 f"(predicted: {sorted(ids.tolist())})")
+                raise UserError(
+                    f"scenario {sid}: tracks_to_predict {missing} have no predictions "
+                    f"(predicted: {sorted(ids.tolist())})"
+                )
             keep = np.isin(ids, gt.tracks_to_predict)
         else:
             keep = gt.rows(ids) >= 0
@@ -115,9 +136,15 @@ def marginal_batches(predictions, ground_truth: dict[str, GroundTruth], trajecto
         yield out
 
 
-def score_predictions(predictions, ground_truth: dict[str, GroundTruth], gmp: GmpConfig | None = None,
-                      joint: JointConfig | None = None, all_agents: bool = False,
-                      config: MotionMetricsConfig = CHALLENGE_CONFIG, batch_scenarios: int = 64) -> MotionMetrics:
+def score_predictions(
+    predictions,
+    ground_truth: dict[str, GroundTruth],
+    gmp: GmpConfig | None = None,
+    joint: JointConfig | None = None,
+    all_agents: bool = False,
+    config: MotionMetricsConfig = CHALLENGE_CONFIG,
+    batch_scenarios: int = 64,
+) -> MotionMetrics:
     """Metrics of a prediction file, optionally after GMP (marginal) or as pairwise joint predictions.
 
     Args:
@@ -128,10 +155,15 @@ def score_predictions(predictions, ground_truth: dict[str, GroundTruth], gmp: Gm
     return accumulate_predictions(predictions, ground_truth, gmp, joint, all_agents, config, batch_scenarios).result()
 
 
-def accumulate_predictions(predictions, ground_truth: dict[str, GroundTruth], gmp: GmpConfig | None = None,
-                           joint: JointConfig | None = None, all_agents: bool = False,
-                           config: MotionMetricsConfig = CHALLENGE_CONFIG,
-                           batch_scenarios: int = 64) -> MotionMetricsAccumulator:
+def accumulate_predictions(
+    predictions,
+    ground_truth: dict[str, GroundTruth],
+    gmp: GmpConfig | None = None,
+    joint: JointConfig | None = None,
+    all_agents: bool = False,
+    config: MotionMetricsConfig = CHALLENGE_CONFIG,
+    batch_scenarios: int = 64,
+) -> MotionMetricsAccumulator:
     """The accumulator `score_predictions` reads its metrics from (its bucket_report says where mAP goes)."""
     acc = MotionMetricsAccumulator(config)
     if joint is not None:
@@ -147,10 +179,15 @@ def accumulate_predictions(predictions, ground_truth: dict[str, GroundTruth], gm
     return acc
 
 
-_METRICS = ("min_ade", "min_fde", "miss_rate", "overlap_rate", "mean_average_precision",
-            "soft_mean_average_precision")
-_SHORT = {"min_ade": "minADE", "min_fde": "minFDE", "miss_rate": "MissRate", "overlap_rate": "OverlapRate",
-          "mean_average_precision": "mAP", "soft_mean_average_precision": "softmAP"}
+_METRICS = ("min_ade", "min_fde", "miss_rate", "overlap_rate", "mean_average_precision", "soft_mean_average_precision")
+_SHORT = {
+    "min_ade": "minADE",
+    "min_fde": "minFDE",
+    "miss_rate": "MissRate",
+    "overlap_rate": "OverlapRate",
+    "mean_average_precision": "mAP",
+    "soft_mean_average_precision": "softmAP",
+}
 
 
 def metrics_summary(metrics: MotionMetrics, config: MotionMetricsConfig = CHALLENGE_CONFIG) -> dict:
@@ -179,11 +216,15 @@ def metrics_summary(metrics: MotionMetrics, config: MotionMetricsConfig = CHALLE
         return row
 
     by_type = {t: mean([f"{t}_{s}" for s in steps], objects[t]) for t in types}
-    by_step = {s: mean([f"{t}_{s}" for t in types], sum(cells[f"{t}_{s}"]["num_objects"] for t in types))
-               for s in steps}
-    return {"cells": cells, "by_type": {k: v for k, v in by_type.items() if v},
-            "by_step": {k: v for k, v in by_step.items() if v},
-            "average": mean(list(metrics.names), sum(objects.values()))}
+    by_step = {
+        s: mean([f"{t}_{s}" for t in types], sum(cells[f"{t}_{s}"]["num_objects"] for t in types)) for s in steps
+    }
+    return {
+        "cells": cells,
+        "by_type": {k: v for k, v in by_type.items() if v},
+        "by_step": {k: v for k, v in by_step.items() if v},
+        "average": mean(list(metrics.names), sum(objects.values())),
+    }
 
 
 def format_table(summary: dict, config: MotionMetricsConfig = CHALLENGE_CONFIG) -> str:
@@ -214,6 +255,8 @@ def format_buckets(rows: list[dict], config: MotionMetricsConfig = CHALLENGE_CON
     lines = [head, "-" * len(head)]
     for r in rows:
         cell = f"{r['type']}_{r['measurement_step']} ({config.seconds(r['measurement_step']):g}s)"
-        lines.append(f"{cell:<24}{r['bucket']:<16}{r['trajectories']:>8d}{r['hits']:>6d}{r['hit_share']:>11.3f}"
-                     f"{r['average_precision']:>8.3f}")
+        lines.append(
+            f"{cell:<24}{r['bucket']:<16}{r['trajectories']:>8d}{r['hits']:>6d}{r['hit_share']:>11.3f}"
+            f"{r['average_precision']:>8.3f}"
+        )
     return "\n".join(lines)

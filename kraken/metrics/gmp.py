@@ -12,8 +12,18 @@ from kraken.metrics.boxes import average_angle, trajectory_headings
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.scene.codes import ObjectType
 
-__all__ = ["Criterion", "Elimination", "GmpTypeConfig", "GmpConfig", "STILL_STEP_M", "mode_headings",
-           "coincidence_matrix", "greedy_mode_processing", "greedy_merge", "op_points"]
+__all__ = [
+    "Criterion",
+    "Elimination",
+    "GmpTypeConfig",
+    "GmpConfig",
+    "STILL_STEP_M",
+    "mode_headings",
+    "coincidence_matrix",
+    "greedy_mode_processing",
+    "greedy_merge",
+    "op_points",
+]
 
 # A mode whose point moves less than this (m) between consecutive op points (0.5 s) has no
 # direction of its own there.
@@ -72,7 +82,11 @@ class GmpConfig:
     metrics: MotionMetricsConfig = CHALLENGE_CONFIG
 
     def for_type(self, object_type: int) -> GmpTypeConfig | None:
-        return {ObjectType.VEHICLE: self.vehicle, ObjectType.PEDESTRIAN: self.pedestrian, ObjectType.CYCLIST: self.cyclist}.get(int(object_type))
+        return {
+            ObjectType.VEHICLE: self.vehicle,
+            ObjectType.PEDESTRIAN: self.pedestrian,
+            ObjectType.CYCLIST: self.cyclist,
+        }.get(int(object_type))
 
 
 def mode_headings(traj: np.ndarray, agent_heading=None, still_step_m: float = STILL_STEP_M) -> np.ndarray:
@@ -111,8 +125,9 @@ def mode_headings(traj: np.ndarray, agent_heading=None, still_step_m: float = ST
     return heading
 
 
-def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionMetricsConfig = CHALLENGE_CONFIG,
-                       agent_heading=None):
+def coincidence_matrix(
+    traj, speed, type_config: GmpTypeConfig, metrics: MotionMetricsConfig = CHALLENGE_CONFIG, agent_heading=None
+):
     """Whether mode j lies inside mode i's scaled hit window, at every compared point.
 
     The window at a measurement step is the Waymo one (lateral and longitudinal thresholds
@@ -141,7 +156,9 @@ def coincidence_matrix(traj, speed, type_config: GmpTypeConfig, metrics: MotionM
         # mode j in mode i's frame: [..., i, j, 2]
         local = to_frame(traj[..., None, :, s, :], traj[..., :, None, s, :], heading[..., :, None, s])
         lon, lat = local[..., 0], local[..., 1]
-        out &= (np.abs(lat) <= step.lateral_miss_threshold * scale) & (np.abs(lon) <= step.longitudinal_miss_threshold * scale)
+        out &= (np.abs(lat) <= step.lateral_miss_threshold * scale) & (
+            np.abs(lon) <= step.longitudinal_miss_threshold * scale
+        )
     return out
 
 
@@ -182,10 +199,16 @@ def greedy_mode_processing(traj, prob, speed, object_type, config: GmpConfig = G
         rows = np.flatnonzero(object_type == t)
         if type_config is None or len(rows) == 0 or type_config.threshold == 0:
             continue
-        coincide = coincidence_matrix(points[rows], speed[rows], type_config, config.metrics,
-                                      None if heading is None else np.asarray(heading, np.float64)[rows])
-        out_traj[rows], out_prob[rows], valid[rows] = greedy_merge(traj[rows], prob[rows], coincide,
-                                                                   type_config.elimination)
+        coincide = coincidence_matrix(
+            points[rows],
+            speed[rows],
+            type_config,
+            config.metrics,
+            None if heading is None else np.asarray(heading, np.float64)[rows],
+        )
+        out_traj[rows], out_prob[rows], valid[rows] = greedy_merge(
+            traj[rows], prob[rows], coincide, type_config.elimination
+        )
     return out_traj, out_prob, valid
 
 
@@ -226,7 +249,9 @@ def greedy_merge(x: np.ndarray, p: np.ndarray, coincide: np.ndarray, elimination
         weight = bunch * (p if elimination is Elimination.WEIGHTED_AVERAGE else 1.0)
         total = weight.sum(1)
         if elimination is not Elimination.KEEP_MOST_PROBABLE:
-            mean = np.einsum("rk,rk...->r...", weight, x) / np.where(total > 0, total, 1.0).reshape((R,) + (1,) * (x.ndim - 2))
+            mean = np.einsum("rk,rk...->r...", weight, x) / np.where(total > 0, total, 1.0).reshape(
+                (R,) + (1,) * (x.ndim - 2)
+            )
             new_x[r[active], lead[active]] = mean[active]
         new_p[r[active], lead[active]] = (bunch * p).sum(1)[active]
         alive[r[active], lead[active]] = True

@@ -19,8 +19,15 @@ import numpy as np
 
 from kraken.scene.timeline import CURRENT_INDEX, NUM_STEPS, STEPS_PER_SECOND
 
-__all__ = ["NUM_TRACK_STEPS", "CURRENT_STEP", "GroundTruth", "ground_truth_from_scene", "ground_truth_from_sample",
-           "current_speed", "op_ground_truth"]
+__all__ = [
+    "NUM_TRACK_STEPS",
+    "CURRENT_STEP",
+    "GroundTruth",
+    "ground_truth_from_scene",
+    "ground_truth_from_sample",
+    "current_speed",
+    "op_ground_truth",
+]
 
 NUM_TRACK_STEPS = NUM_STEPS  # the op's track steps at 10 Hz: 10 past, the current one (CURRENT_STEP), 80 future
 CURRENT_STEP = CURRENT_INDEX
@@ -56,23 +63,33 @@ class GroundTruth:
           ValueError: naming the scenario, the field, the expected and the received shape or dtype.
         """
         A = len(self.object_id)
-        want = {"object_id": ((A,), np.int64), "object_type": ((A,), np.int64),
-                "trajectory": ((A, NUM_TRACK_STEPS, 7), np.float64), "valid": ((A, NUM_TRACK_STEPS), np.bool_)}
+        want = {
+            "object_id": ((A,), np.int64),
+            "object_type": ((A,), np.int64),
+            "trajectory": ((A, NUM_TRACK_STEPS, 7), np.float64),
+            "valid": ((A, NUM_TRACK_STEPS), np.bool_),
+        }
         for name, (shape, dtype) in want.items():
             arr = getattr(self, name)
             if not isinstance(arr, np.ndarray) or arr.shape != shape or arr.dtype != dtype:
                 got = (getattr(arr, "shape", None), getattr(arr, "dtype", type(arr).__name__))
-                raise ValueError(f"ground truth of scenario {self.scenario_id}: {name} should be {np.dtype(dtype)} "
-                                 f"{shape}, got {got[1]} {got[0]}")
+                raise ValueError(
+                    f"ground truth of scenario {self.scenario_id}: {name} should be {np.dtype(dtype)} "
+                    f"{shape}, got {got[1]} {got[0]}"
+                )
         for name in ("tracks_to_predict", "objects_of_interest"):
             ids = getattr(self, name)
             if not isinstance(ids, np.ndarray) or ids.ndim != 1 or ids.dtype != np.int64:
-                raise ValueError(f"ground truth of scenario {self.scenario_id}: {name} should be int64 (n,), got "
-                                 f"{getattr(ids, 'dtype', type(ids).__name__)} {getattr(ids, 'shape', None)}")
+                raise ValueError(
+                    f"ground truth of scenario {self.scenario_id}: {name} should be int64 (n,), got "
+                    f"{getattr(ids, 'dtype', type(ids).__name__)} {getattr(ids, 'shape', None)}"
+                )
             unknown = sorted(set(ids.tolist()) - set(self.object_id.tolist()))
             if unknown:
-                raise ValueError(f"ground truth of scenario {self.scenario_id}: {name} should be track ids of the "
-                                 f"scenario, got unknown ids {unknown}")
+                raise ValueError(
+                    f"ground truth of scenario {self.scenario_id}: {name} should be track ids of the "
+                    f"scenario, got unknown ids {unknown}"
+                )
 
     def rows(self, ids) -> np.ndarray:
         """Rows of the track ids (-1 where absent)."""
@@ -110,8 +127,9 @@ def ground_truth_from_sample(sample) -> GroundTruth:
     A = len(sample.id)
     traj = np.full((A, NUM_TRACK_STEPS, 7), -1.0)
     valid = np.zeros((A, NUM_TRACK_STEPS), bool)
-    traj[:, CURRENT_STEP] = np.stack([cur[:, 0] + origin[0], cur[:, 1] + origin[1], cur[:, 5], cur[:, 6], cur[:, 2], cur[:, 3],
-                            cur[:, 4]], axis=-1)
+    traj[:, CURRENT_STEP] = np.stack(
+        [cur[:, 0] + origin[0], cur[:, 1] + origin[1], cur[:, 5], cur[:, 6], cur[:, 2], cur[:, 3], cur[:, 4]], axis=-1
+    )
     valid[:, CURRENT_STEP] = True
     if sample.future is not None:
         fut = np.asarray(sample.future, np.float64)
@@ -127,8 +145,9 @@ def ground_truth_from_sample(sample) -> GroundTruth:
         nxt = np.zeros_like(has_back)
         nxt[:, :-1] = ok[:, 1:-1] & ok[:, 2:] & ~has_back[:, :-1]
         vel[:, :-1][nxt[:, :-1]] = back[:, 1:][nxt[:, :-1]]
-        block = np.concatenate([xy[:, 1:] + origin, np.repeat(cur[:, None, 5:7], F, axis=1), fut[:, :F, 2:3], vel],
-                               axis=-1)
+        block = np.concatenate(
+            [xy[:, 1:] + origin, np.repeat(cur[:, None, 5:7], F, axis=1), fut[:, :F, 2:3], vel], axis=-1
+        )
         traj[:, CURRENT_STEP + 1 : CURRENT_STEP + 1 + F] = block
         valid[:, CURRENT_STEP + 1 : CURRENT_STEP + 1 + F] = fv[:, :F]
         traj[~valid] = -1.0

@@ -22,8 +22,17 @@ from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.metrics.gmp import GmpTypeConfig, coincidence_matrix, greedy_merge, op_points
 from kraken.metrics.ground_truth import NUM_TRACK_STEPS, current_speed, op_ground_truth
 
-__all__ = ["CollisionCriterion", "JointConfig", "JointPredictions", "collisions", "joint_modes",
-           "joint_predictions", "joint_batches", "joint_config_to_dict", "joint_config_from_dict"]
+__all__ = [
+    "CollisionCriterion",
+    "JointConfig",
+    "JointPredictions",
+    "collisions",
+    "joint_modes",
+    "joint_predictions",
+    "joint_batches",
+    "joint_config_to_dict",
+    "joint_config_from_dict",
+]
 
 
 class CollisionCriterion(str, enum.Enum):
@@ -68,10 +77,19 @@ class JointConfig:
 
 
 def joint_config_to_dict(config: JointConfig) -> dict:
-    return {"collision": config.collision.value, "box_scale": config.box_scale, "distance": config.distance,
-            "every": config.every, "num_modes": config.num_modes, "renormalize": config.renormalize,
-            "gmp": {"criterion": config.gmp.criterion.value, "threshold": config.gmp.threshold,
-                    "elimination": config.gmp.elimination.value}}
+    return {
+        "collision": config.collision.value,
+        "box_scale": config.box_scale,
+        "distance": config.distance,
+        "every": config.every,
+        "num_modes": config.num_modes,
+        "renormalize": config.renormalize,
+        "gmp": {
+            "criterion": config.gmp.criterion.value,
+            "threshold": config.gmp.threshold,
+            "elimination": config.gmp.elimination.value,
+        },
+    }
 
 
 def joint_config_from_dict(data: dict) -> JointConfig:
@@ -117,8 +135,19 @@ def collisions(traj1, traj2, size1, size2, config: JointConfig = JointConfig()) 
     return out
 
 
-def joint_modes(traj1, prob1, traj2, prob2, size1, size2, speed1, speed2, config: JointConfig = JointConfig(),
-                heading1=None, heading2=None):
+def joint_modes(
+    traj1,
+    prob1,
+    traj2,
+    prob2,
+    size1,
+    size2,
+    speed1,
+    speed2,
+    config: JointConfig = JointConfig(),
+    heading1=None,
+    heading2=None,
+):
     """Joint modes of R agent pairs.
 
     Args:
@@ -200,8 +229,9 @@ class JointPredictions:
     model: dict = dataclasses.field(default_factory=dict)
 
 
-def joint_predictions(predictions, ground_truth: dict, config: JointConfig = JointConfig(),
-                      require_pair: bool = False) -> JointPredictions:
+def joint_predictions(
+    predictions, ground_truth: dict, config: JointConfig = JointConfig(), require_pair: bool = False
+) -> JointPredictions:
     """Joint modes for the objects_of_interest pair of each scenario of a marginal prediction file.
 
     Sizes and current speeds come from the ground truth's current step. A scenario whose
@@ -233,17 +263,33 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
     if not sel:
         Q = 0
         T = predictions.trajectory.shape[2]
-        return JointPredictions(tuple(predictions.scenario_ids), np.zeros(0, np.int32), np.zeros((0, 2), np.int32),
-                                np.zeros((0, 2), np.int8), predictions.origin,
-                                np.zeros((Q, config.num_modes, 2, T, 2), np.float32), np.zeros((Q, config.num_modes),
-                                                                                               np.float32),
-                                np.zeros((Q, config.num_modes), bool), dict(predictions.model))
+        return JointPredictions(
+            tuple(predictions.scenario_ids),
+            np.zeros(0, np.int32),
+            np.zeros((0, 2), np.int32),
+            np.zeros((0, 2), np.int8),
+            predictions.origin,
+            np.zeros((Q, config.num_modes, 2, T, 2), np.float32),
+            np.zeros((Q, config.num_modes), np.float32),
+            np.zeros((Q, config.num_modes), bool),
+            dict(predictions.model),
+        )
     a, b = np.array(sel).T
     size = np.array([m[1] for m in meta])  # [Q, 2(agent), 2]
     speed = np.array([m[2] for m in meta])  # [Q, 2]
-    traj, prob, valid, _ = joint_modes(predictions.trajectory[a], predictions.probability[a], predictions.trajectory[b],
-                                       predictions.probability[b], size[:, 0], size[:, 1], speed[:, 0], speed[:, 1],
-                                       config, predictions.heading[a], predictions.heading[b])
+    traj, prob, valid, _ = joint_modes(
+        predictions.trajectory[a],
+        predictions.probability[a],
+        predictions.trajectory[b],
+        predictions.probability[b],
+        size[:, 0],
+        size[:, 1],
+        speed[:, 0],
+        speed[:, 1],
+        config,
+        predictions.heading[a],
+        predictions.heading[b],
+    )
     return JointPredictions(
         scenario_ids=tuple(predictions.scenario_ids),
         scenario_index=np.array([m[0] for m in meta], np.int32),
@@ -257,8 +303,9 @@ def joint_predictions(predictions, ground_truth: dict, config: JointConfig = Joi
     )
 
 
-def joint_batches(jp: JointPredictions, ground_truth: dict, config: MotionMetricsConfig = CHALLENGE_CONFIG,
-                  batch_scenarios: int = 64) -> Iterator[MotionMetricsBatch]:
+def joint_batches(
+    jp: JointPredictions, ground_truth: dict, config: MotionMetricsConfig = CHALLENGE_CONFIG, batch_scenarios: int = 64
+) -> Iterator[MotionMetricsBatch]:
     """The op's arguments for joint scoring (M = 1, N = 2), batch by batch."""
     Q = len(jp.scenario_index)
     points = op_points(jp.trajectory, config) if Q else jp.trajectory  # [Q, J, 2, 16, 2]
@@ -280,7 +327,8 @@ def joint_batches(jp: JointPredictions, ground_truth: dict, config: MotionMetric
         for b, (q, gt) in enumerate(zip(rows, gts)):
             a = len(gt.object_id)
             out.ground_truth_trajectory[b, :a], out.ground_truth_is_valid[b, :a] = op_ground_truth(
-                gt, jp.origin[jp.scenario_index[q]])
+                gt, jp.origin[jp.scenario_index[q]]
+            )
             out.object_type[b, :a] = gt.object_type
             out.object_id[b, :a] = gt.object_id
             out.object_id[b, a:] = -1 - np.arange(A - a)

@@ -180,10 +180,16 @@ def classify_trajectories(gt: np.ndarray, valid: np.ndarray, current_step: int) 
     dy = -s * delta_x + c * delta_y
     max_speed = np.maximum(np.hypot(start[..., 5], start[..., 6]), np.hypot(end[..., 5], end[..., 6]))
 
-    out = np.where(dy < 0, np.where(dx < 0, TrajectoryType.RIGHT_U_TURN, TrajectoryType.RIGHT_TURN),
-                   np.where(dx < 0, TrajectoryType.LEFT_U_TURN, TrajectoryType.LEFT_TURN))
-    straight = np.where(np.abs(dy) < 2.5, TrajectoryType.STRAIGHT,
-                        np.where(dy < 0, TrajectoryType.STRAIGHT_RIGHT, TrajectoryType.STRAIGHT_LEFT))
+    out = np.where(
+        dy < 0,
+        np.where(dx < 0, TrajectoryType.RIGHT_U_TURN, TrajectoryType.RIGHT_TURN),
+        np.where(dx < 0, TrajectoryType.LEFT_U_TURN, TrajectoryType.LEFT_TURN),
+    )
+    straight = np.where(
+        np.abs(dy) < 2.5,
+        TrajectoryType.STRAIGHT,
+        np.where(dy < 0, TrajectoryType.STRAIGHT_RIGHT, TrajectoryType.STRAIGHT_LEFT),
+    )
     out = np.where(np.abs(wrapped) < np.pi / 6, straight, out)
     out = np.where((max_speed < 2.0) & (displacement < 3.0), TrajectoryType.STATIONARY, out)
     return np.where(ok, out, -1).astype(np.int64)
@@ -275,18 +281,38 @@ class MotionMetricsAccumulator:
         scenario_id=None,
     ) -> None:
         """Adds one batch, with the op's arguments (see `motion_metrics`)."""
-        self.add(MotionMetricsBatch.from_arguments(
-            self.config, prediction_trajectory, prediction_score, ground_truth_trajectory, ground_truth_is_valid,
-            prediction_ground_truth_indices, prediction_ground_truth_indices_mask, object_type, object_id, scenario_id))
+        self.add(
+            MotionMetricsBatch.from_arguments(
+                self.config,
+                prediction_trajectory,
+                prediction_score,
+                ground_truth_trajectory,
+                ground_truth_is_valid,
+                prediction_ground_truth_indices,
+                prediction_ground_truth_indices_mask,
+                object_type,
+                object_id,
+                scenario_id,
+            )
+        )
 
     def add(self, batch: MotionMetricsBatch) -> None:
         """Adds one batch (MotionMetricsBatch.validate is the caller's: its factory runs it)."""
         if batch.prediction_trajectory.shape[2] == 0:
             return  # no joint predictions: the op stops each scenario before creating a bucket
-        groups = self._scored_groups(*_merge_scenarios(
-            batch.scenario_id, batch.prediction_trajectory, batch.prediction_score, batch.ground_truth_trajectory,
-            batch.ground_truth_is_valid, batch.prediction_ground_truth_indices,
-            batch.prediction_ground_truth_indices_mask, batch.object_type, batch.object_id))
+        groups = self._scored_groups(
+            *_merge_scenarios(
+                batch.scenario_id,
+                batch.prediction_trajectory,
+                batch.prediction_score,
+                batch.ground_truth_trajectory,
+                batch.ground_truth_is_valid,
+                batch.prediction_ground_truth_indices,
+                batch.prediction_ground_truth_indices_mask,
+                batch.object_type,
+                batch.object_id,
+            )
+        )
         if groups is not None:
             self._measure(*groups)
 
@@ -356,17 +382,22 @@ class MotionMetricsAccumulator:
         speed = np.hypot(g64[:, :, c, 5], g64[:, :, c, 6])
         lo, hi = cfg.speed_lower_bound, cfg.speed_upper_bound
         scale = np.where(
-            speed < lo, cfg.speed_scale_lower,
-            np.where(speed > hi, cfg.speed_scale_upper,
-                     cfg.speed_scale_lower + (cfg.speed_scale_upper - cfg.speed_scale_lower) * (speed - lo) / (hi - lo)),
+            speed < lo,
+            cfg.speed_scale_lower,
+            np.where(
+                speed > hi,
+                cfg.speed_scale_upper,
+                cfg.speed_scale_lower + (cfg.speed_scale_upper - cfg.speed_scale_lower) * (speed - lo) / (hi - lo),
+            ),
         )
 
         # Overlap uses the most confident of the first K modes, after normalising over all modes.
         total = scores.astype(np.float64).sum(1, keepdims=True)
         weights = np.where(total != 0, scores / np.where(total != 0, total, 1.0), 1.0 / K)
         chosen = np.argmax(weights[:, :Kc], axis=1)
-        first_overlap = self._first_overlap(pt[gb, gm, chosen].astype(np.float64), am, ids, g64, gb, gt, gv, oid,
-                                            max(cfg.measurement_steps) + 1)
+        first_overlap = self._first_overlap(
+            pt[gb, gm, chosen].astype(np.float64), am, ids, g64, gb, gt, gv, oid, max(cfg.measurement_steps) + 1
+        )
 
         traj = classify_trajectories(g64, vg, c)  # [G, N]
         has_type = am & (traj >= 0)
@@ -377,11 +408,13 @@ class MotionMetricsAccumulator:
         conf_sorted = np.take_along_axis(scores[:, :Kc], order, axis=1)
 
         for j, step in enumerate(cfg.step_configurations):
-            self._add_step(j, step, row, am, num_agents, pred, gp, vp, dist, scale, first_overlap, bucket, order,
-                           conf_sorted)
+            self._add_step(
+                j, step, row, am, num_agents, pred, gp, vp, dist, scale, first_overlap, bucket, order, conf_sorted
+            )
 
-    def _add_step(self, j, step, row, am, num_agents, pred, gp, vp, dist, scale, first_overlap, bucket, order,
-                  conf_sorted) -> None:
+    def _add_step(
+        self, j, step, row, am, num_agents, pred, gp, vp, dist, scale, first_overlap, bucket, order, conf_sorted
+    ) -> None:
         """The sums and mAP samples of measurement step `j` (config.step_configurations[j]) of the groups."""
         s = step.measurement_step
         num_steps = len(self.config.step_configurations)
@@ -500,15 +533,17 @@ class MotionMetricsAccumulator:
             cell, bucket = divmod(key, _NUM_BUCKETS)
             row, j = divmod(cell, num_steps)
             n = int(self._num_trajectories[key])
-            rows.append({
-                "type": _TYPE_NAMES[OUTPUT_OBJECT_TYPES[row]],
-                "measurement_step": self.config.step_configurations[j].measurement_step,
-                "bucket": TrajectoryType(bucket).name,
-                "trajectories": n,
-                "hits": int(tp.sum()),
-                "hit_share": float(tp.sum() / n) if n else 0.0,
-                "average_precision": average_precision(conf, tp, n),
-            })
+            rows.append(
+                {
+                    "type": _TYPE_NAMES[OUTPUT_OBJECT_TYPES[row]],
+                    "measurement_step": self.config.step_configurations[j].measurement_step,
+                    "bucket": TrajectoryType(bucket).name,
+                    "trajectories": n,
+                    "hits": int(tp.sum()),
+                    "hit_share": float(tp.sum() / n) if n else 0.0,
+                    "average_precision": average_precision(conf, tp, n),
+                }
+            )
         return rows
 
     def result(self) -> MotionMetrics:

@@ -9,8 +9,14 @@ from kraken.geometry import wrap_angle
 from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig
 from kraken.scene.codes import ObjectType
 
-__all__ = ["op_ground_truth_from_scene", "constant_velocity_predictions", "perturbed_predictions", "random_batch",
-           "stack_batch", "synthetic_predictions"]
+__all__ = [
+    "op_ground_truth_from_scene",
+    "constant_velocity_predictions",
+    "perturbed_predictions",
+    "random_batch",
+    "stack_batch",
+    "synthetic_predictions",
+]
 
 
 def op_ground_truth_from_scene(scene) -> dict[str, np.ndarray]:
@@ -39,8 +45,14 @@ def _marginal_groups(scene, max_groups: int) -> tuple[np.ndarray, np.ndarray]:
     return idx, mask
 
 
-def constant_velocity_predictions(scene, rng: np.random.Generator, num_modes: int = 6, noise: float = 1.0,
-                                  max_groups: int = 8, config: MotionMetricsConfig = CHALLENGE_CONFIG) -> dict:
+def constant_velocity_predictions(
+    scene,
+    rng: np.random.Generator,
+    num_modes: int = 6,
+    noise: float = 1.0,
+    max_groups: int = 8,
+    config: MotionMetricsConfig = CHALLENGE_CONFIG,
+) -> dict:
     """Marginal op inputs for `scene`: constant-velocity extrapolation of each tracks_to_predict
     agent plus growing Gaussian noise per mode, with random confidences.
 
@@ -66,8 +78,13 @@ def constant_velocity_predictions(scene, rng: np.random.Generator, num_modes: in
     }
 
 
-def perturbed_predictions(scene, rng: np.random.Generator, num_modes: int = 6, max_groups: int = 8,
-                          config: MotionMetricsConfig = CHALLENGE_CONFIG) -> dict:
+def perturbed_predictions(
+    scene,
+    rng: np.random.Generator,
+    num_modes: int = 6,
+    max_groups: int = 8,
+    config: MotionMetricsConfig = CHALLENGE_CONFIG,
+) -> dict:
     """Marginal op inputs whose modes are the ground-truth future plus noise of 0.05 to 5 m, so that
     hits, misses and near-threshold cases all occur. Same layout as constant_velocity_predictions."""
     gt = op_ground_truth_from_scene(scene)
@@ -104,8 +121,15 @@ def stack_batch(examples: list[dict]) -> dict[str, np.ndarray]:
     return {k: np.stack(v) for k, v in out.items()}
 
 
-def random_batch(rng: np.random.Generator, batch_size: int = 4, num_agents: int = 8, num_modes: int = 6,
-                 joint: bool = False, invalid_p: float = 0.1, config: MotionMetricsConfig = CHALLENGE_CONFIG) -> dict:
+def random_batch(
+    rng: np.random.Generator,
+    batch_size: int = 4,
+    num_agents: int = 8,
+    num_modes: int = 6,
+    joint: bool = False,
+    invalid_p: float = 0.1,
+    config: MotionMetricsConfig = CHALLENGE_CONFIG,
+) -> dict:
     """A random batch in the op's layout that exercises every branch of the metrics.
 
     Agents drive in a 30 m square so that boxes overlap sometimes; steps are invalid with
@@ -134,7 +158,12 @@ def random_batch(rng: np.random.Generator, batch_size: int = 4, num_agents: int 
     valid = rng.random((B, A, TG)) > invalid_p
     valid[rng.random((B, A)) < 0.1] = False  # some agents not present at all
     gt[~valid] = -1.0
-    vehicle, pedestrian, cyclist, other = ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST, ObjectType.OTHER
+    vehicle, pedestrian, cyclist, other = (
+        ObjectType.VEHICLE,
+        ObjectType.PEDESTRIAN,
+        ObjectType.CYCLIST,
+        ObjectType.OTHER,
+    )
     object_type = rng.choice([vehicle, vehicle, pedestrian, cyclist, other], (B, A)).astype(np.int64)
     object_type[~valid.any(-1)] = -1
     object_id = rng.permutation(1000)[: B * A].reshape(B, A).astype(np.int64)
@@ -176,9 +205,16 @@ def random_batch(rng: np.random.Generator, batch_size: int = 4, num_agents: int 
     }
 
 
-def synthetic_predictions(scenes, seed: int = 0, num_modes: int = 6, speed_sigma: float = 0.12,
-                          yaw_rate_sigma: float = 0.08, noise: float = 0.3, duplicate_p: float = 0.5,
-                          agents: str = "predict"):
+def synthetic_predictions(
+    scenes,
+    seed: int = 0,
+    num_modes: int = 6,
+    speed_sigma: float = 0.12,
+    yaw_rate_sigma: float = 0.08,
+    noise: float = 0.3,
+    duplicate_p: float = 0.5,
+    agents: str = "predict",
+):
     """Constant-velocity-plus-noise multimodal predictions of kraken.synth scenes, as a Predictions file.
 
     Each mode k drives at speed * (1 + speed_sigma * z_k) with yaw rate yaw_rate_sigma * w_k
@@ -228,7 +264,7 @@ def synthetic_predictions(scenes, seed: int = 0, num_modes: int = 6, speed_sigma
             step = speed[:, None, None] * dt * np.stack([np.cos(yaw), np.sin(yaw)], -1)  # [K, T, 2]
             walk = np.cumsum(rng.standard_normal((num_modes, T, 2)), axis=1) * noise / np.sqrt(T)
             traj = np.array([x0, y0]) + np.cumsum(step, axis=1) + walk
-            logits = -0.5 * (z ** 2 + w ** 2) + 0.5 * rng.standard_normal(num_modes)
+            logits = -0.5 * (z**2 + w**2) + 0.5 * rng.standard_normal(num_modes)
             p = np.exp(logits - logits.max())
             rows["scenario_index"].append(s)
             rows["object_id"].append(int(tr.id[i]))

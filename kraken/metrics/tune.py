@@ -22,8 +22,7 @@ from kraken.metrics.config import CHALLENGE_CONFIG, MotionMetricsConfig, config_
 from kraken.metrics.gmp import Criterion, Elimination, GmpConfig, GmpTypeConfig
 from kraken.scene.codes import ObjectType
 
-__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict",
-           "candidates", "tune_gmp"]
+__all__ = ["DEFAULT_THRESHOLDS", "gmp_config_to_dict", "gmp_config_from_dict", "candidates", "tune_gmp"]
 
 DEFAULT_THRESHOLDS = (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0)
 _TYPES = {t.name.lower(): t for t in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST)}
@@ -80,9 +79,16 @@ def _type_scores(metrics, metric: str, num_steps: int) -> np.ndarray:
     return np.where(seen.any(1), np.where(seen, values, 0).sum(1) / np.maximum(seen.sum(1), 1), np.nan)
 
 
-def tune_gmp(predictions, ground_truth, thresholds=DEFAULT_THRESHOLDS, criteria=tuple(Criterion),
-             eliminations=tuple(Elimination), metric: str = "mean_average_precision",
-             config: MotionMetricsConfig = CHALLENGE_CONFIG, progress=None):
+def tune_gmp(
+    predictions,
+    ground_truth,
+    thresholds=DEFAULT_THRESHOLDS,
+    criteria=tuple(Criterion),
+    eliminations=tuple(Elimination),
+    metric: str = "mean_average_precision",
+    config: MotionMetricsConfig = CHALLENGE_CONFIG,
+    progress=None,
+):
     """Best GMP setting per type on a validation prediction file.
 
     Args:
@@ -128,8 +134,12 @@ def tune_gmp(predictions, ground_truth, thresholds=DEFAULT_THRESHOLDS, criteria=
         "metric": metric,
         "raw": raw,
         "best": report_best,
-        "candidates": [{"setting": _type_to_dict(c), "scores": {n: (None if np.isnan(s[t - 1]) else float(s[t - 1]))
-                                                               for n, t in _TYPES.items()}}
-                       for c, s in zip(cands, table)],
+        "candidates": [
+            {
+                "setting": _type_to_dict(c),
+                "scores": {n: (None if np.isnan(s[t - 1]) else float(s[t - 1])) for n, t in _TYPES.items()},
+            }
+            for c, s in zip(cands, table)
+        ],
     }
     return GmpConfig(metrics=config, **best), report

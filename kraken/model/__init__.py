@@ -1,9 +1,9 @@
 """The Kraken trajectory-prediction model, its loss and a constant-velocity baseline (torch).
 
-    from kraken.model import SMALL, Kraken, kraken_nll
-    model = Kraken(SMALL)
-    out = model(batch)                      # kraken.data Batch
-    loss = kraken_nll(out, batch, model.config.loss).loss
+from kraken.model import SMALL, Kraken, kraken_nll
+model = Kraken(SMALL)
+out = model(batch)                      # kraken.data Batch
+loss = kraken_nll(out, batch, model.config.loss).loss
 """
 
 from kraken.model.baseline import ConstantVelocity

@@ -28,8 +28,15 @@ class ConstantVelocity(nn.Module):
       power: the displacement power r that (a, b, c) assume.
     """
 
-    def __init__(self, speed_factors: tuple[float, ...] = (1.0, 0.8, 1.2, 0.6, 1.4, 0.0), future_steps: int = FUTURE_STEPS,
-                 decode_agents: str = "predict", std0: float = 0.5, std_rate: float = 0.5, power: float = 1.5):
+    def __init__(
+        self,
+        speed_factors: tuple[float, ...] = (1.0, 0.8, 1.2, 0.6, 1.4, 0.0),
+        future_steps: int = FUTURE_STEPS,
+        decode_agents: str = "predict",
+        std0: float = 0.5,
+        std_rate: float = 0.5,
+        power: float = 1.5,
+    ):
         super().__init__()
         if not speed_factors:
             raise ValueError(f"speed_factors should be a non-empty tuple, got {speed_factors!r}")
@@ -56,7 +63,8 @@ class ConstantVelocity(nn.Module):
         keep = decoded[..., None]
         return KrakenOutput(
             modes_xy=torch.where(keep[..., None, None], xy, 0.0),
-            a=zeros, b=zeros.clone(),
+            a=zeros,
+            b=zeros.clone(),
             c=torch.where(keep[..., None], c_step, 0.0),
             logits=torch.where(keep, logits, 0.0),
             decoded=decoded,

@@ -114,8 +114,15 @@ class CovarianceConfig:
             raise ValueError(f"mode should be one of {COVARIANCE_MODES}, got {self.mode!r}")
         _triple("sigma", self.sigma)
         _triple("constant_std", self.constant_std)
-        for name in ("lateral_slope", "longitudinal_ratio", "min_threshold", "scale_lower",
-                     "scale_upper", "min_std", "speed_upper"):
+        for name in (
+            "lateral_slope",
+            "longitudinal_ratio",
+            "min_threshold",
+            "scale_lower",
+            "scale_upper",
+            "min_std",
+            "speed_upper",
+        ):
             _positive(name, getattr(self, name))
         if not math.isfinite(self.lateral_intercept):
             raise ValueError(f"lateral_intercept should be finite, got {self.lateral_intercept!r}")
@@ -165,8 +172,11 @@ class LossConfig:
             raise ValueError(f"covariance should be a CovarianceConfig, got {type(self.covariance).__name__}")
         if not (0 <= self.eps < 1e-2):
             raise ValueError(f"eps should be in [0, 0.01), got {self.eps!r}")
-        if isinstance(self.hit_weight, bool) or not isinstance(self.hit_weight, (int, float)) or not (
-                0 <= self.hit_weight < math.inf):
+        if (
+            isinstance(self.hit_weight, bool)
+            or not isinstance(self.hit_weight, (int, float))
+            or not (0 <= self.hit_weight < math.inf)
+        ):
             raise ValueError(f"hit_weight should be a finite number >= 0, got {self.hit_weight!r}")
         if self.hit_target not in ("each_step", "every_step"):
             raise ValueError(f"hit_target should be 'each_step' or 'every_step', got {self.hit_target!r}")
@@ -285,9 +295,22 @@ class ModelConfig:
     loss: LossConfig = LossConfig()
 
     def __post_init__(self):
-        for name in ("unet_out_channels", "patch_size", "raster_embed_dim", "lstm_hidden",
-                     "lstm_layers", "d_model", "actor_layers", "actor_heads", "num_modes", "mode_embed_dim",
-                     "mode_layers", "mode_heads", "ff_mult", "future_steps"):
+        for name in (
+            "unet_out_channels",
+            "patch_size",
+            "raster_embed_dim",
+            "lstm_hidden",
+            "lstm_layers",
+            "d_model",
+            "actor_layers",
+            "actor_heads",
+            "num_modes",
+            "mode_embed_dim",
+            "mode_layers",
+            "mode_heads",
+            "ff_mult",
+            "future_steps",
+        ):
             _positive_int(name, getattr(self, name))
         for name in ("patch_resolution", "position_scale_m", "output_scale_m"):
             _positive(name, getattr(self, name))
@@ -295,23 +318,32 @@ class ModelConfig:
             raise ValueError(f"patch_forward_m should be finite, got {self.patch_forward_m!r}")
         for name in ("unet_channels", "encoder_channels", "encoder_blocks", "decoder_hidden"):
             value = getattr(self, name)
-            if not isinstance(value, tuple) or not value or any(
-                    isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in value):
+            if (
+                not isinstance(value, tuple)
+                or not value
+                or any(isinstance(v, bool) or not isinstance(v, int) or v <= 0 for v in value)
+            ):
                 raise ValueError(f"{name} should be a non-empty tuple of ints > 0, got {value!r}")
         if len(self.encoder_blocks) != len(self.encoder_channels):
             raise ValueError(
                 f"encoder_blocks should have one entry per encoder stage ({len(self.encoder_channels)}), "
                 f"got {self.encoder_blocks!r}"
             )
-        for d, h, what in ((self.d_model, self.actor_heads, "actor_heads"), (self.d_model, self.mode_heads, "mode_heads")):
+        for d, h, what in (
+            (self.d_model, self.actor_heads, "actor_heads"),
+            (self.d_model, self.mode_heads, "mode_heads"),
+        ):
             if d % h:
                 raise ValueError(f"d_model ({d}) should be divisible by {what}, got {h!r}")
         if not isinstance(self.anchor_speeds, tuple) or any(
-                isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in self.anchor_speeds):
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in self.anchor_speeds
+        ):
             raise ValueError(f"anchor_speeds should be a tuple of finite numbers, got {self.anchor_speeds!r}")
         if self.anchor_speeds and (len(self.anchor_speeds) != self.num_modes or not self.cv_anchor):
-            raise ValueError(f"anchor_speeds should hold one factor per mode ({self.num_modes}) and needs cv_anchor, "
-                             f"got {self.anchor_speeds!r} with cv_anchor={self.cv_anchor}")
+            raise ValueError(
+                f"anchor_speeds should hold one factor per mode ({self.num_modes}) and needs cv_anchor, "
+                f"got {self.anchor_speeds!r} with cv_anchor={self.cv_anchor}"
+            )
         if self.cv_mode and not self.cv_anchor:
             raise ValueError("cv_mode needs cv_anchor (mode 0 is the constant-velocity anchor with no offset)")
         if not 0 <= self.dropout < 1:
@@ -321,8 +353,10 @@ class ModelConfig:
         if self.encode_agents not in ENCODED_AGENT_SETS:
             raise ValueError(f"encode_agents should be one of {ENCODED_AGENT_SETS}, got {self.encode_agents!r}")
         if self.decode_agents == "all" and self.encode_agents != "all":
-            raise ValueError(f"encode_agents should be 'all' when decode_agents is 'all' (only encoded agents can be "
-                             f"decoded), got {self.encode_agents!r}")
+            raise ValueError(
+                f"encode_agents should be 'all' when decode_agents is 'all' (only encoded agents can be "
+                f"decoded), got {self.encode_agents!r}"
+            )
         if not isinstance(self.loss, LossConfig):
             raise ValueError(f"loss should be a LossConfig, got {type(self.loss).__name__}")
         # The loss can only score agents that were decoded.
@@ -345,8 +379,10 @@ class ModelConfig:
         """
         smallest = 2 ** (len(self.unet_channels) - 1)
         if size < smallest:
-            raise ValueError(f"the raster the UNet sees should be at least 2**(levels - 1) = {smallest} px for "
-                             f"unet_channels {self.unet_channels!r}, got {size} px")
+            raise ValueError(
+                f"the raster the UNet sees should be at least 2**(levels - 1) = {smallest} px for "
+                f"unet_channels {self.unet_channels!r}, got {size} px"
+            )
 
     @property
     def patch_channels(self) -> int:

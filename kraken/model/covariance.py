@@ -42,7 +42,6 @@ __all__ = [
 ]
 
 
-
 def axis_variance_factor(power: float) -> float:
     """kappa_r: variance along a unit-eigenvalue axis of exp(-|z|^r / 2) in 2D.
 
@@ -53,8 +52,9 @@ def axis_variance_factor(power: float) -> float:
     return 2.0 ** (2.0 / r) * math.exp(math.lgamma(4.0 / r) - math.lgamma(2.0 / r)) / 2.0
 
 
-def abc_from_axes(log_lam_along: torch.Tensor, log_lam_across: torch.Tensor,
-                  angle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def abc_from_axes(
+    log_lam_along: torch.Tensor, log_lam_across: torch.Tensor, angle: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(a, b, c) of the Sigma with eigenvalue lam_along on the axis at `angle`, lam_across across it.
 
     Args:
@@ -99,8 +99,9 @@ def speed_scale(speed: torch.Tensor, config: CovarianceConfig) -> torch.Tensor:
     return config.scale_lower + (config.scale_upper - config.scale_lower) * frac
 
 
-def waymo_covariance(config: CovarianceConfig, power: float, gt_heading: torch.Tensor, speed: torch.Tensor,
-                     object_type: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def waymo_covariance(
+    config: CovarianceConfig, power: float, gt_heading: torch.Tensor, speed: torch.Tensor, object_type: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The fixed covariance tuned to the Waymo hit windows.
 
     Args:
@@ -121,13 +122,15 @@ def waymo_covariance(config: CovarianceConfig, power: float, gt_heading: torch.T
     std_across = scale * lateral
     std_along = std_across * config.longitudinal_ratio
     kappa = axis_variance_factor(power)
-    a, b, c = abc_from_axes(math.log(kappa) - 2 * torch.log(std_along), math.log(kappa) - 2 * torch.log(std_across),
-                            gt_heading)
+    a, b, c = abc_from_axes(
+        math.log(kappa) - 2 * torch.log(std_along), math.log(kappa) - 2 * torch.log(std_across), gt_heading
+    )
     return a[:, :, None], b[:, :, None], c[:, :, None]
 
 
-def constant_covariance(config: CovarianceConfig, power: float, object_type: torch.Tensor,
-                        dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def constant_covariance(
+    config: CovarianceConfig, power: float, object_type: torch.Tensor, dtype: torch.dtype = torch.float32
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """A fixed isotropic covariance per type.
 
     Returns:
@@ -139,8 +142,9 @@ def constant_covariance(config: CovarianceConfig, power: float, object_type: tor
     return zero[..., None, None], zero[..., None, None], c[..., None, None]
 
 
-def floor_std(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, min_std: float,
-              power: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def floor_std(
+    a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, min_std: float, power: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Caps Sigma's larger eigenvalue so no axis has a standard deviation below `min_std`.
 
     The smallest standard deviation is sqrt(kappa_r) e^(-(c + s)/2), so the floor is
@@ -150,7 +154,7 @@ def floor_std(a: torch.Tensor, b: torch.Tensor, c: torch.Tensor, min_std: float,
     Returns:
       (a, b, c') with the same shapes.
     """
-    c_max = math.log(axis_variance_factor(power) / min_std ** 2) - _spread(a, b)
+    c_max = math.log(axis_variance_factor(power) / min_std**2) - _spread(a, b)
     return a, b, c_max - F.softplus(c_max - c)
 
 
@@ -172,5 +176,10 @@ def inverse_covariance(config: LossConfig, output, batch) -> tuple[torch.Tensor,
     if cov.mode == "constant":
         return constant_covariance(cov, config.power, batch.type, output.modes_xy.dtype)
     speed = torch.linalg.vector_norm(batch.current[..., 3:5], dim=-1)
-    return waymo_covariance(cov, config.power, batch.future_local[..., 2].to(output.modes_xy.dtype),
-                            speed.to(output.modes_xy.dtype), batch.type)
+    return waymo_covariance(
+        cov,
+        config.power,
+        batch.future_local[..., 2].to(output.modes_xy.dtype),
+        speed.to(output.modes_xy.dtype),
+        batch.type,
+    )

@@ -22,8 +22,9 @@ import torch.nn.functional as F
 __all__ = ["patch_to_scene_affine", "patch_grid", "patch_scene_xy", "crop_patches"]
 
 
-def patch_to_scene_affine(pose: torch.Tensor, patch_size: int, patch_resolution: float,
-                          forward_m: float) -> torch.Tensor:
+def patch_to_scene_affine(
+    pose: torch.Tensor, patch_size: int, patch_resolution: float, forward_m: float
+) -> torch.Tensor:
     """The affine map from normalised patch coordinates to scene-frame metres.
 
     Args:
@@ -43,9 +44,16 @@ def patch_to_scene_affine(pose: torch.Tensor, patch_size: int, patch_resolution:
     return torch.stack([row_x, row_y], dim=-2)
 
 
-def patch_grid(pose: torch.Tensor, *, raster_size: int, resolution: float, patch_size: int,
-               patch_resolution: float, forward_m: float,
-               raster_angle: torch.Tensor | float = 0.0) -> torch.Tensor:
+def patch_grid(
+    pose: torch.Tensor,
+    *,
+    raster_size: int,
+    resolution: float,
+    patch_size: int,
+    patch_resolution: float,
+    forward_m: float,
+    raster_angle: torch.Tensor | float = 0.0,
+) -> torch.Tensor:
     """grid_sample coordinates of every patch pixel in the raster.
 
     Args:
@@ -83,9 +91,16 @@ def patch_scene_xy(pose: torch.Tensor, patch_size: int, patch_resolution: float,
     return xy.permute(0, 3, 1, 2)
 
 
-def crop_patches(features: torch.Tensor, pose: torch.Tensor, *, resolution: float, patch_size: int,
-                 patch_resolution: float, forward_m: float,
-                 raster_angle: torch.Tensor | float = 0.0) -> torch.Tensor:
+def crop_patches(
+    features: torch.Tensor,
+    pose: torch.Tensor,
+    *,
+    resolution: float,
+    patch_size: int,
+    patch_resolution: float,
+    forward_m: float,
+    raster_angle: torch.Tensor | float = 0.0,
+) -> torch.Tensor:
     """Rotated patches around every agent slot of every scene, in one grid_sample per batch.
 
     Args:
@@ -106,9 +121,15 @@ def crop_patches(features: torch.Tensor, pose: torch.Tensor, *, resolution: floa
         raise ValueError(f"pose should be (B={b}, A, 3), got {tuple(pose.shape)}")
     a, p = pose.shape[1], patch_size
     angle = torch.as_tensor(raster_angle, dtype=pose.dtype, device=pose.device).expand(b)
-    grid = patch_grid(pose.reshape(b * a, 3), raster_size=s, resolution=resolution, patch_size=p,
-                      patch_resolution=patch_resolution, forward_m=forward_m,
-                      raster_angle=angle.repeat_interleave(a))
+    grid = patch_grid(
+        pose.reshape(b * a, 3),
+        raster_size=s,
+        resolution=resolution,
+        patch_size=p,
+        patch_resolution=patch_resolution,
+        forward_m=forward_m,
+        raster_angle=angle.repeat_interleave(a),
+    )
     # Stack each scene's agents into one tall grid, so grid_sample reads the (B, C, S, S)
     # features once instead of copying them per agent (64 agents x 64 channels x 400^2 floats
     # would be 2.6 GB).

@@ -15,15 +15,32 @@ from kraken.raster.channels import (
     channel_index,
 )
 
-__all__ = ["RASTER_FEATURES", "NUM_RASTER_FEATURES", "raster_features", "batch_raster_features", "select_agents",
-           "encoded_agents", "MPH_TO_MPS", "SPEED_SCALE_MPS"]
+__all__ = [
+    "RASTER_FEATURES",
+    "NUM_RASTER_FEATURES",
+    "raster_features",
+    "batch_raster_features",
+    "select_agents",
+    "encoded_agents",
+    "MPH_TO_MPS",
+    "SPEED_SCALE_MPS",
+]
 
 MPH_TO_MPS = 0.44704
 # Speed limits are divided by this (about 45 mph, the largest WOMD limit seen), so they are O(1).
 SPEED_SCALE_MPS = 20.0
 
-_BINARY = ("lane", "lane_available", "crosswalk", "speed_bump", "road_area", "stop_sign",
-           "vehicle", "pedestrian", "cyclist")
+_BINARY = (
+    "lane",
+    "lane_available",
+    "crosswalk",
+    "speed_bump",
+    "road_area",
+    "stop_sign",
+    "vehicle",
+    "pedestrian",
+    "cyclist",
+)
 _SPEED = channel_index("lane_speed_limit").slot
 _DIRECTION = channel_index("lane_direction").slot
 
@@ -34,13 +51,19 @@ RASTER_FEATURES: tuple[str, ...] = (
     "bike_lane",  # 1 on bike lanes
     "direction_cos",  # cos / sin of the lane direction, 0 where no lane
     "direction_sin",
-    "vehicle_vx", "vehicle_vy", "pedestrian_vx", "pedestrian_vy", "cyclist_vx", "cyclist_vy",  # m/s
+    "vehicle_vx",
+    "vehicle_vy",
+    "pedestrian_vx",
+    "pedestrian_vy",
+    "cyclist_vx",
+    "cyclist_vy",  # m/s
 )
 NUM_RASTER_FEATURES = len(RASTER_FEATURES)
 
 
-def raster_features(raster_map: torch.Tensor, raster_velocity: torch.Tensor,
-                    dtype: torch.dtype = torch.float32) -> torch.Tensor:
+def raster_features(
+    raster_map: torch.Tensor, raster_velocity: torch.Tensor, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
     """Float features of a batch of rasters (see RASTER_FEATURES).
 
     Convert on the accelerator: moving the uint8/int16 codes there is 2-4x cheaper than
@@ -59,13 +82,21 @@ def raster_features(raster_map: torch.Tensor, raster_velocity: torch.Tensor,
       ValueError: wrong dtypes or shapes.
     """
     if raster_map.dtype != torch.uint8 or raster_map.dim() != 4 or raster_map.shape[1] != NUM_MAP_CHANNELS:
-        raise ValueError(f"raster_map should be uint8 (B, {NUM_MAP_CHANNELS}, S, S), got "
-                         f"{raster_map.dtype} {tuple(raster_map.shape)}")
-    if (raster_velocity.dtype != torch.int16 or raster_velocity.dim() != 4
-            or raster_velocity.shape[1] != NUM_VELOCITY_CHANNELS
-            or raster_velocity.shape[2:] != raster_map.shape[2:] or raster_velocity.shape[0] != raster_map.shape[0]):
-        raise ValueError(f"raster_velocity should be int16 (B, {NUM_VELOCITY_CHANNELS}, S, S) matching raster_map "
-                         f"{tuple(raster_map.shape)}, got {raster_velocity.dtype} {tuple(raster_velocity.shape)}")
+        raise ValueError(
+            f"raster_map should be uint8 (B, {NUM_MAP_CHANNELS}, S, S), got "
+            f"{raster_map.dtype} {tuple(raster_map.shape)}"
+        )
+    if (
+        raster_velocity.dtype != torch.int16
+        or raster_velocity.dim() != 4
+        or raster_velocity.shape[1] != NUM_VELOCITY_CHANNELS
+        or raster_velocity.shape[2:] != raster_map.shape[2:]
+        or raster_velocity.shape[0] != raster_map.shape[0]
+    ):
+        raise ValueError(
+            f"raster_velocity should be int16 (B, {NUM_VELOCITY_CHANNELS}, S, S) matching raster_map "
+            f"{tuple(raster_map.shape)}, got {raster_velocity.dtype} {tuple(raster_velocity.shape)}"
+        )
     binary_slots = [channel_index(name).slot for name in _BINARY]
     binary = (raster_map[:, binary_slots] != 0).to(dtype)
     speed = raster_map[:, _SPEED].to(torch.int32)
@@ -88,8 +119,9 @@ def batch_raster_features(batch, dtype: torch.dtype = torch.float32) -> torch.Te
     is used, on the GPU on a GPU; on the CPU into reused buffers, which live only until the
     features are made (the dense codes are dropped on return).
     """
-    raster_map, raster_velocity = batch.rasters(reuse=True) if hasattr(batch, "rasters") else (
-        batch.raster_map, batch.raster_velocity)
+    raster_map, raster_velocity = (
+        batch.rasters(reuse=True) if hasattr(batch, "rasters") else (batch.raster_map, batch.raster_velocity)
+    )
     return raster_features(raster_map, raster_velocity, dtype=dtype)
 
 

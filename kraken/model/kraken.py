@@ -163,8 +163,9 @@ class TrajectoryDecoder(nn.Module):
     """Dense decoder of one mode embedding: T x params_per_step trajectory parameters + a logit
     (+ a hit-score logit with `hit_scores`)."""
 
-    def __init__(self, d_model: int, hidden: tuple[int, ...], future_steps: int, params_per_step: int,
-                 hit_scores: bool = False):
+    def __init__(
+        self, d_model: int, hidden: tuple[int, ...], future_steps: int, params_per_step: int, hit_scores: bool = False
+    ):
         super().__init__()
         self.future_steps, self.params_per_step = future_steps, params_per_step
         self.logits = 2 if hit_scores else 1
@@ -174,13 +175,14 @@ class TrajectoryDecoder(nn.Module):
         """(N, K, d) -> ((N, K, T, params_per_step), (N, K, logits)): the mixture logit, then the
         hit logit (`first_hit_log_probs`)."""
         out = self.net(modes)
-        traj = out[..., :-self.logits].unflatten(-1, (self.future_steps, self.params_per_step))
-        return traj, out[..., -self.logits:]
+        traj = out[..., : -self.logits].unflatten(-1, (self.future_steps, self.params_per_step))
+        return traj, out[..., -self.logits :]
 
 
 def _transformer(d_model: int, heads: int, layers: int, ff_mult: int, dropout: float) -> nn.TransformerEncoder:
-    layer = nn.TransformerEncoderLayer(d_model, heads, d_model * ff_mult, dropout, activation="relu",
-                                       batch_first=True, norm_first=True)
+    layer = nn.TransformerEncoderLayer(
+        d_model, heads, d_model * ff_mult, dropout, activation="relu", batch_first=True, norm_first=True
+    )
     # No nested tensors: they would drop padded slots and change shapes between train and eval.
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
@@ -197,22 +199,29 @@ class Kraken(nn.Module):
         self.config = cfg = config
         # Encoder: feature maps.
         self.unet = UNet(NUM_RASTER_FEATURES, cfg.unet_channels, cfg.unet_out_channels)
-        self.patch_encoder = InceptionResNet(cfg.patch_channels, cfg.encoder_channels, cfg.encoder_blocks,
-                                             cfg.raster_embed_dim)
+        self.patch_encoder = InceptionResNet(
+            cfg.patch_channels, cfg.encoder_channels, cfg.encoder_blocks, cfg.raster_embed_dim
+        )
         # Encoder: history.
         self.history_encoder = HistoryEncoder(cfg.lstm_hidden, cfg.lstm_layers)
         embed_in = cfg.raster_embed_dim + cfg.lstm_hidden + (ATTRIBUTE_FEATURES if cfg.agent_attributes else 0)
         self.actor_in = nn.Linear(embed_in, cfg.d_model)
         # Encoder: social interactions.
-        self.actor_transformer = (_transformer(cfg.d_model, cfg.actor_heads, cfg.actor_layers, cfg.ff_mult, cfg.dropout)
-                                  if cfg.use_actor_transformer else None)
+        self.actor_transformer = (
+            _transformer(cfg.d_model, cfg.actor_heads, cfg.actor_layers, cfg.ff_mult, cfg.dropout)
+            if cfg.use_actor_transformer
+            else None
+        )
         self.actor_dense = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.ReLU(inplace=True))
         # Decoder: modes. The paper's "Dense layer to create learned mode embeddings" applied to a
         # one-hot mode index is exactly an embedding table.
         self.mode_embeddings = nn.Embedding(cfg.num_modes, cfg.mode_embed_dim)
         self.mode_in = nn.Linear(cfg.d_model + cfg.mode_embed_dim, cfg.d_model)
-        self.mode_transformer = (_transformer(cfg.d_model, cfg.mode_heads, cfg.mode_layers, cfg.ff_mult, cfg.dropout)
-                                 if cfg.use_mode_transformer else None)
+        self.mode_transformer = (
+            _transformer(cfg.d_model, cfg.mode_heads, cfg.mode_layers, cfg.ff_mult, cfg.dropout)
+            if cfg.use_mode_transformer
+            else None
+        )
         self.mode_dense = nn.Sequential(nn.Linear(cfg.d_model, cfg.d_model), nn.ReLU(inplace=True))
         # Decoder: trajectories, one decoder per type slot (vehicle, pedestrian, cyclist).
         self.decoders = nn.ModuleList(
@@ -254,14 +263,22 @@ class Kraken(nn.Module):
         current = torch.where(mask[..., None], batch.current, 0.0).to(scene.dtype)
         pose = current[..., :3]
         raster_angle = getattr(batch, "raster_angle", None)
-        patches = crop_patches(scene, pose, resolution=resolution, patch_size=cfg.patch_size,
-                               patch_resolution=cfg.patch_resolution, forward_m=cfg.patch_forward_m,
-                               raster_angle=0.0 if raster_angle is None else raster_angle)[mask]
+        patches = crop_patches(
+            scene,
+            pose,
+            resolution=resolution,
+            patch_size=cfg.patch_size,
+            patch_resolution=cfg.patch_resolution,
+            forward_m=cfg.patch_forward_m,
+            raster_angle=0.0 if raster_angle is None else raster_angle,
+        )[mask]
         if cfg.position_channels:
             xy = patch_scene_xy(pose[mask], cfg.patch_size, cfg.patch_resolution, cfg.patch_forward_m)
             patches = torch.cat([patches, xy / cfg.position_scale_m], dim=1)
-        parts = [self.patch_encoder(patches),
-                 self.history_encoder(batch.history[mask].to(scene.dtype), batch.history_valid[mask].bool())]
+        parts = [
+            self.patch_encoder(patches),
+            self.history_encoder(batch.history[mask].to(scene.dtype), batch.history_valid[mask].bool()),
+        ]
         if cfg.agent_attributes:
             parts.append(self._attributes(batch.type[mask], current[mask]))
         embedded = self.actor_in(torch.cat(parts, dim=-1))
@@ -298,8 +315,9 @@ class Kraken(nn.Module):
         decoded = select_agents(batch, cfg.decode_agents)
         emb = actors[decoded]  # (N, d)
         n, k = emb.shape[0], cfg.num_modes
-        modes = torch.cat([emb[:, None].expand(n, k, cfg.d_model), self.mode_embeddings.weight[None].expand(n, k, -1)],
-                          dim=-1)
+        modes = torch.cat(
+            [emb[:, None].expand(n, k, cfg.d_model), self.mode_embeddings.weight[None].expand(n, k, -1)], dim=-1
+        )
         modes = self.mode_in(modes)
         if self.mode_transformer is not None:
             modes = self.mode_transformer(modes)

@@ -36,8 +36,15 @@ from kraken.model.covariance import inverse_covariance
 from kraken.model.inputs import select_agents
 from kraken.model.kraken import first_hit_log_probs
 
-__all__ = ["log_normalizer", "step_log_density", "LossResult", "kraken_nll", "first_hits", "hit_score_loss",
-           "training_loss"]
+__all__ = [
+    "log_normalizer",
+    "step_log_density",
+    "LossResult",
+    "kraken_nll",
+    "first_hits",
+    "hit_score_loss",
+    "training_loss",
+]
 
 
 def log_normalizer(power: float) -> float:
@@ -46,8 +53,15 @@ def log_normalizer(power: float) -> float:
     return math.log(2 * math.pi / r) + (2 / r) * math.log(2) + math.lgamma(2 / r)
 
 
-def step_log_density(dx: torch.Tensor, dy: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor,
-                     power: float, eps: float = 0.0) -> torch.Tensor:
+def step_log_density(
+    dx: torch.Tensor,
+    dy: torch.Tensor,
+    a: torch.Tensor,
+    b: torch.Tensor,
+    c: torch.Tensor,
+    power: float,
+    eps: float = 0.0,
+) -> torch.Tensor:
     """log P(X) for displacements X = (dx, dy) (broadcasting).
 
     Args:
@@ -111,8 +125,9 @@ def kraken_nll(output, batch, config: LossConfig) -> LossResult:
     return LossResult(loss=loss, per_agent=per_agent, mask=mask, log_likelihood=joint)
 
 
-def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG,
-               every_step: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def first_hits(
+    modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG, every_step: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Which mode is each agent's first hit at each measurement step, by the challenge's miss rule.
 
     The rule is the metric's (docs/METRICS.md): the error at the measurement time, rotated
@@ -132,8 +147,10 @@ def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG,
       none hits) and bool (B, A, S) where the ground truth at that step is valid.
     """
     k = modes_xy.shape[2]
-    steps = [metrics_config.track_step(s.measurement_step) - metrics_config.current_step - 1
-             for s in metrics_config.step_configurations]
+    steps = [
+        metrics_config.track_step(s.measurement_step) - metrics_config.current_step - 1
+        for s in metrics_config.step_configurations
+    ]
     gt = batch.future_local[:, :, steps].to(modes_xy.dtype)  # (B, A, S, 3): x, y, heading
     err = modes_xy[:, :, :, steps].detach() - gt[:, :, None, :, :2]  # (B, A, K, S, 2)
     cos, sin = torch.cos(gt[..., 2])[:, :, None], torch.sin(gt[..., 2])[:, :, None]
@@ -142,10 +159,12 @@ def first_hits(modes_xy: torch.Tensor, batch, metrics_config=CHALLENGE_CONFIG,
     speed = torch.linalg.vector_norm(batch.current[..., 3:5].to(modes_xy.dtype), dim=-1)
     c = metrics_config
     scale = c.speed_scale(speed)[:, :, None, None]
-    lat_thr = torch.tensor([s.lateral_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype,
-                           device=modes_xy.device)
-    lon_thr = torch.tensor([s.longitudinal_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype,
-                           device=modes_xy.device)
+    lat_thr = torch.tensor(
+        [s.lateral_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype, device=modes_xy.device
+    )
+    lon_thr = torch.tensor(
+        [s.longitudinal_miss_threshold for s in c.step_configurations], dtype=modes_xy.dtype, device=modes_xy.device
+    )
     hit = (lat.abs() <= lat_thr * scale) & (lon.abs() <= lon_thr * scale)  # (B, A, K, S)
     measured = batch.future_valid[:, :, steps].bool()
     if every_step:

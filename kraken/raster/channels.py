@@ -138,8 +138,18 @@ def _table() -> tuple[Channel, ...]:
     ]
     table = [Channel(i, n, "map", i, "uint8", e, None, d) for i, (n, e, d) in enumerate(rows)]
     for k, (agent, axis) in enumerate((a, x) for a in ("vehicle", "pedestrian", "cyclist") for x in "xy"):
-        table.append(Channel(len(rows) + k, f"{agent}_v{axis}", "velocity", k, "int16", "fixed",
-                             VELOCITY_UNIT_MPS, f"{agent} velocity along +{axis}, m/s"))
+        table.append(
+            Channel(
+                len(rows) + k,
+                f"{agent}_v{axis}",
+                "velocity",
+                k,
+                "int16",
+                "fixed",
+                VELOCITY_UNIT_MPS,
+                f"{agent} velocity along +{axis}, m/s",
+            )
+        )
     return tuple(table)
 
 

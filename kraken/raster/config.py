@@ -151,8 +151,9 @@ def xy_to_uv(xy: np.ndarray, center: np.ndarray, angle: float, config: RasterCon
     return np.stack([d[..., 0] * scale + half, half - d[..., 1] * scale], axis=-1)
 
 
-def pixel_centers_xy(rows: np.ndarray, cols: np.ndarray, center: np.ndarray, angle: float,
-                     config: RasterConfig) -> np.ndarray:
+def pixel_centers_xy(
+    rows: np.ndarray, cols: np.ndarray, center: np.ndarray, angle: float, config: RasterConfig
+) -> np.ndarray:
     """Global coordinates of pixel centres (the inverse of `xy_to_uv` at u = col + 0.5, v = row + 0.5).
 
     Args:

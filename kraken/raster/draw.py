@@ -89,8 +89,9 @@ def clip_segments(a: np.ndarray, b: np.ndarray, lo: float, hi: float) -> tuple[n
     return t0, t1
 
 
-def densify_polylines(uv: np.ndarray, same_next: np.ndarray, lo: float, hi: float,
-                      max_step: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def densify_polylines(
+    uv: np.ndarray, same_next: np.ndarray, lo: float, hi: float, max_step: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Adds points along segments longer than `max_step` pixels, inside a square only.
 
     Each long segment is first clipped to the square [lo, hi]^2 (the raster plus a margin); its
@@ -138,8 +139,9 @@ def densify_polylines(uv: np.ndarray, same_next: np.ndarray, lo: float, hi: floa
     return samples, source
 
 
-def densified_chunks(uv: np.ndarray, same_next: np.ndarray, lo: float, hi: float, max_step: float = 1.0,
-                     max_samples: int = 1 << 20) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+def densified_chunks(
+    uv: np.ndarray, same_next: np.ndarray, lo: float, hi: float, max_step: float = 1.0, max_samples: int = 1 << 20
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """densify_polylines in pieces of at most ~max_samples samples, in polyline order: what it
     would return, cut into consecutive runs of points (a piece's last point starts the next).
 
@@ -157,14 +159,15 @@ def densified_chunks(uv: np.ndarray, same_next: np.ndarray, lo: float, hi: float
     d = uv[1:] - uv[:-1]
     # An upper bound on each segment's samples (unclipped length), and the points it starts.
     bound = np.ones(n, np.float64)
-    bound[:-1] += np.where(same_next[:-1], np.ceil(np.minimum(np.hypot(d[:, 0], d[:, 1]), 4.0 * (hi - lo))
-                                                   / max_step), 0.0)
+    bound[:-1] += np.where(
+        same_next[:-1], np.ceil(np.minimum(np.hypot(d[:, 0], d[:, 1]), 4.0 * (hi - lo)) / max_step), 0.0
+    )
     total = np.cumsum(bound)
     start = 0
     while start < n - 1:
         end = int(np.searchsorted(total, total[start] - bound[start] + max_samples, side="right")) - 1
         end = min(max(end, start + 1), n - 1)  # at least one segment: [start, end]
-        samples, source = densify_polylines(uv[start:end + 1], same_next[start:end + 1], lo, hi, max_step)
+        samples, source = densify_polylines(uv[start : end + 1], same_next[start : end + 1], lo, hi, max_step)
         if start:  # its first point is the previous piece's last
             samples, source = samples[1:], source[1:]
         yield samples, source + start
@@ -204,8 +207,9 @@ def _bbox_pixels(u0, u1, v0, v1, size):
     return owner, r0[owner] + k // np.maximum(width, 1), c0[owner] + k % np.maximum(width, 1)
 
 
-def box_pixels(center: np.ndarray, half_length: np.ndarray, half_width: np.ndarray,
-               angle: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+def box_pixels(
+    center: np.ndarray, half_length: np.ndarray, half_width: np.ndarray, angle: np.ndarray, size: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels whose centre lies inside oriented boxes, plus each box's centre pixel.
 
     Args:

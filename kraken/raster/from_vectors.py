@@ -39,7 +39,8 @@ __all__ = ["ROADGRAPH_CHANNELS", "raster_from_sample_vectors", "tracks_from_samp
 
 # The map[] channels drawn from the roadgraph and signals (the rest of map[] are agent boxes).
 ROADGRAPH_CHANNELS: tuple[str, ...] = tuple(
-    name for name in MAP_CHANNELS if channel_index(name).slot not in {slot for _, slot, _ in AGENT_SLOTS})
+    name for name in MAP_CHANNELS if channel_index(name).slot not in {slot for _, slot, _ in AGENT_SLOTS}
+)
 
 
 def tracks_from_sample(sample) -> Tracks:
@@ -53,11 +54,15 @@ def tracks_from_sample(sample) -> Tracks:
       `sample.current`, z 0, every agent valid.
     """
     current = sample.current
-    column = {name: current[:, [i]] for i, name in
-              enumerate(("x", "y", "heading", "vx", "vy", "length", "width", "height"))}
+    column = {
+        name: current[:, [i]] for i, name in enumerate(("x", "y", "heading", "vx", "vy", "length", "width", "height"))
+    }
     tracks = Tracks(
-        id=sample.id, object_type=sample.type,
-        x=column["x"].astype(np.float64), y=column["y"].astype(np.float64), z=np.zeros((len(current), 1)),
+        id=sample.id,
+        object_type=sample.type,
+        x=column["x"].astype(np.float64),
+        y=column["y"].astype(np.float64),
+        z=np.zeros((len(current), 1)),
         **{name: column[name] for name in Tracks.FLOAT32_FIELDS},
         valid=np.ones((len(current), 1), bool),
     )
@@ -83,13 +88,14 @@ def raster_from_sample_vectors(sample, config: RasterConfig | None = None) -> Ra
     """
     geometry = sample.geometry
     if config is None:
-        config = RasterConfig(size=geometry.size, resolution=geometry.resolution,
-                              rotate_to_sdc=geometry.rotate_to_sdc)
+        config = RasterConfig(size=geometry.size, resolution=geometry.resolution, rotate_to_sdc=geometry.rotate_to_sdc)
     if config.geometry != geometry:
         raise ValueError(f"config should have the sample's raster geometry {geometry}, got {config.geometry}")
     if sample.roadgraph is None or sample.signals is None:
-        raise ValueError(f"sample {sample.scenario_id} should hold a vector map to draw from, "
-                         f"got meta.contents {list(sample.contents)}")
+        raise ValueError(
+            f"sample {sample.scenario_id} should hold a vector map to draw from, "
+            f"got meta.contents {list(sample.contents)}"
+        )
     size, angle = config.size, float(sample.meta["raster_angle"])
     center = np.zeros(2)  # the scene frame's origin is the raster centre
     out_map = np.zeros((NUM_MAP_CHANNELS, size, size), np.uint8)

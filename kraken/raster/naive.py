@@ -30,7 +30,7 @@ def raster_naive(scene, config: RasterConfig):
         kind = rg.kind[i]
         uv = xy_to_uv(rg.points.row(i)[:, :2], center, angle, config).tolist()
         if kind == MapFeatureKind.LANE:
-            speed = int(encode_speed_limit(rg.speed_limit_mph[i:i + 1], rg.type[i:i + 1] == LaneType.BIKE_LANE)[0])
+            speed = int(encode_speed_limit(rg.speed_limit_mph[i : i + 1], rg.type[i : i + 1] == LaneType.BIKE_LANE)[0])
             avail = 0 if unavailable[i] else 1
             for j in range(len(uv) - 1):
                 p0 = (int(uv[j][0]), int(uv[j][1]))
@@ -56,7 +56,7 @@ def raster_naive(scene, config: RasterConfig):
         k = slots.get(int(t.object_type[a]))
         if k is None or not t.valid[a, now]:
             continue
-        (u, v), = xy_to_uv(np.array([[t.x[a, now], t.y[a, now]]]), center, angle, config)
+        ((u, v),) = xy_to_uv(np.array([[t.x[a, now], t.y[a, now]]]), center, angle, config)
         deg = -math.degrees(float(t.heading[a, now]) - angle)  # image rows grow downwards
         box = cv2.boxPoints(((u - 0.5, v - 0.5), (float(t.length[a, now]) / res, float(t.width[a, now]) / res), deg))
         box = np.rint(box).astype(np.int32)

@@ -37,13 +37,29 @@ __all__ = [
 ]
 
 LANE, CROSSWALK, SPEED_BUMP, STOP_SIGN, DRIVEWAY = (
-    MapFeatureKind.LANE, MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP,
-    MapFeatureKind.STOP_SIGN, MapFeatureKind.DRIVEWAY,
+    MapFeatureKind.LANE,
+    MapFeatureKind.CROSSWALK,
+    MapFeatureKind.SPEED_BUMP,
+    MapFeatureKind.STOP_SIGN,
+    MapFeatureKind.DRIVEWAY,
 )
 # map[] slots, by name, so the stages below read like the channel table.
-_M = {name: channel_index(name).slot for name in (
-    "lane", "lane_speed_limit", "lane_direction", "lane_available", "crosswalk", "speed_bump",
-    "road_area", "stop_sign", "vehicle", "pedestrian", "cyclist")}
+_M = {
+    name: channel_index(name).slot
+    for name in (
+        "lane",
+        "lane_speed_limit",
+        "lane_direction",
+        "lane_available",
+        "crosswalk",
+        "speed_bump",
+        "road_area",
+        "stop_sign",
+        "vehicle",
+        "pedestrian",
+        "cyclist",
+    )
+}
 # Agent types drawn, with their occupancy slot in map[] and vx slot in velocity[] (vy is next).
 AGENT_SLOTS = (
     (ObjectType.VEHICLE, _M["vehicle"], channel_index("vehicle_vx").slot),
@@ -79,18 +95,26 @@ class Raster:
 
     def validate(self) -> None:
         """Raises ValueError unless the arrays have the contract's dtypes and shapes."""
-        for name, value, dtype, count in (("map", self.map, np.uint8, NUM_MAP_CHANNELS),
-                                          ("velocity", self.velocity, np.int16, NUM_VELOCITY_CHANNELS)):
+        for name, value, dtype, count in (
+            ("map", self.map, np.uint8, NUM_MAP_CHANNELS),
+            ("velocity", self.velocity, np.int16, NUM_VELOCITY_CHANNELS),
+        ):
             if not isinstance(value, np.ndarray) or value.dtype != dtype:
-                raise ValueError(f"raster.{name} should be a {np.dtype(dtype)} array, got "
-                                 f"{getattr(value, 'dtype', type(value).__name__)}")
+                raise ValueError(
+                    f"raster.{name} should be a {np.dtype(dtype)} array, got "
+                    f"{getattr(value, 'dtype', type(value).__name__)}"
+                )
             if value.ndim != 3 or value.shape[0] != count or value.shape[1] != value.shape[2]:
                 raise ValueError(f"raster.{name} should have shape ({count}, H, H), got {value.shape}")
         if self.map.shape[1:] != self.velocity.shape[1:]:
-            raise ValueError(f"raster.map and raster.velocity should share (H, W), got "
-                             f"{self.map.shape[1:]} and {self.velocity.shape[1:]}")
+            raise ValueError(
+                f"raster.map and raster.velocity should share (H, W), got "
+                f"{self.map.shape[1:]} and {self.velocity.shape[1:]}"
+            )
         if not isinstance(self.center, np.ndarray) or self.center.shape != (2,) or self.center.dtype != np.float64:
-            raise ValueError(f"raster.center should be float64 (2,), got {getattr(self.center, 'shape', self.center)!r}")
+            raise ValueError(
+                f"raster.center should be float64 (2,), got {getattr(self.center, 'shape', self.center)!r}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,8 +137,7 @@ def map_points(roadgraph: RoadGraph, center: np.ndarray, angle: float, config: R
     return MapPoints(xy_to_uv(points.values[:, :2], center, angle, config), feature)
 
 
-def lane_unavailable(roadgraph: RoadGraph, signals: TrafficSignals, step: int,
-                     states: tuple[int, ...]) -> np.ndarray:
+def lane_unavailable(roadgraph: RoadGraph, signals: TrafficSignals, step: int, states: tuple[int, ...]) -> np.ndarray:
     """Which lanes are unavailable at `step` (see "Lane availability" in `channels`).
 
     Args:
@@ -134,8 +157,9 @@ def lane_unavailable(roadgraph: RoadGraph, signals: TrafficSignals, step: int,
     return (roadgraph.kind == LANE) & np.isin(roadgraph.id, red)
 
 
-def draw_lanes(out_map: np.ndarray, roadgraph: RoadGraph, pts: MapPoints, unavailable: np.ndarray,
-               config: RasterConfig) -> None:
+def draw_lanes(
+    out_map: np.ndarray, roadgraph: RoadGraph, pts: MapPoints, unavailable: np.ndarray, config: RasterConfig
+) -> None:
     """Writes lane, lane_speed_limit, lane_direction, lane_available and the lanes' road area.
 
     Args:
@@ -174,14 +198,14 @@ def draw_lanes(out_map: np.ndarray, roadgraph: RoadGraph, pts: MapPoints, unavai
     available[red] = 0
 
     if pad:
-        out_map[_M["road_area"]] = cv2.dilate(padded, kernel)[pad:pad + size, pad:pad + size]
+        out_map[_M["road_area"]] = cv2.dilate(padded, kernel)[pad : pad + size, pad : pad + size]
     else:
         out_map[_M["road_area"]] = out_map[_M["lane"]]
 
 
 def _rows(roadgraph: RoadGraph, pts: MapPoints, kinds: tuple[int, ...]) -> list[np.ndarray]:
     offsets = roadgraph.points.offsets
-    return [pts.uv[offsets[i]:offsets[i + 1]] for i in np.flatnonzero(np.isin(roadgraph.kind, kinds))]
+    return [pts.uv[offsets[i] : offsets[i + 1]] for i in np.flatnonzero(np.isin(roadgraph.kind, kinds))]
 
 
 def _draw_outline(plane: np.ndarray, rings: list[np.ndarray], size: int) -> None:
@@ -217,8 +241,15 @@ def draw_stop_signs(out_map: np.ndarray, roadgraph: RoadGraph, pts: MapPoints, c
     out_map[_M["stop_sign"]].reshape(-1)[flat] = 1
 
 
-def draw_agents(out_map: np.ndarray, out_velocity: np.ndarray, tracks: Tracks, step: int,
-                center: np.ndarray, angle: float, config: RasterConfig) -> None:
+def draw_agents(
+    out_map: np.ndarray,
+    out_velocity: np.ndarray,
+    tracks: Tracks,
+    step: int,
+    center: np.ndarray,
+    angle: float,
+    config: RasterConfig,
+) -> None:
     """Writes occupancy and velocity of the vehicles, pedestrians and cyclists valid at `step`.
 
     Args:
@@ -236,8 +267,9 @@ def draw_agents(out_map: np.ndarray, out_velocity: np.ndarray, tracks: Tracks, s
     uv = xy_to_uv(xy, center, angle, config)
     half = 0.5 / config.resolution
     heading = tracks.heading[rows, step].astype(np.float64) - angle
-    owner, flat = draw.box_pixels(uv, tracks.length[rows, step] * half, tracks.width[rows, step] * half,
-                                  heading, config.size)
+    owner, flat = draw.box_pixels(
+        uv, tracks.length[rows, step] * half, tracks.width[rows, step] * half, heading, config.size
+    )
     vx = tracks.vx[rows, step].astype(np.float64)
     vy = tracks.vy[rows, step].astype(np.float64)
     if angle:
@@ -255,8 +287,9 @@ def draw_agents(out_map: np.ndarray, out_velocity: np.ndarray, tracks: Tracks, s
         out_velocity[vx_slot + 1].reshape(-1)[f] = qy[o]
 
 
-def raster_from_scene(scene: Scene, config: RasterConfig = DEFAULT_CONFIG,
-                      scene_frame_map: RoadGraph | None = None) -> Raster:
+def raster_from_scene(
+    scene: Scene, config: RasterConfig = DEFAULT_CONFIG, scene_frame_map: RoadGraph | None = None
+) -> Raster:
     """Rasterises a scene at its current step.
 
     Args:

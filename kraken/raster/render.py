@@ -40,16 +40,43 @@ COLORS = {
     "pedestrian": (255, 150, 0),
     "cyclist": (0, 210, 70),
 }
-DEFAULT_LAYERS = ("road_area", "crosswalk", "speed_bump", "lane", "lane_available", "stop_sign",
-                  "vehicle", "pedestrian", "cyclist")
-_ORDER = ("road_area", "crosswalk", "speed_bump", "lane", "lane_speed_limit", "lane_direction",
-          "lane_available", "stop_sign", "vehicle", "pedestrian", "cyclist", *VELOCITY_CHANNELS)
+DEFAULT_LAYERS = (
+    "road_area",
+    "crosswalk",
+    "speed_bump",
+    "lane",
+    "lane_available",
+    "stop_sign",
+    "vehicle",
+    "pedestrian",
+    "cyclist",
+)
+_ORDER = (
+    "road_area",
+    "crosswalk",
+    "speed_bump",
+    "lane",
+    "lane_speed_limit",
+    "lane_direction",
+    "lane_available",
+    "stop_sign",
+    "vehicle",
+    "pedestrian",
+    "cyclist",
+    *VELOCITY_CHANNELS,
+)
 
 
 def _hue_rgb(hue_deg: np.ndarray) -> np.ndarray:
     """uint8 (n, 3) fully saturated RGB colours of hues in degrees."""
-    hsv = np.stack([np.asarray(hue_deg / 2, np.uint8) % 180, np.full(len(hue_deg), 255, np.uint8),
-                    np.full(len(hue_deg), 255, np.uint8)], -1)[None]
+    hsv = np.stack(
+        [
+            np.asarray(hue_deg / 2, np.uint8) % 180,
+            np.full(len(hue_deg), 255, np.uint8),
+            np.full(len(hue_deg), 255, np.uint8),
+        ],
+        -1,
+    )[None]
     return cv2.cvtColor(np.ascontiguousarray(hsv), cv2.COLOR_HSV2RGB)[0]
 
 

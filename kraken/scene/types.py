@@ -56,8 +56,7 @@ class Ragged:
         _check(f"{name}.values", self.values, dtype, (None, *item_shape))
         if self.offsets[0] != 0 or self.offsets[-1] != len(self.values):
             raise ValueError(
-                f"{name}.offsets should run from 0 to {len(self.values)}, "
-                f"got {self.offsets[0]}..{self.offsets[-1]}"
+                f"{name}.offsets should run from 0 to {len(self.values)}, got {self.offsets[0]}..{self.offsets[-1]}"
             )
         if (self.offsets[1:] < self.offsets[:-1]).any():
             raise ValueError(f"{name}.offsets should be non-decreasing")
@@ -259,8 +258,7 @@ class Scene:
         self.tracks.validate()
         if self.tracks.num_steps != len(self.timestamps):
             raise ValueError(
-                f"tracks should have {len(self.timestamps)} steps (one per timestamp), "
-                f"got {self.tracks.num_steps}"
+                f"tracks should have {len(self.timestamps)} steps (one per timestamp), got {self.tracks.num_steps}"
             )
         self.roadgraph.validate()
         self.signals.validate()

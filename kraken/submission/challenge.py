@@ -24,9 +24,19 @@ import numpy as np
 from kraken.errors import UserError
 from kraken.scene.timeline import FUTURE_STEPS
 
-__all__ = ["KINDS", "MAX_TRAJECTORIES", "SubmissionMetadata", "format_num_parameters", "expected_objects",
-           "select_rows", "build_submission", "write_submission", "read_submission", "validate_submission",
-           "submission_protos"]
+__all__ = [
+    "KINDS",
+    "MAX_TRAJECTORIES",
+    "SubmissionMetadata",
+    "format_num_parameters",
+    "expected_objects",
+    "select_rows",
+    "build_submission",
+    "write_submission",
+    "read_submission",
+    "validate_submission",
+    "submission_protos",
+]
 
 KINDS = ("motion", "interaction")
 MAX_TRAJECTORIES = 6
@@ -40,7 +50,8 @@ def submission_protos():
     except ImportError as err:
         raise NotImplementedError(
             f"the official Waymo protos are not importable here ({err}); run this in the ETL environment "
-            "(.venv-etl/bin/python -m kraken ...)") from None
+            "(.venv-etl/bin/python -m kraken ...)"
+        ) from None
     return motion_submission_pb2
 
 
@@ -63,8 +74,11 @@ class SubmissionMetadata:
     def __post_init__(self) -> None:
         object.__setattr__(self, "authors", tuple(self.authors))
         object.__setattr__(self, "public_model_names", tuple(self.public_model_names))
-        missing = [n for n in ("account_name", "unique_method_name", "affiliation", "num_model_parameters")
-                   if not str(getattr(self, n)).strip()]
+        missing = [
+            n
+            for n in ("account_name", "unique_method_name", "affiliation", "num_model_parameters")
+            if not str(getattr(self, n)).strip()
+        ]
         if not self.authors or not all(a.strip() for a in self.authors):
             missing.append("authors")
         if missing:
@@ -78,7 +92,7 @@ def format_num_parameters(n: int) -> str:
     n = int(n)
     if n < 0:
         raise ValueError(f"num_parameters should be >= 0, got {n}")
-    for div, suffix in ((10 ** 12, "T"), (10 ** 9, "B"), (10 ** 6, "M"), (10 ** 3, "K")):
+    for div, suffix in ((10**12, "T"), (10**9, "B"), (10**6, "M"), (10**3, "K")):
         if n >= div:
             return f"{n / div:.3g}{suffix}"
     return str(n)
@@ -95,8 +109,13 @@ def expected_objects(ground_truth: dict, kind: str) -> dict[str, tuple[int, ...]
     return out
 
 
-def select_rows(predictions, expected: dict[str, tuple[int, ...]], kind: str, select: bool = False,
-                allow_missing_scenarios: bool = False) -> np.ndarray:
+def select_rows(
+    predictions,
+    expected: dict[str, tuple[int, ...]],
+    kind: str,
+    select: bool = False,
+    allow_missing_scenarios: bool = False,
+) -> np.ndarray:
     """Rows of `predictions` that the submission holds; refuses a mismatch with the challenge's agents.
 
     Args:
@@ -126,13 +145,18 @@ def select_rows(predictions, expected: dict[str, tuple[int, ...]], kind: str, se
         if len(set(ids)) != len(ids):
             problems.append(f"{sid}: agents predicted twice")
         if missing or (extra and not select):
-            problems.append(f"{sid}: predicted {sorted(ids)}, {want} {sorted(exp)}"
-                            + (f" (missing {missing})" if missing else "") + (f" (extra {extra})" if extra else ""))
+            problems.append(
+                f"{sid}: predicted {sorted(ids)}, {want} {sorted(exp)}"
+                + (f" (missing {missing})" if missing else "")
+                + (f" (extra {extra})" if extra else "")
+            )
         keep.extend(r for r, i in zip(rows, ids) if i in exp)
     unpredicted = sorted(set(expected) - predicted)
     if unpredicted and not allow_missing_scenarios:
-        problems.append(f"{len(unpredicted)} scenarios of --data have no predictions (first: {unpredicted[:3]}); "
-                        "pass --allow-missing-scenarios to submit anyway")
+        problems.append(
+            f"{len(unpredicted)} scenarios of --data have no predictions (first: {unpredicted[:3]}); "
+            "pass --allow-missing-scenarios to submit anyway"
+        )
     if problems:
         more = f" ... and {len(problems) - 5} more" if len(problems) > 5 else ""
         hint = " (pass --select to drop extra agents)" if any("extra" in p for p in problems) else ""
@@ -154,8 +178,15 @@ def _set_trajectory(msg, xy: np.ndarray) -> None:
     msg.center_y.extend(xy[:, 1].astype(np.float32).tolist())
 
 
-def build_submission(predictions, kind: str, metadata: SubmissionMetadata, scenarios_per_shard: int = 2000,
-                     trajectory=None, probability=None, rows=None):
+def build_submission(
+    predictions,
+    kind: str,
+    metadata: SubmissionMetadata,
+    scenarios_per_shard: int = 2000,
+    trajectory=None,
+    probability=None,
+    rows=None,
+):
     """MotionChallengeSubmission protos, one per shard of scenarios.
 
     Args:
@@ -175,8 +206,10 @@ def build_submission(predictions, kind: str, metadata: SubmissionMetadata, scena
         traj = predictions.trajectory if trajectory is None else trajectory
         prob = predictions.probability if probability is None else probability
         rows = np.arange(predictions.num_agents) if rows is None else np.asarray(rows)
-        pts = _points(np.asarray(traj, np.float64)[rows]) + predictions.origin[predictions.scenario_index[rows]][:, None,
-                                                                                                                  None]
+        pts = (
+            _points(np.asarray(traj, np.float64)[rows])
+            + predictions.origin[predictions.scenario_index[rows]][:, None, None]
+        )
         by_scenario: dict[int, list[int]] = {}
         for n, r in enumerate(rows):
             by_scenario.setdefault(int(predictions.scenario_index[r]), []).append(n)
@@ -212,8 +245,11 @@ def build_submission(predictions, kind: str, metadata: SubmissionMetadata, scena
             affiliation=metadata.affiliation,
             description=metadata.description,
             method_link=metadata.method_link,
-            submission_type=(pb.MotionChallengeSubmission.MOTION_PREDICTION if kind == "motion"
-                             else pb.MotionChallengeSubmission.INTERACTION_PREDICTION),
+            submission_type=(
+                pb.MotionChallengeSubmission.MOTION_PREDICTION
+                if kind == "motion"
+                else pb.MotionChallengeSubmission.INTERACTION_PREDICTION
+            ),
             uses_lidar_data=metadata.uses_lidar_data,
             uses_camera_data=metadata.uses_camera_data,
             uses_public_model_pretraining=metadata.uses_public_model_pretraining,
@@ -261,8 +297,9 @@ def read_submission(path: str):
     return out
 
 
-def validate_submission(shards, kind: str, expected: dict[str, tuple[int, ...]] | None = None,
-                        allow_missing_scenarios: bool = False) -> dict:
+def validate_submission(
+    shards, kind: str, expected: dict[str, tuple[int, ...]] | None = None, allow_missing_scenarios: bool = False
+) -> dict:
     """Checks parsed shards against the challenge's rules (and, given `expected`, the data's agents).
 
     Returns:
@@ -272,15 +309,24 @@ def validate_submission(shards, kind: str, expected: dict[str, tuple[int, ...]] 
       ValueError: listing the first problems found.
     """
     pb = submission_protos()
-    want_type = (pb.MotionChallengeSubmission.MOTION_PREDICTION if kind == "motion"
-                 else pb.MotionChallengeSubmission.INTERACTION_PREDICTION)
+    want_type = (
+        pb.MotionChallengeSubmission.MOTION_PREDICTION
+        if kind == "motion"
+        else pb.MotionChallengeSubmission.INTERACTION_PREDICTION
+    )
     problems: list[str] = []
     seen: set[str] = set()
     objects = trajectories = 0
     head = None
     for n, sub in enumerate(shards):
-        meta = (sub.account_name, sub.unique_method_name, tuple(sub.authors), sub.affiliation,
-                sub.num_model_parameters, sub.submission_type)
+        meta = (
+            sub.account_name,
+            sub.unique_method_name,
+            tuple(sub.authors),
+            sub.affiliation,
+            sub.num_model_parameters,
+            sub.submission_type,
+        )
         if head is None:
             head = meta
         elif meta != head:
@@ -350,8 +396,14 @@ def validate_submission(shards, kind: str, expected: dict[str, tuple[int, ...]] 
     if problems:
         more = f" ... and {len(problems) - 8} more" if len(problems) > 8 else ""
         raise ValueError("invalid submission: " + "; ".join(problems[:8]) + more)
-    return {"shards": len(shards), "scenarios": len(seen), "objects": objects, "trajectories": trajectories,
-            "submission_type": kind, "num_model_parameters": head[4] if head else ""}
+    return {
+        "shards": len(shards),
+        "scenarios": len(seen),
+        "objects": objects,
+        "trajectories": trajectories,
+        "submission_type": kind,
+        "num_model_parameters": head[4] if head else "",
+    }
 
 
 def _check_points(traj, where: str, problems: list[str]) -> None:

@@ -310,7 +310,9 @@ def route_poses(net: RoadNetwork, route_index: np.ndarray, s: np.ndarray, latera
             # The unit normal from the segment itself (not sin/cos of the heading: bit-exact
             # across numpy versions).
             norm = np.maximum(np.hypot(direction[:, 0], direction[:, 1]), 1e-12)[:, None]
-            xy[a, cols] = p0 + frac * direction + lateral[a] * np.stack([-direction[:, 1], direction[:, 0]], axis=1) / norm
+            xy[a, cols] = (
+                p0 + frac * direction + lateral[a] * np.stack([-direction[:, 1], direction[:, 0]], axis=1) / norm
+            )
             heading[a, cols] = np.arctan2(direction[:, 1], direction[:, 0])
     return xy, heading, present
 
@@ -340,7 +342,9 @@ def _linear_walkers(start: np.ndarray, direction: np.ndarray, speed: np.ndarray,
     """Straight-line walks with a gentle speed wobble; heading along the walk."""
     count = len(start)
     times = np.arange(num_steps) * STEP_SECONDS
-    wobble = 1.0 + 0.08 * exact(math.sin, rng.uniform(0.5, 1.5, count)[:, None] * times[None, :] + rng.uniform(0, 6.3, count)[:, None])
+    wobble = 1.0 + 0.08 * exact(
+        math.sin, rng.uniform(0.5, 1.5, count)[:, None] * times[None, :] + rng.uniform(0, 6.3, count)[:, None]
+    )
     distance = np.cumsum(speed[:, None] * wobble * STEP_SECONDS, axis=1) - speed[:, None] * wobble[:, :1] * STEP_SECONDS
     xy = start[:, None, :] + distance[..., None] * direction[:, None, :]
     heading = np.repeat(np.arctan2(direction[:, 1], direction[:, 0])[:, None], num_steps, axis=1)
@@ -371,9 +375,7 @@ def pedestrians(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Gen
     start = start + side[:, None] * np.stack([-direction[:, 1], direction[:, 0]], axis=1)
     xy, heading = _linear_walkers(start, direction, speed, num_steps, rng)
     heading = np.where(standing[:, None], rng.uniform(-np.pi, np.pi, count)[:, None], heading)
-    size = np.stack(
-        [rng.uniform(0.6, 1.2, count), rng.uniform(0.6, 1.0, count), rng.uniform(1.5, 1.9, count)], axis=1
-    )
+    size = np.stack([rng.uniform(0.6, 1.2, count), rng.uniform(0.6, 1.0, count), rng.uniform(1.5, 1.9, count)], axis=1)
     return Agents(
         object_type=np.full(count, ObjectType.PEDESTRIAN, np.int8),
         xy=xy,
@@ -398,7 +400,9 @@ def cyclists(net: RoadNetwork, count: int, num_steps: int, rng: np.random.Genera
     s = s0[:, None] + speed[:, None] * times[None, :]
     lateral = np.full(count, 0.0 if bike_routes else -1.2) + rng.normal(0, 0.15, count)
     xy, heading, present = route_poses(net, route_index, s, lateral)
-    size = np.stack([rng.uniform(1.6, 1.95, count), rng.uniform(0.6, 0.9, count), rng.uniform(1.6, 1.85, count)], axis=1)
+    size = np.stack(
+        [rng.uniform(1.6, 1.95, count), rng.uniform(0.6, 0.9, count), rng.uniform(1.6, 1.85, count)], axis=1
+    )
     return Agents(
         object_type=np.full(count, ObjectType.CYCLIST, np.int8),
         xy=xy,

@@ -41,8 +41,14 @@ def rigid_transform(scene: Scene, scenario_id: str, angle: float, shift: tuple[f
     x, y = _rotate(tr.x, tr.y, c, s)
     vx, vy = _rotate(tr.vx, tr.vy, c, s)
     heading = (np.angle(np.exp(1j * (tr.heading.astype(np.float64) + angle)))).astype(tr.heading.dtype)
-    tracks = dataclasses.replace(tr, x=(x + dx).astype(tr.x.dtype), y=(y + dy).astype(tr.y.dtype),
-                                 vx=vx.astype(tr.vx.dtype), vy=vy.astype(tr.vy.dtype), heading=heading)
+    tracks = dataclasses.replace(
+        tr,
+        x=(x + dx).astype(tr.x.dtype),
+        y=(y + dy).astype(tr.y.dtype),
+        vx=vx.astype(tr.vx.dtype),
+        vy=vy.astype(tr.vy.dtype),
+        heading=heading,
+    )
 
     def moved(points: np.ndarray) -> np.ndarray:
         out = points.copy()
@@ -92,12 +98,20 @@ def small_scene(scene: Scene, max_tracks: int = 2, max_features: int = 8, max_po
     points = fields["points"]
     fields["points"] = type(points).from_rows(
         [points.row(i)[:: max(1, -(-len(points.row(i)) // max_points))] for i in range(points.num_rows)],
-        points.values.dtype, points.values.shape[1:])
+        points.values.dtype,
+        points.values.shape[1:],
+    )
     sig = scene.signals
-    no_signals = type(sig)(lane=type(sig.lane)(np.zeros(sig.lane.num_rows + 1, np.int64), sig.lane.values[:0]),
-                           state=sig.state[:0], stop_point=sig.stop_point[:0])
+    no_signals = type(sig)(
+        lane=type(sig.lane)(np.zeros(sig.lane.num_rows + 1, np.int64), sig.lane.values[:0]),
+        state=sig.state[:0],
+        stop_point=sig.stop_point[:0],
+    )
     out = dataclasses.replace(
-        scene, tracks=tracks, roadgraph=type(rg)(**fields), signals=no_signals,
+        scene,
+        tracks=tracks,
+        roadgraph=type(rg)(**fields),
+        signals=no_signals,
         tracks_to_predict=np.array([r for r, _ in predict], np.int32),
         difficulty=np.array([d for _, d in predict], np.int8),
         sdc_track_index=new_row[sdc],
@@ -124,8 +138,9 @@ def with_scenario_id(data: bytes, scenario_id: str) -> bytes:
     raise ValueError("data should be a serialized Scenario with a scenario_id, got none")
 
 
-def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int, small: bool = False,
-                   ids_only: bool = False) -> Iterator[bytes]:
+def cloned_records(
+    sources: Sequence[bytes], seed: int, first: int, count: int, small: bool = False, ids_only: bool = False
+) -> Iterator[bytes]:
     """Serialized clones `first` .. `first + count - 1`: clone i is source i % len(sources), with
     id clone_id(seed, i) and a rotation and shift drawn from (seed, i); with `small`, of the
     source's small_scene; with `ids_only`, the source (or its small cut) with only the id new."""
@@ -140,8 +155,11 @@ def cloned_records(sources: Sequence[bytes], seed: int, first: int, count: int, 
         k = i % len(sources)
         if ids_only:
             if k not in cuts:
-                cuts[k] = (scenario_bytes_from_scene(small_scene(scene_from_scenario_bytes(sources[k], record=k)))
-                           if small else sources[k])
+                cuts[k] = (
+                    scenario_bytes_from_scene(small_scene(scene_from_scenario_bytes(sources[k], record=k)))
+                    if small
+                    else sources[k]
+                )
             yield with_scenario_id(cuts[k], clone_id(seed, i))
             continue
         if k not in scenes:
@@ -162,9 +180,18 @@ def _write_one(job: tuple) -> tuple[str, int, int]:
     return path, written, os.path.getsize(path)
 
 
-def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int, scenes_per_file: int, seed: int,
-                      split: str = "training", workers: int | None = None, small: bool = False,
-                      ids_only: bool = False) -> list[tuple[str, int, int]]:
+def write_clone_files(
+    out_dir: str,
+    sources: Sequence[bytes],
+    *,
+    num_files: int,
+    scenes_per_file: int,
+    seed: int,
+    split: str = "training",
+    workers: int | None = None,
+    small: bool = False,
+    ids_only: bool = False,
+) -> list[tuple[str, int, int]]:
     """Writes num_files x scenes_per_file clones of `sources`, named like WOMD's files; the bytes
     do not depend on `workers`. Returns (path, scenes, bytes) per file."""
     from kraken.synth.writer import file_name
@@ -177,8 +204,18 @@ def write_clone_files(out_dir: str, sources: Sequence[bytes], *, num_files: int,
         from kraken.womd.encode import scenario_bytes_from_scene
 
         sources = [scenario_bytes_from_scene(small_scene(scene_from_scenario_bytes(s))) for s in sources]
-    jobs = [(os.path.join(out_dir, file_name(split, f, num_files)), list(sources), seed, f * scenes_per_file,
-             scenes_per_file, False, ids_only) for f in range(num_files)]
+    jobs = [
+        (
+            os.path.join(out_dir, file_name(split, f, num_files)),
+            list(sources),
+            seed,
+            f * scenes_per_file,
+            scenes_per_file,
+            False,
+            ids_only,
+        )
+        for f in range(num_files)
+    ]
     workers = min(num_files, workers or os.cpu_count() or 1)
     if workers == 1:
         return [_write_one(job) for job in jobs]

@@ -26,8 +26,17 @@ from kraken.womd.records import record_format
 from kraken.womd.tfrecord import masked_crc
 from kraken.womd.wire import FIXED32, FIXED64, LEN, VARINT, WireError
 
-__all__ = ["MUTATORS", "FRAMING_MUTATORS", "DONOR_MUTATORS", "HUGE_LENGTHS", "EXTREME_VARINTS", "PACKED_CLAIM", "mutate",
-           "mutant_at", "mutants"]
+__all__ = [
+    "MUTATORS",
+    "FRAMING_MUTATORS",
+    "DONOR_MUTATORS",
+    "HUGE_LENGTHS",
+    "EXTREME_VARINTS",
+    "PACKED_CLAIM",
+    "mutate",
+    "mutant_at",
+    "mutants",
+]
 
 # Message type -> {field number: message type} of the LEN fields that hold a message: the
 # Scenario's (kraken.womd.encode) and tf.Example's (tensorflow/core/example/feature.proto).
@@ -201,8 +210,9 @@ def length_prefix(data: bytes, rng: np.random.Generator) -> bytes:
         return _changed(data, None, rng)
     field = _pick_by_number(rng, candidates)
     claim = int(_pick(rng, HUGE_LENGTHS))
-    return _changed(data, _replace(data, message.path, _tag_end(data, field), field.value_start,
-                                   wire.encode_varint(claim)), rng)
+    return _changed(
+        data, _replace(data, message.path, _tag_end(data, field), field.value_start, wire.encode_varint(claim)), rng
+    )
 
 
 def _packed_fields(message: _Message) -> list[_Field]:
@@ -227,6 +237,7 @@ def _varint_spans(data: bytes, a: int, b: int) -> list[tuple[int, int]] | None:
 def varint_extreme(data: bytes, rng: np.random.Generator) -> bytes:
     """A varint (a field, or an element of a packed run) set to one of EXTREME_VARINTS
     (2**63 - 1, 2**64 - 1, negatives as 10 bytes, ...)."""
+
     def targets(m: _Message):
         out = [(m.path, f.value_start, f.value_end) for f in m.fields if f.wire_type == VARINT]
         for f in _packed_fields(m):
@@ -251,8 +262,11 @@ def packed_count(data: bytes, rng: np.random.Generator) -> bytes:
         if message is not None:
             field = _pick(rng, candidates)
             claim = PACKED_CLAIM * _PACKABLE[message.type][field.number]
-            return _changed(data, _replace(data, message.path, _tag_end(data, field), field.value_start,
-                                           wire.encode_varint(claim)), rng)
+            return _changed(
+                data,
+                _replace(data, message.path, _tag_end(data, field), field.value_start, wire.encode_varint(claim)),
+                rng,
+            )
     hosts = [m for m in chain if m.type in _PACKABLE]
     if not hosts:
         return _changed(data, None, rng)
@@ -356,6 +370,7 @@ def value_replace(data: bytes, rng: np.random.Generator) -> bytes:
     bytes value) by one holding '.', '/', NUL, invalid UTF-8 ..., or one element of a packed
     float, double or varint run; a number sometimes in every sibling message too (a column: the
     heading of every state of a track, say)."""
+
     def targets(m: _Message):
         out = [(m.path, f, 0) for f in m.fields if f.wire_type != LEN or f.number in _STRINGS.get(m.type, ())]
         return out + [(m.path + (f,), f, _PACKABLE[m.type][f.number]) for f in _packed_fields(m)]
@@ -366,8 +381,11 @@ def value_replace(data: bytes, rng: np.random.Generator) -> bytes:
         return _changed(data, None, rng)
     path, field, width = _pick_by_number(rng, candidates, lambda item: item[1].number)
     if field.wire_type != LEN and message.path and rng.random() < 0.3:
-        return _changed(data, _column_replace(data, chain[chain.index(message) - 1], message, field,
-                                              _other_value(data, field, rng)), rng)
+        return _changed(
+            data,
+            _column_replace(data, chain[chain.index(message) - 1], message, field, _other_value(data, field, rng)),
+            rng,
+        )
     if width == 1:  # an element of a packed varint run
         spans = _varint_spans(data, field.value_start, field.value_end)
         if not spans:
@@ -382,8 +400,11 @@ def value_replace(data: bytes, rng: np.random.Generator) -> bytes:
         field = _Field(0, FIXED32 if width == 4 else FIXED64, a, a, a + width)
     value = _other_value(data, field, rng)
     if field.wire_type == LEN:
-        return _changed(data, _replace(data, path, _tag_end(data, field), field.value_end,
-                                       wire.encode_varint(len(value)) + value), rng)
+        return _changed(
+            data,
+            _replace(data, path, _tag_end(data, field), field.value_end, wire.encode_varint(len(value)) + value),
+            rng,
+        )
     return _changed(data, _replace(data, path, field.value_start, field.value_end, value), rng)
 
 
@@ -397,8 +418,12 @@ def _column_replace(data: bytes, parent: _Message, message: _Message, field: _Fi
         if parts is None or sibling.wire_type != LEN:
             body.append(data[sibling.start : sibling.value_end])
             continue
-        payload = b"".join(data[f.start : f.value_start] + value if f.number == field.number and f.wire_type == field.wire_type
-                           else data[f.start : f.value_end] for f in parts)
+        payload = b"".join(
+            data[f.start : f.value_start] + value
+            if f.number == field.number and f.wire_type == field.wire_type
+            else data[f.start : f.value_end]
+            for f in parts
+        )
         body.append(data[sibling.start : _tag_end(data, sibling)] + wire.encode_varint(len(payload)) + payload)
     return _replace(data, parent.path, parent.start, parent.end, b"".join(body))
 

@@ -315,7 +315,9 @@ def _reach(centre: np.ndarray, angle: float, radius: float) -> float:
     return -along + math.sqrt(max(along * along - (x * x + y * y) + radius * radius, 0.0))
 
 
-def sample_second_arms(rng: np.random.Generator, corridor: ArmSpec, centre: np.ndarray) -> tuple[tuple[ArmSpec, ...], bool, int]:
+def sample_second_arms(
+    rng: np.random.Generator, corridor: ArmSpec, centre: np.ndarray
+) -> tuple[tuple[ArmSpec, ...], bool, int]:
     """Draws the intersection at `centre`, the far end of the first intersection's arm `corridor`.
 
     Its arm back towards the first (ending at the origin) has the corridor's cross-section,
@@ -345,8 +347,14 @@ def sample_second_arms(rng: np.random.Generator, corridor: ArmSpec, centre: np.n
         length = _reach(centre, angle, rng.uniform(110.0, 124.0))
         arms.append(_arm(rng, cross, angle, length, 1, not signalized, crosswalk_p))
     if rng.random() < 0.7:
-        road = dict(n=corridor.n_out, lane_width=corridor.lane_width, median=corridor.median, bike=corridor.bike,
-                    parking=corridor.parking, speed=corridor.speed_mph)
+        road = dict(
+            n=corridor.n_out,
+            lane_width=corridor.lane_width,
+            median=corridor.median,
+            bike=corridor.bike,
+            parking=corridor.parking,
+            speed=corridor.speed_mph,
+        )
         angle = corridor.angle + rng.uniform(-0.08, 0.08)
         arms.append(_arm(rng, road, angle, _reach(centre, angle, rng.uniform(110.0, 124.0)), 0, stop_main, crosswalk_p))
     order = sorted(range(len(arms)), key=lambda k: arms[k].angle % (2 * math.pi))
@@ -417,8 +425,18 @@ def _side_line(grid: np.ndarray, arm: ArmSpec, offset: float, inward: bool) -> n
     return g[:, None] * arm.u + offset * arm.n
 
 
-def _side_road_lines(features, ids, rng, arm: ArmSpec, side: str, count: int, sign: float, grid: np.ndarray,
-                     cuts: np.ndarray, center_line) -> dict:
+def _side_road_lines(
+    features,
+    ids,
+    rng,
+    arm: ArmSpec,
+    side: str,
+    count: int,
+    sign: float,
+    grid: np.ndarray,
+    cuts: np.ndarray,
+    center_line,
+) -> dict:
     """Lines delimiting each lane of one side: index k is the line left of lane k; k = count its right.
 
     Returns:
@@ -454,8 +472,19 @@ def _side_road_lines(features, ids, rng, arm: ArmSpec, side: str, count: int, si
     return lines
 
 
-def _side_lanes(features, ids, arm: ArmSpec, i: int, side: str, count: int, sign: float, grid: np.ndarray,
-                lane_cuts: np.ndarray, lane_segments: dict, lane_grid: dict) -> list[list[tuple[int, int, int]]]:
+def _side_lanes(
+    features,
+    ids,
+    arm: ArmSpec,
+    i: int,
+    side: str,
+    count: int,
+    sign: float,
+    grid: np.ndarray,
+    lane_cuts: np.ndarray,
+    lane_segments: dict,
+    lane_grid: dict,
+) -> list[list[tuple[int, int, int]]]:
     """The lane features of one side (vehicle lanes, then a bike lane), cut at `lane_cuts`.
 
     Returns:
@@ -511,8 +540,20 @@ def _link_side_lanes(features, arm: ArmSpec, side: str, count: int, lane_ids, li
                     target.append((a, b, line_ids[piece][0], line_type))
 
 
-def _side_curb(features, ids, rng, arm: ArmSpec, side: str, count: int, sign: float, setback: float,
-               corner_start: float, has_spur: bool, parking: list, sidewalks: list) -> None:
+def _side_curb(
+    features,
+    ids,
+    rng,
+    arm: ArmSpec,
+    side: str,
+    count: int,
+    sign: float,
+    setback: float,
+    corner_start: float,
+    has_spur: bool,
+    parking: list,
+    sidewalks: list,
+) -> None:
     """What lies at and beyond one side's curb: parking spots, a parking lot, the sidewalk, a driveway."""
     inward = side == "in"
     u, n = arm.u, arm.n
@@ -592,9 +633,13 @@ def _add_speed_bumps(features, ids, rng, arms, setbacks) -> None:
         station = rng.uniform(setbacks[i] + 20.0, arm.length - 10.0)
         depth = rng.uniform(1.0, 3.5)
         side_in = rng.random() < 0.5
-        inner, outer = (arm.median / 2, arm.median / 2 + arm.n_in * arm.lane_width) if side_in else (
-            -arm.median / 2 - arm.n_out * arm.lane_width,
-            -arm.median / 2,
+        inner, outer = (
+            (arm.median / 2, arm.median / 2 + arm.n_in * arm.lane_width)
+            if side_in
+            else (
+                -arm.median / 2 - arm.n_out * arm.lane_width,
+                -arm.median / 2,
+            )
         )
         corners = [(station, inner), (station, outer), (station + depth, outer), (station + depth, inner)]
         _add(features, ids, MapFeatureKind.SPEED_BUMP, 0, np.array([s * arm.u + c * arm.n for s, c in corners]))
@@ -654,8 +699,20 @@ def build_network(
             lane_ids = _side_lanes(features, ids, arm, i, side, count, sign, grid, lane_cuts, lane_segments, lane_grid)
             _link_side_lanes(features, arm, side, count, lane_ids, lines, points_along)
             has_spur = bool(spurs) and spurs[-1][:2] == (i, side)
-            _side_curb(features, ids, rng, arm, side, count, sign, setbacks[i],
-                       corner_start_in[i] if side == "in" else corner_start_out[i], has_spur, parking, sidewalks)
+            _side_curb(
+                features,
+                ids,
+                rng,
+                arm,
+                side,
+                count,
+                sign,
+                setbacks[i],
+                corner_start_in[i] if side == "in" else corner_start_out[i],
+                has_spur,
+                parking,
+                sidewalks,
+            )
         if arm.crosswalk:
             crossings.append(_add_crosswalk(features, ids, arm, corner[i]))
 
@@ -663,7 +720,20 @@ def build_network(
     routes = _build_connectors(arms, features, ids, lane_segments, lane_grid, setbacks, rng)
     for number, (i, side, centre, count) in enumerate(spurs):
         routes += _build_spur(
-            number, arms[i], i, side, centre, count, features, ids, lane_segments, lane_grid, rng, parking, sidewalks, origin
+            number,
+            arms[i],
+            i,
+            side,
+            centre,
+            count,
+            features,
+            ids,
+            lane_segments,
+            lane_grid,
+            rng,
+            parking,
+            sidewalks,
+            origin,
         )
     _add_stop_signs(features, ids, arms, setbacks, lane_segments)
     _add_speed_bumps(features, ids, rng, arms, setbacks)
@@ -701,7 +771,8 @@ def sample_network(rng: np.random.Generator, two_junctions_p: float = 0.9) -> Ro
     half = rng.uniform(38.0, 48.0)
     centre = -half * arms[c].u  # the first intersection's; the second is at +half * u
     arms = tuple(
-        dataclasses.replace(arm, length=half if i == c else _reach(centre, arm.angle, arm.length)) for i, arm in enumerate(arms)
+        dataclasses.replace(arm, length=half if i == c else _reach(centre, arm.angle, arm.length))
+        for i, arm in enumerate(arms)
     )
     arms_b, signalized_b, back = sample_second_arms(rng, arms[c], -centre)
     ids = _Ids(rng)
@@ -774,14 +845,24 @@ def join_networks(first: RoadNetwork, second: RoadNetwork, arm_a: int, arm_b: in
         sidewalks=np.concatenate([first.sidewalks, second.sidewalks]),
         crossings=np.concatenate([first.crossings, second.crossings]),
         signalized=first.signalized + second.signalized,
-        lane_segments={**first.lane_segments, **{(a + shift, side, k): v for (a, side, k), v in second.lane_segments.items()}},
+        lane_segments={
+            **first.lane_segments,
+            **{(a + shift, side, k): v for (a, side, k), v in second.lane_segments.items()},
+        },
     )
 
 
 def _add(features, ids, kind, type_, points, speed=0.0, stop_sign_lanes=()) -> int:
     fid = ids()
     features.append(
-        Feature(fid, int(kind), int(type_), np.asarray(points, np.float64), float(speed), stop_sign_lanes=list(stop_sign_lanes))
+        Feature(
+            fid,
+            int(kind),
+            int(type_),
+            np.asarray(points, np.float64),
+            float(speed),
+            stop_sign_lanes=list(stop_sign_lanes),
+        )
     )
     return fid
 
@@ -883,7 +964,10 @@ def _add_pieces(features, ids, kind, type_, points, rng, low: int = 40, high: in
 def _chain_lane(features, ids, points, speed, rng) -> list[int]:
     """Adds a lane as a chain of short segments linked by entry/exit ids."""
     cuts = _split_counts(len(points), rng, 10, 60)
-    segs = [_add(features, ids, MapFeatureKind.LANE, LaneType.SURFACE_STREET, points[a : b + 1], speed) for a, b in zip(cuts[:-1], cuts[1:])]
+    segs = [
+        _add(features, ids, MapFeatureKind.LANE, LaneType.SURFACE_STREET, points[a : b + 1], speed)
+        for a, b in zip(cuts[:-1], cuts[1:])
+    ]
     for a, b in zip(segs[:-1], segs[1:]):
         _feature(features, a).exit_lanes.append(b)
         _feature(features, b).entry_lanes.append(a)
@@ -921,11 +1005,23 @@ def _build_spur(
     out_segs = _chain_lane(features, ids, out_pts, speed, rng)
     in_segs = _chain_lane(features, ids, in_pts, speed, rng)
     if rng.random() < 0.5:
-        _add_pieces(features, ids, MapFeatureKind.ROAD_LINE, RoadLineType.SOLID_DOUBLE_YELLOW, base + along[:, None] * away, rng, 30, 150)
+        _add_pieces(
+            features,
+            ids,
+            MapFeatureKind.ROAD_LINE,
+            RoadLineType.SOLID_DOUBLE_YELLOW,
+            base + along[:, None] * away,
+            rng,
+            30,
+            150,
+        )
     for sign in (-1.0, 1.0):
         edge = resample_polyline(np.stack([base + sign * curb * travel, base + length * away + sign * curb * travel]))
         _add_pieces(features, ids, MapFeatureKind.ROAD_EDGE, RoadEdgeType.BOUNDARY, edge, rng)
-        walk = [base + 2.0 * away + sign * (curb + SIDEWALK_OFFSET) * travel, base + length * away + sign * (curb + SIDEWALK_OFFSET) * travel]
+        walk = [
+            base + 2.0 * away + sign * (curb + SIDEWALK_OFFSET) * travel,
+            base + length * away + sign * (curb + SIDEWALK_OFFSET) * travel,
+        ]
         sidewalks.append(np.stack(walk))
         if park:
             stations = np.arange(8.0, length - 3.0, rng.uniform(6.3, 7.5))

@@ -278,7 +278,9 @@ def _map_points(features, frame) -> Ragged:
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     z = _ground(local, frame)
     # Polygons lie flat at the ground height of their centre, as in WOMD.
-    flat = np.isin([f.kind for f in features], (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP, MapFeatureKind.DRIVEWAY))
+    flat = np.isin(
+        [f.kind for f in features], (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP, MapFeatureKind.DRIVEWAY)
+    )
     centres = np.add.reduceat(local, offsets[:-1], axis=0) / lengths[:, None]
     z = np.where(np.repeat(flat, lengths), np.repeat(_ground(centres, frame), lengths), z)
     return Ragged(offsets, np.column_stack([from_frame(local, frame["origin"], frame["angle"]), z]))
@@ -314,7 +316,11 @@ def _signals(net: RoadNetwork, controlled, shown, stop_points, frame, num_steps)
     m = len(controlled)
     lane_ids = np.array([net.routes[k].connector_id for k in controlled], np.int64)
     offsets = (np.arange(num_steps + 1) * m).astype(np.int64)
-    stop = np.column_stack([from_frame(stop_points, frame["origin"], frame["angle"]), _ground(stop_points, frame)]) if m else np.zeros((0, 3))
+    stop = (
+        np.column_stack([from_frame(stop_points, frame["origin"], frame["angle"]), _ground(stop_points, frame)])
+        if m
+        else np.zeros((0, 3))
+    )
     return TrafficSignals(
         lane=Ragged(offsets, np.tile(lane_ids, num_steps)),
         state=shown[:, :num_steps].T.reshape(-1).astype(np.int8),

@@ -64,7 +64,9 @@ def true_states(group: np.ndarray, left_turn: np.ndarray, times: np.ndarray, pro
     is_green = into < green[group][:, None]
     is_yellow = ~is_green & (into < (green[group] + program.yellow)[:, None])
     ball = np.where(is_green, SignalState.GO, np.where(is_yellow, SignalState.CAUTION, SignalState.STOP))
-    arrow = np.where(is_green, SignalState.ARROW_GO, np.where(is_yellow, SignalState.ARROW_CAUTION, SignalState.ARROW_STOP))
+    arrow = np.where(
+        is_green, SignalState.ARROW_GO, np.where(is_yellow, SignalState.ARROW_CAUTION, SignalState.ARROW_STOP)
+    )
     use_arrow = (left_turn & program.protected_left)[:, None]
     return np.where(use_arrow, arrow, ball).astype(np.int8)
 

@@ -44,8 +44,14 @@ SOURCE_SPACING = 0.5
 POLYLINE_SPACING = 1.0
 POLYGON_SPACING = 1.0
 MAX_SIGNALS = 16
-PRIORITY = (MapFeatureKind.LANE, MapFeatureKind.ROAD_LINE, MapFeatureKind.STOP_SIGN, MapFeatureKind.CROSSWALK,
-            MapFeatureKind.SPEED_BUMP, MapFeatureKind.ROAD_EDGE)
+PRIORITY = (
+    MapFeatureKind.LANE,
+    MapFeatureKind.ROAD_LINE,
+    MapFeatureKind.STOP_SIGN,
+    MapFeatureKind.CROSSWALK,
+    MapFeatureKind.SPEED_BUMP,
+    MapFeatureKind.ROAD_EDGE,
+)
 POLYGON_KINDS = (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP, MapFeatureKind.DRIVEWAY)
 
 
@@ -59,8 +65,10 @@ def _agent_order(scene: Scene) -> tuple[list, int]:
         if valid_now[row] and row not in modeled and len(modeled) < MAX_MODELED:
             modeled.append(row)
     if not modeled:
-        raise ValueError(f"scene {scene.scenario_id}: no tracks_to_predict valid at the current step "
-                         "(Waymo's conversion refuses such a scenario)")
+        raise ValueError(
+            f"scene {scene.scenario_id}: no tracks_to_predict valid at the current step "
+            "(Waymo's conversion refuses such a scenario)"
+        )
     modeled.sort(key=lambda r: int(tracks.id[r]))
     sdc = scene.sdc_track_index
     dist = np.hypot(tracks.x[:, cur] - tracks.x[sdc, cur], tracks.y[:, cur] - tracks.y[sdc, cur])
@@ -87,8 +95,12 @@ def _state_features(scene: Scene, out: dict) -> None:
     t_index = last - (steps - 1 - np.arange(steps))  # scenario step of each window step
     exists = t_index < tracks.num_steps
     t_safe = np.minimum(t_index, tracks.num_steps - 1)
-    valid = (real[:, None] & exists[None, :] & tracks.valid[safe][:, t_safe]
-             & (tracks.object_type[safe] != ObjectType.UNSET)[:, None])
+    valid = (
+        real[:, None]
+        & exists[None, :]
+        & tracks.valid[safe][:, t_safe]
+        & (tracks.object_type[safe] != ObjectType.UNSET)[:, None]
+    )
 
     def per_step(values, dtype=np.float32):
         v = values[safe][:, t_safe].astype(dtype)
@@ -98,23 +110,35 @@ def _state_features(scene: Scene, out: dict) -> None:
     vy = tracks.vy[safe][:, t_safe]
     ts = scene.timestamps[t_safe]
     fields = {
-        "x": per_step(tracks.x), "y": per_step(tracks.y), "z": per_step(tracks.z),
-        "width": per_step(tracks.width), "length": per_step(tracks.length), "height": per_step(tracks.height),
-        "velocity_x": per_step(tracks.vx), "velocity_y": per_step(tracks.vy),
+        "x": per_step(tracks.x),
+        "y": per_step(tracks.y),
+        "z": per_step(tracks.z),
+        "width": per_step(tracks.width),
+        "length": per_step(tracks.length),
+        "height": per_step(tracks.height),
+        "velocity_x": per_step(tracks.vx),
+        "velocity_y": per_step(tracks.vy),
         "speed": np.where(valid, np.sqrt(vx * vx + vy * vy), np.float32(INVALID)).astype(np.float32),
         "bbox_yaw": per_step(tracks.heading),
-        "vel_yaw": np.where(valid, np.arctan2(vy.astype(np.float64), vx.astype(np.float64)), INVALID).astype(np.float32),
+        "vel_yaw": np.where(valid, np.arctan2(vy.astype(np.float64), vx.astype(np.float64)), INVALID).astype(
+            np.float32
+        ),
         "valid": valid.astype(np.int64),
         "timestamp_micros": np.where(valid & exists[None, :], _micros(ts)[None, :], INVALID).astype(np.int64),
     }
-    windows = {"past": slice(0, HISTORY_STEPS - 1), "current": slice(HISTORY_STEPS - 1, HISTORY_STEPS),
-               "future": slice(HISTORY_STEPS, steps)}
+    windows = {
+        "past": slice(0, HISTORY_STEPS - 1),
+        "current": slice(HISTORY_STEPS - 1, HISTORY_STEPS),
+        "future": slice(HISTORY_STEPS, steps),
+    }
     for window, cols in windows.items():
         for name, values in fields.items():
             out[f"state/{window}/{name}"] = values[:, cols].reshape(-1)
     ids = tracks.id[safe].astype(np.float32)
     out["state/id"] = np.where(real, ids, np.float32(INVALID)).astype(np.float32)
-    out["state/type"] = np.where(real, tracks.object_type[safe].astype(np.float32), np.float32(INVALID)).astype(np.float32)
+    out["state/type"] = np.where(real, tracks.object_type[safe].astype(np.float32), np.float32(INVALID)).astype(
+        np.float32
+    )
     slot_index = np.arange(MAX_AGENTS)
     is_context = slot_index >= num_modeled
     difficulty = np.zeros(tracks.num_tracks, np.int64)
@@ -164,7 +188,7 @@ def _polyline_samples(pts: np.ndarray, budget: int) -> np.ndarray:
         c = 0.5 * (-p0 + p2)
         t = alpha[~linear]
         out[~linear] = p1 + t * (c + t * (b + t * a))
-    if len(out) < budget and (len(out) == 0 or np.sum((pts[-1] - out[-1]) ** 2) > 0.01 ** 2):
+    if len(out) < budget and (len(out) == 0 or np.sum((pts[-1] - out[-1]) ** 2) > 0.01**2):
         out = np.concatenate([out, pts[-1:]])
     return out
 
@@ -249,8 +273,11 @@ def _signal_features(scene: Scene, out: dict) -> None:
         state[t, :n] = sig.state[a : a + n]
         lane[t, :n] = sig.lane.values[a : a + n]
         valid[t, :n] = 1
-    windows = {"past": slice(0, HISTORY_STEPS - 1), "current": slice(HISTORY_STEPS - 1, HISTORY_STEPS),
-               "future": slice(HISTORY_STEPS, steps)}
+    windows = {
+        "past": slice(0, HISTORY_STEPS - 1),
+        "current": slice(HISTORY_STEPS - 1, HISTORY_STEPS),
+        "future": slice(HISTORY_STEPS, steps),
+    }
     for window, rows in windows.items():
         prefix = f"traffic_light_state/{window}/"
         for name, values in (("x", x), ("y", y), ("z", z), ("state", state), ("id", lane), ("valid", valid)):
@@ -268,8 +295,10 @@ def tf_example_features_from_scene(scene: Scene, *, max_roadgraph_samples: int =
     if not 0 <= scene.sdc_track_index < scene.tracks.num_tracks:
         raise ValueError(f"scene {scene.scenario_id}: sdc_track_index {scene.sdc_track_index} is out of range")
     if scene.current_time_index != HISTORY_STEPS - 1:
-        raise ValueError(f"scene {scene.scenario_id}: current_time_index should be {HISTORY_STEPS - 1} for the "
-                         f"tf.Example windows, got {scene.current_time_index}")
+        raise ValueError(
+            f"scene {scene.scenario_id}: current_time_index should be {HISTORY_STEPS - 1} for the "
+            f"tf.Example windows, got {scene.current_time_index}"
+        )
     out = {"scenario/id": [scene.scenario_id.encode("utf-8")]}
     _roadgraph_features(scene, out, max_roadgraph_samples)
     _signal_features(scene, out)
@@ -297,4 +326,6 @@ def example_bytes_from_features(features: dict) -> bytes:
 
 def tf_example_bytes_from_scene(scene: Scene, *, max_roadgraph_samples: int = MAX_ROADGRAPH_SAMPLES) -> bytes:
     """The serialized tf.train.Example Waymo's conversion makes of the scene (see the module docstring)."""
-    return example_bytes_from_features(tf_example_features_from_scene(scene, max_roadgraph_samples=max_roadgraph_samples))
+    return example_bytes_from_features(
+        tf_example_features_from_scene(scene, max_roadgraph_samples=max_roadgraph_samples)
+    )

@@ -30,8 +30,14 @@ def file_name(split: str, file_index: int, num_files: int) -> str:
 FORMATS = ("scenario", "tf_example")
 
 
-def scenario_records(seed: int, split: str, file_index: int, scenes_per_file: int,
-                     record_format: str = "scenario", layout: str = "ascending") -> Iterator[bytes]:
+def scenario_records(
+    seed: int,
+    split: str,
+    file_index: int,
+    scenes_per_file: int,
+    record_format: str = "scenario",
+    layout: str = "ascending",
+) -> Iterator[bytes]:
     """Serialized records of one file's scenes, generated one at a time: Scenario protos, or
     the tf.Examples Waymo's conversion makes of them (kraken.synth.tf_example).
 
@@ -55,15 +61,23 @@ def scenario_records(seed: int, split: str, file_index: int, scenes_per_file: in
 
 
 def write_file(
-    out_dir: str, seed: int, split: str, file_index: int, num_files: int, scenes_per_file: int, compression: str | None,
-    record_format: str = "scenario", layout: str = "ascending",
+    out_dir: str,
+    seed: int,
+    split: str,
+    file_index: int,
+    num_files: int,
+    scenes_per_file: int,
+    compression: str | None,
+    record_format: str = "scenario",
+    layout: str = "ascending",
 ) -> FileResult:
     """Generates and writes one file (atomically: a half-written file never has the final name)."""
     from kraken.womd.tfrecord import write_records
 
     path = os.path.join(out_dir, file_name(split, file_index, num_files))
-    count = write_records(path, scenario_records(seed, split, file_index, scenes_per_file, record_format, layout),
-                          compression)
+    count = write_records(
+        path, scenario_records(seed, split, file_index, scenes_per_file, record_format, layout), compression
+    )
     return FileResult(path, count, os.path.getsize(path))
 
 
@@ -116,14 +130,18 @@ def write_files(
     if layout not in LAYOUTS:
         raise UserError(f"layout should be one of {', '.join(LAYOUTS)}, got {layout!r}")
     if layout != "ascending" and record_format != "scenario":
-        raise UserError(f"layout applies to scenario records only, got layout {layout!r} with record_format {record_format!r}")
+        raise UserError(
+            f"layout applies to scenario records only, got layout {layout!r} with record_format {record_format!r}"
+        )
     if workers is None:
         workers = min(num_files, os.cpu_count() or 1)
     if workers < 1:
         raise UserError(f"workers should be >= 1, got {workers}")
     os.makedirs(out_dir, exist_ok=True)
-    jobs = [(out_dir, seed, split, i, num_files, scenes_per_file, compression, record_format, layout)
-            for i in range(num_files)]
+    jobs = [
+        (out_dir, seed, split, i, num_files, scenes_per_file, compression, record_format, layout)
+        for i in range(num_files)
+    ]
     if workers == 1 or num_files == 1:
         return [write_file(*job) for job in jobs]
     # spawn: no inherited threads or state, the same on every platform.

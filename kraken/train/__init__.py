@@ -1,12 +1,12 @@
 """Training and prediction for the Kraken model (torch; train environment only).
 
-    from kraken.train import load_config, train
-    summary = train(load_config("configs/cpu-small.toml"), "runs/cpu-small")
+from kraken.train import load_config, train
+summary = train(load_config("configs/cpu-small.toml"), "runs/cpu-small")
 
-    from kraken.train import load_predictor, predict_shards
-    from kraken.format.predictions import write_predictions
-    predictions, summary = predict_shards(load_predictor("runs/cpu-small/best.pt"), "data/demo/val/manifest.json")
-    write_predictions("runs/cpu-small/val.ktb", predictions)
+from kraken.train import load_predictor, predict_shards
+from kraken.format.predictions import write_predictions
+predictions, summary = predict_shards(load_predictor("runs/cpu-small/best.pt"), "data/demo/val/manifest.json")
+write_predictions("runs/cpu-small/val.ktb", predictions)
 """
 
 from kraken.train.checkpoint import CHECKPOINT_VERSION, load_checkpoint, rng_state, save_checkpoint, set_rng_state

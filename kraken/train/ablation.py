@@ -24,8 +24,17 @@ from pathlib import Path
 
 from kraken.errors import UserError
 
-__all__ = ["VARIANTS", "EVAL_VARIANTS", "deep_merge", "variant_config", "run_one", "run_ablation",
-           "aggregate", "markdown_table", "plot_validation"]
+__all__ = [
+    "VARIANTS",
+    "EVAL_VARIANTS",
+    "deep_merge",
+    "variant_config",
+    "run_one",
+    "run_ablation",
+    "aggregate",
+    "markdown_table",
+    "plot_validation",
+]
 
 # The paper's ablation directions (Table of ablations), as overrides of the base config.
 VARIANTS: dict[str, dict] = {
@@ -63,8 +72,9 @@ def deep_merge(base: dict, changes: dict) -> dict:
     return out
 
 
-def variant_config(base: str | Path | dict, changes: dict, seed: int, train: str, validation: str,
-                   run_length: dict | None = None):
+def variant_config(
+    base: str | Path | dict, changes: dict, seed: int, train: str, validation: str, run_length: dict | None = None
+):
     """The TrainConfig of one run: base TOML (or its dict) + changes + seed, data paths and run length."""
     from kraken.train.config import config_from_dict
 
@@ -72,8 +82,9 @@ def variant_config(base: str | Path | dict, changes: dict, seed: int, train: str
         with open(base, "rb") as f:
             base = tomllib.load(f)
     data = deep_merge(base, changes)
-    data = deep_merge(data, {"seed": int(seed), "data": {"train": train, "validation": validation},
-                             **(run_length or {})})
+    data = deep_merge(
+        data, {"seed": int(seed), "data": {"train": train, "validation": validation}, **(run_length or {})}
+    )
     return config_from_dict(data)
 
 
@@ -113,8 +124,17 @@ def run_one(config, out: Path, truth, gmp: bool = False, checkpoint: Path | None
     return result
 
 
-def run_ablation(base, variants, seeds, train: str, validation: str, truth: dict, out: str | Path,
-                 run_length: dict | None = None, say=print) -> dict:
+def run_ablation(
+    base,
+    variants,
+    seeds,
+    train: str,
+    validation: str,
+    truth: dict,
+    out: str | Path,
+    run_length: dict | None = None,
+    say=print,
+) -> dict:
     """Every variant over every seed; returns {variant: {seed: run_one's result}}.
 
     Args:
@@ -194,5 +214,8 @@ def plot_validation(out: str | Path, png: str | Path, variants=None) -> Path:
         if variants is None or variant in variants:
             runs.setdefault(variant, []).append(read_metrics(path))
     seeds = sorted({len(v) for v in runs.values()})
-    return plot_runs({f"{k} ({len(v)})" if len(seeds) > 1 else k: v for k, v in runs.items()}, png,
-                     title=f"{out}: mean over {'/'.join(map(str, seeds))} seeds, band = min-max")
+    return plot_runs(
+        {f"{k} ({len(v)})" if len(seeds) > 1 else k: v for k, v in runs.items()},
+        png,
+        title=f"{out}: mean over {'/'.join(map(str, seeds))} seeds, band = min-max",
+    )

@@ -75,8 +75,10 @@ def load_checkpoint(path: str | Path, map_location="cpu") -> dict:
     state = torch.load(path, map_location=map_location, weights_only=True)
     if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
         got = state.get("version") if isinstance(state, dict) else type(state).__name__
-        raise UserError(f"checkpoint {str(path)!r} should be a Kraken training checkpoint of version "
-                         f"{CHECKPOINT_VERSION}, got version {got!r}")
+        raise UserError(
+            f"checkpoint {str(path)!r} should be a Kraken training checkpoint of version "
+            f"{CHECKPOINT_VERSION}, got version {got!r}"
+        )
     return state
 
 
@@ -85,8 +87,13 @@ def rng_state() -> dict:
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     return {
         "python": _listify(random.getstate()),
-        "numpy": {"kind": kind, "keys": torch.from_numpy(np.asarray(keys, np.int64)), "pos": int(pos),
-                  "has_gauss": int(has_gauss), "cached": float(cached)},
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(np.asarray(keys, np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached": float(cached),
+        },
         "torch": torch.get_rng_state(),
         "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
     }

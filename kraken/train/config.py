@@ -77,7 +77,7 @@ class DataConfig:
         if not isinstance(self.train, str) or not self.train:
             raise ValueError(f"data.train should be a non-empty path to the training shards, got {self.train!r}")
         if not isinstance(self.validation, str):
-            raise ValueError(f"data.validation should be a path (or \"\"), got {self.validation!r}")
+            raise ValueError(f'data.validation should be a path (or ""), got {self.validation!r}')
         if self.view not in VIEWS:
             raise ValueError(f"data.view should be one of {VIEWS}, got {self.view!r}")
         for name in ("batch_size", "val_batch_size", "raster_pool"):
@@ -114,8 +114,11 @@ class OptimConfig:
 
     def __post_init__(self):
         _float("optim.lr", self.lr)
-        if (not isinstance(self.betas, tuple) or len(self.betas) != 2
-                or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in self.betas)):
+        if (
+            not isinstance(self.betas, tuple)
+            or len(self.betas) != 2
+            or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in self.betas)
+        ):
             raise ValueError(f"optim.betas should be two numbers in [0, 1), got {self.betas!r}")
         for name in ("weight_decay", "grad_clip", "plateau_threshold", "min_lr"):
             _float(f"optim.{name}", getattr(self, name), strict=False)
@@ -188,11 +191,15 @@ class TrainConfig:
         for name in ("validate_every", "checkpoint_every"):
             every = getattr(self, name)
             if workers > 1 and every % workers:
-                raise ValueError(f"{name} should be a multiple of data.num_workers ({workers}) so that a resume "
-                                 f"continues the loader's round-robin exactly, got {every}")
+                raise ValueError(
+                    f"{name} should be a multiple of data.num_workers ({workers}) so that a resume "
+                    f"continues the loader's round-robin exactly, got {every}"
+                )
         if self.model.loss.agents == "all" and self.data.view == "agent":
-            raise NotImplementedError("model.loss.agents = 'all' with data.view = 'agent' would count each scene's "
-                                      "agents once per sample; use data.view = 'scene'")
+            raise NotImplementedError(
+                "model.loss.agents = 'all' with data.view = 'agent' would count each scene's "
+                "agents once per sample; use data.view = 'scene'"
+            )
 
 
 # -- dict / TOML conversion ------------------------------------------------------------------

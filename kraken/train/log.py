@@ -38,8 +38,10 @@ class MetricsLog:
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(str(self.path.parent / self.TENSORBOARD_DIR),
-                                        purge_step=None if resume_step is None else resume_step + 1)
+            self.writer = SummaryWriter(
+                str(self.path.parent / self.TENSORBOARD_DIR),
+                purge_step=None if resume_step is None else resume_step + 1,
+            )
         self.path.parent.mkdir(parents=True, exist_ok=True)
         kept = []
         if resume_step is not None and self.path.exists():
@@ -74,9 +76,13 @@ def _fmt(value: float) -> str:
     return "nan" if value is None or not math.isfinite(value) else f"{value:.4g}"
 
 
-def progress_line(step: int, max_steps: int | None, epoch: int, loss: float, lr: float, samples_per_s: float,
-                  stream=sys.stdout) -> None:
+def progress_line(
+    step: int, max_steps: int | None, epoch: int, loss: float, lr: float, samples_per_s: float, stream=sys.stdout
+) -> None:
     """Prints `step 120/4000 (3%) epoch 0 loss 12.31 lr 0.001 8.2 samples/s` (one line, flushed)."""
     total = f"/{max_steps} ({100 * step / max_steps:.0f}%)" if max_steps else ""
-    print(f"step {step}{total} epoch {epoch} loss {_fmt(loss)} lr {lr:.3g} {samples_per_s:.2f} samples/s",
-          file=stream, flush=True)
+    print(
+        f"step {step}{total} epoch {epoch} loss {_fmt(loss)} lr {lr:.3g} {samples_per_s:.2f} samples/s",
+        file=stream,
+        flush=True,
+    )

@@ -57,7 +57,15 @@ from kraken.train.log import MetricsLog, progress_line
 from kraken.train.network import build_model, check_geometry, float_output, num_parameters
 from kraken.train.validation import validation_scores
 
-__all__ = ["train", "plateau_scheduler", "MODEL_NAME", "CHECKPOINT_NAME", "BEST_NAME", "METRICS_NAME", "RESUMABLE_CHANGES"]
+__all__ = [
+    "train",
+    "plateau_scheduler",
+    "MODEL_NAME",
+    "CHECKPOINT_NAME",
+    "BEST_NAME",
+    "METRICS_NAME",
+    "RESUMABLE_CHANGES",
+]
 
 MODEL_NAME = "kraken"
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -150,11 +158,16 @@ def _check_ranks_agree(model: torch.nn.Module, ddp: _Dist) -> float:
 
 def _check_resumable(saved: dict, config: TrainConfig) -> None:
     now = config_to_dict(config)
-    diffs = [f"{k}: {saved.get(k)!r} saved, {v!r} now" for k, v in now.items()
-             if k not in RESUMABLE_CHANGES and saved.get(k) != v]
+    diffs = [
+        f"{k}: {saved.get(k)!r} saved, {v!r} now"
+        for k, v in now.items()
+        if k not in RESUMABLE_CHANGES and saved.get(k) != v
+    ]
     if diffs:
-        raise UserError("resume needs the configuration the checkpoint was trained with, except "
-                         f"{', '.join(RESUMABLE_CHANGES)}; differences: " + "; ".join(diffs))
+        raise UserError(
+            "resume needs the configuration the checkpoint was trained with, except "
+            f"{', '.join(RESUMABLE_CHANGES)}; differences: " + "; ".join(diffs)
+        )
 
 
 def plateau_scheduler(optimizer: torch.optim.Optimizer, optim: OptimConfig):
@@ -163,8 +176,14 @@ def plateau_scheduler(optimizer: torch.optim.Optimizer, optim: OptimConfig):
     threshold (best * (1 - thr)) misbehaves on the NLL, which can be negative: there it accepts
     a slightly worse loss as an improvement."""
     return torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimizer, mode="min", factor=optim.plateau_factor, patience=optim.plateau_patience,
-        threshold=optim.plateau_threshold, threshold_mode="abs", min_lr=optim.min_lr)
+        optimizer,
+        mode="min",
+        factor=optim.plateau_factor,
+        patience=optim.plateau_patience,
+        threshold=optim.plateau_threshold,
+        threshold_mode="abs",
+        min_lr=optim.min_lr,
+    )
 
 
 def _autocast_factory(config: TrainConfig, device: torch.device):
@@ -174,8 +193,9 @@ def _autocast_factory(config: TrainConfig, device: torch.device):
     return lambda: torch.autocast(device_type="cuda", dtype=dtype)
 
 
-def train(config: TrainConfig, out_dir: str | Path, resume: bool = False, stop_at: int | None = None,
-          stream=sys.stdout) -> dict:
+def train(
+    config: TrainConfig, out_dir: str | Path, resume: bool = False, stop_at: int | None = None, stream=sys.stdout
+) -> dict:
     """Trains a Kraken model; see the module docstring.
 
     Args:
@@ -195,8 +215,9 @@ def train(config: TrainConfig, out_dir: str | Path, resume: bool = False, stop_a
       ValueError: a resume with another configuration, or data that does not fit the model.
     """
     out_dir = Path(out_dir)
-    ddp = _setup_distributed("cuda" if config.device == "cuda" or (config.device == "auto"
-                                                                   and torch.cuda.is_available()) else "cpu")
+    ddp = _setup_distributed(
+        "cuda" if config.device == "cuda" or (config.device == "auto" and torch.cuda.is_available()) else "cpu"
+    )
     try:
         return _train(config, out_dir, resume, stop_at, stream, ddp)
     finally:
@@ -219,16 +240,31 @@ def _train(config: TrainConfig, out_dir: Path, resume: bool, stop_at: int | None
     return run.finish()
 
 
-def _loader(shards: str, config: TrainConfig, ddp: _Dist, device: torch.device, *, view: str, batch_size: int,
-            shuffle: bool) -> tuple[ShardStream, DataLoader]:
+def _loader(
+    shards: str, config: TrainConfig, ddp: _Dist, device: torch.device, *, view: str, batch_size: int, shuffle: bool
+) -> tuple[ShardStream, DataLoader]:
     """This rank's ShardStream over `shards` and its DataLoader (training: shuffled; validation:
     in shard order, unshuffled). The loader gets its own generator, so creating it does not
     advance the global torch RNG."""
     # The model reads rasters and agents: the vector map (map.ktb) is left undecoded.
-    ds = ShardStream(shards, view=view, seed=config.seed, shuffle_shards=shuffle, contents=("rasters",),
-                     shuffle_buffer=config.data.shuffle_buffer if shuffle else 0, rank=ddp.rank, world_size=ddp.world)
-    loader = DataLoader(ds, batch_size=batch_size, num_workers=config.data.num_workers, collate_fn=collate,
-                        pin_memory=device.type == "cuda", generator=torch.Generator().manual_seed(config.seed))
+    ds = ShardStream(
+        shards,
+        view=view,
+        seed=config.seed,
+        shuffle_shards=shuffle,
+        contents=("rasters",),
+        shuffle_buffer=config.data.shuffle_buffer if shuffle else 0,
+        rank=ddp.rank,
+        world_size=ddp.world,
+    )
+    loader = DataLoader(
+        ds,
+        batch_size=batch_size,
+        num_workers=config.data.num_workers,
+        collate_fn=collate,
+        pin_memory=device.type == "cuda",
+        generator=torch.Generator().manual_seed(config.seed),
+    )
     return ds, loader
 
 
@@ -246,20 +282,27 @@ class _Run:
         _seed_everything(config.seed)
         self.model = build_model(config.model, config.data.raster_pool).to(device)
         self.n_params = num_parameters(self.model)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.optim.lr, betas=config.optim.betas,
-                                          weight_decay=config.optim.weight_decay)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(),
+            lr=config.optim.lr,
+            betas=config.optim.betas,
+            weight_decay=config.optim.weight_decay,
+        )
         self.scheduler = plateau_scheduler(self.optimizer, config.optim)
         self.autocast = _autocast_factory(config, device)
-        self.scaler = (torch.amp.GradScaler("cuda") if self.autocast is not None and config.amp_dtype == "float16"
-                       else None)
+        self.scaler = (
+            torch.amp.GradScaler("cuda") if self.autocast is not None and config.amp_dtype == "float16" else None
+        )
 
         data = config.data
-        self.train_ds, self.loader = _loader(data.train, config, ddp, device, view=data.view,
-                                             batch_size=data.batch_size, shuffle=True)
+        self.train_ds, self.loader = _loader(
+            data.train, config, ddp, device, view=data.view, batch_size=data.batch_size, shuffle=True
+        )
         self.val_loader = None
         if data.validation:
-            _, self.val_loader = _loader(data.validation, config, ddp, device, view="scene",
-                                         batch_size=data.val_batch_size, shuffle=False)
+            _, self.val_loader = _loader(
+                data.validation, config, ddp, device, view="scene", batch_size=data.val_batch_size, shuffle=False
+            )
 
         self.step, self.epoch, self.best, self.data_position = 0, 0, None, None
         # The raster geometry of the data, from the first batch (or the checkpoint); every later
@@ -298,23 +341,36 @@ class _Run:
         """Opens the metrics log, writes config.json and the start line; wraps the model for DDP
         (after a resume has loaded its weights)."""
         config, ddp = self.config, self.ddp
-        self.log = MetricsLog(self.out_dir / METRICS_NAME if ddp.main else None,
-                              resume_step=self.step if resume else None)
+        self.log = MetricsLog(
+            self.out_dir / METRICS_NAME if ddp.main else None, resume_step=self.step if resume else None
+        )
         if ddp.main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             (self.out_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
         n = self.n_params
-        self.say(f"kraken train: {n:,} parameters ({n / 1e6:.2f} M), device {self.device}, world size {ddp.world}"
-                 f"{f', resuming at step {self.step} epoch {self.epoch}' if resume else ''}")
-        self.log.write("start", self.step, num_parameters=n, world_size=ddp.world, device=str(self.device),
-                       resume=bool(resume), config_hash=model_config_hash(config.model))
+        self.say(
+            f"kraken train: {n:,} parameters ({n / 1e6:.2f} M), device {self.device}, world size {ddp.world}"
+            f"{f', resuming at step {self.step} epoch {self.epoch}' if resume else ''}"
+        )
+        self.log.write(
+            "start",
+            self.step,
+            num_parameters=n,
+            world_size=ddp.world,
+            device=str(self.device),
+            resume=bool(resume),
+            config_hash=model_config_hash(config.model),
+        )
         self.net = torch.nn.parallel.DistributedDataParallel(self.model) if ddp.active else self.model
         self.window.restart()
 
     def done(self) -> bool:
         config = self.config
-        return bool((config.max_steps and self.step >= config.max_steps)
-                    or (self.stop_at is not None and self.step >= self.stop_at) or self.out_of_time)
+        return bool(
+            (config.max_steps and self.step >= config.max_steps)
+            or (self.stop_at is not None and self.step >= self.stop_at)
+            or self.out_of_time
+        )
 
     def check_geometry(self, batch, shards: str) -> None:
         """The first batch sets the run's raster geometry (checked against the model's UNet and
@@ -323,8 +379,9 @@ class _Run:
             pool = self.config.data.raster_pool
             size = batch.geometry.size
             if size % pool:
-                raise UserError(f"{shards}: the data's raster size {size} px should be divisible by "
-                                 f"data.raster_pool ({pool})")
+                raise UserError(
+                    f"{shards}: the data's raster size {size} px should be divisible by data.raster_pool ({pool})"
+                )
             self.config.model.check_raster_size(size // pool)
             self.geometry = batch.geometry
         check_geometry(self.geometry, batch.geometry, shards)
@@ -355,7 +412,8 @@ class _Run:
             stopping = self.done()
             # A run cut by its time budget validates its last weights, so best.pt considers them.
             val_due = (self.config.validate_every and self.step % self.config.validate_every == 0) or (
-                stopping and self.config.max_minutes and self.val_loader is not None)
+                stopping and self.config.max_minutes and self.val_loader is not None
+            )
             improved = False
             if val_due:
                 improved = self.validate()
@@ -370,7 +428,7 @@ class _Run:
         """One optimizer step on `batch`; returns its loss."""
         config, optimizer, scaler = self.config, self.optimizer, self.scaler
         batch = batch.to(self.device, non_blocking=True)
-        with (self.autocast() if self.autocast is not None else contextlib.nullcontext()):
+        with self.autocast() if self.autocast is not None else contextlib.nullcontext():
             out = self.net(batch)
         loss, _ = training_loss(float_output(out), batch, config.model.loss)
         optimizer.zero_grad(set_to_none=True)
@@ -400,8 +458,15 @@ class _Run:
         mean_loss = total_loss / max(total_n, 1)
         rate = total_samples / elapsed if elapsed > 0 else math.nan
         lr = self.optimizer.param_groups[0]["lr"]
-        self.log.write("train", self.step, epoch=self.epoch, loss=mean_loss, lr=lr, samples_per_s=round(rate, 4),
-                       samples=int(total_samples))
+        self.log.write(
+            "train",
+            self.step,
+            epoch=self.epoch,
+            loss=mean_loss,
+            lr=lr,
+            samples_per_s=round(rate, 4),
+            samples=int(total_samples),
+        )
         self.train_losses.append((self.step, mean_loss))
         if self.ddp.main:
             progress_line(self.step, self.config.max_steps or None, self.epoch, mean_loss, lr, rate, self.stream)
@@ -413,15 +478,24 @@ class _Run:
             return False
         t0 = time.perf_counter()
         batches = self._checked(self.val_loader, self.config.data.validation)
-        r = validation_scores(self.model, batches, self.config.model.loss, self.device, self.autocast,
-                     self.config.data.val_max_batches)
+        r = validation_scores(
+            self.model, batches, self.config.model.loss, self.device, self.autocast, self.config.data.val_max_batches
+        )
         loss_sum, ade_sum, agents = _all_sum([r["loss_sum"], r["ade_sum"], float(r["agents"])], self.ddp)
         val_loss = loss_sum / agents if agents else math.nan
         ade = ade_sum / agents if agents else math.nan
         if math.isfinite(val_loss):
             self.scheduler.step(val_loss)
-        record = self.log.write("val", self.step, epoch=self.epoch, loss=val_loss, min_ade=ade, agents=int(agents),
-                                lr=self.optimizer.param_groups[0]["lr"], seconds=round(time.perf_counter() - t0, 3))
+        record = self.log.write(
+            "val",
+            self.step,
+            epoch=self.epoch,
+            loss=val_loss,
+            min_ade=ade,
+            agents=int(agents),
+            lr=self.optimizer.param_groups[0]["lr"],
+            seconds=round(time.perf_counter() - t0, 3),
+        )
         self.val_records.append(record)
         self.say(f"validation step {self.step}: loss {val_loss:.4g} minADE {ade:.3f} m over {int(agents)} agents")
         improved = math.isfinite(val_loss) and (self.best is None or val_loss < self.best)
@@ -434,13 +508,21 @@ class _Run:
         if not self.ddp.main:
             return
         state = {
-            "version": CHECKPOINT_VERSION, "step": self.step, "epoch": next_epoch,
-            "config": config_to_dict(self.config), "model": self.model.state_dict(),
-            "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+            "version": CHECKPOINT_VERSION,
+            "step": self.step,
+            "epoch": next_epoch,
+            "config": config_to_dict(self.config),
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict() if self.scaler is not None else None,
-            "data": None if position is None else position.to_dict(), "rng": rng_state(),
-            "best_val_loss": self.best, "num_parameters": self.n_params, "model_name": MODEL_NAME,
-            "config_hash": model_config_hash(self.config.model), "param_fingerprint": fp,
+            "data": None if position is None else position.to_dict(),
+            "rng": rng_state(),
+            "best_val_loss": self.best,
+            "num_parameters": self.n_params,
+            "model_name": MODEL_NAME,
+            "config_hash": model_config_hash(self.config.model),
+            "param_fingerprint": fp,
             "raster_geometry": None if self.geometry is None else self.geometry.to_meta(),
         }
         save_checkpoint(self.ckpt_path, state)
@@ -462,10 +544,19 @@ class _Run:
         seconds = time.perf_counter() - self.start_time
         self.log.write("end", self.step, epoch=self.epoch, seconds=round(seconds, 3), best_val_loss=self.best)
         self.log.close()
-        self.say(f"kraken train: stopped at step {self.step} epoch {self.epoch} after {seconds:.1f} s; "
-                 f"best validation loss {self.best}")
-        return {"step": self.step, "epoch": self.epoch, "train_losses": self.train_losses, "val": self.val_records,
-                "num_parameters": self.n_params, "best_val_loss": self.best, "seconds": seconds}
+        self.say(
+            f"kraken train: stopped at step {self.step} epoch {self.epoch} after {seconds:.1f} s; "
+            f"best validation loss {self.best}"
+        )
+        return {
+            "step": self.step,
+            "epoch": self.epoch,
+            "train_losses": self.train_losses,
+            "val": self.val_records,
+            "num_parameters": self.n_params,
+            "best_val_loss": self.best,
+            "seconds": seconds,
+        }
 
 
 @dataclasses.dataclass

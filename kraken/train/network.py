@@ -29,8 +29,9 @@ class PooledUNet(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] % self.factor or x.shape[-2] % self.factor:
-            raise ValueError(f"raster size should be divisible by data.raster_pool ({self.factor}), "
-                             f"got {tuple(x.shape[-2:])}")
+            raise ValueError(
+                f"raster size should be divisible by data.raster_pool ({self.factor}), got {tuple(x.shape[-2:])}"
+            )
         return self.unet(F.avg_pool2d(x, self.factor))
 
 
@@ -52,9 +53,11 @@ def check_geometry(trained: RasterGeometry, data: RasterGeometry, where: str) ->
       UserError: naming `where` and both geometries.
     """
     if data != trained:
-        raise UserError(f"{where}: the data's raster is {data}, but the model was trained on {trained}; "
-                         "featurize the data as the model's training data was (kraken preprocess --config), "
-                         "or train a model on this data")
+        raise UserError(
+            f"{where}: the data's raster is {data}, but the model was trained on {trained}; "
+            "featurize the data as the model's training data was (kraken preprocess --config), "
+            "or train a model on this data"
+        )
 
 
 def num_parameters(model: nn.Module) -> int:
@@ -64,5 +67,7 @@ def num_parameters(model: nn.Module) -> int:
 def float_output(output):
     """The KrakenOutput with float tensors in float32 (the loss runs outside autocast)."""
     fields = {f.name: getattr(output, f.name) for f in dataclasses.fields(output)}
-    return dataclasses.replace(output, **{name: value.float() for name, value in fields.items()
-                                          if value is not None and value.is_floating_point()})
+    return dataclasses.replace(
+        output,
+        **{name: value.float() for name, value in fields.items() if value is not None and value.is_floating_point()},
+    )

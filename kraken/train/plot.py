@@ -50,17 +50,23 @@ def plot_runs(runs: dict[str, list], out: str | Path, title: str = "") -> Path:
     import numpy as np
 
     groups = {name: (value if value and isinstance(value[0], list) else [value]) for name, value in runs.items()}
-    if not any(r.get("kind") in ("train", "val") for members in groups.values() for records in members
-               for r in records):
+    if not any(
+        r.get("kind") in ("train", "val") for members in groups.values() for records in members for r in records
+    ):
         raise UserError(f"runs should hold train or val records, got none in {sorted(runs)}")
     fig, axes = plt.subplots(1, 3, figsize=(17 if len(groups) > 6 else 15, 4.2))
-    panels = (("train", "loss", "training loss"), ("val", "loss", "validation loss"),
-              ("val", "min_ade", "validation minADE (m, 80 steps, best of K)"))
+    panels = (
+        ("train", "loss", "training loss"),
+        ("val", "loss", "validation loss"),
+        ("val", "min_ade", "validation minADE (m, 80 steps, best of K)"),
+    )
     colours = plt.cm.tab20.colors if len(groups) > 10 else [f"C{i}" for i in range(10)]
     for ax, (kind, field, label) in zip(axes, panels):
         for i, (name, members) in enumerate(groups.items()):
-            curves = [{r["step"]: r[field] for r in records if r.get("kind") == kind and r.get(field) is not None}
-                      for records in members]
+            curves = [
+                {r["step"]: r[field] for r in records if r.get("kind") == kind and r.get(field) is not None}
+                for records in members
+            ]
             curves = [c for c in curves if c]
             if not curves:
                 continue

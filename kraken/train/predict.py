@@ -37,8 +37,15 @@ from kraken.train.config import config_from_dict, model_config_hash
 from kraken.train.network import build_model, check_geometry, float_output, num_parameters
 from kraken.train.validation import min_ade
 
-__all__ = ["Predictor", "load_predictor", "constant_velocity_predictor", "predict_batches", "predict_shards",
-           "BASELINES", "displacement_headings"]
+__all__ = [
+    "Predictor",
+    "load_predictor",
+    "constant_velocity_predictor",
+    "predict_batches",
+    "predict_shards",
+    "BASELINES",
+    "displacement_headings",
+]
 
 BASELINES = ("constant-velocity",)
 
@@ -67,8 +74,7 @@ class Predictor:
     geometry: RasterGeometry | None = None
 
     def meta(self) -> dict:
-        return {"name": self.name, "num_parameters": self.num_parameters, "config_hash": self.config_hash,
-                **self.extra}
+        return {"name": self.name, "num_parameters": self.num_parameters, "config_hash": self.config_hash, **self.extra}
 
 
 def load_predictor(checkpoint: str, device="cpu") -> Predictor:
@@ -80,16 +86,24 @@ def load_predictor(checkpoint: str, device="cpu") -> Predictor:
     """
     state = load_checkpoint(checkpoint, map_location=device)
     if state.get("raster_geometry") is None:
-        raise ValueError(f"checkpoint {str(checkpoint)!r} records no raster geometry (it was written before its "
-                         "first batch): train it for at least one step")
+        raise ValueError(
+            f"checkpoint {str(checkpoint)!r} records no raster geometry (it was written before its "
+            "first batch): train it for at least one step"
+        )
     geometry = RasterGeometry.from_meta(state["raster_geometry"], f"checkpoint {checkpoint}")
     config = config_from_dict(state["config"])
     module = build_model(config.model, config.data.raster_pool)
     module.load_state_dict(state["model"])
     module.to(device).eval()
-    return Predictor(module, state.get("model_name", "kraken"), num_parameters(module),
-                     model_config_hash(config.model), config.model,
-                     {"checkpoint": str(checkpoint), "step": int(state["step"])}, geometry)
+    return Predictor(
+        module,
+        state.get("model_name", "kraken"),
+        num_parameters(module),
+        model_config_hash(config.model),
+        config.model,
+        {"checkpoint": str(checkpoint), "step": int(state["step"])},
+        geometry,
+    )
 
 
 def constant_velocity_predictor(future_steps: int = FUTURE_STEPS, power: float = 1.5) -> Predictor:
@@ -129,16 +143,22 @@ def _sigma(predictor: Predictor, out, batch) -> torch.Tensor:
     else:
         heading = displacement_headings(out.modes_xy).reshape(b_, a_ * k, t)
         speed = torch.linalg.vector_norm(batch.current[..., 3:5], dim=-1).to(out.modes_xy.dtype)
-        a, b, c = waymo_covariance(cfg.loss.covariance, cfg.loss.power, heading, speed.repeat_interleave(k, dim=1),
-                                   batch.type.repeat_interleave(k, dim=1))
+        a, b, c = waymo_covariance(
+            cfg.loss.covariance,
+            cfg.loss.power,
+            heading,
+            speed.repeat_interleave(k, dim=1),
+            batch.type.repeat_interleave(k, dim=1),
+        )
         a, b, c = (v.reshape(b_, a_, k, t) for v in (a, b, c))
     shape = (b_, a_, k, t)
     return torch.stack([v.expand(shape) for v in (a, b, c)], dim=-1)
 
 
 @torch.no_grad()
-def predict_batches(predictor: Predictor, batches, device="cpu", split: str = "validation",
-                    max_scenes: int = 0) -> tuple[Predictions, dict]:
+def predict_batches(
+    predictor: Predictor, batches, device="cpu", split: str = "validation", max_scenes: int = 0
+) -> tuple[Predictions, dict]:
     """Runs the predictor over scene-view batches.
 
     Args:
@@ -158,8 +178,10 @@ def predict_batches(predictor: Predictor, batches, device="cpu", split: str = "v
         geometry than the model was trained on.
     """
     module = predictor.module.to(device).eval()
-    rows = {name: [] for name in ("scenario_index", "object_id", "object_type", "trajectory", "probability",
-                                  "sigma", "heading")}
+    rows = {
+        name: []
+        for name in ("scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")
+    }
     scenario_ids, origins, index_of = [], [], {}
     ade_sum, scored = 0.0, 0
     for batch in batches:
@@ -194,17 +216,34 @@ def predict_batches(predictor: Predictor, batches, device="cpu", split: str = "v
     if not scenario_ids:
         raise ValueError("batches should hold at least one scenario, got none")
     arrays = {k: np.concatenate(v) for k, v in rows.items()}
-    predictions = Predictions(scenario_ids=tuple(scenario_ids), origin=np.stack(origins).astype(np.float64),
-                              split=split, model=predictor.meta(), **arrays)
-    summary = {"scenarios": len(scenario_ids), "agents": int(len(arrays["object_id"])),
-               "min_ade": ade_sum / scored if scored else math.nan, "scored_agents": scored}
+    predictions = Predictions(
+        scenario_ids=tuple(scenario_ids),
+        origin=np.stack(origins).astype(np.float64),
+        split=split,
+        model=predictor.meta(),
+        **arrays,
+    )
+    summary = {
+        "scenarios": len(scenario_ids),
+        "agents": int(len(arrays["object_id"])),
+        "min_ade": ade_sum / scored if scored else math.nan,
+        "scored_agents": scored,
+    }
     return predictions, summary
 
 
-def predict_shards(predictor: Predictor, data, batch_size: int = 8, num_workers: int = 0, device="cpu",
-                   split: str = "validation", max_scenes: int = 0) -> tuple[Predictions, dict]:
+def predict_shards(
+    predictor: Predictor,
+    data,
+    batch_size: int = 8,
+    num_workers: int = 0,
+    device="cpu",
+    split: str = "validation",
+    max_scenes: int = 0,
+) -> tuple[Predictions, dict]:
     """predict_batches over shards (a manifest.json, a brace pattern or tar paths), in shard order."""
-    ds = ShardStream(data, view="scene", shuffle_shards=False, shuffle_buffer=0, rank=0, world_size=1,
-                     contents=("rasters",))  # the model reads no vector map
+    ds = ShardStream(
+        data, view="scene", shuffle_shards=False, shuffle_buffer=0, rank=0, world_size=1, contents=("rasters",)
+    )  # the model reads no vector map
     loader = DataLoader(ds, batch_size=batch_size, num_workers=num_workers, collate_fn=collate)
     return predict_batches(predictor, loader, device, split, max_scenes)

@@ -29,8 +29,8 @@ def write_config(base_text: str, mode: str, values: tuple[float, float, float], 
     head, _, tail = base_text.partition(header)
     # The covariance table runs to the next table header (or the end).
     m = re.search(r"^\[", tail, re.M)
-    table, rest = (tail[: m.start()], tail[m.start():]) if m else (tail, "")
+    table, rest = (tail[: m.start()], tail[m.start() :]) if m else (tail, "")
     # Drop the lines being replaced together with the comment lines right above them.
     table = re.sub(rf"(?:^#.*\n)*^(mode|{field}) = .*\n?", "", table, flags=re.M)
-    table = f"\n# {note}\nmode = \"{mode}\"\n{line}\n" + table.lstrip("\n")
+    table = f'\n# {note}\nmode = "{mode}"\n{line}\n' + table.lstrip("\n")
     return head + header + table + rest

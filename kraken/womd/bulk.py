@@ -195,7 +195,7 @@ def scan_messages(arr: np.ndarray, starts, ends, singular=(), listed=()) -> Scan
     ok, at, value, stop, counts, items = _walk(arr, starts, ends, role, len(singular), len(listed), has_len)
     found, first = {}, 0
     for tag, count in zip(listed, counts.tolist()):
-        found[tag] = Items(*items[:, first:first + count])
+        found[tag] = Items(*items[:, first : first + count])
         first += count
     return Scan(at, value, stop, found, ok)
 

@@ -48,7 +48,11 @@ OBJECT_STATE = (
     ("valid", 11, "bool"),
 )
 OBJECT_STATE_PROTO_NAMES = {
-    "x": "center_x", "y": "center_y", "z": "center_z", "vx": "velocity_x", "vy": "velocity_y",
+    "x": "center_x",
+    "y": "center_y",
+    "z": "center_z",
+    "vx": "velocity_x",
+    "vy": "velocity_y",
 }
 MAP_POINT = (("x", 1, "double"), ("y", 2, "double"), ("z", 3, "double"))
 LANE_NEIGHBOR = (
@@ -80,6 +84,7 @@ POINTS_FIELD = {
 TYPE_FIELD = {MapFeatureKind.LANE: 2, MapFeatureKind.ROAD_LINE: 1, MapFeatureKind.ROAD_EDGE: 1}
 LANE_LISTS = {9: "entry_lanes", 10: "exit_lanes"}
 LANE_MESSAGES = {11: "left_neighbors", 12: "right_neighbors", 13: "left_boundaries", 14: "right_boundaries"}
+
 
 class _Slow:
     """The pure-Python path, for messages the compiled walk flags as malformed: it names the
@@ -156,14 +161,19 @@ def _timestamps(buf: bytes, top) -> np.ndarray:
         runs.append(np.frombuffer(buf, "<f8", (b - a) // 8, a))
     counts = np.array([len(r) for r in runs], np.int64)
     values = np.concatenate(runs) if runs else None
-    _, out = _in_order(unpacked.owner, unpacked.stop, as_kind(unpacked.value, "double"),
-                       packed.owner, packed.stop, counts, values)
+    _, out = _in_order(
+        unpacked.owner, unpacked.stop, as_kind(unpacked.value, "double"), packed.owner, packed.stop, counts, values
+    )
     return out.astype(np.float64)
 
 
 _TOP_SINGULAR = _tags((5, LEN), (6, VARINT), (10, VARINT))  # scenario_id, sdc_track_index, current_time_index
-_TOP_MESSAGES = {"tracks": (2 << 3) | LEN, "dynamic_map_states": (7 << 3) | LEN, "map_features": (8 << 3) | LEN,
-                 "tracks_to_predict": (11 << 3) | LEN}
+_TOP_MESSAGES = {
+    "tracks": (2 << 3) | LEN,
+    "dynamic_map_states": (7 << 3) | LEN,
+    "map_features": (8 << 3) | LEN,
+    "tracks_to_predict": (11 << 3) | LEN,
+}
 # Fields 12 and 13 (lidar, camera tokens) and unknown fields are not part of the model.
 _TOP_LISTED = _tags((1, FIXED64), (1, LEN), (4, VARINT), (4, LEN)) + tuple(_TOP_MESSAGES.values())
 
@@ -215,8 +225,11 @@ def _decode_tracks(buf: bytes, arr: np.ndarray, items, num_steps: int, slow: _Sl
     bad = np.flatnonzero((types < 0) | (types > max(ObjectType)))
     if len(bad):
         i = int(bad[0])
-        raise RecordError("out_of_range", f"object_type should be one of {[int(t) for t in ObjectType]} "
-                          f"(ObjectType), got {types[i]}", field=f"tracks[{i}].object_type")
+        raise RecordError(
+            "out_of_range",
+            f"object_type should be one of {[int(t) for t in ObjectType]} (ObjectType), got {types[i]}",
+            field=f"tracks[{i}].object_type",
+        )
     cols = _decode_many(buf, arr, states.value, states.stop, OBJECT_STATE, slow)
     shape = (n, num_steps)
     return Tracks(
@@ -233,8 +246,11 @@ _MEMBER_TAGS = _tags(*((k, LEN) for k in _KIND_NUMBERS))
 # LEN or unpacked VARINT, both may appear), neighbours and boundaries; polyline points.
 _LANE_SINGULAR = _tags((1, FIXED64), (2, VARINT), (3, VARINT))
 _LANE_MESSAGES = {name: (number << 3) | LEN for number, name in LANE_MESSAGES.items()}
-_LANE_LISTED = (_tags(*((number, wt) for number in LANE_LISTS for wt in (VARINT, LEN)))
-                + tuple(_LANE_MESSAGES.values()) + _tags((POINTS_FIELD[MapFeatureKind.LANE], LEN)))
+_LANE_LISTED = (
+    _tags(*((number, wt) for number in LANE_LISTS for wt in (VARINT, LEN)))
+    + tuple(_LANE_MESSAGES.values())
+    + _tags((POINTS_FIELD[MapFeatureKind.LANE], LEN))
+)
 
 
 class _RoadGraphBuilder:
@@ -257,11 +273,12 @@ class _RoadGraphBuilder:
         from kraken.womd.bulk import as_kind
 
         ids, kinds, ms, me = self._features()
-        for rows, read in ((np.flatnonzero(kinds == MapFeatureKind.LANE), self._lanes),
-                           (np.flatnonzero((kinds == MapFeatureKind.ROAD_LINE) | (kinds == MapFeatureKind.ROAD_EDGE)),
-                            self._lines),
-                           (np.flatnonzero(kinds >= MapFeatureKind.CROSSWALK), self._polygons),
-                           (np.flatnonzero(kinds == MapFeatureKind.STOP_SIGN), self._stop_signs)):
+        for rows, read in (
+            (np.flatnonzero(kinds == MapFeatureKind.LANE), self._lanes),
+            (np.flatnonzero((kinds == MapFeatureKind.ROAD_LINE) | (kinds == MapFeatureKind.ROAD_EDGE)), self._lines),
+            (np.flatnonzero(kinds >= MapFeatureKind.CROSSWALK), self._polygons),
+            (np.flatnonzero(kinds == MapFeatureKind.STOP_SIGN), self._stop_signs),
+        ):
             if len(rows):
                 read(rows, ms[rows], me[rows])
         rows, starts, ends = self._concat(self.points)
@@ -270,8 +287,9 @@ class _RoadGraphBuilder:
         points = np.stack([pc["x"], pc["y"], pc["z"]], axis=-1).reshape(-1, 3)
         offsets = _offsets(rows, np.ones(len(rows), np.int64), self.n)
         left_neighbors, right_neighbors = self._message_lists(("left_neighbors", "right_neighbors"), LANE_NEIGHBOR)
-        left_boundaries, right_boundaries = self._message_lists(("left_boundaries", "right_boundaries"),
-                                                                BOUNDARY_SEGMENT)
+        left_boundaries, right_boundaries = self._message_lists(
+            ("left_boundaries", "right_boundaries"), BOUNDARY_SEGMENT
+        )
         return RoadGraph(
             id=as_kind(ids, "int64"),
             kind=kinds,
@@ -298,8 +316,9 @@ class _RoadGraphBuilder:
         missing = np.flatnonzero(scan.at[rows, columns] < 0)
         if len(missing):
             raise RecordError(
-                "missing_field", "map feature has none of lane, road_line, road_edge, stop_sign, "
-                "crosswalk, speed_bump, driveway", field=f"map_features[{int(missing[0])}]"
+                "missing_field",
+                "map feature has none of lane, road_line, road_edge, stop_sign, crosswalk, speed_bump, driveway",
+                field=f"map_features[{int(missing[0])}]",
             )
         kinds = np.array(_KIND_NUMBERS, np.int8)[which]
         return scan.value[0], kinds, scan.value[rows, columns], scan.stop[rows, columns]
@@ -368,8 +387,10 @@ class _RoadGraphBuilder:
         cols = _decode_many(self.buf, self.arr, np.concatenate(starts), np.concatenate(ends), schema, self.slow)
         values = np.stack([cols[f].astype(np.int64) for f, _, _ in schema], axis=-1).reshape(-1, len(schema))
         split = len(rows[0])
-        left, right = (Ragged(_offsets(r, np.ones(len(r), np.int64), self.n), part)
-                       for r, part in zip(rows, (values[:split], values[split:])))
+        left, right = (
+            Ragged(_offsets(r, np.ones(len(r), np.int64), self.n), part)
+            for r, part in zip(rows, (values[:split], values[split:]))
+        )
         return left, right
 
 
@@ -401,8 +422,9 @@ def _decode_required(buf: bytes, arr: np.ndarray, items, slow: _Slow) -> tuple[n
     return cols["track_index"], cols["difficulty"]
 
 
-def scene_from_scenario_bytes(data: bytes, *, path: str | None = None, record: int | None = None,
-                              stats: dict | None = None) -> Scene:
+def scene_from_scenario_bytes(
+    data: bytes, *, path: str | None = None, record: int | None = None, stats: dict | None = None
+) -> Scene:
     """Decodes one serialized `waymo.open_dataset.Scenario` into a validated `Scene`.
 
     Every valid encoding decodes on the vectorised path: any field order, omitted, repeated or
@@ -438,8 +460,15 @@ def _scene_from_bytes(data: bytes, path, record, slow: _Slow) -> Scene:
         top = _scenario_fields(data, arr, slow)
         scenario_id = top["scenario_id"]
         if scenario_id is None or not len(top["timestamps"]) or not len(top["tracks"]):
-            missing = [name for name, key in (("scenario_id", "scenario_id"), ("timestamps_seconds", "timestamps"),
-                                              ("tracks", "tracks")) if top[key] is None or not len(top[key])]
+            missing = [
+                name
+                for name, key in (
+                    ("scenario_id", "scenario_id"),
+                    ("timestamps_seconds", "timestamps"),
+                    ("tracks", "tracks"),
+                )
+                if top[key] is None or not len(top[key])
+            ]
             raise RecordError(
                 "not_a_scenario",
                 f"missing {', '.join(missing)}: these bytes are not a WOMD Scenario",
@@ -456,19 +485,35 @@ def _scene_from_bytes(data: bytes, path, record, slow: _Slow) -> Scene:
         ttp, difficulty = _decode_required(data, arr, top["tracks_to_predict"], slow)
     except WireError as err:
         raise RecordError(
-            "not_a_scenario", f"not a valid Scenario proto: {err}", path=path, record=record,
-            field=field, scenario_id=scenario_id,
+            "not_a_scenario",
+            f"not a valid Scenario proto: {err}",
+            path=path,
+            record=record,
+            field=field,
+            scenario_id=scenario_id,
         ) from None
     except RecordError as err:
         raise RecordError(
             err.kind, err.reason, path=path, record=record, field=err.field, scenario_id=scenario_id
         ) from None
     if top["current_time_index"] is None:
-        raise RecordError("missing_field", "current_time_index is not set", path=path, record=record,
-                          field="current_time_index", scenario_id=scenario_id)
+        raise RecordError(
+            "missing_field",
+            "current_time_index is not set",
+            path=path,
+            record=record,
+            field="current_time_index",
+            scenario_id=scenario_id,
+        )
     if top["sdc_track_index"] is None:
-        raise RecordError("missing_field", "no SDC: sdc_track_index is not set", path=path,
-                          record=record, field="sdc_track_index", scenario_id=scenario_id)
+        raise RecordError(
+            "missing_field",
+            "no SDC: sdc_track_index is not set",
+            path=path,
+            record=record,
+            field="sdc_track_index",
+            scenario_id=scenario_id,
+        )
     scene = Scene(
         scenario_id=scenario_id,
         timestamps=timestamps,
@@ -503,27 +548,38 @@ def check_scene(scene: Scene) -> None:
         raise RecordError(kind, reason, field=field, scenario_id=scene.scenario_id)
 
     if not SCENARIO_ID_PATTERN.fullmatch(scene.scenario_id):
-        fail("missing_field" if not scene.scenario_id else "out_of_range",
-             f"scenario_id should be 1 to 64 of the characters 0-9 A-Z a-z _ - (it names the sample's files; "
-             f"a WOMD id is 16 hex digits), got {scene.scenario_id[:80]!r}", "scenario_id")
+        fail(
+            "missing_field" if not scene.scenario_id else "out_of_range",
+            f"scenario_id should be 1 to 64 of the characters 0-9 A-Z a-z _ - (it names the sample's files; "
+            f"a WOMD id is 16 hex digits), got {scene.scenario_id[:80]!r}",
+            "scenario_id",
+        )
     tracks = scene.tracks
     n, steps = tracks.num_tracks, tracks.num_steps
     if not 0 <= scene.current_time_index < steps:
-        fail("out_of_range", f"current_time_index should be in [0, {steps}), got {scene.current_time_index}",
-             "current_time_index")
+        fail(
+            "out_of_range",
+            f"current_time_index should be in [0, {steps}), got {scene.current_time_index}",
+            "current_time_index",
+        )
     if not 0 <= scene.sdc_track_index < n:
         kind = "missing_field" if scene.sdc_track_index < 0 else "out_of_range"
-        fail(kind, f"no SDC: sdc_track_index should be in [0, {n}), got {scene.sdc_track_index}",
-             "sdc_track_index")
+        fail(kind, f"no SDC: sdc_track_index should be in [0, {n}), got {scene.sdc_track_index}", "sdc_track_index")
     bad = np.flatnonzero((scene.tracks_to_predict < 0) | (scene.tracks_to_predict >= n))
     if len(bad):
         i = int(bad[0])
-        fail("out_of_range", f"track_index should be in [0, {n}), got {scene.tracks_to_predict[i]}",
-             f"tracks_to_predict[{i}].track_index")
+        fail(
+            "out_of_range",
+            f"track_index should be in [0, {n}), got {scene.tracks_to_predict[i]}",
+            f"tracks_to_predict[{i}].track_index",
+        )
     unknown = np.setdiff1d(scene.objects_of_interest, tracks.id)
     if len(unknown):
-        fail("out_of_range", f"objects_of_interest names track id {unknown[0]}, which no track has",
-             "objects_of_interest")
+        fail(
+            "out_of_range",
+            f"objects_of_interest names track id {unknown[0]}, which no track has",
+            "objects_of_interest",
+        )
     if not np.all(np.isfinite(scene.timestamps)):
         fail("non_finite", "timestamps_seconds holds NaN or inf", "timestamps_seconds")
     for name, _, kind in OBJECT_STATE:
@@ -543,8 +599,11 @@ def check_scene(scene: Scene) -> None:
             value = values[t, s]
             kind_ = "non_finite" if not np.isfinite(value) else "out_of_range"
             need = f"coordinates must be finite and within {MAX_ABS_COORDINATE:g} m" if coordinate else "must be finite"
-            fail(kind_, f"valid state holds {value} ({need})",
-                 f"tracks[{t}].states[{s}].{OBJECT_STATE_PROTO_NAMES.get(name, name)}")
+            fail(
+                kind_,
+                f"valid state holds {value} ({need})",
+                f"tracks[{t}].states[{s}].{OBJECT_STATE_PROTO_NAMES.get(name, name)}",
+            )
     points = scene.roadgraph.points
     if not np.abs(points.values).max(initial=0.0) <= MAX_ABS_COORDINATE:
         bad = ~(np.abs(points.values) <= MAX_ABS_COORDINATE)
@@ -552,12 +611,17 @@ def check_scene(scene: Scene) -> None:
         feature = int(np.searchsorted(points.offsets, p, side="right") - 1)
         value = points.values[p, c]
         kind_ = "non_finite" if not np.isfinite(value) else "out_of_range"
-        fail(kind_, f"map point holds {value} (coordinates must be finite and within {MAX_ABS_COORDINATE:g} m)",
-             f"map_features[{feature}] point {p - points.offsets[feature]}.{'xyz'[c]}")
+        fail(
+            kind_,
+            f"map point holds {value} (coordinates must be finite and within {MAX_ABS_COORDINATE:g} m)",
+            f"map_features[{feature}] point {p - points.offsets[feature]}.{'xyz'[c]}",
+        )
     bad = ~(np.abs(scene.signals.stop_point) <= MAX_ABS_COORDINATE)
     if bad.any():
         e, c = (int(v[0]) for v in np.nonzero(bad))
         step = int(np.searchsorted(scene.signals.lane.offsets, e, side="right") - 1)
-        fail("non_finite" if not np.isfinite(scene.signals.stop_point[e, c]) else "out_of_range",
-             f"stop point holds {scene.signals.stop_point[e, c]}",
-             f"dynamic_map_states[{step}].lane_states[{e - scene.signals.lane.offsets[step]}].stop_point.{'xyz'[c]}")
+        fail(
+            "non_finite" if not np.isfinite(scene.signals.stop_point[e, c]) else "out_of_range",
+            f"stop point holds {scene.signals.stop_point[e, c]}",
+            f"dynamic_map_states[{step}].lane_states[{e - scene.signals.lane.offsets[step]}].stop_point.{'xyz'[c]}",
+        )

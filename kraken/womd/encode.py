@@ -75,7 +75,10 @@ def _map_feature_entries(scene: Scene) -> list[bytes]:
         kind = MapFeatureKind(int(rg.kind[i]))
         pts = b"".join(points[rg.points.offsets[i] : rg.points.offsets[i + 1]])
         if kind == MapFeatureKind.LANE:
-            parts = [wire.tag(1, wire.FIXED64) + struct.pack("<d", rg.speed_limit_mph[i]), wire.varint_field(2, rg.type[i])]
+            parts = [
+                wire.tag(1, wire.FIXED64) + struct.pack("<d", rg.speed_limit_mph[i]),
+                wire.varint_field(2, rg.type[i]),
+            ]
             if rg.interpolating[i]:
                 parts.append(wire.varint_field(3, 1))
             parts.append(pts)
@@ -224,8 +227,15 @@ def _relayout_message(buf: bytes, a: int, b: int, kind: str, layout: str, rng) -
     for number in numbers:
         if number in scalars:
             groups[number] = _pack_some(number, groups[number], scalars[number], rng)
-    singular = [n for n in numbers if n not in scalars and n not in repeated and len(groups[n]) == 1
-                and groups[n][0][0] < 0x80 and groups[n][0][0] & 7 in (wire.VARINT, wire.FIXED64, wire.FIXED32)]
+    singular = [
+        n
+        for n in numbers
+        if n not in scalars
+        and n not in repeated
+        and len(groups[n]) == 1
+        and groups[n][0][0] < 0x80
+        and groups[n][0][0] & 7 in (wire.VARINT, wire.FIXED64, wire.FIXED32)
+    ]
     if singular and rng.random() < _DECOY_RATE:  # one field of this message given twice
         number = singular[int(rng.integers(0, len(singular)))]
         wire_type = groups[number][0][0] & 7
@@ -264,7 +274,7 @@ def _pack_some(number: int, elements: list[bytes], element_type: int, rng) -> li
     if len(elements) < 2 or rng.random() < 0.5:
         return elements
     tag = wire.tag(number, element_type)
-    values = [e[len(tag):] for e in elements]
+    values = [e[len(tag) :] for e in elements]
     cuts = sorted(rng.choice(np.arange(1, len(values)), size=min(2, len(values) - 1), replace=False).tolist())
     out = []
     for lo, hi in zip([0] + cuts, cuts + [len(values)]):

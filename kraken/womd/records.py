@@ -15,8 +15,18 @@ from kraken.errors import RecordError
 from kraken.scene import Scene
 from kraken.womd import wire
 
-__all__ = ["INPUT_FORMATS", "FORMATS", "record_format", "file_format", "resolve_format", "scene_from_record",
-           "peek_scenario_id", "peek_scenario_id_at", "absent_channels", "absent_map_fields"]
+__all__ = [
+    "INPUT_FORMATS",
+    "FORMATS",
+    "record_format",
+    "file_format",
+    "resolve_format",
+    "scene_from_record",
+    "peek_scenario_id",
+    "peek_scenario_id_at",
+    "absent_channels",
+    "absent_map_fields",
+]
 
 FORMATS = ("scenario", "tf_example")
 INPUT_FORMATS = ("auto", *FORMATS)
@@ -25,7 +35,7 @@ _HEAD = 16
 
 
 def record_format(data: bytes, size: int | None = None) -> str:
-    """"tf_example" or "scenario", from the record's first bytes (see tf_example.is_tf_example)."""
+    """ "tf_example" or "scenario", from the record's first bytes (see tf_example.is_tf_example)."""
     from kraken.womd.tf_example import is_tf_example
 
     return "tf_example" if is_tf_example(data, size) else "scenario"
@@ -59,8 +69,15 @@ def resolve_format(input_format: str, path: str) -> str:
     return file_format(path) or "scenario"
 
 
-def scene_from_record(data: bytes, fmt: str, *, path: str | None = None, record: int | None = None,
-                      auto: bool = False, stats: dict | None = None) -> Scene:
+def scene_from_record(
+    data: bytes,
+    fmt: str,
+    *,
+    path: str | None = None,
+    record: int | None = None,
+    auto: bool = False,
+    stats: dict | None = None,
+) -> Scene:
     """Decodes one record of a file read as `fmt` ("scenario" or "tf_example").
 
     Args:
@@ -78,10 +95,19 @@ def scene_from_record(data: bytes, fmt: str, *, path: str | None = None, record:
     own = record_format(data)
     if own != fmt:
         if auto:
-            raise RecordError("mixed_formats", f"this record is a {_NAMES[own]}, but the file's first record is a "
-                              f"{_NAMES[fmt]} (a file must hold one format)", path=path, record=record)
-        raise RecordError("not_a_scenario", f"this record is a {_NAMES[own]}, not a {_NAMES[fmt]} "
-                          f"(--input-format {fmt}; use {own} or auto)", path=path, record=record)
+            raise RecordError(
+                "mixed_formats",
+                f"this record is a {_NAMES[own]}, but the file's first record is a "
+                f"{_NAMES[fmt]} (a file must hold one format)",
+                path=path,
+                record=record,
+            )
+        raise RecordError(
+            "not_a_scenario",
+            f"this record is a {_NAMES[own]}, not a {_NAMES[fmt]} (--input-format {fmt}; use {own} or auto)",
+            path=path,
+            record=record,
+        )
     if fmt == "tf_example":
         from kraken.womd.tf_example import scene_from_tf_example_bytes
 

@@ -65,8 +65,17 @@ INVALID = -1  # kInvalidFieldValue in scenario_conversion.h
 ABSENT_CHANNELS = ("lane_speed_limit",)
 # RoadGraph attributes a tf.Example does not hold (its roadgraph samples carry points, type and
 # feature id only): zeros and empty rows in the scene.
-ABSENT_MAP_FIELDS = ("entry_lanes", "exit_lanes", "interpolating", "left_boundaries", "left_neighbors",
-                     "right_boundaries", "right_neighbors", "speed_limit_mph", "stop_sign_lanes")
+ABSENT_MAP_FIELDS = (
+    "entry_lanes",
+    "exit_lanes",
+    "interpolating",
+    "left_boundaries",
+    "left_neighbors",
+    "right_boundaries",
+    "right_neighbors",
+    "speed_limit_mph",
+    "stop_sign_lanes",
+)
 
 # roadgraph_samples/type codes (scenario_conversion.cc GetMapFeatureType): the kind a code
 # range belongs to and the offset that gives the Scenario sub-type back.
@@ -86,8 +95,15 @@ for _kind, (_lo, _hi) in ROADGRAPH_KIND_TYPES.items():
 
 # Per-state features: (feature suffix, Tracks field).
 STATE_FIELDS = (
-    ("x", "x"), ("y", "y"), ("z", "z"), ("length", "length"), ("width", "width"),
-    ("height", "height"), ("bbox_yaw", "heading"), ("velocity_x", "vx"), ("velocity_y", "vy"),
+    ("x", "x"),
+    ("y", "y"),
+    ("z", "z"),
+    ("length", "length"),
+    ("width", "width"),
+    ("height", "height"),
+    ("bbox_yaw", "heading"),
+    ("velocity_x", "vx"),
+    ("velocity_y", "vy"),
 )
 _WINDOWS = ("past", "current", "future")
 
@@ -251,7 +267,9 @@ def _decode_ints(data: bytes, arr: np.ndarray, ints: dict) -> dict:
         # Flags, types and valid masks are runs of one-byte varints: each byte is a value.
         one_byte = [b > a and arr[a:b].max() < 0x80 for a, b in heads]
         rest = [span for span, single in zip(heads, one_byte) if not single]
-        values, counts = wire.decode_varint_stream(arr, np.array([a for a, _ in rest], np.int64), np.array([b for _, b in rest], np.int64))
+        values, counts = wire.decode_varint_stream(
+            arr, np.array([a for a, _ in rest], np.int64), np.array([b for _, b in rest], np.int64)
+        )
         bounds = np.zeros(len(counts) + 1, np.int64)
         np.cumsum(counts, out=bounds[1:])
         decoded = []
@@ -364,7 +382,7 @@ class _Features:
         """values[keep] of an int64 feature with one value per `keep` entry, without expanding
         its padding when `keep` selects none of it."""
         value = self.values.get(key)
-        if isinstance(value, _MinusOneTail) and len(value) == len(keep) and not keep[len(value.head):].any():
+        if isinstance(value, _MinusOneTail) and len(value) == len(keep) and not keep[len(value.head) :].any():
             return value.head[keep[: len(value.head)]]
         return self.rows(key, np.int64, len(keep), width=1)[:, 0][keep]
 
@@ -378,8 +396,11 @@ class _Features:
                 _fail("wrong_shape", f"feature {key!r} has {len(value)} values, not a multiple of {rows} rows", key)
             width = len(value) // rows
         if len(value) != rows * width:
-            _fail("wrong_shape", f"feature {key!r} should have {rows} x {width} = {rows * width} values, "
-                  f"got {len(value)}", key)
+            _fail(
+                "wrong_shape",
+                f"feature {key!r} should have {rows} x {width} = {rows * width} values, got {len(value)}",
+                key,
+            )
         return value.reshape(rows, width)
 
 
@@ -403,14 +424,18 @@ def _tracks(f: _Features):
         windows[window] = valid
     steps = {w: (0 if v is None else v.shape[1]) for w, v in windows.items()}
     if steps["current"] != 1:
-        _fail("wrong_shape", f"state/current/valid should have 1 step per agent, got {steps['current']}",
-              "state/current/valid")
+        _fail(
+            "wrong_shape",
+            f"state/current/valid should have 1 step per agent, got {steps['current']}",
+            "state/current/valid",
+        )
     keep = ids != INVALID
     present = [w for w in _WINDOWS if steps[w]]
     joined = {"valid": np.concatenate([windows[w][keep] for w in present], axis=1) == 1}
     for suffix, _ in STATE_FIELDS:
-        values = np.concatenate([f.rows(f"state/{w}/{suffix}", np.float32, slots, width=steps[w])[keep]
-                                 for w in present], axis=1)
+        values = np.concatenate(
+            [f.rows(f"state/{w}/{suffix}", np.float32, slots, width=steps[w])[keep] for w in present], axis=1
+        )
         if not np.isfinite(values.sum()):  # find the feature and slot to name
             for w in present:
                 key = f"state/{w}/{suffix}"
@@ -421,7 +446,9 @@ def _tracks(f: _Features):
         _fail("out_of_range", "state/id holds a value that is not a whole number below 2**24", "state/id")
     types = f.get("state/type", np.float32)
     if len(types) != slots:
-        _fail("wrong_shape", f"state/type should have {slots} values (one per state/id), got {len(types)}", "state/type")
+        _fail(
+            "wrong_shape", f"state/type should have {slots} values (one per state/id), got {len(types)}", "state/type"
+        )
     types = types[keep]
     if not np.all(np.isin(types, list(ObjectType))):
         _fail("out_of_range", "state/type holds a value that is not an ObjectType code (0-4)", "state/type")
@@ -429,8 +456,10 @@ def _tracks(f: _Features):
         id=ids[keep].astype(np.int32),
         object_type=types.astype(np.int8),
         valid=joined["valid"],
-        **{field: joined[suffix].astype(np.float64 if field in Tracks.FLOAT64_FIELDS else np.float32)
-           for suffix, field in STATE_FIELDS},
+        **{
+            field: joined[suffix].astype(np.float64 if field in Tracks.FLOAT64_FIELDS else np.float32)
+            for suffix, field in STATE_FIELDS
+        },
     )
     return tracks, keep, steps
 
@@ -440,8 +469,9 @@ def _agent_micros(f: _Features, keep: np.ndarray, steps: dict) -> np.ndarray:
     parts = []
     for window in _WINDOWS:
         if steps[window]:
-            stamps = f.rows(f"state/{window}/timestamp_micros", np.int64, len(keep), required=False,
-                            width=steps[window])
+            stamps = f.rows(
+                f"state/{window}/timestamp_micros", np.int64, len(keep), required=False, width=steps[window]
+            )
             parts.append(np.full((len(keep), steps[window]), INVALID, np.int64) if stamps is None else stamps)
     return np.concatenate(parts, axis=1)[keep]
 
@@ -468,8 +498,11 @@ def _roadgraph(f: _Features) -> RoadGraph:
     points = xyz[valid].astype(np.float64)
     bad = np.flatnonzero((types < 0) | (types > 20) | (types == 4))
     if len(bad):
-        _fail("out_of_range", f"valid sample has type {types[bad[0]]}, not a roadgraph type code",
-              f"roadgraph_samples/type[{int(np.flatnonzero(valid)[bad[0]])}]")
+        _fail(
+            "out_of_range",
+            f"valid sample has type {types[bad[0]]}, not a roadgraph type code",
+            f"roadgraph_samples/type[{int(np.flatnonzero(valid)[bad[0]])}]",
+        )
     # A feature is a run of samples sharing (id, type): the converter writes them feature by feature.
     start = np.ones(len(ids), bool)
     start[1:] = (ids[1:] != ids[:-1]) | (types[1:] != types[:-1])
@@ -524,7 +557,11 @@ def _signals(f: _Features, steps: dict) -> tuple[TrafficSignals, np.ndarray]:
         bad = valid & ((state < 0) | (state > 8))
         if bad.any():
             t, s = (int(v[0]) for v in np.nonzero(bad))
-            _fail("out_of_range", f"valid slot holds state {state[t, s]}, not a SignalState code", f"{prefix}state[{t}, {s}]")
+            _fail(
+                "out_of_range",
+                f"valid slot holds state {state[t, s]}, not a SignalState code",
+                f"{prefix}state[{t}, {s}]",
+            )
         lanes.append(lane[valid])
         states.append(state[valid])
         points.append(xyz[valid])
@@ -589,11 +626,18 @@ def _scene(values: dict) -> Scene:
     if steps["future"] and not tracks.valid[:, current + 1 :].any():
         # No observed future (the testing split): end at the current step, as its Scenario does.
         num_steps = current + 1
-        tracks = Tracks(**{name: getattr(tracks, name)[:, :num_steps] if getattr(tracks, name).ndim == 2
-                           else getattr(tracks, name) for name in Tracks.__dataclass_fields__})
+        tracks = Tracks(
+            **{
+                name: getattr(tracks, name)[:, :num_steps] if getattr(tracks, name).ndim == 2 else getattr(tracks, name)
+                for name in Tracks.__dataclass_fields__
+            }
+        )
         end = signals.lane.offsets[num_steps]
-        signals = TrafficSignals(Ragged(signals.lane.offsets[: num_steps + 1], signals.lane.values[:end]),
-                                 signals.state[:end], signals.stop_point[:end])
+        signals = TrafficSignals(
+            Ragged(signals.lane.offsets[: num_steps + 1], signals.lane.values[:end]),
+            signals.state[:end],
+            signals.stop_point[:end],
+        )
         timestamps = timestamps[:num_steps]
     return Scene(
         scenario_id=scenario_id,
@@ -634,11 +678,13 @@ def scene_from_tf_example_bytes(data: bytes, *, path: str | None = None, record:
         scene.validate()
         check_scene(scene)
     except WireError as err:
-        raise RecordError("not_a_scenario", f"not a valid tf.Example proto: {err}", path=path, record=record,
-                          scenario_id=scenario_id) from None
+        raise RecordError(
+            "not_a_scenario", f"not a valid tf.Example proto: {err}", path=path, record=record, scenario_id=scenario_id
+        ) from None
     except RecordError as err:
-        raise RecordError(err.kind, err.reason, path=path, record=record, field=err.field,
-                          scenario_id=scenario_id) from None
+        raise RecordError(
+            err.kind, err.reason, path=path, record=record, field=err.field, scenario_id=scenario_id
+        ) from None
     except ValueError as err:
         raise RecordError("not_a_scenario", str(err), path=path, record=record, scenario_id=scenario_id) from None
     return scene

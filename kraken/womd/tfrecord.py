@@ -94,7 +94,7 @@ def open_for_reading(path: str) -> BinaryIO:
 
 
 def detect_compression(path: str, head: bytes) -> str | None:
-    """"GZIP" when the name ends in .gz or the first bytes are the gzip magic, else None."""
+    """ "GZIP" when the name ends in .gz or the first bytes are the gzip magic, else None."""
     return "GZIP" if str(path).endswith(".gz") or head[:2] == GZIP_MAGIC else None
 
 
@@ -176,25 +176,48 @@ def _read_stream(stream: BinaryIO | gzip.GzipFile, path: str, verify: bool, hand
         if not header:
             return
         if len(header) < _HEADER.size:
-            handler(RecordError("truncated", f"file ends inside a record header ({len(header)} of "
-                                f"{_HEADER.size} bytes at offset {offset})", path=path, record=index))
+            handler(
+                RecordError(
+                    "truncated",
+                    f"file ends inside a record header ({len(header)} of {_HEADER.size} bytes at offset {offset})",
+                    path=path,
+                    record=index,
+                )
+            )
             return
         length, length_crc = _HEADER.unpack(header)
         if masked_crc(header[:8]) != length_crc:
-            handler(RecordError("bad_crc", f"length CRC mismatch at offset {offset}: the framing is "
-                                "corrupt, the rest of the file cannot be read", path=path, record=index,
-                                field="length"))
+            handler(
+                RecordError(
+                    "bad_crc",
+                    f"length CRC mismatch at offset {offset}: the framing is "
+                    "corrupt, the rest of the file cannot be read",
+                    path=path,
+                    record=index,
+                    field="length",
+                )
+            )
             return
         data = _read_up_to(stream, length)
         footer = stream.read(_FOOTER.size)
         if len(data) < length or len(footer) < _FOOTER.size:
-            handler(RecordError("truncated", f"file ends inside the record: {len(data)} of {length} "
-                                "data bytes", path=path, record=index, field="data"))
+            handler(
+                RecordError(
+                    "truncated",
+                    f"file ends inside the record: {len(data)} of {length} data bytes",
+                    path=path,
+                    record=index,
+                    field="data",
+                )
+            )
             return
         crc_ok = masked_crc(data) == _FOOTER.unpack(footer)[0]
         if not crc_ok and verify:
-            handler(RecordError("bad_crc", "data CRC mismatch: the record is corrupt", path=path,
-                                record=index, field="data"))
+            handler(
+                RecordError(
+                    "bad_crc", "data CRC mismatch: the record is corrupt", path=path, record=index, field="data"
+                )
+            )
         else:
             yield Record(path, index, offset, data, crc_ok)
         index += 1

@@ -168,7 +168,9 @@ def decode_varint_stream(arr: np.ndarray, starts: np.ndarray, ends: np.ndarray):
             # -1: the first eight bytes read as one all-ones word, and the ninth is 0xff too.
             padded = np.concatenate([data, np.zeros(8, np.uint8)])
             words = np.ndarray((len(data) + 1,), "<u8", padded, 0, (1,))
-            ten &= (words[np.where(ten, lf, 0)] == np.uint64(2**64 - 1)) & (data[np.minimum(lf + 8, len(data) - 1)] == 0xFF)
+            ten &= (words[np.where(ten, lf, 0)] == np.uint64(2**64 - 1)) & (
+                data[np.minimum(lf + 8, len(data) - 1)] == 0xFF
+            )
         short = ls <= 9
         acc = np.zeros(len(long_), np.int64)
         for k in range(int(ls[short].max(initial=1))):

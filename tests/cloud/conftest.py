@@ -81,8 +81,12 @@ class S3:
         self.endpoint = endpoint
         self.proc = proc
         self.client = boto3.client(
-            "s3", endpoint_url=endpoint, region_name=_AWS_ENV["AWS_DEFAULT_REGION"],
-            aws_access_key_id=_AWS_ENV["AWS_ACCESS_KEY_ID"], aws_secret_access_key=_AWS_ENV["AWS_SECRET_ACCESS_KEY"])
+            "s3",
+            endpoint_url=endpoint,
+            region_name=_AWS_ENV["AWS_DEFAULT_REGION"],
+            aws_access_key_id=_AWS_ENV["AWS_ACCESS_KEY_ID"],
+            aws_secret_access_key=_AWS_ENV["AWS_SECRET_ACCESS_KEY"],
+        )
 
     @property
     def args(self) -> list[str]:
@@ -98,7 +102,7 @@ class S3:
         return name
 
     def upload_folder(self, folder: Path, url: str) -> None:
-        bucket, _, prefix = url[len("s3://"):].partition("/")
+        bucket, _, prefix = url[len("s3://") :].partition("/")
         self.bucket(bucket)
         for path in sorted(p for p in folder.rglob("*") if p.is_file()):
             key = f"{prefix.rstrip('/')}/{path.relative_to(folder).as_posix()}".lstrip("/")
@@ -106,16 +110,16 @@ class S3:
 
     def keys(self, url: str) -> dict[str, int]:
         """Key relative to `url` -> size, of every object under it."""
-        bucket, _, prefix = url[len("s3://"):].partition("/")
+        bucket, _, prefix = url[len("s3://") :].partition("/")
         prefix = prefix.rstrip("/") + "/"
         out = {}
         for page in self.client.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=prefix):
             for obj in page.get("Contents", ()):
-                out[obj["Key"][len(prefix):]] = obj["Size"]
+                out[obj["Key"][len(prefix) :]] = obj["Size"]
         return out
 
     def read(self, url: str) -> bytes:
-        bucket, _, key = url[len("s3://"):].partition("/")
+        bucket, _, key = url[len("s3://") :].partition("/")
         return self.client.get_object(Bucket=bucket, Key=key)["Body"].read()
 
     def digest(self, url: str) -> dict[str, str]:
@@ -135,8 +139,11 @@ def content_hash(rel: str, data: bytes) -> str:
 
 def local_digest(root: Path) -> dict[str, str]:
     """Relative path -> sha256 of every file under a local OUTPUT (hidden files too); see `content_hash`."""
-    return {p.relative_to(root).as_posix(): content_hash(p.relative_to(root).as_posix(), p.read_bytes())
-            for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): content_hash(p.relative_to(root).as_posix(), p.read_bytes())
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def uncommitted(s3: S3, output: str) -> list[str]:
@@ -163,8 +170,12 @@ def aws_credentials(tmp_path_factory):
 def s3_server(aws_credentials) -> S3:
     """`python -m moto.server` on a free loopback port, for the whole pytest run."""
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         endpoint = f"http://127.0.0.1:{port}"
         wait_until_serving(endpoint, proc)
@@ -192,8 +203,13 @@ class RestartableS3(S3):
 @pytest.fixture
 def restartable_s3(aws_credentials) -> RestartableS3:
     port = free_port()
-    proc = subprocess.Popen([sys.executable, str(HERE / "s3_server.py"), str(port)], stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(HERE / "s3_server.py"), str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        start_new_session=True,
+    )
     try:
         assert proc.stdout.readline().startswith("serving"), "tests/cloud/s3_server.py did not start"
         endpoint = f"http://127.0.0.1:{port}"
@@ -222,8 +238,18 @@ def s3_inputs(s3_server, synth_folder) -> str:
 
 def preprocess_argv(inputs: str, output: str, s3: S3, *extra: str, workers: int = 2) -> list[str]:
     mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
-    return ["--input", inputs, "--output", output, "--scenes-per-shard", str(SCENES_PER_SHARD),
-            f"--direct_num_workers={workers}", *mode, *s3.args, *extra]
+    return [
+        "--input",
+        inputs,
+        "--output",
+        output,
+        "--scenes-per-shard",
+        str(SCENES_PER_SHARD),
+        f"--direct_num_workers={workers}",
+        *mode,
+        *s3.args,
+        *extra,
+    ]
 
 
 def preprocess_command(inputs: str, output: str, s3: S3, *extra: str, workers: int = 2) -> list[str]:
@@ -258,11 +284,14 @@ def s3_run(s3_server, s3_inputs) -> str:
 
 def copy_output(s3: S3, src: str, dest: str) -> None:
     """Server-side copies of every object of one output to another prefix."""
-    src_bucket, _, src_prefix = src[len("s3://"):].partition("/")
-    dest_bucket, _, dest_prefix = dest[len("s3://"):].partition("/")
+    src_bucket, _, src_prefix = src[len("s3://") :].partition("/")
+    dest_bucket, _, dest_prefix = dest[len("s3://") :].partition("/")
     for rel in s3.keys(src):
-        s3.client.copy_object(Bucket=dest_bucket, Key=f"{dest_prefix}/{rel}",
-                              CopySource={"Bucket": src_bucket, "Key": f"{src_prefix}/{rel}"})
+        s3.client.copy_object(
+            Bucket=dest_bucket,
+            Key=f"{dest_prefix}/{rel}",
+            CopySource={"Bucket": src_bucket, "Key": f"{src_prefix}/{rel}"},
+        )
 
 
 @pytest.fixture
@@ -271,4 +300,3 @@ def bucket(s3_server, request) -> str:
     name = "kout-" + hashlib.sha256(request.node.nodeid.encode()).hexdigest()[:12]
     s3_server.bucket(name)
     return name
-

@@ -28,25 +28,42 @@ def write_output(out: Path) -> list[str]:
     from kraken.synth import generate_scene
 
     config = FeaturizeConfig(raster=RasterConfig(size=RASTER_SIZE))
-    samples = [sample_from_scene(generate_scene(3, "training", 0, i), config, source="synth", record=i,
-                                 split="training") for i in range(NUM_SCENES)]
+    samples = [
+        sample_from_scene(generate_scene(3, "training", 0, i), config, source="synth", record=i, split="training")
+        for i in range(NUM_SCENES)
+    ]
     (out / "shards").mkdir(parents=True)
     entries = []
     for k in range(0, NUM_SCENES, SCENES_PER_SHARD):
         name = f"training-{k // SCENES_PER_SHARD:06d}"
-        part = samples[k:k + SCENES_PER_SHARD]
+        part = samples[k : k + SCENES_PER_SHARD]
         with TarShardWriter(str(out / "shards" / f"{name}.tar")) as tar:
             for s in part:
                 tar.write(s.scenario_id, encode_members(s))
-        write_zarr_shard(str(out / "shards" / f"{name}.zarr"), (encode_members(s) for s in part),
-                         {"split": "training", "shard": name})
-        entries.append({"shard": k // SCENES_PER_SHARD, "name": name, "scenes": len(part), "errors": 0,
-                        "first_record": k, "files": [{"path": f"{name}.tar", "bytes": 0, "sha256": ""},
-                                                     {"path": f"{name}.zarr", "bytes": 0, "files": 0,
-                                                      "tree_sha256": ""}]})
-    manifest = {"kraken_manifest_version": 1, "contract_version": CONTRACT_VERSION,
-                "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
-                "shards": entries}
+        write_zarr_shard(
+            str(out / "shards" / f"{name}.zarr"),
+            (encode_members(s) for s in part),
+            {"split": "training", "shard": name},
+        )
+        entries.append(
+            {
+                "shard": k // SCENES_PER_SHARD,
+                "name": name,
+                "scenes": len(part),
+                "errors": 0,
+                "first_record": k,
+                "files": [
+                    {"path": f"{name}.tar", "bytes": 0, "sha256": ""},
+                    {"path": f"{name}.zarr", "bytes": 0, "files": 0, "tree_sha256": ""},
+                ],
+            }
+        )
+    manifest = {
+        "kraken_manifest_version": 1,
+        "contract_version": CONTRACT_VERSION,
+        "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
+        "shards": entries,
+    }
     (out / "manifest.json").write_text(json.dumps(manifest))
     return [s.scenario_id for s in samples]
 
@@ -90,8 +107,11 @@ def test_zarr_scenes_reads_a_bucket_as_local_disk(where, outputs, endpoint):
     from kraken.data import ZarrScenes
 
     local, url, ids = outputs
-    pick = {"manifest": lambda root: f"{root}/manifest.json", "folder": lambda root: str(root),
-            "store": lambda root: f"{root}/shards/training-000001.zarr"}[where]
+    pick = {
+        "manifest": lambda root: f"{root}/manifest.json",
+        "folder": lambda root: str(root),
+        "store": lambda root: f"{root}/shards/training-000001.zarr",
+    }[where]
     remote = ZarrScenes(pick(url))
     here = ZarrScenes(pick(local))
     assert len(remote) == len(here) > 0

@@ -71,7 +71,9 @@ def test_a_missing_output_on_s3_is_refused_in_one_line(s3_server, bucket, endpoi
     capsys.readouterr()
     assert main(["inspect", "ls", f"s3://{bucket}/nothing-here"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("kraken inspect: error: OUTPUT should be a finished pipeline output") and "Traceback" not in err
+    assert (
+        err.startswith("kraken inspect: error: OUTPUT should be a finished pipeline output") and "Traceback" not in err
+    )
 
 
 def test_the_serve_app_answers_from_s3(s3_run, s3_reference_dir, endpoint):

@@ -55,16 +55,27 @@ def test_the_store_calls_are_conditional_on_the_server(store, bucket):
 
 
 def test_a_second_run_is_refused_naming_the_first_and_a_killed_holder_is_taken_over_at_once(
-        s3_server, s3_inputs, s3_reference, bucket, repo_root, capsys):
+    s3_server, s3_inputs, s3_reference, bucket, repo_root, capsys
+):
     from pipelines.preprocess import run
 
     output = f"s3://{bucket}/run"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom apache_beam.options.pipeline_options import PipelineOptions\n"
-         "from pipelines.lock import output_lock\n"
-         "with output_lock(sys.argv[1], PipelineOptions(sys.argv[2:])):\n    print('locked', flush=True)\n"
-         "    time.sleep(600)\n", output, *s3_server.args],
-        cwd=repo_root, stdout=subprocess.PIPE, text=True, start_new_session=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\nfrom apache_beam.options.pipeline_options import PipelineOptions\n"
+            "from pipelines.lock import output_lock\n"
+            "with output_lock(sys.argv[1], PipelineOptions(sys.argv[2:])):\n    print('locked', flush=True)\n"
+            "    time.sleep(600)\n",
+            output,
+            *s3_server.args,
+        ],
+        cwd=repo_root,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         capsys.readouterr()
@@ -85,13 +96,26 @@ def test_a_second_run_is_refused_naming_the_first_and_a_killed_holder_is_taken_o
 
 @pytest.mark.parametrize("heartbeat_age_s, taken", [(30, False), (3600, True)])
 def test_a_lock_from_another_machine_is_taken_over_only_once_its_heartbeat_is_stale(
-        heartbeat_age_s, taken, s3_server, s3_inputs, s3_reference, bucket, capsys):
+    heartbeat_age_s, taken, s3_server, s3_inputs, s3_reference, bucket, capsys
+):
     from pipelines.preprocess import run
 
     output = f"s3://{bucket}/run"
-    s3_server.client.put_object(Bucket=bucket, Key=f"run/{LOCK}", Body=_lock_body(
-        host="elsewhere", pid=4242, started=_stamp(7200), heartbeat=_stamp(heartbeat_age_s), boot_id="another-boot",
-        pid_ns="pid:[1]", process_start=1, run="0" * 32, beat=7))
+    s3_server.client.put_object(
+        Bucket=bucket,
+        Key=f"run/{LOCK}",
+        Body=_lock_body(
+            host="elsewhere",
+            pid=4242,
+            started=_stamp(7200),
+            heartbeat=_stamp(heartbeat_age_s),
+            boot_id="another-boot",
+            pid_ns="pid:[1]",
+            process_start=1,
+            run="0" * 32,
+            beat=7,
+        ),
+    )
     capsys.readouterr()
     rc = run(preprocess_argv(s3_inputs, output, s3_server))
     err = capsys.readouterr().err
@@ -100,7 +124,9 @@ def test_a_lock_from_another_machine_is_taken_over_only_once_its_heartbeat_is_st
         assert json.loads(s3_server.read(f"{output}/{LOCK}"))["host"] == "elsewhere"
         return
     assert rc == 0, err
-    assert "took over the run lock of a dead run (pid 4242 on host elsewhere" in err and "s old (stale after" in err, err
+    assert "took over the run lock of a dead run (pid 4242 on host elsewhere" in err and "s old (stale after" in err, (
+        err
+    )
     assert s3_server.digest(output) == s3_reference
 
 

@@ -103,15 +103,19 @@ def test_s3_to_s3_writes_the_bytes_of_a_local_run_object_by_object(s3_server, s3
 
 
 def test_a_rerun_into_a_finished_output_removes_what_a_killed_run_left_and_keeps_the_bytes(
-        s3_server, s3_run, s3_reference, s3_inputs, bucket, capsys):
+    s3_server, s3_run, s3_reference, s3_inputs, bucket, capsys
+):
     from pipelines.preprocess import run
 
     output = f"s3://{bucket}/run"
     copy_output(s3_server, s3_run, output)
     # What a run killed while committing shard 7 leaves (its files, no summary), and a staging
     # object of an upload cut short. No shard 7 is planned: only the sweep can remove them.
-    for key in ("run/shards/training-000007.tar", "run/shards/training-000007.zarr/.zgroup",
-                "run/shards/.staging/training-000002-0123456789ab/training-000002.tar"):
+    for key in (
+        "run/shards/training-000007.tar",
+        "run/shards/training-000007.zarr/.zgroup",
+        "run/shards/.staging/training-000002-0123456789ab/training-000002.tar",
+    ):
         s3_server.client.put_object(Bucket=bucket, Key=key, Body=b"left by a killed run")
     assert uncommitted(s3_server, output) == ["training-000007.tar", "training-000007.zarr/.zgroup"]
     capsys.readouterr()
@@ -121,7 +125,8 @@ def test_a_rerun_into_a_finished_output_removes_what_a_killed_run_left_and_keeps
 
 
 def test_a_run_killed_mid_shard_resumes_skipping_finished_shards_and_matches(
-        s3_server, s3_inputs, s3_reference, bucket, tmp_path, repo_root):
+    s3_server, s3_inputs, s3_reference, bucket, tmp_path, repo_root
+):
     """SIGKILL of the launcher and its worker when a shard's objects are uploaded to the staging
     prefix and not yet copied to their final names: nothing carries a final name without its
     summary; the rerun takes the lock over at once (its process is gone), removes the staged
@@ -129,13 +134,20 @@ def test_a_run_killed_mid_shard_resumes_skipping_finished_shards_and_matches(
     output = f"s3://{bucket}/run"
     pids, copying, log = tmp_path / "pids", tmp_path / "copying", tmp_path / "run.log"
     # One worker process: the one shard in flight is the one waiting before its first copy.
-    proc = subprocess.Popen(preprocess_command(s3_inputs, output, s3_server, "--direct_running_mode=multi_processing",
-                                               workers=1),
-                            cwd=repo_root, env=_copy_hooked_env(tmp_path, 5.0, pids, copying), start_new_session=True,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        preprocess_command(s3_inputs, output, s3_server, "--direct_running_mode=multi_processing", workers=1),
+        cwd=repo_root,
+        env=_copy_hooked_env(tmp_path, 5.0, pids, copying),
+        start_new_session=True,
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+    )
     try:
-        _wait(lambda: len(_lines(copying)) >= 2 and len(_lines(copying)) == _summaries(s3_server, output) + 1, proc,
-              "a shard was committed and the next one was uploaded to the staging prefix")
+        _wait(
+            lambda: len(_lines(copying)) >= 2 and len(_lines(copying)) == _summaries(s3_server, output) + 1,
+            proc,
+            "a shard was committed and the next one was uploaded to the staging prefix",
+        )
         committed = _summaries(s3_server, output)
     finally:
         _kill(proc)
@@ -148,8 +160,14 @@ def test_a_run_killed_mid_shard_resumes_skipping_finished_shards_and_matches(
     assert ".kraken-run.lock" in keys  # nothing removes an object when its writer dies
 
     again = tmp_path / "pids-again"
-    done = subprocess.run(preprocess_command(s3_inputs, output, s3_server), cwd=repo_root,
-                          env=_hooked_env(tmp_path, pids=again), capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        preprocess_command(s3_inputs, output, s3_server),
+        cwd=repo_root,
+        env=_hooked_env(tmp_path, pids=again),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert "took over the run lock of a dead run" in done.stderr and "has ended" in done.stderr, done.stderr
     assert f"{committed} shards already complete" in done.stdout, done.stdout
@@ -158,19 +176,28 @@ def test_a_run_killed_mid_shard_resumes_skipping_finished_shards_and_matches(
 
 
 def test_a_server_that_goes_down_mid_run_fails_it_naming_the_object_and_the_rerun_matches(
-        restartable_s3, synth_folder, s3_reference, tmp_path, repo_root):
+    restartable_s3, synth_folder, s3_reference, tmp_path, repo_root
+):
     s3 = restartable_s3
     s3.upload_folder(synth_folder, f"s3://{INPUT_BUCKET}/{INPUT_PREFIX}")  # the same URLs: the same bytes
     inputs = f"s3://{INPUT_BUCKET}/{INPUT_PREFIX}/*"
     output = f"s3://{s3.bucket('kout')}/run"
     pids = tmp_path / "pids"
     log = tmp_path / "run.log"
-    proc = subprocess.Popen(preprocess_command(inputs, output, s3, workers=1), cwd=repo_root,
-                            env=_hooked_env(tmp_path, slow_s=3.0, pids=pids), start_new_session=True,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        preprocess_command(inputs, output, s3, workers=1),
+        cwd=repo_root,
+        env=_hooked_env(tmp_path, slow_s=3.0, pids=pids),
+        start_new_session=True,
+        stdout=log.open("w"),
+        stderr=subprocess.STDOUT,
+    )
     try:
-        _wait(lambda: _summaries(s3, output) >= 1 and _shards_built(pids) == _summaries(s3, output) + 1, proc,
-              "a shard was committed and the next one was being written")
+        _wait(
+            lambda: _summaries(s3, output) >= 1 and _shards_built(pids) == _summaries(s3, output) + 1,
+            proc,
+            "a shard was committed and the next one was being written",
+        )
         s3.stop()  # while that shard waits to be uploaded
         rc = proc.wait(timeout=300)
     finally:
@@ -182,8 +209,14 @@ def test_a_server_that_goes_down_mid_run_fails_it_naming_the_object_and_the_reru
     assert "Traceback" not in text, text
     s3.start()
     assert uncommitted(s3, output) == [], "an object carries its final name without a summary"
-    done = subprocess.run(preprocess_command(inputs, output, s3), cwd=repo_root, env=_hooked_env(tmp_path),
-                          capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        preprocess_command(inputs, output, s3),
+        cwd=repo_root,
+        env=_hooked_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert s3.digest(output) == s3_reference
 
@@ -214,18 +247,25 @@ def test_progress_on_s3_counts_the_committed_shards(s3_server, bucket, monkeypat
     progress = Progress(output, "training", io.StringIO(), interval_s=3600)
     with progress:
         assert progress._poll().startswith("preprocess: planning")
-        s3_server.client.put_object(Bucket=bucket, Key=plan_path("run"),
-                                    Body=json.dumps({"shards": 4, "records": 10, "already_complete": 0}).encode())
+        s3_server.client.put_object(
+            Bucket=bucket,
+            Key=plan_path("run"),
+            Body=json.dumps({"shards": 4, "records": 10, "already_complete": 0}).encode(),
+        )
         for i, (scenes, dead) in enumerate([(3, 0), (2, 1)]):
-            s3_server.client.put_object(Bucket=bucket, Key=f"run/shards/training-{i:06d}.summary.json",
-                                        Body=json.dumps({"scenes": scenes, "dead_letter": [{}] * dead}).encode())
+            s3_server.client.put_object(
+                Bucket=bucket,
+                Key=f"run/shards/training-{i:06d}.summary.json",
+                Body=json.dumps({"scenes": scenes, "dead_letter": [{}] * dead}).encode(),
+            )
         s3_server.client.put_object(Bucket=bucket, Key="run/shards/training-000002.tar", Body=b"not committed")
         line = progress._poll()
     assert line.startswith("preprocess: shards 2/4, scenes 5 (1 dead letters), ") and "scenes/s, ETA " in line
 
 
 def test_the_reported_command_on_one_real_record_writes_the_bytes_of_a_local_run(
-        s3_server, womd_fixture_path, bucket, tmp_path, repo_root):
+    s3_server, womd_fixture_path, bucket, tmp_path, repo_root
+):
     """`make preprocess INPUT='s3://.../womd/*' OUTPUT=s3://... WORKERS=1 PREPROCESS_ARGS=--s3_endpoint_url=EP`,
     as make runs it (`python -m kraken preprocess`, the endpoint in AWS_ENDPOINT_URL as well)."""
     inputs = f"s3://{s3_server.bucket(bucket + '-in')}/womd"
@@ -233,11 +273,29 @@ def test_the_reported_command_on_one_real_record_writes_the_bytes_of_a_local_run
 
     def make_preprocess(output: str) -> None:
         done = subprocess.run(
-            [sys.executable, "-m", "kraken", "preprocess", "--input", f"{inputs}/*", "--output", output,
-             "--config", "configs/featurize/default.toml", "--scenes-per-shard", "32", "--runner=FnApiRunner",
-             "--direct_num_workers=1", *s3_server.args],
-            cwd=repo_root, env=dict(os.environ, AWS_ENDPOINT_URL=s3_server.endpoint, CUDA_VISIBLE_DEVICES=""),
-            capture_output=True, text=True, timeout=600)
+            [
+                sys.executable,
+                "-m",
+                "kraken",
+                "preprocess",
+                "--input",
+                f"{inputs}/*",
+                "--output",
+                output,
+                "--config",
+                "configs/featurize/default.toml",
+                "--scenes-per-shard",
+                "32",
+                "--runner=FnApiRunner",
+                "--direct_num_workers=1",
+                *s3_server.args,
+            ],
+            cwd=repo_root,
+            env=dict(os.environ, AWS_ENDPOINT_URL=s3_server.endpoint, CUDA_VISIBLE_DEVICES=""),
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert done.returncode == 0 and "preprocess: done" in done.stdout, done.stdout + done.stderr
 
     make_preprocess(f"s3://{bucket}/run")

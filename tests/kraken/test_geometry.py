@@ -79,8 +79,9 @@ def test_frames_round_trip_and_put_the_origin_at_zero(rng):
     np.testing.assert_allclose(from_frame(local, origin, heading), xy, rtol=0, atol=1e-9)
     np.testing.assert_allclose(to_frame(from_frame(xy, origin, heading), origin, heading), xy, rtol=0, atol=1e-9)
     # Distances are kept; the origin maps to 0; a point ahead along the heading lies on +x.
-    np.testing.assert_allclose(np.hypot(*np.moveaxis(local, -1, 0)), np.hypot(*np.moveaxis(xy - origin, -1, 0)),
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        np.hypot(*np.moveaxis(local, -1, 0)), np.hypot(*np.moveaxis(xy - origin, -1, 0)), rtol=1e-12
+    )
     np.testing.assert_array_equal(to_frame(origin, origin, heading), 0.0)
     ahead = origin + 5.0 * np.stack([np.cos(heading), np.sin(heading)], -1)
     np.testing.assert_allclose(to_frame(ahead, origin, heading), np.broadcast_to([5.0, 0.0], (7, 1, 2)), atol=1e-9)

@@ -73,8 +73,18 @@ def run_preprocess(inputs, output, *extra: str, workers: int = 2) -> int:
 
     mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
     argv = [a for p in ([inputs] if isinstance(inputs, (str, Path)) else inputs) for a in ("--input", str(p))]
-    return run([*argv, "--output", str(output), "--scenes-per-shard", str(SCENES_PER_SHARD),
-                f"--direct_num_workers={workers}", *mode, *extra])
+    return run(
+        [
+            *argv,
+            "--output",
+            str(output),
+            "--scenes-per-shard",
+            str(SCENES_PER_SHARD),
+            f"--direct_num_workers={workers}",
+            *mode,
+            *extra,
+        ]
+    )
 
 
 @pytest.fixture(scope="session")
@@ -104,12 +114,24 @@ def _scene_bytes(scene) -> bytes:
 def _empty_roadgraph(rg):
     ragged = type(rg.points)
     return type(rg)(
-        id=rg.id[:0], kind=rg.kind[:0], type=rg.type[:0],
+        id=rg.id[:0],
+        kind=rg.kind[:0],
+        type=rg.type[:0],
         points=ragged(np.zeros(1, np.int64), rg.points.values[:0]),
-        speed_limit_mph=rg.speed_limit_mph[:0], interpolating=rg.interpolating[:0],
-        **{name: ragged(np.zeros(1, np.int64), getattr(rg, name).values[:0])
-           for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes", "left_neighbors",
-                        "right_neighbors", "left_boundaries", "right_boundaries")},
+        speed_limit_mph=rg.speed_limit_mph[:0],
+        interpolating=rg.interpolating[:0],
+        **{
+            name: ragged(np.zeros(1, np.int64), getattr(rg, name).values[:0])
+            for name in (
+                "entry_lanes",
+                "exit_lanes",
+                "stop_sign_lanes",
+                "left_neighbors",
+                "right_neighbors",
+                "left_boundaries",
+                "right_boundaries",
+            )
+        },
     )
 
 
@@ -181,10 +203,21 @@ def write_bad_inputs(folder: Path) -> dict:
     (folder / "corrupt.tfrecord.gz").write_bytes(stream[: len(stream) // 2])
 
     header = struct.pack("<Q", 2**40)
-    (folder / "huge.tfrecord").write_bytes(record_frame(_scene_bytes(replace(base, scenario_id="huge00000000000a")))
-                                           + header + struct.pack("<I", masked_crc(header)) + b"\x00" * 64)
+    (folder / "huge.tfrecord").write_bytes(
+        record_frame(_scene_bytes(replace(base, scenario_id="huge00000000000a")))
+        + header
+        + struct.pack("<I", masked_crc(header))
+        + b"\x00" * 64
+    )
     return {
         "good_ids": sorted(["good0000000000a1", "good0000000000a2", "trunc0000000000a", "huge00000000000a"]),
-        "kinds": {"not_a_scenario": 1, "missing_field": 2, "non_finite": 1, "empty": 1, "bad_crc": 1,
-                  "truncated": 2, "unreadable": 1},
+        "kinds": {
+            "not_a_scenario": 1,
+            "missing_field": 2,
+            "non_finite": 1,
+            "empty": 1,
+            "bad_crc": 1,
+            "truncated": 2,
+            "unreadable": 1,
+        },
     }

@@ -79,9 +79,18 @@ def test_a_record_that_breaks_the_featurizer_unexpectedly_is_a_dead_letter_not_a
     scene = make_scene(12)
     odd_types = scene.tracks.object_type.copy()
     odd_types[1] = 81
-    odd = replace(scene, scenario_id="oddtype000000000", tracks=replace(scene.tracks, object_type=odd_types.astype(np.int8)))
-    write_records(str(tmp_path / "in.tfrecord"), [scenario_bytes_from_scene(replace(scene, scenario_id=f"s{i:015d}"))
-                                                  if i != 1 else scenario_bytes_from_scene(odd) for i in range(3)])
+    odd = replace(
+        scene, scenario_id="oddtype000000000", tracks=replace(scene.tracks, object_type=odd_types.astype(np.int8))
+    )
+    write_records(
+        str(tmp_path / "in.tfrecord"),
+        [
+            scenario_bytes_from_scene(replace(scene, scenario_id=f"s{i:015d}"))
+            if i != 1
+            else scenario_bytes_from_scene(odd)
+            for i in range(3)
+        ],
+    )
     framings = [scan_framing(f)[0] for f in match_inputs([str(tmp_path / "in.tfrecord")])]
     (task,) = shard_tasks(plan_layout(framings, 8), {f.file.index: f.offsets for f in framings})
     (summary,) = _fn(tmp_path / "out").process(task)

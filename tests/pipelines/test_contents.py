@@ -35,8 +35,9 @@ def test_an_output_of_rasters_or_vectors_only_holds_only_their_members(synth_inp
     from kraken.inspect.output import Output
 
     config = tmp_path / "contents.toml"
-    config.write_text(f"[contents]\nrasters = {str('rasters' in contents).lower()}\n"
-                      f"vectors = {str('vectors' in contents).lower()}\n")
+    config.write_text(
+        f"[contents]\nrasters = {str('rasters' in contents).lower()}\nvectors = {str('vectors' in contents).lower()}\n"
+    )
     out = tmp_path / "out"
     assert run_preprocess(synth_inputs / "*", out, "--config", str(config)) == 0
     assert validate_output(Output(str(out)))["problems"] == []
@@ -48,14 +49,18 @@ def test_an_output_of_rasters_or_vectors_only_holds_only_their_members(synth_inp
         for suffix in set(members) - {"meta.json"}:
             assert members[suffix] == both[key][suffix], (key, suffix)  # the same work, the same bytes
         sample = decode_members(members, where=key)
-        assert sample.contents == contents and sample.meta["config_hash"] != decode_members(both[key]).meta["config_hash"]
+        assert (
+            sample.contents == contents and sample.meta["config_hash"] != decode_members(both[key]).meta["config_hash"]
+        )
     stores = sorted((out / "shards").glob("*.zarr"))
     for store in stores:
         shard = ZarrShard(str(store))
         arrays = {p.name for p in store.iterdir() if p.is_dir()}
         assert shard.attrs["contents"] == list(contents)
-        assert ("raster_map_index" in arrays, "map_points" in arrays) == (contents == ("rasters",),
-                                                                         contents == ("vectors",))
+        assert ("raster_map_index" in arrays, "map_points" in arrays) == (
+            contents == ("rasters",),
+            contents == ("vectors",),
+        )
         for i, sid in enumerate(shard.scenario_ids):
             assert_scenes_equal(shard[i], decode_members(only[sid], where=sid))
     manifest = json.loads((out / "manifest.json").read_text())

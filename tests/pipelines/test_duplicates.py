@@ -45,7 +45,7 @@ def _break_crc(path: Path, record: int) -> None:
     data = bytearray(path.read_bytes())
     offset = 0
     for _ in range(record):
-        offset += 16 + int.from_bytes(data[offset:offset + 8], "little")
+        offset += 16 + int.from_bytes(data[offset : offset + 8], "little")
     data[offset + 12 + 200] ^= 0xFF
     path.write_bytes(bytes(data))
 
@@ -79,32 +79,42 @@ def write_copies(folder: Path) -> dict:
 
     folder.mkdir(parents=True)
     base = make_scene()
-    scene = {name: replace(base, scenario_id=f"{name:0<16}") for name in
-             ("crc", "notscen", "nosdc", "split", "nan", "cut", "same", "nosdc2", "same2", "other")}
+    scene = {
+        name: replace(base, scenario_id=f"{name:0<16}")
+        for name in ("crc", "notscen", "nosdc", "split", "nan", "cut", "same", "nosdc2", "same2", "other")
+    }
     sid = {name: s.scenario_id for name, s in scene.items()}
     good = {name: _bytes(s) for name, s in scene.items()}
     # a-broken.tfrecord: shards 0-1 (3 records a shard); every record fails.
-    write_records(str(folder / "a-broken.tfrecord"), [
-        good["crc"],  # its data CRC is broken below
-        good["notscen"] + b"\x07",  # the id reads, the rest is not a message (CRC valid)
-        _without_sdc(scene["nosdc"]),
-        _bytes(replace(make_scene(11), scenario_id=sid["split"])),  # a testing record in a training run
-        _with_nan(scene["nan"]),
-    ])
+    write_records(
+        str(folder / "a-broken.tfrecord"),
+        [
+            good["crc"],  # its data CRC is broken below
+            good["notscen"] + b"\x07",  # the id reads, the rest is not a message (CRC valid)
+            _without_sdc(scene["nosdc"]),
+            _bytes(replace(make_scene(11), scenario_id=sid["split"])),  # a testing record in a training run
+            _with_nan(scene["nan"]),
+        ],
+    )
     _break_crc(folder / "a-broken.tfrecord", 0)
     # b-good.tfrecord: a failing copy and its good copy in the same shard, then the good copies.
-    write_records(str(folder / "b-good.tfrecord"), [
-        _without_sdc(scene["nosdc2"]), good["nosdc2"],
-        *(good[n] for n in ("crc", "notscen", "nosdc", "split", "nan", "cut", "same", "same2", "other")),
-    ])
+    write_records(
+        str(folder / "b-good.tfrecord"),
+        [
+            _without_sdc(scene["nosdc2"]),
+            good["nosdc2"],
+            *(good[n] for n in ("crc", "notscen", "nosdc", "split", "nan", "cut", "same", "same2", "other")),
+        ],
+    )
     # c-copies.tfrecord: later copies: byte-identical, another version, one whose CRC fails,
     # then a file cut in the middle of a copy.
     moved = replace(scene["other"], tracks=replace(scene["other"].tracks, x=scene["other"].tracks.x + 1.0))
     write_records(str(folder / "c-copies.tfrecord"), [good["same"], _bytes(moved), good["same2"]])
     _break_crc(folder / "c-copies.tfrecord", 2)
     (folder / "d-cut.tfrecord").write_bytes(record_frame(good["cut"])[:-500])
-    a, b, c, d = (str(folder / n) for n in ("a-broken.tfrecord", "b-good.tfrecord", "c-copies.tfrecord",
-                                            "d-cut.tfrecord"))
+    a, b, c, d = (
+        str(folder / n) for n in ("a-broken.tfrecord", "b-good.tfrecord", "c-copies.tfrecord", "d-cut.tfrecord")
+    )
     return {
         "kept": {s: b for s in sid.values()},
         # (source, record) -> (kind, the id it names, the kept copy's (source, record) or None)
@@ -194,8 +204,16 @@ def test_the_dask_runner_keeps_the_same_copies(tmp_path):
     local, dask = tmp_path / "local", tmp_path / "dask"
     assert run_preprocess(tmp_path / "in" / "*", local, workers=1) == 0
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        assert run_preprocess(tmp_path / "in" / "*", dask, "--runner=DaskRunner",
-                              f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
+        assert (
+            run_preprocess(
+                tmp_path / "in" / "*",
+                dask,
+                "--runner=DaskRunner",
+                f"--dask_client_address={cluster.scheduler_address}",
+                workers=1,
+            )
+            == 0
+        )
     check_copies(dask, expected)
     assert tree_digest(dask) == tree_digest(local)
 

@@ -20,14 +20,26 @@ from tests.pipelines.conftest import SCENES_PER_SHARD, hooked_env, run_preproces
 
 pytestmark = [pytest.mark.etl, pytest.mark.slow]
 
+
 def _command(inputs, out, *extra) -> list[str]:
-    return [sys.executable, "-m", "pipelines.preprocess", "--input", str(inputs), "--output", str(out),
-            "--scenes-per-shard", str(SCENES_PER_SHARD), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "pipelines.preprocess",
+        "--input",
+        str(inputs),
+        "--output",
+        str(out),
+        "--scenes-per-shard",
+        str(SCENES_PER_SHARD),
+        *extra,
+    ]
 
 
 def _launch(args, env, log: Path, repo_root, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen(args, cwd=repo_root, env=env, start_new_session=True, stdout=log.open("w"),
-                            stderr=subprocess.STDOUT, **kwargs)
+    return subprocess.Popen(
+        args, cwd=repo_root, env=env, start_new_session=True, stdout=log.open("w"), stderr=subprocess.STDOUT, **kwargs
+    )
 
 
 def _wait(condition, proc: subprocess.Popen | None, what: str, timeout: float = 120) -> None:
@@ -44,8 +56,13 @@ def _mid_shard(out: Path):
 
     def check() -> bool:
         staging = shards / ".staging"
-        return (shards.is_dir() and any(p.name.endswith(".summary.json") for p in shards.iterdir())
-                and staging.is_dir() and any(staging.iterdir()))
+        return (
+            shards.is_dir()
+            and any(p.name.endswith(".summary.json") for p in shards.iterdir())
+            and staging.is_dir()
+            and any(staging.iterdir())
+        )
+
     return check
 
 
@@ -69,22 +86,37 @@ def _stop(proc: subprocess.Popen) -> None:
 
 def _rerun_quietly(synth_inputs, out, repo_root, tmp_path, reference) -> None:
     """The plain command (not a TTY): our lines only, no Beam warnings; then the reference's bytes."""
-    done = subprocess.run(_command(synth_inputs / "*", out, "--direct_num_workers=2",
-                                   "--direct_running_mode=multi_processing"),
-                          cwd=repo_root, env=hooked_env(tmp_path), capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        _command(synth_inputs / "*", out, "--direct_num_workers=2", "--direct_running_mode=multi_processing"),
+        cwd=repo_root,
+        env=hooked_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     assert done.stderr == "", done.stderr
     assert all(line.startswith(("preprocess:", "  ")) for line in done.stdout.splitlines()), done.stdout
     assert tree_digest(out) == tree_digest(reference)
 
 
-def test_a_second_run_is_refused_naming_the_first_and_a_killed_holder_does_not_block(synth_inputs, reference,
-                                                                                      tmp_path, repo_root, capsys):
+def test_a_second_run_is_refused_naming_the_first_and_a_killed_holder_does_not_block(
+    synth_inputs, reference, tmp_path, repo_root, capsys
+):
     out = tmp_path / "out"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys, time\nfrom pipelines.lock import output_lock\n"
-         "with output_lock(sys.argv[1]):\n    print('locked', flush=True)\n    time.sleep(600)\n", str(out)],
-        cwd=repo_root, stdout=subprocess.PIPE, text=True, start_new_session=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\nfrom pipelines.lock import output_lock\n"
+            "with output_lock(sys.argv[1]):\n    print('locked', flush=True)\n    time.sleep(600)\n",
+            str(out),
+        ],
+        cwd=repo_root,
+        stdout=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         capsys.readouterr()
@@ -99,12 +131,17 @@ def test_a_second_run_is_refused_naming_the_first_and_a_killed_holder_does_not_b
     assert tree_digest(out) == tree_digest(reference) and not (out / ".kraken-run.lock").exists()
 
 
-def test_a_local_worker_killed_mid_shard_stops_the_run_clearly_and_the_rerun_matches(synth_inputs, reference,
-                                                                                     tmp_path, repo_root):
+def test_a_local_worker_killed_mid_shard_stops_the_run_clearly_and_the_rerun_matches(
+    synth_inputs, reference, tmp_path, repo_root
+):
     out = tmp_path / "out"
     log = tmp_path / "run.log"
-    proc = _launch(_command(synth_inputs / "*", out, "--direct_num_workers=2", "--direct_running_mode=multi_processing"),
-                   hooked_env(tmp_path, slow_s=1.0), log, repo_root)
+    proc = _launch(
+        _command(synth_inputs / "*", out, "--direct_num_workers=2", "--direct_running_mode=multi_processing"),
+        hooked_env(tmp_path, slow_s=1.0),
+        log,
+        repo_root,
+    )
     try:
         _wait(_mid_shard(out), proc, "a shard was being written")
         shells = _children(proc.pid)
@@ -130,19 +167,55 @@ def test_a_dask_worker_killed_mid_shard_gives_the_same_bytes(synth_inputs, refer
         port = s.getsockname()[1]
     address = f"tcp://127.0.0.1:{port}"
     env = hooked_env(tmp_path, slow_s=1.0)
-    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "start_new_session": True, "env": env,
-             "cwd": repo_root}
-    procs = [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-                               "--port", str(port), "--no-dashboard"], **quiet)]
+    quiet = {
+        "stdout": subprocess.DEVNULL,
+        "stderr": subprocess.DEVNULL,
+        "start_new_session": True,
+        "env": env,
+        "cwd": repo_root,
+    }
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+            ],
+            **quiet,
+        )
+    ]
     try:
-        procs += [subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
-                                    "--no-nanny", "--no-dashboard"], **quiet) for _ in range(2)]
+        procs += [
+            subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "distributed.cli.dask_worker",
+                    address,
+                    "--nthreads",
+                    "1",
+                    "--no-nanny",
+                    "--no-dashboard",
+                ],
+                **quiet,
+            )
+            for _ in range(2)
+        ]
         with distributed.Client(address, timeout=60) as client:
             client.wait_for_workers(2, timeout=60)
         out = tmp_path / "out"
         log = tmp_path / "run.log"
-        run = _launch(_command(synth_inputs / "*", out, "--runner=DaskRunner", f"--dask_client_address={address}"),
-                      env, log, repo_root)
+        run = _launch(
+            _command(synth_inputs / "*", out, "--runner=DaskRunner", f"--dask_client_address={address}"),
+            env,
+            log,
+            repo_root,
+        )
         procs.append(run)
         _wait(_mid_shard(out), run, "a shard was being written")
         os.kill(procs[1].pid, signal.SIGKILL)
@@ -152,8 +225,12 @@ def test_a_dask_worker_killed_mid_shard_gives_the_same_bytes(synth_inputs, refer
             assert rc == 1 and "preprocess: failed:" in text, text
             with distributed.Client(address, timeout=60):
                 pass
-            assert run_preprocess(synth_inputs / "*", out, "--runner=DaskRunner",
-                                  f"--dask_client_address={address}", workers=1) == 0
+            assert (
+                run_preprocess(
+                    synth_inputs / "*", out, "--runner=DaskRunner", f"--dask_client_address={address}", workers=1
+                )
+                == 0
+            )
         assert tree_digest(out) == tree_digest(reference), text
     finally:
         for proc in procs:
@@ -183,8 +260,7 @@ def _assert_nothing_half_committed(out: Path) -> None:
 
 
 @pytest.mark.parametrize("how", ["tmpfs", "ulimit"])
-def test_a_full_output_fails_naming_the_path_and_the_rerun_matches(how, synth_inputs, reference, tmp_path,
-                                                                   repo_root):
+def test_a_full_output_fails_naming_the_path_and_the_rerun_matches(how, synth_inputs, reference, tmp_path, repo_root):
     """A small tmpfs (needs the right to mount; skipped without it) or `ulimit -f` (any user)."""
     mount = tmp_path / "mnt"
     if how == "tmpfs":
@@ -197,8 +273,13 @@ def test_a_full_output_fails_naming_the_path_and_the_rerun_matches(how, synth_in
     try:
         done = subprocess.run(
             _command(synth_inputs / "*", out, "--direct_num_workers=2", "--direct_running_mode=multi_processing"),
-            cwd=repo_root, env=hooked_env(tmp_path), capture_output=True, text=True, timeout=300,
-            preexec_fn=(lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))) if how == "ulimit" else None)
+            cwd=repo_root,
+            env=hooked_env(tmp_path),
+            capture_output=True,
+            text=True,
+            timeout=300,
+            preexec_fn=(lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))) if how == "ulimit" else None,
+        )
         assert done.returncode == 1, done.stdout + done.stderr
         (line,) = [x for x in done.stderr.splitlines() if x.startswith("preprocess: failed:")]
         reason = "No space left on device" if how == "tmpfs" else "File too large"
@@ -257,7 +338,8 @@ def test_progress_counts_the_committed_shards(tmp_path):
         Path(plan_path(str(out))).write_text(json.dumps({"shards": 4, "records": 10, "already_complete": 0}))
         for i, (scenes, dead) in enumerate([(3, 0), (2, 1)]):
             (out / "shards" / f"training-{i:06d}.summary.json").write_text(
-                json.dumps({"scenes": scenes, "dead_letter": [{}] * dead}))
+                json.dumps({"scenes": scenes, "dead_letter": [{}] * dead})
+            )
         line = progress._poll()
     assert line.startswith("preprocess: shards 2/4, scenes 5 (1 dead letters), ") and "scenes/s, ETA " in line
     assert stream.getvalue() == ""  # not a terminal: a line only every LOG_INTERVAL_S seconds

@@ -45,7 +45,12 @@ def test_bad_records_become_dead_letters_naming_file_record_scenario_and_field()
     x[1, 50] = np.nan
     nan = _dead(_record(replace(scene, tracks=replace(scene.tracks, x=x), scenario_id="nanscene00000000"), 1))
     assert (nan["source"], nan["record"], nan["kind"], nan["scenario_id"], nan["stage"]) == (
-        "/in/x.tfrecord", 1, "non_finite", "nanscene00000000", "decode")
+        "/in/x.tfrecord",
+        1,
+        "non_finite",
+        "nanscene00000000",
+        "decode",
+    )
     assert "tracks[1].states[50].center_x" in nan["message"] and "/in/x.tfrecord" in nan["message"]
     garbage = _dead(ScenarioRecord("/in/x.tfrecord", 0, 2, b"\x08\x01 not a scenario"))
     assert (garbage["record"], garbage["kind"], garbage["scenario_id"]) == (2, "not_a_scenario", None)
@@ -69,5 +74,9 @@ def test_a_record_whose_shape_is_another_splits_is_a_split_mismatch(num_steps, c
             featurize_record(rec, FeaturizeConfig(), split)
         entry = decode_dead_letter(info.value, rec)
         assert (entry["kind"], entry["field"], entry["record"], entry["scenario_id"]) == (
-            "split_mismatch", "timestamps_seconds", 3, "shape00000000000")
+            "split_mismatch",
+            "timestamps_seconds",
+            3,
+            "shape00000000000",
+        )
         assert f"{num_steps} steps" in entry["message"] and "/in/x.tfrecord" in entry["message"]

@@ -35,8 +35,12 @@ def _sources(womd_fixture_path) -> list[bytes]:
 
     real = next(read_records(str(womd_fixture_path))).data
     scenes = [generate_scene(seed, "training", 0, 0) for seed in (0, 1)]
-    return [real, tf_example_bytes_from_scene(scene_from_scenario_bytes(real)),
-            *(scenario_bytes_from_scene(s) for s in scenes), *(tf_example_bytes_from_scene(s) for s in scenes)]
+    return [
+        real,
+        tf_example_bytes_from_scene(scene_from_scenario_bytes(real)),
+        *(scenario_bytes_from_scene(s) for s in scenes),
+        *(tf_example_bytes_from_scene(s) for s in scenes),
+    ]
 
 
 def test_mutants_give_a_sample_or_a_record_error_that_names_the_record(womd_fixture_path):
@@ -56,8 +60,11 @@ def test_mutants_give_a_sample_or_a_record_error_that_names_the_record(womd_fixt
         try:
             sample = featurize_record(rec, config, "training", formats[source], auto=True).sample
             outcomes["sample"] += 1
-            for array, valid in ((sample.current, None), (sample.history, sample.history_valid),
-                                 (sample.future, sample.future_valid)):
+            for array, valid in (
+                (sample.current, None),
+                (sample.history, sample.history_valid),
+                (sample.future, sample.future_valid),
+            ):
                 finite = np.isfinite(array) if valid is None else np.isfinite(array) | ~valid[..., None]
                 assert finite.all(), (index, name)
         except RecordError as err:
@@ -83,7 +90,9 @@ def _slots(paths) -> tuple[set, set]:
     yielded, reported = set(), set()
     for path in paths:
         errors = []
-        yielded.update((str(path), r.index) for r in read_records(str(path), handler=lambda e: errors.append(e) or True))
+        yielded.update(
+            (str(path), r.index) for r in read_records(str(path), handler=lambda e: errors.append(e) or True)
+        )
         reported.update((str(path), e.record) for e in errors if e.record is not None)
     return yielded, reported
 
@@ -122,7 +131,8 @@ def _write_mutant_files(folder, seed: int = 1) -> dict:
 
 
 def test_mutants_among_valid_records_are_dead_letters_or_samples_and_leave_the_valid_samples_alone(
-        synth_inputs, reference, tmp_path_factory):
+    synth_inputs, reference, tmp_path_factory
+):
     # Named to sort after synth_inputs: the valid files keep their indices, their records their
     # global positions, so their samples are the reference run's byte for byte.
     folder = tmp_path_factory.mktemp("zz-mutants")

@@ -27,12 +27,15 @@ def _write_mixed_inputs(folder: Path, synth_inputs: Path) -> list[Path]:
     shutil.copyfile(first, folder / "copy-of-first.tfrecord")
     scene = make_scene()
     again = scenario_bytes_from_scene(replace(scene, scenario_id="twice00000000000"))
-    write_records(str(folder / "mixed.tfrecord"), [
-        scenario_bytes_from_scene(replace(make_scene(11), scenario_id="testshape0000000")),
-        again,
-        scenario_bytes_from_scene(replace(scene, scenario_id="once000000000000")),
-        again,
-    ])
+    write_records(
+        str(folder / "mixed.tfrecord"),
+        [
+            scenario_bytes_from_scene(replace(make_scene(11), scenario_id="testshape0000000")),
+            again,
+            scenario_bytes_from_scene(replace(scene, scenario_id="once000000000000")),
+            again,
+        ],
+    )
     return [synth_inputs / "*", folder / "*"]
 
 
@@ -96,9 +99,14 @@ def test_duplicates_and_records_of_another_split_are_dead_letters_with_one_kept_
     one = tmp_path / "one"
     assert run_preprocess(inputs, one, workers=1) == 0
     assert tree_digest(one) == tree_digest(two)
-    shard = next(s for s in manifest["shards"]
-                 if any(e["kind"] == "duplicate" for e in json.loads(
-                     (one / "shards" / f"{s['name']}.summary.json").read_text())["dead_letter"]))
+    shard = next(
+        s
+        for s in manifest["shards"]
+        if any(
+            e["kind"] == "duplicate"
+            for e in json.loads((one / "shards" / f"{s['name']}.summary.json").read_text())["dead_letter"]
+        )
+    )
     for path in (one / "shards").glob(f"{shard['name']}.*"):
         shutil.rmtree(path) if path.is_dir() else path.unlink()
     (one / "manifest.json").unlink()
@@ -111,9 +119,11 @@ def test_a_testing_run_keeps_testing_records_and_dead_letters_the_rest(tmp_path)
     from kraken.womd.tfrecord import write_records
 
     (tmp_path / "in").mkdir()
-    write_records(str(tmp_path / "in" / "a.tfrecord"), [
-        scenario_bytes_from_scene(replace(make_scene(11), scenario_id=f"test{i:012d}")) for i in range(4)
-    ] + [scenario_bytes_from_scene(replace(make_scene(), scenario_id="train00000000000"))])
+    write_records(
+        str(tmp_path / "in" / "a.tfrecord"),
+        [scenario_bytes_from_scene(replace(make_scene(11), scenario_id=f"test{i:012d}")) for i in range(4)]
+        + [scenario_bytes_from_scene(replace(make_scene(), scenario_id="train00000000000"))],
+    )
     out = tmp_path / "out"
     assert run_preprocess(tmp_path / "in" / "*", out, "--split", "testing", workers=1) == 0
     manifest = json.loads((out / "manifest.json").read_text())
@@ -135,5 +145,7 @@ def test_duplicates_among_tf_example_inputs_are_found_at_plan_time(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     dead = [json.loads(line) for line in (out / "dead_letter.jsonl").read_text().splitlines()]
     assert manifest["totals"]["duplicates"] == 4 and manifest["totals"]["scenes_out"] == 4
-    assert {(e["kind"], e["stage"], e["source"]) for e in dead} == {("duplicate", "plan", str(tmp_path / "in" / "z-copy.tfrecord"))}
+    assert {(e["kind"], e["stage"], e["source"]) for e in dead} == {
+        ("duplicate", "plan", str(tmp_path / "in" / "z-copy.tfrecord"))
+    }
     assert all(e["kept_copy"]["source"] == str(original) for e in dead)

@@ -46,10 +46,17 @@ def test_planning_100k_records_costs_the_launcher_little_more_than_10k(tmp_path,
         folder = tmp_path / f"in{per_file}"
         folder.mkdir()
         for f in range(10):
-            write_records(str(folder / f"part-{f:02d}.tfrecord"),
-                          [_scenario_with_only_an_id(f * per_file + r) for r in range(per_file)])
-        done = subprocess.run([sys.executable, "-c", _PLAN_ONLY, str(folder / "*"), *[str(per_file)] * 10],
-                              cwd=repo_root, capture_output=True, text=True, check=True)
+            write_records(
+                str(folder / f"part-{f:02d}.tfrecord"),
+                [_scenario_with_only_an_id(f * per_file + r) for r in range(per_file)],
+            )
+        done = subprocess.run(
+            [sys.executable, "-c", _PLAN_ONLY, str(folder / "*"), *[str(per_file)] * 10],
+            cwd=repo_root,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         return int(done.stdout.split()[-1])
 
     small, large = peak_mib(1_000), peak_mib(10_000)

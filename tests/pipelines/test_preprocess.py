@@ -42,7 +42,11 @@ def test_outputs_are_complete_and_described(reference, synth_inputs):
     assert manifest["totals"]["errors"] == 0
     assert [s["name"] for s in manifest["shards"]] == [f"training-{i:06d}" for i in range(NUM_SHARDS)]
     assert [i["path"] for i in manifest["inputs"]] == sorted(str(p) for p in synth_inputs.iterdir())
-    assert manifest["config_hash"] and manifest["contract_version"] == CONTRACT_VERSION and "kraken" in manifest["code_version"]
+    assert (
+        manifest["config_hash"]
+        and manifest["contract_version"] == CONTRACT_VERSION
+        and "kraken" in manifest["code_version"]
+    )
     stats = json.loads((reference / "stats.json").read_text())
     assert stats["scenes"] == NUM_SCENES and sum(stats["agents_by_type"].values()) > NUM_SCENES
     assert (reference / "dead_letter.jsonl").read_text() == ""
@@ -58,8 +62,10 @@ def test_outputs_are_complete_and_described(reference, synth_inputs):
             members = tar.getmembers()
             names = [m.name.split(".", 1) for m in members]  # (key, suffix): a sample's suffixes sorted
             assert names == sorted(names, key=lambda n: ([k for k, _ in names].index(n[0]), n[1]))
-            assert all(m.mtime == 0 and m.uid == 0 and m.gid == 0 and m.uname == "" and m.gname == ""
-                       and m.mode == 0o644 for m in members)
+            assert all(
+                m.mtime == 0 and m.uid == 0 and m.gid == 0 and m.uname == "" and m.gname == "" and m.mode == 0o644
+                for m in members
+            )
             by_key: dict = {}
             for m in members:
                 key, suffix = m.name.split(".", 1)
@@ -116,10 +122,13 @@ def test_bad_records_and_files_go_to_the_dead_letter_output(synth_inputs, tmp_pa
     assert by_kind["unreadable"]["record"] is None and by_kind["unreadable"]["source"].endswith(".gz")
     assert dead == sorted(dead, key=lambda e: (e["source"], -1 if e["record"] is None else e["record"]))
     # docs/FORMAT.md: records in = scenes out + the dead letters of a record (null: a whole file)
-    assert manifest["totals"]["records_in"] == manifest["totals"]["scenes_out"] + sum(e["record"] is not None for e in dead)
+    assert manifest["totals"]["records_in"] == manifest["totals"]["scenes_out"] + sum(
+        e["record"] is not None for e in dead
+    )
 
-    keys = [k for s in manifest["shards"] for k in (_tar_keys(out / "shards" / f"{s['name']}.tar")
-                                                  if s["scenes"] else [])]
+    keys = [
+        k for s in manifest["shards"] for k in (_tar_keys(out / "shards" / f"{s['name']}.tar") if s["scenes"] else [])
+    ]
     assert manifest["totals"]["scenes_out"] == len(keys) == NUM_SCENES + len(expected["good_ids"])
     assert set(expected["good_ids"]) <= set(keys)
 
@@ -144,10 +153,20 @@ def test_a_killed_run_resumes_to_identical_bytes(reference, synth_inputs, tmp_pa
     out = tmp_path / "out"
     script = tmp_path / "slow_run.py"
     script.write_text(_SLOW_RUN)
-    args = [sys.executable, str(script), "--input", str(synth_inputs / "*"), "--output", str(out),
-            "--scenes-per-shard", str(SCENES_PER_SHARD), "--direct_num_workers=1"]
-    proc = subprocess.Popen(args, cwd=repo_root, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    args = [
+        sys.executable,
+        str(script),
+        "--input",
+        str(synth_inputs / "*"),
+        "--output",
+        str(out),
+        "--scenes-per-shard",
+        str(SCENES_PER_SHARD),
+        "--direct_num_workers=1",
+    ]
+    proc = subprocess.Popen(
+        args, cwd=repo_root, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     shards = out / "shards"
     deadline = time.monotonic() + 120
     try:
@@ -230,7 +249,8 @@ def test_the_pipeline_imports_no_tensorflow(synth_inputs, repo_root):
 
 
 def test_the_dask_runner_on_a_local_cluster_spreads_the_shards_and_writes_the_same_bytes(
-        reference, synth_inputs, tmp_path, monkeypatch):
+    reference, synth_inputs, tmp_path, monkeypatch
+):
     distributed = pytest.importorskip("distributed", minversion="2024.4.2", reason="Beam's DaskRunner needs it")
 
     # The workers record which of them commit each shard (and take 0.5 s a commit).
@@ -238,16 +258,28 @@ def test_the_dask_runner_on_a_local_cluster_spreads_the_shards_and_writes_the_sa
     for key, value in hooked_env(tmp_path, slow_s=0.5, pids=pids).items():
         monkeypatch.setenv(key, value)
     out = tmp_path / "out"
-    with (distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
-          distributed.Client(cluster) as client):
+    with (
+        distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster,
+        distributed.Client(cluster) as client,
+    ):
         workers = set(client.run(os.getpid).values())
-        assert run_preprocess(synth_inputs / "*", out, "--runner=DaskRunner",
-                              f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
+        assert (
+            run_preprocess(
+                synth_inputs / "*",
+                out,
+                "--runner=DaskRunner",
+                f"--dask_client_address={cluster.scheduler_address}",
+                workers=1,
+            )
+            == 0
+        )
     assert tree_digest(out) == tree_digest(reference)
     shards = {int(p.name): len(p.read_text().split()) for p in pids.iterdir()}
     # Every shard built on a worker, and both workers built some (Beam's Dask runner repartitions
     # nothing: tasks made inside the pipeline would all sit in one partition, on one worker).
-    assert set(shards) == workers and sum(shards.values()) == len(json.loads((out / "manifest.json").read_text())["shards"])
+    assert set(shards) == workers and sum(shards.values()) == len(
+        json.loads((out / "manifest.json").read_text())["shards"]
+    )
 
 
 def test_bad_inputs_on_the_dask_runner_give_the_local_runners_bytes(tmp_path):
@@ -258,8 +290,16 @@ def test_bad_inputs_on_the_dask_runner_give_the_local_runners_bytes(tmp_path):
     local, dask = tmp_path / "local", tmp_path / "dask"
     assert run_preprocess(tmp_path / "bad" / "*", local) == 0
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        assert run_preprocess(tmp_path / "bad" / "*", dask, "--runner=DaskRunner",
-                              f"--dask_client_address={cluster.scheduler_address}", workers=1) == 0
+        assert (
+            run_preprocess(
+                tmp_path / "bad" / "*",
+                dask,
+                "--runner=DaskRunner",
+                f"--dask_client_address={cluster.scheduler_address}",
+                workers=1,
+            )
+            == 0
+        )
     assert tree_digest(dask) == tree_digest(local)
     assert len(json.loads((local / "manifest.json").read_text())["totals"]["errors_by_kind"]) >= 5
 
@@ -282,14 +322,26 @@ def test_memory_stays_flat_as_the_input_grows(synth_inputs, tmp_path, repo_root)
     def peak_rss_mib(copies: int) -> int:
         name = f"x{copies}"
         write_records(str(tmp_path / f"{name}.tfrecord"), records * copies)  # repeated ids are fine here
-        args = ["--input", str(tmp_path / f"{name}.tfrecord"), "--output", str(tmp_path / name), "--formats", "wds",
-                "--scenes-per-shard", "8", "--direct_num_workers=1"]
-        done = subprocess.run([sys.executable, "-c", _PEAK_RSS_RUN, *args], cwd=repo_root, capture_output=True,
-                              text=True, check=True)
+        args = [
+            "--input",
+            str(tmp_path / f"{name}.tfrecord"),
+            "--output",
+            str(tmp_path / name),
+            "--formats",
+            "wds",
+            "--scenes-per-shard",
+            "8",
+            "--direct_num_workers=1",
+        ]
+        done = subprocess.run(
+            [sys.executable, "-c", _PEAK_RSS_RUN, *args], cwd=repo_root, capture_output=True, text=True, check=True
+        )
         return int(done.stdout.split()[-1])
 
     small, large = peak_rss_mib(3), peak_rss_mib(30)
-    assert large - small < 16, f"peak RSS {small} MiB for {3 * len(records)} scenes, {large} MiB for {30 * len(records)}"
+    assert large - small < 16, (
+        f"peak RSS {small} MiB for {3 * len(records)} scenes, {large} MiB for {30 * len(records)}"
+    )
 
 
 @pytest.mark.parametrize("layout", ["descending", "shuffled"])

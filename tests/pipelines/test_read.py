@@ -63,7 +63,11 @@ def test_shard_tasks_cut_at_shard_boundaries_and_leave_out_complete_shards(files
     inputs, records = files
     tasks = _plan(inputs, 2)
     assert [(t.shard, [(p.file_index, p.first, p.count) for p in t.parts]) for t in tasks] == [
-        (0, [(0, 0, 2)]), (1, [(0, 2, 1), (1, 0, 1)]), (2, [(1, 1, 1), (2, 0, 1)]), (3, [(2, 1, 2)])]
+        (0, [(0, 0, 2)]),
+        (1, [(0, 2, 1), (1, 0, 1)]),
+        (2, [(1, 1, 1), (2, 0, 1)]),
+        (3, [(2, 1, 2)]),
+    ]
     assert tasks[1].parts[0].offset == 32 + len(records[0]) + len(records[1])
     assert tasks[1].parts[1].compression == "GZIP" and tasks[1].parts[1].offset == 0
     assert [t.shard for t in _plan(inputs, 2, frozenset({0, 3}))] == [1, 2]
@@ -96,8 +100,10 @@ def test_a_bad_record_in_a_gzip_file_is_reported_by_its_own_shard_only(tmp_path)
     found: dict = {}
     for task in _plan(match_inputs([str(tmp_path / "*")]), 2):
         errors: list = []
-        found[task.shard] = ([r.record for p in task.parts for r in read_part(p, errors)],
-                             [(e.kind, e.record) for e in errors])
+        found[task.shard] = (
+            [r.record for p in task.parts for r in read_part(p, errors)],
+            [(e.kind, e.record) for e in errors],
+        )
     assert found == {0: ([0], [("bad_crc", 1)]), 1: ([2, 3], [])}
 
 
@@ -106,8 +112,13 @@ def test_plan_shards_gives_one_task_per_shard_still_to_write(files, tmp_path, in
     inputs, _ = files
     gone = InputFile(len(inputs), str(tmp_path / "gone.tfrecord"), 10)
     with TestPipeline(runner="FnApiRunner") as p:
-        out = p | PlanShards([*inputs, gone], scenes_per_shard=2, settle=SettleCopies(FeaturizeConfig(), "training"),
-                             complete=frozenset({1}), in_launcher=in_launcher)
+        out = p | PlanShards(
+            [*inputs, gone],
+            scenes_per_shard=2,
+            settle=SettleCopies(FeaturizeConfig(), "training"),
+            complete=frozenset({1}),
+            in_launcher=in_launcher,
+        )
         shards = out["tasks"] | beam.Map(lambda t: (t.shard, len(t.parts)))
         assert_that(shards, equal_to([(0, 1), (2, 2), (3, 1)]), label="CheckTasks")
         errors = out["file_errors"] | beam.Map(lambda e: (e["kind"], e["source"], e["record"]))
@@ -129,8 +140,12 @@ def test_the_planner_reads_each_records_scenario_id_in_any_field_order(seed, win
 
     monkeypatch.setattr(records, "_PEEK_WINDOW", window)
     rng = np.random.default_rng(seed)
-    unknown = [b"\x98\x06" + wire.encode_varint(300), b"\xa1\x06" + bytes(8), b"\xad\x06" + bytes(4),
-               b"\xb2\x06\x03abc"]  # fields 99..102: varint, fixed64, fixed32, bytes
+    unknown = [
+        b"\x98\x06" + wire.encode_varint(300),
+        b"\xa1\x06" + bytes(8),
+        b"\xad\x06" + bytes(4),
+        b"\xb2\x06\x03abc",
+    ]  # fields 99..102: varint, fixed64, fixed32, bytes
     records = []
     for data in _records(3):
         fields = [data[a:b] for a, b in _field_spans(data)] + unknown

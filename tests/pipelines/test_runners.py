@@ -13,17 +13,37 @@ pytestmark = pytest.mark.etl
 
 BUCKET = "gs://waymo_open_dataset_motion_v_1_2_0/uncompressed/scenario/training"
 RUNNERS = {
-    "dataflow": ["--runner=DataflowRunner", "--project=my-project", "--region=us-central1",
-                 "--temp_location=gs://my-bucket/tmp", "--setup_file=./setup.py",
-                 "--machine_type=n2-standard-4", "--max_num_workers=64", "--experiments=use_runner_v2"],
-    "flink": ["--runner=FlinkRunner", "--flink_master=localhost:8081", "--environment_type=DOCKER",
-              "--environment_config=ghcr.io/me/kraken-beam:0.1.0", "--parallelism=16"],
-    "spark": ["--runner=SparkRunner", "--spark_master_url=spark://localhost:7077", "--environment_type=DOCKER",
-              "--environment_config=ghcr.io/me/kraken-beam:0.1.0"],
+    "dataflow": [
+        "--runner=DataflowRunner",
+        "--project=my-project",
+        "--region=us-central1",
+        "--temp_location=gs://my-bucket/tmp",
+        "--setup_file=./setup.py",
+        "--machine_type=n2-standard-4",
+        "--max_num_workers=64",
+        "--experiments=use_runner_v2",
+    ],
+    "flink": [
+        "--runner=FlinkRunner",
+        "--flink_master=localhost:8081",
+        "--environment_type=DOCKER",
+        "--environment_config=ghcr.io/me/kraken-beam:0.1.0",
+        "--parallelism=16",
+    ],
+    "spark": [
+        "--runner=SparkRunner",
+        "--spark_master_url=spark://localhost:7077",
+        "--environment_type=DOCKER",
+        "--environment_config=ghcr.io/me/kraken-beam:0.1.0",
+    ],
 }
-LABELS = ("PlanShards", "PlanShards/ScanRecordFraming", "PlanShards/DistributeShardTasks",
-          "BuildShards/ReadDecodeFeaturizeWrite",
-          "WriteManifest/WriteManifestFiles")
+LABELS = (
+    "PlanShards",
+    "PlanShards/ScanRecordFraming",
+    "PlanShards/DistributeShardTasks",
+    "BuildShards/ReadDecodeFeaturizeWrite",
+    "WriteManifest/WriteManifestFiles",
+)
 
 
 @pytest.mark.parametrize("runner", sorted(RUNNERS))

@@ -13,8 +13,10 @@ pytestmark = pytest.mark.etl
 
 def _framings(*slots):
     # plan_layout takes the framing scan's results in any order.
-    items = [types.SimpleNamespace(file=types.SimpleNamespace(index=i, path=f"f{i}"), compression=None, slots=n)
-             for i, n in enumerate(slots)]
+    items = [
+        types.SimpleNamespace(file=types.SimpleNamespace(index=i, path=f"f{i}"), compression=None, slots=n)
+        for i, n in enumerate(slots)
+    ]
     return list(reversed(items))
 
 
@@ -32,11 +34,19 @@ def test_every_record_is_in_exactly_one_shard():
     for slots in [(1,), (5, 5), (0, 7, 0, 1, 9), (3, 3, 3)]:
         for per_shard in (1, 2, 3, 7, 100):
             layout = plan_layout(_framings(*slots), per_shard)
-            covered = [(f, first + k) for s in range(layout.num_shards)
-                       for f, first, n in layout.shard_files(s) for k in range(n)]
+            covered = [
+                (f, first + k)
+                for s in range(layout.num_shards)
+                for f, first, n in layout.shard_files(s)
+                for k in range(n)
+            ]
             assert covered == [(f, r) for f, n in enumerate(slots) for r in range(n)]
-            assert all(layout.shard_of(f, r) == s for s in range(layout.num_shards)
-                       for f, first, n in layout.shard_files(s) for r in range(first, first + n))
+            assert all(
+                layout.shard_of(f, r) == s
+                for s in range(layout.num_shards)
+                for f, first, n in layout.shard_files(s)
+                for r in range(first, first + n)
+            )
 
 
 def test_no_input_gives_no_shards():

@@ -18,8 +18,9 @@ AWKWARD_IDS = ["", "a", "a\x00", "\x00", "é", "a\x01", "x" * 300, "\u2603\x00\x
 
 
 def framing(index: int, ids: list) -> FileFraming:
-    return FileFraming(InputFile(index, f"/in/{index}.tfrecord", 0), None, len(ids),
-                       array.array("q", range(len(ids))), pack_ids(ids))
+    return FileFraming(
+        InputFile(index, f"/in/{index}.tfrecord", 0), None, len(ids), array.array("q", range(len(ids))), pack_ids(ids)
+    )
 
 
 @pytest.mark.parametrize("ids", [[], [None], ["", None, ""], AWKWARD_IDS, [None] + AWKWARD_IDS + [None]])
@@ -83,8 +84,9 @@ def test_a_framing_travels_in_fewer_bytes_than_it_holds():
     n = 100_000
     ids = [f"{v:016x}" for v in rng.integers(0, 2**63, n)]
     offsets = np.concatenate([[0], np.cumsum(rng.integers(5_000, 2_000_000, n - 1))])
-    f = FileFraming(InputFile(0, "/in/0.tfrecord", int(offsets[-1])), None, n, array.array("q", offsets.tobytes()),
-                    pack_ids(ids))
+    f = FileFraming(
+        InputFile(0, "/in/0.tfrecord", int(offsets[-1])), None, n, array.array("q", offsets.tobytes()), pack_ids(ids)
+    )
     held = len(f.packed_ids) + 8 * n
     wire = len(pickle.dumps(f))
     assert pickle.loads(pickle.dumps(f)) == f

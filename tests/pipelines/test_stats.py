@@ -16,10 +16,14 @@ def _sample(seed, input_format="scenario", absent=()):
     rng = np.random.default_rng(seed)
     raster_map = (rng.random((11, 8, 8)) < 0.1).astype(np.uint8) * rng.integers(1, 255, (11, 8, 8)).astype(np.uint8)
     velocity = rng.integers(-3000, 3000, (6, 8, 8)).astype(np.int16) * (rng.random((6, 8, 8)) < 0.1)
-    return types.SimpleNamespace(raster_map=raster_map, raster_velocity=velocity.astype(np.int16),
-                                 type=np.array([1, 1, 2, 3], np.int8), is_predict=np.array([1, 0, 1, 0], bool),
-                                 meta={"input_format": input_format, "absent_channels": list(absent)},
-                                 roadgraph=None)
+    return types.SimpleNamespace(
+        raster_map=raster_map,
+        raster_velocity=velocity.astype(np.int16),
+        type=np.array([1, 1, 2, 3], np.int8),
+        is_predict=np.array([1, 0, 1, 0], bool),
+        meta={"input_format": input_format, "absent_channels": list(absent)},
+        roadgraph=None,
+    )
 
 
 def test_sample_stats_match_numpy():
@@ -30,7 +34,9 @@ def test_sample_stats_match_numpy():
         acc = fn.add_input(acc, sample_stats(s, {"raster.ktb": b"xx"}))
     acc = fn.add_input(acc, error_stats("bad_crc"))
     out = fn.extract_output(acc)
-    stack = np.concatenate([np.concatenate([s.raster_map, s.raster_velocity]).astype(np.float64)[None] for s in samples])
+    stack = np.concatenate(
+        [np.concatenate([s.raster_map, s.raster_velocity]).astype(np.float64)[None] for s in samples]
+    )
     mean = stack.mean(axis=(0, 2, 3))
     std = stack.std(axis=(0, 2, 3))
     names = list(out["raster_channels"])

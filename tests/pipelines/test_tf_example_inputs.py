@@ -22,8 +22,9 @@ def tfex_inputs(tmp_path_factory) -> Path:
     from kraken.synth.writer import write_files
 
     out = tmp_path_factory.mktemp("synth_tfex")
-    write_files(str(out), num_files=NUM_FILES, scenes_per_file=SCENES_PER_FILE, seed=0, workers=1,
-                record_format="tf_example")
+    write_files(
+        str(out), num_files=NUM_FILES, scenes_per_file=SCENES_PER_FILE, seed=0, workers=1, record_format="tf_example"
+    )
     return out
 
 
@@ -112,18 +113,23 @@ def _bad_tf_example_inputs(folder: Path) -> None:
         example("tfexgood00000002"),
     ]
     write_records(str(folder / "bad_tfex.tfrecord"), records)
-    write_records(str(folder / "scenario_first.tfrecord"), [
-        scenario_bytes_from_scene(replace(base, scenario_id="scenariofirst000")),
-        example("tfexafterscenari"),
-    ])
+    write_records(
+        str(folder / "scenario_first.tfrecord"),
+        [
+            scenario_bytes_from_scene(replace(base, scenario_id="scenariofirst000")),
+            example("tfexafterscenari"),
+        ],
+    )
 
 
 def test_bad_tf_example_records_go_to_the_dead_letters_naming_file_record_field(tmp_path):
     _bad_tf_example_inputs(tmp_path / "in")
     out = tmp_path / "out"
     assert run_preprocess(tmp_path / "in" / "*", out) == 0
-    dead = {(Path(e["source"]).name, e["record"]): e
-            for e in map(json.loads, (out / "dead_letter.jsonl").read_text().splitlines())}
+    dead = {
+        (Path(e["source"]).name, e["record"]): e
+        for e in map(json.loads, (out / "dead_letter.jsonl").read_text().splitlines())
+    }
     assert {k: (e["kind"], e["field"]) for k, e in dead.items()} == {
         ("bad_tfex.tfrecord", 1): ("missing_field", "state/past/y"),
         ("bad_tfex.tfrecord", 2): ("wrong_shape", "roadgraph_samples/id"),

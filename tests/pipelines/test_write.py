@@ -21,8 +21,15 @@ def _sample(key, record):
 
 
 def test_a_shard_is_written_in_input_order_and_committed_by_its_summary(tmp_path):
-    dead = {"source": "/x", "record": 2, "kind": "bad_crc", "message": "m", "stage": "read", "scenario_id": None,
-            "field": "data"}
+    dead = {
+        "source": "/x",
+        "record": 2,
+        "kind": "bad_crc",
+        "message": "m",
+        "stage": "read",
+        "scenario_id": None,
+        "field": "data",
+    }
     summary = write_shard(str(tmp_path), "training", ("wds",), {}, 3, [_sample("b", 0), dead, _sample("a", 1)])
     assert summary["name"] == "training-000003" and summary["scenes"] == 2 and summary["keys"] == ["b", "a"]
     assert summary["dead_letter"] == [dead] and summary["stats"]["errors_by_kind"] == {"bad_crc": 1}
@@ -32,17 +39,27 @@ def test_a_shard_is_written_in_input_order_and_committed_by_its_summary(tmp_path
     with tarfile.open(tmp_path / "shards" / "training-000003.tar") as tar:
         assert [m.name for m in tar.getmembers()] == ["b.meta.json", "a.meta.json"]
     assert sorted(p.name for p in (tmp_path / "shards").iterdir() if not p.name.startswith(".")) == [
-        "training-000003.summary.json", "training-000003.tar"]
+        "training-000003.summary.json",
+        "training-000003.tar",
+    ]
     assert not list((tmp_path / "shards" / ".staging").iterdir())
 
 
 def test_a_shard_whose_records_all_failed_has_only_a_summary(tmp_path):
-    dead = {"source": "/x", "record": 0, "kind": "empty", "message": "m", "stage": "decode", "scenario_id": "s",
-            "field": None}
+    dead = {
+        "source": "/x",
+        "record": 0,
+        "kind": "empty",
+        "message": "m",
+        "stage": "decode",
+        "scenario_id": "s",
+        "field": None,
+    }
     summary = write_shard(str(tmp_path), "training", ("wds", "zarr"), {}, 0, [dead])
     assert summary["scenes"] == 0 and summary["files"] == []
     assert sorted(p.name for p in (tmp_path / "shards").iterdir() if not p.name.startswith(".")) == [
-        "training-000000.summary.json"]
+        "training-000000.summary.json"
+    ]
 
 
 def test_unknown_formats_are_refused(tmp_path):

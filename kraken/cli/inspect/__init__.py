@@ -43,8 +43,9 @@ def _module(verb: str):
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("inspect", help="look inside records, pipeline outputs and predictions",
-                                   description=__doc__.splitlines()[0])
+    parser = subparsers.add_parser(
+        "inspect", help="look inside records, pipeline outputs and predictions", description=__doc__.splitlines()[0]
+    )
     verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
     for verb in VERBS:
         _module(verb).add_parser(verbs)

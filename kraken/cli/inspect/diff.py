@@ -44,8 +44,10 @@ def run(args) -> int:
     print(f"A {r['a']}: {r['scenes_a']} scenes; B {r['b']}: {r['scenes_b']} scenes")
     for key, (va, vb) in r["manifest_differs"].items():
         print(f"  manifest {key}: {va!r} vs {vb!r}")
-    print(f"  common {r['common']} ({r['identical']} identical, {len(r['differ'])} differ), "
-          f"only in A {len(r['only_in_a'])}, only in B {len(r['only_in_b'])}")
+    print(
+        f"  common {r['common']} ({r['identical']} identical, {len(r['differ'])} differ), "
+        f"only in A {len(r['only_in_a'])}, only in B {len(r['only_in_b'])}"
+    )
     for label, ids in (("only in A", r["only_in_a"]), ("only in B", r["only_in_b"])):
         if ids:
             print(f"  {label}: {' '.join(ids[:20])}{' ...' if len(ids) > 20 else ''}")

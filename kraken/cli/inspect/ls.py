@@ -16,8 +16,11 @@ __all__ = ["add_parser", "run", "format_ls"]
 
 
 def add_parser(verbs) -> None:
-    p = verbs.add_parser("ls", help="splits, shards, scenes, bytes, formats, contract and config of an output",
-                         description=__doc__.splitlines()[0])
+    p = verbs.add_parser(
+        "ls",
+        help="splits, shards, scenes, bytes, formats, contract and config of an output",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("output", metavar="OUTPUT", help="pipeline output folder (holding manifest.json)")
     add_json(p)
 
@@ -37,16 +40,23 @@ def format_ls(r: dict) -> str:
         f"  inputs: {r['inputs']} files, {fmt_bytes(r['input_bytes'])}, {r['records_in']} records -> "
         f"{r['scenes']} scenes, {r['errors']} errors"
         + (f" ({', '.join(f'{k} {v}' for k, v in r['errors_by_kind'].items())})" if r["errors_by_kind"] else ""),
-        "  bytes: " + ", ".join(f"{fmt} {fmt_bytes(n)} ({fmt_bytes(r['bytes_per_scene'].get(fmt))}/scene)"
-                                for fmt, n in r["bytes_by_format"].items()),
+        "  bytes: "
+        + ", ".join(
+            f"{fmt} {fmt_bytes(n)} ({fmt_bytes(r['bytes_per_scene'].get(fmt))}/scene)"
+            for fmt, n in r["bytes_by_format"].items()
+        ),
         f"  {'shard':<24} {'scenes':>6} {'errors':>6} {'wds':>10} {'zarr':>10}  status",
     ]
     for s in r["shards"]:
-        lines.append(f"  {s['name']:<24} {s['scenes']:>6} {s['errors']:>6} {fmt_bytes(s['bytes'].get('wds')):>10} "
-                     f"{fmt_bytes(s['bytes'].get('zarr')):>10}  {s['status']}")
+        lines.append(
+            f"  {s['name']:<24} {s['scenes']:>6} {s['errors']:>6} {fmt_bytes(s['bytes'].get('wds')):>10} "
+            f"{fmt_bytes(s['bytes'].get('zarr')):>10}  {s['status']}"
+        )
     for name in r["extra_on_disk"]:
         lines.append(f"  {name:<24} NOT IN THE MANIFEST")
-    lines.append(f"{len(r['problems'])} problem(s)" if r["problems"] else "all shards present, sizes match the manifest")
+    lines.append(
+        f"{len(r['problems'])} problem(s)" if r["problems"] else "all shards present, sizes match the manifest"
+    )
     return "\n".join(lines)
 
 

@@ -26,12 +26,17 @@ __all__ = ["add_parser", "run", "raw_summary"]
 
 
 def add_parser(verbs) -> None:
-    raw = verbs.add_parser("raw", help="per-record summary of WOMD scenario TFRecord files",
-                           description=__doc__.splitlines()[0])
+    raw = verbs.add_parser(
+        "raw", help="per-record summary of WOMD scenario TFRecord files", description=__doc__.splitlines()[0]
+    )
     raw.add_argument("files", nargs="+", metavar="FILE", help="TFRecord files (plain or GZIP, local or URL)")
     raw.add_argument("--json", action="store_true", help="one JSON object per record")
-    raw.add_argument("--input-format", choices=("auto", "scenario", "tf_example"), default="auto",
-                     help="record format (default auto: each file as its first record's)")
+    raw.add_argument(
+        "--input-format",
+        choices=("auto", "scenario", "tf_example"),
+        default="auto",
+        help="record format (default auto: each file as its first record's)",
+    )
 
 
 def raw_summary(scene: Scene, record_bytes: int, crc_ok: bool, input_format: str = "scenario") -> dict:
@@ -41,7 +46,9 @@ def raw_summary(scene: Scene, record_bytes: int, crc_ok: bool, input_format: str
     from kraken.scene import Difficulty, MapFeatureKind, ObjectType
 
     tracks = scene.tracks
-    by_type = {t.name.lower(): int(np.sum(tracks.object_type == t)) for t in ObjectType if np.any(tracks.object_type == t)}
+    by_type = {
+        t.name.lower(): int(np.sum(tracks.object_type == t)) for t in ObjectType if np.any(tracks.object_type == t)
+    }
     kinds = scene.roadgraph.kind
     by_kind = {k.name.lower(): int(np.sum(kinds == k)) for k in MapFeatureKind if np.any(kinds == k)}
     return {
@@ -68,8 +75,10 @@ def raw_summary(scene: Scene, record_bytes: int, crc_ok: bool, input_format: str
 def _line(path: str, index: int, summary: dict) -> str:
     types = " ".join(f"{k}={v}" for k, v in summary["tracks_by_type"].items())
     kinds = " ".join(f"{k}={v}" for k, v in summary["map_features_by_kind"].items())
-    ttp = ",".join(f"{t['track_index']}:{t['difficulty'][-1] if t['difficulty'] != 'none' else 0}"
-                   for t in summary["tracks_to_predict"])
+    ttp = ",".join(
+        f"{t['track_index']}:{t['difficulty'][-1] if t['difficulty'] != 'none' else 0}"
+        for t in summary["tracks_to_predict"]
+    )
     ooi = ",".join(str(v) for v in summary["objects_of_interest"]) or "-"
     return (
         f"{path}#{index} {summary['scenario_id']} steps={summary['steps']} "
@@ -91,9 +100,19 @@ def run(args) -> int:
         nonlocal bad
         bad += 1
         if args.json:
-            out.write(json.dumps({"path": err.path, "record": err.record, "error": err.kind,
-                                  "field": err.field, "scenario_id": err.scenario_id,
-                                  "message": str(err)}) + "\n")
+            out.write(
+                json.dumps(
+                    {
+                        "path": err.path,
+                        "record": err.record,
+                        "error": err.kind,
+                        "field": err.field,
+                        "scenario_id": err.scenario_id,
+                        "message": str(err),
+                    }
+                )
+                + "\n"
+            )
         else:
             out.write(f"{err.path}#{err.record if err.record is not None else '-'} ERROR {err}\n")
         return True
@@ -102,12 +121,19 @@ def run(args) -> int:
         fmt = resolve_format(args.input_format, path)
         for record in read_records(path, verify=False, handler=report):
             try:
-                scene = scene_from_record(record.data, fmt, path=path, record=record.index,
-                                          auto=args.input_format == "auto")
+                scene = scene_from_record(
+                    record.data, fmt, path=path, record=record.index, auto=args.input_format == "auto"
+                )
             except RecordError as err:
                 if err.scenario_id is None:
-                    err = RecordError(err.kind, err.reason, path=path, record=record.index,
-                                      field=err.field, scenario_id=peek_scenario_id(record.data))
+                    err = RecordError(
+                        err.kind,
+                        err.reason,
+                        path=path,
+                        record=record.index,
+                        field=err.field,
+                        scenario_id=peek_scenario_id(record.data),
+                    )
                 report(err)
                 continue
             summary = raw_summary(scene, len(record.data), record.crc_ok, fmt)

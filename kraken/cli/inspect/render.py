@@ -25,12 +25,17 @@ __all__ = ["add_parser", "run", "add_picture_args", "parse_channels"]
 
 def add_picture_args(p) -> None:
     p.add_argument("-o", "--out", required=True, metavar="FILE.png", help="PNG to write")
-    p.add_argument("--channels", help="comma-separated raster channels to paint under the agents "
-                   "(default: road_area,crosswalk,speed_bump,lane,lane_available,stop_sign)")
+    p.add_argument(
+        "--channels",
+        help="comma-separated raster channels to paint under the agents "
+        "(default: road_area,crosswalk,speed_bump,lane,lane_available,stop_sign)",
+    )
     p.add_argument("--scale", type=int, default=2, help="enlarge the 400 px raster this many times (default 2)")
-    p.add_argument("--vectors", action="store_true",
-                   help="draw the vector map (lanes, road lines and edges, polygons, stop signs, signals) "
-                        "over the raster")
+    p.add_argument(
+        "--vectors",
+        action="store_true",
+        help="draw the vector map (lanes, road lines and edges, polygons, stop signs, signals) over the raster",
+    )
     add_json(p)
 
 
@@ -42,8 +47,7 @@ def parse_channels(text: str | None):
     names = [c.strip() for c in text.split(",") if c.strip()]
     unknown = [n for n in names if n not in CHANNEL_NAMES]
     if unknown or not names:
-        raise UserError(f"--channels should be comma-separated names from {', '.join(CHANNEL_NAMES)}; "
-                         f"got {text!r}")
+        raise UserError(f"--channels should be comma-separated names from {', '.join(CHANNEL_NAMES)}; got {text!r}")
     return names
 
 
@@ -62,23 +66,35 @@ def run(args) -> int:
     out = open_output(args.output)
     sample, _, shard = out.sample(args.scenario_id)
     if args.vectors and not sample.has_vectors:
-        raise UserError(f"--vectors needs samples with a vector map; {sample.scenario_id} holds "
-                        f"{', '.join(sample.contents)} only (meta.contents)")
+        raise UserError(
+            f"--vectors needs samples with a vector map; {sample.scenario_id} holds "
+            f"{', '.join(sample.contents)} only (meta.contents)"
+        )
     preds, note = None, None
     if args.predictions:
         from kraken.format.predictions import read_predictions
 
         preds, note = predictions_for_sample(read_predictions(args.predictions), sample)
-    image = render_sample(sample, channels=channels, predictions=preds, scale=args.scale,
-                          note=note, vectors=args.vectors)
+    image = render_sample(
+        sample, channels=channels, predictions=preds, scale=args.scale, note=note, vectors=args.vectors
+    )
     write_png(args.out, image)
-    report = {"scenario_id": sample.scenario_id, "shard": shard["name"], "out": args.out,
-              "width": int(image.shape[1]), "height": int(image.shape[0]), "agents": sample.num_agents,
-              "predicted_agents": 0 if preds is None else int(len(preds[0])), "note": note,
-              "vectors": bool(args.vectors)}
+    report = {
+        "scenario_id": sample.scenario_id,
+        "shard": shard["name"],
+        "out": args.out,
+        "width": int(image.shape[1]),
+        "height": int(image.shape[0]),
+        "agents": sample.num_agents,
+        "predicted_agents": 0 if preds is None else int(len(preds[0])),
+        "note": note,
+        "vectors": bool(args.vectors),
+    }
     if args.json:
         emit_json(report)
     else:
-        print(f"{sample.scenario_id} ({shard['name']}, {sample.num_agents} agents"
-              f"{', ' + note if note else ''}) -> {args.out} ({report['width']}x{report['height']})")
+        print(
+            f"{sample.scenario_id} ({shard['name']}, {sample.num_agents} agents"
+            f"{', ' + note if note else ''}) -> {args.out} ({report['width']}x{report['height']})"
+        )
     return 0

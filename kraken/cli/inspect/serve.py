@@ -22,14 +22,28 @@ __all__ = ["add_parser", "run"]
 def add_parser(verbs) -> None:
     p = verbs.add_parser("serve", help="look at an output in the browser", description=__doc__.splitlines()[0])
     p.add_argument("output", metavar="OUTPUT", help="pipeline output folder")
-    p.add_argument("--predictions", action="extend", nargs="+", default=[], metavar="FILE",
-                   help="prediction files (.ktb) to overlay: one, or two side by side (model vs baseline)")
-    p.add_argument("--raw", action="extend", nargs="+", default=[], metavar="GLOB",
-                   help="the raw TFRecords the output was made from (globs or files): adds a time slider over "
-                        "each record's steps")
+    p.add_argument(
+        "--predictions",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="FILE",
+        help="prediction files (.ktb) to overlay: one, or two side by side (model vs baseline)",
+    )
+    p.add_argument(
+        "--raw",
+        action="extend",
+        nargs="+",
+        default=[],
+        metavar="GLOB",
+        help="the raw TFRecords the output was made from (globs or files): adds a time slider over each record's steps",
+    )
     p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 picks a free one)")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to bind (default 127.0.0.1, this machine only; 0.0.0.0 exposes the data to the network)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to bind (default 127.0.0.1, this machine only; 0.0.0.0 exposes the data to the network)",
+    )
 
 
 def run(args) -> int:

@@ -17,8 +17,11 @@ __all__ = ["add_parser", "run", "format_stats"]
 
 
 def add_parser(verbs) -> None:
-    p = verbs.add_parser("stats", help="counts by type and split, histograms, raster statistics, errors",
-                         description=__doc__.splitlines()[0])
+    p = verbs.add_parser(
+        "stats",
+        help="counts by type and split, histograms, raster statistics, errors",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("output", metavar="OUTPUT", help="pipeline output folder")
     add_json(p)
 
@@ -29,11 +32,15 @@ def _hist_line(counts: dict) -> str:
 
 
 def format_stats(r: dict) -> str:
-    lines = [f"{r['output']}: {r['scenes']} scenes (" + ", ".join(f"{s} {n}" for s, n in r["scenes_by_split"].items()) + ")"]
+    lines = [
+        f"{r['output']}: {r['scenes']} scenes (" + ", ".join(f"{s} {n}" for s, n in r["scenes_by_split"].items()) + ")"
+    ]
     lines.append("agents by type: " + ", ".join(f"{t} {n}" for t, n in r["agents_by_type"].items()))
     ttp = r["tracks_to_predict_by_type_and_difficulty"]
-    lines.append("tracks_to_predict: " + (", ".join(
-        f"{t} " + "/".join(f"{d} {n}" for d, n in by.items()) for t, by in ttp.items()) or "none"))
+    lines.append(
+        "tracks_to_predict: "
+        + (", ".join(f"{t} " + "/".join(f"{d} {n}" for d, n in by.items()) for t, by in ttp.items()) or "none")
+    )
     lines.append("speed at the current step, m/s:")
     for t, counts in r["speed_histogram_m_s"].items():
         lines.append(f"  {t:<10} {_hist_line(counts)}")

@@ -19,10 +19,15 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(verbs) -> None:
-    p = verbs.add_parser("validate", help="checksums, contract, decodability and consistency of an output",
-                         description=__doc__.splitlines()[0])
+    p = verbs.add_parser(
+        "validate",
+        help="checksums, contract, decodability and consistency of an output",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("output", metavar="OUTPUT", help="pipeline output folder")
-    p.add_argument("--no-zarr", action="store_true", help="do not decode the Zarr stores (their checksums are still checked)")
+    p.add_argument(
+        "--no-zarr", action="store_true", help="do not decode the Zarr stores (their checksums are still checked)"
+    )
     add_json(p)
 
 
@@ -33,8 +38,10 @@ def run(args) -> int:
     if args.json:
         emit_json(report)
     else:
-        head = (f"{report['output']}: {report['shards']} shards, {report['scenes']} scenes "
-                f"({report['scenes_decoded']} decoded), {report['dead_letters']} dead letters")
+        head = (
+            f"{report['output']}: {report['shards']} shards, {report['scenes']} scenes "
+            f"({report['scenes_decoded']} decoded), {report['dead_letters']} dead letters"
+        )
         if report["ok"]:
             print(f"{head}: OK")
         else:

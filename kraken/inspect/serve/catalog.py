@@ -176,8 +176,10 @@ class Catalog:
             store = ZarrShard(zarr_path)
             offsets = store.agent_offsets
             arrays = [store.agent_array(n) for n in ("type", "is_predict", "is_interest")]
-            return {sid: _counts(*(a[offsets[i]:offsets[i + 1]] for a in arrays))
-                    for i, sid in enumerate(store.scenario_ids)}
+            return {
+                sid: _counts(*(a[offsets[i] : offsets[i + 1]] for a in arrays))
+                for i, sid in enumerate(store.scenario_ids)
+            }
         from kraken.format.bundle import decode_bundle
 
         tar = self.out.tar_path(shard)
@@ -211,8 +213,14 @@ class Catalog:
             rows = [r for r in rows if r.dead_letters]
         partial = query.needs_counts and not self.counting_done
         if query.min_agents or query.min_predict or query.interest:
-            rows = [r for r in rows if r.counts is not None and r.counts["agents"] >= query.min_agents
-                    and r.counts["predict"] >= query.min_predict and (not query.interest or r.counts["interest"])]
+            rows = [
+                r
+                for r in rows
+                if r.counts is not None
+                and r.counts["agents"] >= query.min_agents
+                and r.counts["predict"] >= query.min_predict
+                and (not query.interest or r.counts["interest"])
+            ]
         if query.sort == "scenario_id":
             rows = sorted(rows, key=lambda r: r.scenario_id, reverse=query.desc)
         elif query.sort == "dead_letters":
@@ -225,11 +233,17 @@ class Catalog:
             rows = rows[::-1]
         pages = max(1, -(-len(rows) // query.per_page))
         page = min(query.page, pages - 1)
-        chunk = rows[page * query.per_page:(page + 1) * query.per_page]
+        chunk = rows[page * query.per_page : (page + 1) * query.per_page]
         for shard_name in dict.fromkeys(r.shard for r in chunk if r.counts is None):
             # The page's own rows are counted now (one shard at a time) rather than shown blank.
             shard = next((s for s in self.out.shards if s.get("name") == shard_name), None)
             if shard is not None:
                 self.count_shard(shard)
-        return {"rows": chunk, "total": len(self.rows), "matched": len(rows), "page": page, "pages": pages,
-                "partial": partial}
+        return {
+            "rows": chunk,
+            "total": len(self.rows),
+            "matched": len(rows),
+            "page": page,
+            "pages": pages,
+            "partial": partial,
+        }

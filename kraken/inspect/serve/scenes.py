@@ -42,13 +42,28 @@ from kraken.raster.render import COLORS
 __all__ = ["SceneSource", "LAYER_ORDER", "DEFAULT_LAYERS", "vector_map_json"]
 
 # Bottom to top, as kraken.raster.render paints them.
-LAYER_ORDER = ("road_area", "crosswalk", "speed_bump", "lane", "lane_speed_limit", "lane_direction",
-               "lane_available", "stop_sign", "vehicle", "pedestrian", "cyclist",
-               *(c for c in CHANNEL_NAMES if c.endswith(("_vx", "_vy"))))
+LAYER_ORDER = (
+    "road_area",
+    "crosswalk",
+    "speed_bump",
+    "lane",
+    "lane_speed_limit",
+    "lane_direction",
+    "lane_available",
+    "stop_sign",
+    "vehicle",
+    "pedestrian",
+    "cyclist",
+    *(c for c in CHANNEL_NAMES if c.endswith(("_vx", "_vy"))),
+)
 DEFAULT_LAYERS = MAP_LAYERS
 # A swatch per layer for the toggles (the colour its pixels get; code channels get a ramp's middle).
-LAYER_SWATCH = {**{k: v for k, v in COLORS.items()}, "lane_available": COLORS["unavailable"],
-                "lane_speed_limit": (120, 200, 60), "lane_direction": (255, 120, 0)}
+LAYER_SWATCH = {
+    **{k: v for k, v in COLORS.items()},
+    "lane_available": COLORS["unavailable"],
+    "lane_speed_limit": (120, 200, 60),
+    "lane_direction": (255, 120, 0),
+}
 METRIC_STEPS = {"3 s": 5, "5 s": 9, "8 s": 15}  # name -> measurement step of the challenge config
 
 
@@ -68,8 +83,10 @@ def vector_map_json(sample, px, size: int) -> dict | None:
     if not sample.has_vectors:
         return None
     features, signals = vector_map_in_pixels(sample, px, size)
-    return {"features": [{**f, "points": _round(f["points"])} for f in features],
-            "signals": [{**s, "point": _round(s["point"])} for s in signals]}
+    return {
+        "features": [{**f, "points": _round(f["points"])} for f in features],
+        "signals": [{**s, "point": _round(s["point"])} for s in signals],
+    }
 
 
 def _png(rgba: np.ndarray) -> bytes:
@@ -94,8 +111,9 @@ def load_prediction_file(path: str) -> PredictionFile:
 
     preds = read_predictions(path)
     name = (preds.model or {}).get("name") or os.path.basename(path)
-    return PredictionFile(path=path, label=str(name), predictions=preds,
-                          index={sid: i for i, sid in enumerate(preds.scenario_ids)})
+    return PredictionFile(
+        path=path, label=str(name), predictions=preds, index={sid: i for i, sid in enumerate(preds.scenario_ids)}
+    )
 
 
 def raw_files(patterns: list[str]) -> dict[str, str]:
@@ -177,7 +195,9 @@ class SceneSource:
         except FileNotFoundError:
             raise ShardError(f"shard {name}/{os.path.basename(path)}", "missing", "no such file") from None
         except (FormatError, RecordError, OSError, KeyError, ValueError) as err:
-            raise ShardError(f"shard {name}/{os.path.basename(path)}", "unreadable", str(err), key=scenario_id) from None
+            raise ShardError(
+                f"shard {name}/{os.path.basename(path)}", "unreadable", str(err), key=scenario_id
+            ) from None
 
     # -- layers ------------------------------------------------------------------------------
 
@@ -206,14 +226,26 @@ class SceneSource:
             centre = px(sample.current[i, :2])
             front = (corners[0] + corners[1]) / 2
             agent = {
-                "index": i, "track_index": int(sample.track_index[i]), "id": int(sample.id[i]),
+                "index": i,
+                "track_index": int(sample.track_index[i]),
+                "id": int(sample.id[i]),
                 "type": TYPE_NAMES.get(int(sample.type[i]), str(int(sample.type[i]))),
-                "x": round(x, 2), "y": round(y, 2), "heading": round(heading, 3), "speed": round(math.hypot(vx, vy), 2),
-                "vx": round(vx, 2), "vy": round(vy, 2), "length": round(length, 2), "width": round(width, 2),
-                "sdc": bool(sample.is_sdc[i]), "predict": bool(sample.is_predict[i]),
-                "difficulty": int(sample.difficulty[i]), "interest": bool(sample.is_interest[i]),
+                "x": round(x, 2),
+                "y": round(y, 2),
+                "heading": round(heading, 3),
+                "speed": round(math.hypot(vx, vy), 2),
+                "vx": round(vx, 2),
+                "vy": round(vy, 2),
+                "length": round(length, 2),
+                "width": round(width, 2),
+                "sdc": bool(sample.is_sdc[i]),
+                "predict": bool(sample.is_predict[i]),
+                "difficulty": int(sample.difficulty[i]),
+                "interest": bool(sample.is_interest[i]),
                 "history_valid": int(sample.history_valid[i].sum()),
-                "box": _round(corners), "centre": _round(centre), "front": _round(front),
+                "box": _round(corners),
+                "centre": _round(centre),
+                "front": _round(front),
                 "history": _round(px(history_in_scene(sample, i))),
             }
             if sample.has_future:
@@ -228,8 +260,10 @@ class SceneSource:
             "size": size,
             "resolution": resolution,
             "north_up": abs(angle) < 1e-9,
-            "layers": [{"name": n, "default": n in DEFAULT_LAYERS, "swatch": _hex(LAYER_SWATCH.get(n, (200, 200, 200)))}
-                       for n in LAYER_ORDER],
+            "layers": [
+                {"name": n, "default": n in DEFAULT_LAYERS, "swatch": _hex(LAYER_SWATCH.get(n, (200, 200, 200)))}
+                for n in LAYER_ORDER
+            ],
             "agents": agents,
             "vector_map": vector_map_json(sample, px, size),
             "vector_colors": {k: _hex(c) for k, c in VECTOR_COLORS.items()},
@@ -253,12 +287,20 @@ class SceneSource:
         for r in rows:
             trajectory = preds.trajectory[r].astype(np.float64) + shift  # (K, T, 2) scene frame
             order = np.argsort(-preds.probability[r], kind="stable")
-            out["agents"].append({
-                "id": int(preds.object_id[r]),
-                "modes": [{"rank": rank, "probability": round(float(preds.probability[r, k]), 4),
-                           "points": _round(px(trajectory[k]))} for rank, k in enumerate(order)],
-                "metrics": metrics.get(int(preds.object_id[r])),
-            })
+            out["agents"].append(
+                {
+                    "id": int(preds.object_id[r]),
+                    "modes": [
+                        {
+                            "rank": rank,
+                            "probability": round(float(preds.probability[r, k]), 4),
+                            "points": _round(px(trajectory[k])),
+                        }
+                        for rank, k in enumerate(order)
+                    ],
+                    "metrics": metrics.get(int(preds.object_id[r])),
+                }
+            )
         return out
 
     def _metrics(self, preds, rows, sample) -> dict:
@@ -272,18 +314,27 @@ class SceneSource:
         out = {}
         for r in rows:
             one = dataclasses.replace(
-                preds, scenario_ids=(sample.scenario_id,), scenario_index=np.zeros(1, np.int32),
-                object_id=preds.object_id[r:r + 1], object_type=preds.object_type[r:r + 1],
-                origin=preds.origin[si:si + 1], trajectory=preds.trajectory[r:r + 1],
-                probability=preds.probability[r:r + 1], sigma=preds.sigma[r:r + 1], heading=preds.heading[r:r + 1])
+                preds,
+                scenario_ids=(sample.scenario_id,),
+                scenario_index=np.zeros(1, np.int32),
+                object_id=preds.object_id[r : r + 1],
+                object_type=preds.object_type[r : r + 1],
+                origin=preds.origin[si : si + 1],
+                trajectory=preds.trajectory[r : r + 1],
+                probability=preds.probability[r : r + 1],
+                sigma=preds.sigma[r : r + 1],
+                heading=preds.heading[r : r + 1],
+            )
             result = score_predictions(one, gt, all_agents=True)
             cells = {}
             for label, step in METRIC_STEPS.items():
                 for i, name in enumerate(result.names):
                     if name.endswith(f"_{step}") and result.valid[i] and result.num_objects[i]:
-                        cells[label] = {"min_ade": round(float(result.min_ade[i]), 3),
-                                        "min_fde": round(float(result.min_fde[i]), 3),
-                                        "miss": bool(result.miss_rate[i] > 0.5)}
+                        cells[label] = {
+                            "min_ade": round(float(result.min_ade[i]), 3),
+                            "min_fde": round(float(result.min_fde[i]), 3),
+                            "miss": bool(result.miss_rate[i] > 0.5),
+                        }
             out[int(preds.object_id[r])] = cells or None
         return out
 
@@ -315,8 +366,9 @@ class SceneSource:
         for rec in read_records(path):
             if rec.index == record:
                 # The sample says which WOMD format its source is (Scenario or tf.Example).
-                scene = scene_from_record(rec.data, sample.meta.get("input_format", "scenario"), path=path,
-                                          record=rec.index)
+                scene = scene_from_record(
+                    rec.data, sample.meta.get("input_format", "scenario"), path=path, record=rec.index
+                )
                 break
         else:
             raise ValueError(f"{path}: has no record {record} (the source of {scenario_id})")
@@ -330,14 +382,23 @@ class SceneSource:
         tracks = []
         for j in range(t.num_tracks):
             valid = t.valid[j]
-            tracks.append({
-                "id": int(t.id[j]), "type": TYPE_NAMES.get(int(t.object_type[j]), "other"),
-                "u": [round(float(v), 2) if ok else None for v, ok in zip(uv[j, :, 0], valid)],
-                "v": [round(float(v), 2) if ok else None for v, ok in zip(uv[j, :, 1], valid)],
-                # heading in the picture: the raster's rotation taken off (v points down)
-                "a": [round(float(h) - angle, 3) if ok else None for h, ok in zip(t.heading[j], valid)],
-                "l": [round(float(v) / resolution, 2) for v in t.length[j]],
-                "w": [round(float(v) / resolution, 2) for v in t.width[j]],
-            })
-        return {"scenario_id": scenario_id, "source": path, "record": record, "steps": int(t.num_steps),
-                "current": int(scene.current_time_index), "tracks": tracks}
+            tracks.append(
+                {
+                    "id": int(t.id[j]),
+                    "type": TYPE_NAMES.get(int(t.object_type[j]), "other"),
+                    "u": [round(float(v), 2) if ok else None for v, ok in zip(uv[j, :, 0], valid)],
+                    "v": [round(float(v), 2) if ok else None for v, ok in zip(uv[j, :, 1], valid)],
+                    # heading in the picture: the raster's rotation taken off (v points down)
+                    "a": [round(float(h) - angle, 3) if ok else None for h, ok in zip(t.heading[j], valid)],
+                    "l": [round(float(v) / resolution, 2) for v in t.length[j]],
+                    "w": [round(float(v) / resolution, 2) for v in t.width[j]],
+                }
+            )
+        return {
+            "scenario_id": scenario_id,
+            "source": path,
+            "record": record,
+            "steps": int(t.num_steps),
+            "current": int(scene.current_time_index),
+            "tracks": tracks,
+        }

@@ -30,8 +30,20 @@ from kraken.inspect.serve.scenes import LAYER_ORDER, SceneSource, load_predictio
 __all__ = ["App", "NotFound", "make_server", "serve", "STATIC_TYPES"]
 
 STATIC_TYPES = {".css": "text/css; charset=utf-8", ".js": "text/javascript; charset=utf-8", ".png": "image/png"}
-_KNOWN_MANIFEST_KEYS = {"code_version", "config", "config_hash", "contract_version", "files", "formats", "inputs",
-                        "kraken_manifest_version", "scenes_per_shard", "shards", "split", "totals"}
+_KNOWN_MANIFEST_KEYS = {
+    "code_version",
+    "config",
+    "config_hash",
+    "contract_version",
+    "files",
+    "formats",
+    "inputs",
+    "kraken_manifest_version",
+    "scenes_per_shard",
+    "shards",
+    "split",
+    "totals",
+}
 
 
 class NotFound(KeyError):
@@ -135,12 +147,14 @@ class App:
                     raise NotFound(f"no raster channel {channel!r}; channels: {', '.join(LAYER_ORDER)}")
                 return 200, "image/png", self.scenes.layer_png(self._known(sid), channel)
             case ["dead-letters"]:
-                body = pages.dead_letters_page(self.out.iter_dead_letters(), (self.out.manifest.get("totals") or {}).get("errors_by_kind", {}))
+                body = pages.dead_letters_page(
+                    self.out.iter_dead_letters(), (self.out.manifest.get("totals") or {}).get("errors_by_kind", {})
+                )
                 return 200, "text/html; charset=utf-8", body.encode()
             case ["stats"]:
                 return 200, "text/html; charset=utf-8", self.stats().encode()
             case ["static", name] if name in self.static:
-                ext = name[name.rfind("."):]
+                ext = name[name.rfind(".") :]
                 return 200, STATIC_TYPES[ext], self.static[name]
             case ["favicon.ico"]:
                 return 204, "image/x-icon", b""
@@ -191,8 +205,13 @@ class _Handler(BaseHTTPRequestHandler):
         self._answer(send_body=False)
 
     def _not_allowed(self):
-        self._send(405, "text/html; charset=utf-8",
-                   pages.error_page(405, "read-only: only GET and HEAD are answered").encode(), True, {"Allow": "GET, HEAD"})
+        self._send(
+            405,
+            "text/html; charset=utf-8",
+            pages.error_page(405, "read-only: only GET and HEAD are answered").encode(),
+            True,
+            {"Allow": "GET, HEAD"},
+        )
 
     do_POST = do_PUT = do_DELETE = do_PATCH = _not_allowed
 
@@ -201,8 +220,9 @@ class _Handler(BaseHTTPRequestHandler):
         host = (self.headers.get("Host") or "").lower()
         if allowed is not None and host not in allowed:
             # A page elsewhere that rebinds its DNS name to this machine is sent away.
-            body = pages.error_page(403, f"unexpected Host header {host!r}: open the app as "
-                                         f"{sorted(allowed)[0]}").encode()
+            body = pages.error_page(
+                403, f"unexpected Host header {host!r}: open the app as {sorted(allowed)[0]}"
+            ).encode()
             self._send(403, "text/html; charset=utf-8", body, send_body)
             return
         try:
@@ -224,7 +244,9 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Cache-Control", "no-store")
         self.send_header("X-Content-Type-Options", "nosniff")
         # Everything is served by the app: the browser may load nothing from elsewhere.
-        self.send_header("Content-Security-Policy", "default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'")
+        self.send_header(
+            "Content-Security-Policy", "default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'"
+        )
         for k, v in (headers or {}).items():
             self.send_header(k, v)
         self.end_headers()
@@ -256,8 +278,10 @@ def make_server(app: App, host: str = "127.0.0.1", port: int = 8000, quiet: bool
 def serve(app: App, host: str = "127.0.0.1", port: int = 8000) -> None:
     server = make_server(app, host, port)
     h, p = server.server_address[:2]
-    print(f"kraken inspect serve: {app.out.path} ({len(app.catalog.rows)} scenes) at http://{h}:{p}/ (Ctrl-C stops)",
-          flush=True)
+    print(
+        f"kraken inspect serve: {app.out.path} ({len(app.catalog.rows)} scenes) at http://{h}:{p}/ (Ctrl-C stops)",
+        flush=True,
+    )
     try:
         server.serve_forever()
     except KeyboardInterrupt:

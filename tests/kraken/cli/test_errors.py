@@ -25,14 +25,24 @@ def _one_error_line(stderr: str, command: str) -> str:
     return lines[0]
 
 
-@pytest.mark.parametrize("args, command, names", [
-    (["synth", "--out", "{tmp}/s", "--files", "1", "--scenes-per-file", "1", "--seed", "0", "--workers", "0"], "synth",
-     "workers should be >= 1, got 0"),  # the writer's argument checks: UserError
-    (["inspect", "render-raw", "{tmp}/x.tfrecord", "--record", "-1", "-o", "{tmp}/x.png"], "inspect", "--record should be >= 0, got -1"),
-    # a check in the CLI module: UserError
-    (["eval", "--predictions", "{tmp}/missing.ktb", "--data", "{tmp}"], "eval", "missing.ktb"),  # FileNotFoundError
-    (["inspect", "ls", "{tmp}"], "inspect", "manifest.json"),  # not a pipeline output: UserError
-])
+@pytest.mark.parametrize(
+    "args, command, names",
+    [
+        (
+            ["synth", "--out", "{tmp}/s", "--files", "1", "--scenes-per-file", "1", "--seed", "0", "--workers", "0"],
+            "synth",
+            "workers should be >= 1, got 0",
+        ),  # the writer's argument checks: UserError
+        (
+            ["inspect", "render-raw", "{tmp}/x.tfrecord", "--record", "-1", "-o", "{tmp}/x.png"],
+            "inspect",
+            "--record should be >= 0, got -1",
+        ),
+        # a check in the CLI module: UserError
+        (["eval", "--predictions", "{tmp}/missing.ktb", "--data", "{tmp}"], "eval", "missing.ktb"),  # FileNotFoundError
+        (["inspect", "ls", "{tmp}"], "inspect", "manifest.json"),  # not a pipeline output: UserError
+    ],
+)
 def test_a_user_error_is_one_line_and_exit_2(tmp_path, capsys, args, command, names):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in args]
     code = main(argv)
@@ -90,13 +100,17 @@ def test_an_unexpected_value_error_keeps_its_traceback(tmp_path, monkeypatch):
 
 
 def test_a_bug_shows_its_traceback_from_the_command_line(tmp_path):
-    code = ("import sys, numpy as np, kraken.synth.writer as w\n"
-            "def broken(*a, **k):\n"
-            "    np.zeros(3).reshape(2, 2)  # a real ValueError from numpy, deep inside\n"
-            "w.write_files = broken\n"
-            "from kraken.cli import main\n"
-            "sys.exit(main(sys.argv[1:]))\n")
-    done = _kraken("synth", "--out", str(tmp_path / "s"), "--files", "1", "--scenes-per-file", "1", "--seed", "0", code=code)
+    code = (
+        "import sys, numpy as np, kraken.synth.writer as w\n"
+        "def broken(*a, **k):\n"
+        "    np.zeros(3).reshape(2, 2)  # a real ValueError from numpy, deep inside\n"
+        "w.write_files = broken\n"
+        "from kraken.cli import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    done = _kraken(
+        "synth", "--out", str(tmp_path / "s"), "--files", "1", "--scenes-per-file", "1", "--seed", "0", code=code
+    )
     assert done.returncode == 1
     assert "Traceback (most recent call last)" in done.stderr and "cannot reshape array" in done.stderr
     assert "kraken synth: error:" not in done.stderr
@@ -105,7 +119,7 @@ def test_a_bug_shows_its_traceback_from_the_command_line(tmp_path):
 @pytest.mark.train
 def test_a_bad_training_config_is_one_line_naming_the_file(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
-    bad.write_text("max_steps = 5\n[data]\ntrain = \"x.tar\"\n[optim]\nlr = -1.0\n")
+    bad.write_text('max_steps = 5\n[data]\ntrain = "x.tar"\n[optim]\nlr = -1.0\n')
     assert main(["train", "--config", str(bad), "--out", str(tmp_path / "run")]) == 2
     line = _one_error_line(capsys.readouterr().err, "train")
     assert f"{bad}: " in line and "lr" in line

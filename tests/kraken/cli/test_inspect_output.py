@@ -20,8 +20,13 @@ REAL_ID = "637f20cafde22ff8"
 
 
 def _kraken(*args):
-    return subprocess.run([sys.executable, "-m", "kraken", "inspect", *map(str, args)], capture_output=True,
-                          text=True, timeout=120, cwd=REPO_ROOT)
+    return subprocess.run(
+        [sys.executable, "-m", "kraken", "inspect", *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO_ROOT,
+    )
 
 
 def _json(*args, rc=0):
@@ -31,7 +36,9 @@ def _json(*args, rc=0):
 
 
 def _etl(*args):
-    done = subprocess.run([str(ETL_PYTHON), *map(str, args)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [str(ETL_PYTHON), *map(str, args)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-3000:]
 
 
@@ -47,8 +54,19 @@ def outputs(tmp_path_factory, womd_fixture_path):
         pytest.skip(f"{ETL_PYTHON} is absent: pipeline outputs are built by the ETL environment (`make setup`)")
     root = tmp_path_factory.mktemp("inspect")
     for seed in (1, 2):
-        _etl("-m", "kraken", "synth", "--out", root / f"in{seed}", "--files", "1", "--scenes-per-file", "9",
-             "--seed", seed)
+        _etl(
+            "-m",
+            "kraken",
+            "synth",
+            "--out",
+            root / f"in{seed}",
+            "--files",
+            "1",
+            "--scenes-per-file",
+            "9",
+            "--seed",
+            seed,
+        )
     _preprocess([str(root / "in1" / "*"), str(womd_fixture_path)], root / "a")
     _preprocess([str(root / "in2" / "*")], root / "b")
     return root / "a", root / "b"
@@ -83,9 +101,17 @@ def test_show_the_real_scene(outputs):
     assert r["scenario_id"] == REAL_ID and r["meta"]["contract_version"] == CONTRACT_VERSION
     vm = r["vector_map"]  # the real record's whole map, in 11 history steps of signals
     assert (vm["features"], vm["points"], vm["signal_steps"], vm["absent"]) == (301, 19636, 11, [])
-    assert vm["by_kind"] == {"lane": 199, "road_line": 59, "road_edge": 28, "stop_sign": 8, "crosswalk": 4,
-                             "speed_bump": 3}
-    assert set(r["bytes"]) == {"meta.json", "raster.ktb", "agents.ktb", "map.ktb"} and r["total_bytes"] == sum(r["bytes"].values())
+    assert vm["by_kind"] == {
+        "lane": 199,
+        "road_line": 59,
+        "road_edge": 28,
+        "stop_sign": 8,
+        "crosswalk": 4,
+        "speed_bump": 3,
+    }
+    assert set(r["bytes"]) == {"meta.json", "raster.ktb", "agents.ktb", "map.ktb"} and r["total_bytes"] == sum(
+        r["bytes"].values()
+    )
     agents = r["agents"]
     assert len(agents) == r["masks"]["agents"] == 50
     assert [a["track_index"] for a in agents if "sdc" in a["flags"]] == [82]
@@ -127,7 +153,7 @@ def test_validate_passes_a_good_output_and_lists_what_is_wrong(outputs, tmp_path
     tar = bad / "shards" / "training-000000.tar"
     data = bytearray(tar.read_bytes())
     start = data.index(b"KTB1")  # the first bundle: break its zstd frame
-    data[start + 200: start + 260] = b"\xff" * 60
+    data[start + 200 : start + 260] = b"\xff" * 60
     tar.write_bytes(bytes(data))
     with open(bad / "dead_letter.jsonl", "a") as f:
         f.write('{"kind": "bad_crc", "source": "x", "record": 0}\n')
@@ -152,8 +178,9 @@ def test_validate_names_a_scenario_in_two_shards_and_a_failed_one_that_was_kept(
     problems = "\n".join(_json("validate", copy, rc=1)["problems"])
     for sid in first:
         assert f"training-000001.tar: scenario id {sid} also in training-000000.tar" in problems
-    real_shard = next(p.name.split(".")[0] for p in shards.glob("*.summary.json")
-                      if REAL_ID in json.loads(p.read_text())["keys"])
+    real_shard = next(
+        p.name.split(".")[0] for p in shards.glob("*.summary.json") if REAL_ID in json.loads(p.read_text())["keys"]
+    )
     assert f"scenario {REAL_ID} failed but is in {real_shard}.tar" in problems
 
 
@@ -242,11 +269,21 @@ def _write_predictions(path: Path, sample):
             traj[n, m, :, 0] = x + speed * steps * np.cos(h + turn * steps)
             traj[n, m, :, 1] = y + speed * steps * np.sin(h + turn * steps)
     prob = np.tile(np.array([0.4, 0.25, 0.15, 0.1, 0.06, 0.04], np.float32), (p, 1))
-    write_predictions(str(path), Predictions(
-        scenario_ids=(sample.scenario_id,), scenario_index=np.zeros(p, np.int32), object_id=sample.id[rows],
-        object_type=sample.type[rows], origin=np.array([sample.meta["origin"]], np.float64), trajectory=traj,
-        probability=prob, sigma=np.ones((p, k, t, 3), np.float32), heading=sample.current[rows, 2].copy(),
-        model={"name": "test"}))
+    write_predictions(
+        str(path),
+        Predictions(
+            scenario_ids=(sample.scenario_id,),
+            scenario_index=np.zeros(p, np.int32),
+            object_id=sample.id[rows],
+            object_type=sample.type[rows],
+            origin=np.array([sample.meta["origin"]], np.float64),
+            trajectory=traj,
+            probability=prob,
+            sigma=np.ones((p, k, t, 3), np.float32),
+            heading=sample.current[rows, 2].copy(),
+            model={"name": "test"},
+        ),
+    )
     return traj
 
 
@@ -261,14 +298,16 @@ def test_render_the_real_scene_from_an_output_with_predictions(outputs, tmp_path
     assert image.shape == (800, 800 + LEGEND_WIDTH, 3) and (r["width"], r["height"]) == (800 + LEGEND_WIDTH, 800)
     assert _boxes_on_raster(image, sample, 2) >= 0.9
     traj = _write_predictions(tmp_path / "preds.ktb", sample)
-    r = _json("render", a, REAL_ID, "-o", tmp_path / "pred.png", "--predictions", tmp_path / "preds.ktb", "--scale", "3")
+    r = _json(
+        "render", a, REAL_ID, "-o", tmp_path / "pred.png", "--predictions", tmp_path / "preds.ktb", "--scale", "3"
+    )
     assert r["predicted_agents"] == 3
     image = _png(tmp_path / "pred.png")
     assert image.shape == (1200, 1200 + LEGEND_WIDTH, 3)
     # The most likely mode of each agent is drawn on top, in the first mode colour, at its end point.
     for n in range(3):
         u, v = scene_to_pixel(traj[n, 0, -1], 0.0, 0.75, 400, 3)
-        patch = image[int(v) - 2:int(v) + 3, int(u) - 2:int(u) + 3].reshape(-1, 3).astype(int)
+        patch = image[int(v) - 2 : int(v) + 3, int(u) - 2 : int(u) + 3].reshape(-1, 3).astype(int)
         assert (np.abs(patch - MODE_COLORS[0]).max(axis=1) <= 40).any()
     bad = _kraken("render", a, REAL_ID, "-o", tmp_path / "x.png", "--channels", "lane,nope")
     assert bad.returncode == 2 and "--channels should be" in bad.stderr
@@ -285,8 +324,14 @@ def test_render_raw_the_real_record_and_a_synthetic_scene(womd_fixture_path, tmp
     assert _png(tmp_path / "real.png").shape[:2] == (400, 400 + 240)
     scene = make_scene()
     write_records(str(tmp_path / "synth.tfrecord"), [scenario_bytes_from_scene(scene)])
-    r = _json("render-raw", tmp_path / "synth.tfrecord", "-o", tmp_path / "synth.png",
-              "--channels", "road_area,lane_direction,vehicle,pedestrian,cyclist")
+    r = _json(
+        "render-raw",
+        tmp_path / "synth.tfrecord",
+        "-o",
+        tmp_path / "synth.png",
+        "--channels",
+        "road_area,lane_direction,vehicle,pedestrian,cyclist",
+    )
     image = _png(tmp_path / "synth.png")
     assert image.shape[:2] == (800, 1040) and r["agents"] == scene.tracks.num_tracks
     sample = sample_from_scene(scene, FeaturizeConfig())

@@ -21,11 +21,19 @@ def test_raw_summarises_the_real_fixture(womd_fixture_path):
     assert row["scenario_id"] == "637f20cafde22ff8" and row["record"] == 0
     assert row["steps"] == 91 and row["current_time_index"] == 10 and row["sdc_track_index"] == 82
     assert row["tracks_by_type"] == {"vehicle": 70, "pedestrian": 10, "cyclist": 3}
-    assert row["map_features_by_kind"] == {"lane": 199, "road_line": 59, "road_edge": 28, "stop_sign": 8,
-                                           "crosswalk": 4, "speed_bump": 3}
-    assert row["tracks_to_predict"] == [{"track_index": 72, "difficulty": "level_1"},
-                                        {"track_index": 43, "difficulty": "level_1"},
-                                        {"track_index": 42, "difficulty": "level_2"}]
+    assert row["map_features_by_kind"] == {
+        "lane": 199,
+        "road_line": 59,
+        "road_edge": 28,
+        "stop_sign": 8,
+        "crosswalk": 4,
+        "speed_bump": 3,
+    }
+    assert row["tracks_to_predict"] == [
+        {"track_index": 72, "difficulty": "level_1"},
+        {"track_index": 43, "difficulty": "level_1"},
+        {"track_index": 42, "difficulty": "level_2"},
+    ]
     assert row["objects_of_interest"] == [] and row["record_bytes"] == 952_947 and row["crc_ok"] is True
     text = _kraken("inspect", "raw", str(womd_fixture_path))
     assert "637f20cafde22ff8 steps=91" in text.stdout and "crc=ok" in text.stdout
@@ -70,8 +78,19 @@ def test_cli_errors_are_one_line_without_traceback(tmp_path):
 
 
 def test_raw_and_render_raw_read_tf_example_files(tmp_path):
-    made = _kraken("synth", "--out", str(tmp_path / "t"), "--files", "1", "--scenes-per-file", "2", "--seed", "5",
-                   "--format", "tf_example")
+    made = _kraken(
+        "synth",
+        "--out",
+        str(tmp_path / "t"),
+        "--files",
+        "1",
+        "--scenes-per-file",
+        "2",
+        "--seed",
+        "5",
+        "--format",
+        "tf_example",
+    )
     assert made.returncode == 0, made.stderr
     made = _kraken("synth", "--out", str(tmp_path / "s"), "--files", "1", "--scenes-per-file", "2", "--seed", "5")
     assert made.returncode == 0, made.stderr

@@ -36,7 +36,7 @@ def render(monkeypatch, tmp_path, capsys):
         if rc:
             return rc, captured.err, None
         image = cv2.imread(str(out))[:, :, ::-1]
-        return rc, json.loads(captured.out), image[:, :image.shape[0]]
+        return rc, json.loads(captured.out), image[:, : image.shape[0]]
 
     return run
 
@@ -71,5 +71,5 @@ def test_render_raw_draws_the_vector_map_of_a_raw_record_too(tmp_path, capsys):
         assert main(["inspect", "render-raw", str(path), "-o", str(out), "--json", *flags]) == 0
         assert json.loads(capsys.readouterr().out)["vectors"] is bool(flags)
         image = cv2.imread(str(out))[:, :, ::-1]
-        pixels[bool(flags)] = _vector_pixels(image[:, :image.shape[0]])
+        pixels[bool(flags)] = _vector_pixels(image[:, : image.shape[0]])
     assert pixels[False] == 0 and pixels[True] > 100

@@ -30,8 +30,23 @@ def inputs(tmp_path_factory) -> Path:
 def output_200px(inputs, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("pre") / "out"
     # Beam's own options (--direct_num_workers) pass through the kraken CLI to the pipeline.
-    assert main(["preprocess", "--input", str(inputs / "*"), "--output", str(out), "--config", str(CONFIG_200),
-                 "--scenes-per-shard", "2", "--direct_num_workers=1"]) == 0
+    assert (
+        main(
+            [
+                "preprocess",
+                "--input",
+                str(inputs / "*"),
+                "--output",
+                str(out),
+                "--config",
+                str(CONFIG_200),
+                "--scenes-per-shard",
+                "2",
+                "--direct_num_workers=1",
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -73,16 +88,32 @@ def test_show_reports_the_geometry(output_200px, capsys):
 def test_another_config_into_the_same_output_is_refused(output_200px, inputs, capsys):
     before = sorted(p.name for p in (output_200px / "shards").iterdir())
     capsys.readouterr()
-    assert main(["preprocess", "--input", str(inputs / "*"), "--output", str(output_200px),
-                 "--scenes-per-shard", "2", "--direct_num_workers=1"]) == 2
+    assert (
+        main(
+            [
+                "preprocess",
+                "--input",
+                str(inputs / "*"),
+                "--output",
+                str(output_200px),
+                "--scenes-per-shard",
+                "2",
+                "--direct_num_workers=1",
+            ]
+        )
+        == 2
+    )
     assert "refused" in capsys.readouterr().err
     assert sorted(p.name for p in (output_200px / "shards").iterdir()) == before
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[raster]\nsize = 200.5\n", "raster.size should be an integer, got 200.5"),
-    ("[raster]\nrotate = true\n", "unknown field(s) raster.rotate"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[raster]\nsize = 200.5\n", "raster.size should be an integer, got 200.5"),
+        ("[raster]\nrotate = true\n", "unknown field(s) raster.rotate"),
+    ],
+)
 def test_a_bad_config_exits_2_naming_file_and_field_and_writes_nothing(inputs, tmp_path, capsys, text, message):
     config = tmp_path / "bad.toml"
     config.write_text(text)
@@ -94,8 +125,20 @@ def test_a_bad_config_exits_2_naming_file_and_field_and_writes_nothing(inputs, t
 
 
 def test_a_missing_config_exits_2(inputs, tmp_path, capsys):
-    assert main(["preprocess", "--input", str(inputs / "*"), "--output", str(tmp_path / "out"),
-                 "--config", str(tmp_path / "nope.toml")]) == 2
+    assert (
+        main(
+            [
+                "preprocess",
+                "--input",
+                str(inputs / "*"),
+                "--output",
+                str(tmp_path / "out"),
+                "--config",
+                str(tmp_path / "nope.toml"),
+            ]
+        )
+        == 2
+    )
     assert "nope.toml" in capsys.readouterr().err
 
 
@@ -108,7 +151,22 @@ def test_other_subcommands_still_refuse_unknown_arguments(capsys):
 def test_render_raw_featurizes_with_the_config(inputs, tmp_path, capsys):
     record = next(inputs.iterdir())
     capsys.readouterr()
-    assert main(["inspect", "render-raw", str(record), "--config", str(CONFIG_200), "--scale", "1",
-                 "-o", str(tmp_path / "r.png"), "--json"]) == 0
+    assert (
+        main(
+            [
+                "inspect",
+                "render-raw",
+                str(record),
+                "--config",
+                str(CONFIG_200),
+                "--scale",
+                "1",
+                "-o",
+                str(tmp_path / "r.png"),
+                "--json",
+            ]
+        )
+        == 0
+    )
     r = json.loads(capsys.readouterr().out)
     assert r["height"] == 200  # the picture is the raster, once enlarged

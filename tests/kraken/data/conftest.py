@@ -27,7 +27,9 @@ def write_tar(path: Path, samples, extra: dict[str, bytes] | None = None, member
     if members is None:
         members = {s.scenario_id: encode_members(s) for s in samples}
     with tarfile.open(path, "w", format=tarfile.USTAR_FORMAT) as tar:
-        entries = [(f"{key}.{suffix}", data) for key in sorted(members) for suffix, data in sorted(members[key].items())]
+        entries = [
+            (f"{key}.{suffix}", data) for key in sorted(members) for suffix, data in sorted(members[key].items())
+        ]
         for name, data in entries + sorted((extra or {}).items()):
             info = tarfile.TarInfo(name)
             info.size, info.mtime, info.mode = len(data), 0, 0o644
@@ -41,8 +43,10 @@ def make_samples(n: int, split: str = "training", seed: int = 5):
     from kraken.synth import generate_scene
 
     config = FeaturizeConfig(raster=RasterConfig(size=RASTER_SIZE))
-    return [sample_from_scene(generate_scene(seed, split, 0, i), config, source="synth", record=i, split=split)
-            for i in range(n)]
+    return [
+        sample_from_scene(generate_scene(seed, split, 0, i), config, source="synth", record=i, split=split)
+        for i in range(n)
+    ]
 
 
 @pytest.fixture(scope="session")
@@ -65,16 +69,28 @@ def shard_dir(samples, tmp_path_factory) -> Path:
     entries = []
     for k in range(0, NUM_SCENES, SCENES_PER_SHARD):
         name = f"training-{k // SCENES_PER_SHARD:06d}"
-        part = sorted(samples[k:k + SCENES_PER_SHARD], key=lambda s: s.scenario_id)
+        part = sorted(samples[k : k + SCENES_PER_SHARD], key=lambda s: s.scenario_id)
         write_tar(out / "shards" / f"{name}.tar", part)
         write_zarr_shard(str(out / "shards" / f"{name}.zarr"), part, {"split": "training"})
-        entries.append({"shard": k // SCENES_PER_SHARD, "name": name, "scenes": len(part), "errors": 0,
-                        "first_record": k, "files": [{"path": f"{name}.tar", "bytes": 0, "sha256": ""},
-                                                     {"path": f"{name}.zarr", "bytes": 0, "files": 0,
-                                                      "tree_sha256": ""}]})
-    manifest = {"kraken_manifest_version": 1, "contract_version": CONTRACT_VERSION,
-                "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
-                "shards": entries}
+        entries.append(
+            {
+                "shard": k // SCENES_PER_SHARD,
+                "name": name,
+                "scenes": len(part),
+                "errors": 0,
+                "first_record": k,
+                "files": [
+                    {"path": f"{name}.tar", "bytes": 0, "sha256": ""},
+                    {"path": f"{name}.zarr", "bytes": 0, "files": 0, "tree_sha256": ""},
+                ],
+            }
+        )
+    manifest = {
+        "kraken_manifest_version": 1,
+        "contract_version": CONTRACT_VERSION,
+        "files": {"stats": "stats.json", "dead_letter": "dead_letter.jsonl", "shards": "shards/"},
+        "shards": entries,
+    }
     (out / "manifest.json").write_text(json.dumps(manifest))
     return out
 

@@ -22,14 +22,26 @@ def test_collate_pads_agents_and_keeps_stored_dtypes(samples):
     b, a = 3, max(s.num_agents for s in samples[:3])
     s, h, f = RASTER_SIZE, samples[0].history.shape[1], samples[0].future.shape[1]
     expect = {
-        "raster_map": (torch.uint8, (b, 11, s, s)), "raster_velocity": (torch.int16, (b, 6, s, s)),
-        "agent_mask": (torch.bool, (b, a)), "type": (torch.int8, (b, a)), "current": (torch.float32, (b, a, 8)),
-        "history": (torch.float32, (b, a, h, 5)), "history_valid": (torch.bool, (b, a, h)),
-        "future": (torch.float32, (b, a, f, 3)), "future_local": (torch.float32, (b, a, f, 3)),
-        "future_valid": (torch.bool, (b, a, f)), "is_sdc": (torch.bool, (b, a)), "is_predict": (torch.bool, (b, a)),
-        "is_interest": (torch.bool, (b, a)), "difficulty": (torch.int8, (b, a)), "track_index": (torch.int32, (b, a)),
-        "id": (torch.int32, (b, a)), "origin": (torch.float64, (b, 2)), "raster_angle": (torch.float64, (b,)),
-        "target": (torch.int64, (b,)), "stream": (torch.int64, (b, 3)),
+        "raster_map": (torch.uint8, (b, 11, s, s)),
+        "raster_velocity": (torch.int16, (b, 6, s, s)),
+        "agent_mask": (torch.bool, (b, a)),
+        "type": (torch.int8, (b, a)),
+        "current": (torch.float32, (b, a, 8)),
+        "history": (torch.float32, (b, a, h, 5)),
+        "history_valid": (torch.bool, (b, a, h)),
+        "future": (torch.float32, (b, a, f, 3)),
+        "future_local": (torch.float32, (b, a, f, 3)),
+        "future_valid": (torch.bool, (b, a, f)),
+        "is_sdc": (torch.bool, (b, a)),
+        "is_predict": (torch.bool, (b, a)),
+        "is_interest": (torch.bool, (b, a)),
+        "difficulty": (torch.int8, (b, a)),
+        "track_index": (torch.int32, (b, a)),
+        "id": (torch.int32, (b, a)),
+        "origin": (torch.float64, (b, 2)),
+        "raster_angle": (torch.float64, (b,)),
+        "target": (torch.int64, (b,)),
+        "stream": (torch.int64, (b, 3)),
     }
     for name, (dtype, shape) in expect.items():
         value = getattr(batch, name)
@@ -38,8 +50,20 @@ def test_collate_pads_agents_and_keeps_stored_dtypes(samples):
     for i, sample in enumerate(samples[:3]):
         n = sample.num_agents
         assert batch.agent_mask[i].sum() == n and batch.agent_mask[i, :n].all()
-        for name in ("type", "current", "history", "history_valid", "future", "future_valid", "is_sdc",
-                     "is_predict", "is_interest", "difficulty", "track_index", "id"):
+        for name in (
+            "type",
+            "current",
+            "history",
+            "history_valid",
+            "future",
+            "future_valid",
+            "is_sdc",
+            "is_predict",
+            "is_interest",
+            "difficulty",
+            "track_index",
+            "id",
+        ):
             got = getattr(batch, name)[i].numpy()
             np.testing.assert_array_equal(got[:n], getattr(sample, name), err_msg=name)
             pad = got[n:]

@@ -16,7 +16,7 @@ pytestmark = [pytest.mark.train, pytest.mark.slow]
 REPO_ROOT = Path(__file__).resolve().parents[3]
 
 # Run as a script so torch.multiprocessing.spawn can re-import it in each rank's process.
-SCRIPT = r'''
+SCRIPT = r"""
 import json, sys
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -72,7 +72,7 @@ def epochs(rank, world, manifest, view):
 if __name__ == "__main__":
     manifest, out = sys.argv[1:3]
     mp.spawn(run, args=(2, manifest, out), nprocs=2)
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +84,14 @@ def ddp_results(shard_dir, tmp_path_factory) -> Path:
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
     for name in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(name, None)
-    proc = subprocess.run([sys.executable, str(script), str(shard_dir / "manifest.json"), str(tmp_path)],
-                          cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(script), str(shard_dir / "manifest.json"), str(tmp_path)],
+        cwd=REPO_ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return tmp_path
 

@@ -33,17 +33,24 @@ def _broken_dir(tmp_path, tar_paths, samples):
     meta["contract_version"] = 2  # the previous contract: its shards are refused
     members["meta.json"] = json.dumps(meta).encode()
     write_tar(tmp_path / "version.tar", None, members={samples[1].scenario_id: members})
-    bad = {"missing": str(tmp_path / "missing.tar"), "truncated": str(tmp_path / "truncated.tar"),
-           "pickle": str(tmp_path / "pickle.tar"), "version": str(tmp_path / "version.tar")}
+    bad = {
+        "missing": str(tmp_path / "missing.tar"),
+        "truncated": str(tmp_path / "truncated.tar"),
+        "pickle": str(tmp_path / "pickle.tar"),
+        "version": str(tmp_path / "version.tar"),
+    }
     return good, bad
 
 
-@pytest.mark.parametrize("kind,message", [
-    ("missing", "no such shard"),
-    ("truncated", "cannot read the tar"),
-    ("pickle", "member x.pyd is a pickle"),
-    ("version", "contract version 2 is not supported"),
-])
+@pytest.mark.parametrize(
+    "kind,message",
+    [
+        ("missing", "no such shard"),
+        ("truncated", "cannot read the tar"),
+        ("pickle", "member x.pyd is a pickle"),
+        ("version", "contract version 2 is not supported"),
+    ],
+)
 def test_bad_shard_stops_with_its_name(tmp_path, tar_paths, samples, kind, message):
     from kraken.data import ShardError, ShardStream
 
@@ -156,6 +163,9 @@ def test_handler_returning_false_stops_quietly(tmp_path, tar_paths, samples):
     from kraken.data import ShardStream
 
     good, bad = _broken_dir(tmp_path, tar_paths, samples)
-    items = _items(ShardStream([good[0], bad["truncated"], good[1]], handler=wds.ignore_and_stop,
-                               shuffle_shards=False, shuffle_buffer=0))
+    items = _items(
+        ShardStream(
+            [good[0], bad["truncated"], good[1]], handler=wds.ignore_and_stop, shuffle_shards=False, shuffle_buffer=0
+        )
+    )
     assert [it.sample.scenario_id for it in items] == sorted(s.scenario_id for s in samples[:2])

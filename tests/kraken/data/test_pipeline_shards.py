@@ -24,9 +24,24 @@ def pipeline_output(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("pipeline")
     write_files(str(root / "in"), num_files=1, scenes_per_file=5, seed=1, workers=1)
-    proc = subprocess.run([str(ETL_PYTHON), "-m", "pipelines.preprocess", "--input", str(root / "in" / "*"),
-                           "--output", str(root / "out"), "--scenes-per-shard", "2", "--direct_num_workers=1"],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            str(ETL_PYTHON),
+            "-m",
+            "pipelines.preprocess",
+            "--input",
+            str(root / "in" / "*"),
+            "--output",
+            str(root / "out"),
+            "--scenes-per-shard",
+            "2",
+            "--direct_num_workers=1",
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return root / "out"
 

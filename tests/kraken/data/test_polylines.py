@@ -15,10 +15,9 @@ import pytest
 
 pytestmark = pytest.mark.train
 
-MTR_REFERENCE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "mtr"
-
 
 # --- MTR's code as the oracle ---------------------------------------------------------------
+
 
 def _rotate_points_along_z(points, angle):
     """What mtr.utils.common_utils.rotate_points_along_z does for (B, N, 2) points: each row's
@@ -53,7 +52,7 @@ def _load(name: str, path: Path, stubs: dict):
 
 
 @pytest.fixture(scope="module")
-def mtr():
+def mtr(mtr_reference_path):
     """MTR's waymo_dataset.py, data_preprocess.py and waymo_types.py, run unmodified.
 
     Their imports that are not installed here are stand-ins, none of them used by the functions
@@ -61,27 +60,44 @@ def mtr():
     tensorflow, tqdm and waymo_open_dataset (file reading and protos). mtr.utils.common_utils
     holds rotate_points_along_z, written above, which create_map_data_for_center_objects calls.
     """
-    if not (MTR_REFERENCE / "waymo_dataset.py").is_file():
-        pytest.skip(f"MTR reference code not found at {MTR_REFERENCE} (it lives in shared/ beside the repo)")
+    reference = mtr_reference_path
+    if not (reference / "waymo_dataset.py").is_file():
+        pytest.skip(f"MTR's waymo_dataset.py not found in {reference} (KRAKEN_reference)")
     pytest.importorskip("torch")
-    waymo_types = _load("waymo_types", MTR_REFERENCE / "waymo_types.py", {})
+    waymo_types = _load("waymo_types", reference / "waymo_types.py", {})
     protos = types.ModuleType("waymo_open_dataset.protos")
     protos.scenario_pb2 = types.ModuleType("waymo_open_dataset.protos.scenario_pb2")
     tqdm = types.ModuleType("tqdm")
     tqdm.tqdm = None
-    preprocess = _load("mtr_data_preprocess", MTR_REFERENCE / "data_preprocess.py", {
-        "tensorflow": types.ModuleType("tensorflow"), "tqdm": tqdm,
-        "waymo_open_dataset": types.ModuleType("waymo_open_dataset"), "waymo_open_dataset.protos": protos,
-        "waymo_open_dataset.protos.scenario_pb2": protos.scenario_pb2, "waymo_types": waymo_types})
+    preprocess = _load(
+        "mtr_data_preprocess",
+        reference / "data_preprocess.py",
+        {
+            "tensorflow": types.ModuleType("tensorflow"),
+            "tqdm": tqdm,
+            "waymo_open_dataset": types.ModuleType("waymo_open_dataset"),
+            "waymo_open_dataset.protos": protos,
+            "waymo_open_dataset.protos.scenario_pb2": protos.scenario_pb2,
+            "waymo_types": waymo_types,
+        },
+    )
     dataset = types.ModuleType("mtr.datasets.dataset")
     dataset.DatasetTemplate = object
     utils = types.ModuleType("mtr.utils")
     utils.common_utils = types.SimpleNamespace(rotate_points_along_z=_rotate_points_along_z)
     config = types.ModuleType("mtr.config")
     config.cfg = None
-    waymo_dataset = _load("mtr_waymo_dataset", MTR_REFERENCE / "waymo_dataset.py", {
-        "mtr": types.ModuleType("mtr"), "mtr.datasets": types.ModuleType("mtr.datasets"),
-        "mtr.datasets.dataset": dataset, "mtr.utils": utils, "mtr.config": config})
+    waymo_dataset = _load(
+        "mtr_waymo_dataset",
+        reference / "waymo_dataset.py",
+        {
+            "mtr": types.ModuleType("mtr"),
+            "mtr.datasets": types.ModuleType("mtr.datasets"),
+            "mtr.datasets.dataset": dataset,
+            "mtr.utils": utils,
+            "mtr.config": config,
+        },
+    )
     return types.SimpleNamespace(types=waymo_types, preprocess=preprocess, dataset=waymo_dataset.WaymoDataset)
 
 
@@ -131,6 +147,7 @@ def padded_segments(segments, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 # --- samples -------------------------------------------------------------------------------
 
+
 def _vector_config():
     from kraken.features import ContentsConfig, FeaturizeConfig
 
@@ -150,10 +167,9 @@ def womd_sample(womd_fixture_path):
 @pytest.fixture(scope="module")
 def synthetic_samples():
     """Three generated scenes of different sizes and the hand-built one with every map kind."""
-    from tests.helpers import make_scene
-
     from kraken.features import sample_from_scene
     from kraken.synth import generate_scene
+    from tests.helpers import make_scene
 
     scenes = [generate_scene(seed, "training", 0, i) for seed, i in ((0, 0), (1, 3), (2, 5))] + [make_scene()]
     return [sample_from_scene(scene, _vector_config()) for scene in scenes]
@@ -171,16 +187,22 @@ def test_segments_equal_mtr_on_the_womd_record(womd_sample, mtr, points, break_d
     config = SegmentConfig(points=points, break_distance=break_distance, point_interval=interval)
     segments = segments_from_roadgraph(womd_sample.roadgraph, config)
     want, want_mask = mtr.dataset.generate_batch_polylines_from_map(
-        mtr_all_polylines(womd_sample.roadgraph, mtr), point_sampled_interval=interval,
-        vector_break_dist_thresh=break_distance, num_points_each_polyline=points)
+        mtr_all_polylines(womd_sample.roadgraph, mtr),
+        point_sampled_interval=interval,
+        vector_break_dist_thresh=break_distance,
+        num_points_each_polyline=points,
+    )
     got, got_mask = padded_segments(segments, points)
     np.testing.assert_array_equal(got, want.numpy())
     np.testing.assert_array_equal(got_mask, want_mask.numpy())
     if config == SegmentConfig():
         # The record has runs that cross from one feature into the next: the reason MTR's
         # single sequence is kept rather than cutting feature by feature.
-        crossing = [s for s in range(segments.num_segments)
-                    if len(set(segments.feature[segments.offsets[s]:segments.offsets[s + 1]])) > 1]
+        crossing = [
+            s
+            for s in range(segments.num_segments)
+            if len(set(segments.feature[segments.offsets[s] : segments.offsets[s + 1]])) > 1
+        ]
         assert len(crossing) >= 5
 
 
@@ -192,8 +214,11 @@ def test_segments_equal_mtr_on_synthetic_scenes(synthetic_samples, mtr, points, 
     for sample in synthetic_samples:
         segments = segments_from_roadgraph(sample.roadgraph, config)
         want, want_mask = mtr.dataset.generate_batch_polylines_from_map(
-            mtr_all_polylines(sample.roadgraph, mtr), point_sampled_interval=interval,
-            vector_break_dist_thresh=break_distance, num_points_each_polyline=points)
+            mtr_all_polylines(sample.roadgraph, mtr),
+            point_sampled_interval=interval,
+            vector_break_dist_thresh=break_distance,
+            num_points_each_polyline=points,
+        )
         got, got_mask = padded_segments(segments, points)
         np.testing.assert_array_equal(got, want.numpy(), err_msg=sample.scenario_id)
         np.testing.assert_array_equal(got_mask, want_mask.numpy(), err_msg=sample.scenario_id)
@@ -222,8 +247,9 @@ def test_segment_fields_follow_the_roadgraph(synthetic_samples):
 
 
 @pytest.mark.parametrize("points, break_distance, interval", CONFIGS + [(5, 0.3, 2)])
-def test_segments_cut_on_the_device_equal_the_numpy_cut(womd_sample, synthetic_samples, points, break_distance,
-                                                         interval):
+def test_segments_cut_on_the_device_equal_the_numpy_cut(
+    womd_sample, synthetic_samples, points, break_distance, interval
+):
     """Batch.segments() (torch, over the batch's distinct maps) against segments_from_roadgraph
     per scene, field by field and bit for bit; rows of one scene share its map, and a scene
     whose features have no points gives no segment."""
@@ -232,8 +258,12 @@ def test_segments_cut_on_the_device_equal_the_numpy_cut(womd_sample, synthetic_s
     from kraken.scene import Ragged
 
     last = synthetic_samples[-1]
-    no_points = dataclasses.replace(last, roadgraph=dataclasses.replace(
-        last.roadgraph, points=Ragged(np.zeros(last.roadgraph.num_features + 1, np.int64), np.zeros((0, 3)))))
+    no_points = dataclasses.replace(
+        last,
+        roadgraph=dataclasses.replace(
+            last.roadgraph, points=Ragged(np.zeros(last.roadgraph.num_features + 1, np.int64), np.zeros((0, 3)))
+        ),
+    )
     samples = [womd_sample, *synthetic_samples, no_points]
     rows = [samples[i] for i in (0, 1, 1, 2, 4, 3, 0, 5)]  # repeats share a map; row 6 repeats row 0
     config = SegmentConfig(points=points, break_distance=break_distance, point_interval=interval)
@@ -251,8 +281,9 @@ def test_segments_cut_on_the_device_equal_the_numpy_cut(womd_sample, synthetic_s
         np.testing.assert_array_equal(cut.map[a:b].numpy(), d)
         p = slice(point_base, point_base + len(want.points))
         for name in ("points", "direction", "type", "feature"):
-            np.testing.assert_array_equal(getattr(cut, name)[p].numpy(), getattr(want, name),
-                                          err_msg=f"{sample.scenario_id} {name}")
+            np.testing.assert_array_equal(
+                getattr(cut, name)[p].numpy(), getattr(want, name), err_msg=f"{sample.scenario_id} {name}"
+            )
         ids = np.arange(a, b)
         np.testing.assert_array_equal(cut.previous[a:b].numpy(), np.where(want.follows, ids - 1, -1))
         follows_next = np.append(want.follows[1:], False)
@@ -263,6 +294,7 @@ def test_segments_cut_on_the_device_equal_the_numpy_cut(womd_sample, synthetic_s
 
 # --- per-agent polylines -------------------------------------------------------------------
 
+
 def reference_polylines(segments, current: np.ndarray, agent: int, k: int, offset=(30.0, 0.0)) -> dict:
     """One agent's k nearest segments in its frame, written out plainly in float64."""
     x, y, heading = (float(v) for v in current[agent, :3])
@@ -272,10 +304,18 @@ def reference_polylines(segments, current: np.ndarray, agent: int, k: int, offse
     centers = np.array([segments.points[a:b, :2].astype(np.float64).mean(axis=0) for a, b in bounds])
     nearest = np.argsort(np.linalg.norm(centers - ahead, axis=1), kind="stable")[:k]
     n = int(np.diff(segments.offsets).max())
-    out = {"points": np.zeros((k, n, 3)), "direction": np.zeros((k, n, 3)), "type": np.zeros((k, n), np.int8),
-           "feature": np.full((k, n), -1, np.int32), "valid": np.zeros((k, n), bool), "mask": np.zeros(k, bool),
-           "center": np.zeros((k, 3)), "segment_local": np.full(k, -1), "previous": np.full(k, -1),
-           "next": np.full(k, -1)}
+    out = {
+        "points": np.zeros((k, n, 3)),
+        "direction": np.zeros((k, n, 3)),
+        "type": np.zeros((k, n), np.int8),
+        "feature": np.full((k, n), -1, np.int32),
+        "valid": np.zeros((k, n), bool),
+        "mask": np.zeros(k, bool),
+        "center": np.zeros((k, 3)),
+        "segment_local": np.full(k, -1),
+        "previous": np.full(k, -1),
+        "next": np.full(k, -1),
+    }
     slot = {int(seg): j for j, seg in enumerate(nearest)}
     for j, seg in enumerate(nearest):
         a, b = bounds[seg]
@@ -363,10 +403,12 @@ def test_polylines_equal_mtr_create_map_data_for_center_objects(womd_sample, mtr
     center_objects[:, [0, 1, 6, 7, 8, 3, 4, 5]] = pose
     center_objects[:, 9] = 1
     config = types.SimpleNamespace(get=lambda key, default=None: default, NUM_OF_SRC_POLYLINES=768)
-    this = types.SimpleNamespace(dataset_cfg=config,
-                                 generate_batch_polylines_from_map=mtr.dataset.generate_batch_polylines_from_map)
+    this = types.SimpleNamespace(
+        dataset_cfg=config, generate_batch_polylines_from_map=mtr.dataset.generate_batch_polylines_from_map
+    )
     want, want_mask, want_center = mtr.dataset.create_map_data_for_center_objects(
-        this, center_objects, {"all_polylines": mtr_all_polylines(womd_sample.roadgraph, mtr)}, (30.0, 0))
+        this, center_objects, {"all_polylines": mtr_all_polylines(womd_sample.roadgraph, mtr)}, (30.0, 0)
+    )
     assert SegmentConfig() == SegmentConfig(points=20, break_distance=1.0, point_interval=1)
     np.testing.assert_array_equal(lines.valid.numpy(), want_mask.astype(bool))
     np.testing.assert_allclose(lines.features().numpy(), want, atol=2e-4)
@@ -449,8 +491,9 @@ def collate_nbytes_without_segments(samples) -> int:
     return collate([Item(s) for s in samples]).nbytes
 
 
-@pytest.mark.skipif(not importlib.util.find_spec("torch") or not __import__("torch").cuda.is_available(),
-                    reason="no CUDA device")
+@pytest.mark.skipif(
+    not importlib.util.find_spec("torch") or not __import__("torch").cuda.is_available(), reason="no CUDA device"
+)
 def test_polylines_on_the_device_equal_the_cpu(synthetic_samples):
     import torch
 
@@ -465,6 +508,7 @@ def test_polylines_on_the_device_equal_the_cpu(synthetic_samples):
 
 
 # --- reading only what a view needs --------------------------------------------------------
+
 
 def test_decode_members_leaves_out_what_contents_does_not_ask_for(samples):
     from kraken.errors import FormatError
@@ -488,8 +532,10 @@ def test_decode_members_leaves_out_what_contents_does_not_ask_for(samples):
 def test_stream_and_zarr_read_only_the_contents_asked_for(tar_paths, shard_dir, contents):
     from kraken.data import ShardStream, ZarrScenes
 
-    for ds in (ShardStream(tar_paths, contents=contents, shuffle_buffer=0),
-               ZarrScenes(shard_dir / "manifest.json", contents=contents)):
+    for ds in (
+        ShardStream(tar_paths, contents=contents, shuffle_buffer=0),
+        ZarrScenes(shard_dir / "manifest.json", contents=contents),
+    ):
         sample = next(iter(ds)).sample if isinstance(ds, ShardStream) else ds[0].sample
         assert sample.meta["contents"] == list(contents or ("rasters", "vectors"))
         assert (sample.roadgraph is not None) == (contents != ("rasters",))
@@ -507,8 +553,9 @@ def test_a_loader_over_the_vector_view(tar_paths, samples):
     from kraken.data.polylines import SegmentConfig
 
     ds = ShardStream(tar_paths, view="scene", contents=("vectors",), shuffle_buffer=0)
-    loader = DataLoader(ds, batch_size=4, num_workers=2,
-                        collate_fn=functools.partial(collate, segments=SegmentConfig()))
+    loader = DataLoader(
+        ds, batch_size=4, num_workers=2, collate_fn=functools.partial(collate, segments=SegmentConfig())
+    )
     seen = 0
     for batch in loader:
         assert batch.raster is None and batch.map_points is not None

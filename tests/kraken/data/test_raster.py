@@ -30,16 +30,24 @@ def _edge_samples(base, size: int = 24, seed: int = 0):
     rng = np.random.default_rng(seed)
     shapes = {"raster_map": (11, size, size), "raster_velocity": (6, size, size)}
     empty = {k: np.zeros(v, np.uint8 if k == "raster_map" else np.int16) for k, v in shapes.items()}
-    full = {"raster_map": rng.integers(1, 256, shapes["raster_map"]).astype(np.uint8),
-            "raster_velocity": (rng.integers(1, 32767, shapes["raster_velocity"])
-                                * rng.choice([-1, 1], shapes["raster_velocity"])).astype(np.int16)}
+    full = {
+        "raster_map": rng.integers(1, 256, shapes["raster_map"]).astype(np.uint8),
+        "raster_velocity": (
+            rng.integers(1, 32767, shapes["raster_velocity"]) * rng.choice([-1, 1], shapes["raster_velocity"])
+        ).astype(np.int16),
+    }
     ends = {k: v.copy() for k, v in empty.items()}
     for v in ends.values():
         v.reshape(-1)[[0, -1]] = [7, -32768] if v.dtype == np.int16 else [7, 255]
-    noisy = {"raster_map": (rng.random(shapes["raster_map"]) < 0.3) * rng.integers(0, 256, shapes["raster_map"]),
-             "raster_velocity": (rng.random(shapes["raster_velocity"]) < 0.05)
-             * rng.integers(-32768, 32768, shapes["raster_velocity"])}
-    noisy = {"raster_map": noisy["raster_map"].astype(np.uint8), "raster_velocity": noisy["raster_velocity"].astype(np.int16)}
+    noisy = {
+        "raster_map": (rng.random(shapes["raster_map"]) < 0.3) * rng.integers(0, 256, shapes["raster_map"]),
+        "raster_velocity": (rng.random(shapes["raster_velocity"]) < 0.05)
+        * rng.integers(-32768, 32768, shapes["raster_velocity"]),
+    }
+    noisy = {
+        "raster_map": noisy["raster_map"].astype(np.uint8),
+        "raster_velocity": noisy["raster_velocity"].astype(np.int16),
+    }
     meta = {**base.meta, "raster_size": size}  # the meta's geometry must match the rasters
     return [dataclasses.replace(base, meta=meta, **r) for r in (empty, full, ends, noisy)]
 
@@ -52,8 +60,12 @@ def _assert_expands_to_dense(dense_samples):
     dense = collate([Item(s) for s in dense_samples])
     sparse = collate([Item(_sparse(s)) for s in dense_samples])
     assert sparse.raster_map is None and sparse.raster is not None
-    for how, (m, v) in {"numpy": sparse.rasters(), "numpy reused": sparse.rasters(reuse=True),
-                        "torch ops": sparse.raster._expand_torch(), "dense()": sparse.dense().rasters()}.items():
+    for how, (m, v) in {
+        "numpy": sparse.rasters(),
+        "numpy reused": sparse.rasters(reuse=True),
+        "torch ops": sparse.raster._expand_torch(),
+        "dense()": sparse.dense().rasters(),
+    }.items():
         assert m.dtype == torch.uint8 and v.dtype == torch.int16, how
         assert m.is_contiguous() and v.is_contiguous(), how
         assert torch.equal(m, dense.raster_map) and torch.equal(v, dense.raster_velocity), how
@@ -76,8 +88,10 @@ def test_expansion_is_bit_identical_on_the_real_fixture(womd_fixture_path, sampl
     from kraken.womd.decode import scene_from_scenario_bytes
     from kraken.womd.tfrecord import read_records
 
-    real = [sample_from_scene(scene_from_scenario_bytes(r.data), source="real", record=r.index)
-            for r in read_records(str(womd_fixture_path))]  # 400 px, the pipeline's default
+    real = [
+        sample_from_scene(scene_from_scenario_bytes(r.data), source="real", record=r.index)
+        for r in read_records(str(womd_fixture_path))
+    ]  # 400 px, the pipeline's default
     _assert_expands_to_dense(real + real)
     sparse = _sparse(real[0]).sparse_raster
     # ~0.26 MB of entries against 3.7 MB of dense planes.
@@ -89,8 +103,8 @@ def test_reused_buffers_never_overwrite_a_raster_still_held(samples):
 
     from kraken.data import Item, collate
 
-    batches = [collate([Item(_sparse(s)) for s in samples[k:k + 3]]) for k in range(0, 12, 3)]
-    dense = [collate([Item(s) for s in samples[k:k + 3]]) for k in range(0, 12, 3)]
+    batches = [collate([Item(_sparse(s)) for s in samples[k : k + 3]]) for k in range(0, 12, 3)]
+    dense = [collate([Item(s) for s in samples[k : k + 3]]) for k in range(0, 12, 3)]
     held = batches[0].rasters(reuse=True)
     row = batches[1].rasters(reuse=True)[0][1]  # a view alone keeps its buffer in use
     for batch, want in zip(batches[2:] * 3, dense[2:] * 3):  # buffers come back and are cleared
@@ -107,9 +121,12 @@ def test_collate_refuses_mixed_forms_and_sizes(samples):
     with pytest.raises(ValueError, match="all have sparse, all dense or all no rasters"):
         collate([Item(samples[0]), Item(_sparse(samples[1]))])
     small = make_samples(1)[0]
-    other = dataclasses.replace(small, raster_map=small.raster_map[:, :32, :32].copy(),
-                                raster_velocity=small.raster_velocity[:, :32, :32].copy(),
-                                meta={**small.meta, "raster_size": 32})
+    other = dataclasses.replace(
+        small,
+        raster_map=small.raster_map[:, :32, :32].copy(),
+        raster_velocity=small.raster_velocity[:, :32, :32].copy(),
+        meta={**small.meta, "raster_size": 32},
+    )
     with pytest.raises(ValueError, match="one raster geometry: .* has 32 px x 0.75 m/px"):
         collate([Item(_sparse(samples[0])), Item(_sparse(other))])
     # The same size at another resolution, or rotated: as different to a model.

@@ -23,8 +23,10 @@ def test_compressed_and_pax_tars_read_like_plain_ones(tmp_path, samples):
     plain = write_tar(tmp_path / "plain.tar", samples[:3])
     data = plain.read_bytes()
     (tmp_path / "plain.tar.gz").write_bytes(gzip.compress(data))
-    with (tarfile.open(tmp_path / "pax.tar", "w", format=tarfile.PAX_FORMAT, pax_headers={"comment": "pax"}) as out,
-          tarfile.open(plain) as src):
+    with (
+        tarfile.open(tmp_path / "pax.tar", "w", format=tarfile.PAX_FORMAT, pax_headers={"comment": "pax"}) as out,
+        tarfile.open(plain) as src,
+    ):
         for member in src:
             out.addfile(member, src.extractfile(member))
     expected = _members(read_tar_shard(str(plain)))

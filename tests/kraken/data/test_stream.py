@@ -58,8 +58,11 @@ def test_order_depends_on_seed_and_epoch_only(tar_paths, samples):
     assert order(2, 0) != first
     # Without shuffles, shards in list order and samples in tar order.
     plain = ShardStream(tar_paths, shuffle_shards=False, shuffle_buffer=0)
-    in_tar_order = [s.scenario_id for k in range(0, len(samples), 2) for s in
-                    sorted(samples[k:k + 2], key=lambda s: s.scenario_id)]
+    in_tar_order = [
+        s.scenario_id
+        for k in range(0, len(samples), 2)
+        for s in sorted(samples[k : k + 2], key=lambda s: s.scenario_id)
+    ]
     assert [k for k, _ in _keys(_loader(plain, workers=0))] == in_tar_order
 
 
@@ -132,10 +135,12 @@ def test_shards_from_manifest_patterns_and_urls(shard_dir, tar_paths, samples):
     assert [s.url for s in shards_from_manifest(str(shard_dir), "zarr")] == [p[:-4] + ".zarr" for p in tar_paths]
     everything = _expected(samples, "scene")
     assert ShardStream(str(shard_dir / "manifest.json")).num_scenes == len(samples)
-    for source in (str(shard_dir / "manifest.json"),
-                   str(shard_dir / "shards" / "training-{000000..000007}.tar"),
-                   [f"file://{p}" for p in tar_paths],              # fsspec / file URLs
-                   [f"pipe:cat {p}" for p in tar_paths]):           # webdataset's pipe: route
+    for source in (
+        str(shard_dir / "manifest.json"),
+        str(shard_dir / "shards" / "training-{000000..000007}.tar"),
+        [f"file://{p}" for p in tar_paths],  # fsspec / file URLs
+        [f"pipe:cat {p}" for p in tar_paths],
+    ):  # webdataset's pipe: route
         assert Counter(_keys(_loader(ShardStream(source, shuffle_buffer=2), workers=0))) == everything, source
 
 
@@ -173,7 +178,9 @@ def test_spawned_workers_keep_the_rank_given_at_construction(tar_paths):
     # so ranks 0 and 1 of 2 still read disjoint halves.
     from kraken.data import ShardStream
 
-    halves = [_keys(_loader(ShardStream(tar_paths, seed=2, rank=r, world_size=2), multiprocessing_context="spawn"))
-              for r in (0, 1)]
+    halves = [
+        _keys(_loader(ShardStream(tar_paths, seed=2, rank=r, world_size=2), multiprocessing_context="spawn"))
+        for r in (0, 1)
+    ]
     assert halves[0] and halves[1] and not set(halves[0]) & set(halves[1])
     assert len(halves[0]) + len(halves[1]) == len(tar_paths) * 2

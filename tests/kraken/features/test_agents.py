@@ -115,9 +115,14 @@ def test_history_does_not_depend_on_the_global_frame():
     angle = 0.7
     c, s = np.cos(angle), np.sin(angle)
     tr = scene.tracks
-    rotated = replace(tr, x=c * tr.x - s * tr.y, y=s * tr.x + c * tr.y,
-                      heading=np.where(tr.valid, wrap_angle(tr.heading + angle), 0).astype(np.float32),
-                      vx=(c * tr.vx - s * tr.vy).astype(np.float32), vy=(s * tr.vx + c * tr.vy).astype(np.float32))
+    rotated = replace(
+        tr,
+        x=c * tr.x - s * tr.y,
+        y=s * tr.x + c * tr.y,
+        heading=np.where(tr.valid, wrap_angle(tr.heading + angle), 0).astype(np.float32),
+        vx=(c * tr.vx - s * tr.vy).astype(np.float32),
+        vy=(s * tr.vx + c * tr.vy).astype(np.float32),
+    )
     scene_r = replace(scene, tracks=rotated)
     b = agent_features_from_scene(scene_r, _origin(scene_r))
     np.testing.assert_allclose(a.history, b.history, atol=1e-4)

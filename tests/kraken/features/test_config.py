@@ -63,8 +63,10 @@ def test_fields_left_out_keep_their_defaults_and_an_empty_file_is_the_default(tm
     assert config.agents == AgentConfig(history_steps=5, max_gap=0)
     # An integer resolution is the same config (and hash) as the float.
     assert config.raster == RasterConfig(resolution=1.0) and isinstance(config.raster.resolution, float)
-    assert config.config_hash() == FeaturizeConfig(RasterConfig(resolution=1.0), AgentConfig(history_steps=5,
-                                                                                             max_gap=0)).config_hash()
+    assert (
+        config.config_hash()
+        == FeaturizeConfig(RasterConfig(resolution=1.0), AgentConfig(history_steps=5, max_gap=0)).config_hash()
+    )
 
 
 def test_states_by_name_or_code():
@@ -72,28 +74,34 @@ def test_states_by_name_or_code():
     assert config.raster.unavailable_states == (SignalState.FLASHING_STOP, SignalState.STOP)
 
 
-@pytest.mark.parametrize("text, message", [
-    ("[rastr]\nsize = 200\n", r"unknown table\(s\) \['rastr'\]"),
-    ("size = 200\n", r"unknown table\(s\) \['size'\]"),
-    ("raster = 3\n", r"raster should be a table"),
-    ("[raster]\nsise = 200\n", r"unknown field\(s\) raster.sise; known: raster.size, raster.resolution"),
-    ("[agents]\nhistory = 3\n", r"unknown field\(s\) agents.history;"),
-    ('[raster]\nsize = "200"\n', r"raster.size should be an integer, got '200'"),
-    ("[raster]\nsize = 200.0\n", r"raster.size should be an integer, got 200.0"),
-    ("[raster]\nsize = true\n", r"raster.size should be an integer, got True"),
-    ('[raster]\nresolution = "0.5"\n', r"raster.resolution should be a number, got '0.5'"),
-    ("[raster]\nresolution = nan\n", r"raster.resolution should be a number, got nan"),
-    ("[raster]\nrotate_to_sdc = 1\n", r"raster.rotate_to_sdc should be true or false, got 1"),
-    ('[raster]\nunavailable_states = "STOP"\n', r"raster.unavailable_states should be a list"),
-    ('[raster]\nunavailable_states = ["RED"]\n', r"raster.unavailable_states should hold SignalState names .* got 'RED'"),
-    ("[raster]\nunavailable_states = [42]\n", r"raster.unavailable_states should hold SignalState names .* got 42"),
-    ("[agents]\nmax_gap = 2.5\n", r"agents.max_gap should be an integer, got 2.5"),
-    # Values of the right type that the config's own checks refuse.
-    ("[raster]\nsize = 0\n", r"\[raster\] size should be an int in 1..8192, got 0"),
-    ("[raster]\nresolution = -1\n", r"\[raster\] resolution should be a finite number > 0"),
-    ("[agents]\nhistory_steps = 0\n", r"\[agents\] history_steps should be >= 1, got 0"),
-    ("[raster\nsize = 1\n", r"not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("[rastr]\nsize = 200\n", r"unknown table\(s\) \['rastr'\]"),
+        ("size = 200\n", r"unknown table\(s\) \['size'\]"),
+        ("raster = 3\n", r"raster should be a table"),
+        ("[raster]\nsise = 200\n", r"unknown field\(s\) raster.sise; known: raster.size, raster.resolution"),
+        ("[agents]\nhistory = 3\n", r"unknown field\(s\) agents.history;"),
+        ('[raster]\nsize = "200"\n', r"raster.size should be an integer, got '200'"),
+        ("[raster]\nsize = 200.0\n", r"raster.size should be an integer, got 200.0"),
+        ("[raster]\nsize = true\n", r"raster.size should be an integer, got True"),
+        ('[raster]\nresolution = "0.5"\n', r"raster.resolution should be a number, got '0.5'"),
+        ("[raster]\nresolution = nan\n", r"raster.resolution should be a number, got nan"),
+        ("[raster]\nrotate_to_sdc = 1\n", r"raster.rotate_to_sdc should be true or false, got 1"),
+        ('[raster]\nunavailable_states = "STOP"\n', r"raster.unavailable_states should be a list"),
+        (
+            '[raster]\nunavailable_states = ["RED"]\n',
+            r"raster.unavailable_states should hold SignalState names .* got 'RED'",
+        ),
+        ("[raster]\nunavailable_states = [42]\n", r"raster.unavailable_states should hold SignalState names .* got 42"),
+        ("[agents]\nmax_gap = 2.5\n", r"agents.max_gap should be an integer, got 2.5"),
+        # Values of the right type that the config's own checks refuse.
+        ("[raster]\nsize = 0\n", r"\[raster\] size should be an int in 1..8192, got 0"),
+        ("[raster]\nresolution = -1\n", r"\[raster\] resolution should be a finite number > 0"),
+        ("[agents]\nhistory_steps = 0\n", r"\[agents\] history_steps should be >= 1, got 0"),
+        ("[raster\nsize = 1\n", r"not valid TOML"),
+    ],
+)
 def test_bad_files_name_the_file_and_the_field(tmp_path, text, message):
     path = tmp_path / "bad.toml"
     path.write_text(text)

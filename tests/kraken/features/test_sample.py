@@ -22,12 +22,24 @@ def test_empty_map_is_refused():
     rg = scene.roadgraph
     keep = np.zeros(rg.num_features, bool)
     empty = type(rg)(
-        id=rg.id[keep], kind=rg.kind[keep], type=rg.type[keep],
+        id=rg.id[keep],
+        kind=rg.kind[keep],
+        type=rg.type[keep],
         points=type(rg.points)(np.zeros(1, np.int64), rg.points.values[:0]),
-        speed_limit_mph=rg.speed_limit_mph[keep], interpolating=rg.interpolating[keep],
-        **{n: type(rg.points)(np.zeros(1, np.int64), getattr(rg, n).values[:0])
-           for n in ("entry_lanes", "exit_lanes", "stop_sign_lanes", "left_neighbors", "right_neighbors",
-                     "left_boundaries", "right_boundaries")},
+        speed_limit_mph=rg.speed_limit_mph[keep],
+        interpolating=rg.interpolating[keep],
+        **{
+            n: type(rg.points)(np.zeros(1, np.int64), getattr(rg, n).values[:0])
+            for n in (
+                "entry_lanes",
+                "exit_lanes",
+                "stop_sign_lanes",
+                "left_neighbors",
+                "right_neighbors",
+                "left_boundaries",
+                "right_boundaries",
+            )
+        },
     )
     with pytest.raises(RecordError) as info:
         sample_from_scene(replace(scene, roadgraph=empty), source="f.tfrecord", record=3)
@@ -51,8 +63,10 @@ def _changed(value):
     return value[:-1]  # a tuple of options: one fewer
 
 
-@pytest.mark.parametrize("part, name", [(part, f.name) for part in ("raster", "agents")
-                                        for f in dataclasses.fields(getattr(FeaturizeConfig(), part))])
+@pytest.mark.parametrize(
+    "part, name",
+    [(part, f.name) for part in ("raster", "agents") for f in dataclasses.fields(getattr(FeaturizeConfig(), part))],
+)
 def test_config_hash_tracks_every_field(part, name):
     base = FeaturizeConfig()
     sub = getattr(base, part)
@@ -65,10 +79,20 @@ def test_config_hash_is_the_same_in_another_process():
     # Shards written by one run are checked against the hash of another: it must not depend on
     # the process (builtin hash() would, through PYTHONHASHSEED).
     config = FeaturizeConfig(raster=RasterConfig(rotate_to_sdc=True))
-    code = ("from kraken.features import FeaturizeConfig; from kraken.raster import RasterConfig; "
-            "print(FeaturizeConfig(raster=RasterConfig(rotate_to_sdc=True)).config_hash())")
-    hashes = {subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONHASHSEED": seed},
-                             capture_output=True, text=True, check=True).stdout.strip() for seed in ("1", "2")}
+    code = (
+        "from kraken.features import FeaturizeConfig; from kraken.raster import RasterConfig; "
+        "print(FeaturizeConfig(raster=RasterConfig(rotate_to_sdc=True)).config_hash())"
+    )
+    hashes = {
+        subprocess.run(
+            [sys.executable, "-c", code],
+            env={**os.environ, "PYTHONHASHSEED": seed},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        for seed in ("1", "2")
+    }
     assert hashes == {config.config_hash()}
 
 

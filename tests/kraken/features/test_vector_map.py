@@ -26,8 +26,17 @@ ROUNDING_M = POINT_UNIT / 2 + 1e-9
 SEEDS = range(6)
 # "helpers" is tests/helpers.make_scene: the one scene with an interpolating lane.
 CASES = ["real", "helpers", *(f"seed{s}" for s in SEEDS)]
-ATTRIBUTES = ("speed_limit_mph", "interpolating", "entry_lanes", "exit_lanes", "stop_sign_lanes",
-              "left_neighbors", "right_neighbors", "left_boundaries", "right_boundaries")
+ATTRIBUTES = (
+    "speed_limit_mph",
+    "interpolating",
+    "entry_lanes",
+    "exit_lanes",
+    "stop_sign_lanes",
+    "left_neighbors",
+    "right_neighbors",
+    "left_boundaries",
+    "right_boundaries",
+)
 SIGNALLED = "seed2"  # a synthetic scene with signals, stop signs and crosswalks
 POLYGON_KINDS = (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP, MapFeatureKind.DRIVEWAY)
 
@@ -45,8 +54,9 @@ def scenario_bytes(case: str, request) -> bytes:
 def stored_sample(data: bytes, fmt: str, config: FeaturizeConfig | None = None):
     """The sample as its shard holds it: featurized as the pipeline does, encoded and decoded."""
     config = FeaturizeConfig() if config is None else config
-    sample = sample_from_scene(scene_from_record(data, fmt), config, input_format=fmt,
-                               absent_map_fields=absent_map_fields(fmt))
+    sample = sample_from_scene(
+        scene_from_record(data, fmt), config, input_format=fmt, absent_map_fields=absent_map_fields(fmt)
+    )
     return decode_members(encode_members(sample))
 
 
@@ -70,24 +80,44 @@ def proto_features(proto) -> list[dict]:
         else:
             points = member.polygon if which in ("crosswalk", "speed_bump", "driveway") else member.polyline
         lane = member if which == "lane" else None
-        out.append({
-            "id": feature.id,
-            # The oneof member's field number, from the proto's own descriptor.
-            "kind": feature.DESCRIPTOR.fields_by_name[which].number,
-            "type": member.type if which in ("lane", "road_line", "road_edge") else 0,
-            "points": np.array([[p.x, p.y, p.z] for p in points], np.float64).reshape(-1, 3),
-            "speed_limit_mph": lane.speed_limit_mph if lane else 0.0,
-            "interpolating": lane.interpolating if lane else False,
-            "entry_lanes": list(lane.entry_lanes) if lane else [],
-            "exit_lanes": list(lane.exit_lanes) if lane else [],
-            "stop_sign_lanes": list(member.lane) if which == "stop_sign" else [],
-            **{f"{side}_neighbors": [[n.feature_id, n.self_start_index, n.self_end_index, n.neighbor_start_index,
-                                      n.neighbor_end_index] for n in getattr(lane, f"{side}_neighbors")] if lane else []
-               for side in ("left", "right")},
-            **{f"{side}_boundaries": [[b.lane_start_index, b.lane_end_index, b.boundary_feature_id, b.boundary_type]
-                                      for b in getattr(lane, f"{side}_boundaries")] if lane else []
-               for side in ("left", "right")},
-        })
+        out.append(
+            {
+                "id": feature.id,
+                # The oneof member's field number, from the proto's own descriptor.
+                "kind": feature.DESCRIPTOR.fields_by_name[which].number,
+                "type": member.type if which in ("lane", "road_line", "road_edge") else 0,
+                "points": np.array([[p.x, p.y, p.z] for p in points], np.float64).reshape(-1, 3),
+                "speed_limit_mph": lane.speed_limit_mph if lane else 0.0,
+                "interpolating": lane.interpolating if lane else False,
+                "entry_lanes": list(lane.entry_lanes) if lane else [],
+                "exit_lanes": list(lane.exit_lanes) if lane else [],
+                "stop_sign_lanes": list(member.lane) if which == "stop_sign" else [],
+                **{
+                    f"{side}_neighbors": [
+                        [
+                            n.feature_id,
+                            n.self_start_index,
+                            n.self_end_index,
+                            n.neighbor_start_index,
+                            n.neighbor_end_index,
+                        ]
+                        for n in getattr(lane, f"{side}_neighbors")
+                    ]
+                    if lane
+                    else []
+                    for side in ("left", "right")
+                },
+                **{
+                    f"{side}_boundaries": [
+                        [b.lane_start_index, b.lane_end_index, b.boundary_feature_id, b.boundary_type]
+                        for b in getattr(lane, f"{side}_boundaries")
+                    ]
+                    if lane
+                    else []
+                    for side in ("left", "right")
+                },
+            }
+        )
     return out
 
 
@@ -100,10 +130,18 @@ def sample_features(sample) -> list[dict]:
     """proto_features' view of a sample's vector map."""
     rg = sample.roadgraph
     points = Ragged(rg.points.offsets, global_points(rg.points, sample.meta["origin"]))
-    return [{"id": int(rg.id[i]), "kind": int(rg.kind[i]), "type": int(rg.type[i]), "points": points.row(i),
-             "speed_limit_mph": float(rg.speed_limit_mph[i]), "interpolating": bool(rg.interpolating[i]),
-             **{name: getattr(rg, name).row(i).tolist() for name in ATTRIBUTES[2:]}}
-            for i in range(rg.num_features)]
+    return [
+        {
+            "id": int(rg.id[i]),
+            "kind": int(rg.kind[i]),
+            "type": int(rg.type[i]),
+            "points": points.row(i),
+            "speed_limit_mph": float(rg.speed_limit_mph[i]),
+            "interpolating": bool(rg.interpolating[i]),
+            **{name: getattr(rg, name).row(i).tolist() for name in ATTRIBUTES[2:]},
+        }
+        for i in range(rg.num_features)
+    ]
 
 
 def where(feature: dict, i: int) -> str:
@@ -118,7 +156,9 @@ def assert_map_matches_proto(sample, proto, tolerance: float = ROUNDING_M) -> No
     for i, (g, w) in enumerate(zip(got, want)):
         for name in ("kind", "type", *ATTRIBUTES):
             assert g[name] == w[name], f"{where(w, i)}: {name} {g[name]!r}, proto {w[name]!r}"
-        assert g["points"].shape == w["points"].shape, f"{where(w, i)}: {len(g['points'])} points, proto {len(w['points'])}"
+        assert g["points"].shape == w["points"].shape, (
+            f"{where(w, i)}: {len(g['points'])} points, proto {len(w['points'])}"
+        )
         off = np.abs(g["points"] - w["points"]).max(initial=0.0)
         assert off <= tolerance, f"{where(w, i)}: a point is {off * 100:.2f} cm off the proto's"
 
@@ -127,9 +167,15 @@ def history_states(proto, steps: int) -> list[list]:
     """(lane, state, stop point) of each of the `steps` steps up to the current one, oldest
     first; a step before the first or past the last dynamic_map_states has none."""
     rows = range(proto.current_time_index - steps + 1, proto.current_time_index + 1)
-    return [[(s.lane, s.state, (s.stop_point.x, s.stop_point.y, s.stop_point.z))
-             for s in proto.dynamic_map_states[t].lane_states] if 0 <= t < len(proto.dynamic_map_states) else []
-            for t in rows]
+    return [
+        [
+            (s.lane, s.state, (s.stop_point.x, s.stop_point.y, s.stop_point.z))
+            for s in proto.dynamic_map_states[t].lane_states
+        ]
+        if 0 <= t < len(proto.dynamic_map_states)
+        else []
+        for t in rows
+    ]
 
 
 def assert_signals_match_proto(sample, proto, tolerance: float = ROUNDING_M, slots: int | None = None) -> None:
@@ -181,8 +227,11 @@ def _shifted(sample, kind: MapFeatureKind | None, metres: float):
     return dataclasses.replace(sample, roadgraph=dataclasses.replace(rg, points=Ragged(rg.points.offsets, values)))
 
 
-@pytest.mark.parametrize("kind", [MapFeatureKind.LANE, MapFeatureKind.STOP_SIGN, MapFeatureKind.CROSSWALK, None],
-                         ids=["lane", "stop_sign", "crosswalk", "signal_stop_point"])
+@pytest.mark.parametrize(
+    "kind",
+    [MapFeatureKind.LANE, MapFeatureKind.STOP_SIGN, MapFeatureKind.CROSSWALK, None],
+    ids=["lane", "stop_sign", "crosswalk", "signal_stop_point"],
+)
 def test_a_point_2_cm_off_fails_the_comparison(kind, request):
     data = scenario_bytes(SIGNALLED, request)
     proto, sample = parse_proto(data), stored_sample(data, "scenario")

@@ -65,8 +65,13 @@ def mtr_polylines_from_roadgraph(roadgraph: RoadGraph, origin) -> np.ndarray:
     step = xyz - previous
     direction = step / np.clip(np.linalg.norm(step, axis=1, keepdims=True), 1e-6, None)
     keep = roadgraph.kind != MapFeatureKind.DRIVEWAY
-    types = np.array([MTR_POLYLINE_TYPE[(k, t)] if ok else 0
-                      for k, t, ok in zip(roadgraph.kind.tolist(), roadgraph.type.tolist(), keep)], np.float64)
+    types = np.array(
+        [
+            MTR_POLYLINE_TYPE[(k, t)] if ok else 0
+            for k, t, ok in zip(roadgraph.kind.tolist(), roadgraph.type.tolist(), keep)
+        ],
+        np.float64,
+    )
     out = np.concatenate([xyz, direction, np.repeat(types, points.lengths)[:, None]], axis=1)
     return out[np.repeat(keep, points.lengths)].astype(np.float32)
 
@@ -95,12 +100,17 @@ def without_driveways(proto):
 
 def test_the_type_table_is_mtrs(mtr):
     """Each entry, by MTR's own names: waymo_types' sub-type names, then polyline_type."""
-    names = {MapFeatureKind.LANE: mtr.lane_type, MapFeatureKind.ROAD_LINE: mtr.road_line_type,
-             MapFeatureKind.ROAD_EDGE: mtr.road_edge_type}
-    single = {MapFeatureKind.STOP_SIGN: "TYPE_STOP_SIGN", MapFeatureKind.CROSSWALK: "TYPE_CROSSWALK",
-              MapFeatureKind.SPEED_BUMP: "TYPE_SPEED_BUMP"}
-    want = {(kind, code): mtr.polyline_type[name] for kind, table in names.items()
-            for code, name in table.items()}
+    names = {
+        MapFeatureKind.LANE: mtr.lane_type,
+        MapFeatureKind.ROAD_LINE: mtr.road_line_type,
+        MapFeatureKind.ROAD_EDGE: mtr.road_edge_type,
+    }
+    single = {
+        MapFeatureKind.STOP_SIGN: "TYPE_STOP_SIGN",
+        MapFeatureKind.CROSSWALK: "TYPE_CROSSWALK",
+        MapFeatureKind.SPEED_BUMP: "TYPE_SPEED_BUMP",
+    }
+    want = {(kind, code): mtr.polyline_type[name] for kind, table in names.items() for code, name in table.items()}
     want.update({(kind, 0): mtr.polyline_type[name] for kind, name in single.items()})
     assert want == MTR_POLYLINE_TYPE
 
@@ -121,20 +131,30 @@ def test_our_polylines_are_mtrs(case, request, mtr):
     np.testing.assert_array_equal(got[:, 6], want[:, 6], err_msg="polyline type")
     position = np.abs(got[:, :3].astype(np.float64) - want[:, :3]).max(axis=1)
     # float32 positions: half a float32 step at the coordinate on top of the rounding.
-    assert (position <= ROUNDING_M + np.spacing(np.abs(want[:, :3]).max(axis=1))).all(), \
+    assert (position <= ROUNDING_M + np.spacing(np.abs(want[:, :3]).max(axis=1))).all(), (
         f"point {position.argmax()} is {position.max() * 100:.2f} cm off MTR's"
+    )
     segment = np.linalg.norm(want[:, :3].astype(np.float64) - np.roll(want[:, :3], 1, axis=0), axis=1)
     bound = DIRECTION_ERROR_M / np.maximum(segment, 1e-9) + FLOAT32_SLACK
     direction = np.linalg.norm(got[:, 3:6] - want[:, 3:6], axis=1)
     assert (direction <= bound).all(), f"point {np.argmax(direction - bound)}: direction off by {direction.max():.3g}"
     # Each feature's point range, kind by kind in map order.
-    ranges = np.cumsum(np.r_[0, [len(sample.roadgraph.points.row(i)) for i in range(sample.roadgraph.num_features)
-                                 if sample.roadgraph.kind[i] != MapFeatureKind.DRIVEWAY]])
+    ranges = np.cumsum(
+        np.r_[
+            0,
+            [
+                len(sample.roadgraph.points.row(i))
+                for i in range(sample.roadgraph.num_features)
+                if sample.roadgraph.kind[i] != MapFeatureKind.DRIVEWAY
+            ],
+        ]
+    )
     ours = [(int(i), k) for i, k in zip(sample.roadgraph.id, sample.roadgraph.kind) if k != MapFeatureKind.DRIVEWAY]
     for name in ("lane", "road_line", "road_edge", "stop_sign", "crosswalk", "speed_bump"):
         rows = [r for r, (_, k) in enumerate(ours) if k == MapFeatureKind[name.upper()]]
-        assert [(ours[r][0], (ranges[r], ranges[r + 1])) for r in rows] == \
-            [(info["id"], info["polyline_index"]) for info in theirs[name]], name
+        assert [(ours[r][0], (ranges[r], ranges[r + 1])) for r in rows] == [
+            (info["id"], info["polyline_index"]) for info in theirs[name]
+        ], name
 
 
 @pytest.mark.parametrize("case", CASES)

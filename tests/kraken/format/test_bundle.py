@@ -18,7 +18,9 @@ def test_every_dtype_round_trips(dtype, shuffle):
     rng = np.random.default_rng(0)
     raw = rng.integers(0, 256, size=3 * 4 * np.dtype(dtype).itemsize, dtype=np.uint8)
     array = raw.view(dtype).reshape(3, 4) if dtype != "|b1" else (raw[:12] % 2).astype(bool).reshape(3, 4)
-    out = decode_bundle(encode_bundle({"a": array, "empty": np.zeros((0, 5), dtype)}, shuffle=("a",) if shuffle else ()))
+    out = decode_bundle(
+        encode_bundle({"a": array, "empty": np.zeros((0, 5), dtype)}, shuffle=("a",) if shuffle else ())
+    )
     assert out["a"].dtype == np.dtype(dtype) and out["a"].shape == (3, 4)
     assert out["a"].tobytes() == array.tobytes()
     assert out["empty"].shape == (0, 5)

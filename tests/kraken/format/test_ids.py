@@ -29,6 +29,13 @@ def test_validates_index_finds_repeats_and_the_shard_of_an_id():
     seen.add("s2.tar", ["b", "é", "a"])
     assert seen.repeats() == ["s2.tar: scenario id b also in s0.tar", "s2.tar: scenario id a also in s0.tar"]
     assert [seen.shard_of(s) for s in ("a", "a\x00", "é", "c", "a\x00\x00", "x" * 100, None)] == [
-        "s0.tar", "s0.tar", "s2.tar", None, None, None, None]
+        "s0.tar",
+        "s0.tar",
+        "s2.tar",
+        None,
+        None,
+        None,
+        None,
+    ]
     empty = _SeenIds()
     assert empty.repeats() == [] and empty.shard_of("a") is None

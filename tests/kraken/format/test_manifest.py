@@ -39,7 +39,11 @@ def _store(root):
 
 def test_tree_digest_is_sha256_of_sorted_path_digest_lines(tmp_path):
     store = _store(tmp_path)
-    paths = ["training-000000.zarr/.zattrs", "training-000000.zarr/raster_ktb/.zarray", "training-000000.zarr/raster_ktb/0"]
+    paths = [
+        "training-000000.zarr/.zattrs",
+        "training-000000.zarr/raster_ktb/.zarray",
+        "training-000000.zarr/raster_ktb/0",
+    ]
     assert [rel for rel, _ in tree_files(str(store))] == paths
     lines = "".join(f"{p} {hashlib.sha256((tmp_path / p).read_bytes()).hexdigest()}\n" for p in paths)
     size = sum((tmp_path / p).stat().st_size for p in paths)
@@ -54,19 +58,25 @@ def test_compact_summary_folds_a_store_into_one_entry_by_the_tree_digest(tmp_pat
     tar = tmp_path / "training-000000.tar"
     tar.write_bytes(b"t" * 10)
     files = [{"path": "training-000000.tar", "bytes": 10, "sha256": sha256_file(str(tar))}] + [
-        {"path": rel, "bytes": 1, "sha256": sha256_file(full)} for rel, full in tree_files(str(store))]
+        {"path": rel, "bytes": 1, "sha256": sha256_file(full)} for rel, full in tree_files(str(store))
+    ]
     summary = {"shard": 0, "name": "training-000000", "keys": ["a", "b", "c"], "files": files}
     folded = compact_summary(summary)
     assert "keys" not in folded and summary["keys"] == ["a", "b", "c"]  # the ids stay in the file
-    assert folded["files"] == [files[0], {"path": "training-000000.zarr", "bytes": 3, "files": 3,
-                                          "tree_sha256": tree_sha256_of(str(store))[0]}]
+    assert folded["files"] == [
+        files[0],
+        {"path": "training-000000.zarr", "bytes": 3, "files": 3, "tree_sha256": tree_sha256_of(str(store))[0]},
+    ]
     assert compact_summary(folded) == folded
     assert tree_sha256((f["path"], f["sha256"]) for f in reversed(files[1:])) == folded["files"][1]["tree_sha256"]
 
 
 def _manifest(**changes) -> dict:
-    shard = {"name": "training-000000", "scenes": 4,
-             "files": [{"path": "training-000000.tar"}, {"path": "training-000000.zarr"}]}
+    shard = {
+        "name": "training-000000",
+        "scenes": 4,
+        "files": [{"path": "training-000000.tar"}, {"path": "training-000000.zarr"}],
+    }
     return {"kraken_manifest_version": 1, "files": {"shards": "shards/"}, "shards": [shard], **changes}
 
 
@@ -81,12 +91,15 @@ def test_manifest_reads_back_its_shards():
     assert encode_json({"b": 1, "a": [1]}) == '{\n "a": [\n  1\n ],\n "b": 1\n}\n'
 
 
-@pytest.mark.parametrize("text,message", [
-    ("{not json", "out/manifest.json: not JSON"),
-    ("[1, 2]", "out/manifest.json: should be a JSON object"),
-    (json.dumps(_manifest(kraken_manifest_version=2)), "kraken_manifest_version should be 1, got 2"),
-    (json.dumps({"shards": []}), "kraken_manifest_version should be 1, got None"),
-])
+@pytest.mark.parametrize(
+    "text,message",
+    [
+        ("{not json", "out/manifest.json: not JSON"),
+        ("[1, 2]", "out/manifest.json: should be a JSON object"),
+        (json.dumps(_manifest(kraken_manifest_version=2)), "kraken_manifest_version should be 1, got 2"),
+        (json.dumps({"shards": []}), "kraken_manifest_version should be 1, got None"),
+    ],
+)
 def test_a_bad_manifest_is_refused_naming_it(text, message):
     with pytest.raises(FormatError, match=message):
         decode_manifest(text, "out/manifest.json")
@@ -99,8 +112,15 @@ def _dead(source: str, record, kind: str = "bad_crc") -> dict:
 def test_a_compact_summary_counts_its_dead_letters_instead_of_carrying_them():
     def summary(n: int) -> dict:
         dead = [_dead("/in/a", r, "duplicate" if r % 3 else "bad_crc") for r in range(n)]
-        return {"shard": 0, "name": "training-000000", "scenes": 0, "keys": [], "files": [], "stats": {},
-                "dead_letter": dead}
+        return {
+            "shard": 0,
+            "name": "training-000000",
+            "scenes": 0,
+            "keys": [],
+            "files": [],
+            "stats": {},
+            "dead_letter": dead,
+        }
 
     small, large = compact_summary(summary(3)), compact_summary(summary(3000))
     assert "dead_letter" not in large and large["dead_letters"] == 3000
@@ -115,5 +135,9 @@ def test_dead_letters_merged_from_shards_and_files_are_in_sort_key_order():
     merged = list(sorted_dead_letters(iter(shards), files))
     everything = [e for dead in shards for e in dead] + files
     assert merged == sorted(everything, key=dead_letter_sort_key)
-    assert [(e["source"], e["record"]) for e in merged][2:6] == [("/in/a", 7), ("/in/b", None), ("/in/c", None),
-                                                                  ("/in/c", 1)]
+    assert [(e["source"], e["record"]) for e in merged][2:6] == [
+        ("/in/a", 7),
+        ("/in/b", None),
+        ("/in/c", None),
+        ("/in/c", 1),
+    ]

@@ -20,8 +20,10 @@ from kraken.format.tar import (
     tar_samples,
 )
 
-SAMPLES = {"637f20cafde22ff8": {"agents.ktb": b"a" * 700, "meta.json": b"{}", "raster.ktb": b"r" * 1025},
-           "05daf866e38a9957": {"agents.ktb": b"", "meta.json": b"{\"x\":1}", "raster.ktb": b"q" * 513}}
+SAMPLES = {
+    "637f20cafde22ff8": {"agents.ktb": b"a" * 700, "meta.json": b"{}", "raster.ktb": b"r" * 1025},
+    "05daf866e38a9957": {"agents.ktb": b"", "meta.json": b'{"x":1}', "raster.ktb": b"q" * 513},
+}
 
 
 def _write(path) -> bytes:
@@ -41,7 +43,8 @@ def test_tar_headers_are_fixed_and_bytes_reproducible(tmp_path):
         members = tar.getmembers()
         assert [(m.name, tar.extractfile(m).read()) for m in members] == _expected()  # suffixes sorted
     assert {(m.mtime, m.uid, m.gid, m.uname, m.gname, m.mode, m.type) for m in members} == {
-        (0, 0, 0, "", "", 0o644, tarfile.REGTYPE)}
+        (0, 0, 0, "", "", 0o644, tarfile.REGTYPE)
+    }
     assert len((tmp_path / "a.tar").read_bytes()) % 10240 == 0
 
 
@@ -52,8 +55,10 @@ def test_tar_writer_refuses_samples_without_key(tmp_path):
 
 def _rewrite(data: bytes, fmt: int, **kwargs) -> bytes:
     out = io.BytesIO()
-    with tarfile.open(fileobj=io.BytesIO(data)) as src, tarfile.open(fileobj=out, mode="w", format=fmt,
-                                                                     **kwargs) as dst:
+    with (
+        tarfile.open(fileobj=io.BytesIO(data)) as src,
+        tarfile.open(fileobj=out, mode="w", format=fmt, **kwargs) as dst,
+    ):
         for member in src:
             dst.addfile(member, src.extractfile(member))
     return out.getvalue()
@@ -63,8 +68,12 @@ def test_every_tar_layout_reads_like_the_writers(tmp_path):
     plain = _write(tmp_path / "a.tar")
     assert _plain_members(plain) is not None  # what the pipeline writes takes the short route
     assert read_tar(plain) == _expected()
-    others = {"pax": _rewrite(plain, tarfile.PAX_FORMAT, pax_headers={"comment": "pax"}),
-              "gnu": _rewrite(plain, tarfile.GNU_FORMAT), "gzip": gzip.compress(plain), "xz": lzma.compress(plain)}
+    others = {
+        "pax": _rewrite(plain, tarfile.PAX_FORMAT, pax_headers={"comment": "pax"}),
+        "gnu": _rewrite(plain, tarfile.GNU_FORMAT),
+        "gzip": gzip.compress(plain),
+        "xz": lzma.compress(plain),
+    }
     assert _plain_members(others["pax"]) is None
     for name, data in others.items():
         assert read_tar(data, name) == _expected(), name
@@ -73,8 +82,12 @@ def test_every_tar_layout_reads_like_the_writers(tmp_path):
 def test_directories_links_and_webdataset_meta_are_not_members():
     out = io.BytesIO()
     with tarfile.open(fileobj=out, mode="w", format=tarfile.USTAR_FORMAT) as tar:
-        for name, kind in (("d/", tarfile.DIRTYPE), ("__key__", tarfile.REGTYPE), ("k.meta.json", tarfile.REGTYPE),
-                           ("k.link", tarfile.SYMTYPE)):
+        for name, kind in (
+            ("d/", tarfile.DIRTYPE),
+            ("__key__", tarfile.REGTYPE),
+            ("k.meta.json", tarfile.REGTYPE),
+            ("k.link", tarfile.SYMTYPE),
+        ):
             info = tarfile.TarInfo(name)
             info.type, info.size = kind, 2 if kind == tarfile.REGTYPE else 0
             info.linkname = "k.meta.json" if kind == tarfile.SYMTYPE else ""
@@ -102,14 +115,17 @@ def test_a_file_that_is_no_tar_is_refused_naming_it(tmp_path):
         read_tar_file(str(tmp_path / "missing.tar"))
 
 
-@pytest.mark.parametrize("name,split", [
-    ("637f.meta.json", ("637f", "meta.json")),
-    ("637f.agents.ktb", ("637f", "agents.ktb")),
-    ("dir.v2/sub/637f.raster.ktb", ("dir.v2/sub/637f", "raster.ktb")),  # the key keeps its folder
-    ("637f.", ("637f", "")),
-    ("README", (None, None)),
-    ("dir.v2/README", (None, None)),
-])
+@pytest.mark.parametrize(
+    "name,split",
+    [
+        ("637f.meta.json", ("637f", "meta.json")),
+        ("637f.agents.ktb", ("637f", "agents.ktb")),
+        ("dir.v2/sub/637f.raster.ktb", ("dir.v2/sub/637f", "raster.ktb")),  # the key keeps its folder
+        ("637f.", ("637f", "")),
+        ("README", (None, None)),
+        ("dir.v2/README", (None, None)),
+    ],
+)
 def test_member_name_rule_is_webdatasets(name, split):
     assert split_member_name(name) == split
 
@@ -118,4 +134,6 @@ def test_tar_samples_groups_consecutive_members_of_a_key(tmp_path):
     got = list(tar_samples(read_tar_file(str(tmp_path / "a.tar")) if _write(tmp_path / "a.tar") else []))
     assert got == [(k, {s: m[s] for s in sorted(m)}) for k, m in SAMPLES.items()]
     assert list(tar_samples([("a.x", b"1"), ("README", b""), ("a.y", b"2"), ("b.x", b"3")])) == [
-        ("a", {"x": b"1", "y": b"2"}), ("b", {"x": b"3"})]
+        ("a", {"x": b"1", "y": b"2"}),
+        ("b", {"x": b"3"}),
+    ]

@@ -22,7 +22,8 @@ REPO_ROOT = Path(__file__).resolve().parents[3]
 
 def _samples(n=4):
     return [sample_from_scene(generate_scene(3, "training", 0, i), source="s.tfrecord", record=i) for i in range(n)] + [
-        sample_from_scene(make_scene())]
+        sample_from_scene(make_scene())
+    ]
 
 
 def test_zarr_shard_round_trip_matches_members(tmp_path):
@@ -90,8 +91,9 @@ def test_samples_written_in_the_etl_env_read_identically_here(tmp_path):
     etl_python = REPO_ROOT / ".venv-etl" / "bin" / "python"
     if not etl_python.exists():
         pytest.skip(f"{etl_python} is absent: build it with `make setup-etl` to run this cross-environment check")
-    done = subprocess.run([str(etl_python), "-c", WRITE_IN_ETL, str(tmp_path)], cwd=REPO_ROOT,
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [str(etl_python), "-c", WRITE_IN_ETL, str(tmp_path)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().startswith("1.23"), done.stdout
     shard = ZarrShard(str(tmp_path / "shard.zarr"))
@@ -101,24 +103,42 @@ def test_samples_written_in_the_etl_env_read_identically_here(tmp_path):
         from_wds = decode_members(members)
         assert_scenes_equal(shard[i], from_wds)
         np.testing.assert_array_equal(from_wds.future, np.load(tmp_path / f"{sid}.future.npy", allow_pickle=False))
-        np.testing.assert_array_equal(from_wds.raster_map, np.load(tmp_path / f"{sid}.raster_map.npy", allow_pickle=False))
+        np.testing.assert_array_equal(
+            from_wds.raster_map, np.load(tmp_path / f"{sid}.raster_map.npy", allow_pickle=False)
+        )
 
 
 def sample_from_plain_zarr(group, i: int) -> dict:
     """Sample i's agent arrays, sparse raster and vector map read with zarr alone, as a user
     would (docs/FORMAT.md, "Zarr"): rows cut to the counts, trajectories field-major."""
     a = int(group["num_agents"][i])
-    out = {name: group[name][i, :a] for name in ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest",
-                                                  "difficulty", "current", "history_valid", "future_valid")}
+    out = {
+        name: group[name][i, :a]
+        for name in (
+            "track_index",
+            "id",
+            "type",
+            "is_sdc",
+            "is_predict",
+            "is_interest",
+            "difficulty",
+            "current",
+            "history_valid",
+            "future_valid",
+        )
+    }
     out["history"] = group["history"][i, :a].transpose(0, 2, 1)
     out["future"] = group["future"][i, :a].transpose(0, 2, 1)
     k, v = int(group["raster_map_count"][i]), int(group["raster_velocity_count"][i])
-    out.update(map_index=group["raster_map_index"][i, :k], map_value=group["raster_map_value"][i, :k],
-               velocity_index=group["raster_velocity_index"][i, :v],
-               velocity_value=group["raster_velocity_value"][i, :v])
+    out.update(
+        map_index=group["raster_map_index"][i, :k],
+        map_value=group["raster_map_value"][i, :k],
+        velocity_index=group["raster_velocity_index"][i, :v],
+        velocity_value=group["raster_velocity_value"][i, :v],
+    )
     m = int(group["map_feature_count"][i])
     counts = group["map_point_count"][i, :m]
-    out["points"] = group["map_points"][i][:, :counts.sum()].T
+    out["points"] = group["map_points"][i][:, : counts.sum()].T
     out["map_id"], out["map_type"] = group["map_id"][i, :m], group["map_type"][i, :m]
     return out
 
@@ -126,8 +146,20 @@ def sample_from_plain_zarr(group, i: int) -> dict:
 def check_plain_read(group, samples) -> None:
     for i, sample in enumerate(samples):
         got = sample_from_plain_zarr(group, i)
-        for name in ("track_index", "id", "type", "is_sdc", "is_predict", "is_interest", "difficulty", "current",
-                     "history", "history_valid", "future", "future_valid"):
+        for name in (
+            "track_index",
+            "id",
+            "type",
+            "is_sdc",
+            "is_predict",
+            "is_interest",
+            "difficulty",
+            "current",
+            "history",
+            "history_valid",
+            "future",
+            "future_valid",
+        ):
             want = getattr(sample, name)
             assert got[name].dtype == want.dtype, name
             np.testing.assert_array_equal(got[name], want, err_msg=f"{sample.scenario_id} {name}")
@@ -158,11 +190,13 @@ def _rewrite(group, name: str, chunks: tuple, compressor) -> None:
     import zarr
 
     if int(zarr.__version__.split(".")[0]) >= 3:
-        array = group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressors=compressor,
-                                   fill_value=0)
+        array = group.create_array(
+            name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressors=compressor, fill_value=0
+        )
     else:
-        array = group.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressor=compressor,
-                                     fill_value=0)
+        array = group.create_dataset(
+            name, shape=data.shape, dtype=data.dtype, chunks=chunks, compressor=compressor, fill_value=0
+        )
     array[...] = data
     array.attrs.update(attrs)
 
@@ -181,8 +215,12 @@ def test_a_store_rechunked_and_recompressed_by_zarr_reads_the_same(tmp_path):
     group = zarr.open_group(str(other), mode="r+")
     for name in ("history", "future", "raster_map_index", "map_points", "map_entry_lanes", "num_agents"):
         shape = group[name].shape
-        _rewrite(group, name, (3, *shape[1:-1], max(1, shape[-1] // 2)) if len(shape) > 1 else (2,),
-                 numcodecs.Blosc(cname="lz4", clevel=5))
+        _rewrite(
+            group,
+            name,
+            (3, *shape[1:-1], max(1, shape[-1] // 2)) if len(shape) > 1 else (2,),
+            numcodecs.Blosc(cname="lz4", clevel=5),
+        )
     for name in ("current", "is_predict"):
         _rewrite(group, name, (1, *group[name].shape[1:]), numcodecs.GZip(level=1))  # one a sample: read here
     zarr.consolidate_metadata(str(other))

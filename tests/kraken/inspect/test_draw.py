@@ -38,14 +38,14 @@ def _px(sample, xy):
 
 def _count(image, rgb) -> int:
     """Pixels of colour rgb in the picture, the legend left out."""
-    picture = image[:, :image.shape[0]]
+    picture = image[:, : image.shape[0]]
     return int((picture == np.array(rgb, np.uint8)).all(-1).sum())
 
 
 def _near(image, uv, rgb) -> bool:
     """Whether a pixel within one pixel of (u, v) has colour rgb."""
     c, r = int(uv[0]), int(uv[1])
-    return bool((image[r - 1:r + 2, c - 1:c + 2] == np.array(rgb, np.uint8)).all(-1).any())
+    return bool((image[r - 1 : r + 2, c - 1 : c + 2] == np.array(rgb, np.uint8)).all(-1).any())
 
 
 def test_the_vector_map_is_drawn_along_its_polylines_only_when_asked():
@@ -90,11 +90,21 @@ def test_features_outside_the_picture_are_left_out():
     assert all(s["color"] == signal_color(s["state"]) for s in signals)
 
 
-@pytest.mark.parametrize("state, color", [
-    (SignalState.STOP, "stop"), (SignalState.ARROW_STOP, "stop"), (SignalState.FLASHING_STOP, "stop"),
-    (SignalState.CAUTION, "caution"), (SignalState.ARROW_CAUTION, "caution"), (SignalState.FLASHING_CAUTION, "caution"),
-    (SignalState.GO, "go"), (SignalState.ARROW_GO, "go"), (SignalState.UNKNOWN, "unknown"), (99, "unknown"),
-])
+@pytest.mark.parametrize(
+    "state, color",
+    [
+        (SignalState.STOP, "stop"),
+        (SignalState.ARROW_STOP, "stop"),
+        (SignalState.FLASHING_STOP, "stop"),
+        (SignalState.CAUTION, "caution"),
+        (SignalState.ARROW_CAUTION, "caution"),
+        (SignalState.FLASHING_CAUTION, "caution"),
+        (SignalState.GO, "go"),
+        (SignalState.ARROW_GO, "go"),
+        (SignalState.UNKNOWN, "unknown"),
+        (99, "unknown"),
+    ],
+)
 def test_signal_colours_follow_what_the_state_tells_a_driver(state, color):
     assert signal_color(int(state)) == color
 

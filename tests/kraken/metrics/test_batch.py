@@ -26,15 +26,22 @@ def test_a_batch_scores_as_its_arguments_do(joint):
     np.testing.assert_array_equal(again.mean_average_precision, want.mean_average_precision)
 
 
-@pytest.mark.parametrize("field, change, message", [
-    ("prediction_score", lambda a: a[:, :-1], "prediction_score should have shape"),
-    ("ground_truth_is_valid", lambda a: a[:, :, :90], "ground_truth_is_valid should have shape"),
-    ("object_type", lambda a: a[:-1], "object_type should have shape"),
-    ("object_id", lambda a: a[:, :3], "object_id should have shape"),
-    ("scenario_id", lambda a: a[:2], "scenario_id should have shape"),
-    ("prediction_trajectory", lambda a: a[..., :15, :], r"prediction_trajectory should have shape \[B, M, K, N, 16, 2\]"),
-    ("prediction_ground_truth_indices", lambda a: a + 100, r"should be in \[0, 8\) where the mask is set"),
-])
+@pytest.mark.parametrize(
+    "field, change, message",
+    [
+        ("prediction_score", lambda a: a[:, :-1], "prediction_score should have shape"),
+        ("ground_truth_is_valid", lambda a: a[:, :, :90], "ground_truth_is_valid should have shape"),
+        ("object_type", lambda a: a[:-1], "object_type should have shape"),
+        ("object_id", lambda a: a[:, :3], "object_id should have shape"),
+        ("scenario_id", lambda a: a[:2], "scenario_id should have shape"),
+        (
+            "prediction_trajectory",
+            lambda a: a[..., :15, :],
+            r"prediction_trajectory should have shape \[B, M, K, N, 16, 2\]",
+        ),
+        ("prediction_ground_truth_indices", lambda a: a + 100, r"should be in \[0, 8\) where the mask is set"),
+    ],
+)
 def test_validate_names_the_argument_and_both_shapes(field, change, message):
     batch = MotionMetricsBatch.from_arguments(CHALLENGE_CONFIG, **random_batch(np.random.default_rng(3)))
     bad = dataclasses.replace(batch, **{field: change(getattr(batch, field))})

@@ -56,13 +56,27 @@ def test_readers_round_trip():
     assert config_from_text(CHALLENGE_TEXT) == CHALLENGE_CONFIG
     assert config_from_text(config_to_text(CHALLENGE_CONFIG)) == CHALLENGE_CONFIG
     assert config_from_proto_bytes(config_to_proto_bytes(CHALLENGE_CONFIG)) == CHALLENGE_CONFIG
-    camel = {"trackStepsPerSecond": 10, "maxPredictions": 6, "stepConfigurations": [
-        {"measurementStep": 5, "lateralMissThreshold": 1.0, "longitudinalMissThreshold": 2.0},
-        {"measurementStep": 9, "lateralMissThreshold": 1.8, "longitudinalMissThreshold": 3.6},
-        {"measurementStep": 15, "lateralMissThreshold": 3.0, "longitudinalMissThreshold": 6.0}]}
+    camel = {
+        "trackStepsPerSecond": 10,
+        "maxPredictions": 6,
+        "stepConfigurations": [
+            {"measurementStep": 5, "lateralMissThreshold": 1.0, "longitudinalMissThreshold": 2.0},
+            {"measurementStep": 9, "lateralMissThreshold": 1.8, "longitudinalMissThreshold": 3.6},
+            {"measurementStep": 15, "lateralMissThreshold": 3.0, "longitudinalMissThreshold": 6.0},
+        ],
+    }
     assert config_from_json(json.dumps(camel)) == CHALLENGE_CONFIG  # the rest are proto defaults
-    assert config_from_dict({"step_configurations": [{"measurement_step": 3}], "track_future_samples": 4,
-                             "prediction_steps_per_second": 10, "track_history_samples": 0}).num_prediction_steps == 4
+    assert (
+        config_from_dict(
+            {
+                "step_configurations": [{"measurement_step": 3}],
+                "track_future_samples": 4,
+                "prediction_steps_per_second": 10,
+                "track_history_samples": 0,
+            }
+        ).num_prediction_steps
+        == 4
+    )
 
 
 @pytest.mark.parametrize(

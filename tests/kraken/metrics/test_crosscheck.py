@@ -18,14 +18,26 @@ from kraken.metrics.synthetic import perturbed_predictions, random_batch, stack_
 
 TOL = 1e-6
 TINY = MotionMetricsConfig(
-    track_steps_per_second=10, prediction_steps_per_second=10, track_history_samples=0, track_future_samples=4,
-    speed_scale_lower=1.0, speed_scale_upper=1.0, step_configurations=(MeasurementStep(3, 1.0, 2.0),),
+    track_steps_per_second=10,
+    prediction_steps_per_second=10,
+    track_history_samples=0,
+    track_future_samples=4,
+    speed_scale_lower=1.0,
+    speed_scale_upper=1.0,
+    step_configurations=(MeasurementStep(3, 1.0, 2.0),),
     max_predictions=6,
 )
 VELOCITY_SCALED = MotionMetricsConfig(
-    track_steps_per_second=10, prediction_steps_per_second=10, track_history_samples=0, track_future_samples=4,
-    speed_lower_bound=1.0, speed_upper_bound=3.0, speed_scale_lower=0.5, speed_scale_upper=1.0,
-    step_configurations=(MeasurementStep(3, 1.0, 2.0),), max_predictions=6,
+    track_steps_per_second=10,
+    prediction_steps_per_second=10,
+    track_history_samples=0,
+    track_future_samples=4,
+    speed_lower_bound=1.0,
+    speed_upper_bound=3.0,
+    speed_scale_lower=0.5,
+    speed_scale_upper=1.0,
+    step_configurations=(MeasurementStep(3, 1.0, 2.0),),
+    max_predictions=6,
 )
 ID1_FUTURE = [(4, 4), (6, 6), (8, 8), (10, 10)]
 ID2_FUTURE = [(-2, 0), (-3, 0), (-4, 0), (-5, 0)]
@@ -94,52 +106,127 @@ def _scaled(case: str, speed: float):
 
 # (name, config, inputs, expected {output: value}); values from the official op's tests (module docstring).
 SPEC_CASES = [
-    ("NoMisses", TINY, joint_inputs([(ID1_FUTURE, ID2_FUTURE)], [0.5]),
-     dict(min_ade=0, min_fde=0, miss_rate=0, mean_average_precision=1, overlap_rate=0)),
-    ("NoMisses2", TINY, joint_inputs([(ID1_FUTURE, ID2_FUTURE)], [0.5], indices=(1, 0)),
-     dict(min_ade=0, min_fde=0, miss_rate=0, mean_average_precision=1)),
-    ("Lateral_2", TINY, joint_inputs([(ID1_FUTURE, [(x, 1.01) for x, _ in ID2_FUTURE])], [0.5]),
-     dict(min_ade=0.505, min_fde=0.505, miss_rate=1, mean_average_precision=0)),
-    ("Lateral_1", TINY, joint_inputs([(last(ID1_FUTURE, (9.292, 10.708)), ID2_FUTURE)], [0.5]),
-     dict(min_ade=0.12516, min_fde=0.50063, miss_rate=1, mean_average_precision=0)),
-    ("NoMissLateral_2", TINY,
-     joint_inputs([(last(ID1_FUTURE, (9.294, 10.706)), ID2_FUTURE), (ID1_FUTURE, ID2_FUTURE)], [0.8, 0.5]),
-     dict(min_ade=0, min_fde=0, miss_rate=0, mean_average_precision=1)),
-    ("Longitudinal_2", TINY, joint_inputs([(ID1_FUTURE, last(ID2_FUTURE, (-7.01, 0)))], [0.5]),
-     dict(min_ade=0.25125, min_fde=1.005, miss_rate=1, mean_average_precision=0)),
-    ("Longitudinal_1", TINY, joint_inputs([(last(ID1_FUTURE, (11.415, 11.415)), ID2_FUTURE)], [0.5]),
-     dict(min_ade=0.25014, min_fde=1.00056, miss_rate=1, mean_average_precision=0)),
-    ("NoMissLongitudinal_1", TINY, joint_inputs([(last(ID1_FUTURE, (11.414, 11.414)), ID2_FUTURE)], [0.5]),
-     dict(min_ade=0.24996, min_fde=0.99985, miss_rate=0, mean_average_precision=1)),
+    (
+        "NoMisses",
+        TINY,
+        joint_inputs([(ID1_FUTURE, ID2_FUTURE)], [0.5]),
+        dict(min_ade=0, min_fde=0, miss_rate=0, mean_average_precision=1, overlap_rate=0),
+    ),
+    (
+        "NoMisses2",
+        TINY,
+        joint_inputs([(ID1_FUTURE, ID2_FUTURE)], [0.5], indices=(1, 0)),
+        dict(min_ade=0, min_fde=0, miss_rate=0, mean_average_precision=1),
+    ),
+    (
+        "Lateral_2",
+        TINY,
+        joint_inputs([(ID1_FUTURE, [(x, 1.01) for x, _ in ID2_FUTURE])], [0.5]),
+        dict(min_ade=0.505, min_fde=0.505, miss_rate=1, mean_average_precision=0),
+    ),
+    (
+        "Lateral_1",
+        TINY,
+        joint_inputs([(last(ID1_FUTURE, (9.292, 10.708)), ID2_FUTURE)], [0.5]),
+        dict(min_ade=0.12516, min_fde=0.50063, miss_rate=1, mean_average_precision=0),
+    ),
+    (
+        "NoMissLateral_2",
+        TINY,
+        joint_inputs([(last(ID1_FUTURE, (9.294, 10.706)), ID2_FUTURE), (ID1_FUTURE, ID2_FUTURE)], [0.8, 0.5]),
+        dict(min_ade=0, min_fde=0, miss_rate=0, mean_average_precision=1),
+    ),
+    (
+        "Longitudinal_2",
+        TINY,
+        joint_inputs([(ID1_FUTURE, last(ID2_FUTURE, (-7.01, 0)))], [0.5]),
+        dict(min_ade=0.25125, min_fde=1.005, miss_rate=1, mean_average_precision=0),
+    ),
+    (
+        "Longitudinal_1",
+        TINY,
+        joint_inputs([(last(ID1_FUTURE, (11.415, 11.415)), ID2_FUTURE)], [0.5]),
+        dict(min_ade=0.25014, min_fde=1.00056, miss_rate=1, mean_average_precision=0),
+    ),
+    (
+        "NoMissLongitudinal_1",
+        TINY,
+        joint_inputs([(last(ID1_FUTURE, (11.414, 11.414)), ID2_FUTURE)], [0.5]),
+        dict(min_ade=0.24996, min_fde=0.99985, miss_rate=0, mean_average_precision=1),
+    ),
     *[
-        (f"VelocityScaling_{case}_{speed}", VELOCITY_SCALED, _scaled(case, speed),
-         dict(miss_rate=float(speed < 2), mean_average_precision=float(speed > 2)))
-        for case in ("lateral", "longitudinal") for speed in (10.0, 2.001, 0.0, 1.999)
+        (
+            f"VelocityScaling_{case}_{speed}",
+            VELOCITY_SCALED,
+            _scaled(case, speed),
+            dict(miss_rate=float(speed < 2), mean_average_precision=float(speed > 2)),
+        )
+        for case in ("lateral", "longitudinal")
+        for speed in (10.0, 2.001, 0.0, 1.999)
     ],
-    ("TwoJointPredictionsNoMiss", TINY,
-     joint_inputs([(ID1_FUTURE, last(ID2_FUTURE, (-7.01, 0))), (ID1_FUTURE, ID2_FUTURE)], [0.8, 0.5]),
-     dict(miss_rate=0, mean_average_precision=0.5)),
-    ("TwoJointPredictionsMiss", TINY,
-     joint_inputs([(ID1_FUTURE, last(ID2_FUTURE, (-7.01, 0))), (last(ID1_FUTURE, (14, 14)), ID2_FUTURE)], [0.8, 0.5]),
-     dict(miss_rate=1, mean_average_precision=0, min_ade=0.25125, min_fde=1.005)),
-    ("ComputeMinADE", TINY, joint_inputs([MODE1, MODE2], [0.5, 0.5]),
-     dict(min_ade=5.97487, min_fde=8.53553, miss_rate=1, mean_average_precision=0, overlap_rate=0)),
+    (
+        "TwoJointPredictionsNoMiss",
+        TINY,
+        joint_inputs([(ID1_FUTURE, last(ID2_FUTURE, (-7.01, 0))), (ID1_FUTURE, ID2_FUTURE)], [0.8, 0.5]),
+        dict(miss_rate=0, mean_average_precision=0.5),
+    ),
+    (
+        "TwoJointPredictionsMiss",
+        TINY,
+        joint_inputs(
+            [(ID1_FUTURE, last(ID2_FUTURE, (-7.01, 0))), (last(ID1_FUTURE, (14, 14)), ID2_FUTURE)], [0.8, 0.5]
+        ),
+        dict(miss_rate=1, mean_average_precision=0, min_ade=0.25125, min_fde=1.005),
+    ),
+    (
+        "ComputeMinADE",
+        TINY,
+        joint_inputs([MODE1, MODE2], [0.5, 0.5]),
+        dict(min_ade=5.97487, min_fde=8.53553, miss_rate=1, mean_average_precision=0, overlap_rate=0),
+    ),
     ("ComputeMinADE_batch2", TINY, _min_ade_batch_of_two(), dict(min_ade=6.021516, min_fde=8.53553)),
-    ("Overlap_along_id2_path", TINY, joint_inputs([(ID2_FUTURE, ID2_FUTURE)], [0.5]),
-     dict(overlap_rate=1, min_ade=6.30971, min_fde=9.01388, miss_rate=1)),
-    ("Overlap_partial_first_step", TINY, joint_inputs([([(-1.5, 0), *ID1_FUTURE[1:]], ID2_FUTURE)], [0.5]),
-     dict(overlap_rate=1)),
-    ("NoOverlap_near_miss", TINY, joint_inputs([([(-2, 1.1), (-2, 1.2), *ID1_FUTURE[2:]], ID2_FUTURE)], [0.5]),
-     dict(overlap_rate=0)),
-    ("Overlap_unchosen_mode", TINY, joint_inputs([(ID1_FUTURE, ID2_FUTURE), (ID2_FUTURE, ID2_FUTURE)], [0.9, 0.1]),
-     dict(overlap_rate=0)),
-    ("Overlap_chosen_mode", TINY, joint_inputs([(ID1_FUTURE, ID2_FUTURE), (ID2_FUTURE, ID2_FUTURE)], [0.1, 0.9]),
-     dict(overlap_rate=1, mean_average_precision=0.5)),
-    ("Marginal_duplicate_match", TINY, marginal_inputs([ID1_FUTURE, ID1_FUTURE], [0.9, 0.8], [ID2_FUTURE, FAR], [0.7, 0.6]),
-     dict(mean_average_precision=0.83333, soft_mean_average_precision=1.0)),
-    ("Marginal_duplicate_last", TINY,
-     marginal_inputs([last(ID1_FUTURE, (10, 9)), ID1_FUTURE], [0.9, 0.2], [FAR, ID2_FUTURE], [0.7, 0.6]),
-     dict(mean_average_precision=0.83333, soft_mean_average_precision=0.83333)),
+    (
+        "Overlap_along_id2_path",
+        TINY,
+        joint_inputs([(ID2_FUTURE, ID2_FUTURE)], [0.5]),
+        dict(overlap_rate=1, min_ade=6.30971, min_fde=9.01388, miss_rate=1),
+    ),
+    (
+        "Overlap_partial_first_step",
+        TINY,
+        joint_inputs([([(-1.5, 0), *ID1_FUTURE[1:]], ID2_FUTURE)], [0.5]),
+        dict(overlap_rate=1),
+    ),
+    (
+        "NoOverlap_near_miss",
+        TINY,
+        joint_inputs([([(-2, 1.1), (-2, 1.2), *ID1_FUTURE[2:]], ID2_FUTURE)], [0.5]),
+        dict(overlap_rate=0),
+    ),
+    (
+        "Overlap_unchosen_mode",
+        TINY,
+        joint_inputs([(ID1_FUTURE, ID2_FUTURE), (ID2_FUTURE, ID2_FUTURE)], [0.9, 0.1]),
+        dict(overlap_rate=0),
+    ),
+    (
+        "Overlap_chosen_mode",
+        TINY,
+        joint_inputs([(ID1_FUTURE, ID2_FUTURE), (ID2_FUTURE, ID2_FUTURE)], [0.1, 0.9]),
+        dict(overlap_rate=1, mean_average_precision=0.5),
+    ),
+    (
+        "Marginal_duplicate_match",
+        TINY,
+        marginal_inputs([ID1_FUTURE, ID1_FUTURE], [0.9, 0.8], [ID2_FUTURE, FAR], [0.7, 0.6]),
+        dict(mean_average_precision=0.83333, soft_mean_average_precision=1.0),
+    ),
+    (
+        "Marginal_duplicate_last",
+        TINY,
+        marginal_inputs([last(ID1_FUTURE, (10, 9)), ID1_FUTURE], [0.9, 0.2], [FAR, ID2_FUTURE], [0.7, 0.6]),
+        dict(mean_average_precision=0.83333, soft_mean_average_precision=0.83333),
+    ),
 ]
 
 
@@ -196,8 +283,14 @@ def test_official_op_on_spec_vectors(official, name, config, inputs, expected):
 def test_official_op_on_random_batches(official, joint, num_modes):
     for seed in range(6):
         rng = np.random.default_rng([num_modes, int(joint), seed])
-        inputs = random_batch(rng, batch_size=int(rng.integers(1, 8)), num_agents=int(rng.integers(2, 14)),
-                              num_modes=num_modes, joint=joint, invalid_p=float(rng.choice([0.0, 0.1, 0.4])))
+        inputs = random_batch(
+            rng,
+            batch_size=int(rng.integers(1, 8)),
+            num_agents=int(rng.integers(2, 14)),
+            num_modes=num_modes,
+            joint=joint,
+            invalid_p=float(rng.choice([0.0, 0.1, 0.4])),
+        )
         assert_same(official(CHALLENGE_CONFIG, inputs), motion_metrics(**inputs), f"seed {seed}")
 
 

@@ -73,8 +73,13 @@ def test_missing_tracks_to_predict_is_an_error(scenes, files):
     keep = ~((pred.scenario_index == 0) & (pred.object_id == drop))
     import dataclasses
 
-    fewer = dataclasses.replace(pred, **{k: getattr(pred, k)[keep] for k in (
-        "scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")})
+    fewer = dataclasses.replace(
+        pred,
+        **{
+            k: getattr(pred, k)[keep]
+            for k in ("scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")
+        },
+    )
     with pytest.raises(ValueError, match="have no predictions"):
         score_predictions(fewer, gt)
 
@@ -195,8 +200,15 @@ def test_bucket_report_explains_each_cells_map(scenes, files, tmp_path, capsys):
         assert maps[f"{cell[0]}_{cell[1]}"] == pytest.approx(np.mean(aps), abs=1e-6)
     for r in rows:
         assert 0 <= r["hits"] <= r["trajectories"] and r["average_precision"] <= r["hit_share"] + 1e-6
-        assert r["bucket"] in {"STATIONARY", "STRAIGHT", "STRAIGHT_LEFT", "STRAIGHT_RIGHT", "LEFT_U_TURN",
-                               "LEFT_TURN", "RIGHT_TURN"}
+        assert r["bucket"] in {
+            "STATIONARY",
+            "STRAIGHT",
+            "STRAIGHT_LEFT",
+            "STRAIGHT_RIGHT",
+            "LEFT_U_TURN",
+            "LEFT_TURN",
+            "RIGHT_TURN",
+        }
     reversed_scores = dataclasses.replace(pred, probability=pred.probability[..., ::-1].copy())
     worse = accumulate_predictions(reversed_scores, gt).bucket_report()
     assert sum(r["average_precision"] for r in worse) < sum(r["average_precision"] for r in rows)

@@ -91,8 +91,9 @@ def test_still_modes_are_windowed_along_the_agents_heading():
     assert coincidence_matrix(modes, slow, cfg, agent_heading=np.array([np.pi / 2]))[0, 0, 1]
     assert not coincidence_matrix(modes, slow, cfg, agent_heading=np.array([0.0]))[0, 0, 1]
     # greedy_mode_processing passes the heading through.
-    _, prob, valid = greedy_mode_processing(modes, np.array([[0.6, 0.4]]), slow, np.array([1]),
-                                            GmpConfig(vehicle=cfg), heading=np.array([np.pi / 2]))
+    _, prob, valid = greedy_mode_processing(
+        modes, np.array([[0.6, 0.4]]), slow, np.array([1]), GmpConfig(vehicle=cfg), heading=np.array([np.pi / 2])
+    )
     assert valid.tolist() == [[True, False]] and prob[0, 0] == pytest.approx(1.0)
 
 
@@ -103,4 +104,6 @@ def test_a_mode_that_stops_keeps_its_last_direction():
     h = mode_headings(mode[None, None], np.array([0.0]))[0, 0]
     np.testing.assert_allclose(h[4:], np.pi / 2)
     moving = straight(10.0)
-    np.testing.assert_allclose(mode_headings(moving[None, None], np.array([1.0])), trajectory_headings(moving[None, None]))
+    np.testing.assert_allclose(
+        mode_headings(moving[None, None], np.array([1.0])), trajectory_headings(moving[None, None])
+    )

@@ -56,14 +56,17 @@ def test_from_sample_matches_the_scene_where_the_shard_keeps_the_state(scene):
     assert set(approx.tracks_to_predict.tolist()) == set(exact.tracks_to_predict.tolist())
 
 
-@pytest.mark.parametrize("change, field", [
-    (lambda g: {"trajectory": g.trajectory[:, :80]}, "trajectory"),  # a testing scene's length, not padded
-    (lambda g: {"valid": g.valid.astype(np.uint8)}, "valid"),
-    (lambda g: {"object_type": g.object_type[:-1]}, "object_type"),
-    (lambda g: {"object_id": g.object_id.astype(np.int32)}, "object_id"),
-    (lambda g: {"tracks_to_predict": np.array([10**9], np.int64)}, "tracks_to_predict"),
-    (lambda g: {"objects_of_interest": g.object_id[:2].astype(float)}, "objects_of_interest"),
-])
+@pytest.mark.parametrize(
+    "change, field",
+    [
+        (lambda g: {"trajectory": g.trajectory[:, :80]}, "trajectory"),  # a testing scene's length, not padded
+        (lambda g: {"valid": g.valid.astype(np.uint8)}, "valid"),
+        (lambda g: {"object_type": g.object_type[:-1]}, "object_type"),
+        (lambda g: {"object_id": g.object_id.astype(np.int32)}, "object_id"),
+        (lambda g: {"tracks_to_predict": np.array([10**9], np.int64)}, "tracks_to_predict"),
+        (lambda g: {"objects_of_interest": g.object_id[:2].astype(float)}, "objects_of_interest"),
+    ],
+)
 def test_validate_names_the_scenario_and_the_field(scene, change, field):
     gt = ground_truth_from_scene(scene)
     gt.validate()
@@ -75,7 +78,7 @@ def test_validate_names_the_scenario_and_the_field(scene, change, field):
 def test_a_testing_scene_is_padded_to_the_op_length():
     scene = generate_scene(11, "testing", 0, 0)
     gt = ground_truth_from_scene(scene)
-    assert gt.trajectory.shape[1] == NUM_TRACK_STEPS and not gt.valid[:, CURRENT_STEP + 1:].any()
+    assert gt.trajectory.shape[1] == NUM_TRACK_STEPS and not gt.valid[:, CURRENT_STEP + 1 :].any()
     assert isinstance(gt, GroundTruth)
 
 

@@ -85,8 +85,9 @@ def test_gmp_on_composite_merges_only_when_both_agents_coincide():
 
 def test_all_colliding_keeps_combinations_and_config_round_trips():
     a = line(0, 0, 10, 0)[None, None]
-    traj, prob, valid, _ = joint_modes(a, np.ones((1, 1)), a, np.ones((1, 1)), SIZE, SIZE, np.ones(1), np.ones(1),
-                                       JointConfig(num_modes=1))
+    traj, prob, valid, _ = joint_modes(
+        a, np.ones((1, 1)), a, np.ones((1, 1)), SIZE, SIZE, np.ones(1), np.ones(1), JointConfig(num_modes=1)
+    )
     assert valid[0, 0] and prob[0, 0] == pytest.approx(1.0)
     config = JointConfig(collision="distance", distance=3.0, gmp=GmpTypeConfig(threshold=0.5, elimination="average"))
     assert joint_config_from_dict(joint_config_to_dict(config)) == config

@@ -36,8 +36,12 @@ def test_precision_recall_puts_false_positives_first_on_ties():
 
 
 def test_average_precision_vectors():
-    assert average_precision([0.3, 0.7, 0.4, 0.8, 0.5, 0.2], [True, True, False, True, False, False], 4) == pytest.approx(0.65, abs=1e-6)
-    assert average_precision([0.8, 0.5, 0.5, 0.5, 0.5, 0.5], [True, False, True, True, False, False], 6) == pytest.approx(1 / 3, abs=1e-6)
+    assert average_precision(
+        [0.3, 0.7, 0.4, 0.8, 0.5, 0.2], [True, True, False, True, False, False], 4
+    ) == pytest.approx(0.65, abs=1e-6)
+    assert average_precision(
+        [0.8, 0.5, 0.5, 0.5, 0.5, 0.5], [True, False, True, True, False, False], 6
+    ) == pytest.approx(1 / 3, abs=1e-6)
     assert average_precision([], [], 3) == 0.0
     assert average_precision([0.9, 0.1], [False, False], 2) == 0.0
 
@@ -58,8 +62,20 @@ def _track(points) -> tuple[np.ndarray, np.ndarray]:
     return gt.astype(np.float32), np.ones(len(xy), bool)
 
 
-STRAIGHT_LEFT = [(0, 0), (0, 2), (0, 4), (-.5, 6), (-1.5, 8), (-2, 10), (-2.5, 12), (-3, 14), (-4, 16), (-5, 18), (-5.5, 20)]
-RIGHT_TURN = [(0, 0), (0, 2), (0, 4), (.5, 6), (2, 8), (4, 10), (6, 12), (8, 14), (10, 16), (12, 18), (14, 20)]
+STRAIGHT_LEFT = [
+    (0, 0),
+    (0, 2),
+    (0, 4),
+    (-0.5, 6),
+    (-1.5, 8),
+    (-2, 10),
+    (-2.5, 12),
+    (-3, 14),
+    (-4, 16),
+    (-5, 18),
+    (-5.5, 20),
+]
+RIGHT_TURN = [(0, 0), (0, 2), (0, 4), (0.5, 6), (2, 8), (4, 10), (6, 12), (8, 14), (10, 16), (12, 18), (14, 20)]
 U_TURN_1 = [(0, 0), (-2, 2), (-2, 4), (-4, 4), (-6, 2), (-7, 0), (-8, -2), (-9, -4), (-10, -6), (-12, -8), (-14, -10)]
 U_BASE = [(0, 0), (-2, 0), (-4, 0), (-6, -2), (-6, -4), (-4, -6), (-2, -8), (0, -10), (2, -10)]
 U_180, U_GT180, U_LT180 = U_BASE + [(4, -10), (6, -10)], U_BASE + [(4, -9), (6, -8)], U_BASE + [(4, -10), (6, -11)]
@@ -74,9 +90,9 @@ def _mirror_y(points):
 
 
 CLASS_CASES = [
-    (TrajectoryType.STATIONARY, [(0, 0), (0, .1), (0, .2), (0, .3), (0, .4)]),
+    (TrajectoryType.STATIONARY, [(0, 0), (0, 0.1), (0, 0.2), (0, 0.3), (0, 0.4)]),
     (TrajectoryType.STRAIGHT, [(0, 0), (0, 1), (0, 2), (0, 3), (0, 4)]),
-    (TrajectoryType.STRAIGHT, [(0, 0), (-1, .05), (-2, 0), (-3, -.5), (-4, -.5)]),
+    (TrajectoryType.STRAIGHT, [(0, 0), (-1, 0.05), (-2, 0), (-3, -0.5), (-4, -0.5)]),
     (TrajectoryType.STRAIGHT_LEFT, STRAIGHT_LEFT),
     (TrajectoryType.STRAIGHT_RIGHT, _mirror_x(STRAIGHT_LEFT)),
     (TrajectoryType.RIGHT_TURN, RIGHT_TURN),
@@ -87,7 +103,10 @@ CLASS_CASES = [
     (TrajectoryType.LEFT_U_TURN, U_LT180),
     (TrajectoryType.RIGHT_U_TURN, _mirror_y(U_180)),
     (TrajectoryType.RIGHT_U_TURN, _mirror_y(U_GT180)),
-    (TrajectoryType.RIGHT_U_TURN, [(0, 0), (-2, 0), (-4, 0), (-6, 2), (-6, 4), (-4, 6), (-2, 8), (0, 10), (2, 10), (4, 11), (6, 12)]),
+    (
+        TrajectoryType.RIGHT_U_TURN,
+        [(0, 0), (-2, 0), (-4, 0), (-6, 2), (-6, 4), (-4, 6), (-2, 8), (0, 10), (2, 10), (4, 11), (6, 12)],
+    ),
     (TrajectoryType.RIGHT_U_TURN, _mirror_x(U_TURN_1)),
 ]
 
@@ -146,9 +165,21 @@ def test_boxes_overlap_needs_positive_area():
 def test_output_layout_and_types():
     inputs = random_batch(np.random.default_rng(0), batch_size=4)
     result = motion_metrics(**inputs)
-    assert result.names == output_names() == (
-        "TYPE_VEHICLE_5", "TYPE_VEHICLE_9", "TYPE_VEHICLE_15", "TYPE_PEDESTRIAN_5", "TYPE_PEDESTRIAN_9",
-        "TYPE_PEDESTRIAN_15", "TYPE_CYCLIST_5", "TYPE_CYCLIST_9", "TYPE_CYCLIST_15")
+    assert (
+        result.names
+        == output_names()
+        == (
+            "TYPE_VEHICLE_5",
+            "TYPE_VEHICLE_9",
+            "TYPE_VEHICLE_15",
+            "TYPE_PEDESTRIAN_5",
+            "TYPE_PEDESTRIAN_9",
+            "TYPE_PEDESTRIAN_15",
+            "TYPE_CYCLIST_5",
+            "TYPE_CYCLIST_9",
+            "TYPE_CYCLIST_15",
+        )
+    )
     min_ade, min_fde, miss_rate, overlap_rate, mean_ap = result  # unpacks like the op's tuple
     for arr in (min_ade, min_fde, miss_rate, overlap_rate, mean_ap, result.soft_mean_average_precision):
         assert arr.shape == (9,) and arr.dtype == np.float32
@@ -186,8 +217,7 @@ def test_accumulator_pools_like_one_call():
     whole = motion_metrics(**inputs)
     acc = MotionMetricsAccumulator()
     for half in (slice(0, 3), slice(3, 8)):
-        acc.update(**{k: v[half] for k, v in inputs.items()},
-                   scenario_id=np.arange(8)[half].astype(str))
+        acc.update(**{k: v[half] for k, v in inputs.items()}, scenario_id=np.arange(8)[half].astype(str))
     parts = acc.result()
     for name in whole.ALL_OUTPUTS:
         np.testing.assert_allclose(getattr(parts, name), getattr(whole, name), atol=1e-6, err_msg=name)
@@ -200,8 +230,11 @@ def test_config_as_proto_bytes_and_extra_modes():
     b = motion_metrics(config=config_to_proto_bytes(CHALLENGE_CONFIG), **inputs)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
     # Modes past max_predictions are ignored by everything except the overlap normalisation.
-    trimmed = dict(inputs, prediction_trajectory=inputs["prediction_trajectory"][:, :, :6],
-                   prediction_score=inputs["prediction_score"][:, :, :6])
+    trimmed = dict(
+        inputs,
+        prediction_trajectory=inputs["prediction_trajectory"][:, :, :6],
+        prediction_score=inputs["prediction_score"][:, :, :6],
+    )
     c = motion_metrics(**trimmed)
     for name in ("min_ade", "min_fde", "miss_rate", "mean_average_precision"):
         np.testing.assert_array_equal(getattr(a, name), getattr(c, name))
@@ -209,8 +242,15 @@ def test_config_as_proto_bytes_and_extra_modes():
 
 def test_positional_arguments_follow_the_op():
     inputs = random_batch(np.random.default_rng(5), batch_size=2)
-    order = ["prediction_trajectory", "prediction_score", "ground_truth_trajectory", "ground_truth_is_valid",
-             "prediction_ground_truth_indices", "prediction_ground_truth_indices_mask", "object_type"]
+    order = [
+        "prediction_trajectory",
+        "prediction_score",
+        "ground_truth_trajectory",
+        "ground_truth_is_valid",
+        "prediction_ground_truth_indices",
+        "prediction_ground_truth_indices_mask",
+        "object_type",
+    ]
     a = motion_metrics(*[inputs[k] for k in order], CHALLENGE_CONFIG, inputs["object_id"])
     b = motion_metrics(**inputs)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
@@ -219,12 +259,27 @@ def test_positional_arguments_follow_the_op():
 @pytest.mark.parametrize(
     "change,message",
     [
-        (lambda d: d.update(prediction_trajectory=d["prediction_trajectory"][..., :15, :]), r"prediction_trajectory should have shape \[B, M, K, N, 16, 2\]"),
-        (lambda d: d.update(ground_truth_trajectory=d["ground_truth_trajectory"][:, :, :80]), r"ground_truth_trajectory should have shape \(2, 6, 91, 7\)"),
+        (
+            lambda d: d.update(prediction_trajectory=d["prediction_trajectory"][..., :15, :]),
+            r"prediction_trajectory should have shape \[B, M, K, N, 16, 2\]",
+        ),
+        (
+            lambda d: d.update(ground_truth_trajectory=d["ground_truth_trajectory"][:, :, :80]),
+            r"ground_truth_trajectory should have shape \(2, 6, 91, 7\)",
+        ),
         (lambda d: d.update(prediction_score=d["prediction_score"][:, :, :2]), r"prediction_score should have shape"),
-        (lambda d: d["prediction_ground_truth_indices"].__setitem__((0, 0, 0), 6), r"in \[0, 6\) where the mask is set, got 6 at \[0, 0, 0\]"),
-        (lambda d: d["object_type"].__setitem__((0, d["prediction_ground_truth_indices"][0, 0, 0]), 7), r"object_type should be a Track.ObjectType code in 0..4.*got 7"),
-        (lambda d: d.update(prediction_ground_truth_indices=d["prediction_ground_truth_indices"].astype(float)), r"should have an integer dtype"),
+        (
+            lambda d: d["prediction_ground_truth_indices"].__setitem__((0, 0, 0), 6),
+            r"in \[0, 6\) where the mask is set, got 6 at \[0, 0, 0\]",
+        ),
+        (
+            lambda d: d["object_type"].__setitem__((0, d["prediction_ground_truth_indices"][0, 0, 0]), 7),
+            r"object_type should be a Track.ObjectType code in 0..4.*got 7",
+        ),
+        (
+            lambda d: d.update(prediction_ground_truth_indices=d["prediction_ground_truth_indices"].astype(float)),
+            r"should have an integer dtype",
+        ),
         (lambda d: d.update(ground_truth_is_valid=np.zeros_like(d["ground_truth_is_valid"])), r"at least one agent"),
     ],
     ids=["points", "gt_steps", "scores", "index_range", "object_type", "index_dtype", "no_tracks"],

@@ -23,8 +23,10 @@ def validation():
 
 
 def test_config_json_round_trip():
-    config = GmpConfig(vehicle=GmpTypeConfig(Criterion.ALL_STEPS, 0.75, Elimination.WEIGHTED_AVERAGE),
-                       pedestrian=GmpTypeConfig(threshold=0.0))
+    config = GmpConfig(
+        vehicle=GmpTypeConfig(Criterion.ALL_STEPS, 0.75, Elimination.WEIGHTED_AVERAGE),
+        pedestrian=GmpTypeConfig(threshold=0.0),
+    )
     data = json.loads(json.dumps(gmp_config_to_dict(config)))
     assert gmp_config_from_dict(data) == config
     assert data["vehicle"] == {"criterion": "all_steps", "threshold": 0.75, "elimination": "weighted_average"}
@@ -68,8 +70,26 @@ def test_cli_tune_gmp_writes_a_config_eval_reads(validation, tmp_path, capsys):
     write_records(str(data), [scenario_bytes_from_scene(s) for s in scenes])
     write_predictions(str(tmp_path / "p.ktb"), pred)
     out = tmp_path / "gmp.json"
-    assert main(["tune-gmp", "--predictions", str(tmp_path / "p.ktb"), "--data", str(data), "--out", str(out),
-                 "--thresholds", "1", "--criteria", "final", "--eliminations", "keep_most_probable"]) == 0
+    assert (
+        main(
+            [
+                "tune-gmp",
+                "--predictions",
+                str(tmp_path / "p.ktb"),
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--thresholds",
+                "1",
+                "--criteria",
+                "final",
+                "--eliminations",
+                "keep_most_probable",
+            ]
+        )
+        == 0
+    )
     assert "vehicle" in capsys.readouterr().out
     config = load_gmp_config(str(out))
     assert isinstance(config, GmpConfig)

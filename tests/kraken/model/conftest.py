@@ -33,8 +33,9 @@ class FakeBatch:
     geometry: RasterGeometry
 
 
-def make_batch(size: int = 64, agents: tuple[int, ...] = (5, 3), slots: int = 6, seed: int = 0,
-               steps: int = 80) -> FakeBatch:
+def make_batch(
+    size: int = 64, agents: tuple[int, ...] = (5, 3), slots: int = 6, seed: int = 0, steps: int = 80
+) -> FakeBatch:
     """A batch of len(agents) scenes; scene i has agents[i] real agents in `slots` slots.
 
     Real agents move at constant velocity along their heading (so future_local is consistent
@@ -55,8 +56,16 @@ def make_batch(size: int = 64, agents: tuple[int, ...] = (5, 3), slots: int = 6,
     speed = torch.rand(b, slots, generator=g) * 12
     xy = (torch.rand(b, slots, 2, generator=g) * 2 - 1) * extent * 0.8
     c, s = torch.cos(heading), torch.sin(heading)
-    current = torch.cat([xy, heading[..., None], (speed * c)[..., None], (speed * s)[..., None],
-                         torch.rand(b, slots, 3, generator=g) * 4 + 1], dim=-1)
+    current = torch.cat(
+        [
+            xy,
+            heading[..., None],
+            (speed * c)[..., None],
+            (speed * s)[..., None],
+            torch.rand(b, slots, 3, generator=g) * 4 + 1,
+        ],
+        dim=-1,
+    )
     t_hist = (torch.arange(11) - 10) * 0.1
     history = torch.zeros(b, slots, 11, 5)
     history[..., 0] = speed[..., None] * t_hist
@@ -67,9 +76,14 @@ def make_batch(size: int = 64, agents: tuple[int, ...] = (5, 3), slots: int = 6,
     future_local = torch.zeros(b, slots, steps, 3)
     future_local[..., 0] = speed[..., None] * t_fut
     future_local[..., 1] = torch.randn(b, slots, steps, generator=g).cumsum(-1) * 0.05
-    future = torch.stack([xy[..., 0, None] + c[..., None] * future_local[..., 0] - s[..., None] * future_local[..., 1],
-                          xy[..., 1, None] + s[..., None] * future_local[..., 0] + c[..., None] * future_local[..., 1],
-                          heading[..., None].expand(b, slots, steps)], dim=-1)
+    future = torch.stack(
+        [
+            xy[..., 0, None] + c[..., None] * future_local[..., 0] - s[..., None] * future_local[..., 1],
+            xy[..., 1, None] + s[..., None] * future_local[..., 0] + c[..., None] * future_local[..., 1],
+            heading[..., None].expand(b, slots, steps),
+        ],
+        dim=-1,
+    )
     future_valid = torch.rand(b, slots, steps, generator=g) < 0.9
     types = torch.tensor([1, 2, 3, 4, 1, 1] * ((slots + 5) // 6))[:slots].expand(b, slots).clone()
     is_predict = agent_mask & (torch.arange(slots)[None] % 2 == 0)
@@ -82,11 +96,23 @@ def make_batch(size: int = 64, agents: tuple[int, ...] = (5, 3), slots: int = 6,
     future[pad] = junk(int(pad.sum()), steps, 3)
     future_local[pad] = junk(int(pad.sum()), steps, 3)
     return FakeBatch(
-        raster_map=raster_map, raster_velocity=raster_velocity, agent_mask=agent_mask, type=types, current=current,
-        history=history, history_valid=history_valid, future=future, future_local=future_local,
-        future_valid=future_valid, is_predict=is_predict, is_sdc=is_sdc, is_interest=is_interest,
-        difficulty=is_predict.to(torch.int8), origin=torch.tensor([[1000.0, -2000.0]] * b, dtype=torch.float64),
-        target=torch.full((b,), -1, dtype=torch.int64), geometry=RasterGeometry(size, 0.75, False),
+        raster_map=raster_map,
+        raster_velocity=raster_velocity,
+        agent_mask=agent_mask,
+        type=types,
+        current=current,
+        history=history,
+        history_valid=history_valid,
+        future=future,
+        future_local=future_local,
+        future_valid=future_valid,
+        is_predict=is_predict,
+        is_sdc=is_sdc,
+        is_interest=is_interest,
+        difficulty=is_predict.to(torch.int8),
+        origin=torch.tensor([[1000.0, -2000.0]] * b, dtype=torch.float64),
+        target=torch.full((b,), -1, dtype=torch.int64),
+        geometry=RasterGeometry(size, 0.75, False),
     )
 
 

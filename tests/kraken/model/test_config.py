@@ -24,14 +24,17 @@ def test_paper_preset_matches_the_paper():
     assert PAPER.loss.power == 1.5 and PAPER.loss.covariance.mode == "waymo" and PAPER.loss.agents == "predict"
 
 
-@pytest.mark.parametrize("changes, field", [
-    ({"d_model": 30}, "actor_heads"),
-    ({"decode_agents": "some"}, "decode_agents"),
-    ({"encoder_blocks": (1,)}, "encoder_blocks"),
-    ({"dropout": 1.0}, "dropout"),
-    ({"patch_size": 0}, "patch_size"),
-    ({"loss": LossConfig(agents="all")}, "loss.agents"),
-])
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"d_model": 30}, "actor_heads"),
+        ({"decode_agents": "some"}, "decode_agents"),
+        ({"encoder_blocks": (1,)}, "encoder_blocks"),
+        ({"dropout": 1.0}, "dropout"),
+        ({"patch_size": 0}, "patch_size"),
+        ({"loss": LossConfig(agents="all")}, "loss.agents"),
+    ],
+)
 def test_bad_fields_name_themselves(changes, field):
     with pytest.raises(ValueError, match=field):
         PAPER.replace(**changes)

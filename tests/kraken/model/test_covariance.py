@@ -26,7 +26,9 @@ pytestmark = pytest.mark.train
 
 def _matrix(a, b, c):
     a, b, c = (float(v) for v in (a, b, c))
-    return math.exp(c) * np.array([[math.exp(a) * math.cosh(b), math.sinh(b)], [math.sinh(b), math.exp(-a) * math.cosh(b)]])
+    return math.exp(c) * np.array(
+        [[math.exp(a) * math.cosh(b), math.sinh(b)], [math.sinh(b), math.exp(-a) * math.cosh(b)]]
+    )
 
 
 @pytest.mark.parametrize("along, across, angle", [(2.0, -1.0, 0.3), (-0.5, 0.7, -2.0), (1.0, 1.0, 1.1)])

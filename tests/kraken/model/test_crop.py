@@ -33,8 +33,10 @@ def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
 def _patch_agent_xy(patch_size, patch_resolution, forward_m):
     """Agent-frame (x, y) of patch pixel centres, from the module docstring's formula."""
     i, j = np.meshgrid(np.arange(patch_size), np.arange(patch_size), indexing="ij")
-    return np.stack([(j + 0.5 - patch_size / 2) * patch_resolution + forward_m,
-                     (patch_size / 2 - i - 0.5) * patch_resolution], axis=-1)
+    return np.stack(
+        [(j + 0.5 - patch_size / 2) * patch_resolution + forward_m, (patch_size / 2 - i - 0.5) * patch_resolution],
+        axis=-1,
+    )
 
 
 @pytest.mark.parametrize("heading_deg", [0, 90, 180, -90])
@@ -69,8 +71,15 @@ def test_rotated_crop_matches_a_reference_sampler(raster_angle):
     image = rng.normal(size=(2, 3, S, S)).astype(np.float32)
     pose = np.array([[[1.3, -2.1, 0.52], [-7.7, 4.4, -2.9]], [[0.0, 0.0, 1.0], [10.2, 9.9, 3.0]]])
     config = RasterConfig(size=S, resolution=RES)
-    out = crop_patches(torch.from_numpy(image), torch.tensor(pose, dtype=torch.float32), resolution=RES,
-                       patch_size=P, patch_resolution=1.1, forward_m=2.5, raster_angle=raster_angle).numpy()
+    out = crop_patches(
+        torch.from_numpy(image),
+        torch.tensor(pose, dtype=torch.float32),
+        resolution=RES,
+        patch_size=P,
+        patch_resolution=1.1,
+        forward_m=2.5,
+        raster_angle=raster_angle,
+    ).numpy()
     local = _patch_agent_xy(P, 1.1, 2.5)
     for b in range(2):
         for a in range(2):
@@ -87,8 +96,9 @@ def test_patch_scene_xy_are_the_pixel_centres():
     pose = torch.tensor([[6 * RES, -2 * RES, 0.0]])
     xy = patch_scene_xy(pose, P, RES, 0.0)[0].numpy()
     rows, cols = np.meshgrid(np.arange(P), np.arange(P), indexing="ij")
-    expected = pixel_centers_xy(rows + S // 2 - P // 2 + 2, cols + S // 2 - P // 2 + 6, np.zeros(2), 0.0,
-                                RasterConfig(size=S, resolution=RES))
+    expected = pixel_centers_xy(
+        rows + S // 2 - P // 2 + 2, cols + S // 2 - P // 2 + 6, np.zeros(2), 0.0, RasterConfig(size=S, resolution=RES)
+    )
     np.testing.assert_allclose(np.moveaxis(xy, 0, -1), expected, atol=1e-5)
 
 

@@ -44,8 +44,10 @@ def _numpy_first_hits(modes_scene, batch):
                     dx, dy = modes_scene[i, n, m, s] - gt[i, n, s, :2]
                     h = gt[i, n, s, 2]
                     lon, lat = np.cos(h) * dx + np.sin(h) * dy, -np.sin(h) * dx + np.cos(h) * dy
-                    if (abs(lat) <= step.lateral_miss_threshold * scale[i, n]
-                            and abs(lon) <= step.longitudinal_miss_threshold * scale[i, n]):
+                    if (
+                        abs(lat) <= step.lateral_miss_threshold * scale[i, n]
+                        and abs(lon) <= step.longitudinal_miss_threshold * scale[i, n]
+                    ):
                         first[i, n, j] = m
                         break
     return first
@@ -103,7 +105,9 @@ def test_hit_scores_model_scores_and_training_loss(batch_factory):
     plain = kraken_tiny()(batch)
     assert plain.hit_logits is None
     torch.testing.assert_close(plain.scores(), plain.probabilities())
-    torch.testing.assert_close(training_loss(plain, batch, LossConfig())[0], kraken_nll(plain, batch, LossConfig()).loss)
+    torch.testing.assert_close(
+        training_loss(plain, batch, LossConfig())[0], kraken_nll(plain, batch, LossConfig()).loss
+    )
 
 
 def test_first_hit_distribution_by_stick_breaking():

@@ -91,7 +91,7 @@ def test_scenes_do_not_see_each_other_in_eval_mode(batch_factory):
 def _mode_coupling(model: Kraken, batch) -> float:
     """|d mode 0's outputs / d mode 1's embedding|."""
     out = model(batch)
-    grad, = torch.autograd.grad(out.modes_xy[:, :, 0].sum() + out.logits[:, :, 0].sum(), model.mode_embeddings.weight)
+    (grad,) = torch.autograd.grad(out.modes_xy[:, :, 0].sum() + out.logits[:, :, 0].sum(), model.mode_embeddings.weight)
     return grad[1].abs().sum().item()
 
 
@@ -106,16 +106,19 @@ def test_no_mt_switch_replaces_the_mode_transformer_by_a_dense_layer(batch_facto
     assert _mode_coupling(without, batch) == 0
 
 
-@pytest.mark.parametrize("changes", [
-    {"use_actor_transformer": False},
-    {"per_type_decoders": False},
-    {"position_channels": False},
-    {"agent_attributes": True},
-    {"cv_anchor": True},
-    {"encode_agents": "all"},
-    {"decode_agents": "interest", "loss": LossConfig(agents="interest")},
-    {"decode_agents": "all", "encode_agents": "all"},
-])
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"use_actor_transformer": False},
+        {"per_type_decoders": False},
+        {"position_channels": False},
+        {"agent_attributes": True},
+        {"cv_anchor": True},
+        {"encode_agents": "all"},
+        {"decode_agents": "interest", "loss": LossConfig(agents="interest")},
+        {"decode_agents": "all", "encode_agents": "all"},
+    ],
+)
 def test_ablation_switches_run(changes, batch_factory):
     torch.manual_seed(0)
     model = kraken_tiny(**changes)
@@ -243,13 +246,18 @@ def test_untrained_anchored_model_is_the_constant_velocity_baseline(batch_factor
     assert model.decoders[0].net[-1].weight.grad.abs().sum() > 0
 
 
-@pytest.mark.parametrize("bad", [{"anchor_speeds": (1.0, 0.8)}, {"anchor_speeds": (1.0,) * 6, "cv_anchor": False},
-                                 {"anchor_speeds": (1.0, 0.8, 1.2, 0.6, 1.4, float("nan"))}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"anchor_speeds": (1.0, 0.8)},
+        {"anchor_speeds": (1.0,) * 6, "cv_anchor": False},
+        {"anchor_speeds": (1.0, 0.8, 1.2, 0.6, 1.4, float("nan"))},
+    ],
+)
 def test_anchor_speeds_are_one_finite_factor_per_mode_with_cv_anchor(bad):
     changes = {"cv_anchor": True, **bad}
     with pytest.raises(ValueError, match="anchor_speeds"):
         kraken_tiny(**changes)
-
 
 
 def test_cv_mode_keeps_mode_zero_on_the_constant_velocity_path_through_training(batch_factory):

@@ -17,7 +17,9 @@ pytestmark = pytest.mark.train
 
 
 def _sigma(a, b, c):
-    return math.exp(c) * np.array([[math.exp(a) * math.cosh(b), math.sinh(b)], [math.sinh(b), math.exp(-a) * math.cosh(b)]])
+    return math.exp(c) * np.array(
+        [[math.exp(a) * math.cosh(b), math.sinh(b)], [math.sinh(b), math.exp(-a) * math.cosh(b)]]
+    )
 
 
 @pytest.mark.parametrize("power", [1.0, 1.5, 2.0, 3.0])
@@ -56,8 +58,9 @@ def _output(batch, modes_xy, logits, c_value=0.0):
     b, a = batch.agent_mask.shape
     k, steps = modes_xy.shape[2], modes_xy.shape[3]
     zeros = torch.zeros(b, a, k, steps, dtype=modes_xy.dtype)
-    return KrakenOutput(modes_xy=modes_xy, a=zeros, b=zeros.clone(), c=zeros + c_value, logits=logits,
-                        decoded=batch.agent_mask.clone())
+    return KrakenOutput(
+        modes_xy=modes_xy, a=zeros, b=zeros.clone(), c=zeros + c_value, logits=logits, decoded=batch.agent_mask.clone()
+    )
 
 
 def test_nll_matches_a_direct_computation(batch_factory):
@@ -84,7 +87,7 @@ def test_nll_matches_a_direct_computation(batch_factory):
                     if valid[i, j, t]:
                         d = gt[i, j, t, :2] - modes[i, j, m, t]
                         u = math.exp(0.3) * float(d @ d)
-                        s += -0.5 * u ** 0.75 + 0.3 - z
+                        s += -0.5 * u**0.75 + 0.3 - z
                 per_mode.append(float(logp[m]) + s)
             nll = -(max(per_mode) + math.log(sum(math.exp(p - max(per_mode)) for p in per_mode)))
             assert result.per_agent[i, j].item() == pytest.approx(nll, rel=1e-9)

@@ -8,9 +8,23 @@ import pytest
 from kraken.raster import channels as ch
 
 PAPER_ORDER = (
-    "lane", "lane_speed_limit", "lane_direction", "lane_available", "crosswalk", "speed_bump",
-    "road_area", "stop_sign", "vehicle", "pedestrian", "cyclist",
-    "vehicle_vx", "vehicle_vy", "pedestrian_vx", "pedestrian_vy", "cyclist_vx", "cyclist_vy",
+    "lane",
+    "lane_speed_limit",
+    "lane_direction",
+    "lane_available",
+    "crosswalk",
+    "speed_bump",
+    "road_area",
+    "stop_sign",
+    "vehicle",
+    "pedestrian",
+    "cyclist",
+    "vehicle_vx",
+    "vehicle_vy",
+    "pedestrian_vx",
+    "pedestrian_vy",
+    "cyclist_vx",
+    "cyclist_vy",
 )
 
 
@@ -85,7 +99,9 @@ def test_kraken_raster_imports_no_framework(repo_root):
     import subprocess
     import sys
 
-    code = ("import sys, kraken.raster; "
-            "print(','.join(m for m in ('torch', 'tensorflow', 'apache_beam', 'waymo_open_dataset') if m in sys.modules))")
+    code = (
+        "import sys, kraken.raster; "
+        "print(','.join(m for m in ('torch', 'tensorflow', 'apache_beam', 'waymo_open_dataset') if m in sys.modules))"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=repo_root, check=True)
     assert done.stdout.strip() == ""

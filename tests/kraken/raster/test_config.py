@@ -22,10 +22,19 @@ def test_defaults_are_the_contract():
         c.size = 10
 
 
-@pytest.mark.parametrize("field, value", [
-    ("size", 0), ("size", 10.0), ("size", True), ("resolution", 0.0), ("resolution", float("nan")),
-    ("lane_width_m", -1.0), ("stop_sign_radius_m", float("inf")), ("unavailable_states", (42,)),
-])
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("size", 0),
+        ("size", 10.0),
+        ("size", True),
+        ("resolution", 0.0),
+        ("resolution", float("nan")),
+        ("lane_width_m", -1.0),
+        ("stop_sign_radius_m", float("inf")),
+        ("unavailable_states", (42,)),
+    ],
+)
 def test_bad_values_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         RasterConfig(**{field: value})

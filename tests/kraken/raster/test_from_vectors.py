@@ -38,7 +38,7 @@ def _planes(raster_map, raster_velocity) -> dict[str, np.ndarray]:
 
 
 def test_roadgraph_channels_are_the_map_channels_without_the_agent_boxes():
-    assert MAP_CHANNELS[:channel_index("vehicle").slot] == ROADGRAPH_CHANNELS
+    assert MAP_CHANNELS[: channel_index("vehicle").slot] == ROADGRAPH_CHANNELS
     assert "stop_sign" in ROADGRAPH_CHANNELS and "vehicle" not in ROADGRAPH_CHANNELS
 
 

@@ -76,10 +76,18 @@ def build_scene(features=(), agents=(), signals=None, sdc_heading=0.0, sdc_size=
     valid = np.ones((n, STEPS), bool)
     valid[:, NOW] = [r["valid"] for r in rows]
     tracks = Tracks(
-        id=np.arange(n, dtype=np.int32), object_type=np.array([r["type"] for r in rows], np.int8),
-        x=col("x", np.float64) + SDC[0], y=col("y", np.float64) + SDC[1], z=np.zeros((n, STEPS)),
-        length=col("length", np.float32), width=col("width", np.float32), height=np.ones((n, STEPS), np.float32),
-        heading=col("heading", np.float32), vx=col("vx", np.float32), vy=col("vy", np.float32), valid=valid,
+        id=np.arange(n, dtype=np.int32),
+        object_type=np.array([r["type"] for r in rows], np.int8),
+        x=col("x", np.float64) + SDC[0],
+        y=col("y", np.float64) + SDC[1],
+        z=np.zeros((n, STEPS)),
+        length=col("length", np.float32),
+        width=col("width", np.float32),
+        height=np.ones((n, STEPS), np.float32),
+        heading=col("heading", np.float32),
+        vx=col("vx", np.float32),
+        vy=col("vy", np.float32),
+        valid=valid,
     )
     f = len(features)
     pts = [np.column_stack([np.asarray(r["xy"], float).reshape(-1, 2) + SDC, np.zeros(len(r["xy"]))]) for r in features]
@@ -88,22 +96,38 @@ def build_scene(features=(), agents=(), signals=None, sdc_heading=0.0, sdc_size=
         return Ragged.from_rows([[]] * f, np.int64, () if width is None else (width,))
 
     roadgraph = RoadGraph(
-        id=np.array([r["id"] for r in features], np.int64), kind=np.array([r["kind"] for r in features], np.int8),
-        type=np.array([r["type"] for r in features], np.int8), points=Ragged.from_rows(pts, np.float64, (3,)),
-        speed_limit_mph=np.array([r["mph"] for r in features], np.float64), interpolating=np.zeros(f, bool),
-        entry_lanes=empty(), exit_lanes=empty(), stop_sign_lanes=empty(), left_neighbors=empty(5),
-        right_neighbors=empty(5), left_boundaries=empty(4), right_boundaries=empty(4),
+        id=np.array([r["id"] for r in features], np.int64),
+        kind=np.array([r["kind"] for r in features], np.int8),
+        type=np.array([r["type"] for r in features], np.int8),
+        points=Ragged.from_rows(pts, np.float64, (3,)),
+        speed_limit_mph=np.array([r["mph"] for r in features], np.float64),
+        interpolating=np.zeros(f, bool),
+        entry_lanes=empty(),
+        exit_lanes=empty(),
+        stop_sign_lanes=empty(),
+        left_neighbors=empty(5),
+        right_neighbors=empty(5),
+        left_boundaries=empty(4),
+        right_boundaries=empty(4),
     )
     signals = signals or {}
     ids, states = list(signals), [int(s) for s in signals.values()]
     traffic = TrafficSignals(
-        lane=Ragged.from_rows([ids] * STEPS, np.int64), state=np.array(states * STEPS, np.int8),
+        lane=Ragged.from_rows([ids] * STEPS, np.int64),
+        state=np.array(states * STEPS, np.int8),
         stop_point=np.zeros((len(ids) * STEPS, 3)),
     )
     scene = Scene(
-        scenario_id="raster-test", timestamps=np.arange(STEPS) * 0.1, current_time_index=NOW, sdc_track_index=0,
-        tracks=tracks, roadgraph=roadgraph, signals=traffic, tracks_to_predict=np.zeros(0, np.int32),
-        difficulty=np.zeros(0, np.int8), objects_of_interest=np.zeros(0, np.int32),
+        scenario_id="raster-test",
+        timestamps=np.arange(STEPS) * 0.1,
+        current_time_index=NOW,
+        sdc_track_index=0,
+        tracks=tracks,
+        roadgraph=roadgraph,
+        signals=traffic,
+        tracks_to_predict=np.zeros(0, np.int32),
+        difficulty=np.zeros(0, np.int8),
+        objects_of_interest=np.zeros(0, np.int32),
     )
     scene.validate()
     return scene
@@ -120,6 +144,7 @@ def real_scene(womd_fixture_path):
 
 # --- shape, dtype, determinism --------------------------------------------------------------
 
+
 @pytest.mark.parametrize("rotate", [False, True])
 def test_arrays_have_the_contract_dtypes_and_shapes(rotate):
     r = raster_from_scene(make_scene(), RasterConfig(rotate_to_sdc=rotate))
@@ -127,8 +152,17 @@ def test_arrays_have_the_contract_dtypes_and_shapes(rotate):
     assert r.velocity.dtype == np.int16 and r.velocity.shape == (6, 400, 400)
     assert [r.channel(n).shape for n in CHANNEL_NAMES] == [(400, 400)] * 17
     assert r.center.dtype == np.float64 and r.center.tolist() == [1010.0, -2000.0]  # 1 s at 10 m/s
-    for name in ("lane", "lane_available", "crosswalk", "speed_bump", "road_area", "stop_sign",
-                 "vehicle", "pedestrian", "cyclist"):
+    for name in (
+        "lane",
+        "lane_available",
+        "crosswalk",
+        "speed_bump",
+        "road_area",
+        "stop_sign",
+        "vehicle",
+        "pedestrian",
+        "cyclist",
+    ):
         assert set(np.unique(r.channel(name)).tolist()) <= {0, 1}, name
 
 
@@ -145,6 +179,7 @@ def test_helper_scene_has_every_channel():
 
 
 # --- lanes ----------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("res", [0.75, 0.5])
 def test_a_lane_at_known_coordinates_lands_on_the_expected_pixels(res):
@@ -202,11 +237,22 @@ def test_overlapping_lanes_keep_the_later_feature():
 
 # --- availability ---------------------------------------------------------------------------
 
-@pytest.mark.parametrize("state, available", [
-    (None, True), (SignalState.UNKNOWN, True), (SignalState.GO, True), (SignalState.ARROW_GO, True),
-    (SignalState.CAUTION, True), (SignalState.ARROW_CAUTION, True), (SignalState.FLASHING_CAUTION, True),
-    (SignalState.FLASHING_STOP, True), (SignalState.STOP, False), (SignalState.ARROW_STOP, False),
-])
+
+@pytest.mark.parametrize(
+    "state, available",
+    [
+        (None, True),
+        (SignalState.UNKNOWN, True),
+        (SignalState.GO, True),
+        (SignalState.ARROW_GO, True),
+        (SignalState.CAUTION, True),
+        (SignalState.ARROW_CAUTION, True),
+        (SignalState.FLASHING_CAUTION, True),
+        (SignalState.FLASHING_STOP, True),
+        (SignalState.STOP, False),
+        (SignalState.ARROW_STOP, False),
+    ],
+)
 def test_availability_follows_the_current_light(state, available):
     controlled, free = lane(1, straight(-20, 5, 20, 5)), lane(2, straight(-20, -5, 20, -5))
     r = raster_from_scene(build_scene([controlled, free], signals=None if state is None else {1: state}))
@@ -241,17 +287,24 @@ def test_a_red_lane_crossing_a_green_one_makes_the_crossing_unavailable():
 
 # --- polygons, stop signs, road area --------------------------------------------------------
 
+
 def test_crosswalk_and_speed_bump_outlines_and_road_area():
     cw = np.array([[10, 10], [16, 10], [16, 13], [10, 13]], float)
     bump = np.array([[-10, -10], [-4, -10], [-4, -9], [-10, -9]], float)
     drive = np.array([[30, 30], [40, 30], [40, 40], [30, 40]], float)
-    r = raster_from_scene(build_scene([
-        feature(1, MapFeatureKind.CROSSWALK, cw), feature(2, MapFeatureKind.SPEED_BUMP, bump),
-        feature(3, MapFeatureKind.DRIVEWAY, drive), lane(4, straight(-50, -30, 50, -30)),
-    ]))
+    r = raster_from_scene(
+        build_scene(
+            [
+                feature(1, MapFeatureKind.CROSSWALK, cw),
+                feature(2, MapFeatureKind.SPEED_BUMP, bump),
+                feature(3, MapFeatureKind.DRIVEWAY, drive),
+                lane(4, straight(-50, -30, 50, -30)),
+            ]
+        )
+    )
     outline = r.channel("crosswalk")
     r0, r1 = math.floor(200 - 13 / 0.75 + 0.5), math.floor(200 - 10 / 0.75 + 0.5)
-    assert outline[r0:r1 + 1].any() and outline[(r0 + r1) // 2, 200 + 17] == 0  # outline, not filled
+    assert outline[r0 : r1 + 1].any() and outline[(r0 + r1) // 2, 200 + 17] == 0  # outline, not filled
     assert abs(int(outline.sum()) - 2 * (6 + 3) / 0.75) <= 6
     assert r.channel("speed_bump").sum() >= 2 * 6 / 0.75
     road = r.channel("road_area") > 0
@@ -260,7 +313,7 @@ def test_crosswalk_and_speed_bump_outlines_and_road_area():
     # The lane is drawn at lane width (3.6 m ~ 5 px) into the road area.
     lane_row = math.floor(200 + 30 / 0.75)
     column = road[:, 200]
-    assert column[lane_row] and 4 <= column[lane_row - 6:lane_row + 7].sum() <= 6
+    assert column[lane_row] and 4 <= column[lane_row - 6 : lane_row + 7].sum() <= 6
     assert road[r.channel("lane") > 0].all()
 
 
@@ -271,6 +324,7 @@ def test_stop_sign_is_a_disk_of_the_configured_radius():
 
 
 # --- agents ---------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("rotate", [False, True])
 @pytest.mark.parametrize("deg", [0, 30, 90, 151])
@@ -290,9 +344,14 @@ def test_agent_box_covers_the_expected_pixels(deg, rotate):
     assert np.abs(along).max() > 5.7 and np.abs(across).max() > 1.0  # and it fills the box
 
 
-@pytest.mark.parametrize("object_type, name", [
-    (ObjectType.VEHICLE, "vehicle"), (ObjectType.PEDESTRIAN, "pedestrian"), (ObjectType.CYCLIST, "cyclist"),
-])
+@pytest.mark.parametrize(
+    "object_type, name",
+    [
+        (ObjectType.VEHICLE, "vehicle"),
+        (ObjectType.PEDESTRIAN, "pedestrian"),
+        (ObjectType.CYCLIST, "cyclist"),
+    ],
+)
 @pytest.mark.parametrize("vx, vy", [(-40.0, 40.0), (39.996, -0.004), (12.345, -7.777), (0.0, 0.05)])
 def test_velocity_reads_back_within_0p1_mps(object_type, name, vx, vy):
     a = agent(object_type, -30.0, 20.0, 0.4, 3.0, 3.0, vx=vx, vy=vy)
@@ -320,8 +379,11 @@ def test_velocity_is_rotated_with_the_raster():
 
 
 def test_agents_invalid_now_or_of_other_types_are_not_drawn():
-    agents = [agent(ObjectType.PEDESTRIAN, 10, 10, valid=False), agent(ObjectType.OTHER, -10, 10),
-              agent(ObjectType.UNSET, 10, -10)]
+    agents = [
+        agent(ObjectType.PEDESTRIAN, 10, 10, valid=False),
+        agent(ObjectType.OTHER, -10, 10),
+        agent(ObjectType.UNSET, 10, -10),
+    ]
     r = raster_from_scene(build_scene(agents=agents))
     assert not r.channel("pedestrian").any() and r.map[8:].sum() == r.channel("vehicle").sum() > 0
     assert r.channel("vehicle")[:, :190].sum() == 0  # only the SDC
@@ -329,10 +391,15 @@ def test_agents_invalid_now_or_of_other_types_are_not_drawn():
 
 # --- rotation, clipping, empty scenes -------------------------------------------------------
 
+
 def test_rotate_to_sdc_makes_a_lane_along_the_heading_horizontal():
     h = math.radians(33)
-    along = straight(-40 * math.cos(h) - 3.2 * math.sin(h), -40 * math.sin(h) + 3.2 * math.cos(h),
-                     40 * math.cos(h) - 3.2 * math.sin(h), 40 * math.sin(h) + 3.2 * math.cos(h))  # 3.2 m to the left
+    along = straight(
+        -40 * math.cos(h) - 3.2 * math.sin(h),
+        -40 * math.sin(h) + 3.2 * math.cos(h),
+        40 * math.cos(h) - 3.2 * math.sin(h),
+        40 * math.sin(h) + 3.2 * math.cos(h),
+    )  # 3.2 m to the left
     scene = build_scene([lane(1, along)], sdc_heading=h)
     rotated = raster_from_scene(scene, RasterConfig(rotate_to_sdc=True))
     rows, cols = np.nonzero(rotated.channel("lane"))
@@ -350,7 +417,8 @@ def test_features_partly_or_wholly_outside_are_clipped_without_error():
         lane(2, straight(far, far, far + 20, far)),  # wholly outside
         feature(3, MapFeatureKind.CROSSWALK, np.array([[140, -5], [160, -5], [160, 5], [140, 5]], float)),
         feature(4, MapFeatureKind.CROSSWALK, np.array([[far, far], [far + 3, far], [far, far + 3]])),
-        feature(5, MapFeatureKind.STOP_SIGN, [[149.9, 149.9]]), feature(6, MapFeatureKind.STOP_SIGN, [[far, 0]]),
+        feature(5, MapFeatureKind.STOP_SIGN, [[149.9, 149.9]]),
+        feature(6, MapFeatureKind.STOP_SIGN, [[far, 0]]),
         feature(7, MapFeatureKind.DRIVEWAY, np.array([[-1e7, -1e7], [1e7, -1e7], [1e7, -149], [-1e7, -149]])),
     ]
     agents = [agent(ObjectType.VEHICLE, 150.0, 0.0, 0.0, 10.0, 2.0), agent(ObjectType.CYCLIST, far, 0.0)]
@@ -374,6 +442,7 @@ def test_empty_map_and_all_agents_outside():
 
 
 # --- the real fixture -----------------------------------------------------------------------
+
 
 def test_real_fixture_statistics_are_plausible(real_scene):
     r = raster_from_scene(real_scene)

@@ -30,17 +30,24 @@ def _on(raster, name):
 def test_default_render_colours_each_layer(raster):
     image = render(raster)
     assert image.dtype == np.uint8 and image.shape == (400, 400, 3)
-    later = {"road_area": ("crosswalk", "speed_bump", "lane", "stop_sign", "vehicle", "pedestrian", "cyclist"),
-             "crosswalk": ("speed_bump", "lane", "stop_sign", "vehicle", "pedestrian", "cyclist"),
-             "speed_bump": ("lane", "stop_sign", "vehicle", "pedestrian", "cyclist"),
-             "stop_sign": ("vehicle", "pedestrian", "cyclist"), "vehicle": ("pedestrian", "cyclist"),
-             "pedestrian": ("cyclist",), "cyclist": ()}
+    later = {
+        "road_area": ("crosswalk", "speed_bump", "lane", "stop_sign", "vehicle", "pedestrian", "cyclist"),
+        "crosswalk": ("speed_bump", "lane", "stop_sign", "vehicle", "pedestrian", "cyclist"),
+        "speed_bump": ("lane", "stop_sign", "vehicle", "pedestrian", "cyclist"),
+        "stop_sign": ("vehicle", "pedestrian", "cyclist"),
+        "vehicle": ("pedestrian", "cyclist"),
+        "pedestrian": ("cyclist",),
+        "cyclist": (),
+    }
     for name in PLAIN:
         # Where the layer is set and no layer drawn over it is: the layer's colour.
         visible = _on(raster, name) & ~np.any([_on(raster, n) for n in later[name]], axis=0)
         assert visible.any() and (image[visible] == COLORS[name]).all(), name
-    lane = _on(raster, "lane") & _on(raster, "lane_available") & ~np.any([_on(raster, n) for n in later["stop_sign"]
-                                                                          + ("stop_sign",)], axis=0)
+    lane = (
+        _on(raster, "lane")
+        & _on(raster, "lane_available")
+        & ~np.any([_on(raster, n) for n in later["stop_sign"] + ("stop_sign",)], axis=0)
+    )
     assert lane.any() and (image[lane] == COLORS["lane"]).all()
     nothing = ~np.any([_on(raster, n) for n in DEFAULT_LAYERS if n != "lane_available"], axis=0)
     assert nothing.any() and (image[nothing] == 0).all()
@@ -96,8 +103,20 @@ def _record_file(tmp_path):
 
 def test_render_raster_command_writes_a_png(tmp_path, repo_root):
     out = tmp_path / "out.png"
-    cmd = [sys.executable, "-m", "kraken", "render-raster", str(_record_file(tmp_path)),
-           "-o", str(out), "--rotate", "--scale", "2", "--channels", "road_area,lane_direction,vehicle"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "kraken",
+        "render-raster",
+        str(_record_file(tmp_path)),
+        "-o",
+        str(out),
+        "--rotate",
+        "--scale",
+        "2",
+        "--channels",
+        "road_area,lane_direction,vehicle",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=repo_root)
     assert done.returncode == 0, done.stderr
     image = cv2.imread(str(out))
@@ -105,8 +124,15 @@ def test_render_raster_command_writes_a_png(tmp_path, repo_root):
 
 
 def test_bench_tool_runs(tmp_path, repo_root):
-    cmd = [sys.executable, str(repo_root / "tools" / "bench_raster.py"), str(_record_file(tmp_path)),
-           "--records", "1", "--repeat", "1"]
+    cmd = [
+        sys.executable,
+        str(repo_root / "tools" / "bench_raster.py"),
+        str(_record_file(tmp_path)),
+        "--records",
+        "1",
+        "--repeat",
+        "1",
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=repo_root)
     assert done.returncode == 0, done.stderr
     assert "naive/ours" in done.stdout and "by stage" in done.stdout

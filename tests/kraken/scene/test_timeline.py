@@ -16,7 +16,11 @@ def test_the_axis_adds_up():
 def test_the_challenge_config_uses_the_same_axis():
     c = CHALLENGE_CONFIG
     assert (c.track_steps_per_second, c.current_step, c.num_track_steps, c.track_future_samples) == (
-        STEPS_PER_SECOND, CURRENT_INDEX, NUM_STEPS, FUTURE_STEPS)
+        STEPS_PER_SECOND,
+        CURRENT_INDEX,
+        NUM_STEPS,
+        FUTURE_STEPS,
+    )
 
 
 def test_synthetic_scenes_follow_the_axis():

@@ -16,8 +16,17 @@ from kraken.submission import SubmissionMetadata, expected_objects, format_num_p
 from kraken.synth import generate_scene
 
 PAIR_SCENES = (0, 1, 2, 4)  # synthetic validation scenes with an objects_of_interest pair
-META = ["--account-name", "me@example.com", "--method-name", "kraken-test", "--authors", "A. B", "C. D",
-        "--affiliation", "Lab"]
+META = [
+    "--account-name",
+    "me@example.com",
+    "--method-name",
+    "kraken-test",
+    "--authors",
+    "A. B",
+    "C. D",
+    "--affiliation",
+    "Lab",
+]
 
 
 @pytest.fixture(scope="module")
@@ -77,12 +86,32 @@ def test_coverage_is_refused_with_a_clear_message(scenes, files):
 def test_submit_refuses_partial_predictions_before_writing(files, tmp_path):
     path, data, pred = files
     keep = pred.scenario_index != 0
-    fewer = dataclasses.replace(pred, **{k: getattr(pred, k)[keep] for k in (
-        "scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")})
+    fewer = dataclasses.replace(
+        pred,
+        **{
+            k: getattr(pred, k)[keep]
+            for k in ("scenario_index", "object_id", "object_type", "trajectory", "probability", "sigma", "heading")
+        },
+    )
     write_predictions(str(tmp_path / "fewer.ktb"), fewer)
     out = tmp_path / "s.tar.gz"
-    assert main(["submit", "--predictions", str(tmp_path / "fewer.ktb"), "--data", data, "--kind", "motion",
-                 "--out", str(out), *META]) == 2
+    assert (
+        main(
+            [
+                "submit",
+                "--predictions",
+                str(tmp_path / "fewer.ktb"),
+                "--data",
+                data,
+                "--kind",
+                "motion",
+                "--out",
+                str(out),
+                *META,
+            ]
+        )
+        == 2
+    )
     assert not out.exists()
 
 
@@ -94,8 +123,27 @@ def test_motion_submission_round_trips_through_official_protos(files, tmp_path, 
 
     path, data, pred = files
     out = tmp_path / "motion.tar.gz"
-    assert main(["submit", "--predictions", path, "--data", data, "--kind", "motion", "--out", str(out),
-                 "--gmp", "default", "--scenarios-per-shard", "3", *META]) == 0
+    assert (
+        main(
+            [
+                "submit",
+                "--predictions",
+                path,
+                "--data",
+                data,
+                "--kind",
+                "motion",
+                "--out",
+                str(out),
+                "--gmp",
+                "default",
+                "--scenarios-per-shard",
+                "3",
+                *META,
+            ]
+        )
+        == 0
+    )
     assert "validated with the official protos" in capsys.readouterr().out
     with tarfile.open(out) as tar:
         names = tar.getnames()
@@ -117,8 +165,10 @@ def test_motion_submission_round_trips_through_official_protos(files, tmp_path, 
     assert len(t.center_x) == len(t.center_y) == 16
     # Global frame, steps 15 .. 90: the file's 10 Hz points 4, 9, ..., 79 plus the origin.
     glob = pred.global_trajectory()[row]
-    assert any(np.allclose(t.center_x, glob[k, 4::5, 0], atol=0.01) and np.allclose(t.center_y, glob[k, 4::5, 1],
-                                                                                     atol=0.01) for k in range(6))
+    assert any(
+        np.allclose(t.center_x, glob[k, 4::5, 0], atol=0.01) and np.allclose(t.center_y, glob[k, 4::5, 1], atol=0.01)
+        for k in range(6)
+    )
     assert sum(len(s.scenario_predictions) for s in shards) == len(PAIR_SCENES)
 
 
@@ -128,8 +178,24 @@ def test_interaction_submission_round_trips(files, tmp_path):
 
     path, data, pred = files
     out = tmp_path / "joint.tar.gz"
-    assert main(["submit", "--predictions", path, "--data", data, "--kind", "interaction", "--out", str(out),
-                 "--select", *META]) == 0
+    assert (
+        main(
+            [
+                "submit",
+                "--predictions",
+                path,
+                "--data",
+                data,
+                "--kind",
+                "interaction",
+                "--out",
+                str(out),
+                "--select",
+                *META,
+            ]
+        )
+        == 0
+    )
     shards = read_submission(str(out))
     assert shards[0].submission_type == 2
     for sp in shards[0].scenario_predictions:
@@ -143,5 +209,20 @@ def test_interaction_submission_round_trips(files, tmp_path):
     with pytest.raises(ValueError, match="not 2"):
         validate_submission(shards, "interaction")
     # Without --select the extra tracks_to_predict agents are refused.
-    assert main(["submit", "--predictions", path, "--data", data, "--kind", "interaction", "--out",
-                 str(tmp_path / "x.tar.gz"), *META]) == 2
+    assert (
+        main(
+            [
+                "submit",
+                "--predictions",
+                path,
+                "--data",
+                data,
+                "--kind",
+                "interaction",
+                "--out",
+                str(tmp_path / "x.tar.gz"),
+                *META,
+            ]
+        )
+        == 2
+    )

@@ -21,9 +21,13 @@ def test_a_rigid_transform_keeps_shapes_and_moves_everything():
     scene = make_scene()
     moved = rigid_transform(scene, "moved0000000000a", 1.1, (250.0, -40.0))
     assert moved.scenario_id == "moved0000000000a"
-    for before, after in ((scene.roadgraph.points.values, moved.roadgraph.points.values),
-                          (np.stack([scene.tracks.x[:, 20], scene.tracks.y[:, 20]], 1),
-                           np.stack([moved.tracks.x[:, 20], moved.tracks.y[:, 20]], 1))):
+    for before, after in (
+        (scene.roadgraph.points.values, moved.roadgraph.points.values),
+        (
+            np.stack([scene.tracks.x[:, 20], scene.tracks.y[:, 20]], 1),
+            np.stack([moved.tracks.x[:, 20], moved.tracks.y[:, 20]], 1),
+        ),
+    ):
         assert np.allclose(_pairwise(before), _pairwise(after))
         assert not np.allclose(before[:, :2], after[:, :2])
     turn = np.angle(np.exp(1j * (moved.tracks.heading - scene.tracks.heading)))
@@ -63,7 +67,8 @@ def test_an_id_only_clone_changes_the_id_and_nothing_else():
         clone = scene_from_scenario_bytes(with_scenario_id(data, new))
         assert clone.scenario_id == new
         assert np.array_equal(clone.tracks.x, scene.tracks.x) and np.array_equal(
-            clone.roadgraph.points.values, scene.roadgraph.points.values)
+            clone.roadgraph.points.values, scene.roadgraph.points.values
+        )
     # An id of 128 bytes or more needs a two-byte length varint: the clone holds it whole (the
     # decoder then refuses it, as an id longer than 64 characters cannot name a sample's files).
     long_id = "a-much-longer-id-than-before-" * 5

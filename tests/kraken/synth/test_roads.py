@@ -33,9 +33,7 @@ def test_feature_ids_unique_and_links_symmetric(networks):
 def test_corridor_lanes_join_end_to_end(networks):
     for net in (n for n in networks if len(n.signalized) == 2):
         by_id = {f.id: f for f in net.features}
-        crossing = [
-            (f, by_id[e]) for f in net.features if f.kind == MapFeatureKind.LANE for e in f.exit_lanes
-        ]
+        crossing = [(f, by_id[e]) for f in net.features if f.kind == MapFeatureKind.LANE for e in f.exit_lanes]
         ends = [np.linalg.norm(a.points[-1] - b.points[0]) for a, b in crossing]
         assert max(ends) < 1e-6, "a lane's successor starts where it ends"
 
@@ -49,7 +47,10 @@ def test_routes_that_carry_on_find_their_continuation(networks):
                 continue
             chained += 1
             nxt = starts[r.next_key]
-            at = np.interp(r.next_offset, nxt.arc, nxt.points[:, 0]), np.interp(r.next_offset, nxt.arc, nxt.points[:, 1])
+            at = (
+                np.interp(r.next_offset, nxt.arc, nxt.points[:, 0]),
+                np.interp(r.next_offset, nxt.arc, nxt.points[:, 1]),
+            )
             assert np.hypot(r.points[-1, 0] - at[0], r.points[-1, 1] - at[1]) < 0.6
     assert chained > 0
 
@@ -58,5 +59,7 @@ def test_map_stays_within_the_radius(networks):
     for net in networks:
         points = np.concatenate([f.points for f in net.features])
         assert np.hypot(points[:, 0], points[:, 1]).max() < MAP_RADIUS + 15.0
-        steps = np.concatenate([np.linalg.norm(np.diff(f.points, axis=0), axis=1) for f in net.features if f.kind == MapFeatureKind.LANE])
+        steps = np.concatenate(
+            [np.linalg.norm(np.diff(f.points, axis=0), axis=1) for f in net.features if f.kind == MapFeatureKind.LANE]
+        )
         assert steps.max() < 0.8

@@ -154,7 +154,9 @@ def test_map_has_every_kind_and_womd_spacing(scenes):
     types = np.concatenate([s.roadgraph.type[s.roadgraph.kind == MapFeatureKind.LANE] for s in scenes])
     assert LaneType.BIKE_LANE in types
     lines = np.concatenate([s.roadgraph.type[s.roadgraph.kind == MapFeatureKind.ROAD_LINE] for s in scenes])
-    assert {RoadLineType.BROKEN_SINGLE_WHITE, RoadLineType.SOLID_DOUBLE_YELLOW, RoadLineType.SOLID_SINGLE_WHITE} <= set(lines.tolist())
+    assert {RoadLineType.BROKEN_SINGLE_WHITE, RoadLineType.SOLID_DOUBLE_YELLOW, RoadLineType.SOLID_SINGLE_WHITE} <= set(
+        lines.tolist()
+    )
     edges = np.concatenate([s.roadgraph.type[s.roadgraph.kind == MapFeatureKind.ROAD_EDGE] for s in scenes])
     assert {RoadEdgeType.BOUNDARY, RoadEdgeType.MEDIAN} <= set(edges.tolist())
     # Real WOMD: 200-400 features and 9k-20k points per scene (one fixture: 199 lanes, 59 road
@@ -162,7 +164,11 @@ def test_map_has_every_kind_and_womd_spacing(scenes):
     count = lambda kind: np.median([(s.roadgraph.kind == kind).sum() for s in scenes])  # noqa: E731
     assert 200 <= np.median([s.roadgraph.num_features for s in scenes]) <= 400
     assert 9000 <= np.median([s.roadgraph.num_points for s in scenes]) <= 20000
-    assert count(MapFeatureKind.LANE) >= 120 and count(MapFeatureKind.ROAD_LINE) >= 35 and count(MapFeatureKind.ROAD_EDGE) >= 15
+    assert (
+        count(MapFeatureKind.LANE) >= 120
+        and count(MapFeatureKind.ROAD_LINE) >= 35
+        and count(MapFeatureKind.ROAD_EDGE) >= 15
+    )
 
 
 def test_map_lies_around_the_sdc(scenes):

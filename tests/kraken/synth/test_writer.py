@@ -72,15 +72,35 @@ def test_official_scenario_proto_parses_synth_records():
         assert len(proto.dynamic_map_states) == steps
         assert len(proto.tracks_to_predict) == len(scene.tracks_to_predict)
         kinds = {f.WhichOneof("feature_data") for f in proto.map_features}
-        assert {"lane", "road_line", "road_edge", "crosswalk"} <= kinds or {"lane", "road_line", "road_edge", "stop_sign"} <= kinds
+        assert {"lane", "road_line", "road_edge", "crosswalk"} <= kinds or {
+            "lane",
+            "road_line",
+            "road_edge",
+            "stop_sign",
+        } <= kinds
         invalid = [s for t in proto.tracks for s in t.states if not s.valid]
         assert invalid and all(s.center_x == 0.0 and s.length == 0.0 for s in invalid)
 
 
 def test_cli_writes_files_and_prints_a_summary(tmp_path, capsys):
     out = tmp_path / "synth"
-    code = main(["synth", "--out", str(out), "--files", "2", "--scenes-per-file", "1", "--seed", "0",
-                 "--split", "testing", "--workers", "1"])
+    code = main(
+        [
+            "synth",
+            "--out",
+            str(out),
+            "--files",
+            "2",
+            "--scenes-per-file",
+            "1",
+            "--seed",
+            "0",
+            "--split",
+            "testing",
+            "--workers",
+            "1",
+        ]
+    )
     assert code == 0
     assert sorted(os.listdir(out)) == ["testing.tfrecord-00000-of-00002", "testing.tfrecord-00001-of-00002"]
     line = capsys.readouterr().out.strip().splitlines()[-1]
@@ -116,7 +136,9 @@ def test_same_bytes_under_the_other_numpy(split):
     if python is None or not os.path.exists(python):
         pytest.skip(f"needs the other environment (.venv-etl / .venv-train) next to this one; running in {sys.prefix}")
     env = dict(os.environ, PYTHONPATH=ROOT)
-    result = subprocess.run([python, "-c", DIGEST, split], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [python, "-c", DIGEST, split], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr
     mine = hashlib.sha256(b"".join(scenario_records(3, split, 0, 3))).hexdigest()
     assert result.stdout.strip() == mine, f"bytes differ between numpy {np.__version__} and {other}"
@@ -124,10 +146,44 @@ def test_same_bytes_under_the_other_numpy(split):
 
 @pytest.mark.parametrize("layout", ["descending", "shuffled"])
 def test_synth_layouts_hold_the_same_scenes_in_other_bytes(tmp_path, layout):
-    assert main(["synth", "--out", str(tmp_path / "asc"), "--files", "1", "--scenes-per-file", "1",
-                 "--seed", "4", "--workers", "1"]) == 0
-    assert main(["synth", "--out", str(tmp_path / layout), "--files", "1", "--scenes-per-file", "1",
-                 "--seed", "4", "--workers", "1", "--layout", layout]) == 0
+    assert (
+        main(
+            [
+                "synth",
+                "--out",
+                str(tmp_path / "asc"),
+                "--files",
+                "1",
+                "--scenes-per-file",
+                "1",
+                "--seed",
+                "4",
+                "--workers",
+                "1",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "synth",
+                "--out",
+                str(tmp_path / layout),
+                "--files",
+                "1",
+                "--scenes-per-file",
+                "1",
+                "--seed",
+                "4",
+                "--workers",
+                "1",
+                "--layout",
+                layout,
+            ]
+        )
+        == 0
+    )
     name = file_name("training", 0, 1)
     (asc,) = [r.data for r in read_records(str(tmp_path / "asc" / name))]
     (other,) = [r.data for r in read_records(str(tmp_path / layout / name))]
@@ -148,7 +204,9 @@ def test_official_scenario_proto_parses_every_layout(tmp_path):
     scenario_pb2 = pytest.importorskip("waymo_open_dataset.protos.scenario_pb2")
     protos = []
     for layout in ("ascending", "descending", "shuffled"):
-        (result,) = write_files(str(tmp_path / layout), num_files=1, scenes_per_file=1, seed=2, workers=1, layout=layout)
+        (result,) = write_files(
+            str(tmp_path / layout), num_files=1, scenes_per_file=1, seed=2, workers=1, layout=layout
+        )
         proto = scenario_pb2.Scenario.FromString(next(read_records(result.path)).data)
         proto.DiscardUnknownFields()
         protos.append(proto)

@@ -18,7 +18,7 @@ def _write_shards(folder: Path, samples, split: str) -> str:
     folder.mkdir(parents=True, exist_ok=True)
     n = 0
     for n, k in enumerate(range(0, len(samples), SCENES_PER_SHARD)):
-        part = sorted(samples[k:k + SCENES_PER_SHARD], key=lambda s: s.scenario_id)
+        part = sorted(samples[k : k + SCENES_PER_SHARD], key=lambda s: s.scenario_id)
         write_tar(folder / f"{split}-{n:06d}.tar", part)
     return str(folder / f"{split}-{{000000..{n:06d}}}.tar")
 
@@ -29,8 +29,10 @@ def shards(tmp_path_factory) -> dict[str, str]:
     from tests.kraken.data.conftest import make_samples
 
     root = tmp_path_factory.mktemp("train-shards")
-    return {"train": _write_shards(root / "train", make_samples(TRAIN_SCENES, "training", seed=31), "training"),
-            "validation": _write_shards(root / "val", make_samples(VAL_SCENES, "validation", seed=47), "validation")}
+    return {
+        "train": _write_shards(root / "train", make_samples(TRAIN_SCENES, "training", seed=31), "training"),
+        "validation": _write_shards(root / "val", make_samples(VAL_SCENES, "validation", seed=47), "validation"),
+    }
 
 
 @pytest.fixture
@@ -41,10 +43,23 @@ def make_config(shards):
     from kraken.train import DataConfig, TrainConfig
 
     def make(data: dict | None = None, **fields):
-        d = {"train": shards["train"], "validation": shards["validation"], "batch_size": 2, "val_batch_size": 4,
-             "shuffle_buffer": 4, **(data or {})}
-        base = {"model": TINY, "data": DataConfig(**d), "seed": 3, "epochs": 3, "log_every": 1, "device": "cpu",
-                "threads": 1}
+        d = {
+            "train": shards["train"],
+            "validation": shards["validation"],
+            "batch_size": 2,
+            "val_batch_size": 4,
+            "shuffle_buffer": 4,
+            **(data or {}),
+        }
+        base = {
+            "model": TINY,
+            "data": DataConfig(**d),
+            "seed": 3,
+            "epochs": 3,
+            "log_every": 1,
+            "device": "cpu",
+            "threads": 1,
+        }
         return TrainConfig(**{**base, **fields})
 
     return make

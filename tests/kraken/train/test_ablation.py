@@ -26,8 +26,16 @@ def test_ablation_trains_scores_and_resumes(shards, truth, make_config, tmp_path
 
     base = write_toml(make_config(validate_every=1), tmp_path / "base.toml")
     out = tmp_path / "ablate"
-    args = (base, ["baseline", "no_mode_transformer", "gmp"], [0, 1], shards["train"], shards["validation"], truth, out,
-            {"max_steps": 2})
+    args = (
+        base,
+        ["baseline", "no_mode_transformer", "gmp"],
+        [0, 1],
+        shards["train"],
+        shards["validation"],
+        truth,
+        out,
+        {"max_steps": 2},
+    )
     results = run_ablation(*args, say=lambda *a: None)
     assert sorted(results) == ["baseline", "gmp", "no_mode_transformer"]
     for by_seed in results.values():

@@ -44,14 +44,17 @@ def test_overrides_and_unknown_fields(tmp_path):
         load_config(tmp_path / "nope.toml")
 
 
-@pytest.mark.parametrize("changes, message", [
-    ({"data": {"view": "map"}}, "data.view should be one of"),
-    ({"data": {"batch_size": 0}}, "data.batch_size should be an int >= 1, got 0"),
-    ({"data": {"num_workers": 2}, "validate_every": 3}, "validate_every should be a multiple of data.num_workers"),
-    ({"optim": {"plateau_factor": 1.5}}, "optim.plateau_factor should be in"),
-    ({"device": "tpu"}, "device should be one of"),
-    ({"epochs": 0}, "epochs should be an int >= 1"),
-])
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"data": {"view": "map"}}, "data.view should be one of"),
+        ({"data": {"batch_size": 0}}, "data.batch_size should be an int >= 1, got 0"),
+        ({"data": {"num_workers": 2}, "validate_every": 3}, "validate_every should be a multiple of data.num_workers"),
+        ({"optim": {"plateau_factor": 1.5}}, "optim.plateau_factor should be in"),
+        ({"device": "tpu"}, "device should be one of"),
+        ({"epochs": 0}, "epochs should be an int >= 1"),
+    ],
+)
 def test_checks_name_the_field(changes, message):
     from kraken.train import config_from_dict
 
@@ -81,4 +84,10 @@ def test_the_paper_config_is_the_papers_model_and_schedule(repo_root):
     assert config.model == PAPER
     # Adam; x0.1 when the validation loss has not improved by 1e-3 (absolute) in 10 validations.
     o = config.optim
-    assert (o.plateau_factor, o.plateau_threshold, o.plateau_patience, o.weight_decay, o.grad_clip) == (0.1, 1e-3, 10, 0, 0)
+    assert (o.plateau_factor, o.plateau_threshold, o.plateau_patience, o.weight_decay, o.grad_clip) == (
+        0.1,
+        1e-3,
+        10,
+        0,
+        0,
+    )

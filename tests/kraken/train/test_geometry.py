@@ -26,10 +26,29 @@ def shards_200px(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("geometry")
     write_files(str(root / "in"), num_files=1, scenes_per_file=3, seed=4, workers=1)
-    proc = subprocess.run([str(ETL_PYTHON), "-m", "kraken", "preprocess", "--input", str(root / "in" / "*"),
-                           "--output", str(root / "out"), "--config", "configs/featurize/200px.toml",
-                           "--formats", "wds", "--scenes-per-shard", "2", "--direct_num_workers=1"],
-                          cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [
+            str(ETL_PYTHON),
+            "-m",
+            "kraken",
+            "preprocess",
+            "--input",
+            str(root / "in" / "*"),
+            "--output",
+            str(root / "out"),
+            "--config",
+            "configs/featurize/200px.toml",
+            "--formats",
+            "wds",
+            "--scenes-per-shard",
+            "2",
+            "--direct_num_workers=1",
+        ],
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return root / "out"
 
@@ -78,8 +97,13 @@ def test_a_model_refuses_data_of_another_geometry(shards_200px, shards, tmp_path
     for n in range(2):
         shutil.copy(shards_200px / "shards" / f"training-{n:06d}.tar", data / f"training-{n:06d}.tar")
     pattern = str(data / "training-{000000..000001}.tar")
-    config = TrainConfig(model=TINY, data=DataConfig(train=pattern, validation="", batch_size=2, raster_pool=2),
-                         max_steps=1, device="cpu", threads=1)
+    config = TrainConfig(
+        model=TINY,
+        data=DataConfig(train=pattern, validation="", batch_size=2, raster_pool=2),
+        max_steps=1,
+        device="cpu",
+        threads=1,
+    )
     train(config, tmp_path / "run", stream=io.StringIO())
     state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     assert state["raster_geometry"] == {"raster_size": 200, "raster_resolution": 0.75, "raster_rotate_to_sdc": True}
@@ -88,8 +112,11 @@ def test_a_model_refuses_data_of_another_geometry(shards_200px, shards, tmp_path
     predictions, _ = predict_batches(predictor, _batches(str(shards_200px / "manifest.json")))  # its geometry
     assert len(predictions.scenario_ids) == 3
     # The conftest shards: 64 px, global axes. The message names both geometries.
-    with pytest.raises(ValueError, match=r"the data's raster is 64 px x 0.75 m/px \(48 m, global axes\), but the "
-                                         r"model was trained on 200 px x 0.75 m/px \(150 m, rotated"):
+    with pytest.raises(
+        ValueError,
+        match=r"the data's raster is 64 px x 0.75 m/px \(48 m, global axes\), but the "
+        r"model was trained on 200 px x 0.75 m/px \(150 m, rotated",
+    ):
         predict_batches(predictor, _batches(shards["train"]))
 
     # A resume (same config) on data that became another geometry is refused, before a step.
@@ -106,8 +133,13 @@ def test_validation_data_of_another_geometry_is_refused(shards_200px, shards, tm
     from kraken.model import TINY
     from kraken.train import DataConfig, TrainConfig, train
 
-    config = TrainConfig(model=TINY, data=DataConfig(train=str(shards_200px / "manifest.json"),
-                                                     validation=shards["validation"], batch_size=2),
-                         max_steps=1, validate_every=1, device="cpu", threads=1)
+    config = TrainConfig(
+        model=TINY,
+        data=DataConfig(train=str(shards_200px / "manifest.json"), validation=shards["validation"], batch_size=2),
+        max_steps=1,
+        validate_every=1,
+        device="cpu",
+        threads=1,
+    )
     with pytest.raises(ValueError, match=f"{re.escape(shards['validation'])}.*raster is 64 px.*trained on 200 px"):
         train(config, tmp_path / "run", stream=io.StringIO())

@@ -20,9 +20,19 @@ def reference(shards, tmp_path_factory):
     from kraken.model import TINY
     from kraken.train import DataConfig, TrainConfig, train
 
-    config = TrainConfig(model=TINY, data=DataConfig(train=shards["train"], validation=shards["validation"],
-                                                     batch_size=2, val_batch_size=4, shuffle_buffer=4),
-                         seed=3, epochs=3, max_steps=7, validate_every=2, log_every=1, device="cpu", threads=1)
+    config = TrainConfig(
+        model=TINY,
+        data=DataConfig(
+            train=shards["train"], validation=shards["validation"], batch_size=2, val_batch_size=4, shuffle_buffer=4
+        ),
+        seed=3,
+        epochs=3,
+        max_steps=7,
+        validate_every=2,
+        log_every=1,
+        device="cpu",
+        threads=1,
+    )
     out = tmp_path_factory.mktemp("reference")
     return config, out, train(config, out, stream=io.StringIO())
 
@@ -63,8 +73,11 @@ def test_stop_and_resume_continues_the_curve_exactly(reference, tmp_path, stop):
     assert _curve(first) + _curve(rest) == _curve(summary)
     assert rest["step"] == 7
     # The log holds one continuous curve.
-    steps = [json.loads(line)["step"] for line in (tmp_path / "metrics.jsonl").read_text().splitlines()
-             if json.loads(line)["kind"] == "train"]
+    steps = [
+        json.loads(line)["step"]
+        for line in (tmp_path / "metrics.jsonl").read_text().splitlines()
+        if json.loads(line)["kind"] == "train"
+    ]
     assert steps == list(range(1, 8))
 
 

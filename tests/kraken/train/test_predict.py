@@ -16,8 +16,13 @@ def checkpoint(shards, tmp_path_factory):
     from kraken.model import TINY
     from kraken.train import DataConfig, TrainConfig, train
 
-    config = TrainConfig(model=TINY, data=DataConfig(train=shards["train"], validation="", batch_size=2),
-                         max_steps=1, device="cpu", threads=1)
+    config = TrainConfig(
+        model=TINY,
+        data=DataConfig(train=shards["train"], validation="", batch_size=2),
+        max_steps=1,
+        device="cpu",
+        threads=1,
+    )
     out = tmp_path_factory.mktemp("predict-run")
     train(config, out, stream=io.StringIO())
     return out / "checkpoint.pt"
@@ -94,6 +99,10 @@ def test_displacement_headings():
 def test_cli_refuses_bad_input(tmp_path, capsys):
     from kraken.cli import main
 
-    assert main(["predict", "--checkpoint", str(tmp_path / "none.pt"), "--data", "x.tar",
-                 "--out", str(tmp_path / "o.ktb")]) == 2
+    assert (
+        main(
+            ["predict", "--checkpoint", str(tmp_path / "none.pt"), "--data", "x.tar", "--out", str(tmp_path / "o.ktb")]
+        )
+        == 2
+    )
     assert "none.pt" in capsys.readouterr().err

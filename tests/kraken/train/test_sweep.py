@@ -17,9 +17,11 @@ def sweep():
 
 
 def test_each_type_takes_its_best_value(sweep):
-    scores = {0.25: {"TYPE_VEHICLE": 0.2, "TYPE_PEDESTRIAN": 0.9},
-              0.5: {"TYPE_VEHICLE": 0.3, "TYPE_PEDESTRIAN": 0.9, "TYPE_CYCLIST": 0.1},
-              1.0: {"TYPE_VEHICLE": 0.25, "TYPE_PEDESTRIAN": 0.8, "TYPE_CYCLIST": 0.4}}
+    scores = {
+        0.25: {"TYPE_VEHICLE": 0.2, "TYPE_PEDESTRIAN": 0.9},
+        0.5: {"TYPE_VEHICLE": 0.3, "TYPE_PEDESTRIAN": 0.9, "TYPE_CYCLIST": 0.1},
+        1.0: {"TYPE_VEHICLE": 0.25, "TYPE_PEDESTRIAN": 0.8, "TYPE_CYCLIST": 0.4},
+    }
     # Pedestrians tie at 0.25 and 0.5: the smaller wins.
     assert sweep.pick(scores) == {"TYPE_VEHICLE": 0.5, "TYPE_PEDESTRIAN": 0.25, "TYPE_CYCLIST": 1.0}
 

@@ -90,8 +90,12 @@ def test_decode_columns_reads_any_order_repeats_and_unknown_fields(seed):
         for _ in range(int(rng.integers(0, 3))):
             number = int(rng.choice([6, 15, 16, 300, 70000, (1 << 29) - 1]))
             wt = int(rng.choice([wire.VARINT, wire.FIXED64, wire.LEN, wire.FIXED32]))
-            value = {wire.VARINT: wire.encode_varint(int(rng.integers(0, 1 << 62))), wire.FIXED64: rng.bytes(8),
-                     wire.FIXED32: rng.bytes(4), wire.LEN: rng.bytes(int(rng.integers(0, 200)))}[wt]
+            value = {
+                wire.VARINT: wire.encode_varint(int(rng.integers(0, 1 << 62))),
+                wire.FIXED64: rng.bytes(8),
+                wire.FIXED32: rng.bytes(4),
+                wire.LEN: rng.bytes(int(rng.integers(0, 200))),
+            }[wt]
             groups.append([_field(number, wt, value)])
         if rng.random() < 0.3:  # a known field number with another wire type is an unknown field
             groups.append([_field(1, wire.VARINT, b"\x05")])
@@ -171,7 +175,7 @@ def test_scan_messages_keeps_field_starts_and_spans_of_singular_messages():
     scan = bulk.scan_messages(np.frombuffer(data, np.uint8), [0, 0], [len(data), 0], singular=(0x12, 0x08))
     start = len(data) - len(b"second") - 2
     assert scan.at[:, 0].tolist() == [start, 7] and scan.at[:, 1].tolist() == [-1, -1]
-    assert data[scan.value[0, 0]:scan.stop[0, 0]] == b"second" and scan.ok.all()
+    assert data[scan.value[0, 0] : scan.stop[0, 0]] == b"second" and scan.ok.all()
 
 
 def _python_walk(buf: bytes, a: int, b: int, singular, listed):
@@ -204,8 +208,12 @@ def test_scan_messages_flags_exactly_what_the_field_reader_rejects(seed):
         for _ in range(int(rng.integers(0, 12))):
             number = int(rng.choice([1, 2, 3, 4, 5, 6, 17, 3000]))
             wt = int(rng.choice([wire.VARINT, wire.FIXED64, wire.LEN, wire.FIXED32]))
-            value = {wire.VARINT: wire.encode_varint(int(rng.integers(-(1 << 62), 1 << 62))), wire.FIXED64: rng.bytes(8),
-                     wire.FIXED32: rng.bytes(4), wire.LEN: rng.bytes(int(rng.integers(0, 150)))}[wt]
+            value = {
+                wire.VARINT: wire.encode_varint(int(rng.integers(-(1 << 62), 1 << 62))),
+                wire.FIXED64: rng.bytes(8),
+                wire.FIXED32: rng.bytes(4),
+                wire.LEN: rng.bytes(int(rng.integers(0, 150))),
+            }[wt]
             fields.append(_field(number, wt, value))
         message = bytearray(b"".join(fields))
         if message and rng.random() < 0.6:
@@ -215,7 +223,7 @@ def test_scan_messages_flags_exactly_what_the_field_reader_rejects(seed):
                 if action == 0:
                     message[where] = int(rng.choice([0x80, 0xFF, 0x0B, 0x0F, 0x00, int(rng.integers(0, 256))]))
                 elif action == 1:
-                    del message[where:where + int(rng.integers(1, 10))]
+                    del message[where : where + int(rng.integers(1, 10))]
                 else:
                     message[where:where] = rng.bytes(int(rng.integers(1, 6)))
         messages.append(bytes(message))

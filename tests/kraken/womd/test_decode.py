@@ -27,14 +27,25 @@ def test_real_fixture_has_the_documented_counts(real_record):
     assert scene.num_steps == 91 and scene.current_time_index == 10 and scene.sdc_track_index == 82
     types = scene.tracks.object_type
     assert scene.tracks.num_tracks == 83
-    assert [int(np.sum(types == t)) for t in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST)] == [70, 10, 3]
+    assert [int(np.sum(types == t)) for t in (ObjectType.VEHICLE, ObjectType.PEDESTRIAN, ObjectType.CYCLIST)] == [
+        70,
+        10,
+        3,
+    ]
     assert scene.tracks_to_predict.tolist() == [72, 43, 42]
     assert scene.difficulty.tolist() == [1, 1, 2]
     assert scene.objects_of_interest.tolist() == []
     kinds = scene.roadgraph.kind
     counts = {k.name: int(np.sum(kinds == k)) for k in MapFeatureKind}
-    assert counts == {"LANE": 199, "ROAD_LINE": 59, "ROAD_EDGE": 28, "STOP_SIGN": 8, "CROSSWALK": 4,
-                      "SPEED_BUMP": 3, "DRIVEWAY": 0}
+    assert counts == {
+        "LANE": 199,
+        "ROAD_LINE": 59,
+        "ROAD_EDGE": 28,
+        "STOP_SIGN": 8,
+        "CROSSWALK": 4,
+        "SPEED_BUMP": 3,
+        "DRIVEWAY": 0,
+    }
     assert scene.signals.num_steps == 91
     assert len(real_record) == 952_947
 
@@ -95,7 +106,7 @@ def test_unusual_but_valid_layouts_decode_on_the_fast_path(real_record):
     stamps = b"".join(b"\x09" + struct.pack("<d", t) for t in proto.timestamps_seconds)
     assert data.startswith(stamps)
     packed = struct.pack(f"<{len(proto.timestamps_seconds)}d", *proto.timestamps_seconds)
-    data = data[len(stamps):] + b"\x0a" + encode_varint(len(packed)) + packed
+    data = data[len(stamps) :] + b"\x0a" + encode_varint(len(packed)) + packed
     official = scenario_pb2.Scenario.FromString(data)
     assert official.tracks[0].id == 4242
     stats = {}
@@ -167,11 +178,15 @@ def test_edge_case_encodings_decode_like_the_official_parser():
     lane = (
         b"\x10\x07\x10\x01"  # type 7, then 1: the last wins
         + _len_field(9, encode_varint(300) + encode_varint(5))  # entry lanes packed in two runs,
-        + b"\x48" + encode_varint(2**40)  # one unpacked between them,
+        + b"\x48"
+        + encode_varint(2**40)  # one unpacked between them,
         + _len_field(9, encode_varint(7))
         + _len_field(10, b"")  # an empty packed run
-        + point + _len_field(8, b"") + point  # an empty MapPoint between two others
-        + b"\x19" + struct.pack("<d", 3.0)  # field 3 (interpolating, a varint) as fixed64: unknown
+        + point
+        + _len_field(8, b"")
+        + point  # an empty MapPoint between two others
+        + b"\x19"
+        + struct.pack("<d", 3.0)  # field 3 (interpolating, a varint) as fixed64: unknown
         + _len_field(11, b"")  # an empty neighbour
         + _len_field(40000, b"anything")  # unknown, 3-byte tag
     )
@@ -180,7 +195,9 @@ def test_edge_case_encodings_decode_like_the_official_parser():
     assert list(official.map_features[-1].lane.entry_lanes) == [300, 5, 2**40, 7]
     scene = _decode(data)
     assert_scene_matches_proto(scene, official)
-    assert scene.roadgraph.type[-1] == 1 and scene.roadgraph.entry_lanes.row(scene.roadgraph.num_features - 1).tolist() == [300, 5, 2**40, 7]
+    assert scene.roadgraph.type[-1] == 1 and scene.roadgraph.entry_lanes.row(
+        scene.roadgraph.num_features - 1
+    ).tolist() == [300, 5, 2**40, 7]
 
 
 def test_malformed_messages_take_the_python_path_and_are_counted():
@@ -253,8 +270,9 @@ def test_an_object_type_outside_the_enum_is_out_of_range(value):
     scene = make_scene()
     types = scene.tracks.object_type.copy()
     types[1] = value
-    err = _raises(_reencoded(scene, tracks=replace(scene.tracks, object_type=types)), "out_of_range",
-                  "tracks[1].object_type")
+    err = _raises(
+        _reencoded(scene, tracks=replace(scene.tracks, object_type=types)), "out_of_range", "tracks[1].object_type"
+    )
     assert str(value) in str(err)
 
 
@@ -263,8 +281,11 @@ def test_bad_track_coordinates_are_reported(value):
     scene = make_scene()
     x = scene.tracks.x.copy()
     x[1, 50] = value
-    err = _raises(_reencoded(scene, tracks=replace(scene.tracks, x=x)),
-                  "out_of_range" if np.isfinite(value) else "non_finite", "tracks[1].states[50].center_x")
+    err = _raises(
+        _reencoded(scene, tracks=replace(scene.tracks, x=x)),
+        "out_of_range" if np.isfinite(value) else "non_finite",
+        "tracks[1].states[50].center_x",
+    )
     assert str(value) in str(err) or "inf" in str(err)
 
 
@@ -284,8 +305,11 @@ def test_bad_map_and_signal_coordinates_are_reported():
     _raises(_reencoded(scene, roadgraph=rg), "non_finite", "map_features[5] point 2.y")
     stop = scene.signals.stop_point.copy()
     stop[12, 0] = np.inf
-    _raises(_reencoded(scene, signals=replace(scene.signals, stop_point=stop)), "non_finite",
-            "dynamic_map_states[12].lane_states[0].stop_point.x")
+    _raises(
+        _reencoded(scene, signals=replace(scene.signals, stop_point=stop)),
+        "non_finite",
+        "dynamic_map_states[12].lane_states[0].stop_point.x",
+    )
 
 
 def test_a_track_with_the_wrong_number_of_states_is_reported():
@@ -305,12 +329,24 @@ def test_empty_map_decodes_and_is_visible():
     scene = make_scene()
     rg = scene.roadgraph
     empty = type(rg)(
-        id=rg.id[:0], kind=rg.kind[:0], type=rg.type[:0],
+        id=rg.id[:0],
+        kind=rg.kind[:0],
+        type=rg.type[:0],
         points=type(rg.points)(np.zeros(1, np.int64), rg.points.values[:0]),
-        speed_limit_mph=rg.speed_limit_mph[:0], interpolating=rg.interpolating[:0],
-        **{name: type(rg.points)(np.zeros(1, np.int64), getattr(rg, name).values[:0])
-           for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes", "left_neighbors",
-                        "right_neighbors", "left_boundaries", "right_boundaries")},
+        speed_limit_mph=rg.speed_limit_mph[:0],
+        interpolating=rg.interpolating[:0],
+        **{
+            name: type(rg.points)(np.zeros(1, np.int64), getattr(rg, name).values[:0])
+            for name in (
+                "entry_lanes",
+                "exit_lanes",
+                "stop_sign_lanes",
+                "left_neighbors",
+                "right_neighbors",
+                "left_boundaries",
+                "right_boundaries",
+            )
+        },
     )
     decoded = scene_from_scenario_bytes(_reencoded(scene, roadgraph=empty))
     assert decoded.roadgraph.num_features == 0  # the featurizer decides whether that is usable
@@ -360,8 +396,17 @@ def test_scenario_ids_of_64_plain_characters_decode():
         assert scene_from_scenario_bytes(_reencoded(make_scene(), scenario_id=scenario_id)).scenario_id == scenario_id
 
 
-@pytest.mark.parametrize("name,proto_name", [("heading", "heading"), ("vx", "velocity_x"), ("vy", "velocity_y"),
-                                             ("length", "length"), ("width", "width"), ("height", "height")])
+@pytest.mark.parametrize(
+    "name,proto_name",
+    [
+        ("heading", "heading"),
+        ("vx", "velocity_x"),
+        ("vy", "velocity_y"),
+        ("length", "length"),
+        ("width", "width"),
+        ("height", "height"),
+    ],
+)
 @pytest.mark.parametrize("value", [np.inf, -np.inf])
 def test_an_infinite_size_heading_or_velocity_in_a_valid_state_is_non_finite(name, proto_name, value):
     """Once passed on: an inf heading became NaN in the sample's future, an inf velocity or size
@@ -369,8 +414,11 @@ def test_an_infinite_size_heading_or_velocity_in_a_valid_state_is_non_finite(nam
     scene = make_scene()
     column = getattr(scene.tracks, name).copy()
     column[1, scene.current_time_index] = value
-    err = _raises(_reencoded(scene, tracks=replace(scene.tracks, **{name: column})), "non_finite",
-                  f"tracks[1].states[{scene.current_time_index}].{proto_name}")
+    err = _raises(
+        _reencoded(scene, tracks=replace(scene.tracks, **{name: column})),
+        "non_finite",
+        f"tracks[1].states[{scene.current_time_index}].{proto_name}",
+    )
     assert "must be finite" in str(err)
 
 

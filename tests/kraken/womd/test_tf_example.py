@@ -45,8 +45,11 @@ def assert_agents_equal(scenario_scene, example_scene):
     valid = a.valid[rows, :steps]
     np.testing.assert_array_equal(b.valid, valid)
     for name in ("x", "y", "z", "length", "width", "height", "heading", "vx", "vy"):
-        np.testing.assert_array_equal(getattr(b, name)[valid].astype(np.float32),
-                                      getattr(a, name)[rows, :steps][valid].astype(np.float32), err_msg=name)
+        np.testing.assert_array_equal(
+            getattr(b, name)[valid].astype(np.float32),
+            getattr(a, name)[rows, :steps][valid].astype(np.float32),
+            err_msg=name,
+        )
     assert b.id[example_scene.sdc_track_index] == a.id[scenario_scene.sdc_track_index]
     want = dict(zip(a.id[scenario_scene.tracks_to_predict].tolist(), scenario_scene.difficulty.tolist()))
     got = dict(zip(b.id[example_scene.tracks_to_predict].tolist(), example_scene.difficulty.tolist()))
@@ -105,8 +108,11 @@ def test_any_feature_order_and_unpacked_lists_decode_the_same():
             body = field(2, b"".join(b"\x0d" + v.tobytes() for v in value.astype("<f4")))
         else:  # unpacked varints, and the list split across two fields
             half = len(value) // 2
-            body = field(3, b"".join(b"\x08" + wire.encode_varint(int(v)) for v in value[:half])
-                         + field(1, b"".join(wire.encode_varint(int(v)) for v in value[half:])))
+            body = field(
+                3,
+                b"".join(b"\x08" + wire.encode_varint(int(v)) for v in value[:half])
+                + field(1, b"".join(wire.encode_varint(int(v)) for v in value[half:])),
+            )
         entries.append(field(1, field(1, key.encode()) + field(2, body)))
     data = field(1, b"".join(entries))
     got = scene_from_tf_example_bytes(data)
@@ -158,17 +164,20 @@ def _as_ints(key):
     return lambda f: f.__setitem__(key, f[key].astype(np.int64))
 
 
-@pytest.mark.parametrize("change,kind,field", [
-    (_drop("state/current/x"), "missing_field", "state/current/x"),
-    (_drop("roadgraph_samples/xyz"), "missing_field", "roadgraph_samples/xyz"),
-    (_drop("scenario/id"), "missing_field", "scenario/id"),
-    (_drop("state/is_sdc"), "missing_field", "state/is_sdc"),
-    (_cut("state/future/y", 7), "wrong_shape", "state/future/y"),
-    (_cut("roadgraph_samples/valid", 1), "wrong_shape", "roadgraph_samples/valid"),
-    (_cut("traffic_light_state/past/state", 16), "wrong_shape", "traffic_light_state/past/state"),
-    (_as_ints("state/current/bbox_yaw"), "wrong_shape", "state/current/bbox_yaw"),
-    (_nan_in_valid_state, "non_finite", "state/past/x["),
-])
+@pytest.mark.parametrize(
+    "change,kind,field",
+    [
+        (_drop("state/current/x"), "missing_field", "state/current/x"),
+        (_drop("roadgraph_samples/xyz"), "missing_field", "roadgraph_samples/xyz"),
+        (_drop("scenario/id"), "missing_field", "scenario/id"),
+        (_drop("state/is_sdc"), "missing_field", "state/is_sdc"),
+        (_cut("state/future/y", 7), "wrong_shape", "state/future/y"),
+        (_cut("roadgraph_samples/valid", 1), "wrong_shape", "roadgraph_samples/valid"),
+        (_cut("traffic_light_state/past/state", 16), "wrong_shape", "traffic_light_state/past/state"),
+        (_as_ints("state/current/bbox_yaw"), "wrong_shape", "state/current/bbox_yaw"),
+        (_nan_in_valid_state, "non_finite", "state/past/x["),
+    ],
+)
 def test_bad_records_name_the_feature(change, kind, field):
     data = _broken(change)
     with pytest.raises(RecordError) as err:
@@ -242,8 +251,9 @@ def test_timestamps_come_from_the_agents_when_no_signal_step_has_one():
     from tests.helpers import replace
 
     scene = _scene("training", 9, 0)
-    no_signals = TrafficSignals(Ragged(np.zeros(1, np.int64), np.zeros(0, np.int64)), np.zeros(0, np.int8),
-                                np.zeros((0, 3)))
+    no_signals = TrafficSignals(
+        Ragged(np.zeros(1, np.int64), np.zeros(0, np.int64)), np.zeros(0, np.int8), np.zeros((0, 3))
+    )
     scene = replace(scene, signals=no_signals)
     decoded = scene_from_tf_example_bytes(tf_example_bytes_from_scene(scene))
     assert decoded.signals.lane.offsets[-1] == 0 and decoded.signals.num_steps == scene.num_steps
@@ -313,7 +323,9 @@ def test_thousands_of_steps_with_unknown_timestamps_cost_memory_in_proportion():
     import tracemalloc
 
     future = 8000
-    data = example_bytes_from_features(_with_long_future(tf_example_features_from_scene(_scene("training", 0, 0)), future))
+    data = example_bytes_from_features(
+        _with_long_future(tf_example_features_from_scene(_scene("training", 0, 0)), future)
+    )
     assert len(data) < 4e6
     tracemalloc.start()
     try:

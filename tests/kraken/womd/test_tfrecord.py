@@ -82,8 +82,9 @@ def test_truncated_file_is_reported(tmp_path, cut):
 
 @pytest.mark.parametrize("claimed", [2**31, 2**40, 2**64 - 1])
 @pytest.mark.parametrize("compression", [None, "GZIP"])
-def test_a_header_claiming_more_bytes_than_the_file_holds_is_truncated_not_a_memory_error(tmp_path, claimed,
-                                                                                         compression):
+def test_a_header_claiming_more_bytes_than_the_file_holds_is_truncated_not_a_memory_error(
+    tmp_path, claimed, compression
+):
     # A length whose own CRC is right (a corrupt writer, or bytes that happen to frame): the
     # reader must not try to allocate what the header claims.
     header = struct.pack("<Q", claimed)
@@ -128,9 +129,16 @@ def test_beam_reads_what_we_write_and_we_read_what_beam_writes(tmp_path, compres
 
     prefix = str(tmp_path / "beam")
     with beam.Pipeline() as p:
-        _ = p | beam.Create(PAYLOADS) | beam.io.WriteToTFRecord(
-            prefix, num_shards=1, shard_name_template="",
-            compression_type=CompressionTypes.GZIP if compression else CompressionTypes.UNCOMPRESSED)
+        _ = (
+            p
+            | beam.Create(PAYLOADS)
+            | beam.io.WriteToTFRecord(
+                prefix,
+                num_shards=1,
+                shard_name_template="",
+                compression_type=CompressionTypes.GZIP if compression else CompressionTypes.UNCOMPRESSED,
+            )
+        )
     assert sorted(r.data for r in read_records(prefix)) == sorted(PAYLOADS)
 
 

@@ -31,7 +31,12 @@ def features_description(num_map_samples: int = 30000, num_agents: int = 128, nu
         spec[f"state/{window}/valid"] = fixed([num_agents, steps], tf.int64)
     for window in ("past", "current"):
         steps = _WINDOWS[window]
-        for name, dtype in (("state", tf.int64), ("valid", tf.int64), ("x", tf.float32), ("y", tf.float32),
-                            ("z", tf.float32)):
+        for name, dtype in (
+            ("state", tf.int64),
+            ("valid", tf.int64),
+            ("x", tf.float32),
+            ("y", tf.float32),
+            ("z", tf.float32),
+        ):
             spec[f"traffic_light_state/{window}/{name}"] = fixed([steps, num_signals], dtype)
     return spec

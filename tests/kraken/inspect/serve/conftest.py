@@ -25,7 +25,9 @@ def scene_ids(output: Path) -> list[str]:
 
 
 def _etl(*args):
-    done = subprocess.run([str(ETL_PYTHON), *map(str, args)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [str(ETL_PYTHON), *map(str, args)], cwd=REPO_ROOT, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-3000:]
 
 
@@ -54,25 +56,37 @@ def write_prediction_file(path: Path, output: Path, name: str, exact: bool) -> N
                 fut, ok = sample.future[i, :, :2], sample.future_valid[i]
                 traj[0] = np.where(ok[:, None], fut, traj[0])
                 prob = np.array([0.5, 0.1, 0.1, 0.1, 0.1, 0.1], np.float32)
-            rows.append((len(sids) - 1, int(sample.id[i]), int(sample.type[i]), traj, prob, h,
-                         np.asarray(sample.meta["origin"], np.float64)))
+            rows.append(
+                (
+                    len(sids) - 1,
+                    int(sample.id[i]),
+                    int(sample.type[i]),
+                    traj,
+                    prob,
+                    h,
+                    np.asarray(sample.meta["origin"], np.float64),
+                )
+            )
     origin = np.zeros((len(sids), 2))
     for r in rows:
         origin[r[0]] = r[6]
     p = len(rows)
-    write_predictions(str(path), Predictions(
-        scenario_ids=tuple(sids),
-        scenario_index=np.array([r[0] for r in rows], np.int32),
-        object_id=np.array([r[1] for r in rows], np.int32),
-        object_type=np.array([r[2] for r in rows], np.int8),
-        origin=origin,
-        trajectory=np.stack([r[3] for r in rows]).astype(np.float32),
-        probability=np.stack([r[4] for r in rows]).astype(np.float32),
-        sigma=np.ones((p, 6, 80, 3), np.float32),
-        heading=np.array([r[5] for r in rows], np.float32),
-        split="training",
-        model={"name": name, "num_parameters": 0, "config_hash": "test"},
-    ))
+    write_predictions(
+        str(path),
+        Predictions(
+            scenario_ids=tuple(sids),
+            scenario_index=np.array([r[0] for r in rows], np.int32),
+            object_id=np.array([r[1] for r in rows], np.int32),
+            object_type=np.array([r[2] for r in rows], np.int8),
+            origin=origin,
+            trajectory=np.stack([r[3] for r in rows]).astype(np.float32),
+            probability=np.stack([r[4] for r in rows]).astype(np.float32),
+            sigma=np.ones((p, 6, 80, 3), np.float32),
+            heading=np.array([r[5] for r in rows], np.float32),
+            split="training",
+            model={"name": name, "num_parameters": 0, "config_hash": "test"},
+        ),
+    )
 
 
 @pytest.fixture(scope="session")
@@ -86,8 +100,16 @@ def served_output(tmp_path_factory):
     _etl("-m", "kraken", "synth", "--out", root / "in", "--files", "1", "--scenes-per-file", "9", "--seed", "3")
     output = root / "out"
     inputs = [str(root / "in" / "*")] + ([str(WOMD_FIXTURE)] if WOMD_FIXTURE.is_file() else [])
-    _etl("-m", "pipelines.preprocess", *(a for i in inputs for a in ("--input", i)),
-         "--output", output, "--runner=FnApiRunner", "--scenes-per-shard", "4")
+    _etl(
+        "-m",
+        "pipelines.preprocess",
+        *(a for i in inputs for a in ("--input", i)),
+        "--output",
+        output,
+        "--runner=FnApiRunner",
+        "--scenes-per-shard",
+        "4",
+    )
     model, baseline = root / "model.ktb", root / "baseline.ktb"
     write_prediction_file(model, output, "oracle-model", exact=True)
     write_prediction_file(baseline, output, "cv-baseline", exact=False)

@@ -24,15 +24,26 @@ CHROMEDRIVER = "/usr/bin/chromedriver"
 @pytest.fixture(scope="module")
 def browser():
     if not (shutil.which(CHROMIUM) and shutil.which(CHROMEDRIVER)):
-        pytest.fail(f"{CHROMIUM} and {CHROMEDRIVER} are needed (Debian packages chromium, chromium-driver): "
-                    "`make setup` installs them", pytrace=False)
+        pytest.fail(
+            f"{CHROMIUM} and {CHROMEDRIVER} are needed (Debian packages chromium, chromium-driver): "
+            "`make setup` installs them",
+            pytrace=False,
+        )
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
     options = webdriver.ChromeOptions()
     options.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1400,1100",
-                "--hide-scrollbars", "--force-device-scale-factor=1", "--force-color-profile=srgb"):
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--window-size=1400,1100",
+        "--hide-scrollbars",
+        "--force-device-scale-factor=1",
+        "--force-color-profile=srgb",
+    ):
         options.add_argument(arg)
     driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
     driver.set_page_load_timeout(30)
@@ -52,8 +63,12 @@ def _open_scene(driver, url):
     driver.get(url)
     _wait(driver, lambda d: d.find_element(By.ID, "app").get_attribute("data-ready") == "1")
     # Every visible layer image has arrived.
-    _wait(driver, lambda d: d.execute_script(
-        "return [...document.querySelectorAll('img.layer')].every(i => i.style.display === 'none' || i.complete)"))
+    _wait(
+        driver,
+        lambda d: d.execute_script(
+            "return [...document.querySelectorAll('img.layer')].every(i => i.style.display === 'none' || i.complete)"
+        ),
+    )
 
 
 def _stage_pixels(driver, panel=0) -> np.ndarray:
@@ -63,10 +78,12 @@ def _stage_pixels(driver, panel=0) -> np.ndarray:
 
     stage = driver.find_elements(By.CSS_SELECTOR, ".stage")[panel]
     driver.execute_script("arguments[0].scrollIntoView()", stage)
-    rect = driver.execute_script("const r = arguments[0].getBoundingClientRect(); return [r.x, r.y, r.width, r.height]", stage)
+    rect = driver.execute_script(
+        "const r = arguments[0].getBoundingClientRect(); return [r.x, r.y, r.width, r.height]", stage
+    )
     shot = cv2.imdecode(np.frombuffer(driver.get_screenshot_as_png(), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
     x, y, w, h = (int(round(v)) for v in rect)
-    return shot[max(y, 0):y + h, max(x, 0):x + w]
+    return shot[max(y, 0) : y + h, max(x, 0) : x + w]
 
 
 def _count_colour(pixels: np.ndarray, rgb, tol=3) -> int:
@@ -137,8 +154,12 @@ def test_channels_time_slider_and_prediction_overlays(served_output, run_app, br
     assert _count_colour(after, COLORS["road_area"]) > 1000  # the others stay
     assert _count_colour(before, COLORS["bike_lane"]) == 0
     browser.find_element(By.ID, "layer-lane_speed_limit").click()
-    _wait(browser, lambda d: d.execute_script(
-        "const i = document.querySelector('img.layer[data-layer=lane_speed_limit]'); return i.complete && i.naturalWidth > 0"))
+    _wait(
+        browser,
+        lambda d: d.execute_script(
+            "const i = document.querySelector('img.layer[data-layer=lane_speed_limit]'); return i.complete && i.naturalWidth > 0"
+        ),
+    )
     assert browser.find_element(By.CSS_SELECTOR, "img.layer[data-layer=lane_speed_limit]").is_displayed()
 
     # The prediction overlay: the best mode's colour is there, and gone when switched off.

@@ -22,7 +22,11 @@ def test_index_lists_the_run_the_shards_and_a_filtered_page_of_scenes(served_out
     status, headers, body = app.get("/")
     html = body.decode()
     assert status == 200 and headers["Content-Type"].startswith("text/html")
-    assert "contract" in html and f"v{CONTRACT_VERSION}" in html and json.loads((output / "manifest.json").read_text())["config_hash"] in html
+    assert (
+        "contract" in html
+        and f"v{CONTRACT_VERSION}" in html
+        and json.loads((output / "manifest.json").read_text())["config_hash"] in html
+    )
     assert html.count('data-shard="training-') == 3 and html.count('<tr data-id="') == len(ids)
     # Filters: by id substring, by shard, and by counts (which need the agents read).
     status, _, body = app.get(f"/?q={ids[5][:6]}")
@@ -117,12 +121,23 @@ def test_scene_json_carries_the_vector_map_and_every_agents_trails(served_output
     assert b"show-vector-map" in script and b"show-trails" in script
 
 
-@pytest.mark.parametrize("path", [
-    "/static/../manifest.json", "/static/%2e%2e/manifest.json", "/static/..%2fmanifest.json",
-    "/static/%2fetc%2fpasswd", "/..%2f..%2fetc%2fpasswd", "/layer/%2e%2e/%2e%2e/manifest.json",
-    "/static//etc/passwd", "/shards/training-000000.tar", "/manifest.json", "/static/app.css%00.png",
-    "/layer/{sid}/..%2f..%2fmanifest.json.png", "/scene/..%2F..%2Fkraken-output.json",
-])
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/static/../manifest.json",
+        "/static/%2e%2e/manifest.json",
+        "/static/..%2fmanifest.json",
+        "/static/%2fetc%2fpasswd",
+        "/..%2f..%2fetc%2fpasswd",
+        "/layer/%2e%2e/%2e%2e/manifest.json",
+        "/static//etc/passwd",
+        "/shards/training-000000.tar",
+        "/manifest.json",
+        "/static/app.css%00.png",
+        "/layer/{sid}/..%2f..%2fmanifest.json.png",
+        "/scene/..%2F..%2Fkraken-output.json",
+    ],
+)
 def test_no_path_outside_the_app_can_be_requested(served_output, run_app, path):
     output, _, _ = served_output
     app = run_app(output, count_in_background=False)
@@ -135,9 +150,14 @@ def test_unknown_ids_get_a_404_naming_them_and_writes_are_refused(served_output,
     output, _, _ = served_output
     app = run_app(output, count_in_background=False)
     sid = scene_ids(output)[0]
-    for path, words in [("/scene/0123456789abcdef", "0123456789abcdef"), ("/api/scene/nosuch.json", "nosuch"),
-                        (f"/layer/{sid}/no_channel.png", "no_channel"), ("/api/raw/nosuch.json", "nosuch"),
-                        (f"/api/raw/{sid}.json", "--raw"), ("/nowhere", "/nowhere")]:
+    for path, words in [
+        ("/scene/0123456789abcdef", "0123456789abcdef"),
+        ("/api/scene/nosuch.json", "nosuch"),
+        (f"/layer/{sid}/no_channel.png", "no_channel"),
+        ("/api/raw/nosuch.json", "nosuch"),
+        (f"/api/raw/{sid}.json", "--raw"),
+        ("/nowhere", "/nowhere"),
+    ]:
         status, headers, body = app.get(path)
         assert status == 404 and words in body.decode() and b"Traceback" not in body, (path, body)
     import http.client
@@ -165,7 +185,7 @@ def test_a_corrupt_shard_is_named_with_the_reason(served_output, run_app, tmp_pa
     tar = bad / "shards" / "training-000002.tar"
     data = bytearray(tar.read_bytes())
     start = data.index(b"KTB1")
-    data[start + 200:start + 260] = b"\xff" * 60
+    data[start + 200 : start + 260] = b"\xff" * 60
     tar.write_bytes(bytes(data))
     app = run_app(bad, count_in_background=False)
     status, _, body = app.get(f"/api/scene/{ids[4]}.json")
@@ -190,8 +210,14 @@ def test_the_dead_letter_page_groups_entries_by_kind_and_keeps_unknown_keys(serv
     entries = [
         {"kind": "bad_crc", "source": "a.tfrecord", "record": 3, "message": "data CRC mismatch", "stage": "read"},
         {"kind": "bad_crc", "source": "a.tfrecord", "record": 7, "message": "data CRC mismatch", "stage": "read"},
-        {"kind": "duplicate", "scenario_id": scene_ids(bad)[0], "source": "b.tfrecord", "record": 0,
-         "message": "already in the output", "first_seen": "c.tfrecord#2"},
+        {
+            "kind": "duplicate",
+            "scenario_id": scene_ids(bad)[0],
+            "source": "b.tfrecord",
+            "record": 0,
+            "message": "already in the output",
+            "first_seen": "c.tfrecord#2",
+        },
     ]
     with open(bad / "dead_letter.jsonl", "w") as f:
         f.write("".join(json.dumps(e) + "\n" for e in entries) + "this line is not JSON\n[1, 2]\n")
@@ -213,8 +239,12 @@ def test_the_dead_letter_page_reads_100k_entries_a_line_at_a_time():
 
     def entries():
         for i in range(100_000):
-            yield {"kind": "bad_crc" if i % 4 else "truncated", "source": f"f{i // 1000}.tfrecord", "record": i,
-                   "message": "data CRC mismatch " + "x" * 100}
+            yield {
+                "kind": "bad_crc" if i % 4 else "truncated",
+                "source": f"f{i // 1000}.tfrecord",
+                "record": i,
+                "message": "data CRC mismatch " + "x" * 100,
+            }
 
     tracemalloc.start()
     html = dead_letters_page(entries(), {"bad_crc": 75_000, "truncated": 25_000}, limit=50)
@@ -237,19 +267,48 @@ def test_stats_page_histograms(served_output, run_app):
     stats = json.loads((output / "stats.json").read_text())
     for kind, n in stats["agents_by_type"].items():
         assert f"<th>{kind}</th>" in html and f">{n}</td>" in html
-    assert 'id="per-scene-agents"' in html and f"{len(scene_ids(output))} of {len(scene_ids(output))} scenes counted" in html
+    assert (
+        'id="per-scene-agents"' in html
+        and f"{len(scene_ids(output))} of {len(scene_ids(output))} scenes counted" in html
+    )
 
 
 def test_the_cli_binds_loopback_and_refuses_bad_arguments(served_output, tmp_path):
     output, _, preds = served_output
-    bad = subprocess.run([sys.executable, "-m", "kraken", "inspect", "serve", str(tmp_path)], capture_output=True,
-                         text=True, timeout=60, cwd=REPO_ROOT)
+    bad = subprocess.run(
+        [sys.executable, "-m", "kraken", "inspect", "serve", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO_ROOT,
+    )
     assert bad.returncode == 2 and "manifest.json" in bad.stderr and "Traceback" not in bad.stderr
-    three = subprocess.run([sys.executable, "-m", "kraken", "inspect", "serve", str(output), "--predictions", *preds,
-                            "--predictions", preds[0]], capture_output=True, text=True, timeout=60, cwd=REPO_ROOT)
+    three = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "kraken",
+            "inspect",
+            "serve",
+            str(output),
+            "--predictions",
+            *preds,
+            "--predictions",
+            preds[0],
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO_ROOT,
+    )
     assert three.returncode == 2 and "one or two" in three.stderr
-    proc = subprocess.Popen([sys.executable, "-m", "kraken", "inspect", "serve", str(output), "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "kraken", "inspect", "serve", str(output), "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO_ROOT,
+    )
     try:
         line = proc.stdout.readline()
         assert "http://127.0.0.1:" in line, line + proc.stderr.read() if proc.poll() is not None else line
