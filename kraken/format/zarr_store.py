@@ -46,7 +46,15 @@ import numpy as np
 from kraken.errors import FormatError
 from kraken.format.members import RasterBuffers, decode_members, dense_from_sparse
 from kraken.format.quantize import ANGLE_SCALE
-from kraken.format.sample import CONTRACT_VERSION, CURRENT_FIELDS, FUTURE_FIELDS, HISTORY_FIELDS, Sample, SparseRaster
+from kraken.format.sample import (
+    AGENT_ARRAYS,
+    CONTRACT_VERSION,
+    CURRENT_FIELDS,
+    FUTURE_FIELDS,
+    HISTORY_FIELDS,
+    Sample,
+    SparseRaster,
+)
 from kraken.format.vector_map import MAP_RAGGED, POINT_SCALE
 from kraken.paths import is_remote
 from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
@@ -202,22 +210,14 @@ ARRAYS = (
     ),
 )
 _SPEC = {spec.name: spec for spec in ARRAYS}
+# The agent arrays stored as the Sample holds them (history and future are transposed).
+_AGENT_ROWS = tuple(name for name in AGENT_ARRAYS if name not in ("history", "future", "future_valid"))
 
 
 def _rows(sample: Sample) -> dict[str, np.ndarray]:
     """The sample's row of every per-sample array it has (unpadded; "index" arrays as scalars)."""
     rows: dict = {"scenario_id": np.array(sample.scenario_id), "num_agents": np.array(sample.num_agents, np.int32)}
-    for name in (
-        "track_index",
-        "id",
-        "type",
-        "is_sdc",
-        "is_predict",
-        "is_interest",
-        "difficulty",
-        "current",
-        "history_valid",
-    ):
+    for name in _AGENT_ROWS:
         rows[name] = getattr(sample, name)
     rows["history"] = sample.history.transpose(0, 2, 1)
     if sample.future is not None:
@@ -645,20 +645,7 @@ class ZarrShard:
         meta = {**meta, "contents": kept}
         row = self._rows
         a = int(self._counts["num_agents"][i])
-        fields: dict = {
-            name: row[name](i)[:a]
-            for name in (
-                "track_index",
-                "id",
-                "type",
-                "is_sdc",
-                "is_predict",
-                "is_interest",
-                "difficulty",
-                "current",
-                "history_valid",
-            )
-        }
+        fields: dict = {name: row[name](i)[:a] for name in _AGENT_ROWS}
         fields["history"] = np.ascontiguousarray(row["history"](i)[:a].transpose(0, 2, 1))
         fields["future"] = fields["future_valid"] = None
         if "future" in row:
