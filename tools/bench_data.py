@@ -19,8 +19,9 @@ load average around each row (the machine may be shared):
                batches (rasters="dense", what every batch was before contract v3) for comparison
   views        the polyline view against the raster view, same run, epochs alternating:
                DataLoader(ShardStream, --workers workers, batch 64) over contents=("vectors",)
-               with collate(segments=SegmentConfig()) (map.ktb decoded, the points shipped,
-               segments cut where the batch is) and over contents=("rasters",) (sparse rasters, map.ktb skipped); the
+               and vectors="points" (only the map's points, counts, kinds and types decoded),
+               with collate(segments=SegmentConfig()) (the points shipped, segments cut where
+               the batch is) and over contents=("rasters",) (sparse rasters, map.ktb skipped); the
                loader alone, then with the trainer's step on the CPU included (Batch.polylines
                k=768 for the agents to predict, RasterBatch.expand into reused buffers)
   bytes        tensor bytes per sample of the batches the workers hand over, raster and all
@@ -196,32 +197,34 @@ def view_rows(tars: list[str], workers: int, batch_size: int, repeat: int) -> li
     from kraken.data import ShardStream, collate
     from kraken.data.polylines import SegmentConfig
 
-    views = {  # name -> (contents, collate_fn, the trainer's step on the CPU)
+    views = {  # name -> (contents, vectors form, collate_fn, the trainer's step on the CPU)
         "polyline": (
             ("vectors",),
+            "points",
             functools.partial(collate, segments=SegmentConfig()),
             lambda batch: batch.polylines(k=768, agents="predict"),
         ),
-        "raster": (("rasters",), collate, lambda batch: batch.rasters(reuse=True)),
+        "raster": (("rasters",), "full", collate, lambda batch: batch.rasters(reuse=True)),
     }
     rows = []
     for with_step in (False, True):
         runs = {name: [] for name in views}
         for _ in range(repeat):
-            for name, (contents, collate_fn, step) in views.items():
-                ds = ShardStream(tars, view="scene", contents=contents, seed=0, shuffle_buffer=256)
+            for name, (contents, vectors, collate_fn, step) in views.items():
+                ds = ShardStream(tars, view="scene", contents=contents, vectors=vectors, seed=0, shuffle_buffer=256)
                 rate, _, _, per, cpu = loader_rate(
                     ds, workers, batch_size, 1, expand=False, collate_fn=collate_fn, step=step if with_step else None
                 )
                 runs[name].append((rate, per, cpu))
         ratio = statistics.median(p[0] / r[0] for p, r in zip(runs["polyline"], runs["raster"]))
-        for name, (contents, _, _) in views.items():
+        for name, (contents, vectors, _, _) in views.items():
             rates = [r[0] for r in runs[name]]
             cpu = statistics.median(r[2] for r in runs[name])
             step = {"polyline": "Batch.polylines(k=768, predict) here", "raster": "expand(reuse) here"}[name]
             rows.append(
                 (
-                    f"{name} view: DataLoader, {workers} workers, batch {batch_size}, contents={contents}, "
+                    f"{name} view: DataLoader, {workers} workers, batch {batch_size}, contents={contents}"
+                    f"{', vectors=' + repr(vectors) if name == 'polyline' else ''}, "
                     f"{step if with_step else 'loader only'}",
                     f"**{statistics.median(rates):,.0f} samples/s**",
                     f"{min(rates):,.0f}-{max(rates):,.0f} over {repeat} epochs; {runs[name][0][1] / 1e6:.3f} MB "

@@ -324,10 +324,10 @@ def collate(items: Sequence[Item], *, segments: SegmentConfig | None = None) -> 
 
 def _collate_map_points(samples, config: SegmentConfig) -> MapPointBatch:
     for s in samples:
-        if s.roadgraph is None:
+        if s.roadgraph is None and s.map_points is None:
             raise ValueError(
                 f"items should hold a vector map to be cut into segments: {s.scenario_id} has "
                 f"contents {list(s.contents)}"
             )
     # Agent mode gives a scene's items one after another, sharing one Sample: its map goes once.
-    return collate_map_points([s.roadgraph for s in samples], config)
+    return collate_map_points([s.map_points if s.map_points is not None else s.roadgraph for s in samples], config)

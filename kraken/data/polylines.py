@@ -44,7 +44,7 @@ import torch
 
 from kraken.data.raster import shared_empty
 from kraken.errors import UserError
-from kraken.format.vector_map import POINT_SCALE
+from kraken.format.vector_map import POINT_SCALE, MapPoints
 from kraken.scene import MapFeatureKind, RoadGraph
 
 __all__ = [
@@ -186,7 +186,12 @@ class Segments:
 
 def polyline_types(roadgraph: RoadGraph) -> np.ndarray:
     """int8 (num_features,) the PolylineType of each map feature."""
-    kind, code = roadgraph.kind.astype(np.int64), roadgraph.type.astype(np.int64)
+    return polyline_types_of(roadgraph.kind, roadgraph.type)
+
+
+def polyline_types_of(kind: np.ndarray, type_code: np.ndarray) -> np.ndarray:
+    """int8 (M,) the PolylineType of M features of these MapFeatureKinds and type codes."""
+    kind, code = kind.astype(np.int64), type_code.astype(np.int64)
     known = (kind >= 0) & (kind < 16) & (code >= 0) & (code < 16)
     return np.where(known, _TYPE_TABLE[kind.clip(0, 15), code.clip(0, 15)], np.int8(PolylineType.UNDEFINED))
 
@@ -259,15 +264,20 @@ def _tensor_bytes(value) -> int:
 
 @dataclasses.dataclass
 class MapPointBatch:
-    """The vector maps of a batch's scenes as the workers hand them over: every map point, as
-    stored (1 cm), and each feature's point count and type; `segments()` cuts them on the
-    device they are on (what collate puts in Batch.map_points).
+    """The vector maps of a batch's scenes as the workers hand them over: every map point as
+    stored (1 cm increments, 6 bytes a point), and each feature's point count and type;
+    `segments()` sums and cuts them on the device they are on (what collate puts in
+    Batch.map_points).
 
     Rows of one scene (the agent view) share one map: D distinct maps for B rows.
 
     Attributes:
-      points_cm: int32 (3, P) x, y, z of every point in POINT_UNITs (1 cm), scene frame, maps
-        back to back, each map's features in map order.
+      point_step_cm: int16 or int32 (3, P) x, y, z increments of every point in POINT_UNITs
+        (1 cm) from the previous point of its feature, 0 at a feature's first point, maps back
+        to back, each map's features in map order (kraken.format.vector_map).
+      point_jump_cm: int64 (3, F0) at the first point of each feature that has points: the
+        increment from the previous such feature's last point of its map (from the scene
+        frame's origin for a map's first).
       feature_points: int64 (F,) points of each feature, maps back to back.
       feature_type: int8 (F,) PolylineType of each feature.
       map_features: int64 (D + 1,) map d owns features map_features[d]:map_features[d + 1]
@@ -276,7 +286,8 @@ class MapPointBatch:
       config: how segments() cuts them.
     """
 
-    points_cm: torch.Tensor
+    point_step_cm: torch.Tensor
+    point_jump_cm: torch.Tensor
     feature_points: torch.Tensor
     feature_type: torch.Tensor
     map_features: torch.Tensor
@@ -289,7 +300,7 @@ class MapPointBatch:
 
     @property
     def device(self) -> torch.device:
-        return self.points_cm.device
+        return self.point_step_cm.device
 
     @property
     def nbytes(self) -> int:
@@ -306,28 +317,29 @@ class MapPointBatch:
         return cut_segments(self)
 
 
-def collate_map_points(roadgraphs: Sequence[RoadGraph], config: SegmentConfig) -> MapPointBatch:
-    """The maps of a batch's rows as a MapPointBatch (in shared memory inside a DataLoader
-    worker); rows holding the same RoadGraph object share one map."""
-    distinct, map_of_row = {}, []
-    for roadgraph in roadgraphs:
-        map_of_row.append(distinct.setdefault(id(roadgraph), len(distinct)))
-    maps = list({id(r): r for r in roadgraphs}.values())
-    counts = [len(r.points.values) for r in maps]
-    points_cm = shared_empty((3, sum(counts)), torch.int32)
-    out, start = points_cm.numpy(), 0
-    for roadgraph, count in zip(maps, counts):
-        # The stored integers again: a sample's points lie on the 1 cm grid (as stored). A
-        # decoded sample's (P, 3) points are a (3, P) array's transpose: rows read straight.
-        units = np.multiply(roadgraph.points.values.T, POINT_SCALE)
-        out[:, start : start + count] = np.round(units, out=units)
-        start += count
+def collate_map_points(maps_of_rows: Sequence[RoadGraph | MapPoints], config: SegmentConfig) -> MapPointBatch:
+    """The maps of a batch's rows (each a RoadGraph, or a sample's MapPoints) as a
+    MapPointBatch (in shared memory inside a DataLoader worker); rows holding the same map
+    object share one copy."""
+    distinct: dict[int, int] = {}
+    map_of_row = [distinct.setdefault(id(m), len(distinct)) for m in maps_of_rows]
+    maps = [
+        m if isinstance(m, MapPoints) else MapPoints.from_roadgraph(m)
+        for m in {id(m): m for m in maps_of_rows}.values()
+    ]
+    wide = any(m.point_step_cm.dtype == np.int32 for m in maps)
+    step = shared_empty((3, sum(m.point_step_cm.shape[1] for m in maps)), torch.int32 if wide else torch.int16)
+    jump = shared_empty((3, sum(m.point_jump_cm.shape[1] for m in maps)), torch.int64)
+    if step.shape[1]:
+        np.concatenate([m.point_step_cm for m in maps], axis=1, out=step.numpy())
+        np.concatenate([m.point_jump_cm for m in maps], axis=1, out=jump.numpy(), casting="unsafe")
     map_features = np.zeros(len(maps) + 1, np.int64)
-    np.cumsum([r.num_features for r in maps], out=map_features[1:])
+    np.cumsum([len(m.kind) for m in maps], out=map_features[1:])
     return MapPointBatch(
-        points_cm=points_cm,
-        feature_points=_concat([r.points.lengths for r in maps], torch.int64),
-        feature_type=_concat([polyline_types(r) for r in maps], torch.int8),
+        point_step_cm=step,
+        point_jump_cm=jump,
+        feature_points=_concat([m.point_count for m in maps], torch.int64),
+        feature_type=_concat([polyline_types_of(m.kind, m.type) for m in maps], torch.int8),
         map_features=torch.from_numpy(map_features),
         map_of_row=torch.tensor(map_of_row, dtype=torch.int64),
         config=config,
@@ -391,7 +403,7 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
     segments_from_roadgraph gives (the same float64 directions and float32 break test)."""
     config, device = maps.config, maps.device
     counts = maps.feature_points
-    num_points = maps.points_cm.shape[1]
+    num_points = maps.point_step_cm.shape[1]
     feature_map = torch.repeat_interleave(
         torch.arange(len(maps), device=device), torch.diff(maps.map_features).to(device), output_size=len(counts)
     )
@@ -403,10 +415,19 @@ def cut_segments(maps: MapPointBatch) -> SegmentBatch:
         map_first_point.index_add_(0, feature_map + 1, counts)
     map_first_point = torch.cumsum(map_first_point, 0)[:-1]
 
-    xyz = maps.points_cm.to(torch.float64) / POINT_SCALE  # (3, P): the decoded sample's values, bit for bit
+    # The points: one running sum of the increments with the jumps put in, less, for each map,
+    # what the maps before it summed to (each map's first jump is from the origin).
+    first_of_feature = torch.cumsum(counts, 0) - counts
+    cm = maps.point_step_cm.to(torch.int64)
+    cm[:, first_of_feature[counts > 0]] = maps.point_jump_cm
+    torch.cumsum(cm, 1, out=cm)
+    before = torch.zeros(3, len(maps), dtype=torch.int64, device=device)
+    later = map_first_point > 0
+    before[:, later] = cm[:, map_first_point[later] - 1]
+    cm -= before[:, point_map]
+    xyz = cm.to(torch.float64) / POINT_SCALE  # (3, P): the decoded sample's values, bit for bit
     step = torch.zeros_like(xyz)
     step[:, 1:] = xyz[:, 1:] - xyz[:, :-1]
-    first_of_feature = torch.cumsum(counts, 0) - counts
     step[:, first_of_feature[counts > 0]] = 0
     norm = torch.sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2])
     direction = (step / norm.clamp(1e-6, 1e9)).T

@@ -57,7 +57,7 @@ import torch.utils.data
 
 from kraken.data.errors import ErrorCounts, reraise, resolve_handler
 from kraken.data.shards import Shard, expand_shards, read_tar_shard
-from kraken.data.views import Item, check_contents, check_rasters, check_view, count_items, targets_of
+from kraken.data.views import Item, check_contents, check_rasters, check_vectors, check_view, count_items, targets_of
 from kraken.errors import FormatError, ShardError, UserError
 from kraken.format import decode_members
 from kraken.format.members import RasterBuffers
@@ -111,6 +111,7 @@ def decode_items(
     worker: int,
     rasters: str = "sparse",
     contents: tuple[str, ...] | None = None,
+    vectors: str = "full",
 ) -> Iterator[Item]:
     """Raw samples -> Items, dropping the first `skip` items of the stream undecoded."""
     index = 0
@@ -123,7 +124,14 @@ def decode_items(
                 index += n
                 continue
         try:
-            sample = decode_members(raw, where=raw["__key__"], buffers=buffers, sparse=sparse, contents=contents)
+            sample = decode_members(
+                raw,
+                where=raw["__key__"],
+                buffers=buffers,
+                sparse=sparse,
+                contents=contents,
+                map_points=vectors == "points",
+            )
         except FormatError as err:
             exn = ShardError(raw["__url__"], "sample", str(err))
             if handler(exn):
@@ -152,6 +160,8 @@ class ShardStream(torch.utils.data.IterableDataset):
       contents: what of each sample to decode: ("rasters",), ("vectors",) or both; None (the
         default): all it holds. A raster model reads ("rasters",) and a vector model
         ("vectors",): the other member is then not decoded (kraken.format.decode_members).
+      vectors: "full" (Sample.roadgraph and signals) or "points" (Sample.map_points: the map's
+        points, counts, kinds and types, all the polyline view reads, and the cheaper decode).
       seed: base seed of the shard and sample shuffles.
       epoch: the epoch to start at (set_epoch changes it).
       shuffle_shards: shuffle the shard list each epoch (seed(seed, epoch), identical on all ranks).
@@ -173,6 +183,7 @@ class ShardStream(torch.utils.data.IterableDataset):
         view: str = "scene",
         rasters: str = "sparse",
         contents: tuple[str, ...] | None = None,
+        vectors: str = "full",
         seed: int = 0,
         epoch: int = 0,
         shuffle_shards: bool = True,
@@ -190,6 +201,7 @@ class ShardStream(torch.utils.data.IterableDataset):
         self.view = check_view(view)
         self.rasters = check_rasters(rasters)
         self.contents = check_contents(contents)
+        self.vectors = check_vectors(vectors)
         if shuffle_buffer < 0:
             raise ValueError(f"shuffle_buffer should be >= 0, got {shuffle_buffer}")
         self.seed, self.epoch = int(seed), int(epoch)
@@ -293,6 +305,7 @@ class ShardStream(torch.utils.data.IterableDataset):
                 worker=worker,
                 rasters=self.rasters,
                 contents=self.contents,
+                vectors=self.vectors,
             )
         )
         return wds.DataPipeline(*stages)

@@ -24,6 +24,8 @@ from kraken.format.sample import CONTENTS
 __all__ = [
     "VIEWS",
     "RASTER_FORMS",
+    "VECTOR_FORMS",
+    "check_vectors",
     "Item",
     "items_from_sample",
     "count_items",
@@ -34,6 +36,9 @@ __all__ = [
 
 VIEWS = ("scene", "agent")
 RASTER_FORMS = ("sparse", "dense")  # how a dataset gives a sample's raster (kraken.data.raster)
+# How a dataset gives a sample's vector map: the RoadGraph and signals, or its points alone
+# (Sample.map_points: what the polyline view reads, kraken.data.polylines).
+VECTOR_FORMS = ("full", "points")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +71,12 @@ def check_rasters(rasters: str) -> str:
     if rasters not in RASTER_FORMS:
         raise ValueError(f"rasters should be one of {RASTER_FORMS}, got {rasters!r}")
     return rasters
+
+
+def check_vectors(vectors: str) -> str:
+    if vectors not in VECTOR_FORMS:
+        raise ValueError(f"vectors should be one of {VECTOR_FORMS}, got {vectors!r}")
+    return vectors
 
 
 def check_contents(contents) -> tuple[str, ...] | None:

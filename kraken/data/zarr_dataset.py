@@ -23,7 +23,7 @@ import numpy as np
 import torch.utils.data
 
 from kraken.data.shards import Shard, shards_from_manifest
-from kraken.data.views import Item, check_contents, check_rasters, check_view, targets_of
+from kraken.data.views import Item, check_contents, check_rasters, check_vectors, check_view, targets_of
 from kraken.errors import FormatError
 from kraken.format.manifest import MANIFEST
 from kraken.format.zarr_store import ZarrShard
@@ -53,6 +53,7 @@ class ZarrScenes(torch.utils.data.Dataset):
       stores: a manifest.json (or its folder), one .zarr path, or a list of them.
       view: "scene" or "agent" (kraken.data.views).
       rasters: "sparse" or "dense", as for ShardStream.
+      vectors: "full" or "points", as for ShardStream.
       contents: what of each sample to read and decode, as for ShardStream (None: all).
 
     Raises:
@@ -61,13 +62,20 @@ class ZarrScenes(torch.utils.data.Dataset):
     """
 
     def __init__(
-        self, stores, *, view: str = "scene", rasters: str = "sparse", contents: tuple[str, ...] | None = None
+        self,
+        stores,
+        *,
+        view: str = "scene",
+        rasters: str = "sparse",
+        contents: tuple[str, ...] | None = None,
+        vectors: str = "full",
     ):
         self.paths = _zarr_paths(stores)
         if not self.paths:
             raise ValueError(f"stores should name at least one Zarr shard, got {stores!r}")
         self.view = check_view(view)
         self.rasters = check_rasters(rasters)
+        self.vectors = check_vectors(vectors)
         self.contents = check_contents(contents)
         self._stores: dict[int, ZarrShard] = {}
         # index: (store, sample, target) per item, found from each store's meta and is_predict.
@@ -110,7 +118,9 @@ class ZarrScenes(torch.utils.data.Dataset):
             raise IndexError(f"index {index} out of range for {len(self)} items")
         index %= len(self)
         k, i, target = self._items[index]
-        sample = self._store(k).sample(i, sparse=self.rasters == "sparse", contents=self.contents)
+        sample = self._store(k).sample(
+            i, sparse=self.rasters == "sparse", contents=self.contents, map_points=self.vectors == "points"
+        )
         if target >= 0 and not (target < sample.num_agents and sample.is_predict[target]):
             raise FormatError(
                 f"{self.paths[k]}[{i}]: the store's is_predict index says agent {target} is to be "

@@ -99,12 +99,14 @@ def decode_bundle_meta(data: bytes, *, where: str = "bundle") -> dict:
     return meta
 
 
-def decode_bundle(data: bytes, *, where: str = "bundle") -> dict[str, np.ndarray]:
+def decode_bundle(data: bytes, *, where: str = "bundle", names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
     """Unpacks KTB1 bytes into read-only arrays (views of one decompressed buffer where possible).
 
     Args:
       data: the bundle.
       where: names the bundle in error messages (e.g. "shard-000001.tar: 637f...agents.ktb").
+      names: only these arrays (those the bundle has); None: all. The frame is still
+        decompressed whole (its checks cover every byte).
 
     Raises:
       FormatError: not a KTB1 bundle, an unknown dtype, or sizes that do not add up.
@@ -139,6 +141,9 @@ def decode_bundle(data: bytes, *, where: str = "bundle") -> dict[str, np.ndarray
         raise FormatError(f"{where}: payload holds {len(body)} bytes, the header describes {total}")
     out, offset = {}, 0
     for name, dtype, shape, size, shuffled in specs:
+        if names is not None and name not in names:
+            offset += size
+            continue
         if shuffled:
             out[name] = _unshuffle(np.frombuffer(body, np.uint8, size, offset), dtype).reshape(shape)
         else:

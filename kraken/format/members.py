@@ -39,7 +39,7 @@ from kraken.format.sample import (
     Sample,
     SparseRaster,
 )
-from kraken.format.vector_map import map_from_stored, stored_map
+from kraken.format.vector_map import MAP_POINT_ARRAYS, map_from_stored, map_points_from_stored, stored_map
 
 __all__ = [
     "MEMBER_SUFFIXES",
@@ -171,6 +171,7 @@ def decode_members(
     buffers: RasterBuffers | None = None,
     sparse: bool = False,
     contents: tuple[str, ...] | None = None,
+    map_points: bool = False,
 ) -> Sample:
     """Rebuilds and validates a Sample from its members (suffix -> bytes).
 
@@ -187,6 +188,8 @@ def decode_members(
       contents: decode only these of meta.contents ("rasters", "vectors"); None: all. The
         members of the others are not decoded, and the sample's meta.contents names only what
         it then holds.
+      map_points: give the vector map as Sample.map_points (its points, counts, kinds and
+        types; only those arrays of map.ktb are decoded) instead of roadgraph and signals.
 
     Raises:
       FormatError: a member is missing or breaks the contract, or the sample holds none of
@@ -214,6 +217,7 @@ def decode_members(
         buffers=buffers,
         sparse=sparse,
         contents=contents,
+        map_points=map_points,
     )
 
 
@@ -227,10 +231,11 @@ def sample_from_bundles(
     buffers: RasterBuffers | None = None,
     sparse: bool = False,
     contents: tuple[str, ...] | None = None,
+    map_points: bool = False,
 ) -> Sample:
-    """A validated Sample from its meta and its bundles (decode_members' second half; the Zarr
-    store keeps the same bundles). A bundle is None when meta.contents leaves it out, and is
-    not decoded when `contents` does (as decode_members)."""
+    """A validated Sample from its meta and its bundles (decode_members' second half). A
+    bundle is None when meta.contents leaves it out, and is not decoded when `contents` does
+    (as decode_members)."""
     if contents is not None:
         held: list = meta["contents"] if isinstance(meta.get("contents"), list) else []
         kept = [c for c in held if c in contents]
@@ -248,7 +253,10 @@ def sample_from_bundles(
         else:
             rasters = raster_from_stored(stored, f"{where}.raster.ktb", buffers)
     vectors: dict = {}
-    if map_ktb is not None:
+    if map_ktb is not None and map_points:
+        stored = decode_bundle(map_ktb, where=f"{where}.map.ktb", names=MAP_POINT_ARRAYS)
+        vectors = {"map_points": map_points_from_stored(stored, f"{where}.map.ktb")}
+    elif map_ktb is not None:
         roadgraph, signals = map_from_stored(decode_bundle(map_ktb, where=f"{where}.map.ktb"), f"{where}.map.ktb")
         vectors = {"roadgraph": roadgraph, "signals": signals}
     agent_fields: dict[str, Any] = {name: agents.get(name) for name in AGENT_ARRAYS}

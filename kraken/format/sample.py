@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from kraken.errors import FormatError
+from kraken.format.vector_map import MapPoints
 from kraken.geometry import to_frame, wrap_angle
 from kraken.scene.types import RoadGraph, TrafficSignals
 
@@ -269,8 +270,11 @@ class Sample(AgentArrays):
         (kraken.scene.RoadGraph), points in the scene frame, to 1 cm (kraken.format.vector_map).
       signals: the traffic-signal lane states of the H history steps, oldest first
         (kraken.scene.TrafficSignals, one row per step; stop points in the scene frame).
-    The rasters are None when meta.contents lacks "rasters", roadgraph and signals when it
-    lacks "vectors".
+      map_points: the vector map as its points, point counts, kinds and types only
+        (kraken.format.vector_map.MapPoints), when a reader was asked for that form
+        (vectors="points", what a polyline view reads); roadgraph and signals are then None.
+    The rasters are None when meta.contents lacks "rasters", roadgraph, signals and map_points
+    when it lacks "vectors".
     """
 
     scenario_id: str
@@ -280,6 +284,7 @@ class Sample(AgentArrays):
     sparse_raster: SparseRaster | None = None
     roadgraph: RoadGraph | None = None
     signals: TrafficSignals | None = None
+    map_points: MapPoints | None = None
 
     @property
     def contents(self) -> tuple[str, ...]:
@@ -403,8 +408,15 @@ class Sample(AgentArrays):
 
     def _validate_vectors(self, where: str, history_steps: int, map_checked: bool) -> None:
         if not self.has_vectors:
-            if self.roadgraph is not None or self.signals is not None:
+            if self.roadgraph is not None or self.signals is not None or self.map_points is not None:
                 raise FormatError(f"{where}: holds a vector map although meta.contents is {self.meta['contents']}")
+            return
+        if self.map_points is not None:
+            if self.roadgraph is not None or self.signals is not None:
+                raise FormatError(f"{where}: holds map_points and a roadgraph: one form of the map or the other")
+            if not isinstance(self.map_points, MapPoints):
+                raise FormatError(f"{where}: map_points should be a MapPoints, got {type(self.map_points).__name__}")
+            self.map_points.validate(where)
             return
         if not isinstance(self.roadgraph, RoadGraph) or not isinstance(self.signals, TrafficSignals):
             raise FormatError(

@@ -30,6 +30,8 @@ where float32 positions take 6, and one running sum decodes them (0.25 ms on the
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from kraken.errors import FormatError
@@ -44,6 +46,10 @@ __all__ = [
     "dequantize_points",
     "stored_map",
     "map_from_stored",
+    "MapPoints",
+    "MAP_POINT_ARRAYS",
+    "point_increments",
+    "map_points_from_stored",
 ]
 
 POINT_UNIT = 0.01  # metres: 1 cm
@@ -79,21 +85,32 @@ def dequantize_points(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.ndarray]:
-    """The arrays of map.ktb (module docstring) for a scene-frame roadgraph and signals."""
-    q = quantize_points(roadgraph.points.values)
-    counts = roadgraph.points.lengths
-    firsts = roadgraph.points.offsets[:-1][counts > 0]
-    step = np.diff(q, axis=0, prepend=np.zeros((1, 3), np.int64))
+def point_increments(q: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """int POINT_UNITs (P, 3) of features of `counts` points -> (point_step_cm int16 or int32
+    (3, P), point_jump_cm int32 or int64 (3, M0)), as map.ktb stores them (module docstring)."""
+    offsets = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    firsts = offsets[:-1][counts > 0]
+    step = np.diff(q.astype(np.int64), axis=0, prepend=np.zeros((1, 3), np.int64))
     jump = step[firsts]
     step[firsts] = 0
+    return (
+        np.ascontiguousarray(step.T.astype(_smallest(step, np.int16, np.int32))),
+        np.ascontiguousarray(jump.T.astype(_smallest(jump, np.int32, np.int64))),
+    )
+
+
+def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.ndarray]:
+    """The arrays of map.ktb (module docstring) for a scene-frame roadgraph and signals."""
+    counts = roadgraph.points.lengths
+    step, jump = point_increments(quantize_points(roadgraph.points.values), counts)
     out = {
         "id": roadgraph.id,
         "kind": roadgraph.kind,
         "type": roadgraph.type,
         "point_count": counts.astype(np.int32),
-        "point_step_cm": np.ascontiguousarray(step.T.astype(_smallest(step, np.int16, np.int32))),
-        "point_jump_cm": np.ascontiguousarray(jump.T.astype(_smallest(jump, np.int32, np.int64))),
+        "point_step_cm": step,
+        "point_jump_cm": jump,
         "speed_limit_mph": roadgraph.speed_limit_mph,
         "interpolating": roadgraph.interpolating,
     }
@@ -139,6 +156,104 @@ def _offsets(counts: np.ndarray, total: int, where: str, name: str) -> np.ndarra
     return offsets
 
 
+@dataclasses.dataclass(frozen=True)
+class MapPoints:
+    """A sample's vector map reduced to what a polyline view reads: every feature's points as
+    map.ktb stores them (1 cm increments and jumps, module docstring), with each feature's
+    point count, kind and type. What a reader gives for vectors="points" (Sample.map_points),
+    in place of the RoadGraph and signals; `points_cm()` sums the increments.
+
+    Attributes:
+      point_step_cm: int16 or int32 (3, P) x, y, z increments, 0 at a feature's first point.
+      point_jump_cm: int32 or int64 (3, M0) at the first point of each feature that has points.
+      point_count: int32 (M,) points of each feature, map order.
+      kind: int8 (M,) MapFeatureKind.
+      type: int8 (M,) the feature's LaneType / RoadLineType / RoadEdgeType code (0 for the others).
+    """
+
+    point_step_cm: np.ndarray
+    point_jump_cm: np.ndarray
+    point_count: np.ndarray
+    kind: np.ndarray
+    type: np.ndarray
+
+    @classmethod
+    def from_roadgraph(cls, roadgraph: RoadGraph) -> MapPoints:
+        counts = roadgraph.points.lengths.astype(np.int32)
+        step, jump = point_increments(quantize_points(roadgraph.points.values), counts)
+        return cls(step, jump, counts, roadgraph.kind, roadgraph.type)
+
+    def points_cm(self) -> np.ndarray:
+        """int64 (3, P) x, y, z rows in POINT_UNITs, scene frame."""
+        q, _ = _points(vars(self), "map_points", np.int64)
+        assert q is not None
+        return q
+
+    def validate(self, where: str) -> None:
+        m = len(self.point_count)
+        p, m0 = int(self.point_count.sum()), int((self.point_count > 0).sum())
+        for name, dtypes, shape in (
+            ("point_step_cm", (np.int16, np.int32), (3, p)),
+            ("point_jump_cm", (np.int32, np.int64), (3, m0)),
+            ("point_count", (np.int32,), (m,)),
+            ("kind", (np.int8,), (m,)),
+            ("type", (np.int8,), (m,)),
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, np.ndarray) or value.dtype not in dtypes or value.shape != shape:
+                want = " or ".join(np.dtype(d).name for d in dtypes)
+                got = f"{getattr(value, 'dtype', type(value).__name__)} {getattr(value, 'shape', '')}"
+                raise FormatError(f"{where}: map_points.{name} should be {want} {shape}, got {got}")
+        if m and self.point_count.min() < 0:
+            raise FormatError(f"{where}: map_points.point_count should be non-negative")
+
+
+# The arrays of map.ktb that map_points_from_stored reads.
+MAP_POINT_ARRAYS = ("kind", "type", "point_count", "point_step_cm", "point_jump_cm")
+
+
+def map_points_from_stored(stored: dict, where: str) -> MapPoints:
+    """The MapPoints of map.ktb's arrays (only MAP_POINT_ARRAYS are read).
+
+    Raises:
+      FormatError: one of them missing, or of the wrong dtype or shape, naming `where`.
+    """
+    missing = [name for name in MAP_POINT_ARRAYS if name not in stored]
+    if missing:
+        raise FormatError(f"{where}: lacks {missing}")
+    for name in ("kind", "type", "point_count"):
+        if stored[name].dtype.str != _STORED_DTYPES[name] or stored[name].shape != stored["kind"].shape:
+            raise FormatError(
+                f"{where}: {name} should be {np.dtype(_STORED_DTYPES[name])} like kind, got "
+                f"{stored[name].dtype} {stored[name].shape}"
+            )
+    _points(stored, where, None)  # checks the increments and jumps against the counts
+    return MapPoints(
+        stored["point_step_cm"], stored["point_jump_cm"], stored["point_count"], stored["kind"], stored["type"]
+    )
+
+
+def _points(stored: dict, where: str, dtype) -> tuple[np.ndarray | None, np.ndarray]:
+    """(x, y, z rows (3, P) in POINT_UNITs of `dtype`, the features' point offsets (M + 1,)):
+    the running sum of the increments with the jumps put in (None for dtype None: checks only)."""
+    step, jump = stored["point_step_cm"], stored["point_jump_cm"]
+    if step.dtype.str not in ("<i2", "<i4") or step.ndim != 2 or step.shape[0] != 3:
+        raise FormatError(f"{where}: point_step_cm should be int16 or int32 (3, n), got {step.dtype} {step.shape}")
+    counts = stored["point_count"]
+    point_offsets = _offsets(counts, step.shape[1], where, "point_count")
+    firsts = point_offsets[:-1][counts > 0]
+    if jump.dtype.str not in ("<i4", "<i8") or jump.shape != (3, len(firsts)):
+        raise FormatError(
+            f"{where}: point_jump_cm should be int32 or int64 (3, {len(firsts)}), got {jump.dtype} {jump.shape}"
+        )
+    if dtype is None:
+        return None, point_offsets
+    q = step.astype(dtype)
+    q[:, firsts] = jump
+    np.cumsum(q, axis=1, out=q)
+    return q, point_offsets
+
+
 def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals]:
     """The scene-frame RoadGraph and TrafficSignals of map.ktb's arrays (the inverse of stored_map).
 
@@ -150,9 +265,6 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
     for name, dtype in _STORED_DTYPES.items():
         if stored[name].dtype.str != dtype:
             raise FormatError(f"{where}: {name} should be {np.dtype(dtype)}, got {stored[name].dtype}")
-    step, jump = stored["point_step_cm"], stored["point_jump_cm"]
-    if step.dtype.str not in ("<i2", "<i4") or step.ndim != 2 or step.shape[0] != 3:
-        raise FormatError(f"{where}: point_step_cm should be int16 or int32 (3, n), got {step.dtype} {step.shape}")
     m = len(stored["id"])
     for name in (
         "kind",
@@ -164,16 +276,8 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
     ):
         if stored[name].shape != (m,):
             raise FormatError(f"{where}: {name} should be ({m},) like id, got {stored[name].shape}")
-    counts = stored["point_count"]
-    point_offsets = _offsets(counts, step.shape[1], where, "point_count")
-    firsts = point_offsets[:-1][counts > 0]
-    if jump.dtype.str not in ("<i4", "<i8") or jump.shape != (3, len(firsts)):
-        raise FormatError(
-            f"{where}: point_jump_cm should be int32 or int64 (3, {len(firsts)}), got {jump.dtype} {jump.shape}"
-        )
-    q = step.astype(np.int64)
-    q[:, firsts] = jump
-    np.cumsum(q, axis=1, out=q)
+    q, point_offsets = _points(stored, where, np.int64)
+    assert q is not None
     for name, item in MAP_RAGGED.items():
         values = stored[name]
         if values.shape[1:] != item or values.ndim != 1 + len(item):

@@ -55,7 +55,7 @@ from kraken.format.sample import (
     Sample,
     SparseRaster,
 )
-from kraken.format.vector_map import MAP_RAGGED, POINT_SCALE
+from kraken.format.vector_map import MAP_RAGGED, POINT_SCALE, MapPoints, point_increments
 from kraken.paths import is_remote
 from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
 
@@ -627,9 +627,11 @@ class ZarrShard:
         sparse: bool = False,
         buffers: RasterBuffers | None = None,
         contents: tuple[str, ...] | None = None,
+        map_points: bool = False,
     ) -> Sample:
-        """Sample i, its raster dense or as Sample.sparse_raster, only `contents` of it when given
-        (the arrays of the rest are not read).
+        """Sample i, its raster dense or as Sample.sparse_raster, its map as roadgraph and
+        signals or as Sample.map_points (`map_points`), only `contents` of it when given (the
+        arrays of the rest are not read).
 
         Raises:
           IndexError: i out of range.
@@ -665,11 +667,21 @@ class ZarrShard:
                 fields["sparse_raster"] = raster
             else:
                 fields.update(dense_from_sparse(raster, buffers))
-        if "vectors" in kept:
+        if "vectors" in kept and map_points:
+            fields["map_points"] = self._map_points(i)
+        elif "vectors" in kept:
             fields["roadgraph"], fields["signals"] = self._vectors(i, where)
         sample = Sample(scenario_id=self.scenario_ids[i], meta=meta, **fields)
         sample.validate(where)
         return sample
+
+    def _map_points(self, i: int) -> MapPoints:
+        row = self._rows
+        m = int(self._counts["map_feature_count"][i])
+        count = row["map_point_count"](i)[:m]
+        units = row["map_points"](i)[:, : int(count.sum())] * POINT_SCALE
+        step, jump = point_increments(np.round(units, out=units).T, count)
+        return MapPoints(step, jump, count, row["map_kind"](i)[:m], row["map_type"](i)[:m])
 
     def _vectors(self, i: int, where: str) -> tuple[RoadGraph, TrafficSignals]:
         row = self._rows

@@ -482,7 +482,7 @@ def test_segments_travel_with_the_batch(synthetic_samples):
     assert batch.nbytes > collate_nbytes_without_segments(synthetic_samples[:2])
     if torch.cuda.is_available():
         pinned = batch.pin_memory()
-        assert pinned.map_points.points_cm.is_pinned()
+        assert pinned.map_points.point_step_cm.is_pinned()
 
 
 def collate_nbytes_without_segments(samples) -> int:
@@ -566,3 +566,40 @@ def test_a_loader_over_the_vector_view(tar_paths, samples):
     raster_only = ShardStream(tar_paths, contents=("rasters",), shuffle_buffer=0)
     with pytest.raises(ValueError, match="vector map"):
         collate([next(iter(raster_only))], segments=SegmentConfig())
+
+
+@pytest.mark.parametrize("view", ["scene", "agent"])
+def test_the_points_form_of_the_map_gives_the_same_batches(tar_paths, shard_dir, view):
+    """vectors="points" (only the map's points, counts, kinds and types decoded) against the
+    full RoadGraph: the same MapPoints, the same map points in the batch, the same segments,
+    from the tars and from the Zarr stores."""
+    import torch
+
+    from kraken.data import ShardStream, ZarrScenes, collate
+    from kraken.data.polylines import SegmentConfig
+    from kraken.format.vector_map import MapPoints
+
+    def batches(ds):
+        items = list(ds) if isinstance(ds, ShardStream) else [ds[i] for i in range(len(ds))]
+        return items, collate(items[:6], segments=SegmentConfig())
+
+    for make in (
+        lambda vectors: ShardStream(tar_paths, view=view, contents=("vectors",), vectors=vectors, shuffle_buffer=0),
+        lambda vectors: ZarrScenes(shard_dir / "manifest.json", view=view, contents=("vectors",), vectors=vectors),
+    ):
+        full_items, full = batches(make("full"))
+        point_items, points = batches(make("points"))
+        for a, b in zip(full_items, point_items):
+            assert b.sample.roadgraph is None and b.sample.signals is None
+            want = MapPoints.from_roadgraph(a.sample.roadgraph)
+            for name in ("point_step_cm", "point_jump_cm", "point_count", "kind", "type"):
+                got = getattr(b.sample.map_points, name)
+                assert got.dtype == getattr(want, name).dtype
+                np.testing.assert_array_equal(got, getattr(want, name), err_msg=name)
+        for name in ("point_step_cm", "point_jump_cm", "feature_points", "feature_type", "map_features", "map_of_row"):
+            assert torch.equal(getattr(points.map_points, name), getattr(full.map_points, name)), name
+        cut, want_cut = points.segments(), full.segments()
+        for name in ("points", "direction", "type", "feature", "start", "length", "map", "previous", "next"):
+            assert torch.equal(getattr(cut, name), getattr(want_cut, name)), name
+    with pytest.raises(ValueError, match="vectors should be"):
+        ShardStream(tar_paths, vectors="lanes")
