@@ -2,7 +2,7 @@
 encoder: every scene's map as segments of up to N points, and per agent the K nearest segments
 in the agent's frame.
 
-    loader = DataLoader(ShardStream(shards, contents=("vectors",)), batch_size=32, num_workers=2,
+    loader = DataLoader(ShardStream(shards, contents=("vectors",), vectors="points"), batch_size=32, num_workers=2,
                         collate_fn=functools.partial(collate, segments=SegmentConfig()))
     for batch in loader:
         batch = batch.to("cuda", non_blocking=True)
@@ -11,7 +11,7 @@ in the agent's frame.
 
 Segments (per map, torch, on the batch's device: `cut_segments`; `segments_from_roadgraph` is
 the same cut in numpy, one scene at a time). The DataLoader workers only stack each map's
-points as stored (1 cm integers) with each feature's point count and type (`MapPointBatch`):
+points as stored (1 cm increments) with each feature's point count and type (`MapPointBatch`):
 the cut, the directions and the per-point types are work the device does in microseconds and a
 worker in a millisecond. MTR's rule (generate_batch_polylines_from_map in its
 waymo_dataset.py, with POINT_SAMPLED_INTERVAL 1, VECTOR_BREAK_DIST_THRESH 1.0,
