@@ -195,8 +195,9 @@ def classify_trajectories(gt: np.ndarray, valid: np.ndarray, current_step: int) 
     return np.where(ok, out, -1).astype(np.int64)
 
 
-def _merge_scenarios(sid, pt, ps, gt, gv, idx, mask, ot, oid):
-    """Merges batch entries that share a scenario id into one entry, as the op does."""
+def _merge_scenarios(pt, ps, gt, gv, idx, mask, ot, oid, sid):
+    """Merges batch entries that share a scenario id into one entry, as the op does (the op's
+    arrays in its argument order, scenario ids last; the merged arrays without them)."""
     unique, first, inverse = np.unique(sid, return_index=True, return_inverse=True)
     if len(unique) == len(sid):
         return pt, ps, gt, gv, idx, mask, ot, oid
@@ -268,51 +269,16 @@ class MotionMetricsAccumulator:
         self._num_trajectories = np.zeros(3 * num_steps * _NUM_BUCKETS, np.int64)
         self._samples: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {"hard": [], "soft": []}
 
-    def update(
-        self,
-        prediction_trajectory,
-        prediction_score,
-        ground_truth_trajectory,
-        ground_truth_is_valid,
-        prediction_ground_truth_indices,
-        prediction_ground_truth_indices_mask,
-        object_type,
-        object_id=None,
-        scenario_id=None,
-    ) -> None:
-        """Adds one batch, with the op's arguments (see `motion_metrics`)."""
-        self.add(
-            MotionMetricsBatch.from_arguments(
-                self.config,
-                prediction_trajectory,
-                prediction_score,
-                ground_truth_trajectory,
-                ground_truth_is_valid,
-                prediction_ground_truth_indices,
-                prediction_ground_truth_indices_mask,
-                object_type,
-                object_id,
-                scenario_id,
-            )
-        )
+    def update(self, *arguments, **keywords) -> None:
+        """Adds one batch, with the op's arguments as `MotionMetricsBatch.from_arguments` takes them
+        after the config (see `motion_metrics`)."""
+        self.add(MotionMetricsBatch.from_arguments(self.config, *arguments, **keywords))
 
     def add(self, batch: MotionMetricsBatch) -> None:
         """Adds one batch (MotionMetricsBatch.validate is the caller's: its factory runs it)."""
         if batch.prediction_trajectory.shape[2] == 0:
             return  # no joint predictions: the op stops each scenario before creating a bucket
-        groups = self._scored_groups(
-            *_merge_scenarios(
-                batch.scenario_id,
-                batch.prediction_trajectory,
-                batch.prediction_score,
-                batch.ground_truth_trajectory,
-                batch.ground_truth_is_valid,
-                batch.prediction_ground_truth_indices,
-                batch.prediction_ground_truth_indices_mask,
-                batch.object_type,
-                batch.object_id,
-            )
-        )
+        groups = self._scored_groups(*_merge_scenarios(*batch.arguments().values()))
         if groups is not None:
             self._measure(*groups)
 
