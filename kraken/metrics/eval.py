@@ -136,23 +136,10 @@ def marginal_batches(
         yield out
 
 
-def score_predictions(
-    predictions,
-    ground_truth: dict[str, GroundTruth],
-    gmp: GmpConfig | None = None,
-    joint: JointConfig | None = None,
-    all_agents: bool = False,
-    config: MotionMetricsConfig = CHALLENGE_CONFIG,
-    batch_scenarios: int = 64,
-) -> MotionMetrics:
-    """Metrics of a prediction file, optionally after GMP (marginal) or as pairwise joint predictions.
-
-    Args:
-      joint: None for marginal scoring, or a kraken.metrics.joint.JointConfig to score the
-        objects_of_interest pairs built from the marginal predictions (scenarios without a
-        pair are skipped).
-    """
-    return accumulate_predictions(predictions, ground_truth, gmp, joint, all_agents, config, batch_scenarios).result()
+def score_predictions(predictions, ground_truth: dict[str, GroundTruth], **options) -> MotionMetrics:
+    """Metrics of a prediction file: `accumulate_predictions`' result, with its keyword options
+    (gmp, joint, all_agents, config, batch_scenarios)."""
+    return accumulate_predictions(predictions, ground_truth, **options).result()
 
 
 def accumulate_predictions(
@@ -164,7 +151,14 @@ def accumulate_predictions(
     config: MotionMetricsConfig = CHALLENGE_CONFIG,
     batch_scenarios: int = 64,
 ) -> MotionMetricsAccumulator:
-    """The accumulator `score_predictions` reads its metrics from (its bucket_report says where mAP goes)."""
+    """Scores a prediction file, optionally after GMP (marginal) or as pairwise joint predictions;
+    `score_predictions` reads its metrics from this accumulator (its bucket_report says where mAP goes).
+
+    Args:
+      joint: None for marginal scoring, or a kraken.metrics.joint.JointConfig to score the
+        objects_of_interest pairs built from the marginal predictions (scenarios without a
+        pair are skipped).
+    """
     acc = MotionMetricsAccumulator(config)
     if joint is not None:
         jp = joint_predictions(predictions, ground_truth, joint)
