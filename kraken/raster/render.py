@@ -26,7 +26,7 @@ import numpy as np
 
 from kraken.raster.channels import CHANNEL_NAMES, VELOCITY_CHANNELS, decode_speed_limit, decode_velocity
 
-__all__ = ["render", "DEFAULT_LAYERS", "COLORS"]
+__all__ = ["render", "DEFAULT_LAYERS", "LAYER_ORDER", "COLORS"]
 
 COLORS = {
     "road_area": (60, 60, 60),
@@ -51,7 +51,8 @@ DEFAULT_LAYERS = (
     "pedestrian",
     "cyclist",
 )
-_ORDER = (
+# Every layer, bottom to top: the order they are painted in.
+LAYER_ORDER = (
     "road_area",
     "crosswalk",
     "speed_bump",
@@ -100,7 +101,7 @@ def render(raster, channels: Iterable[str] | None = None) -> np.ndarray:
         raise ValueError(f"channels should be names from {', '.join(CHANNEL_NAMES)}; got {', '.join(unknown)}")
     image = np.zeros((*raster.map.shape[1:], 3), np.uint8)
     lane = raster.channel("lane") > 0
-    for name in (n for n in _ORDER if n in wanted):
+    for name in (n for n in LAYER_ORDER if n in wanted):
         plane = raster.channel(name)
         if name == "lane_speed_limit":
             mph, vehicle, bike = decode_speed_limit(plane)

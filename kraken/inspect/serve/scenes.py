@@ -35,27 +35,11 @@ from kraken.inspect.draw import (
 )
 from kraken.inspect.output import Output
 from kraken.inspect.reports import TYPE_NAMES
-from kraken.raster import CHANNEL_NAMES
 from kraken.raster import render as render_raster
-from kraken.raster.render import COLORS
+from kraken.raster.render import COLORS, LAYER_ORDER
 
 __all__ = ["SceneSource", "LAYER_ORDER", "DEFAULT_LAYERS", "vector_map_json"]
 
-# Bottom to top, as kraken.raster.render paints them.
-LAYER_ORDER = (
-    "road_area",
-    "crosswalk",
-    "speed_bump",
-    "lane",
-    "lane_speed_limit",
-    "lane_direction",
-    "lane_available",
-    "stop_sign",
-    "vehicle",
-    "pedestrian",
-    "cyclist",
-    *(c for c in CHANNEL_NAMES if c.endswith(("_vx", "_vy"))),
-)
 DEFAULT_LAYERS = MAP_LAYERS
 # A swatch per layer for the toggles (the colour its pixels get; code channels get a ramp's middle).
 LAYER_SWATCH = {
