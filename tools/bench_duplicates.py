@@ -15,15 +15,13 @@ spread over the rounds, and CPU ms per input record.
 from __future__ import annotations
 
 import argparse
-import os
-import resource
 import shutil
 import statistics
 import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
+
+from kraken.timing import synth_scenes, timed_preprocess
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -31,59 +29,12 @@ REPO = Path(__file__).resolve().parent.parent
 def make_inputs(root: Path, scenes: int, files: int) -> tuple[Path, Path]:
     """root/once: the scenes once; root/twice: the same files and a byte-identical copy of each."""
     once, twice = root / "once", root / "twice"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "kraken",
-            "synth",
-            "--out",
-            str(once),
-            "--files",
-            str(files),
-            "--scenes-per-file",
-            str(scenes // files),
-            "--seed",
-            "0",
-        ],
-        check=True,
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-    )
+    synth_scenes(once, files, scenes // files, cwd=REPO, stdout=subprocess.DEVNULL)
     twice.mkdir()
     for path in sorted(once.iterdir()):
         shutil.copyfile(path, twice / path.name)
         shutil.copyfile(path, twice / f"z-copy-{path.name}")
     return once, twice
-
-
-def timed_run(repo: Path, inputs: Path, out: Path, workers: int) -> tuple[float, float]:
-    """(wall s, CPU s of the launcher and its workers) of one preprocess run."""
-    shutil.rmtree(out, ignore_errors=True)
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    start = time.perf_counter()
-    mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pipelines.preprocess",
-            "--input",
-            str(inputs / "*"),
-            "--output",
-            str(out),
-            f"--direct_num_workers={workers}",
-            *mode,
-        ],
-        check=True,
-        cwd=repo,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
-    )
-    wall = time.perf_counter() - start
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def main() -> None:
@@ -103,7 +54,7 @@ def main() -> None:
         times: dict[str, list[tuple[float, float]]] = {name: [] for name, _, _ in runs}
         for _ in range(args.rounds):  # interleaved, so that a change in load falls on every run alike
             for name, repo, inputs in runs:
-                times[name].append(timed_run(repo, inputs, Path(tmp) / "out", args.workers))
+                times[name].append(timed_preprocess(repo, inputs, Path(tmp) / "out", args.workers))
 
     print(
         f"{args.scenes} synthetic scenes (seed 0) in {args.files} files, {args.workers} workers, "

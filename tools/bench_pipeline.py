@@ -36,6 +36,8 @@ import threading
 import time
 from pathlib import Path
 
+from kraken.timing import children_cpu_s, synth_scenes
+
 REPO = Path(__file__).resolve().parent.parent
 WOMD_SCENES = {"training": 487_000, "validation": 44_000, "testing": 45_000}
 # Dataflow batch list prices, us-central1 (https://cloud.google.com/dataflow/pricing), per hour.
@@ -49,24 +51,7 @@ def synth_inputs(scenes: int, files: int) -> Path:
     out = REPO / "data" / "bench" / f"in-{scenes}"
     if len(list(out.glob("*.tfrecord-*"))) != files:
         shutil.rmtree(out, ignore_errors=True)
-        subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "kraken",
-                "synth",
-                "--out",
-                str(out),
-                "--files",
-                str(files),
-                "--scenes-per-file",
-                str(scenes // files),
-                "--seed",
-                "0",
-            ],
-            check=True,
-            cwd=REPO,
-        )
+        synth_scenes(out, files, scenes // files, cwd=REPO)
     return out
 
 
@@ -310,26 +295,7 @@ def clone_inputs(sources: str, files: int, scenes_per_file: int, seed: int) -> P
     out = REPO / "data" / "bench" / f"clones-{files}x{scenes_per_file}-s{seed}"
     if len(list(out.glob("*.tfrecord-*"))) != files:
         shutil.rmtree(out, ignore_errors=True)
-        subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "kraken",
-                "synth",
-                "--clone-from",
-                sources,
-                "--out",
-                str(out),
-                "--files",
-                str(files),
-                "--scenes-per-file",
-                str(scenes_per_file),
-                "--seed",
-                str(seed),
-            ],
-            check=True,
-            cwd=REPO,
-        )
+        synth_scenes(out, files, scenes_per_file, "--clone-from", sources, "--seed", str(seed), cwd=REPO)
     return out
 
 
@@ -601,36 +567,17 @@ def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
     for layout in LAYOUTS:
         out = REPO / "data" / "bench" / f"layout-{layout}-{scenes}"
         if len(list(out.glob("*.tfrecord-*"))) != files:
-            subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "kraken",
-                    "synth",
-                    "--out",
-                    str(out),
-                    "--files",
-                    str(files),
-                    "--scenes-per-file",
-                    str(scenes // files),
-                    "--seed",
-                    "0",
-                    "--layout",
-                    layout,
-                ],
-                check=True,
-                cwd=REPO,
-            )
+            synth_scenes(out, files, scenes // files, "--layout", layout, cwd=REPO)
         inputs[layout] = out
     load_before = os.getloadavg()[0]
     rates = {layout: [] for layout in LAYOUTS}
     cpu = {layout: [] for layout in LAYOUTS}  # CPU ms a scene, all processes of the run
     for _ in range(rounds):
         for layout in LAYOUTS:
-            before = _children_cpu()
+            before = children_cpu_s()
             r = run_pipeline(inputs[layout], workers, 128)
             rates[layout].append(r["scenes"] / r["seconds"])
-            cpu[layout].append((_children_cpu() - before) / r["scenes"] * 1e3)
+            cpu[layout].append((children_cpu_s() - before) / r["scenes"] * 1e3)
             print(f"  {layout}: {r['scenes']} scenes in {r['seconds']:.1f} s", file=sys.stderr, flush=True)
     print(
         f"\nPipeline end to end, {scenes} synthetic scenes per layout, {workers} workers, FnApiRunner, "
@@ -650,15 +597,6 @@ def bench_pipeline_layouts(scenes: int, workers: int, rounds: int) -> None:
             f"| {layout} | {size:,} | {runs} | {max(rates[layout]):.1f} | {max(rates[layout]) / best_asc:.3f} "
             f"| {cpus} | {cpu_asc / min(cpu[layout]):.3f} |"
         )
-
-
-def _children_cpu() -> float:
-    """CPU seconds (user + system) of the finished child processes and theirs: the launcher and
-    its Beam workers. Steadier than wall time on a loaded machine."""
-    import resource
-
-    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return usage.ru_utime + usage.ru_stime
 
 
 def main(argv=None) -> int:

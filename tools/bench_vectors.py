@@ -17,53 +17,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
-import shutil
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
+
+from kraken.timing import synth_scenes, timed_preprocess
 
 REPO = Path(__file__).resolve().parent.parent
 CONTENTS = {"rasters only": (True, False), "rasters and vectors": (True, True), "vectors only": (False, True)}
 
 
 def timed_run(repo: Path, inputs: Path, out: Path, config: Path | None, workers: int) -> dict:
-    shutil.rmtree(out, ignore_errors=True)
-    mode = ["--direct_running_mode=multi_processing"] if workers > 1 else []
-    cmd = [
-        sys.executable,
-        "-m",
-        "pipelines.preprocess",
-        "--input",
-        str(inputs / "*"),
-        "--output",
-        str(out),
-        f"--direct_num_workers={workers}",
-        *mode,
-        *(["--config", str(config)] if config else []),
-    ]
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    start = time.perf_counter()
-    subprocess.run(
-        cmd,
-        check=True,
-        cwd=repo,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
-    )
-    wall = time.perf_counter() - start
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    wall, cpu = timed_preprocess(repo, inputs, out, workers, *(["--config", str(config)] if config else []))
     totals = json.loads((out / "manifest.json").read_text())["totals"]
-    return {
-        "wall": wall,
-        "cpu": after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime,
-        "scenes": totals["scenes_out"],
-        "bytes": totals["bytes_per_scene"],
-    }
+    return {"wall": wall, "cpu": cpu, "scenes": totals["scenes_out"], "bytes": totals["bytes_per_scene"]}
 
 
 def in_process(record_path: Path, repeat: int) -> list[str]:
@@ -110,25 +79,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="kraken-bench-vectors-") as tmp:
         tmp = Path(tmp)
         inputs = tmp / "in"
-        subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "kraken",
-                "synth",
-                "--out",
-                str(inputs),
-                "--files",
-                str(args.files),
-                "--scenes-per-file",
-                str(args.scenes // args.files),
-                "--seed",
-                "0",
-            ],
-            check=True,
-            cwd=REPO,
-            stdout=subprocess.DEVNULL,
-        )
+        synth_scenes(inputs, args.files, args.scenes // args.files, cwd=REPO, stdout=subprocess.DEVNULL)
         runs = []
         for name, (rasters, vectors) in CONTENTS.items():
             config = tmp / f"{name.replace(' ', '-')}.toml"
