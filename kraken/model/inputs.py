@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from kraken.raster.channels import (
+    CHANNELS,
     DIRECTION_NONE,
     DIRECTION_STEP_RAD,
     NUM_MAP_CHANNELS,
@@ -30,17 +31,8 @@ MPH_TO_MPS = 0.44704
 # Speed limits are divided by this (about 45 mph, the largest WOMD limit seen), so they are O(1).
 SPEED_SCALE_MPS = 20.0
 
-_BINARY = (
-    "lane",
-    "lane_available",
-    "crosswalk",
-    "speed_bump",
-    "road_area",
-    "stop_sign",
-    "vehicle",
-    "pedestrian",
-    "cyclist",
-)
+# The map channels that are 0 / 1 masks, in channel order.
+_BINARY = tuple(c.name for c in CHANNELS if c.array == "map" and c.encoding == "binary")
 _SPEED = channel_index("lane_speed_limit").slot
 _DIRECTION = channel_index("lane_direction").slot
 

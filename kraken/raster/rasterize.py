@@ -14,6 +14,7 @@ import numpy as np
 
 from kraken.raster import draw
 from kraken.raster.channels import (
+    MAP_CHANNELS,
     NUM_MAP_CHANNELS,
     NUM_VELOCITY_CHANNELS,
     channel_index,
@@ -44,22 +45,7 @@ LANE, CROSSWALK, SPEED_BUMP, STOP_SIGN, DRIVEWAY = (
     MapFeatureKind.DRIVEWAY,
 )
 # map[] slots, by name, so the stages below read like the channel table.
-_M = {
-    name: channel_index(name).slot
-    for name in (
-        "lane",
-        "lane_speed_limit",
-        "lane_direction",
-        "lane_available",
-        "crosswalk",
-        "speed_bump",
-        "road_area",
-        "stop_sign",
-        "vehicle",
-        "pedestrian",
-        "cyclist",
-    )
-}
+_M = {name: channel_index(name).slot for name in MAP_CHANNELS}
 # Agent types drawn, with their occupancy slot in map[] and vx slot in velocity[] (vy is next).
 AGENT_SLOTS = (
     (ObjectType.VEHICLE, _M["vehicle"], channel_index("vehicle_vx").slot),
