@@ -66,21 +66,12 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
+    from kraken import submission
     from kraken.cli.scoring_files import load_gmp_config, load_ground_truth, load_joint_config
     from kraken.format.predictions import read_predictions
     from kraken.metrics.eval import apply_gmp
     from kraken.metrics.gmp import GmpConfig
     from kraken.metrics.joint import JointConfig, joint_predictions
-    from kraken.submission import (
-        SubmissionMetadata,
-        build_submission,
-        expected_objects,
-        format_num_parameters,
-        read_submission,
-        select_rows,
-        validate_submission,
-        write_submission,
-    )
     from kraken.submission.challenge import submission_protos
 
     submission_protos()  # fail early, before any work, outside the ETL environment
@@ -90,8 +81,8 @@ def run(args) -> int:
         n = predictions.model.get("num_parameters")
         if n is None:
             raise UserError(f"{args.predictions}: meta.model.num_parameters is missing; pass --num-model-parameters")
-        num = format_num_parameters(int(n))
-    metadata = SubmissionMetadata(
+        num = submission.format_num_parameters(int(n))
+    metadata = submission.SubmissionMetadata(
         account_name=args.account_name,
         unique_method_name=args.method_name,
         authors=tuple(args.authors),
@@ -105,8 +96,8 @@ def run(args) -> int:
         public_model_names=tuple(args.public_model_names),
     )
     ground_truth = load_ground_truth(args.data)
-    expected = expected_objects(ground_truth, args.kind)
-    rows = select_rows(
+    expected = submission.expected_objects(ground_truth, args.kind)
+    rows = submission.select_rows(
         predictions, expected, args.kind, select=args.select, allow_missing_scenarios=args.allow_missing_scenarios
     )
     if args.kind == "motion":
@@ -114,14 +105,16 @@ def run(args) -> int:
         if args.gmp:
             gmp = GmpConfig() if args.gmp == "default" else load_gmp_config(args.gmp)
             traj, prob, _ = apply_gmp(predictions, ground_truth, gmp)
-        shards = build_submission(predictions, "motion", metadata, args.scenarios_per_shard, traj, prob, rows)
+        shards = submission.build_submission(
+            predictions, "motion", metadata, args.scenarios_per_shard, traj, prob, rows
+        )
     else:
         joint = load_joint_config(args.joint_config) if args.joint_config else JointConfig()
         jp = joint_predictions(predictions, ground_truth, joint, require_pair=True)
-        shards = build_submission(jp, "interaction", metadata, args.scenarios_per_shard)
-    names = write_submission(args.out, shards)
-    summary = validate_submission(
-        read_submission(args.out), args.kind, expected, allow_missing_scenarios=args.allow_missing_scenarios
+        shards = submission.build_submission(jp, "interaction", metadata, args.scenarios_per_shard)
+    names = submission.write_submission(args.out, shards)
+    summary = submission.validate_submission(
+        submission.read_submission(args.out), args.kind, expected, allow_missing_scenarios=args.allow_missing_scenarios
     )
     print(
         f"wrote {args.out}: {len(names)} shards, {summary['scenarios']} scenarios, {summary['objects']} "
