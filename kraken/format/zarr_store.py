@@ -258,16 +258,17 @@ def _rows(sample: Sample) -> dict[str, np.ndarray]:
     return rows
 
 
-def _padded_shape(rows: list[np.ndarray], spec: ArraySpec) -> tuple[int, ...]:
+def _padded_shape(rows: list[np.ndarray]) -> tuple[int, ...]:
     """Each dim the largest of the rows' (at least 1: a chunk is never empty)."""
     shape = np.max([r.shape for r in rows], axis=0)
     return tuple(max(1, int(n)) for n in shape)
 
 
-def _codecs(spec: ArraySpec):
+def _codecs(filters: tuple = ()):
+    """The filter objects of `filters` (numcodecs configs) and the stores' compressor."""
     import numcodecs
 
-    return [numcodecs.get_codec(dict(f)) for f in spec.filters], numcodecs.Zstd(level=3)
+    return [numcodecs.get_codec(dict(f)) for f in filters], numcodecs.Zstd(level=3)
 
 
 def _encode_chunk(chunk: np.ndarray, filters, compressor) -> bytes:
@@ -326,13 +327,13 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
     for spec in ARRAYS:
         if spec.name not in rows[0]:
             continue
-        filters, compressor = _codecs(spec)
+        filters, compressor = _codecs(spec.filters)
         if spec.dims == ("sample",):
             chunks = {"0": np.array([r[spec.name] for r in rows], spec.dtype)}
             shape: tuple[int, ...] = (len(rows),)
             chunk_shape: tuple[int, ...] = shape
         else:
-            row_shape = _padded_shape([r[spec.name] for r in rows], spec)
+            row_shape = _padded_shape([r[spec.name] for r in rows])
             shape, chunk_shape, chunks = (len(rows), *row_shape), (1, *row_shape), {}
             for i, r in enumerate(rows):
                 chunk = np.zeros(chunk_shape, spec.dtype)
@@ -355,7 +356,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
         # The names along the field dims, as coordinate arrays (xarray shows them as coordinates).
         if not any(dim in spec.dims for spec in ARRAYS if spec.name in rows[0]):
             continue
-        _, compressor = _codecs(ArraySpec(dim, (dim,), "<U8", "coordinate"))
+        _, compressor = _codecs()
         metadata.update(_array_metadata(dim, (dim,), "<U8", (len(names),), (len(names),), [], compressor, {}))
         os.makedirs(os.path.join(tmp, dim))
         with open(os.path.join(tmp, dim, "0"), "wb") as f:
