@@ -15,24 +15,12 @@ import numpy as np
 import pytest
 
 from kraken.format import decode_members
+from kraken.format.sample import AGENT_ARRAYS
 from kraken.format.tar import read_tar_file, tar_samples
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 READING = REPO_ROOT / "docs" / "READING.md"
-AGENT_FIELDS = (
-    "track_index",
-    "id",
-    "type",
-    "is_sdc",
-    "is_predict",
-    "is_interest",
-    "difficulty",
-    "current",
-    "history",
-    "history_valid",
-    "future",
-    "future_valid",
-)
+AGENT_FIELDS = tuple(AGENT_ARRAYS)  # every per-agent array of a Sample
 
 
 def _has(module: str) -> bool:

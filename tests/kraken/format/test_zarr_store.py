@@ -13,6 +13,7 @@ import pytest
 from kraken.errors import FormatError
 from kraken.features import sample_from_scene
 from kraken.format import MEMBER_SUFFIXES, SparseRaster, decode_members, encode_members
+from kraken.format.sample import AGENT_ARRAYS
 from kraken.format.zarr_store import ZarrShard, write_zarr_shard
 from kraken.synth import generate_scene
 from tests.helpers import assert_scenes_equal, make_scene
@@ -112,21 +113,7 @@ def sample_from_plain_zarr(group, i: int) -> dict:
     """Sample i's agent arrays, sparse raster and vector map read with zarr alone, as a user
     would (docs/FORMAT.md, "Zarr"): rows cut to the counts, trajectories field-major."""
     a = int(group["num_agents"][i])
-    out = {
-        name: group[name][i, :a]
-        for name in (
-            "track_index",
-            "id",
-            "type",
-            "is_sdc",
-            "is_predict",
-            "is_interest",
-            "difficulty",
-            "current",
-            "history_valid",
-            "future_valid",
-        )
-    }
+    out = {name: group[name][i, :a] for name in AGENT_ARRAYS if name not in ("history", "future")}
     out["history"] = group["history"][i, :a].transpose(0, 2, 1)
     out["future"] = group["future"][i, :a].transpose(0, 2, 1)
     k, v = int(group["raster_map_count"][i]), int(group["raster_velocity_count"][i])
@@ -146,20 +133,7 @@ def sample_from_plain_zarr(group, i: int) -> dict:
 def check_plain_read(group, samples) -> None:
     for i, sample in enumerate(samples):
         got = sample_from_plain_zarr(group, i)
-        for name in (
-            "track_index",
-            "id",
-            "type",
-            "is_sdc",
-            "is_predict",
-            "is_interest",
-            "difficulty",
-            "current",
-            "history",
-            "history_valid",
-            "future",
-            "future_valid",
-        ):
+        for name in AGENT_ARRAYS:
             want = getattr(sample, name)
             assert got[name].dtype == want.dtype, name
             np.testing.assert_array_equal(got[name], want, err_msg=f"{sample.scenario_id} {name}")
@@ -265,3 +239,19 @@ def test_stores_of_contract_v2_are_refused(tmp_path):
     (path / ".zattrs").write_text(json.dumps({**attrs, "kraken_contract_version": 2}))
     with pytest.raises(FormatError, match="contract version 2 is not supported.*re-run the pipeline"):
         ZarrShard(str(path))
+
+
+def test_a_store_of_a_split_without_a_future_reads_the_same(tmp_path):
+    """Testing-split samples: no future arrays in the store, and none in the samples read."""
+    import zarr
+
+    samples = [sample_from_scene(generate_scene(7, "testing", 0, i), split="testing") for i in range(3)]
+    assert all(s.future is None for s in samples)
+    path = tmp_path / "testing-000000.zarr"
+    write_zarr_shard(str(path), samples, {"split": "testing"})
+    assert not (path / "future").exists() and not (path / "future_valid").exists()
+    shard = ZarrShard(str(path))
+    for i, sample in enumerate(samples):
+        assert_scenes_equal(shard[i], sample)
+        assert shard[i].future is None and shard.sample(i, sparse=True).future_valid is None
+    assert zarr.open_group(str(path), mode="r")["history"].shape[0] == 3
