@@ -1,15 +1,7 @@
 """`kraken preprocess`: WOMD scenario TFRecords -> training shards, by the Beam pipeline of pipelines/.
 
-The same command as `python -m pipelines.preprocess` (which keeps working): the same options,
-and every option it does not know goes to Beam's PipelineOptions (--runner, --project,
---direct_num_workers, ...). Run it in the ETL environment (.venv-etl): Beam and TensorFlow live
-there.
-
-Examples:
-  kraken preprocess --input 'data/sample/*.tfrecord-*' --output data/shards
-  kraken preprocess --input 'data/sample/*.tfrecord-*' --output data/shards-200px \\
-      --config configs/featurize/200px.toml --runner=FnApiRunner --direct_num_workers=2 \\
-      --direct_running_mode=multi_processing
+The same command as `python -m pipelines.preprocess`, with the same options; run it in the ETL
+environment (.venv-etl), where Beam and TensorFlow live.
 """
 
 from __future__ import annotations
