@@ -27,7 +27,15 @@ import zstandard
 
 from kraken.errors import FormatError
 
-__all__ = ["MAGIC", "DTYPES", "encode_bundle", "decode_bundle", "decode_bundle_meta", "zstd_decompress"]
+__all__ = [
+    "MAGIC",
+    "DTYPES",
+    "encode_bundle",
+    "decode_bundle",
+    "decode_bundle_meta",
+    "zstd_compressor",
+    "zstd_decompress",
+]
 
 MAGIC = b"KTB1"
 DTYPES = ("|b1", "|i1", "|u1", "<i2", "<u2", "<i4", "<u4", "<i8", "<u8", "<f2", "<f4", "<f8")
@@ -42,6 +50,14 @@ def _decompressor() -> zstandard.ZstdDecompressor:
     if not hasattr(_local, "decompressor"):
         _local.decompressor = zstandard.ZstdDecompressor()
     return _local.decompressor
+
+
+def zstd_compressor(level: int) -> zstandard.ZstdCompressor:
+    """This thread's compressor of `level` (one frame per compress() call, content size recorded)."""
+    compressors = _local.__dict__.setdefault("compressors", {})
+    if level not in compressors:
+        compressors[level] = zstandard.ZstdCompressor(level=level)
+    return compressors[level]
 
 
 def zstd_decompress(data) -> bytes:

@@ -174,7 +174,7 @@ ARRAYS = (
         ("sample", "xyz", "map_point"),
         "<f8",
         "vectors",
-        _fixed(POINT_SCALE, "<f8", "<i8"),
+        _fixed(POINT_SCALE, "<f8", "<i4"),
         (
             *_SCENE,
             ("units", "m, to 1 cm"),
@@ -264,23 +264,76 @@ def _padded_shape(rows: list[np.ndarray]) -> tuple[int, ...]:
     return tuple(max(1, int(n)) for n in shape)
 
 
-def _codecs(filters: tuple = ()):
-    """The filter objects of `filters` (numcodecs configs) and the stores' compressor."""
-    import numcodecs
-
-    return [numcodecs.get_codec(dict(f)) for f in filters], numcodecs.Zstd(level=3)
+_COMPRESSOR = {"id": "zstd", "level": 3, "checksum": False}
 
 
-def _encode_chunk(chunk: np.ndarray, filters, compressor) -> bytes:
+def _encoder(config: dict):
+    """A function array -> array-or-bytes that does one of the writer's codecs as numcodecs
+    does it (the same values decode; numcodecs' per-call conversions cost more than the work on
+    a sample's row, and it builds a zstd context a call)."""
+    codec_id = config["id"]
+    if codec_id == "zstd":
+        from kraken.format.bundle import zstd_compressor
+
+        return zstd_compressor(config["level"]).compress
+    if codec_id == "delta":
+        dtype, stored = np.dtype(config["dtype"]), np.dtype(config.get("astype") or config["dtype"])
+
+        def delta(data):  # numcodecs: enc[0] = arr[0]; enc[1:] = np.diff(arr)
+            flat = np.asarray(data).reshape(-1).view(dtype)
+            enc = np.empty(flat.shape, stored)
+            enc[:1] = flat[:1]
+            enc[1:] = np.subtract(flat[1:], flat[:-1])
+            return enc
+
+        return delta
+    if codec_id == "fixedscaleoffset":
+        dtype, stored, scale, offset = (
+            np.dtype(config["dtype"]),
+            np.dtype(config["astype"]),
+            config["scale"],
+            config["offset"],
+        )
+        limits = np.iinfo(stored)
+
+        def fixed(data):  # numcodecs: np.around((arr - offset) * scale).astype(astype)
+            units = np.around((np.asarray(data).reshape(-1).view(dtype) - offset) * scale)
+            # The featurizer's coordinate bound keeps every value in range; numcodecs would wrap.
+            if units.size and not (limits.min <= units.min() and units.max() <= limits.max):
+                raise FormatError(f"a value beyond {stored} after FixedScaleOffset({scale})")
+            return units.astype(stored)
+
+        return fixed
+    if codec_id == "shuffle":
+        size = config["elementsize"]
+
+        def shuffle(data):  # byte planes: every element's first byte, then every second byte, ...
+            return np.ascontiguousarray(np.asarray(data).reshape(-1).view(np.uint8).reshape(-1, size).T)
+
+        return shuffle
+    raise ValueError(f"the Zarr writer has no encoder for codec {codec_id!r}")
+
+
+def _encode_chunk(chunk: np.ndarray, encoders) -> bytes:
+    """The chunk through the filters' encoders and the compressor's, the last of `encoders`."""
     data = np.ascontiguousarray(chunk)
-    for f in filters:
-        data = f.encode(data)
-    return bytes(compressor.encode(data))
+    for encode in encoders[:-1]:
+        data = encode(data)
+    return encoders[-1](data)
+
+
+def _write_file(path: str, data) -> None:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+    finally:
+        os.close(fd)
 
 
 def _write_json(path: str, value: dict) -> None:
-    with open(path, "w") as f:
-        json.dump(value, f, sort_keys=True, separators=(",", ":"))
+    _write_file(path, json.dumps(value, sort_keys=True, separators=(",", ":")).encode())
 
 
 def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
@@ -327,7 +380,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
     for spec in ARRAYS:
         if spec.name not in rows[0]:
             continue
-        filters, compressor = _codecs(spec.filters)
+        encoders = [_encoder(f) for f in (*spec.filters, _COMPRESSOR)]
         if spec.dims == ("sample",):
             chunks = {"0": np.array([r[spec.name] for r in rows], spec.dtype)}
             shape: tuple[int, ...] = (len(rows),)
@@ -341,12 +394,15 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
                 chunk[filled] = r[spec.name]
                 chunks[".".join([str(i)] + ["0"] * len(row_shape))] = chunk
         metadata.update(
-            _array_metadata(spec.name, spec.dims, spec.dtype, shape, chunk_shape, filters, compressor, dict(spec.attrs))
+            _array_metadata(spec.name, spec.dims, spec.dtype, shape, chunk_shape, spec.filters, dict(spec.attrs))
         )
         os.makedirs(os.path.join(tmp, spec.name))
         for key, chunk in chunks.items():
-            with open(os.path.join(tmp, spec.name, key), "wb") as f:
-                f.write(_encode_chunk(chunk, filters, compressor))
+            try:
+                data = _encode_chunk(chunk, encoders)
+            except FormatError as err:
+                raise FormatError(f"{path}: array {spec.name}, chunk {key}: {err}") from None
+            _write_file(os.path.join(tmp, spec.name, key), data)
     for dim, names in (
         ("current_field", CURRENT_FIELDS),
         ("history_field", HISTORY_FIELDS),
@@ -356,11 +412,9 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
         # The names along the field dims, as coordinate arrays (xarray shows them as coordinates).
         if not any(dim in spec.dims for spec in ARRAYS if spec.name in rows[0]):
             continue
-        _, compressor = _codecs()
-        metadata.update(_array_metadata(dim, (dim,), "<U8", (len(names),), (len(names),), [], compressor, {}))
+        metadata.update(_array_metadata(dim, (dim,), "<U8", (len(names),), (len(names),), (), {}))
         os.makedirs(os.path.join(tmp, dim))
-        with open(os.path.join(tmp, dim, "0"), "wb") as f:
-            f.write(_encode_chunk(np.array(names, "<U8"), [], compressor))
+        _write_file(os.path.join(tmp, dim, "0"), _encode_chunk(np.array(names, "<U8"), [_encoder(_COMPRESSOR)]))
     metadata[".zattrs"] = {
         **(attrs or {}),
         "kraken_contract_version": CONTRACT_VERSION,
@@ -376,7 +430,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
     return len(metas)
 
 
-def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters, compressor, attrs: dict) -> dict:
+def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters: tuple, attrs: dict) -> dict:
     """The .zarray and .zattrs of one array (zarr v2 specification). No fill value: every chunk
     is written, and xarray would read a fill value of 0 as "missing" (NaN)."""
     return {
@@ -388,8 +442,8 @@ def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters, compres
             "fill_value": None,
             "order": "C",
             "dimension_separator": ".",
-            "filters": [f.get_config() for f in filters] or None,
-            "compressor": compressor.get_config(),
+            "filters": [dict(f) for f in filters] or None,
+            "compressor": dict(_COMPRESSOR),
         },
         f"{name}/.zattrs": {"_ARRAY_DIMENSIONS": list(dims), **attrs},
     }

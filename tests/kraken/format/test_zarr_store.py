@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import subprocess
@@ -12,9 +13,10 @@ import pytest
 
 from kraken.errors import FormatError
 from kraken.features import sample_from_scene
-from kraken.format import MEMBER_SUFFIXES, SparseRaster, decode_members, encode_members
+from kraken.format import MEMBER_SUFFIXES, SparseRaster, decode_members, encode_members, zarr_store
 from kraken.format.sample import AGENT_ARRAYS
-from kraken.format.zarr_store import ZarrShard, write_zarr_shard
+from kraken.format.zarr_store import ARRAYS, ZarrShard, write_zarr_shard
+from kraken.scene import Ragged
 from kraken.synth import generate_scene
 from tests.helpers import assert_scenes_equal, make_scene
 
@@ -255,3 +257,34 @@ def test_a_store_of_a_split_without_a_future_reads_the_same(tmp_path):
         assert_scenes_equal(shard[i], sample)
         assert shard[i].future is None and shard.sample(i, sparse=True).future_valid is None
     assert zarr.open_group(str(path), mode="r")["history"].shape[0] == 3
+
+
+@pytest.mark.parametrize("spec", [s for s in ARRAYS if s.filters], ids=lambda s: s.name)
+def test_the_writers_filters_encode_as_numcodecs_does(spec):
+    """The writer does its filters itself; a zarr reader decodes with numcodecs, so the bytes
+    must be numcodecs' own (rounding halves, signed zeros and wrapping differences included)."""
+    numcodecs = pytest.importorskip("numcodecs")
+    dtype = np.dtype(spec.dtype)
+    rng = np.random.default_rng(7)
+    if dtype.kind == "f":
+        edges = [0.0, -0.0, 0.005, -0.005, 0.015, 2.675, 1e5, -1e5, 3.14159, -np.pi]
+        values = np.concatenate([edges, rng.normal(0, 300, 500)]).astype(dtype)
+    else:
+        info = np.iinfo(dtype)
+        values = np.concatenate([[0, info.min, info.max, -1, 1], rng.integers(-(2**20), 2**20, 500)]).astype(dtype)
+    for data in (values, values[:1], values[:2].reshape(1, 2)):
+        ours = zarr_store._encode_chunk(data, [zarr_store._encoder(f) for f in spec.filters] + [bytes])
+        theirs = np.ascontiguousarray(data)
+        for config in spec.filters:
+            theirs = numcodecs.get_codec(dict(config)).encode(theirs)
+        assert ours == np.asarray(theirs).tobytes()
+
+
+def test_a_value_the_stored_integers_cannot_hold_is_refused_by_name(tmp_path):
+    sample = _samples(1)[0]
+    far = sample.roadgraph.points.values.copy()
+    far[0, 0] = 2.2e7  # 2.2e9 cm: beyond int32, where the featurizer's bound keeps real scenes
+    roadgraph = dataclasses.replace(sample.roadgraph, points=Ragged(sample.roadgraph.points.offsets, far))
+    with pytest.raises(FormatError, match=r"map_points, chunk 0\.0\.0: a value beyond int32"):
+        write_zarr_shard(str(tmp_path / "s.zarr"), [dataclasses.replace(sample, roadgraph=roadgraph)])
+    assert not (tmp_path / "s.zarr").exists()
