@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 pytestmark = pytest.mark.train
-# ZarrScenes opens local stores only (kraken/format/zarr_store.py, kraken/data/zarr_dataset.py).
 
 NUM_SCENES = 6
 SCENES_PER_SHARD = 2
