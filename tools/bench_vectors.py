@@ -3,7 +3,7 @@ and vectors (the default), and vectors only, same run; and per scene in one proc
 real WOMD record.
 
     .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3 --record "$KRAKEN_WOMD_RECORD"
-    .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3 --before /tmp/before  # + an older checkout
+    .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3 --before /tmp/before  # + older checkouts (repeat --before)
 
 Pipeline: `python -m pipelines.preprocess` with 2 workers over synthetic scenes (kraken synth,
 seed 0), the three configs interleaved round by round so that a change in load falls on each
@@ -73,7 +73,13 @@ def main() -> None:
         default=os.environ.get("KRAKEN_WOMD_RECORD"),
         help="the real WOMD record for the in-process runs (default: $KRAKEN_WOMD_RECORD)",
     )
-    parser.add_argument("--before", type=Path, help="a checkout of older code, run with its default config")
+    parser.add_argument(
+        "--before",
+        type=Path,
+        action="append",
+        default=[],
+        help="a checkout of older code, run with its default config (repeatable)",
+    )
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="kraken-bench-vectors-") as tmp:
@@ -85,8 +91,8 @@ def main() -> None:
             config = tmp / f"{name.replace(' ', '-')}.toml"
             config.write_text(f"[contents]\nrasters = {str(rasters).lower()}\nvectors = {str(vectors).lower()}\n")
             runs.append((name, REPO, config))
-        if args.before:
-            runs.append((f"older checkout ({args.before.name})", args.before.resolve(), None))
+        for before in args.before:
+            runs.append((f"older checkout ({before.name})", before.resolve(), None))
         results: dict[str, list[dict]] = {name: [] for name, _, _ in runs}
         for _ in range(args.rounds):
             for name, repo, config in runs:
