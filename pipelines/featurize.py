@@ -71,7 +71,7 @@ def featurize_record(
         input_format=input_format,
         absent_channels=absent_channels(input_format),
         absent_map_fields=absent_map_fields(input_format),
-    )
+    ).sparse()  # the form the tar, the Zarr store and the statistics all take
     members = encode_members(sample)
     stats = sample_stats(sample, members)
     stats["slow_decodes"] = int(decode_stats["slow_messages"] > 0)

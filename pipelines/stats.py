@@ -28,6 +28,7 @@ import math
 import apache_beam as beam
 import numpy as np
 
+from kraken.format.sample import NUM_MAP_CHANNELS, NUM_VELOCITY_CHANNELS
 from kraken.raster import CHANNEL_NAMES
 from kraken.scene import MapFeatureKind, ObjectType
 
@@ -78,26 +79,32 @@ def _type_counts(types: np.ndarray) -> dict:
     return {ObjectType(t).name: int(c) for t, c in enumerate(counts) if c}
 
 
-def _channel_sums(raster: np.ndarray) -> tuple[list[int], list[int]]:
-    # Rasters are ~98% zeros: sum over the non-zero values only (zeros add nothing), in int64.
+def _channel_sums(index: np.ndarray, value: np.ndarray, channels: int, pixels: int) -> tuple[list[int], list[int]]:
+    # A raster's non-zero entries (zeros add nothing), in int64; the flat indices increase, so
+    # each channel's entries are one run.
+    bounds = np.searchsorted(index, np.arange(channels + 1) * pixels)
+    values = value.astype(np.int64)
     sums, sumsqs = [], []
-    for channel in raster:
-        values = channel[channel != 0].astype(np.int64)
-        sums.append(int(values.sum()))
-        sumsqs.append(int(np.dot(values, values)))
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        run = values[lo:hi]
+        sums.append(int(run.sum()))
+        sumsqs.append(int(np.dot(run, run)))
     return sums, sumsqs
 
 
 def sample_stats(sample, members: dict[str, bytes]) -> dict:
-    """The accumulator of one sample (a kraken.format.Sample) and its encoded members."""
+    """The accumulator of one sample (a kraken.format.Sample, its raster sparse: Sample.sparse)
+    and its encoded members."""
     stats = empty_stats()
     stats["scenes"] = 1
     stats["agents_by_type"] = _type_counts(sample.type)
     stats["predict_by_type"] = _type_counts(sample.type[sample.is_predict])
-    if sample.raster_map is not None:
-        map_sum, map_sq = _channel_sums(sample.raster_map)
-        vel_sum, vel_sq = _channel_sums(sample.raster_velocity)
-        stats["raster_pixels"] = int(sample.raster_map.shape[1] * sample.raster_map.shape[2])
+    raster = sample.sparse_raster
+    if raster is not None:
+        pixels = raster.size * raster.size
+        map_sum, map_sq = _channel_sums(raster.map_index, raster.map_value, NUM_MAP_CHANNELS, pixels)
+        vel_sum, vel_sq = _channel_sums(raster.velocity_index, raster.velocity_value, NUM_VELOCITY_CHANNELS, pixels)
+        stats["raster_pixels"] = pixels
         stats["raster_sum"] = map_sum + vel_sum
         stats["raster_sumsq"] = map_sq + vel_sq
     if sample.roadgraph is not None:

@@ -46,7 +46,7 @@ import apache_beam as beam
 from apache_beam.io.filesystem import BeamIOError, CompressionTypes
 from apache_beam.io.filesystems import FileSystems
 
-from kraken.format.digest import sha256_file, tree_files
+from kraken.format.digest import sha256_file
 from kraken.format.manifest import (
     FORMAT_SUFFIXES,
     SHARDS_DIR,
@@ -357,13 +357,6 @@ def read_text(path: str) -> str:
         raise _store_error(err, "read", path) from None
 
 
-def _tree_entries(root: str) -> list[dict]:
-    """Every file under a local folder: path (relative to the shards dir), bytes, sha256; sorted."""
-    return [
-        {"path": rel, "bytes": os.path.getsize(full), "sha256": sha256_file(full)} for rel, full in tree_files(root)
-    ]
-
-
 def _publish(staged: str, dest: str) -> None:
     """Moves a staged local file or folder to its final local place (an atomic rename)."""
     if os.path.isdir(dest):
@@ -454,15 +447,16 @@ def write_shard(
                 merge_stats(stats, item.stats)
                 if tar is not None:
                     tar.write(item.key, item.members)
-                yield item.members  # the Zarr store writes the same samples as named arrays
+                yield item.sample  # the Zarr store: the same values (a featurized sample decodes to its own bits)
 
+        store_files: list[dict] = []
         try:
             pending = samples()
             first = next(pending, None) if "zarr" in formats else None
             if first is not None:  # a store needs at least one sample
                 from kraken.format.zarr_store import write_zarr_shard
 
-                write_zarr_shard(
+                store_files = write_zarr_shard(
                     os.path.join(staging, name + ".zarr"), itertools.chain([first], pending), {**attrs, "shard": name}
                 )
             for _ in pending:  # the tar alone, or what the store left (nothing)
@@ -470,7 +464,7 @@ def write_shard(
         finally:
             if tar is not None:
                 tar.close()
-        files = _staged_files(name, staging) if keys else []  # every record failed: the summary alone
+        files = _staged_files(name, staging, store_files) if keys else []  # every record failed: the summary alone
         if not is_remote(directory):
             for entry_name in sorted({f["path"].split("/")[0] for f in files}):
                 dest = os.path.join(directory, entry_name)
@@ -534,15 +528,13 @@ def _duplicate_in_shard(item: EncodedSample, kept: tuple[str, int]) -> dict:
     }
 
 
-def _staged_files(name: str, staging: str) -> list[dict]:
+def _staged_files(name: str, staging: str, store_files: list[dict]) -> list[dict]:
+    """The summary's file entries: the tar's, then the store's as its writer listed them."""
     files: list[dict] = []
     tar = os.path.join(staging, name + ".tar")
     if os.path.exists(tar):
         files.append({"path": name + ".tar", "bytes": os.path.getsize(tar), "sha256": sha256_file(tar)})
-    store = os.path.join(staging, name + ".zarr")
-    if os.path.isdir(store):
-        files.extend(_tree_entries(store))
-    return files
+    return files + store_files
 
 
 class ReadShardSummaries(beam.PTransform):

@@ -533,7 +533,7 @@ def profile(inputs: Path, n: int) -> dict:
         t0 = time.perf_counter()
         scene = scene_from_scenario_bytes(rec.data)
         t1 = time.perf_counter()
-        sample = sample_from_scene(scene, config, source=rec.path, record=rec.index, split="training")
+        sample = sample_from_scene(scene, config, source=rec.path, record=rec.index, split="training").sparse()
         t2 = time.perf_counter()
         members = encode_members(sample)
         t3 = time.perf_counter()

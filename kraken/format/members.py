@@ -320,21 +320,6 @@ _STORED_RASTER_SET = frozenset(STORED_RASTER_ARRAYS)
 _RASTER_SHUFFLED = ("velocity_step", "velocity_value")
 
 
-def flat_nonzero(flat: np.ndarray) -> np.ndarray:
-    """np.flatnonzero of a 1-D array, in increasing order.
-
-    int16 (velocity): tests four values at a time as 64-bit words first: a velocity raster is
-    ~0.1 % non-zero, and numpy 1.23's flatnonzero over its 960,000 values took 1.5 ms, this
-    0.46 ms. Others through a bool mask, which numpy's nonzero has a fast path for (uint8
-    directly took 6.7 ms for a map, the mask 0.7 ms).
-    """
-    if flat.dtype != np.int16 or flat.size % 4 or not flat.flags.c_contiguous:
-        return np.flatnonzero(flat != 0)
-    words = np.flatnonzero(flat.view(np.uint64))
-    candidates = (words[:, None] * 4 + np.arange(4)).reshape(-1)
-    return candidates[flat[candidates] != 0]
-
-
 def _steps(index: np.ndarray) -> np.ndarray:
     # Steps between increasing indices are small and compress; the indices themselves do not.
     return np.diff(index, prepend=0).astype(np.int32)
@@ -342,18 +327,8 @@ def _steps(index: np.ndarray) -> np.ndarray:
 
 def stored_raster(sample: Sample) -> dict:
     """The raster arrays as raster.ktb stores them (non-zero entries, see the module docstring)."""
-    sparse = sample.sparse_raster
-    if sparse is None:
-        assert sample.raster_map is not None and sample.raster_velocity is not None  # validated: it has rasters
-        flat_map, flat_velocity = sample.raster_map.reshape(-1), sample.raster_velocity.reshape(-1)
-        map_index, velocity_index = flat_nonzero(flat_map), flat_nonzero(flat_velocity)
-        sparse = SparseRaster(
-            int(sample.raster_map.shape[-1]),
-            map_index,
-            flat_map[map_index],
-            velocity_index,
-            flat_velocity[velocity_index],
-        )
+    sparse = sample.sparse().sparse_raster
+    assert sparse is not None  # validated: it has rasters
     return {
         "raster_size": np.array([sparse.size], np.int32),
         "map_step": _steps(sparse.map_index),

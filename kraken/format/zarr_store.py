@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import shutil
@@ -223,10 +224,8 @@ def _rows(sample: Sample) -> dict[str, np.ndarray]:
     if sample.future is not None:
         rows["future"], rows["future_valid"] = sample.future.transpose(0, 2, 1), sample.future_valid
     if sample.has_rasters:
-        sparse = sample.sparse_raster
-        if sparse is None:
-            assert sample.raster_map is not None and sample.raster_velocity is not None  # validated: it has rasters
-            sparse = SparseRaster.from_dense(sample.raster_map, sample.raster_velocity)
+        sparse = sample.sparse().sparse_raster
+        assert sparse is not None  # validated: it has rasters
         rows.update(
             raster_map_count=np.array(len(sparse.map_index), np.int32),
             raster_velocity_count=np.array(len(sparse.velocity_index), np.int32),
@@ -322,21 +321,32 @@ def _encode_chunk(chunk: np.ndarray, encoders) -> bytes:
     return encoders[-1](data)
 
 
-def _write_file(path: str, data) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    try:
-        view = memoryview(data)
-        while view:
-            view = view[os.write(fd, view) :]
-    finally:
-        os.close(fd)
+class _StoreFiles:
+    """Writes a store's files under `root`, keeping what the shard summary lists of each: its
+    path from the store's parent ("NAME.zarr/history/0.0.0.0"), bytes and sha256, so nothing is
+    read back to list them."""
+
+    def __init__(self, root: str, name: str):
+        self.root, self.name = root, name
+        self.files: list[dict] = []
+
+    def write(self, rel: str, data: bytes) -> None:
+        fd = os.open(os.path.join(self.root, rel), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(fd, view) :]
+        finally:
+            os.close(fd)
+        self.files.append(
+            {"path": f"{self.name}/{rel}", "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+        )
+
+    def write_json(self, rel: str, value: dict) -> None:
+        self.write(rel, json.dumps(value, sort_keys=True, separators=(",", ":")).encode())
 
 
-def _write_json(path: str, value: dict) -> None:
-    _write_file(path, json.dumps(value, sort_keys=True, separators=(",", ":")).encode())
-
-
-def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
+def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> list[dict]:
     """Writes samples, in order, as one store at `path` (a local directory).
 
     The store's files are those of the zarr v2 specification (.zgroup, .zattrs, .zarray,
@@ -349,7 +359,8 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
       attrs: extra store attributes (config hash, split, ...).
 
     Returns:
-      The number of samples written.
+      Every file written, sorted by path: {"path": from the store's parent, "bytes", "sha256"}
+      (the shard summary's entries; kraken.format.digest).
 
     Raises:
       FormatError: no samples, samples of another contract version or of different contents,
@@ -376,6 +387,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
     if not metas:
         raise FormatError(f"{path}: a shard needs at least one sample")
     os.makedirs(tmp)
+    out = _StoreFiles(tmp, os.path.basename(path.rstrip("/")))
     metadata: dict[str, Any] = {".zgroup": {"zarr_format": 2}}
     for spec in ARRAYS:
         if spec.name not in rows[0]:
@@ -402,7 +414,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
                 data = _encode_chunk(chunk, encoders)
             except FormatError as err:
                 raise FormatError(f"{path}: array {spec.name}, chunk {key}: {err}") from None
-            _write_file(os.path.join(tmp, spec.name, key), data)
+            out.write(f"{spec.name}/{key}", data)
     for dim, names in (
         ("current_field", CURRENT_FIELDS),
         ("history_field", HISTORY_FIELDS),
@@ -414,7 +426,7 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
             continue
         metadata.update(_array_metadata(dim, (dim,), "<U8", (len(names),), (len(names),), (), {}))
         os.makedirs(os.path.join(tmp, dim))
-        _write_file(os.path.join(tmp, dim, "0"), _encode_chunk(np.array(names, "<U8"), [_encoder(_COMPRESSOR)]))
+        out.write(f"{dim}/0", _encode_chunk(np.array(names, "<U8"), [_encoder(_COMPRESSOR)]))
     metadata[".zattrs"] = {
         **(attrs or {}),
         "kraken_contract_version": CONTRACT_VERSION,
@@ -423,11 +435,11 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> int:
         "meta": metas,
     }
     for key, value in metadata.items():
-        _write_json(os.path.join(tmp, key), value)
-    _write_json(os.path.join(tmp, ".zmetadata"), {"metadata": metadata, "zarr_consolidated_format": 1})
+        out.write_json(key, value)
+    out.write_json(".zmetadata", {"metadata": metadata, "zarr_consolidated_format": 1})
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
-    return len(metas)
+    return sorted(out.files, key=lambda f: f["path"])
 
 
 def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters: tuple, attrs: dict) -> dict:

@@ -7,6 +7,7 @@ import types
 import numpy as np
 import pytest
 
+from kraken.format.sample import SparseRaster
 from pipelines.stats import SceneStatsFn, empty_stats, error_stats, finalize_stats, merge_stats, sample_stats
 
 pytestmark = pytest.mark.etl
@@ -16,9 +17,11 @@ def _sample(seed, input_format="scenario", absent=()):
     rng = np.random.default_rng(seed)
     raster_map = (rng.random((11, 8, 8)) < 0.1).astype(np.uint8) * rng.integers(1, 255, (11, 8, 8)).astype(np.uint8)
     velocity = rng.integers(-3000, 3000, (6, 8, 8)).astype(np.int16) * (rng.random((6, 8, 8)) < 0.1)
+    velocity = velocity.astype(np.int16)
     return types.SimpleNamespace(
-        raster_map=raster_map,
-        raster_velocity=velocity.astype(np.int16),
+        raster_map=raster_map,  # for the numpy reference; sample_stats reads the sparse form
+        raster_velocity=velocity,
+        sparse_raster=SparseRaster.from_dense(raster_map, velocity),
         type=np.array([1, 1, 2, 3], np.int8),
         is_predict=np.array([1, 0, 1, 0], bool),
         meta={"input_format": input_format, "absent_channels": list(absent)},

@@ -153,9 +153,9 @@ def test_raster_buffers_reuse_an_array_only_once_nothing_else_holds_it(synthetic
                 getattr(sample, name).flags.writeable = True
 
 
-@pytest.mark.parametrize("size", [0, 4, 960_000, 7, 13])
+@pytest.mark.parametrize("size", [0, 4, 960_000, 7, 13, 1_000, 960_004])
 def test_flat_nonzero_matches_numpy(size):
-    from kraken.format.members import flat_nonzero
+    from kraken.format.sample import flat_nonzero
 
     rng = np.random.default_rng(size)
     flat = np.zeros(size, np.int16)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 from kraken.errors import FormatError
 from kraken.features import sample_from_scene
 from kraken.format import MEMBER_SUFFIXES, SparseRaster, decode_members, encode_members, zarr_store
+from kraken.format.digest import sha256_file, tree_files
 from kraken.format.sample import AGENT_ARRAYS
 from kraken.format.zarr_store import ARRAYS, ZarrShard, write_zarr_shard
 from kraken.scene import Ragged
@@ -32,8 +34,13 @@ def _samples(n=4):
 def test_zarr_shard_round_trip_matches_members(tmp_path):
     samples = _samples()
     path = tmp_path / "training-000000.zarr"
-    assert write_zarr_shard(str(path), iter(samples), {"split": "training"}) == len(samples)
+    files = write_zarr_shard(str(path), iter(samples), {"split": "training"})
     assert not (tmp_path / "training-000000.zarr.partial").exists()
+    # What the writer lists (the shard summary's entries) is the store on disk, file by file.
+    assert files == [
+        {"path": rel, "bytes": os.path.getsize(full), "sha256": sha256_file(full)}
+        for rel, full in tree_files(str(path))
+    ]
     shard = ZarrShard(str(path))
     assert len(shard) == len(samples) and shard.attrs["split"] == "training"
     for i, sample in enumerate(samples):
