@@ -394,22 +394,16 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> list[dict
             continue
         encoders = [_encoder(f) for f in (*spec.filters, _COMPRESSOR)]
         if spec.dims == ("sample",):
-            chunks = {"0": np.array([r[spec.name] for r in rows], spec.dtype)}
             shape: tuple[int, ...] = (len(rows),)
             chunk_shape: tuple[int, ...] = shape
         else:
             row_shape = _padded_shape([r[spec.name] for r in rows])
-            shape, chunk_shape, chunks = (len(rows), *row_shape), (1, *row_shape), {}
-            for i, r in enumerate(rows):
-                chunk = np.zeros(chunk_shape, spec.dtype)
-                filled: tuple = (0, *(slice(0, n) for n in r[spec.name].shape))
-                chunk[filled] = r[spec.name]
-                chunks[".".join([str(i)] + ["0"] * len(row_shape))] = chunk
+            shape, chunk_shape = (len(rows), *row_shape), (1, *row_shape)
         metadata.update(
             _array_metadata(spec.name, spec.dims, spec.dtype, shape, chunk_shape, spec.filters, dict(spec.attrs))
         )
         os.makedirs(os.path.join(tmp, spec.name))
-        for key, chunk in chunks.items():
+        for key, chunk in _chunks(spec, rows, chunk_shape):
             try:
                 data = _encode_chunk(chunk, encoders)
             except FormatError as err:
@@ -440,6 +434,22 @@ def write_zarr_shard(path: str, samples, attrs: dict | None = None) -> list[dict
     shutil.rmtree(path, ignore_errors=True)
     os.replace(tmp, path)
     return sorted(out.files, key=lambda f: f["path"])
+
+
+def _chunks(spec: ArraySpec, rows: list[dict[str, np.ndarray]], chunk_shape: tuple[int, ...]):
+    """(chunk key, chunk) of one array: the "index" arrays' one chunk, or each sample's row
+    padded with 0 to chunk_shape, one at a time in one buffer (zeroed again where a row filled
+    it), so no chunk is allocated or kept."""
+    if spec.dims == ("sample",):
+        yield "0", np.array([r[spec.name] for r in rows], spec.dtype)
+        return
+    buffer = np.zeros(chunk_shape, spec.dtype)
+    suffix = ".0" * (len(chunk_shape) - 1)
+    for i, r in enumerate(rows):
+        filled: tuple = (0, *(slice(0, n) for n in r[spec.name].shape))
+        buffer[filled] = r[spec.name]
+        yield f"{i}{suffix}", buffer
+        buffer[filled] = 0
 
 
 def _array_metadata(name: str, dims, dtype: str, shape, chunks, filters: tuple, attrs: dict) -> dict:
