@@ -68,9 +68,10 @@ class BuildShardFn(beam.DoFn):
         self._slow = counter("records_decoded_slowly")
 
     def setup(self):
-        from pipelines.worker import prepare_process
+        from pipelines.worker import prepare_process, reuse_freed_memory
 
         prepare_process()
+        reuse_freed_memory()
 
     def process(self, task: ShardTask):
         done = summary_path(self._output, self._split, task.shard)

@@ -6,11 +6,13 @@ level before Beam is imported, so that Beam's import-time warnings (`crcmod pack
 found`, printed once per process) follow --log-level like everything else, and at the default
 level (critical) it also mutes the tracebacks Beam prints itself.
 
-Glibc's allocator is left at its defaults, on purpose. An earlier design held whole shards of
-samples, and fixing the mmap and trim thresholds (64 KB / 128 KB) kept its heap from
-fragmenting. Now a worker holds one scene at a time and that fix only cost page faults:
-measured on 2,000 scenes with 2 workers, 26.4-27.6 s with it and 21.1-23.1 s without, and the
-peak RSS at 30 and 300 scenes in one process was 201 and 204 MiB without it (193 and 193 with).
+A worker keeps the memory a scene frees for the next scene (reuse_freed_memory): with glibc's
+defaults each scene's large arrays were given back to the kernel and faulted in again, ~6,000
+minor page faults a scene with rasters and vectors, 40 % of a worker's CPU time in the kernel.
+Measured on 400 synthetic scenes in one process: 2.4 M page faults and 3.7 s of system time
+with the defaults, 0.14 M and 0.7 s with the thresholds below, the peak RSS 495 and 507 MiB.
+(An earlier design held whole shards of samples and fixed the thresholds low, 64 KB / 128 KB,
+against fragmentation; that cost page faults too.)
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import logging
 import os
 import sys
 
-__all__ = ["prepare_process", "fix_mmap_threshold", "LOG_LEVEL_ENV", "quiet_logging", "main"]
+__all__ = ["prepare_process", "reuse_freed_memory", "fix_mmap_threshold", "LOG_LEVEL_ENV", "quiet_logging", "main"]
 
 # The launcher's --log-level, for the worker processes it starts (they inherit its environment).
 LOG_LEVEL_ENV = "KRAKEN_LOG_LEVEL"
@@ -33,8 +35,30 @@ def prepare_process() -> None:
     os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 
 
-# glibc's mallopt parameter (malloc.h).
-_M_MMAP_THRESHOLD = -3
+# glibc's mallopt parameters (malloc.h).
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+
+
+def _glibc():
+    import ctypes
+
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
+def reuse_freed_memory() -> None:
+    """Has glibc keep freed memory in this process (a worker) for later allocations: blocks up to
+    32 MiB from the heap rather than their own mappings, and up to 128 MiB of free heap kept
+    rather than returned, grown 16 MiB at a time (see the module docstring). A no-op where the C
+    library is not glibc."""
+    libc = _glibc()
+    if libc is None:
+        return
+    libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)
+    libc.mallopt(_M_TRIM_THRESHOLD, 128 << 20)
+    libc.mallopt(_M_TOP_PAD, 16 << 20)
 
 
 def fix_mmap_threshold(size: int = 128 * 1024) -> None:
@@ -45,14 +69,11 @@ def fix_mmap_threshold(size: int = 128 * 1024) -> None:
     PCollection passes through the launcher in buffers of up to megabytes (the planner's framing
     of every input file above all): measured on reruns into a finished 100k-scene output, the
     launcher peaked at 201 MiB with the default and 191 MiB with the threshold fixed, against
-    189 MiB when the framing carried nothing. Not in the workers: see the module docstring. A
+    189 MiB when the framing carried nothing. Not in the workers: they reuse_freed_memory. A
     no-op where the C library is not glibc.
     """
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
+    libc = _glibc()
+    if libc is None:
         return
     libc.mallopt(_M_MMAP_THRESHOLD, size)
 
