@@ -54,6 +54,7 @@ from kraken.format.manifest import (
     compact_summary,
     dead_letter_sort_key,
     encode_json,
+    fold_store_files,
     shard_name,
 )
 from kraken.format.tar import TarShardWriter
@@ -477,7 +478,7 @@ def write_shard(
             "name": name,
             "scenes": len(keys),
             "keys": keys,
-            "files": files,
+            "files": fold_store_files(files),  # the store's ~40 files a sample as one entry
             "stats": stats,
             "dead_letter": sorted(dead, key=dead_letter_sort_key),
         }

@@ -10,9 +10,9 @@ OUTPUT/
     shards/{split}-{shard:06d}.tar            shard_name(); kraken.format.tar
     shards/{split}-{shard:06d}.zarr/          kraken.format.zarr_store
     shards/{split}-{shard:06d}.summary.json   the shard's summary, its commit marker: scenes,
-                            keys, every file (a store's chunk files one by one), statistics,
-                            dead letters (compact_summary leaves out the keys and dead letters
-                            and folds the store into one entry)
+                            keys, every file (a Zarr store as one entry, fold_store_files),
+                            statistics, dead letters (compact_summary leaves out the keys and
+                            dead letters)
 
 Every JSON file of the layout is `encode_json` (sorted keys, indent 1, a final newline);
 dead_letter.jsonl one `json.dumps(entry, sort_keys=True)` a line, in dead_letter_sort_key
@@ -38,6 +38,7 @@ __all__ = [
     "FORMAT_SUFFIXES",
     "build_manifest",
     "compact_summary",
+    "fold_store_files",
     "sorted_dead_letters",
     "dead_letter_sort_key",
     "decode_manifest",
@@ -84,8 +85,8 @@ def dead_letter_sort_key(entry: dict) -> tuple:
 
 def compact_summary(summary: dict) -> dict:
     """What the manifest needs of a shard summary: the same without the scenario ids (`keys`)
-    and the dead letters (their count and kinds instead), with a Zarr store's per-chunk file
-    list (~100 KB of JSON for 256 scenes) folded into one entry (bytes, files, tree_sha256).
+    and the dead letters (their count and kinds instead), with a Zarr store's file list folded
+    into one entry (summaries written before the store was folded there list every file).
     Readers and the manifest step take the ids and dead letters from the summary file. The
     summaries of every shard meet in one place to make the manifest, and pass through the
     launcher on the local runner; compacted, their size grows with the shards, not with the
@@ -100,19 +101,23 @@ def compact_summary(summary: dict) -> dict:
         compact["identical_duplicates"] = sum(
             e["kind"] == "duplicate" and e.get("identical") is True for e in summary["dead_letter"]
         )
-    zarr = [f for f in summary["files"] if ".zarr/" in f["path"]]
+    return {**compact, "files": fold_store_files(summary["files"])}
+
+
+def fold_store_files(files: list[dict]) -> list[dict]:
+    """A file list ({"path", "bytes", "sha256"}) with a Zarr store's files ("NAME.zarr/...")
+    folded into one entry: {"path": "NAME.zarr", "bytes", "files", "tree_sha256"}
+    (kraken.format.digest). Idempotent."""
+    zarr = [f for f in files if ".zarr/" in f["path"]]
     if not zarr:
-        return compact
-    files = [f for f in summary["files"] if ".zarr/" not in f["path"]]
-    files.append(
-        {
-            "path": zarr[0]["path"].split("/")[0],
-            "bytes": sum(f["bytes"] for f in zarr),
-            "files": len(zarr),
-            "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
-        }
-    )
-    return {**compact, "files": files}
+        return files
+    folded = {
+        "path": zarr[0]["path"].split("/")[0],
+        "bytes": sum(f["bytes"] for f in zarr),
+        "files": len(zarr),
+        "tree_sha256": tree_sha256((f["path"], f["sha256"]) for f in zarr),
+    }
+    return [f for f in files if ".zarr/" not in f["path"]] + [folded]
 
 
 def _shard_entry(summary: dict, first_record: int) -> dict:

@@ -65,3 +65,24 @@ def test_a_shard_whose_records_all_failed_has_only_a_summary(tmp_path):
 def test_unknown_formats_are_refused(tmp_path):
     with pytest.raises(ValueError, match="formats should be"):
         write_shard(str(tmp_path), "training", ("parquet",), {}, 0, [])
+
+
+def test_a_shard_summary_lists_its_store_as_the_manifest_does(tmp_path):
+    from kraken.features import sample_from_scene
+    from kraken.format import encode_members
+    from kraken.format.digest import sha256_file, tree_sha256_of
+    from kraken.synth import generate_scene
+
+    items = []
+    for i in range(3):
+        sample = sample_from_scene(generate_scene(4, "training", 0, i), split="training").sparse()
+        items.append(EncodedSample(sample.scenario_id, 0, i, encode_members(sample), empty_stats(), sample))
+    summary = write_shard(str(tmp_path), "training", ("wds", "zarr"), {}, 0, items)
+    shards = tmp_path / "shards"
+    digest, files, size = tree_sha256_of(str(shards / "training-000000.zarr"))
+    tar = shards / "training-000000.tar"
+    assert summary["files"] == [
+        {"path": "training-000000.tar", "bytes": tar.stat().st_size, "sha256": sha256_file(str(tar))},
+        {"path": "training-000000.zarr", "bytes": size, "files": files, "tree_sha256": digest},
+    ]
+    assert files > 40 * 3  # every array's chunk of every sample, and the metadata
