@@ -8,8 +8,10 @@ copy of an id whose good copy is kept elsewhere says which (`kept_copy`).
 
 Why one step per shard and not read | decode | GroupByKey(shard) | write: the only data that
 then crosses workers are the tasks (bytes) and the summaries (kilobytes), never the samples.
-A worker holds one scene at a time, whatever the input or shard size: each is written to the
-tar and the Zarr store before the next record is read. With a GroupByKey of samples the local
+A worker featurizes one scene at a time, whatever the input or shard size, and writes it to the
+tar before the next record is read; the Zarr store keeps the shard's arrays until its end
+(padded to its largest sample: ~0.5 MB a realistic scene, so a worker's peak RSS grows with
+--scenes-per-shard, +55 MiB at 128). With a GroupByKey of samples the local
 runners hold every grouped sample in the launcher and in the workers' input queues: measured,
 worker peak RSS grew from 253 to 330 MiB and the launcher's from 225 to 471 MiB between 200 and
 2,000 scenes. On Dataflow the grouping would also shuffle every sample. Parallelism is by
