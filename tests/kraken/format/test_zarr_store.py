@@ -295,3 +295,36 @@ def test_a_value_the_stored_integers_cannot_hold_is_refused_by_name(tmp_path):
     with pytest.raises(FormatError, match=r"map_points, chunk 0\.0\.0: a value beyond int32"):
         write_zarr_shard(str(tmp_path / "s.zarr"), [dataclasses.replace(sample, roadgraph=roadgraph)])
     assert not (tmp_path / "s.zarr").exists()
+
+
+def _featurized(scenes, rasters, vectors, split):
+    from kraken.features import ContentsConfig, FeaturizeConfig
+
+    config = FeaturizeConfig(contents=ContentsConfig(rasters=rasters, vectors=vectors))
+    return [sample_from_scene(scene, config, split=split) for scene in scenes]
+
+
+def _same_store_from_samples_and_members(tmp_path, samples):
+    # The pipeline hands the store the featurized Samples (made sparse); a reader of the tar
+    # gets their decoded members: the two must give the same store, byte for byte.
+    (tmp_path / "a").mkdir(exist_ok=True)
+    (tmp_path / "b").mkdir(exist_ok=True)
+    from_samples = write_zarr_shard(str(tmp_path / "a" / "x.zarr"), [s.sparse() for s in samples])
+    from_members = write_zarr_shard(str(tmp_path / "b" / "x.zarr"), [encode_members(s) for s in samples])
+    assert from_samples == from_members
+
+
+@pytest.mark.parametrize("rasters, vectors", [(True, True), (True, False), (False, True)])
+@pytest.mark.parametrize("seed, split", [(11, "training"), (12, "validation"), (13, "testing")])
+def test_a_store_of_featurized_samples_is_the_store_of_their_members(tmp_path, seed, split, rasters, vectors):
+    scenes = [generate_scene(seed, split, 0, i) for i in range(3)]
+    _same_store_from_samples_and_members(tmp_path, _featurized(scenes, rasters, vectors, split))
+
+
+def test_the_real_records_store_is_the_same_from_its_sample_and_its_members(tmp_path, womd_fixture_path):
+    from kraken.womd.decode import scene_from_scenario_bytes
+    from kraken.womd.tfrecord import read_records
+
+    scene = scene_from_scenario_bytes(next(read_records(str(womd_fixture_path))).data)
+    for rasters, vectors in ((True, True), (False, True)):
+        _same_store_from_samples_and_members(tmp_path, _featurized([scene], rasters, vectors, "training"))
