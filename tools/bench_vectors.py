@@ -4,6 +4,7 @@ real WOMD record.
 
     .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3 --record "$KRAKEN_WOMD_RECORD"
     .venv-etl/bin/python tools/bench_vectors.py --scenes 200 --rounds 3 --before /tmp/before  # + older checkouts (repeat --before)
+    .venv-etl/bin/python tools/bench_vectors.py --scenes 2000 --files 20 --formats wds ...  # the tar alone
 
 Pipeline: `python -m pipelines.preprocess` with 2 workers over synthetic scenes (kraken synth,
 seed 0), the three configs interleaved round by round so that a change in load falls on each
@@ -29,8 +30,9 @@ REPO = Path(__file__).resolve().parent.parent
 CONTENTS = {"rasters only": (True, False), "rasters and vectors": (True, True), "vectors only": (False, True)}
 
 
-def timed_run(repo: Path, inputs: Path, out: Path, config: Path | None, workers: int) -> dict:
-    wall, cpu = timed_preprocess(repo, inputs, out, workers, *(["--config", str(config)] if config else []))
+def timed_run(repo: Path, inputs: Path, out: Path, config: Path | None, workers: int, formats: str | None) -> dict:
+    options = [*(["--config", str(config)] if config else []), *(["--formats", formats] if formats else [])]
+    wall, cpu = timed_preprocess(repo, inputs, out, workers, *options)
     totals = json.loads((out / "manifest.json").read_text())["totals"]
     return {"wall": wall, "cpu": cpu, "scenes": totals["scenes_out"], "bytes": totals["bytes_per_scene"]}
 
@@ -80,6 +82,7 @@ def main() -> None:
         default=[],
         help="a checkout of older code, run with its default config (repeatable)",
     )
+    parser.add_argument("--formats", help="preprocess --formats for every run (default: each checkout's, both)")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="kraken-bench-vectors-") as tmp:
@@ -96,11 +99,11 @@ def main() -> None:
         results: dict[str, list[dict]] = {name: [] for name, _, _ in runs}
         for _ in range(args.rounds):
             for name, repo, config in runs:
-                results[name].append(timed_run(repo, inputs, tmp / "out", config, args.workers))
+                results[name].append(timed_run(repo, inputs, tmp / "out", config, args.workers, args.formats))
 
     print(
         f"Pipeline: {args.scenes} synthetic scenes (seed 0), {args.workers} workers, {args.rounds} rounds "
-        f"interleaved (median, min-max); {os.cpu_count()} cores\n"
+        f"interleaved (median, min-max); formats {args.formats or 'wds,zarr'}; {os.cpu_count()} cores\n"
     )
     print("| contents | wall s | scenes/s | CPU ms / scene | tar KiB / scene | zarr KiB / scene |")
     print("| --- | ---: | ---: | ---: | ---: | ---: |")
