@@ -28,7 +28,7 @@ import math
 import apache_beam as beam
 import numpy as np
 
-from kraken.format.sample import NUM_MAP_CHANNELS, NUM_VELOCITY_CHANNELS
+from kraken.format.sample import NUM_MAP_CHANNELS, NUM_VELOCITY_CHANNELS, SparseRaster
 from kraken.raster import CHANNEL_NAMES
 from kraken.scene import MapFeatureKind, ObjectType
 
@@ -93,13 +93,15 @@ def _channel_sums(index: np.ndarray, value: np.ndarray, channels: int, pixels: i
 
 
 def sample_stats(sample, members: dict[str, bytes]) -> dict:
-    """The accumulator of one sample (a kraken.format.Sample, its raster sparse: Sample.sparse)
-    and its encoded members."""
+    """The accumulator of one sample (a kraken.format.Sample; the pipeline's raster is sparse,
+    Sample.sparse, a dense one is made so here) and its encoded members."""
     stats = empty_stats()
     stats["scenes"] = 1
     stats["agents_by_type"] = _type_counts(sample.type)
     stats["predict_by_type"] = _type_counts(sample.type[sample.is_predict])
     raster = sample.sparse_raster
+    if raster is None and sample.raster_map is not None:  # a dense one counts the same
+        raster = SparseRaster.from_dense(sample.raster_map, sample.raster_velocity)
     if raster is not None:
         pixels = raster.size * raster.size
         map_sum, map_sq = _channel_sums(raster.map_index, raster.map_value, NUM_MAP_CHANNELS, pixels)

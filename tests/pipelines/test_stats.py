@@ -88,3 +88,10 @@ def test_a_channel_absent_in_some_scenes_has_its_moments_over_the_others():
     old = sample_stats(_sample(3), {})
     del old["absent_channels"], old["input_formats"]
     assert merge_stats(acc, old)["scenes"] == 4
+
+
+def test_a_dense_raster_counts_as_its_sparse_form():
+    sparse = _sample(4)
+    dense = types.SimpleNamespace(**{**vars(sparse), "sparse_raster": None})
+    assert sample_stats(dense, {}) == sample_stats(sparse, {})
+    assert sample_stats(dense, {})["raster_sum"] != [0] * len(sample_stats(dense, {})["raster_sum"])
