@@ -25,7 +25,7 @@ import argparse
 
 import numpy as np
 
-from kraken.scene import MapFeatureKind, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
+from kraken.scene import ROADGRAPH_LINKS, MapFeatureKind, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.tfrecord import read_records
 
@@ -50,18 +50,7 @@ def scene_from_proto_naive(p) -> Scene:
             cols["vy"][i, j] = s.velocity_y
             valid[i, j] = s.valid
     ids, kinds, types, speed, interp, points = [], [], [], [], [], []
-    lists = {
-        k: []
-        for k in (
-            "entry_lanes",
-            "exit_lanes",
-            "stop_sign_lanes",
-            "left_neighbors",
-            "right_neighbors",
-            "left_boundaries",
-            "right_boundaries",
-        )
-    }
+    lists: dict[str, list] = {k: [] for k in ROADGRAPH_LINKS}
     for f in p.map_features:
         which = f.WhichOneof("feature_data")
         m = getattr(f, which)

@@ -35,12 +35,11 @@ import dataclasses
 import numpy as np
 
 from kraken.errors import FormatError
-from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
+from kraken.scene.types import ROADGRAPH_LINKS, Ragged, RoadGraph, TrafficSignals
 
 __all__ = [
     "POINT_UNIT",
     "POINT_SCALE",
-    "MAP_RAGGED",
     "STORED_MAP_ARRAYS",
     "quantize_points",
     "dequantize_points",
@@ -54,16 +53,6 @@ __all__ = [
 
 POINT_UNIT = 0.01  # metres: 1 cm
 POINT_SCALE = 100  # POINT_UNITs a metre: decoding divides by it (numcodecs' FixedScaleOffset does the same)
-# Ragged attributes of a map feature and the shape of one item.
-MAP_RAGGED = {
-    "entry_lanes": (),
-    "exit_lanes": (),
-    "stop_sign_lanes": (),
-    "left_neighbors": (5,),
-    "right_neighbors": (5,),
-    "left_boundaries": (4,),
-    "right_boundaries": (4,),
-}
 _I16, _I32 = np.iinfo(np.int16), np.iinfo(np.int32)
 
 
@@ -114,7 +103,7 @@ def stored_map(roadgraph: RoadGraph, signals: TrafficSignals) -> dict[str, np.nd
         "speed_limit_mph": roadgraph.speed_limit_mph,
         "interpolating": roadgraph.interpolating,
     }
-    for name in MAP_RAGGED:
+    for name in ROADGRAPH_LINKS:
         ragged = getattr(roadgraph, name)
         out[f"{name}_count"] = ragged.lengths.astype(np.int32)
         out[name] = ragged.values
@@ -141,8 +130,8 @@ _STORED_DTYPES = {
     "signal_lane": "<i8",
     "signal_state": "|i1",
     "signal_stop_cm": "<i4",
-    **{name: "<i8" for name in MAP_RAGGED},
-    **{f"{name}_count": "<i4" for name in MAP_RAGGED},
+    **{name: "<i8" for name in ROADGRAPH_LINKS},
+    **{f"{name}_count": "<i4" for name in ROADGRAPH_LINKS},
 }
 STORED_MAP_ARRAYS = (*_STORED_DTYPES, "point_step_cm", "point_jump_cm")
 
@@ -272,13 +261,13 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
         "point_count",
         "speed_limit_mph",
         "interpolating",
-        *(f"{n}_count" for n in MAP_RAGGED),
+        *(f"{n}_count" for n in ROADGRAPH_LINKS),
     ):
         if stored[name].shape != (m,):
             raise FormatError(f"{where}: {name} should be ({m},) like id, got {stored[name].shape}")
     q, point_offsets = _points(stored, where, np.int64)
     assert q is not None
-    for name, item in MAP_RAGGED.items():
+    for name, item in ROADGRAPH_LINKS.items():
         values = stored[name]
         if values.shape[1:] != item or values.ndim != 1 + len(item):
             raise FormatError(
@@ -287,17 +276,17 @@ def map_from_stored(stored: dict, where: str) -> tuple[RoadGraph, TrafficSignals
                 else f"{where}: {name} should be (n,), got {values.shape}"
             )
     # The ragged attributes' offsets in one running sum (one per attribute costs 10x more).
-    counts_of = np.stack([stored[f"{name}_count"] for name in MAP_RAGGED])
-    ragged_offsets = np.zeros((len(MAP_RAGGED), m + 1), np.int64)
+    counts_of = np.stack([stored[f"{name}_count"] for name in ROADGRAPH_LINKS])
+    ragged_offsets = np.zeros((len(ROADGRAPH_LINKS), m + 1), np.int64)
     np.cumsum(counts_of, axis=1, out=ragged_offsets[:, 1:])
-    totals = [len(stored[name]) for name in MAP_RAGGED]
+    totals = [len(stored[name]) for name in ROADGRAPH_LINKS]
     if m and (counts_of.min() < 0 or (ragged_offsets[:, -1] != totals).any()):
-        for name, total in zip(MAP_RAGGED, totals):
+        for name, total in zip(ROADGRAPH_LINKS, totals):
             _offsets(stored[f"{name}_count"], total, where, f"{name}_count")  # names the one at fault
     elif not m and any(totals):
-        name = next(n for n, total in zip(MAP_RAGGED, totals) if total)
+        name = next(n for n, total in zip(ROADGRAPH_LINKS, totals) if total)
         raise FormatError(f"{where}: {name}_count should be non-negative counts summing to {len(stored[name])}")
-    ragged = {name: Ragged(offsets, stored[name]) for name, offsets in zip(MAP_RAGGED, ragged_offsets)}
+    ragged = {name: Ragged(offsets, stored[name]) for name, offsets in zip(ROADGRAPH_LINKS, ragged_offsets)}
     roadgraph = RoadGraph(
         id=stored["id"],
         kind=stored["kind"],

@@ -56,9 +56,9 @@ from kraken.format.sample import (
     Sample,
     SparseRaster,
 )
-from kraken.format.vector_map import MAP_RAGGED, POINT_SCALE, MapPoints, point_increments
+from kraken.format.vector_map import POINT_SCALE, MapPoints, point_increments
 from kraken.paths import is_remote
-from kraken.scene.types import Ragged, RoadGraph, TrafficSignals
+from kraken.scene.types import ROADGRAPH_LINKS, Ragged, RoadGraph, TrafficSignals
 
 __all__ = ["write_zarr_shard", "ZarrShard", "ARRAYS"]
 
@@ -184,7 +184,7 @@ ARRAYS = (
     ),
     *(
         spec
-        for name, item in MAP_RAGGED.items()
+        for name, item in ROADGRAPH_LINKS.items()
         for spec in (
             ArraySpec(
                 f"map_{name}", ("sample", f"map_{name}_entry", *(f"map_{name}_column",) * len(item)), "<i8", "vectors"
@@ -251,7 +251,7 @@ def _rows(sample: Sample) -> dict[str, np.ndarray]:
             signal_state=signals.state,
             signal_stop_point=signals.stop_point,
         )
-        for name in MAP_RAGGED:
+        for name in ROADGRAPH_LINKS:
             ragged = getattr(rg, name)
             rows[f"map_{name}"], rows[f"map_{name}_count"] = ragged.values, ragged.lengths.astype(np.int32)
     return rows
@@ -770,7 +770,7 @@ class ZarrShard:
         points = _ragged(per_feature["point_count"], row["map_points"](i).T, where, "map_point_count")
         links = {
             name: _ragged(row[f"map_{name}_count"](i)[:m], row[f"map_{name}"](i), where, f"map_{name}_count")
-            for name in MAP_RAGGED
+            for name in ROADGRAPH_LINKS
         }
         roadgraph = RoadGraph(
             id=per_feature["id"],

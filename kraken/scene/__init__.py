@@ -9,13 +9,14 @@ from kraken.scene.codes import (
     RoadLineType,
     SignalState,
 )
-from kraken.scene.types import Ragged, RoadGraph, Scene, Tracks, TrafficSignals
+from kraken.scene.types import ROADGRAPH_LINKS, Ragged, RoadGraph, Scene, Tracks, TrafficSignals
 
 __all__ = [
     "Difficulty",
     "LaneType",
     "MapFeatureKind",
     "ObjectType",
+    "ROADGRAPH_LINKS",
     "Ragged",
     "RoadEdgeType",
     "RoadGraph",

@@ -11,7 +11,19 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["Ragged", "Tracks", "RoadGraph", "TrafficSignals", "Scene"]
+__all__ = ["Ragged", "Tracks", "RoadGraph", "ROADGRAPH_LINKS", "TrafficSignals", "Scene"]
+
+# RoadGraph's link fields (Ragged int64, one row a feature) and the columns of each entry: a
+# feature id alone, a LaneNeighbor (5) or a BoundarySegment (4).
+ROADGRAPH_LINKS = {
+    "entry_lanes": (),
+    "exit_lanes": (),
+    "stop_sign_lanes": (),
+    "left_neighbors": (5,),
+    "right_neighbors": (5,),
+    "left_boundaries": (4,),
+    "right_boundaries": (4,),
+}
 
 
 def _check(name: str, value: np.ndarray, dtype, shape: tuple) -> None:
@@ -185,12 +197,8 @@ class RoadGraph:
         _check("roadgraph.speed_limit_mph", self.speed_limit_mph, np.float64, (n,))
         _check("roadgraph.interpolating", self.interpolating, np.bool_, (n,))
         self.points.validate("roadgraph.points", n, np.float64, (3,))
-        for name in ("entry_lanes", "exit_lanes", "stop_sign_lanes"):
-            getattr(self, name).validate(f"roadgraph.{name}", n, np.int64)
-        for name in ("left_neighbors", "right_neighbors"):
-            getattr(self, name).validate(f"roadgraph.{name}", n, np.int64, (5,))
-        for name in ("left_boundaries", "right_boundaries"):
-            getattr(self, name).validate(f"roadgraph.{name}", n, np.int64, (4,))
+        for name, columns in ROADGRAPH_LINKS.items():
+            getattr(self, name).validate(f"roadgraph.{name}", n, np.int64, columns)
 
 
 @dataclasses.dataclass(frozen=True)

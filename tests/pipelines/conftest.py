@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kraken.scene import ROADGRAPH_LINKS
 from tests.helpers import make_scene, replace
 
 # Two cores on the development machines: few scenes, small shards, so that every test still
@@ -120,18 +121,7 @@ def _empty_roadgraph(rg):
         points=ragged(np.zeros(1, np.int64), rg.points.values[:0]),
         speed_limit_mph=rg.speed_limit_mph[:0],
         interpolating=rg.interpolating[:0],
-        **{
-            name: ragged(np.zeros(1, np.int64), getattr(rg, name).values[:0])
-            for name in (
-                "entry_lanes",
-                "exit_lanes",
-                "stop_sign_lanes",
-                "left_neighbors",
-                "right_neighbors",
-                "left_boundaries",
-                "right_boundaries",
-            )
-        },
+        **{name: ragged(np.zeros(1, np.int64), getattr(rg, name).values[:0]) for name in ROADGRAPH_LINKS},
     )
 
 

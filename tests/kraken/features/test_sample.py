@@ -14,6 +14,7 @@ import pytest
 from kraken.errors import RecordError
 from kraken.features import FeaturizeConfig, sample_from_scene
 from kraken.raster import RasterConfig
+from kraken.scene import ROADGRAPH_LINKS
 from tests.helpers import make_scene, replace
 
 
@@ -28,18 +29,7 @@ def test_empty_map_is_refused():
         points=type(rg.points)(np.zeros(1, np.int64), rg.points.values[:0]),
         speed_limit_mph=rg.speed_limit_mph[keep],
         interpolating=rg.interpolating[keep],
-        **{
-            n: type(rg.points)(np.zeros(1, np.int64), getattr(rg, n).values[:0])
-            for n in (
-                "entry_lanes",
-                "exit_lanes",
-                "stop_sign_lanes",
-                "left_neighbors",
-                "right_neighbors",
-                "left_boundaries",
-                "right_boundaries",
-            )
-        },
+        **{n: type(rg.points)(np.zeros(1, np.int64), getattr(rg, n).values[:0]) for n in ROADGRAPH_LINKS},
     )
     with pytest.raises(RecordError) as info:
         sample_from_scene(replace(scene, roadgraph=empty), source="f.tfrecord", record=3)

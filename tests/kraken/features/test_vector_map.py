@@ -11,7 +11,7 @@ import pytest
 from kraken.features import AgentConfig, FeaturizeConfig, sample_from_scene
 from kraken.format import decode_members, encode_members
 from kraken.format.vector_map import POINT_UNIT
-from kraken.scene import MapFeatureKind, Ragged
+from kraken.scene import ROADGRAPH_LINKS, MapFeatureKind, Ragged
 from kraken.synth.tf_example import PRIORITY, tf_example_bytes_from_scene
 from kraken.synth.writer import scenario_records
 from kraken.womd.encode import scenario_bytes_from_scene
@@ -26,17 +26,7 @@ ROUNDING_M = POINT_UNIT / 2 + 1e-9
 SEEDS = range(6)
 # "helpers" is tests/helpers.make_scene: the one scene with an interpolating lane.
 CASES = ["real", "helpers", *(f"seed{s}" for s in SEEDS)]
-ATTRIBUTES = (
-    "speed_limit_mph",
-    "interpolating",
-    "entry_lanes",
-    "exit_lanes",
-    "stop_sign_lanes",
-    "left_neighbors",
-    "right_neighbors",
-    "left_boundaries",
-    "right_boundaries",
-)
+ATTRIBUTES = ("speed_limit_mph", "interpolating", *ROADGRAPH_LINKS)
 SIGNALLED = "seed2"  # a synthetic scene with signals, stop signs and crosswalks
 POLYGON_KINDS = (MapFeatureKind.CROSSWALK, MapFeatureKind.SPEED_BUMP, MapFeatureKind.DRIVEWAY)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from kraken.errors import RecordError
-from kraken.scene import MapFeatureKind, ObjectType
+from kraken.scene import ROADGRAPH_LINKS, MapFeatureKind, ObjectType
 from kraken.womd.decode import scene_from_scenario_bytes
 from kraken.womd.encode import LAYOUTS, relayout_scenario, scenario_bytes_from_scene
 from kraken.womd.tfrecord import read_records
@@ -335,18 +335,7 @@ def test_empty_map_decodes_and_is_visible():
         points=type(rg.points)(np.zeros(1, np.int64), rg.points.values[:0]),
         speed_limit_mph=rg.speed_limit_mph[:0],
         interpolating=rg.interpolating[:0],
-        **{
-            name: type(rg.points)(np.zeros(1, np.int64), getattr(rg, name).values[:0])
-            for name in (
-                "entry_lanes",
-                "exit_lanes",
-                "stop_sign_lanes",
-                "left_neighbors",
-                "right_neighbors",
-                "left_boundaries",
-                "right_boundaries",
-            )
-        },
+        **{name: type(rg.points)(np.zeros(1, np.int64), getattr(rg, name).values[:0]) for name in ROADGRAPH_LINKS},
     )
     decoded = scene_from_scenario_bytes(_reencoded(scene, roadgraph=empty))
     assert decoded.roadgraph.num_features == 0  # the featurizer decides whether that is usable
