@@ -7,6 +7,7 @@ import tarfile
 
 import pytest
 
+from kraken.format.manifest import compact_summary
 from pipelines.featurize import EncodedSample
 from pipelines.stats import empty_stats
 from pipelines.write import complete_shards, write_shard
@@ -86,3 +87,4 @@ def test_a_shard_summary_lists_its_store_as_the_manifest_does(tmp_path):
         {"path": "training-000000.zarr", "bytes": size, "files": files, "tree_sha256": digest},
     ]
     assert files > 40 * 3  # every array's chunk of every sample, and the metadata
+    assert compact_summary(summary)["files"] == summary["files"]  # what the manifest takes

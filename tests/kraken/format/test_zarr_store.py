@@ -328,3 +328,24 @@ def test_the_real_records_store_is_the_same_from_its_sample_and_its_members(tmp_
     scene = scene_from_scenario_bytes(next(read_records(str(womd_fixture_path))).data)
     for rasters, vectors in ((True, True), (False, True)):
         _same_store_from_samples_and_members(tmp_path, _featurized([scene], rasters, vectors, "training"))
+
+
+def test_a_store_of_samples_from_tf_example_input_is_the_store_of_their_members(tmp_path):
+    from kraken.features import FeaturizeConfig
+    from kraken.synth.tf_example import tf_example_bytes_from_scene
+    from kraken.womd.records import absent_channels, absent_map_fields, scene_from_record
+
+    scenes = [generate_scene(14, "training", 0, i) for i in range(2)]
+    samples = [
+        sample_from_scene(
+            scene_from_record(tf_example_bytes_from_scene(scene), "tf_example"),
+            FeaturizeConfig(),
+            split="training",
+            input_format="tf_example",
+            absent_channels=absent_channels("tf_example"),
+            absent_map_fields=absent_map_fields("tf_example"),
+        )
+        for scene in scenes
+    ]
+    # The same scene twice in one store, too.
+    _same_store_from_samples_and_members(tmp_path, [*samples, samples[0]])
