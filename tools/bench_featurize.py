@@ -8,6 +8,7 @@ Usage (either environment; one core):
 Per scene (decoded beforehand, not timed), medians over --repeat runs:
   raster     kraken.raster.raster_from_scene       | naive: per-segment cv2 loop (tools/bench_raster.py)
   agents     agent_features_from_scene (vectorised) | naive: a Python loop per agent and step
+  sparse     SparseRaster.from_dense (blocks of words) | naive: np.flatnonzero of each raster
   featurize  sample_from_scene + encode_members     | naive: naive raster + naive agents + np.savez_compressed
   decode     decode_members                         | naive: np.load of that .npz, every array read
   bytes      all members of one sample              | naive: the .npz
@@ -24,7 +25,7 @@ import cv2
 import numpy as np
 
 from kraken.features import FeaturizeConfig, agent_features_from_scene, sample_from_scene
-from kraken.format import decode_members, encode_members
+from kraken.format import SparseRaster, decode_members, encode_members
 from kraken.raster import raster_from_scene
 from kraken.raster.naive import raster_naive
 from kraken.scene.timeline import FUTURE_STEPS, HISTORY_STEPS
@@ -83,6 +84,12 @@ def featurize_naive(scene):
     return buffer.getvalue()
 
 
+def sparse_naive(raster_map: np.ndarray, raster_velocity: np.ndarray) -> tuple:
+    m, v = raster_map.reshape(-1), raster_velocity.reshape(-1)
+    mi, vi = np.flatnonzero(m), np.flatnonzero(v)
+    return mi, m[mi], vi, v[vi]
+
+
 def decode_naive(blob: bytes):
     with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
         return {name: npz[name] for name in npz.files}
@@ -96,7 +103,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)
     config = FeaturizeConfig()
-    cols = ("raster", "agents", "featurize", "decode")
+    cols = ("raster", "agents", "sparse", "featurize", "decode")
     print(f"{'scene':<28} " + " ".join(f"{c + ' ms':>12} {'naive':>8}" for c in cols) + f" {'KB':>6} {'naive KB':>9}")
     rows = []
     for path in args.files:
@@ -116,6 +123,10 @@ def main(argv=None) -> int:
                 "agents": (
                     median_ms(lambda: agent_features_from_scene(scene, raster.center), args.repeat),
                     median_ms(lambda: agents_naive(scene, raster.center), naive_repeat),
+                ),
+                "sparse": (
+                    median_ms(lambda: SparseRaster.from_dense(raster.map, raster.velocity), args.repeat),
+                    median_ms(lambda: sparse_naive(raster.map, raster.velocity), args.repeat),
                 ),
                 "featurize": (
                     median_ms(lambda: encode_members(sample_from_scene(scene, config)), args.repeat),
